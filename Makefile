@@ -1,0 +1,30 @@
+# Each target is the only command a fresh machine needs: it makes .venv if missing,
+# installs zenform into it (editable, with the test extras), then does its job.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test lint sweep bench clean
+
+$(STAMP): pyproject.toml
+	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/zenform sim experiments/configs/paper_fig2.toml --out runs/paper-fig2
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q
+
+sweep: $(STAMP)
+	$(BIN)/python -m experiments.formation_sweep --cases 200
+
+bench: $(STAMP)
+	$(BIN)/python experiments/bench/sim_scaling.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache .ruff_cache

@@ -1,0 +1,352 @@
+"""The rectangular-aggregation control law of Cheng & Savkin, one pure step per call.
+
+`step` is the whole law: from a robot's state, its sensed position and what its
+neighbours said, it returns the velocity command and the next state. No I/O, no clock,
+no randomness: the simulator, the lockstep runtime and the async agents all call it the
+same way. Equation numbers refer to the paper; docs/algorithm.md maps each to this file
+and records every decision where the paper is silent.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+from agents.state import STAGE_LINE, STAGE_RECTANGLE, AgentState, Broadcast, NeighbourMsg, Relay
+
+
+@dataclass(frozen=True, slots=True)
+class LawParams:
+    """Parameters every robot knows in advance.
+
+    Attributes:
+        n: number of robots (the rightmost robot starts stage two when it counts N = n).
+        s1: spacing along a row, m.
+        s2: spacing between rows, m.
+        T: sampling period, s.
+        v0: speed of the formation, m/s.
+        vmax: speed limit of a robot, m/s.
+        settle_steps: steps a robot must stay calm before it counts itself on the line.
+        settle_tol: |Q - q| and |M - F| below this count as calm, m.
+        phi_tol: neighbours' phi within this of one's own count as equal, rad.
+        cross_tol: how far a target may pass a side line before the robot changes row, m.
+    """
+
+    n: int
+    s1: float
+    s2: float
+    T: float
+    v0: float
+    vmax: float
+    settle_steps: int = 10
+    settle_tol: float = 0.002
+    phi_tol: float = 1e-4
+    cross_tol: float = 0.1
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    """What one step of the law returns.
+
+    Attributes:
+        vx: velocity command V_i l(Theta_i), x component, m/s.
+        vy: velocity command, y component, m/s.
+        state: the robot's state for the next step; `state.shared` is what it broadcasts.
+    """
+
+    vx: float
+    vy: float
+    state: AgentState
+
+    @property
+    def broadcast(self) -> Broadcast:
+        """The coordination variables to send to the neighbours."""
+        return self.state.shared
+
+
+@dataclass(frozen=True, slots=True)
+class _Frame:
+    """The robot's own frame: q along l(phi_i - pi/2), c across along l(phi_i)."""
+
+    sin_phi: float
+    cos_phi: float
+
+    def q(self, x: float, y: float) -> float:
+        """Projection on the line, q = l^T(phi_i - pi/2) p."""
+        return self.sin_phi * x - self.cos_phi * y
+
+    def c(self, x: float, y: float) -> float:
+        """Projection across the line, c = l^T(phi_i) p."""
+        return self.cos_phi * x + self.sin_phi * y
+
+
+@dataclass(frozen=True, slots=True)
+class _Seen:
+    """A same-row neighbour projected into the robot's own frame (q along, c across)."""
+
+    msg: NeighbourMsg
+    q: float
+    c: float
+
+
+def line_target(q: float, q_alpha: float | None, q_beta: float | None, s1: float) -> float:
+    """Target Q_i along the line from the nearest left/right same-row neighbours, (12)-(14).
+
+    Args:
+        q: the robot's own projection q_i^i.
+        q_alpha: projection of the nearest same-row neighbour on the left, or None.
+        q_beta: projection of the nearest same-row neighbour on the right, or None.
+        s1: spacing along the row.
+
+    Returns:
+        Q_i; the robot's own q when it has no same-row neighbour at all.
+    """
+    if q_alpha is not None and q_beta is not None:
+        return (q_alpha + q_beta) / 2  # (12)
+    if q_alpha is not None:
+        return (q_alpha + q + s1) / 2  # (13)
+    if q_beta is not None:
+        return (q_beta + q - s1) / 2  # (14)
+    return q
+
+
+def clip_speed(vx: float, vy: float, vmax: float) -> tuple[float, float]:
+    """Scale (vx, vy) down so that its length is at most vmax."""
+    speed = math.hypot(vx, vy)
+    if speed <= vmax:
+        return vx, vy
+    return vx * vmax / speed, vy * vmax / speed
+
+
+def step(
+    state: AgentState, x: float, y: float, neighbours: Sequence[NeighbourMsg], p: LawParams
+) -> StepResult:
+    """One sampling step of the law for one robot.
+
+    Args:
+        state: the robot's state at step k.
+        x: its sensed position at step k, m.
+        y: its sensed position at step k, m.
+        neighbours: what each neighbour in N_i(kT) said at step k (position and variables).
+        p: the law's parameters.
+
+    Returns:
+        The velocity command for [kT, (k+1)T) and the state at step k + 1.
+    """
+    me = state.shared
+    sin_phi, cos_phi = math.sin(me.phi), math.cos(me.phi)
+    frame = _Frame(sin_phi, cos_phi)
+    q_i, F = frame.q(x, y), frame.c(x, y)  # q_i^i and F_i = c_ii
+
+    # (4)-(5): K_i = floor of the neighbourhood average (integers: floor division is exact).
+    everyone = 1 + len(neighbours)
+    K_next = (me.K + sum(m.shared.K for m in neighbours)) // everyone
+    # (6): psi averages over all neighbours.
+    psi_next = (me.psi + sum(m.shared.psi for m in neighbours)) / everyone
+
+    same = [
+        _Seen(m, frame.q(m.x, m.y), frame.c(m.x, m.y)) for m in neighbours if m.shared.xi == me.xi
+    ]
+    # (7)-(8): phi averages over same-row neighbours; (9): so does the line offset M.
+    phi_next = (me.phi + sum(s.msg.shared.phi for s in same)) / (1 + len(same))
+    M = (F + sum(s.c for s in same)) / (1 + len(same))
+    alpha, beta = _nearest_left_right(q_i, same)  # (11)
+    Q = line_target(q_i, _q(alpha), _q(beta), p.s1)
+
+    w1_pos, w1 = _side_relay(me.N == 1 and me.xi == 1, q_i, F, neighbours, frame, True, p.n)
+    w2_pos, w2 = _side_relay(
+        me.N == me.K and me.N > 0 and me.xi == 1, q_i, F, neighbours, frame, False, p.n
+    )
+    shared = replace(me, K=K_next, psi=psi_next, phi=phi_next, w1=w1, w2=w2)
+
+    if me.stage == STAGE_RECTANGLE and me.xi >= 2:
+        Q_hat, M_hat, shared = _lower_row(
+            me, shared, frame, q_i, F, M, same, neighbours, w1_pos, w2_pos, p
+        )
+        calm_steps = state.calm_steps
+    else:
+        Q_hat, M_hat = Q, M
+        calm = abs(Q - q_i) < p.settle_tol and abs(M - F) < p.settle_tol
+        shared = replace(shared, calm=calm)
+        calm_steps = state.calm_steps
+        if me.stage == STAGE_LINE:
+            calm_steps, shared = _count_and_start(
+                state, shared, calm, alpha, beta, same, neighbours, p
+            )
+
+    # (15) / (23), then (16) as a vector: v_i l(theta_i) = v̄ l(phi - pi/2) + v̂ l(phi).
+    v_bar = (Q_hat - q_i) / p.T
+    v_hat = (M_hat - F) / p.T
+    vx = v_bar * sin_phi + v_hat * cos_phi + p.v0 * math.cos(me.psi)
+    vy = -v_bar * cos_phi + v_hat * sin_phi + p.v0 * math.sin(me.psi)
+    vx, vy = clip_speed(vx, vy, p.vmax)
+    return StepResult(vx, vy, AgentState(shared, calm_steps))
+
+
+def _q(seen: _Seen | None) -> float | None:
+    return None if seen is None else seen.q
+
+
+def _nearest(q_i: float, seen: Sequence[_Seen], direction: float) -> _Seen | None:
+    """The nearest robot on the given side (+1: larger q, -1: smaller q), or None."""
+    best = None
+    for s in seen:
+        gap = direction * (s.q - q_i)
+        if gap > 0 and (best is None or gap < direction * (best.q - q_i)):
+            best = s
+    return best
+
+
+def _nearest_left_right(q_i: float, seen: Sequence[_Seen]) -> tuple[_Seen | None, _Seen | None]:
+    """Alpha (largest q below q_i) and beta (smallest q above q_i), (11)."""
+    alpha = beta = None
+    for s in seen:
+        if s.q < q_i and (alpha is None or s.q > alpha.q):
+            alpha = s
+        elif s.q > q_i and (beta is None or s.q < beta.q):
+            beta = s
+    return alpha, beta
+
+
+def _count_and_start(
+    state: AgentState,
+    shared: Broadcast,
+    calm: bool,
+    alpha: _Seen | None,
+    beta: _Seen | None,
+    same: Sequence[_Seen],
+    neighbours: Sequence[NeighbourMsg],
+    p: LawParams,
+) -> tuple[int, Broadcast]:
+    """Stage one's bookkeeping: detect the line locally, count N, start stage two.
+
+    A robot is settled after `settle_steps` steps in which it and every line neighbour
+    (same row, still in stage one) were calm and agreed on K and phi. A settled robot
+    with no alpha takes N = 1; one whose alpha holds N takes N_alpha + 1. Stage two
+    starts at the rightmost robot once it holds N = n, and spreads through neighbours.
+    """
+    me = state.shared
+    line = [s.msg.shared for s in same if s.msg.shared.stage == STAGE_LINE]
+    quiet = all(b.calm and b.K == me.K and abs(b.phi - me.phi) < p.phi_tol for b in line)
+    calm_steps = state.calm_steps + 1 if calm and quiet else 0
+    N = 0
+    if calm_steps >= p.settle_steps:
+        if alpha is None:
+            N = 1
+        elif alpha.msg.shared.N > 0:
+            N = alpha.msg.shared.N + 1
+    starts = N == p.n and beta is None
+    # Once a neighbour is in stage two the count is complete, so the ID held at the last
+    # step stands even if this step's neighbours (leaving row 1) broke the calm.
+    joins = me.N > 0 and any(m.shared.stage == STAGE_RECTANGLE for m in neighbours)
+    if joins:
+        N = me.N
+    if N > 0 and (starts or joins):
+        lower = N > me.K
+        shared = replace(
+            shared,
+            N=N,
+            stage=STAGE_RECTANGLE,
+            xi=2 if lower else 1,
+            anchor=lower and N == p.n,  # z_n leads row 2, (17)
+            arrival=1 if lower and N == p.n else 0,
+        )
+    else:
+        shared = replace(shared, N=N)
+    return calm_steps, shared
+
+
+def _side_relay(
+    is_side: bool,
+    q_i: float,
+    F: float,
+    neighbours: Sequence[NeighbourMsg],
+    frame: _Frame,
+    first: bool,
+    n: int,
+) -> tuple[tuple[float, float] | None, Relay | None]:
+    """Where the side robot is, in the robot's own frame, and the relay to pass on.
+
+    The side robot (z_1 for W1, z_K̄ for W2) is its own source. Any other robot takes
+    the neighbour fewest hops from the source (ties to the lowest id) and adds that
+    neighbour's offset to where it sees the neighbour; a relay longer than n hops has
+    lost its source and is dropped.
+    """
+    if is_side:
+        return (q_i, F), Relay(0.0, 0.0, 0)
+    best: tuple[int, int, NeighbourMsg, Relay] | None = None
+    for m in neighbours:
+        relay = m.shared.w1 if first else m.shared.w2
+        if relay is not None and (best is None or (relay.hops, m.id) < best[:2]):
+            best = (relay.hops, m.id, m, relay)
+    if best is None or best[0] + 1 > n:
+        return None, None
+    _, _, m, relay = best
+    wq, wc = frame.q(m.x, m.y) + relay.dq, frame.c(m.x, m.y) + relay.dc
+    return (wq, wc), Relay(wq - q_i, wc - F, relay.hops + 1)
+
+
+def _lower_row(
+    me: Broadcast,
+    shared: Broadcast,
+    frame: _Frame,
+    q_i: float,
+    F: float,
+    M: float,
+    same: Sequence[_Seen],
+    neighbours: Sequence[NeighbourMsg],
+    w1_pos: tuple[float, float] | None,
+    w2_pos: tuple[float, float] | None,
+    p: LawParams,
+) -> tuple[float, float, Broadcast]:
+    """Q̂, M̂ and the row change of a robot in row xi >= 2, (17)-(23).
+
+    Rows work like a conveyor: robots flow left along even rows and right along odd
+    ones. The anchor of a row holds its upstream side line (W2 for even rows, W1 for
+    odd) s2 below the row above; the others keep spacing s1, and one whose target
+    would pass the downstream side line moves down by s2 and joins the next row, where
+    it becomes the anchor (the newest arrival wins).
+    """
+    even = me.xi % 2 == 0
+    down_dir = -1.0 if even else 1.0  # along q: even rows flow left, odd rows right
+    upstream = w2_pos if even else w1_pos
+    downstream = w1_pos if even else w2_pos
+    anchors = [s for s in same if s.msg.shared.anchor]
+    newest = max(anchors, key=lambda s: s.msg.shared.arrival, default=None)
+
+    if me.anchor and (newest is None or newest.msg.shared.arrival <= me.arrival):
+        ahead = _nearest(q_i, same, down_dir)
+        if upstream is None or (ahead is not None and down_dir * (ahead.q - upstream[0]) < 0):
+            # (17): chase the next robot while it is still upstream of the side line.
+            Q_hat = q_i if ahead is None else (q_i + ahead.q) / 2
+        else:
+            Q_hat = (q_i + upstream[0]) / 2  # placed at its side line, Q = q_eta
+        above = [
+            (abs(frame.q(m.x, m.y) - q_i), frame.c(m.x, m.y))
+            for m in neighbours
+            if m.shared.xi == me.xi - 1
+        ]
+        if above:
+            c_gamma = min(above)[1]  # gamma_i: nearest along the row in row xi - 1
+            M_hat = (c_gamma + F - p.s2) / 2  # M̄_i
+        elif me.xi == 2 and w2_pos is not None:
+            M_hat = (w2_pos[1] + F - p.s2) / 2  # (17) with z_K̄'s relayed position
+        else:
+            M_hat = M
+        return Q_hat, M_hat, shared
+
+    # A member: the row's newest anchor counts as its upstream end, wherever it stands.
+    members = [s for s in same if s is not newest]
+    behind = _nearest(q_i, members, -down_dir)
+    if behind is None:
+        behind = newest
+    ahead = _nearest(q_i, members, down_dir)
+    left, right = (ahead, behind) if even else (behind, ahead)
+    Q = line_target(q_i, _q(left), _q(right), p.s1)
+    if downstream is not None and down_dir * (Q - downstream[0]) > p.cross_tol:
+        # (20)-(22): the target passes the downstream side: move down s2, join the next row.
+        below = [m.shared.arrival for m in neighbours if m.shared.xi == me.xi + 1]
+        shared = replace(shared, xi=me.xi + 1, anchor=True, arrival=1 + max(below, default=0))
+        return q_i, F - p.s2, shared
+    return Q, M, replace(shared, anchor=False)

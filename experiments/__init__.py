@@ -1,0 +1,1 @@
+"""Configs, the zenform CLI, sweeps and run-directory tools."""

@@ -1,0 +1,800 @@
+"""Experiment configuration: the TOML schema, its validation, ``--set`` overrides and output.
+
+A config file looks like this (every key but ``swarm.n`` is optional)::
+
+    name = "paper-fig2"   # default: the file's stem
+    seed = 7              # int >= 0, default 0
+
+    [swarm]
+    n = 5                 # number of robots, int >= 1 (required)
+    K0 = [1, 5]           # inclusive range of the random initial K_i (default [1, n])
+    # K_init = [...]      # explicit initial K_i, n ints in 1..n (overrides K0)
+    area = [10.0, 10.0]   # [width, height] of the box of random initial positions (metres)
+    # positions = [...]   # explicit initial positions, n [x, y] pairs (overrides area)
+    # headings = [...]    # explicit initial headings, n floats in [0, pi) (default random)
+
+    [params]              # s1, s2, r, T, v0, vmax (metres, seconds, m/s)
+    [run]                 # mode, duration, stop_when_formed, speed, metric_period
+    [agent]               # settle_steps, settle_tol, phi_tol, cross_tol
+    [faults]              # loss, delay, jitter, duplicate, reorder
+    [clocks]              # skew, jitter, phase
+
+The dataclasses below document every key, its default and its valid range.
+:func:`load_config` reads a file, applies ``--set KEY=VALUE`` overrides and validates;
+any problem raises :class:`~experiments.errors.ConfigError`, whose one-line message
+names the file, the key, what was expected and what was found.
+:func:`config_to_toml` writes the fully resolved config back as TOML that
+:func:`load_config` reads to an equal :class:`Config`.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Final, Literal
+
+from experiments.errors import MISSING, ConfigError
+
+__all__ = [
+    "AgentConfig",
+    "ClocksConfig",
+    "Config",
+    "FaultsConfig",
+    "ParamsConfig",
+    "RunConfig",
+    "SwarmConfig",
+    "apply_overrides",
+    "config_from_dict",
+    "config_to_dict",
+    "config_to_toml",
+    "load_config",
+    "parse_override",
+]
+
+OVERRIDE_FILE: Final = "--set"
+"""The ``file`` of a :class:`ConfigError` caused by a ``--set`` override itself."""
+
+Mode = Literal["lockstep", "async"]
+Phase = Literal["aligned", "random"]
+
+_MODES: Final[tuple[Mode, ...]] = ("lockstep", "async")
+_PHASES: Final[tuple[Phase, ...]] = ("aligned", "random")
+
+
+# --------------------------------------------------------------------------- dataclasses
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    """The ``[swarm]`` section: the robots and their initial state.
+
+    Attributes:
+        n: Number of robots (int >= 1; required).
+        K0: Inclusive range ``(lo, hi)`` the random initial K_i are drawn from,
+            ``1 <= lo <= hi <= n`` (default ``(1, n)``).
+        K_init: Explicit initial K_i, exactly ``n`` ints in ``1..n``; overrides ``K0``.
+            ``None`` when absent.
+        area: ``(width, height)`` in metres of the box the random initial positions are
+            drawn from (floats > 0; default ``(10.0, 10.0)``).
+        positions: Explicit initial positions, exactly ``n`` ``(x, y)`` pairs of finite
+            floats in metres; overrides ``area``. ``None`` when absent. Their r-disk
+            connectivity is checked by the world, not here.
+        headings: Explicit initial headings Θ_i(0) = ψ_i(0), exactly ``n`` floats in
+            ``[0, π)`` radians. ``None`` (random headings) when absent.
+    """
+
+    n: int
+    K0: tuple[int, int]
+    K_init: tuple[int, ...] | None = None
+    area: tuple[float, float] = (10.0, 10.0)
+    positions: tuple[tuple[float, float], ...] | None = None
+    headings: tuple[float, ...] | None = None
+
+
+@dataclass(frozen=True)
+class ParamsConfig:
+    """The ``[params]`` section: parameters of the control law (metres, seconds, m/s).
+
+    Attributes:
+        s1: Spacing along a line (> 0; default 1.0).
+        s2: Spacing between lines (> 0; default 1.0).
+        r: Communication (r-disk) radius (> 0; default 4.0).
+        T: Control period in seconds (> 0; default 0.1).
+        v0: Cruise speed (>= 0 and < ``vmax``; default 0.2).
+        vmax: Maximum speed (> 0 and > ``v0``; default 2.0).
+    """
+
+    s1: float = 1.0
+    s2: float = 1.0
+    r: float = 4.0
+    T: float = 0.1
+    v0: float = 0.2
+    vmax: float = 2.0
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """The ``[run]`` section: how the experiment is run.
+
+    Attributes:
+        mode: ``"lockstep"`` (synchronous simulation) or ``"async"`` (default
+            ``"lockstep"``).
+        duration: Simulated seconds to run at most (> 0; default 600.0).
+        stop_when_formed: Stop as soon as the formation is formed (default ``True``).
+        speed: Wall-clock speed multiplier of async runs (> 0; default 1.0).
+        metric_period: Simulated seconds between evaluations of the formation error
+            (> 0; default 1.0).
+    """
+
+    mode: Mode = "lockstep"
+    duration: float = 600.0
+    stop_when_formed: bool = True
+    speed: float = 1.0
+    metric_period: float = 1.0
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """The ``[agent]`` section: thresholds of each agent's local "line formed" detector.
+
+    Tolerances of lengths are fractions of ``params.s1``.
+
+    Attributes:
+        settle_steps: Consecutive steps the criteria must hold (int >= 1; default 10).
+        settle_tol: Largest per-step displacement counted as settled, as a fraction of
+            s1 (> 0; default 0.002).
+        phi_tol: Largest heading disagreement in radians (> 0; default 1e-4).
+        cross_tol: Largest cross-line offset, as a fraction of s1 (in (0, 0.5);
+            default 0.1).
+    """
+
+    settle_steps: int = 10
+    settle_tol: float = 0.002
+    phi_tol: float = 1e-4
+    cross_tol: float = 0.1
+
+
+@dataclass(frozen=True)
+class FaultsConfig:
+    """The ``[faults]`` section: faults injected into message delivery.
+
+    Attributes:
+        loss: Probability that a delivery is dropped (in [0, 1]; default 0.0).
+        delay: Mean delivery delay in seconds (>= 0; default 0.0).
+        jitter: Delivery-delay jitter in seconds (>= 0; default 0.0).
+        duplicate: Probability that a delivery is duplicated (in [0, 1]; default 0.0).
+        reorder: Probability that a delivery is reordered (in [0, 1]; default 0.0).
+    """
+
+    loss: float = 0.0
+    delay: float = 0.0
+    jitter: float = 0.0
+    duplicate: float = 0.0
+    reorder: float = 0.0
+
+
+@dataclass(frozen=True)
+class ClocksConfig:
+    """The ``[clocks]`` section: the agents' control clocks.
+
+    Attributes:
+        skew: Largest relative deviation of an agent's period from T (in [0, 1);
+            default 0.0).
+        jitter: Per-tick timing jitter as a fraction of T (in [0, 1); default 0.0).
+        phase: ``"aligned"`` (all agents tick together) or ``"random"`` (random initial
+            phases); default ``"aligned"``.
+    """
+
+    skew: float = 0.0
+    jitter: float = 0.0
+    phase: Phase = "aligned"
+
+
+@dataclass(frozen=True)
+class Config:
+    """A complete, validated experiment configuration.
+
+    Attributes:
+        name: Name of the experiment (non-empty string; default the file's stem).
+        seed: Seed of all randomness (int >= 0; default 0).
+        swarm: The ``[swarm]`` section.
+        params: The ``[params]`` section.
+        run: The ``[run]`` section.
+        agent: The ``[agent]`` section.
+        faults: The ``[faults]`` section.
+        clocks: The ``[clocks]`` section.
+        source: Where the config was read from (the file path). It is provenance, not
+            configuration: it takes no part in ``==`` and is not written by
+            :func:`config_to_dict` or :func:`config_to_toml`.
+    """
+
+    name: str
+    seed: int
+    swarm: SwarmConfig
+    params: ParamsConfig = field(default_factory=ParamsConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    faults: FaultsConfig = field(default_factory=FaultsConfig)
+    clocks: ClocksConfig = field(default_factory=ClocksConfig)
+    source: str = field(default="<config>", compare=False)
+
+
+_SECTION_TYPES: Final[dict[str, type]] = {
+    "swarm": SwarmConfig,
+    "params": ParamsConfig,
+    "run": RunConfig,
+    "agent": AgentConfig,
+    "faults": FaultsConfig,
+    "clocks": ClocksConfig,
+}
+_SECTION_KEYS: Final[dict[str, tuple[str, ...]]] = {
+    section: tuple(f.name for f in fields(cls)) for section, cls in _SECTION_TYPES.items()
+}
+_TOP_SCALARS: Final = ("name", "seed")
+_TOP_KEYS: Final = (*_TOP_SCALARS, *_SECTION_TYPES)
+
+
+# --------------------------------------------------------------------------- validation
+
+# A range check: its description (after "int " / "finite float ") and its predicate.
+_Check = tuple[str, Callable[[float], bool]]
+
+_GE0: Final[_Check] = (">= 0", lambda x: x >= 0)
+_GE1: Final[_Check] = (">= 1", lambda x: x >= 1)
+_GT0: Final[_Check] = ("> 0", lambda x: x > 0)
+_UNIT: Final[_Check] = ("in [0, 1]", lambda x: 0 <= x <= 1)
+_UNIT_OPEN: Final[_Check] = ("in [0, 1)", lambda x: 0 <= x < 1)
+_HALF_OPEN: Final[_Check] = ("in (0, 0.5)", lambda x: 0 < x < 0.5)
+_HEADING: Final[_Check] = ("in [0, pi)", lambda x: 0 <= x < math.pi)
+
+
+def _is_int(value: object) -> bool:
+    """Return whether ``value`` is an int (a bool is not)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _as_finite_float(value: object) -> float | None:
+    """Return ``value`` as a finite float, or ``None`` if it is not a finite int or float."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    try:
+        result = float(value)
+    except OverflowError:
+        return None
+    return result if math.isfinite(result) else None
+
+
+def _is_list(value: object) -> bool:
+    """Return whether ``value`` is a TOML array (a list or a tuple)."""
+    return isinstance(value, list | tuple)
+
+
+def _default_name(source: str) -> str:
+    """Return the default ``name`` for a config read from ``source``: the file's stem."""
+    if source.startswith("<") and source.endswith(">"):
+        return "config"
+    return Path(source).stem or "config"
+
+
+class _Table:
+    """One table of a config being validated: reads its keys and reports their errors."""
+
+    def __init__(
+        self, file: str, section: str, table: Mapping[Any, Any], known: Sequence[str]
+    ) -> None:
+        self.file = file
+        self.section = section
+        self.table = table
+        for key, value in table.items():
+            if key not in known:
+                kind = "section" if not section and isinstance(value, Mapping) else "key"
+                raise ConfigError(
+                    file,
+                    self.key(key),
+                    f"one of ({', '.join(known)})",
+                    value,
+                    reason=f"unknown {kind}",
+                )
+
+    def key(self, key: object) -> str:
+        """Return the full dotted name of ``key``."""
+        return f"{self.section}.{key}" if self.section else str(key)
+
+    def error(self, key: str, expected: str, got: object, reason: str | None = None) -> ConfigError:
+        """Return the error for a bad value of ``key``."""
+        return ConfigError(self.file, self.key(key), expected, got, reason=reason)
+
+    def raw(self, key: str) -> Any:
+        """Return the value of ``key`` as given, or ``MISSING``."""
+        return self.table.get(key, MISSING)
+
+    def get_int(self, key: str, default: int | None, check: _Check) -> int:
+        """Return the int ``key`` (required when ``default`` is ``None``)."""
+        expected = f"int {check[0]}"
+        value = self.raw(key)
+        if value is MISSING:
+            if default is None:
+                raise self.error(key, expected, MISSING)
+            return default
+        if not _is_int(value) or not check[1](value):
+            raise self.error(key, expected, value)
+        return int(value)
+
+    def get_float(self, key: str, default: float, check: _Check) -> float:
+        """Return the finite float ``key`` (an int is accepted)."""
+        value = self.raw(key)
+        if value is MISSING:
+            return default
+        result = _as_finite_float(value)
+        if result is None or not check[1](result):
+            raise self.error(key, f"finite float {check[0]}", value)
+        return result
+
+    def get_bool(self, key: str, default: bool) -> bool:
+        """Return the bool ``key``."""
+        value = self.raw(key)
+        if value is MISSING:
+            return default
+        if not isinstance(value, bool):
+            raise self.error(key, "true or false", value)
+        return value
+
+    def choice(self, key: str, default: str, choices: Sequence[str]) -> Any:
+        """Return the string ``key``, which must be one of ``choices``."""
+        value = self.raw(key)
+        if value is MISSING:
+            return default
+        if not isinstance(value, str) or value not in choices:
+            raise self.error(key, "one of " + ", ".join(f'"{c}"' for c in choices), value)
+        return value
+
+    def items(
+        self, key: str, length: int, expected: str, convert: Callable[[Any], Any]
+    ) -> tuple[Any, ...] | None:
+        """Return the list ``key`` of exactly ``length`` items, each through ``convert``.
+
+        ``convert`` returns ``None`` for an invalid item. Returns ``None`` when the key is
+        absent.
+        """
+        value = self.raw(key)
+        if value is MISSING:
+            return None
+        if not _is_list(value):
+            raise self.error(key, expected, value)
+        if len(value) != length:
+            raise self.error(key, expected, value, reason=f"{len(value)} items")
+        result = []
+        for i, item in enumerate(value):
+            converted = convert(item)
+            if converted is None:
+                raise self.error(key, expected, value, reason=f"bad item [{i}] = {item!r}")
+            result.append(converted)
+        return tuple(result)
+
+
+def _pair(check: _Check) -> Callable[[Any], tuple[float, float] | None]:
+    """Return a converter of ``[a, b]`` finite floats passing ``check``, else ``None``."""
+
+    def convert(item: Any) -> tuple[float, float] | None:
+        if not _is_list(item) or len(item) != 2:
+            return None
+        a, b = _as_finite_float(item[0]), _as_finite_float(item[1])
+        if a is None or b is None or not (check[1](a) and check[1](b)):
+            return None
+        return (a, b)
+
+    return convert
+
+
+def _section_table(file: str, data: Mapping[Any, Any], section: str) -> _Table:
+    """Return the ``_Table`` of ``section`` (empty when absent); it must be a table."""
+    table = data.get(section, {})
+    if not isinstance(table, Mapping):
+        raise ConfigError(file, section, f"a table [{section}]", table)
+    return _Table(file, section, table, _SECTION_KEYS[section])
+
+
+def _swarm(t: _Table) -> SwarmConfig:
+    """Validate the ``[swarm]`` table."""
+    n = t.get_int("n", None, _GE1)
+
+    k0 = t.raw("K0")
+    if k0 is MISSING:
+        k0_range = (1, n)
+    elif _is_list(k0) and len(k0) == 2 and all(_is_int(k) for k in k0) and 1 <= k0[0] <= k0[1] <= n:
+        k0_range = (int(k0[0]), int(k0[1]))
+    else:
+        raise t.error("K0", f"[lo, hi] ints with 1 <= lo <= hi <= swarm.n = {n}", k0)
+
+    k_init = t.items(
+        "K_init",
+        n,
+        f"a list of swarm.n = {n} ints, each in 1..{n}",
+        lambda k: int(k) if _is_int(k) and 1 <= k <= n else None,
+    )
+
+    area = t.raw("area")
+    if area is MISSING:
+        area_box = SwarmConfig.area
+    else:
+        area_box = _pair(_GT0)(area)
+        if area_box is None:
+            raise t.error("area", "[width, height], two finite floats > 0", area)
+
+    positions = t.items(
+        "positions",
+        n,
+        f"a list of swarm.n = {n} [x, y] pairs of finite floats",
+        _pair(("", lambda _: True)),
+    )
+
+    def heading(value: Any) -> float | None:
+        angle = _as_finite_float(value)
+        return angle if angle is not None and _HEADING[1](angle) else None
+
+    headings = t.items(
+        "headings", n, f"a list of swarm.n = {n} finite floats {_HEADING[0]}", heading
+    )
+    return SwarmConfig(
+        n=n, K0=k0_range, K_init=k_init, area=area_box, positions=positions, headings=headings
+    )
+
+
+def _params(t: _Table) -> ParamsConfig:
+    """Validate the ``[params]`` table."""
+    d = ParamsConfig()
+    params = ParamsConfig(
+        s1=t.get_float("s1", d.s1, _GT0),
+        s2=t.get_float("s2", d.s2, _GT0),
+        r=t.get_float("r", d.r, _GT0),
+        T=t.get_float("T", d.T, _GT0),
+        v0=t.get_float("v0", d.v0, _GE0),
+        vmax=t.get_float("vmax", d.vmax, _GT0),
+    )
+    if not params.v0 < params.vmax:
+        raise t.error("vmax", f"greater than params.v0 = {params.v0!r}", params.vmax)
+    return params
+
+
+def _run(t: _Table) -> RunConfig:
+    """Validate the ``[run]`` table."""
+    d = RunConfig()
+    return RunConfig(
+        mode=t.choice("mode", d.mode, _MODES),
+        duration=t.get_float("duration", d.duration, _GT0),
+        stop_when_formed=t.get_bool("stop_when_formed", d.stop_when_formed),
+        speed=t.get_float("speed", d.speed, _GT0),
+        metric_period=t.get_float("metric_period", d.metric_period, _GT0),
+    )
+
+
+def _agent(t: _Table) -> AgentConfig:
+    """Validate the ``[agent]`` table."""
+    d = AgentConfig()
+    return AgentConfig(
+        settle_steps=t.get_int("settle_steps", d.settle_steps, _GE1),
+        settle_tol=t.get_float("settle_tol", d.settle_tol, _GT0),
+        phi_tol=t.get_float("phi_tol", d.phi_tol, _GT0),
+        cross_tol=t.get_float("cross_tol", d.cross_tol, _HALF_OPEN),
+    )
+
+
+def _faults(t: _Table) -> FaultsConfig:
+    """Validate the ``[faults]`` table."""
+    d = FaultsConfig()
+    return FaultsConfig(
+        loss=t.get_float("loss", d.loss, _UNIT),
+        delay=t.get_float("delay", d.delay, _GE0),
+        jitter=t.get_float("jitter", d.jitter, _GE0),
+        duplicate=t.get_float("duplicate", d.duplicate, _UNIT),
+        reorder=t.get_float("reorder", d.reorder, _UNIT),
+    )
+
+
+def _clocks(t: _Table) -> ClocksConfig:
+    """Validate the ``[clocks]`` table."""
+    d = ClocksConfig()
+    return ClocksConfig(
+        skew=t.get_float("skew", d.skew, _UNIT_OPEN),
+        jitter=t.get_float("jitter", d.jitter, _UNIT_OPEN),
+        phase=t.choice("phase", d.phase, _PHASES),
+    )
+
+
+def config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Config:
+    """Validate a parsed config (as :func:`tomllib.loads` returns it) and fill in defaults.
+
+    Lists may be given as lists or tuples; they are stored as tuples.
+
+    Args:
+        data: The config's top-level table.
+        source: Name of where ``data`` came from (normally the file path); it is the
+            ``file`` of any error, ``Config.source``, and its stem is the default
+            ``name`` (``"config"`` for a pseudo-name like ``"<config>"``).
+
+    Returns:
+        The validated, fully resolved config.
+
+    Raises:
+        ConfigError: On an unknown key or section, a section that is not a table, a
+            missing ``swarm.n``, or a value of the wrong type or out of range.
+    """
+    if not isinstance(data, Mapping):
+        raise ConfigError(source, "<root>", "a table", data)
+    top = _Table(source, "", data, _TOP_KEYS)
+
+    name = top.raw("name")
+    if name is MISSING:
+        name = _default_name(source)
+    elif not isinstance(name, str) or not name:
+        raise top.error("name", "a non-empty string", name)
+    seed = top.get_int("seed", 0, _GE0)
+
+    return Config(
+        name=name,
+        seed=seed,
+        swarm=_swarm(_section_table(source, data, "swarm")),
+        params=_params(_section_table(source, data, "params")),
+        run=_run(_section_table(source, data, "run")),
+        agent=_agent(_section_table(source, data, "agent")),
+        faults=_faults(_section_table(source, data, "faults")),
+        clocks=_clocks(_section_table(source, data, "clocks")),
+        source=source,
+    )
+
+
+# --------------------------------------------------------------------------- overrides
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Parse one ``--set`` override, ``KEY=VALUE``.
+
+    KEY is a top-level key (``seed``) or ``section.key`` (``swarm.K0``); surrounding
+    whitespace is stripped. VALUE is parsed as a TOML value (``3``, ``[4, 4]``,
+    ``false``, ``"random"``); if it is not one, it is taken as a bare string (with
+    surrounding whitespace stripped), so ``clocks.phase=random`` works after the shell
+    has removed the quotes. Whether KEY exists is checked by :func:`apply_overrides`.
+
+    Args:
+        text: The override as given on the command line.
+
+    Returns:
+        ``(key, value)``.
+
+    Raises:
+        ConfigError: If ``text`` has no ``=`` or an empty KEY (``file`` is ``--set``,
+            ``key`` is ``<override>``).
+    """
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(
+            OVERRIDE_FILE,
+            "<override>",
+            "KEY=VALUE with KEY a top-level key (seed) or section.key (swarm.n)",
+            text,
+            reason="malformed override",
+        )
+    try:
+        document = tomllib.loads("v = " + raw)
+    except tomllib.TOMLDecodeError:
+        return key, raw.strip()
+    if list(document) != ["v"]:  # e.g. VALUE smuggled a line break and more keys in
+        return key, raw.strip()
+    return key, document["v"]
+
+
+def _thaw(value: Any) -> Any:
+    """Return a deep copy of ``value`` with every mapping turned into a plain dict."""
+    if isinstance(value, Mapping):
+        return {k: _thaw(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_thaw(v) for v in value]
+    if isinstance(value, tuple):
+        return tuple(_thaw(v) for v in value)
+    return value
+
+
+def _unknown_override(key: str, value: Any) -> ConfigError:
+    """Return the error for an override of a key that does not exist."""
+    section, _, sub = key.partition(".")
+    if section in _SECTION_KEYS:
+        keys = ", ".join(_SECTION_KEYS[section])
+        if not sub:
+            return ConfigError(
+                OVERRIDE_FILE,
+                key,
+                f"{section}.KEY with KEY one of ({keys})",
+                value,
+                reason="a whole section cannot be set",
+            )
+        return ConfigError(
+            OVERRIDE_FILE,
+            key,
+            f"a key of [{section}]: one of ({keys})",
+            value,
+            reason="unknown key",
+        )
+    return ConfigError(
+        OVERRIDE_FILE,
+        key,
+        f"one of ({', '.join(_TOP_SCALARS)}) or section.key with section one of "
+        f"({', '.join(_SECTION_KEYS)})",
+        value,
+        reason="unknown key",
+    )
+
+
+def apply_overrides(
+    data: Mapping[str, Any], overrides: Sequence[str], source: str = "<config>"
+) -> dict[str, Any]:
+    """Apply ``--set KEY=VALUE`` overrides to a parsed config, before validation.
+
+    Overrides are applied in order (a later one wins). Values are not validated here;
+    :func:`config_from_dict` does that, and its errors name the config file.
+
+    Args:
+        data: The parsed config; it is not modified.
+        overrides: The ``KEY=VALUE`` texts (see :func:`parse_override`).
+        source: Name of the config file, for the error raised when an override targets a
+            section that ``data`` has as a non-table.
+
+    Returns:
+        A new dict: a deep copy of ``data`` with the overrides applied.
+
+    Raises:
+        ConfigError: If an override is malformed or names an unknown key (``file`` is
+            ``--set``), or if its section in ``data`` is not a table (``file`` is
+            ``source``).
+    """
+    result: dict[str, Any] = _thaw(data)
+    for text in overrides:
+        key, value = parse_override(text)
+        section, dot, sub = key.partition(".")
+        if not dot:
+            if key not in _TOP_SCALARS:
+                raise _unknown_override(key, value)
+            result[key] = value
+            continue
+        if section not in _SECTION_KEYS or sub not in _SECTION_KEYS[section]:
+            raise _unknown_override(key, value)
+        table = result.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise ConfigError(source, section, f"a table [{section}]", table)
+        table[sub] = value
+    return result
+
+
+def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
+    """Read, override and validate a TOML config file.
+
+    Args:
+        path: The config file.
+        overrides: ``--set`` overrides, ``KEY=VALUE`` (see :func:`parse_override`),
+            applied before validation.
+
+    Returns:
+        The validated, fully resolved config; its ``source`` is ``str(path)``.
+
+    Raises:
+        ConfigError: If the file cannot be read or is not valid TOML (``key`` is
+            ``<file>``, ``got`` the underlying exception), if an override is malformed
+            or unknown (``file`` is ``--set``), or if the result is not a valid config
+            (``file`` is ``str(path)``).
+    """
+    file = str(path)
+    try:
+        with open(path, "rb") as stream:
+            data = tomllib.load(stream)
+    except OSError as exc:
+        raise ConfigError(file, "<file>", "a readable TOML file", exc) from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(file, "<file>", "valid TOML", exc) from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(file, "<file>", "UTF-8 encoded TOML", exc) from exc
+    return config_from_dict(apply_overrides(data, overrides, file), source=file)
+
+
+# --------------------------------------------------------------------------- output
+
+
+def _plain(value: Any) -> Any:
+    """Return ``value`` with tuples turned into lists, recursively."""
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    return value
+
+
+def config_to_dict(config: Config) -> dict[str, Any]:
+    """Return the fully resolved config as plain data (the shape of a parsed TOML file).
+
+    Every key is present with its resolved value (defaults included), lists are lists,
+    and optional keys that are absent (``None``) are omitted. ``source`` is not included.
+    :func:`config_from_dict` turns the result back into an equal :class:`Config`.
+
+    Args:
+        config: The config.
+
+    Returns:
+        ``{"name": ..., "seed": ..., "swarm": {...}, "params": {...}, ...}``.
+    """
+    result: dict[str, Any] = {"name": config.name, "seed": config.seed}
+    for section in _SECTION_TYPES:
+        obj = getattr(config, section)
+        result[section] = {
+            f.name: _plain(getattr(obj, f.name))
+            for f in fields(obj)
+            if getattr(obj, f.name) is not None
+        }
+    return result
+
+
+_BARE_KEY: Final = re.compile(r"[A-Za-z0-9_-]+")
+_ESCAPES: Final = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n",
+                   "\f": "\\f", "\r": "\\r"}  # fmt: skip
+
+
+def _toml_string(text: str) -> str:
+    """Return ``text`` as a TOML basic string."""
+    out = []
+    for char in text:
+        if char in _ESCAPES:
+            out.append(_ESCAPES[char])
+        elif ord(char) < 0x20 or ord(char) == 0x7F:
+            out.append(f"\\u{ord(char):04x}")
+        else:
+            out.append(char)
+    return '"' + "".join(out) + '"'
+
+
+def _toml_value(value: Any) -> str:
+    """Return ``value`` (str, int, float, bool or a list of them) as a TOML value."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return int.__repr__(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError(f"cannot write the non-finite float {value!r}")
+        return float.__repr__(value)  # shortest repr: reads back exactly
+    if isinstance(value, str):
+        return _toml_string(value)
+    if isinstance(value, list | tuple):
+        if value and all(isinstance(v, list | tuple) for v in value):
+            rows = "".join(f"    {_toml_value(v)},\n" for v in value)
+            return f"[\n{rows}]"
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} {value!r} as TOML")
+
+
+def _toml_pair(key: str, value: Any) -> str:
+    """Return the TOML line(s) ``key = value``."""
+    if not _BARE_KEY.fullmatch(key):
+        raise ValueError(f"not a bare TOML key: {key!r}")
+    return f"{key} = {_toml_value(value)}\n"
+
+
+def config_to_toml(config: Config) -> str:
+    """Return the fully resolved config as TOML text.
+
+    Every key is written explicitly (defaults included; absent optional keys omitted),
+    floats with their shortest round-tripping repr, so :func:`load_config` reads the
+    text back to a :class:`Config` equal to ``config``, whatever the file is called.
+
+    Args:
+        config: The config.
+
+    Returns:
+        The TOML document.
+    """
+    data = config_to_dict(config)
+    parts = ["# zenform config, fully resolved\n"]
+    parts += [_toml_pair(key, data[key]) for key in _TOP_SCALARS]
+    for section in _SECTION_TYPES:
+        parts.append(f"\n[{section}]\n")
+        parts += [_toml_pair(key, value) for key, value in data[section].items()]
+    return "".join(parts)

@@ -1,0 +1,1 @@
+"""Zenoh transport: the only package that imports zenoh (arrives with the runtime)."""

@@ -1,0 +1,1 @@
+"""The world: kinematics, range-limited delivery, initial conditions, the simulator."""

@@ -1,0 +1,81 @@
+"""The in-process synchronous simulator: the paper's discrete-time system, exactly.
+
+Every step k: each robot broadcasts its variables with its position p_i(kT); the world
+delivers each broadcast to the robots within r; every robot runs one step of the law on
+what it received; the world integrates (1). Deterministic: no clock, no threads.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.law import LawParams, step
+from agents.state import AgentState, NeighbourMsg
+from world.initial import InitialConditions
+from world.kinematics import integrate
+from world.spatial import Neighbourhoods, neighbourhoods
+
+
+@dataclass
+class SwarmSnapshot:
+    """The swarm at one step: ground truth and every robot's state."""
+
+    k: int
+    t: float
+    positions: np.ndarray
+    states: list[AgentState]
+    links: Neighbourhoods
+
+
+@dataclass
+class Simulator:
+    """Steps all robots synchronously with the paper's timing.
+
+    Attributes:
+        params: the law's parameters.
+        r: communication radius, m.
+        initial: the initial conditions.
+    """
+
+    params: LawParams
+    r: float
+    initial: InitialConditions
+    k: int = 0
+    positions: np.ndarray = field(init=False)
+    states: list[AgentState] = field(init=False)
+
+    def __post_init__(self) -> None:
+        ic = self.initial
+        self.positions = ic.positions.copy()
+        self.states = [
+            AgentState.initial(int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i]))
+            for i in range(ic.n)
+        ]
+
+    @property
+    def t(self) -> float:
+        """Simulated time of the current step, s."""
+        return self.k * self.params.T
+
+    def advance(self, observe: Callable[[SwarmSnapshot], None] | None = None) -> Neighbourhoods:
+        """Run step k -> k + 1; `observe` sees the swarm at step k before it moves."""
+        links = neighbourhoods(self.positions, self.r)
+        msgs = [
+            NeighbourMsg(i, float(x), float(y), s.shared)
+            for i, ((x, y), s) in enumerate(zip(self.positions, self.states, strict=True))
+        ]
+        if observe is not None:
+            observe(SwarmSnapshot(self.k, self.t, self.positions, self.states, links))
+        velocities = np.empty_like(self.positions)
+        states = []
+        for i, (own, m) in enumerate(zip(self.states, msgs, strict=True)):
+            result = step(own, m.x, m.y, [msgs[j] for j in links.of(i)], self.params)
+            velocities[i] = result.vx, result.vy
+            states.append(result.state)
+        self.positions = integrate(self.positions, velocities, self.params.T, self.params.vmax)
+        self.states = states
+        self.k += 1
+        return links
