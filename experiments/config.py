@@ -40,6 +40,7 @@ from typing import Any, Final, Literal
 from experiments.errors import MISSING, ConfigError
 
 __all__ = [
+    "OVERRIDE_FILE",
     "AgentConfig",
     "ClocksConfig",
     "Config",

@@ -16,21 +16,26 @@ Algorithm (iterative closest point with an optimal one-to-one assignment):
 1. Estimate the row direction modulo a quarter turn from the nearest-neighbour vectors
    (their angles times 4, averaged on the circle); when those disagree, the principal
    axis of the points is tried as well.
-2. For each of the four quarter turns of that estimate and each sign of the row
-   stacking (that covers mirroring and both sides of the partial row), place the
-   template lattice with its centroid on the robots' centroid.
-3. Assign robots to sites one to one, minimising the sum of squared distances
-   (``scipy.optimize.linear_sum_assignment``).
-4. Refit the rotation by 2-D Procrustes (Kabsch, no reflection); for a complete
-   assignment the best translation keeps the centroids aligned. Repeat 3-4 until the
-   assignment no longer changes.
-5. Keep the candidate with the smallest maximum robot-to-site distance.
+2. Starting candidates: the template lattice, centred on the robots' centroid, turned
+   onto each estimate by each of the four quarter turns, with each sign of the row
+   stacking. A half turn swaps the stacking sign and the side of the partial row, so
+   these cover every mirror image and both sides; identical layouts are tried once.
+3. Rank the candidates by a cheap proxy (the 1-D optimal-transport cost between robots
+   and sites projected on the lattice axes and diagonals), give the best few an optimal
+   assignment of robots to sites (``scipy.optimize.linear_sum_assignment``, squared
+   distances) and a rotation refit by 2-D Procrustes (Kabsch, no reflection; with a
+   complete assignment the best translation keeps the centroids aligned).
+4. Iterate assignment and rotation for the two best of those, until the assignment stops
+   changing (or the squared error stops improving).
+5. Report the candidate with the smallest maximum robot-to-site distance.
 
-The error is always finite, and exactly 0 for robots on a lattice of the requested shape.
+The error is always finite (the robots may be anywhere), and 0 up to rounding for robots
+on a lattice of the requested shape. Time per call at n = 40 is about 1 ms.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from numbers import Integral
@@ -58,8 +63,14 @@ ICP_MIN_IMPROVEMENT: float = 0.01
 """Relative decrease of the sum of squared distances (dimensionless) below which the
 assignment / rotation rounds of a candidate stop early."""
 
+SCREEN_CANDIDATES: int = 6
+"""How many starting candidates (best by the projection proxy) get a first assignment."""
+
 REFINE_CANDIDATES: int = 2
 """How many of the screened starting candidates are iterated to convergence."""
+
+LAYOUT_CACHE_SIZE: int = 64
+"""How many (n, K, s1, s2) template layout sets are kept between calls."""
 
 ORIENTATION_AGREEMENT: float = 0.9
 """Resultant length (0..1, dimensionless) of the quarter-turn-folded nearest-neighbour
@@ -69,7 +80,6 @@ DEDUP_DECIMALS: int = 9
 """Decimal places (in units of ``max(s1, s2)``) used to detect identical candidate layouts."""
 
 _TWO_PI: float = 2.0 * math.pi
-_QUARTER_TURN_RAD: float = 0.5 * math.pi
 
 
 @dataclass(frozen=True)
@@ -143,7 +153,8 @@ def formation_error(points: ArrayLike, s1: float, s2: float, K: int) -> float:
         K: Row length of the lattice, in ``1..n``.
 
     Returns:
-        The fit error, in the units of ``s1``; always finite, 0 on an exact lattice.
+        The fit error, in the units of ``s1``; always finite, 0 (up to rounding) on an
+        exact lattice.
 
     Raises:
         ValueError: On bad input, as for `fit_lattice`.
@@ -267,36 +278,31 @@ def _fit_fixed_k(pts: NDArray[np.float64], s1: float, s2: float, k: int) -> Latt
     centered = pts - centroid
     z = centered[:, 0] + 1j * centered[:, 1]  # robots as complex numbers, centroid at 0
 
-    # Candidate template layouts in the lattice's own frame (row direction = +x), centred
-    # on their centroid: each sign of the row stacking, turned by each quarter turn.
-    # A half turn swaps the stacking sign and the side of the partial row, so these 8
-    # cover every mirror image and both sides; identical layouts are tried once.
-    starts: list[tuple[NDArray[np.complex128], complex]] = []
-    seen: set[bytes] = set()
-    scale = max(s1, s2)
-    layouts: list[tuple[NDArray[np.complex128], complex]] = []
-    for sign in (1.0, -1.0):
-        w = col_idx * s1 + 1j * (sign * s2) * row_idx
-        w = w - w.mean()
-        for quarter in range(4):
-            turn = 1j**quarter
-            turned = w * turn
-            key_re = np.round(turned.real / scale, DEDUP_DECIMALS) + 0.0
-            key_im = np.round(turned.imag / scale, DEDUP_DECIMALS) + 0.0
-            order = np.lexsort((key_im, key_re))
-            key = np.concatenate((key_re[order], key_im[order])).tobytes()
-            if key not in seen:
-                seen.add(key)
-                layouts.append((w, turn))
+    # Starting candidates: every distinct layout turned onto every orientation estimate.
+    layouts = _layouts(n, k, s1, s2)
+    starts: list[tuple[_Layout, complex]] = []
     for theta0 in _orientation_estimates(centered):
         u0 = complex(math.cos(theta0), math.sin(theta0))
-        starts.extend((w, turn * u0) for w, turn in layouts)
+        starts.extend((layout, layout.turn * u0) for layout in layouts)
 
-    # Screening: one assignment and one rotation update from every start; the most
-    # promising (by sum of squared distances) are then iterated to convergence.
+    # Pre-screening by a cheap proxy of the assignment cost: the squared 1-D Wasserstein
+    # distances between robots and sites projected on the lattice's axes and diagonals
+    # (in the candidate's frame). It tells the side of the partial row, the stacking
+    # sign and which axis the rows run along apart without solving an assignment.
+    proxies = []
+    for index, (layout, u) in enumerate(starts):
+        zu = z * (u.conjugate() * _PROJECTION_PHASES[:, None])  # (4, n)
+        proj = np.sort(zu.real, axis=1)
+        proxies.append((float(np.sum((proj - layout.sorted_projections) ** 2)), index))
+    proxies.sort()
+
+    # Screening: one assignment and one rotation update from the best pre-screened
+    # starts; the most promising (by sum of squared distances) are iterated further.
     best = _Best()
     screened: list[tuple[float, int, NDArray[np.intp], complex]] = []
-    for index, (w, u) in enumerate(starts):
+    for _, index in proxies[:SCREEN_CANDIDATES]:
+        layout, u = starts[index]
+        w = layout.sites
         assign = _assign(z, w * u)
         best.offer(z, w, u, assign)
         u = _kabsch(z, w[assign], u)
@@ -304,7 +310,7 @@ def _fit_fixed_k(pts: NDArray[np.float64], s1: float, s2: float, k: int) -> Latt
         screened.append((sse, index, assign, u))
     screened.sort(key=lambda item: (item[0], item[1]))
     for sse, index, assign, u in screened[:REFINE_CANDIDATES]:
-        w = starts[index][0]
+        w = starts[index][0].sites
         for _ in range(MAX_ICP_ITERATIONS - 1):
             new_assign = _assign(z, w * u)
             if np.array_equal(new_assign, assign):
@@ -322,7 +328,60 @@ def _fit_fixed_k(pts: NDArray[np.float64], s1: float, s2: float, k: int) -> Latt
     theta = math.atan2(best.u.imag, best.u.real) % _TWO_PI
     if theta >= _TWO_PI:  # float rounding of a tiny negative angle
         theta = 0.0
-    return _make_fit(best.error, k, rows, theta, sites, row_idx[best.assign], col_idx[best.assign])
+    return _make_fit(
+        best.error, k, rows, theta, sites, row_idx[best.assign], col_idx[best.assign]
+    )
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """One candidate arrangement of the template, in the lattice's own frame.
+
+    ``sites[j]`` (complex, centred on the sites' centroid) is site ``j``'s position with
+    rows along +x, for one stacking sign; ``turn`` is the quarter turn (a unit complex)
+    applied on top of the orientation estimate; ``sorted_projections`` is ``(4, n)``, the
+    sorted projections of ``sites`` on the directions 0, π/4, π/2 and 3π/4 of that frame,
+    for the pre-screening.
+    """
+
+    sites: NDArray[np.complex128]
+    turn: complex
+    sorted_projections: NDArray[np.float64]
+
+
+_PROJECTION_PHASES: NDArray[np.complex128] = np.exp(-1j * np.pi / 4.0 * np.arange(4))
+
+
+@functools.lru_cache(maxsize=LAYOUT_CACHE_SIZE)
+def _layouts(n: int, k: int, s1: float, s2: float) -> tuple[_Layout, ...]:
+    """The distinct template layouts for ``n`` robots with row length ``k``.
+
+    Each sign of the row stacking, turned by each quarter turn: a half turn swaps the
+    stacking sign and the side of the partial row, so these 8 cover every mirror image and
+    both sides of the partial row; layouts with identical site sets are kept once.
+    """
+    row_idx, col_idx = _template(n, k)
+    scale = max(s1, s2)
+    seen: set[bytes] = set()
+    out: list[_Layout] = []
+    for sign in (1.0, -1.0):
+        w = col_idx * s1 + 1j * (sign * s2) * row_idx
+        w = w - w.mean()
+        w.flags.writeable = False
+        for quarter in range(4):
+            turn = complex(1j**quarter)
+            turned = w * turn
+            key_re = np.round(turned.real / scale, DEDUP_DECIMALS) + 0.0
+            key_im = np.round(turned.imag / scale, DEDUP_DECIMALS) + 0.0
+            order = np.lexsort((key_im, key_re))
+            key = np.concatenate((key_re[order], key_im[order])).tobytes()
+            if key in seen:
+                continue
+            seen.add(key)
+            proj = np.sort((w * _PROJECTION_PHASES[:, None]).real, axis=1)
+            proj.flags.writeable = False
+            out.append(_Layout(sites=w, turn=turn, sorted_projections=proj))
+    return tuple(out)
 
 
 class _Best:

@@ -1,0 +1,66 @@
+"""The `zenform` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from experiments.config import load_config
+from experiments.errors import ExperimentError
+from experiments.progress import Progress
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+
+def sim(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> int:
+    """Run a config in the synchronous simulator and write the run directory."""
+    from experiments.simulate import run_sim
+
+    config = load_config(config_path, overrides)
+    summary = run_sim(config, out, progress=None if quiet else Progress())
+    rows = "-".join(str(r) for r in summary["rows"])
+    state = "formed" if summary["formed"] else "NOT formed"
+    ttf = summary["time_to_form"]
+    print(
+        f"{config.name}: {state}, rows {rows}, K̄ = {summary['K']}, "
+        f"error {summary['formation_error']:.2e} m"
+        + (f", formed at t = {ttf:.1f} s" if ttf is not None else "")
+        + f", {summary['steps']} steps"
+    )
+    print(f"run directory: {out}  (summary.json, trajectories.png, log.msgpack)")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="zenform", description=__doc__)
+    commands = parser.add_subparsers(dest="command", required=True)
+    p_sim = commands.add_parser("sim", help="run a config in the in-process synchronous simulator")
+    p_sim.add_argument("config", type=Path, help="the experiment config (TOML)")
+    p_sim.add_argument("--out", type=Path, help="run directory (default: runs/<name>)")
+    p_sim.add_argument("--set", dest="overrides", action="append", default=[],
+                       metavar="KEY=VALUE", help="override a config key (TOML value)")
+    p_sim.add_argument("--quiet", action="store_true", help="no progress line")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `zenform` console script."""
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "sim":
+            out = args.out if args.out is not None else Path("runs") / args.config.stem
+            return sim(args.config, out, args.overrides, args.quiet)
+    except ExperimentError as exc:
+        print(f"zenform: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("zenform: interrupted; the run directory holds what was done", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())
