@@ -336,14 +336,19 @@ def _lower_row(
             M_hat = M
         return Q_hat, M_hat, shared
 
-    # A member: the row's newest anchor counts as its upstream end, wherever it stands.
+    # A member: the row's newest anchor counts as its upstream end, wherever it stands,
+    # and no further downstream than the side line it is heading for (an arrival lands a
+    # little downstream of it; taken at face value it would push a robot out too many).
     members = [s for s in same if s is not newest]
-    behind = _nearest(q_i, members, -down_dir)
-    if behind is None:
-        behind = newest
     ahead = _nearest(q_i, members, down_dir)
-    left, right = (ahead, behind) if even else (behind, ahead)
-    Q = line_target(q_i, _q(left), _q(right), p.s1)
+    behind = _nearest(q_i, members, -down_dir)
+    q_behind = _q(behind)
+    if behind is None and newest is not None:
+        q_behind = newest.q
+        if upstream is not None and down_dir * (newest.q - upstream[0]) > 0:
+            q_behind = upstream[0]
+    q_left, q_right = (_q(ahead), q_behind) if even else (q_behind, _q(ahead))
+    Q = line_target(q_i, q_left, q_right, p.s1)
     if downstream is not None and down_dir * (Q - downstream[0]) > p.cross_tol:
         # (20)-(22): the target passes the downstream side: move down s2, join the next row.
         below = [m.shared.arrival for m in neighbours if m.shared.xi == me.xi + 1]

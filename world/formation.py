@@ -79,6 +79,10 @@ angles below which the principal axis is tried as a second orientation estimate.
 DEDUP_DECIMALS: int = 9
 """Decimal places (in units of ``max(s1, s2)``) used to detect identical candidate layouts."""
 
+MAX_ABS_VALUE: float = 1e100
+"""Largest accepted magnitude of a coordinate or spacing (same units as ``s1``): beyond it
+squared distances could overflow and the error would stop being finite."""
+
 _TWO_PI: float = 2.0 * math.pi
 
 
@@ -203,6 +207,8 @@ def _validate_points(points: ArrayLike) -> NDArray[np.float64]:
     if not np.all(np.isfinite(pts)):
         bad = np.flatnonzero(~np.all(np.isfinite(pts), axis=1))
         raise ValueError(f"points must be finite; robots {bad.tolist()} are not")
+    if float(np.max(np.abs(pts))) > MAX_ABS_VALUE:
+        raise ValueError(f"points must have coordinates of magnitude <= {MAX_ABS_VALUE:g}")
     return pts
 
 
@@ -215,8 +221,10 @@ def _validate_spacings(s1: float, s2: float) -> tuple[float, float]:
             v = float(value)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{name} must be a positive number, got {value!r}") from exc
-        if not math.isfinite(v) or v <= 0.0:
-            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        if not math.isfinite(v) or v <= 0.0 or v > MAX_ABS_VALUE:
+            raise ValueError(
+                f"{name} must be a finite number > 0 and <= {MAX_ABS_VALUE:g}, got {value!r}"
+            )
         out.append(v)
     return out[0], out[1]
 
@@ -328,9 +336,7 @@ def _fit_fixed_k(pts: NDArray[np.float64], s1: float, s2: float, k: int) -> Latt
     theta = math.atan2(best.u.imag, best.u.real) % _TWO_PI
     if theta >= _TWO_PI:  # float rounding of a tiny negative angle
         theta = 0.0
-    return _make_fit(
-        best.error, k, rows, theta, sites, row_idx[best.assign], col_idx[best.assign]
-    )
+    return _make_fit(best.error, k, rows, theta, sites, row_idx[best.assign], col_idx[best.assign])
 
 
 @dataclass(frozen=True)
