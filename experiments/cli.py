@@ -10,6 +10,8 @@ from pathlib import Path
 from experiments.config import load_config
 from experiments.errors import ExperimentError
 from experiments.progress import Progress
+from experiments.rundir import SUMMARY_NAME, TRAJECTORIES_NAME
+from world.runlog import LOG_NAME
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
@@ -17,9 +19,11 @@ EXIT_INTERRUPTED = 130
 
 def sim(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> int:
     """Run a config in the synchronous simulator and write the run directory."""
+    config = load_config(config_path, overrides)
+    # Imported after the config is checked: numpy, scipy and matplotlib take a second to
+    # load, and a typo in a config should be reported at once.
     from experiments.simulate import run_sim
 
-    config = load_config(config_path, overrides)
     summary = run_sim(config, out, progress=None if quiet else Progress())
     rows = "-".join(str(r) for r in summary["rows"])
     state = "formed" if summary["formed"] else "NOT formed"
@@ -30,7 +34,9 @@ def sim(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> 
         + (f", formed at t = {ttf:.1f} s" if ttf is not None else "")
         + f", {summary['steps']} steps"
     )
-    print(f"run directory: {out}  (summary.json, trajectories.png, log.msgpack)")
+    print(f"plot:    {out / TRAJECTORIES_NAME}")
+    print(f"summary: {out / SUMMARY_NAME}")
+    print(f"log:     {out / LOG_NAME}")
     return 0
 
 
@@ -40,8 +46,14 @@ def _parser() -> argparse.ArgumentParser:
     p_sim = commands.add_parser("sim", help="run a config in the in-process synchronous simulator")
     p_sim.add_argument("config", type=Path, help="the experiment config (TOML)")
     p_sim.add_argument("--out", type=Path, help="run directory (default: runs/<name>)")
-    p_sim.add_argument("--set", dest="overrides", action="append", default=[],
-                       metavar="KEY=VALUE", help="override a config key (TOML value)")
+    p_sim.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key (TOML value)",
+    )
     p_sim.add_argument("--quiet", action="store_true", help="no progress line")
     return parser
 

@@ -58,7 +58,9 @@ class CaseResult:
             return ""
         if not self.connected:
             return f"connectivity lost at t = {self.disconnected_at:.1f} s"
-        return f"not formed: rows {list(self.rows)}, K̄ {self.K}, error {self.error:.3f}, {self.stages}"
+        return (
+            f"not formed: rows {list(self.rows)}, K̄ {self.K}, error {self.error:.3f}, {self.stages}"
+        )
 
 
 def case_config(index: int, sweep_seed: int = SWEEP_SEED) -> Config:
@@ -121,36 +123,49 @@ def sweep(cases: Sequence[int], jobs: int, sweep_seed: int = SWEEP_SEED) -> list
             results.append(res)
             mark = "formed" if res.formed else ("DISCONNECTED" if not res.connected else "FAILED")
             ttf = f"{res.time_to_form:7.1f} s" if res.time_to_form is not None else "      -  "
-            print(f"[{done:4d}/{len(futures)}] case {res.index:4d} {mark:12s} rows "
-                  f"{'-'.join(map(str, res.rows)):14s} t_form {ttf} ({res.params}; "
-                  f"{res.wall:.1f} s wall)", flush=True)
+            print(
+                f"[{done:4d}/{len(futures)}] case {res.index:4d} {mark:12s} rows "
+                f"{'-'.join(map(str, res.rows)):14s} t_form {ttf} ({res.params}; "
+                f"{res.wall:.1f} s wall)",
+                flush=True,
+            )
     return sorted(results, key=lambda r: r.index)
 
 
 def report(results: Sequence[CaseResult]) -> dict[str, Any]:
-    """Print and return the rate over connected cases, the share that lost connectivity,
-    and every failure with its seed and cause."""
+    """Print and return the success rate over the cases that stayed connected.
+
+    Also prints the share that lost connectivity and every failure with its seed and cause.
+    """
     connected = [r for r in results if r.connected]
     formed = [r for r in connected if r.formed]
     lost = [r for r in results if not r.connected]
     failures = [r for r in results if not r.formed]
     rate = len(formed) / len(connected) if connected else float("nan")
     print()
-    print(f"cases: {len(results)}; stayed connected: {len(connected)}; "
-          f"lost connectivity: {len(lost)} ({len(lost) / len(results):.1%})")
+    print(
+        f"cases: {len(results)}; stayed connected: {len(connected)}; "
+        f"lost connectivity: {len(lost)} ({len(lost) / len(results):.1%})"
+    )
     print(f"formed among connected cases: {len(formed)}/{len(connected)} = {rate:.1%}")
     formed_all = [r for r in results if r.formed]
     print(f"formed among all cases: {len(formed_all)}/{len(results)}")
     if formed:
         times = sorted(r.time_to_form for r in formed if r.time_to_form is not None)
-        print(f"time to form (connected, formed): median {times[len(times) // 2]:.1f} s, "
-              f"max {times[-1]:.1f} s")
+        print(
+            f"time to form (connected, formed): median {times[len(times) // 2]:.1f} s, "
+            f"max {times[-1]:.1f} s"
+        )
     for r in failures:
         print(f"  failure: case {r.index} seed {r.seed} ({r.params}): {r.cause}")
     other = [r for r in failures if r.connected]
     print(f"failures other than lost connectivity: {len(other)}")
-    return {"rate": rate, "connected": len(connected), "lost": len(lost),
-            "other_failures": len(other)}
+    return {
+        "rate": rate,
+        "connected": len(connected),
+        "lost": len(lost),
+        "other_failures": len(other),
+    }
 
 
 def main(cases: int, first: int, jobs: int, sweep_seed: int) -> int:

@@ -8,8 +8,8 @@ import matplotlib
 
 matplotlib.use("Agg")  # headless: files only, never a window
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 
 def robot_colours(n: int) -> np.ndarray:
@@ -43,13 +43,40 @@ def plot_trajectories(
     for i in range(n):
         ax.plot(trajectory[:, i, 0], trajectory[:, i, 1], "-", color=colours[i], lw=0.8, alpha=0.7)
     first, last = trajectory[0], trajectory[-1]
-    ax.scatter(first[:, 0], first[:, 1], marker="^", s=46, c=colours, edgecolors="k",
-               linewidths=0.5, zorder=3, label="initial")
-    ax.scatter(last[:, 0], last[:, 1], marker="o", s=30, c=colours, edgecolors="k",
-               linewidths=0.5, zorder=4, label="final")
+    ax.scatter(
+        first[:, 0],
+        first[:, 1],
+        marker="^",
+        s=46,
+        c=colours,
+        edgecolors="k",
+        linewidths=0.5,
+        zorder=3,
+        label="initial",
+    )
+    ax.scatter(
+        last[:, 0],
+        last[:, 1],
+        marker="o",
+        s=30,
+        c=colours,
+        edgecolors="k",
+        linewidths=0.5,
+        zorder=4,
+        label="final",
+    )
     if sites is not None:
-        ax.scatter(sites[:, 0], sites[:, 1], marker="o", s=110, facecolors="none",
-                   edgecolors="0.4", linewidths=0.8, zorder=2, label="fitted lattice")
+        ax.scatter(
+            sites[:, 0],
+            sites[:, 1],
+            marker="o",
+            s=110,
+            facecolors="none",
+            edgecolors="0.4",
+            linewidths=0.8,
+            zorder=2,
+            label="fitted lattice",
+        )
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from experiments.config import Config, config_to_toml
+from experiments.errors import ExperimentError
 from world.runlog import LOG_NAME
 
 CONFIG_NAME = "config.toml"
@@ -19,7 +20,10 @@ TRAJECTORIES_NAME = "trajectories.png"
 def prepare(out: str | os.PathLike[str], config: Config) -> Path:
     """Create the run directory, write the resolved config, and start a fresh log."""
     path = Path(out)
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ExperimentError(f"--out {path}: cannot make the run directory: {exc}") from exc
     write_atomic(path / CONFIG_NAME, config_to_toml(config))
     (path / LOG_NAME).unlink(missing_ok=True)
     (path / SUMMARY_NAME).unlink(missing_ok=True)
@@ -39,6 +43,7 @@ def write_atomic(target: Path, text: str) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; the run directory is for everyone to read
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

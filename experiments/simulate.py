@@ -65,7 +65,9 @@ def initial_conditions(config: Config) -> InitialConditions:
         )
     except InitialConditionError as exc:
         key = "swarm.positions" if s.positions is not None else "swarm.area"
-        raise ConfigError(config.source, key, "a start whose r-disk graph is connected", str(exc)) from exc
+        raise ConfigError(
+            config.source, key, "a start whose r-disk graph is connected", str(exc)
+        ) from exc
 
 
 def check_sim_supported(config: Config) -> None:
@@ -81,8 +83,12 @@ def check_sim_supported(config: Config) -> None:
             if value != 0.0:
                 raise ConfigError(config.source, f"{section}.{key}", expected, value)
     if config.clocks.phase != "aligned":
-        raise ConfigError(config.source, "clocks.phase", '"aligned" (clocks not implemented yet)',
-                          config.clocks.phase)
+        raise ConfigError(
+            config.source,
+            "clocks.phase",
+            '"aligned" (clocks not implemented yet)',
+            config.clocks.phase,
+        )
 
 
 def consensus_K(states: list[AgentState]) -> int | None:
@@ -106,6 +112,7 @@ class _Tracker:
     time_to_form: float | None = None
     fit: LatticeFit | None = None
     formed: bool = False
+    measured_at: int = -1  # step of the last measurement
 
     def observe(self, snap: SwarmSnapshot) -> None:
         n = len(snap.states)
@@ -113,7 +120,9 @@ class _Tracker:
         self.delivered += snap.links.links
         if self.disconnected_at is None and not snap.links.connected():
             self.disconnected_at = snap.t
-        if self.stage_two_at is None and any(s.shared.stage == STAGE_RECTANGLE for s in snap.states):
+        if self.stage_two_at is None and any(
+            s.shared.stage == STAGE_RECTANGLE for s in snap.states
+        ):
             self.stage_two_at = snap.t
         if snap.k % self.stride == 0:
             self.trajectory.append(snap.positions.copy())
@@ -124,33 +133,61 @@ class _Tracker:
         assert self.log is not None
         shared = [s.shared for s in snap.states]
         k, t = snap.k, snap.t
-        self.log.write({"kind": "pose", "k": k, "t": t, "x": snap.positions[:, 0].tolist(),
-                        "y": snap.positions[:, 1].tolist()})
-        self.log.write({
-            "kind": "agents", "k": k, "t": t,
-            "K": [b.K for b in shared], "psi": [b.psi for b in shared],
-            "phi": [b.phi for b in shared], "xi": [b.xi for b in shared],
-            "N": [b.N for b in shared], "stage": [b.stage for b in shared],
-            "anchor": [b.anchor for b in shared], "calm": [b.calm for b in shared],
-        })
+        self.log.write(
+            {
+                "kind": "pose",
+                "k": k,
+                "t": t,
+                "x": snap.positions[:, 0].tolist(),
+                "y": snap.positions[:, 1].tolist(),
+            }
+        )
+        self.log.write(
+            {
+                "kind": "agents",
+                "k": k,
+                "t": t,
+                "K": [b.K for b in shared],
+                "psi": [b.psi for b in shared],
+                "phi": [b.phi for b in shared],
+                "xi": [b.xi for b in shared],
+                "N": [b.N for b in shared],
+                "stage": [b.stage for b in shared],
+                "anchor": [b.anchor for b in shared],
+                "calm": [b.calm for b in shared],
+            }
+        )
         links = snap.links
-        self.log.write({"kind": "deliveries", "k": k, "t": t,
-                        "sender": links.senders.tolist(), "receiver": links.receivers.tolist(),
-                        "outcome": [DELIVERED] * links.links})
+        self.log.write(
+            {
+                "kind": "deliveries",
+                "k": k,
+                "t": t,
+                "sender": links.senders.tolist(),
+                "receiver": links.receivers.tolist(),
+                "outcome": [DELIVERED] * links.links,
+            }
+        )
 
-    def measure(self, t: float, positions: np.ndarray, states: list[AgentState]) -> LatticeFit:
+    def measure(self, sim: Simulator) -> LatticeFit:
         p = self.config.params
+        t, positions, states = sim.t, sim.positions, sim.states
         agreed = consensus_K(states)
-        K = agreed if agreed is not None else collections.Counter(
-            s.shared.K for s in states).most_common(1)[0][0]
+        K = (
+            agreed
+            if agreed is not None
+            else collections.Counter(s.shared.K for s in states).most_common(1)[0][0]
+        )
         fit = fit_lattice(positions, p.s1, p.s2, min(K, len(states)))
         self.fit = fit
+        self.measured_at = sim.k
         self.formed = is_formed(fit, p.s1, p.s2, agreed)
         if self.formed and self.time_to_form is None:
             self.time_to_form = t
         if self.log is not None:
-            self.log.write({"kind": "metric", "t": t, "error": fit.error, "K": agreed,
-                            "formed": self.formed})
+            self.log.write(
+                {"kind": "metric", "t": t, "error": fit.error, "K": agreed, "formed": self.formed}
+            )
         return fit
 
 
@@ -180,15 +217,24 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
     if out is not None:
         out = rundir.prepare(out, config)
         log = LogWriter(out / LOG_NAME)
-        log.write({"kind": "run", "schema": 1, "n": ic.n, "mode": "sim", "seed": config.seed,
-                   "name": config.name, "params": _params_dict(config)})
+        log.write(
+            {
+                "kind": "run",
+                "schema": 1,
+                "n": ic.n,
+                "mode": "sim",
+                "seed": config.seed,
+                "name": config.name,
+                "params": _params_dict(config),
+            }
+        )
     tracker = _Tracker(config, log, stride)
     reason = "duration"
     try:
         while sim.k < steps:
             sim.advance(tracker.observe)
             if sim.k % metric_every == 0 or sim.k == steps:
-                fit = tracker.measure(sim.t, sim.positions, sim.states)
+                fit = tracker.measure(sim)
                 if progress is not None:
                     progress.update(_status(sim, fit, tracker.formed))
                 if config.run.stop_when_formed and tracker.formed and fit.error <= tol_final:
@@ -201,21 +247,36 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
     finally:
         if progress is not None:
             progress.close()
-    fit = tracker.measure(sim.t, sim.positions, sim.states)
+    fit = tracker.fit
+    if fit is None or tracker.measured_at != sim.k:
+        fit = tracker.measure(sim)
     tracker.trajectory.append(sim.positions.copy())
     summary = _summary(config, sim, tracker, fit, reason)
     if log is not None:
-        log.write({"kind": "pose", "k": sim.k, "t": sim.t, "x": sim.positions[:, 0].tolist(),
-                   "y": sim.positions[:, 1].tolist()})
+        log.write(
+            {
+                "kind": "pose",
+                "k": sim.k,
+                "t": sim.t,
+                "x": sim.positions[:, 0].tolist(),
+                "y": sim.positions[:, 1].tolist(),
+            }
+        )
         log.write({"kind": "end", "steps": sim.k, "final_time": sim.t, "reason": reason})
         log.close()
     if out is not None:
         rundir.write_summary(out, summary)
         rows = "-".join(str(r) for r in summary["rows"])
-        title = (f"{config.name}: n = {ic.n}, K̄ = {summary['K']}, rows {rows}, "
-                 f"{'formed' if summary['formed'] else 'not formed'}, t = {sim.t:.1f} s")
-        plot_trajectories(np.stack(tracker.trajectory), out / rundir.TRAJECTORIES_NAME, title,
-                          sites=fit.sites if summary["formed"] else None)
+        title = (
+            f"{config.name}: n = {ic.n}, K̄ = {summary['K']}, rows {rows}, "
+            f"{'formed' if summary['formed'] else 'not formed'}, t = {sim.t:.1f} s"
+        )
+        plot_trajectories(
+            np.stack(tracker.trajectory),
+            out / rundir.TRAJECTORIES_NAME,
+            title,
+            sites=fit.sites if summary["formed"] else None,
+        )
     if reason == "interrupted":
         raise KeyboardInterrupt
     return summary
@@ -228,12 +289,15 @@ def _params_dict(config: Config) -> dict[str, float]:
 
 def _status(sim: Simulator, fit: LatticeFit, formed: bool) -> str:
     stages = collections.Counter(s.shared.stage for s in sim.states)
-    return (f"t = {sim.t:8.1f} s  stage 1: {stages.get(1, 0):3d}  stage 2: {stages.get(2, 0):3d}"
-            f"  error {fit.error:9.4f} m  {'formed' if formed else ''}")
+    return (
+        f"t = {sim.t:8.1f} s  stage 1: {stages.get(1, 0):3d}  stage 2: {stages.get(2, 0):3d}"
+        f"  error {fit.error:9.4f} m  {'formed' if formed else ''}"
+    )
 
 
-def _summary(config: Config, sim: Simulator, tracker: _Tracker, fit: LatticeFit,
-             reason: str) -> dict[str, Any]:
+def _summary(
+    config: Config, sim: Simulator, tracker: _Tracker, fit: LatticeFit, reason: str
+) -> dict[str, Any]:
     agreed = consensus_K(sim.states)
     return {
         "name": config.name,
@@ -255,7 +319,11 @@ def _summary(config: Config, sim: Simulator, tracker: _Tracker, fit: LatticeFit,
         "stage_two_at": tracker.stage_two_at,
         "connected": tracker.disconnected_at is None,
         "disconnected_at": tracker.disconnected_at,
-        "messages": {"sent": tracker.sent, "delivered": tracker.delivered, "dropped": 0,
-                     "rejected": 0},
+        "messages": {
+            "sent": tracker.sent,
+            "delivered": tracker.delivered,
+            "dropped": 0,
+            "rejected": 0,
+        },
         "params": _params_dict(config),
     }

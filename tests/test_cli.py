@@ -50,11 +50,15 @@ MISSING_FILE = "nowhere/absent.toml"  # the config of the "missing file" case; n
 # case: (config text, None for a missing file; --set overrides; names the message must hold)
 BAD_CASES: dict[str, tuple[str | None, list[str], tuple[str, ...]]] = {
     "unknown key": (
-        BASE.replace("n = 3\n", "n = 3\nbogus = 1\n"), [], (CONFIG, ": swarm.bogus: ", "unknown")
+        BASE.replace("n = 3\n", "n = 3\nbogus = 1\n"),
+        [],
+        (CONFIG, ": swarm.bogus: ", "unknown"),
     ),
     "wrong type": (BASE.replace("r = 3.0", 'r = "far"'), [], (CONFIG, ": params.r: ")),
     "out of range": (
-        BASE.replace("r = 3.0", "r = 3.0\ns1 = -1.0"), [], (CONFIG, ": params.s1: ", "> 0")
+        BASE.replace("r = 3.0", "r = 3.0\ns1 = -1.0"),
+        [],
+        (CONFIG, ": params.s1: ", "> 0"),
     ),
     "n = 0": (
         BASE.replace("n = 3", "n = 0").replace("K0 = [1, 3]\n", ""),
@@ -98,8 +102,11 @@ def _launch_all(jobs: dict[str, tuple[Path, Path, list[str], list[str]]]) -> dic
             process.kill()
             process.communicate()
             raise
-        done[name] = (subprocess.CompletedProcess(args, process.returncode, stdout, stderr),
-                      config, out)
+        done[name] = (
+            subprocess.CompletedProcess(args, process.returncode, stdout, stderr),
+            config,
+            out,
+        )
     return done
 
 
@@ -122,13 +129,15 @@ def good_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
     tiny = where / "tiny.toml"
     tiny.write_text(BASE)
     quiet = ["--quiet"]
-    return _launch_all({
-        "tiny": (tiny, where / "tiny", quiet, []),
-        "fig2": (FIG2, where / "fig2", quiet, []),
-        "fig3": (FIG3, where / "fig3", quiet, []),
-        "seed8a": (FIG2, where / "seed8a", quiet, ["seed=8"]),
-        "seed8b": (FIG2, where / "seed8b", quiet, ["seed=8"]),
-    })
+    return _launch_all(
+        {
+            "tiny": (tiny, where / "tiny", quiet, []),
+            "fig2": (FIG2, where / "fig2", quiet, []),
+            "fig3": (FIG3, where / "fig3", quiet, []),
+            "seed8a": (FIG2, where / "seed8a", quiet, ["seed=8"]),
+            "seed8b": (FIG2, where / "seed8b", quiet, ["seed=8"]),
+        }
+    )
 
 
 def _ok(run: Run) -> tuple[Path, dict]:
@@ -185,8 +194,21 @@ def test_fig2_writes_the_run_directory(good_runs: dict[str, Run]) -> None:
     original = load_config(FIG2)
     assert load_config(out / "config.toml") == original
 
-    contract = {"n", "mode", "seed", "K", "formed", "formation_error", "time_to_form", "steps",
-                "final_time", "final_positions", "rows", "messages", "params"}
+    contract = {
+        "n",
+        "mode",
+        "seed",
+        "K",
+        "formed",
+        "formation_error",
+        "time_to_form",
+        "steps",
+        "final_time",
+        "final_positions",
+        "rows",
+        "messages",
+        "params",
+    }
     assert contract <= set(summary)
     assert type(summary["n"]) is int and summary["n"] == 14
     assert isinstance(summary["mode"], str) and summary["mode"]
@@ -204,8 +226,9 @@ def test_fig2_writes_the_run_directory(good_runs: dict[str, Run]) -> None:
 
     final = summary["final_positions"]
     assert len(final) == 14
-    assert all(len(p) == 2 and all(isinstance(c, float) and math.isfinite(c) for c in p)
-               for p in final)
+    assert all(
+        len(p) == 2 and all(isinstance(c, float) and math.isfinite(c) for c in p) for p in final
+    )
 
     messages = summary["messages"]
     assert set(messages) == {"sent", "delivered", "dropped", "rejected"}
@@ -215,8 +238,14 @@ def test_fig2_writes_the_run_directory(good_runs: dict[str, Run]) -> None:
     assert messages["dropped"] == 0 and messages["rejected"] == 0
 
     p = original.params
-    assert summary["params"] == {"s1": p.s1, "s2": p.s2, "r": p.r, "T": p.T, "v0": p.v0,
-                                 "vmax": p.vmax}
+    assert summary["params"] == {
+        "s1": p.s1,
+        "s2": p.s2,
+        "r": p.r,
+        "T": p.T,
+        "v0": p.v0,
+        "vmax": p.vmax,
+    }
 
     log = read_log(out / "log.msgpack")
     assert log.complete

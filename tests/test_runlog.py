@@ -154,12 +154,6 @@ def test_log_is_readable_while_it_is_written(tmp_path: Path) -> None:
     assert read_log(path).records == RECORDS
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=msgpack.BufferFull,
-    reason="read_log feeds the whole file to a msgpack.Unpacker whose default "
-    "max_buffer_size is 100 MiB: any larger log raises BufferFull instead of being read",
-)
 def test_log_larger_than_100_mib_is_readable(tmp_path: Path) -> None:
     path = tmp_path / LOG_NAME
     blob = b"x" * (1 << 20)

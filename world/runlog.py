@@ -40,7 +40,7 @@ class LogWriter:
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
-        self._file: BinaryIO = open(self.path, "ab")  # noqa: SIM115 - closed in close()
+        self._file: BinaryIO = open(self.path, "ab")
         self._packer = msgpack.Packer(use_bin_type=True)
 
     def write(self, record: dict[str, Any]) -> None:
@@ -94,18 +94,22 @@ class LogContents:
 
 
 def read_log(path: str | os.PathLike[str]) -> LogContents:
-    """Read every complete record of a log; a torn or corrupt tail is skipped."""
-    data = Path(path).read_bytes()
-    unpacker = msgpack.Unpacker(raw=False, strict_map_key=False)
-    unpacker.feed(data)
+    """Read every complete record of a log; a torn or corrupt tail is skipped.
+
+    The file is streamed through the unpacker, so a log of any size reads in bounded
+    buffer memory (the records themselves are kept).
+    """
     records: list[dict[str, Any]] = []
     good = 0
-    try:
-        for record in unpacker:
-            if not isinstance(record, dict):
-                break
-            records.append(record)
-            good = unpacker.tell()
-    except (msgpack.UnpackException, ValueError):
-        pass
-    return LogContents(records, good, len(data))
+    with open(path, "rb") as f:
+        total = os.fstat(f.fileno()).st_size
+        unpacker = msgpack.Unpacker(f, raw=False, strict_map_key=False)
+        try:
+            for record in unpacker:
+                if not isinstance(record, dict):
+                    break
+                records.append(record)
+                good = unpacker.tell()
+        except (msgpack.UnpackException, ValueError):
+            pass
+    return LogContents(records, good, total)

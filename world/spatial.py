@@ -66,4 +66,4 @@ def neighbourhoods(positions: np.ndarray, r: float) -> Neighbourhoods:
 
 def is_connected(positions: np.ndarray, r: float) -> bool:
     """Whether the r-disk graph of `positions` is connected."""
-    return neighbourhoods(np.asarray(positions, dtype=float), r).connected()
+    return neighbourhoods(np.asarray(positions, dtype=float).reshape(-1, 2), r).connected()

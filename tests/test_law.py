@@ -1,0 +1,205 @@
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agents.law import LawParams, clip_speed, line_target, step
+from agents.state import STAGE_RECTANGLE, AgentState, Broadcast, NeighbourMsg
+from world.formation import fit_lattice, is_formed
+from world.initial import InitialConditions, draw_initial
+from world.sim import Simulator
+from world.spatial import neighbourhoods
+
+
+def params(n, s1=1.0, s2=1.0, v0=0.2, vmax=2.0):
+    return LawParams(
+        n=n, s1=s1, s2=s2, T=0.1, v0=v0, vmax=vmax, settle_tol=0.002 * s1, cross_tol=0.1 * s1
+    )
+
+
+def run(sim, steps, until=None):
+    for _ in range(steps):
+        sim.advance()
+        if until is not None and until(sim):
+            return True
+    return False
+
+
+def test_line_target_is_eqs_12_to_14():
+    assert line_target(0.0, -1.0, 3.0, 1.0) == 1.0  # (12) midpoint
+    assert line_target(0.0, -2.0, None, 1.0) == pytest.approx(-0.5)  # (13)
+    assert line_target(0.0, None, 3.0, 1.0) == pytest.approx(1.0)  # (14)
+    assert line_target(0.7, None, None, 1.0) == 0.7
+
+
+@given(st.floats(-100, 100), st.floats(-100, 100), st.floats(0.1, 10))
+def test_clip_speed_caps_the_length_and_keeps_the_direction(vx, vy, vmax):
+    cx, cy = clip_speed(vx, vy, vmax)
+    assert math.hypot(cx, cy) <= vmax * (1 + 1e-12)
+    if math.hypot(vx, vy) <= vmax:
+        assert (cx, cy) == (vx, vy)
+    else:
+        assert cx * vy == pytest.approx(cy * vx, abs=1e-9)
+
+
+def test_step_is_pure_and_deterministic():
+    me = AgentState.initial(3, 0.4, 1.0)
+    nbrs = [
+        NeighbourMsg(1, 1.0, 0.5, Broadcast(K=5, psi=0.1, phi=0.9)),
+        NeighbourMsg(2, -1.0, 0.2, Broadcast(K=2, psi=2.0, phi=1.3)),
+    ]
+    a = step(me, 0.0, 0.0, nbrs, params(3))
+    b = step(me, 0.0, 0.0, nbrs, params(3))
+    assert a == b
+    assert me == AgentState.initial(3, 0.4, 1.0)
+    # (4)-(5): floor((3 + 5 + 2) / 3) = 3; (6): mean of psi; (7)-(8): mean of phi.
+    assert a.state.shared.K == 3
+    assert a.state.shared.psi == pytest.approx((0.4 + 0.1 + 2.0) / 3)
+    assert a.state.shared.phi == pytest.approx((1.0 + 0.9 + 1.3) / 3)
+
+
+def test_velocity_is_eq_16_as_a_vector():
+    # One robot, no neighbours: Q = q and M = F, so V = v0 l(psi).
+    res = step(AgentState.initial(1, 0.3, 1.2), 5.0, -2.0, [], params(1))
+    assert (res.vx, res.vy) == pytest.approx((0.2 * math.cos(0.3), 0.2 * math.sin(0.3)))
+    # A right neighbour at distance 3 along the line (phi = pi/2: q = x): (14) says move
+    # (3 - 1)/2 = 1 m along +x in one step: v̄ = 10 m/s, clipped to vmax.
+    phi = math.pi / 2
+    me = AgentState.initial(2, phi, phi)
+    nb = [NeighbourMsg(1, 3.0, 0.0, Broadcast(K=2, psi=phi, phi=phi))]
+    res = step(me, 0.0, 0.0, nb, params(2, v0=0.0, vmax=100.0))
+    assert (res.vx, res.vy) == pytest.approx((10.0, 0.0))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(2, 12), st.integers(0, 2**32 - 1))
+def test_floor_consensus_reaches_one_K_within_the_initial_range(n, seed):
+    rng = np.random.default_rng(seed)
+    K0 = rng.integers(1, n + 1, size=n)
+    # A fixed connected graph: a random spanning tree plus a few chords.
+    edges = {(int(rng.integers(0, i)), i) for i in range(1, n)}
+    edges |= {tuple(sorted(map(int, rng.choice(n, 2, replace=False)))) for _ in range(n // 2)}
+    nbrs = {
+        i: sorted({b for a, b in edges if a == i} | {a for a, b in edges if b == i})
+        for i in range(n)
+    }
+    states = [AgentState.initial(int(k), 0.0, 0.0) for k in K0]
+    p = params(n)
+    for _ in range(20 * n * n):
+        msgs = [NeighbourMsg(i, float(i), 0.0, s.shared) for i, s in enumerate(states)]
+        states = [
+            step(s, float(i), 0.0, [msgs[j] for j in nbrs[i]], p).state
+            for i, s in enumerate(states)
+        ]
+        if len({s.shared.K for s in states}) == 1:
+            break
+    Ks = {s.shared.K for s in states}
+    assert len(Ks) == 1
+    assert K0.min() <= Ks.pop() <= K0.max()
+
+
+def test_psi_and_phi_reach_agreement():
+    ic = draw_initial(12, 3.0, 5, K_range=(12, 12), area=(5.0, 5.0))
+    sim = Simulator(params(12), 3.0, ic)
+    run(sim, 300)
+    psi = [s.shared.psi for s in sim.states]
+    phi = [s.shared.phi for s in sim.states]
+    assert max(psi) - min(psi) < 1e-6
+    assert max(phi) - min(phi) < 1e-6
+    assert min(ic.headings) <= psi[0] <= max(ic.headings)
+
+
+def on_a_line(n, seed, spacing_range=(0.3, 2.5), angle=0.7):
+    """n robots on a line of direction l(angle - pi/2), every phi_i(0) = angle."""
+    rng = np.random.default_rng(seed)
+    u = np.array([math.sin(angle), -math.cos(angle)])
+    q = np.cumsum(rng.uniform(*spacing_range, size=n))
+    positions = q[:, None] * u + np.array([2.0, -1.0])
+    order = rng.permutation(n)  # ids in no particular order along the line
+    return (
+        InitialConditions(positions[order], np.full(n, 0.5), np.full(n, angle), np.full(n, n)),
+        q[order],
+        u,
+    )
+
+
+def test_stage_one_keeps_order_and_reaches_spacing_s1_on_one_line():
+    n, s1 = 9, 1.3
+    ic, q0, u = on_a_line(n, 1)
+    sim = Simulator(params(n, s1=s1, s2=s1), 3.0, ic)
+    run(sim, 1500)
+    q = sim.positions @ u
+    assert list(np.argsort(q)) == list(np.argsort(q0))  # nobody overtook anybody
+    gaps = np.diff(np.sort(q))
+    assert np.max(np.abs(gaps - s1)) < 1e-3
+    normal = np.array([u[1], -u[0]]) @ sim.positions.T
+    assert np.ptp(normal) < 1e-6  # still one line
+
+
+def test_counting_gives_ids_1_to_n_left_to_right():
+    n = 11
+    ic, _, _ = on_a_line(n, 2)
+    ic = InitialConditions(ic.positions, ic.headings, ic.phi, np.full(n, 4))
+    sim = Simulator(params(n), 3.0, ic)
+    started = run(
+        sim, 3000, until=lambda s: any(a.shared.stage == STAGE_RECTANGLE for a in s.states)
+    )
+    assert started
+    # Let the start of stage two spread to everyone before reading the IDs.
+    run(sim, n + 2)
+    N = np.array([s.shared.N for s in sim.states])
+    assert sorted(N) == list(range(1, n + 1))
+    assert all(s.shared.stage == STAGE_RECTANGLE for s in sim.states)
+
+
+def test_counting_from_random_starts_matches_the_order_on_the_line():
+    for seed in range(3):
+        ic = draw_initial(10, 3.0, seed, K_range=(10, 10), area=(5.0, 5.0))
+        sim = Simulator(params(10), 3.0, ic)
+        ids = None
+
+        def started(s):
+            return any(a.shared.stage == STAGE_RECTANGLE for a in s.states)
+
+        assert run(sim, 3000, until=started)
+        phi = sim.states[0].shared.phi
+        q = sim.positions @ np.array([math.sin(phi), -math.cos(phi)])
+        ids = [s.shared.N for s in sim.states]
+        assert sorted(ids) == list(range(1, 11))
+        assert list(np.argsort(q)) == list(np.argsort(ids))
+
+
+SHAPES = [
+    # (n, K̄, s1, s2, expected rows)
+    (1, 1, 1.0, 1.0, [1]),
+    (2, 1, 1.0, 1.5, [1, 1]),  # with s1 = s2 a pair is both a line and a column
+    (2, 2, 1.0, 1.0, [2]),
+    (10, 1, 1.0, 1.3, [1] * 10),  # a column
+    (7, 7, 1.0, 1.0, [7]),  # a line, no stage two
+    (12, 4, 1.0, 1.0, [4, 4, 4]),  # n a multiple of K̄
+    (23, 5, 1.0, 1.5, [5, 5, 5, 5, 3]),  # 4+ rows, s1 != s2
+    (20, 6, 0.8, 1.2, [6, 6, 6, 2]),
+]
+
+
+@pytest.mark.parametrize(("n", "K", "s1", "s2", "rows"), SHAPES)
+def test_edge_shapes_form(n, K, s1, s2, rows):
+    r = 3.0 * max(s1, s2)
+    side = max(1.0, 1.5 * math.sqrt(n) * max(s1, s2))
+    ic = draw_initial(n, r, 3, K_range=(K, K), area=(side, side))
+    sim = Simulator(params(n, s1=s1, s2=s2, vmax=2.0 * max(s1, s2)), r, ic)
+
+    def formed(s):
+        if s.k % 10:
+            return False
+        fit = fit_lattice(s.positions, s1, s2, K)
+        return is_formed(fit, s1, s2, K) and fit.error < 0.01 * min(s1, s2)
+
+    assert run(sim, 8000, until=formed)
+    fit = fit_lattice(sim.positions, s1, s2, K)
+    assert list(fit.rows) == rows
+    assert {s.shared.K for s in sim.states} == {K}
+    assert [sum(1 for s in sim.states if s.shared.xi == i + 1) for i in range(len(rows))] == rows
+    assert neighbourhoods(sim.positions, r).connected()
