@@ -162,7 +162,7 @@ def step(
 
     if me.stage == STAGE_RECTANGLE and me.xi >= 2:
         Q_hat, M_hat, shared = _lower_row(
-            me, shared, frame, q_i, F, M, same, neighbours, w1_pos, w2_pos, p
+            state.id, me, shared, frame, q_i, F, M, same, neighbours, w1_pos, w2_pos, p
         )
         calm_steps = state.calm_steps
     else:
@@ -181,7 +181,7 @@ def step(
     vx = v_bar * sin_phi + v_hat * cos_phi + p.v0 * math.cos(me.psi)
     vy = -v_bar * cos_phi + v_hat * sin_phi + p.v0 * math.sin(me.psi)
     vx, vy = clip_speed(vx, vy, p.vmax)
-    return StepResult(vx, vy, AgentState(shared, calm_steps))
+    return StepResult(vx, vy, AgentState(state.id, shared, calm_steps))
 
 
 def _q(seen: _Seen | None) -> float | None:
@@ -288,6 +288,7 @@ def _side_relay(
 
 
 def _lower_row(
+    my_id: int,
     me: Broadcast,
     shared: Broadcast,
     frame: _Frame,
@@ -306,16 +307,19 @@ def _lower_row(
     ones. The anchor of a row holds its upstream side line (W2 for even rows, W1 for
     odd) s2 below the row above; the others keep spacing s1, and one whose target
     would pass the downstream side line moves down by s2 and joins the next row, where
-    it becomes the anchor (the newest arrival wins).
+    it becomes the anchor (the newest arrival wins; of two that arrived in the same step,
+    the higher id).
     """
     even = me.xi % 2 == 0
     down_dir = -1.0 if even else 1.0  # along q: even rows flow left, odd rows right
     upstream = w2_pos if even else w1_pos
     downstream = w1_pos if even else w2_pos
     anchors = [s for s in same if s.msg.shared.anchor]
-    newest = max(anchors, key=lambda s: s.msg.shared.arrival, default=None)
+    newest = max(anchors, key=lambda s: (s.msg.shared.arrival, s.msg.id), default=None)
 
-    if me.anchor and (newest is None or newest.msg.shared.arrival <= me.arrival):
+    if me.anchor and (
+        newest is None or (newest.msg.shared.arrival, newest.msg.id) < (me.arrival, my_id)
+    ):
         ahead = _nearest(q_i, same, down_dir)
         if upstream is None or (ahead is not None and down_dir * (ahead.q - upstream[0]) < 0):
             # (17): chase the next robot while it is still upstream of the side line.

@@ -65,20 +65,22 @@ class Broadcast:
 
 @dataclass(frozen=True, slots=True)
 class AgentState:
-    """A robot's whole state: what it shares, plus its private counter.
+    """A robot's whole state: its id, what it shares, and its private counter.
 
     Attributes:
+        id: the robot's own id (breaks ties between two anchors that arrived together).
         shared: the variables it broadcasts.
         calm_steps: consecutive steps it and its line neighbours have been calm.
     """
 
+    id: int
     shared: Broadcast
     calm_steps: int = 0
 
     @classmethod
-    def initial(cls, K: int, heading: float, phi: float) -> AgentState:
+    def initial(cls, id: int, K: int, heading: float, phi: float) -> AgentState:
         """The state at k = 0: K_i(0), psi_i(0) = Theta_i(0), phi_i(0), xi_i(0) = 1."""
-        return cls(Broadcast(K=K, psi=heading, phi=phi))
+        return cls(id, Broadcast(K=K, psi=heading, phi=phi))
 
 
 @dataclass(frozen=True, slots=True)

@@ -45,7 +45,7 @@ def test_clip_speed_caps_the_length_and_keeps_the_direction(vx, vy, vmax):
 
 
 def test_step_is_pure_and_deterministic():
-    me = AgentState.initial(3, 0.4, 1.0)
+    me = AgentState.initial(0, 3, 0.4, 1.0)
     nbrs = [
         NeighbourMsg(1, 1.0, 0.5, Broadcast(K=5, psi=0.1, phi=0.9)),
         NeighbourMsg(2, -1.0, 0.2, Broadcast(K=2, psi=2.0, phi=1.3)),
@@ -53,7 +53,7 @@ def test_step_is_pure_and_deterministic():
     a = step(me, 0.0, 0.0, nbrs, params(3))
     b = step(me, 0.0, 0.0, nbrs, params(3))
     assert a == b
-    assert me == AgentState.initial(3, 0.4, 1.0)
+    assert me == AgentState.initial(0, 3, 0.4, 1.0)
     # (4)-(5): floor((3 + 5 + 2) / 3) = 3; (6): mean of psi; (7)-(8): mean of phi.
     assert a.state.shared.K == 3
     assert a.state.shared.psi == pytest.approx((0.4 + 0.1 + 2.0) / 3)
@@ -62,12 +62,12 @@ def test_step_is_pure_and_deterministic():
 
 def test_velocity_is_eq_16_as_a_vector():
     # One robot, no neighbours: Q = q and M = F, so V = v0 l(psi).
-    res = step(AgentState.initial(1, 0.3, 1.2), 5.0, -2.0, [], params(1))
+    res = step(AgentState.initial(0, 1, 0.3, 1.2), 5.0, -2.0, [], params(1))
     assert (res.vx, res.vy) == pytest.approx((0.2 * math.cos(0.3), 0.2 * math.sin(0.3)))
     # A right neighbour at distance 3 along the line (phi = pi/2: q = x): (14) says move
     # (3 - 1)/2 = 1 m along +x in one step: v̄ = 10 m/s, clipped to vmax.
     phi = math.pi / 2
-    me = AgentState.initial(2, phi, phi)
+    me = AgentState.initial(0, 2, phi, phi)
     nb = [NeighbourMsg(1, 3.0, 0.0, Broadcast(K=2, psi=phi, phi=phi))]
     res = step(me, 0.0, 0.0, nb, params(2, v0=0.0, vmax=100.0))
     assert (res.vx, res.vy) == pytest.approx((10.0, 0.0))
@@ -85,7 +85,7 @@ def test_floor_consensus_reaches_one_K_within_the_initial_range(n, seed):
         i: sorted({b for a, b in edges if a == i} | {a for a, b in edges if b == i})
         for i in range(n)
     }
-    states = [AgentState.initial(int(k), 0.0, 0.0) for k in K0]
+    states = [AgentState.initial(i, int(k), 0.0, 0.0) for i, k in enumerate(K0)]
     p = params(n)
     for _ in range(20 * n * n):
         msgs = [NeighbourMsg(i, float(i), 0.0, s.shared) for i, s in enumerate(states)]
@@ -203,3 +203,14 @@ def test_edge_shapes_form(n, K, s1, s2, rows):
     assert {s.shared.K for s in sim.states} == {K}
     assert [sum(1 for s in sim.states if s.shared.xi == i + 1) for i in range(len(rows))] == rows
     assert neighbourhoods(sim.positions, r).connected()
+
+
+def test_of_two_anchors_that_arrived_together_the_higher_id_keeps_the_row():
+    # Two robots dropped into row 3 in the same step: equal arrival stamps, same spot.
+    b = Broadcast(K=1, psi=0.0, phi=0.0, xi=3, N=5, stage=STAGE_RECTANGLE, anchor=True,
+                  arrival=2)
+    other = [NeighbourMsg(7, 0.0, 0.0, b)]
+    low = step(AgentState(3, b), 0.0, 0.0, other, params(9))
+    high = step(AgentState(9, b), 0.0, 0.0, other, params(9))
+    assert not low.state.shared.anchor
+    assert high.state.shared.anchor

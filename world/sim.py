@@ -51,7 +51,7 @@ class Simulator:
         ic = self.initial
         self.positions = ic.positions.copy()
         self.states = [
-            AgentState.initial(int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i]))
+            AgentState.initial(i, int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i]))
             for i in range(ic.n)
         ]
 
