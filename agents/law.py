@@ -44,6 +44,11 @@ class LawParams:
     phi_tol: float = 1e-4
     cross_tol: float = 0.1
 
+    @property
+    def landed_tol(self) -> float:
+        """A robot that changed row has landed once within this of its row's line, m."""
+        return 0.2 * self.s2
+
 
 @dataclass(frozen=True, slots=True)
 class StepResult:
@@ -135,6 +140,9 @@ def step(
         The velocity command for [kT, (k+1)T) and the state at step k + 1.
     """
     me = state.shared
+    # Sums and "first wins" choices follow this order: fix it, whatever order the
+    # messages arrived in, so that every runtime computes the same floating-point result.
+    neighbours = sorted(neighbours, key=_by_id)
     sin_phi, cos_phi = math.sin(me.phi), math.cos(me.phi)
     frame = _Frame(sin_phi, cos_phi)
     q_i, F = frame.q(x, y), frame.c(x, y)  # q_i^i and F_i = c_ii
@@ -148,9 +156,11 @@ def step(
     same = [
         _Seen(m, frame.q(m.x, m.y), frame.c(m.x, m.y)) for m in neighbours if m.shared.xi == me.xi
     ]
-    # (7)-(8): phi averages over same-row neighbours; (9): so does the line offset M.
+    # (7)-(8): phi averages over same-row neighbours; (9): so does the line offset M,
+    # leaving out a row-mate still descending into the row (it would pull the row up).
     phi_next = (me.phi + sum(s.msg.shared.phi for s in same)) / (1 + len(same))
-    M = (F + sum(s.c for s in same)) / (1 + len(same))
+    on_line = [s.c for s in same if not s.msg.shared.descending]
+    M = (F + sum(on_line)) / (1 + len(on_line))
     alpha, beta = _nearest_left_right(q_i, same)  # (11)
     Q = line_target(q_i, _q(alpha), _q(beta), p.s1)
 
@@ -182,6 +192,10 @@ def step(
     vy = -v_bar * cos_phi + v_hat * sin_phi + p.v0 * math.sin(me.psi)
     vx, vy = clip_speed(vx, vy, p.vmax)
     return StepResult(vx, vy, AgentState(state.id, shared, calm_steps))
+
+
+def _by_id(m: NeighbourMsg) -> int:
+    return m.id
 
 
 def _q(seen: _Seen | None) -> float | None:
@@ -321,9 +335,10 @@ def _lower_row(
         newest is None or (newest.msg.shared.arrival, newest.msg.id) < (me.arrival, my_id)
     ):
         ahead = _nearest(q_i, same, down_dir)
-        if upstream is None or (ahead is not None and down_dir * (ahead.q - upstream[0]) < 0):
-            # (17): chase the next robot while it is still upstream of the side line.
-            Q_hat = q_i if ahead is None else (q_i + ahead.q) / 2
+        if upstream is None:
+            Q_hat = q_i  # its side line is not known (yet): hold, chase nobody
+        elif ahead is not None and down_dir * (ahead.q - upstream[0]) < 0:
+            Q_hat = (q_i + ahead.q) / 2  # (17): chase the next robot while it is upstream
         else:
             Q_hat = (q_i + upstream[0]) / 2  # placed at its side line, Q = q_eta
         above = [
@@ -338,7 +353,8 @@ def _lower_row(
             M_hat = (w2_pos[1] + F - p.s2) / 2  # (17) with z_K̄'s relayed position
         else:
             M_hat = M
-        return Q_hat, M_hat, shared
+        landed = abs(M_hat - F) <= p.landed_tol / 2  # M̂ - F is half the way still to go
+        return Q_hat, M_hat, replace(shared, descending=me.descending and not landed)
 
     # A member: the row's newest anchor counts as its upstream end, wherever it stands,
     # and no further downstream than the side line it is heading for (an arrival lands a
@@ -356,6 +372,8 @@ def _lower_row(
     if downstream is not None and down_dir * (Q - downstream[0]) > p.cross_tol:
         # (20)-(22): the target passes the downstream side: move down s2, join the next row.
         below = [m.shared.arrival for m in neighbours if m.shared.xi == me.xi + 1]
-        shared = replace(shared, xi=me.xi + 1, anchor=True, arrival=1 + max(below, default=0))
+        shared = replace(
+            shared, xi=me.xi + 1, anchor=True, descending=True, arrival=1 + max(below, default=0)
+        )
         return q_i, F - p.s2, shared
-    return Q, M, replace(shared, anchor=False)
+    return Q, M, replace(shared, anchor=False, descending=False)

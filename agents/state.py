@@ -45,6 +45,8 @@ class Broadcast:
         stage: 1 (line) or 2 (rectangle).
         calm: its own corrections were below the settle tolerance this step.
         anchor: it holds the upstream side line of its row (stage two, rows >= 2).
+        descending: it changed row and is still on its way down to the new row's line;
+            its row-mates leave it out of their line offset M until it lands.
         arrival: order of arrival in its row; the newest arrival is the anchor.
         w1: what it knows of z_1 (side line W1), or None.
         w2: what it knows of z_K̄ (side line W2), or None.
@@ -58,6 +60,7 @@ class Broadcast:
     stage: int = STAGE_LINE
     calm: bool = False
     anchor: bool = False
+    descending: bool = False
     arrival: int = 0
     w1: Relay | None = None
     w2: Relay | None = None

@@ -71,8 +71,10 @@ class Simulator:
             observe(SwarmSnapshot(self.k, self.t, self.positions, self.states, links))
         velocities = np.empty_like(self.positions)
         states = []
+        senders, start = links.senders.tolist(), links.start.tolist()  # plain ints: faster
         for i, (own, m) in enumerate(zip(self.states, msgs, strict=True)):
-            result = step(own, m.x, m.y, [msgs[j] for j in links.of(i)], self.params)
+            heard = [msgs[j] for j in senders[start[i] : start[i + 1]]]
+            result = step(own, m.x, m.y, heard, self.params)
             velocities[i] = result.vx, result.vy
             states.append(result.state)
         self.positions = integrate(self.positions, velocities, self.params.T, self.params.vmax)
