@@ -35,6 +35,11 @@ def sim(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> 
         + (f", formed at t = {ttf:.1f} s" if ttf is not None else "")
         + f", {summary['steps']} steps"
     )
+    if not summary["connected"]:
+        print(
+            f"the r-disk graph lost connectivity at t = {summary['disconnected_at']:.1f} s "
+            "(Assumption 2.1 failed; the law does not guarantee it)"
+        )
     print(f"plot:    {out / TRAJECTORIES_NAME}")
     print(f"summary: {out / SUMMARY_NAME}")
     print(f"log:     {out / LOG_NAME}")

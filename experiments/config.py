@@ -103,7 +103,8 @@ class ParamsConfig:
     Attributes:
         s1: Spacing along a line (> 0; default 1.0).
         s2: Spacing between lines (> 0; default 1.0).
-        r: Communication (r-disk) radius (> 0; default 4.0).
+        r: Communication (r-disk) radius (> max(s1, s2): neighbours in the finished
+            lattice must hear each other; default 4.0).
         T: Control period in seconds (> 0; default 0.1).
         v0: Cruise speed (>= 0 and < ``vmax``; default 0.2).
         vmax: Maximum speed (> 0 and > ``v0``; default 2.0).
@@ -458,6 +459,11 @@ def _params(t: _Table) -> ParamsConfig:
     )
     if not params.v0 < params.vmax:
         raise t.error("vmax", f"greater than params.v0 = {params.v0!r}", params.vmax)
+    if not params.r > max(params.s1, params.s2):
+        # The finished lattice itself would be disconnected: the law cannot hold it.
+        raise t.error(
+            "r", f"greater than max(params.s1, params.s2) = {max(params.s1, params.s2)!r}", params.r
+        )
     return params
 
 

@@ -28,7 +28,10 @@ from world.initial import InitialConditions, draw_initial
 from world.runlog import DELIVERED, LOG_NAME, LogWriter
 from world.sim import Simulator, SwarmSnapshot
 
-FINAL_TOLERANCE = 0.01  # fraction of min(s1, s2): stop_when_formed stops once error is below
+# stop_when_formed stops once the run is formed, its error is below this fraction of
+# min(s1, s2), and every robot is in stage two (with K̄ = 1 and s1 = s2 the stage-one line
+# already is a lattice: the run goes on to show the algorithm fold it).
+FINAL_TOLERANCE = 0.01
 MAX_TRAJECTORY_FLOATS = 4_000_000  # positions kept in memory for the plot
 
 
@@ -237,7 +240,12 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
                 fit = tracker.measure(sim)
                 if progress is not None:
                     progress.update(_status(sim, fit, tracker.formed))
-                if config.run.stop_when_formed and tracker.formed and fit.error <= tol_final:
+                if (
+                    config.run.stop_when_formed
+                    and tracker.formed
+                    and fit.error <= tol_final
+                    and all(s.shared.stage == STAGE_RECTANGLE for s in sim.states)
+                ):
                     reason = "formed"
                     break
             if log is not None:

@@ -251,7 +251,7 @@ def test_toml_round_trip_of_awkward_floats_and_strings(tmp_path):
             "name": 'we"ird\\ name\n\t\x01\x7f é ✓ 🚀',
             "seed": 2**62,
             "swarm": {"n": 2, "positions": [[0.1 + 0.2, -0.0], [1e-300, 5e-324]]},
-            "params": {"T": 1e-4, "s1": 1e20, "r": 123456789.123456789, "v0": 1 / 3},
+            "params": {"T": 1e-4, "s1": 0.1 + 0.2, "r": 123456789.123456789, "v0": 1 / 3},
             "agent": {"phi_tol": 1e-4, "settle_tol": 2.5e-17},
         }
     )
@@ -296,7 +296,13 @@ def config_dicts(draw):
         "name": draw(st.text(min_size=1, max_size=20)),
         "seed": draw(st.integers(min_value=0, max_value=2**63 - 1)),
         "swarm": swarm,
-        "params": {"s1": draw(positive), "T": draw(positive), "v0": v0, "vmax": vmax},
+        "params": {
+            "s1": (s1 := draw(positive)),
+            "r": max(s1, 1.0) * draw(st.floats(min_value=1.001, max_value=100.0)),  # s2 = 1
+            "T": draw(positive),
+            "v0": v0,
+            "vmax": vmax,
+        },
         "run": {
             "mode": draw(st.sampled_from(["lockstep", "async"])),
             "duration": draw(positive),
@@ -711,3 +717,12 @@ def test_every_error_message_is_one_line(tmp_path):
     for text in texts:
         assert_one_line(load_error(tmp_path, text))
     assert_one_line(load_error(tmp_path, "[swarm]\nn = 3\n", ("bogus=1\n2",)))
+
+
+def test_r_must_exceed_both_spacings(tmp_path):
+    path = tmp_path / "r.toml"
+    path.write_text("[swarm]\nn = 3\n[params]\ns1 = 1.0\ns2 = 2.0\nr = 1.5\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert info.value.key == "params.r"
+    assert str(path) in str(info.value)

@@ -207,8 +207,7 @@ def test_edge_shapes_form(n, K, s1, s2, rows):
 
 def test_of_two_anchors_that_arrived_together_the_higher_id_keeps_the_row():
     # Two robots dropped into row 3 in the same step: equal arrival stamps, same spot.
-    b = Broadcast(K=1, psi=0.0, phi=0.0, xi=3, N=5, stage=STAGE_RECTANGLE, anchor=True,
-                  arrival=2)
+    b = Broadcast(K=1, psi=0.0, phi=0.0, xi=3, N=5, stage=STAGE_RECTANGLE, anchor=True, arrival=2)
     other = [NeighbourMsg(7, 0.0, 0.0, b)]
     low = step(AgentState(3, b), 0.0, 0.0, other, params(9))
     high = step(AgentState(9, b), 0.0, 0.0, other, params(9))
