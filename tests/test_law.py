@@ -213,3 +213,36 @@ def test_of_two_anchors_that_arrived_together_the_higher_id_keeps_the_row():
     high = step(AgentState(9, b), 0.0, 0.0, other, params(9))
     assert not low.state.shared.anchor
     assert high.state.shared.anchor
+
+
+def lower_row(xi, anchor=False, descending=False, arrival=0):
+    return Broadcast(
+        K=2,
+        psi=0.0,
+        phi=0.0,
+        xi=xi,
+        N=5,
+        stage=STAGE_RECTANGLE,
+        anchor=anchor,
+        descending=descending,
+        arrival=arrival,
+    )
+
+
+def test_a_row_mate_still_descending_does_not_pull_the_row_up():
+    # phi = 0: the line offset c is x, the along-row coordinate q is -y.
+    p = params(9, v0=0.0, vmax=100.0)
+    me = AgentState(1, lower_row(3))
+    landed = [NeighbourMsg(2, 1.0, 0.0, lower_row(3))]
+    falling = [NeighbourMsg(2, 1.0, 0.0, lower_row(3, descending=True))]
+    assert step(me, 0.0, 0.0, landed, p).vx == pytest.approx(5.0)  # (M - F)/T, M = 0.5
+    assert step(me, 0.0, 0.0, falling, p).vx == pytest.approx(0.0)
+
+
+def test_an_anchor_that_does_not_know_its_side_line_holds_its_place_along_the_row():
+    p = params(9, v0=0.0, vmax=100.0)
+    me = AgentState(1, lower_row(3, anchor=True, arrival=1))
+    ahead = [NeighbourMsg(2, 0.0, -0.4, lower_row(3))]  # downstream of it, 0.4 m along the row
+    res = step(me, 0.0, 0.0, ahead, p)
+    assert res.vy == pytest.approx(0.0)  # no chase without a known side line
+    assert res.state.shared.anchor
