@@ -43,28 +43,9 @@ def plot_trajectories(
     for i in range(n):
         ax.plot(trajectory[:, i, 0], trajectory[:, i, 1], "-", color=colours[i], lw=0.8, alpha=0.7)
     first, last = trajectory[0], trajectory[-1]
-    ax.scatter(
-        first[:, 0],
-        first[:, 1],
-        marker="^",
-        s=46,
-        c=colours,
-        edgecolors="k",
-        linewidths=0.5,
-        zorder=3,
-        label="initial",
-    )
-    ax.scatter(
-        last[:, 0],
-        last[:, 1],
-        marker="o",
-        s=30,
-        c=colours,
-        edgecolors="k",
-        linewidths=0.5,
-        zorder=4,
-        label="final",
-    )
+    robots = {"c": colours, "edgecolors": "k", "linewidths": 0.5}
+    ax.scatter(first[:, 0], first[:, 1], marker="^", s=46, zorder=3, label="initial", **robots)
+    ax.scatter(last[:, 0], last[:, 1], marker="o", s=30, zorder=4, label="final", **robots)
     if sites is not None:
         ax.scatter(
             sites[:, 0],

@@ -35,14 +35,7 @@ SHAPES: list[tuple[int, ...]] = [
 # Shapes whose K is unique even when s1 == s2 (a straight line is both K = 1 spaced s2
 # and K = n spaced s1, and n = 1 is trivially K = 1).
 SHAPES_UNAMBIGUOUS_WHEN_SQUARE: list[tuple[int, ...]] = [
-    (6, 6, 2),
-    (10, 5),
-    (3, 3, 3),
-    (6, 6, 6, 2),
-    (5, 5, 5, 5, 3),
-    (4, 4, 4, 4),
-    (7, 7, 7, 7, 3),
-    (1,),
+    shape for shape in SHAPES if shape == (1,) or (len(shape) > 1 and shape[0] > 1)
 ]
 # s2 / s1 ratios, all != 1 so that a quarter turn is never a symmetry.
 RATIOS: list[float] = [1.5, 0.7, 1.25]
