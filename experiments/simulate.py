@@ -252,12 +252,13 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
                 log.flush()
     except KeyboardInterrupt:
         reason = "interrupted"
-    finally:
-        if progress is not None:
-            progress.close()
+
     fit = tracker.fit
     if fit is None or tracker.measured_at != sim.k:
         fit = tracker.measure(sim)
+    if progress is not None:
+        progress.update(_status(sim, fit, tracker.formed), force=True)
+        progress.close()
     tracker.trajectory.append(sim.positions.copy())
     summary = _summary(config, sim, tracker, fit, reason)
     if log is not None:

@@ -292,3 +292,44 @@ def test_same_seed_same_run(good_runs: dict[str, Run]) -> None:
     assert summary_a["steps"] == summary_b["steps"]
     assert summary_a["messages"] == summary_b["messages"]
     assert summary_a["formation_error"] == summary_b["formation_error"]
+
+
+def test_ctrl_c_keeps_what_was_done(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [
+            *ZENFORM,
+            "sim",
+            str(FIG2),
+            "--out",
+            str(out),
+            "--quiet",
+            "--set",
+            "run.stop_when_formed=false",
+            "--set",
+            "run.duration=100000.0",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    log = out / "log.msgpack"
+    deadline = time.monotonic() + TIMEOUT
+    while not (log.exists() and len(read_log(log).records) > 300):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "the run never got going"
+        time.sleep(0.05)  # polling interval, not a wait for an event
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=TIMEOUT)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stop_reason"] == "interrupted"
+    contents = read_log(log)
+    assert contents.complete
+    end = [r for r in contents.records if r["kind"] == "end"]
+    assert end and end[0]["steps"] == summary["steps"] > 0
+    assert (out / "trajectories.png").read_bytes().startswith(PNG_MAGIC)
