@@ -25,7 +25,14 @@ from experiments.progress import Progress
 from world.errors import InitialConditionError
 from world.formation import FORMED_TOLERANCE, LatticeFit, fit_lattice, is_formed
 from world.initial import InitialConditions, draw_initial
-from world.runlog import DELIVERED, LOG_NAME, LogWriter
+from world.runlog import (
+    DELIVERED,
+    LOG_NAME,
+    LogWriter,
+    agents_record,
+    deliveries_record,
+    pose_record,
+)
 from world.sim import Simulator, SwarmSnapshot
 
 # stop_when_formed stops once the run is formed, its error is below this fraction of
@@ -130,47 +137,14 @@ class _Tracker:
         if snap.k % self.stride == 0:
             self.trajectory.append(snap.positions.copy())
         if self.log is not None:
-            self._log_step(snap)
-
-    def _log_step(self, snap: SwarmSnapshot) -> None:
-        assert self.log is not None
-        shared = [s.shared for s in snap.states]
-        k, t = snap.k, snap.t
-        self.log.write(
-            {
-                "kind": "pose",
-                "k": k,
-                "t": t,
-                "x": snap.positions[:, 0].tolist(),
-                "y": snap.positions[:, 1].tolist(),
-            }
-        )
-        self.log.write(
-            {
-                "kind": "agents",
-                "k": k,
-                "t": t,
-                "K": [b.K for b in shared],
-                "psi": [b.psi for b in shared],
-                "phi": [b.phi for b in shared],
-                "xi": [b.xi for b in shared],
-                "N": [b.N for b in shared],
-                "stage": [b.stage for b in shared],
-                "anchor": [b.anchor for b in shared],
-                "calm": [b.calm for b in shared],
-            }
-        )
-        links = snap.links
-        self.log.write(
-            {
-                "kind": "deliveries",
-                "k": k,
-                "t": t,
-                "sender": links.senders.tolist(),
-                "receiver": links.receivers.tolist(),
-                "outcome": [DELIVERED] * links.links,
-            }
-        )
+            links = snap.links
+            self.log.write(pose_record(snap.k, snap.t, snap.positions))
+            self.log.write(agents_record(snap.k, snap.t, [s.shared for s in snap.states]))
+            self.log.write(
+                deliveries_record(
+                    snap.k, snap.t, links.senders, links.receivers, [DELIVERED] * links.links
+                )
+            )
 
     def measure(self, sim: Simulator) -> LatticeFit:
         p = self.config.params
@@ -252,6 +226,10 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
                 log.flush()
     except KeyboardInterrupt:
         reason = "interrupted"
+    except BaseException:
+        if log is not None:
+            log.close()  # keep every step written so far
+        raise
 
     fit = tracker.fit
     if fit is None or tracker.measured_at != sim.k:
@@ -262,15 +240,7 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
     tracker.trajectory.append(sim.positions.copy())
     summary = _summary(config, sim, tracker, fit, reason)
     if log is not None:
-        log.write(
-            {
-                "kind": "pose",
-                "k": sim.k,
-                "t": sim.t,
-                "x": sim.positions[:, 0].tolist(),
-                "y": sim.positions[:, 1].tolist(),
-            }
-        )
+        log.write(pose_record(sim.k, sim.t, sim.positions))
         log.write({"kind": "end", "steps": sim.k, "final_time": sim.t, "reason": reason})
         log.close()
     if out is not None:

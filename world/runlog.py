@@ -7,8 +7,8 @@ and keeps everything before it.
 Kinds written by the simulator (schema 1):
   run         n, mode, seed, params, schema: once, first
   pose        k, t, x[], y[]: ground truth of every robot at step k
-  agents      k, t, K[], psi[], phi[], xi[], N[], stage[], anchor[], calm[]: each
-              robot's coordination variables at step k (index = robot id)
+  agents      k, t, K[], psi[], phi[], xi[], N[], stage[], anchor[], descending[],
+              calm[]: each robot's coordination variables at step k (index = robot id)
   deliveries  k, t, sender[], receiver[], outcome[]: every delivery decision of the
               broadcast round of step k (outcome 0 = delivered)
   metric      t, error, K, formed: the formation error of Definition 2.1
@@ -25,10 +25,56 @@ from types import TracebackType
 from typing import Any, BinaryIO
 
 import msgpack
+import numpy as np
+
+from agents.state import Broadcast
 
 SCHEMA = 1
 LOG_NAME = "log.msgpack"
 DELIVERED = 0  # outcome code of a delivered message
+
+
+def pose_record(k: int, t: float, positions: np.ndarray) -> dict[str, Any]:
+    """The `pose` record of step k: ground truth of every robot."""
+    return {
+        "kind": "pose",
+        "k": k,
+        "t": t,
+        "x": positions[:, 0].tolist(),
+        "y": positions[:, 1].tolist(),
+    }
+
+
+def agents_record(k: int, t: float, shared: list[Broadcast]) -> dict[str, Any]:
+    """The `agents` record of step k: every robot's coordination variables."""
+    return {
+        "kind": "agents",
+        "k": k,
+        "t": t,
+        "K": [b.K for b in shared],
+        "psi": [b.psi for b in shared],
+        "phi": [b.phi for b in shared],
+        "xi": [b.xi for b in shared],
+        "N": [b.N for b in shared],
+        "stage": [b.stage for b in shared],
+        "anchor": [b.anchor for b in shared],
+        "descending": [b.descending for b in shared],
+        "calm": [b.calm for b in shared],
+    }
+
+
+def deliveries_record(
+    k: int, t: float, senders: np.ndarray, receivers: np.ndarray, outcome: list[int]
+) -> dict[str, Any]:
+    """The `deliveries` record of step k's broadcast round: one decision per link."""
+    return {
+        "kind": "deliveries",
+        "k": k,
+        "t": t,
+        "sender": senders.tolist(),
+        "receiver": receivers.tolist(),
+        "outcome": outcome,
+    }
 
 
 class LogWriter:
