@@ -123,6 +123,7 @@ class _Tracker:
     fit: LatticeFit | None = None
     formed: bool = False
     measured_at: int = -1  # step of the last measurement
+    centroids: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, centroid)
 
     def observe(self, snap: SwarmSnapshot) -> None:
         n = len(snap.states)
@@ -158,6 +159,7 @@ class _Tracker:
         fit = fit_lattice(positions, p.s1, p.s2, min(K, len(states)))
         self.fit = fit
         self.measured_at = sim.k
+        self.centroids = [*self.centroids[-1:], (t, positions.mean(axis=0))]
         self.formed = is_formed(fit, p.s1, p.s2, agreed)
         if self.formed and self.time_to_form is None:
             self.time_to_form = t
@@ -278,6 +280,10 @@ def _summary(
     config: Config, sim: Simulator, tracker: _Tracker, fit: LatticeFit, reason: str
 ) -> dict[str, Any]:
     agreed = consensus_K(sim.states)
+    velocity = [0.0, 0.0]
+    if len(tracker.centroids) == 2:  # the swarm's centroid over the last metric period
+        (t0, c0), (t1, c1) = tracker.centroids
+        velocity = ((c1 - c0) / (t1 - t0)).tolist()
     return {
         "name": config.name,
         "n": config.swarm.n,
@@ -296,6 +302,9 @@ def _summary(
         "robot_rows": [s.shared.xi for s in sim.states],
         "ids": [s.shared.N for s in sim.states],
         "stage_two_at": tracker.stage_two_at,
+        "formation_velocity": velocity,
+        "formation_speed": float(np.hypot(*velocity)),
+        "psi": [s.shared.psi for s in sim.states],
         "connected": tracker.disconnected_at is None,
         "disconnected_at": tracker.disconnected_at,
         "messages": {
