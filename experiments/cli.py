@@ -14,6 +14,7 @@ from experiments.progress import Progress
 from experiments.rundir import SUMMARY_NAME, TRAJECTORIES_NAME
 from world.runlog import LOG_NAME
 
+EXIT_RUN_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 
@@ -46,13 +47,76 @@ def sim(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> 
     return 0
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="zenform", description=__doc__)
-    commands = parser.add_subparsers(dest="command", required=True)
-    p_sim = commands.add_parser("sim", help="run a config in the in-process synchronous simulator")
-    p_sim.add_argument("config", type=Path, help="the experiment config (TOML)")
-    p_sim.add_argument("--out", type=Path, help="run directory (default: runs/<name>)")
-    p_sim.add_argument(
+def launch(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> int:
+    """Run a config as processes over Zenoh (lockstep or async) and write the run directory."""
+    config = load_config(config_path, overrides)
+    from experiments.launch import LaunchError
+    from experiments.launch import launch as run_launch
+
+    try:
+        summary = run_launch(config, out, quiet=quiet)
+    except LaunchError as exc:
+        print(f"zenform: the run failed: {exc}", file=sys.stderr)
+        print(f"summary: {out / SUMMARY_NAME}", file=sys.stderr)
+        return EXIT_RUN_FAILED
+    _report(config.name, summary)
+    rejected = summary["messages"]["rejected"]
+    if rejected:
+        print("rejected: " + ", ".join(f"{k} {v}" for k, v in rejected.items()))
+    print(f"plot:    {out / TRAJECTORIES_NAME}")
+    print(f"summary: {out / SUMMARY_NAME}")
+    print(f"log:     {out / LOG_NAME}")
+    return 0
+
+
+def world(args: argparse.Namespace) -> int:
+    """Serve one run as the world (the Zenoh hub) until it ends."""
+    config = load_config(args.config, args.overrides)
+    from experiments.launch import run_world
+
+    listen = args.listen or ["tcp/127.0.0.1:7447"]
+    run = args.run or config.name
+    summary = run_world(config, args.out, listen, run, quiet=args.quiet)
+    if "error" in summary:
+        print(f"zenform world: {summary['error']}", file=sys.stderr)
+        return EXIT_RUN_FAILED
+    if not args.quiet:
+        _report(config.name, summary)
+    return 0
+
+
+def agent(args: argparse.Namespace) -> int:
+    """Run robots as agents of a world reached through Zenoh endpoints."""
+    from experiments.launch import parse_ids, run_agents
+
+    if args.timeout <= 0:
+        raise ExperimentError(f"--timeout {args.timeout}: expected > 0 seconds")
+    return run_agents(
+        parse_ids(args.ids),
+        args.run,
+        args.connect or ["tcp/127.0.0.1:7447"],
+        args.log_dir,
+        args.parent_pid,
+        args.timeout,
+    )
+
+
+def _report(name: str, summary: dict[str, object]) -> None:
+    rows = "-".join(str(r) for r in summary["rows"])  # type: ignore[attr-defined]
+    state = "formed" if summary["formed"] else "NOT formed"
+    ttf = summary["time_to_form"]
+    print(
+        f"{name} ({summary['mode']}): {state}, rows {rows}, K̄ = {summary['K']}, "
+        f"error {summary['formation_error']:.2e} m"
+        + (f", formed at t = {ttf:.1f} s" if ttf is not None else "")
+        + f", {summary['steps']} steps"
+    )
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", type=Path, help="the experiment config (TOML)")
+    p.add_argument("--out", type=Path, help="run directory (default: runs/<config name>)")
+    p.add_argument(
         "--set",
         dest="overrides",
         action="append",
@@ -60,7 +124,55 @@ def _parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override a config key (TOML value)",
     )
-    p_sim.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="zenform", description=__doc__)
+    commands = parser.add_subparsers(dest="command", required=True)
+    p_sim = commands.add_parser("sim", help="run a config in the in-process synchronous simulator")
+    _add_config_args(p_sim)
+    p_launch = commands.add_parser(
+        "launch", help="run a config as a world process and one process per robot over Zenoh"
+    )
+    _add_config_args(p_launch)
+    p_world = commands.add_parser("world", help="serve a run as the world (the Zenoh hub)")
+    _add_config_args(p_world)
+    p_world.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)",
+    )
+    p_world.add_argument("--run", help="the run's name in its keys (default: the config's name)")
+    p_agent = commands.add_parser("agent", help="run robots that join a world over Zenoh")
+    p_agent.add_argument(
+        "--id",
+        dest="ids",
+        action="append",
+        required=True,
+        metavar="IDS",
+        help="robot ids: 3, 0-6 or 1,4,5 (repeatable); one process per robot",
+    )
+    p_agent.add_argument("--run", required=True, help="the run's name (as given to the world)")
+    p_agent.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="the world's endpoint (repeatable; default tcp/127.0.0.1:7447)",
+    )
+    p_agent.add_argument("--log-dir", type=Path, help="where each robot writes its own log")
+    p_agent.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
+    p_agent.add_argument(
+        "--timeout", type=float, default=60.0, help="seconds to wait for the world (default 60)"
+    )
+    p_report = commands.add_parser(
+        "report", help="write a run's figures, an animation and report.md into its directory"
+    )
+    p_report.add_argument("run_dir", type=Path, help="the run directory (or a sweep directory)")
+    p_report.add_argument(
+        "--animation", choices=("gif", "mp4", "none"), default="gif", help="default gif"
+    )
     return parser
 
 
@@ -68,9 +180,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `zenform` console script."""
     args = _parser().parse_args(argv)
     try:
+        if args.command in ("sim", "launch", "world") and args.out is None:
+            args.out = Path("runs") / args.config.stem
         if args.command == "sim":
-            out = args.out if args.out is not None else Path("runs") / args.config.stem
-            return sim(args.config, out, args.overrides, args.quiet)
+            return sim(args.config, args.out, args.overrides, args.quiet)
+        if args.command == "launch":
+            return launch(args.config, args.out, args.overrides, args.quiet)
+        if args.command == "world":
+            return world(args)
+        if args.command == "agent":
+            return agent(args)
+        if args.command == "report":
+            from experiments.report import report_command  # matplotlib: loaded only here
+
+            return report_command(args.run_dir, args.animation)
     except ExperimentError as exc:
         print(f"zenform: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -9,31 +9,24 @@ from __future__ import annotations
 
 import collections
 import math
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from agents.law import LawParams
-from agents.state import STAGE_RECTANGLE, AgentState
+from agents.state import STAGE_RECTANGLE, Broadcast
 from experiments import rundir
 from experiments.config import Config
 from experiments.errors import ConfigError
 from experiments.plots import plot_trajectories
 from experiments.progress import Progress
 from world.errors import InitialConditionError
-from world.formation import FORMED_TOLERANCE, LatticeFit, fit_lattice, is_formed
+from world.formation import FORMED_TOLERANCE, LatticeFit
 from world.initial import InitialConditions, draw_initial
-from world.runlog import (
-    DELIVERED,
-    LOG_NAME,
-    LogWriter,
-    agents_record,
-    deliveries_record,
-    pose_record,
-)
+from world.runlog import LOG_NAME, LogWriter, pose_record
 from world.sim import Simulator, SwarmSnapshot
+from world.tracking import RunTracker, consensus_K
 
 # stop_when_formed stops once the run is formed, its error is below this fraction of
 # min(s1, s2), and every robot is in stage two (with K̄ = 1 and s1 = s2 the stage-one line
@@ -101,75 +94,6 @@ def check_sim_supported(config: Config) -> None:
         )
 
 
-def consensus_K(states: list[AgentState]) -> int | None:
-    """K̄ if every robot holds the same K, else None."""
-    first = states[0].shared.K
-    return first if all(s.shared.K == first for s in states) else None
-
-
-@dataclass
-class _Tracker:
-    """What a run accumulates while it steps."""
-
-    config: Config
-    log: LogWriter | None
-    stride: int
-    trajectory: list[np.ndarray] = field(default_factory=list)
-    sent: int = 0
-    delivered: int = 0
-    disconnected_at: float | None = None
-    stage_two_at: float | None = None
-    time_to_form: float | None = None
-    fit: LatticeFit | None = None
-    formed: bool = False
-    measured_at: int = -1  # step of the last measurement
-    centroids: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, centroid)
-
-    def observe(self, snap: SwarmSnapshot) -> None:
-        n = len(snap.states)
-        self.sent += n
-        self.delivered += snap.links.links
-        if self.disconnected_at is None and not snap.links.connected():
-            self.disconnected_at = snap.t
-        if self.stage_two_at is None and any(
-            s.shared.stage == STAGE_RECTANGLE for s in snap.states
-        ):
-            self.stage_two_at = snap.t
-        if snap.k % self.stride == 0:
-            self.trajectory.append(snap.positions.copy())
-        if self.log is not None:
-            links = snap.links
-            self.log.write(pose_record(snap.k, snap.t, snap.positions))
-            self.log.write(agents_record(snap.k, snap.t, [s.shared for s in snap.states]))
-            self.log.write(
-                deliveries_record(
-                    snap.k, snap.t, links.senders, links.receivers, [DELIVERED] * links.links
-                )
-            )
-
-    def measure(self, sim: Simulator) -> LatticeFit:
-        p = self.config.params
-        t, positions, states = sim.t, sim.positions, sim.states
-        agreed = consensus_K(states)
-        K = (
-            agreed
-            if agreed is not None
-            else collections.Counter(s.shared.K for s in states).most_common(1)[0][0]
-        )
-        fit = fit_lattice(positions, p.s1, p.s2, min(K, len(states)))
-        self.fit = fit
-        self.measured_at = sim.k
-        self.centroids = [*self.centroids[-1:], (t, positions.mean(axis=0))]
-        self.formed = is_formed(fit, p.s1, p.s2, agreed)
-        if self.formed and self.time_to_form is None:
-            self.time_to_form = t
-        if self.log is not None:
-            self.log.write(
-                {"kind": "metric", "t": t, "error": fit.error, "K": agreed, "formed": self.formed}
-            )
-        return fit
-
-
 def run_sim(config: Config, out: Path | None, progress: Progress | None = None) -> dict[str, Any]:
     """Run `config` in the synchronous simulator.
 
@@ -204,16 +128,24 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
                 "mode": "sim",
                 "seed": config.seed,
                 "name": config.name,
-                "params": _params_dict(config),
+                "params": params_dict(config),
             }
         )
-    tracker = _Tracker(config, log, stride)
+    tracker = RunTracker(params.s1, params.s2, log, stride)
+
+    def observe(snap: SwarmSnapshot) -> None:
+        shared = [s.shared for s in snap.states]
+        tracker.observe(snap.k, snap.t, snap.positions, shared, snap.links)
+
+    def measure() -> LatticeFit:
+        return tracker.measure(sim.k, sim.t, sim.positions, [s.shared for s in sim.states])
+
     reason = "duration"
     try:
         while sim.k < steps:
-            sim.advance(tracker.observe)
+            sim.advance(observe)
             if sim.k % metric_every == 0 or sim.k == steps:
-                fit = tracker.measure(sim)
+                fit = measure()
                 if progress is not None:
                     progress.update(_status(sim, fit, tracker.formed))
                 if (
@@ -235,12 +167,14 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
 
     fit = tracker.fit
     if fit is None or tracker.measured_at != sim.k:
-        fit = tracker.measure(sim)
+        fit = measure()
     if progress is not None:
         progress.update(_status(sim, fit, tracker.formed), force=True)
         progress.close()
     tracker.trajectory.append(sim.positions.copy())
-    summary = _summary(config, sim, tracker, fit, reason)
+    summary = summarise(
+        config, "sim", sim.k, sim.t, sim.positions, [s.shared for s in sim.states], tracker, reason
+    )
     if log is not None:
         log.write(pose_record(sim.k, sim.t, sim.positions))
         log.write({"kind": "end", "steps": sim.k, "final_time": sim.t, "reason": reason})
@@ -263,7 +197,8 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
     return summary
 
 
-def _params_dict(config: Config) -> dict[str, float]:
+def params_dict(config: Config) -> dict[str, float]:
+    """The `params` of summary.json and of the log's run record."""
     p = config.params
     return {"s1": p.s1, "s2": p.s2, "r": p.r, "T": p.T, "v0": p.v0, "vmax": p.vmax}
 
@@ -276,42 +211,51 @@ def _status(sim: Simulator, fit: LatticeFit, formed: bool) -> str:
     )
 
 
-def _summary(
-    config: Config, sim: Simulator, tracker: _Tracker, fit: LatticeFit, reason: str
+def summarise(
+    config: Config,
+    mode: str,
+    steps: int,
+    t: float,
+    positions: np.ndarray,
+    shared: list[Broadcast],
+    tracker: RunTracker,
+    reason: str,
+    rejected: dict[str, int] | None = None,
 ) -> dict[str, Any]:
-    agreed = consensus_K(sim.states)
-    velocity = [0.0, 0.0]
-    if len(tracker.centroids) == 2:  # the swarm's centroid over the last metric period
-        (t0, c0), (t1, c1) = tracker.centroids
-        velocity = ((c1 - c0) / (t1 - t0)).tolist()
+    """The summary.json of a finished run (the run-directory contract, plus extras)."""
+    fit = tracker.fit
+    if fit is None:
+        raise ValueError("summarise needs at least one measurement")
+    velocity = tracker.velocity()
     return {
         "name": config.name,
         "n": config.swarm.n,
-        "mode": "sim",
+        "mode": mode,
         "seed": config.seed,
-        "K": agreed,
+        "K": consensus_K(shared),
         "formed": tracker.formed,
         "formation_error": fit.error,
         "formed_tolerance": FORMED_TOLERANCE * min(config.params.s1, config.params.s2),
         "time_to_form": tracker.time_to_form,
-        "steps": sim.k,
-        "final_time": sim.t,
+        "steps": steps,
+        "final_time": t,
         "stop_reason": reason,
-        "final_positions": sim.positions.tolist(),
+        "final_positions": positions.tolist(),
         "rows": list(fit.rows),
-        "robot_rows": [s.shared.xi for s in sim.states],
-        "ids": [s.shared.N for s in sim.states],
+        "robot_rows": [s.xi for s in shared],
+        "ids": [s.N for s in shared],
         "stage_two_at": tracker.stage_two_at,
         "formation_velocity": velocity,
         "formation_speed": float(np.hypot(*velocity)),
-        "psi": [s.shared.psi for s in sim.states],
+        "psi": [s.psi for s in shared],
         "connected": tracker.disconnected_at is None,
         "disconnected_at": tracker.disconnected_at,
         "messages": {
             "sent": tracker.sent,
             "delivered": tracker.delivered,
-            "dropped": 0,
-            "rejected": 0,
+            "dropped": tracker.dropped,
+            "rejected": dict(rejected or {}),  # by reason
+            "rejected_total": sum((rejected or {}).values()),
         },
-        "params": _params_dict(config),
+        "params": params_dict(config),
     }

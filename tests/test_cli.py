@@ -231,11 +231,11 @@ def test_fig2_writes_the_run_directory(good_runs: dict[str, Run]) -> None:
     )
 
     messages = summary["messages"]
-    assert set(messages) == {"sent", "delivered", "dropped", "rejected"}
+    assert set(messages) == {"sent", "delivered", "dropped", "rejected", "rejected_total"}
     assert all(type(v) is int and v >= 0 for v in messages.values())
     assert messages["sent"] == 14 * summary["steps"]  # one broadcast per robot per step
     assert messages["delivered"] > 0
-    assert messages["dropped"] == 0 and messages["rejected"] == 0
+    assert messages["dropped"] == 0 and messages["rejected"] == {} and messages["rejected_total"] == 0
 
     p = original.params
     assert summary["params"] == {

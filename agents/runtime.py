@@ -1,0 +1,416 @@
+"""One robot as one asyncio process: its clock, its neighbour table, the law, Zenoh.
+
+The robot asks the world for its parameters and initial state (``setup/<id>``),
+announces itself with a liveliness token and then runs:
+
+- lockstep: on pose(k) it broadcasts its variables and position; on deliveries(k) it
+  runs one step of the law and answers with its command;
+- async: its own loop at period T from the world's start time. Each step reads its
+  latest pose (carried forward with the velocity the world reported), takes the
+  neighbour table, runs the law, and publishes its command and its broadcast. The
+  broadcast's position is where the robot will be at its next sample (p + V T): what
+  the paper's synchronous neighbours would see at that sample.
+
+Failsafe: no pose for `FAILSAFE_PERIODS` periods, or the world's token gone, and the
+robot commands zero velocity and says so in its own log (``agent-<id>.msgpack``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import msgpack
+
+from agents.law import LawParams, step
+from agents.neighbours import NeighbourTable
+from agents.state import AgentState
+from agents.wire import LAW_FIELDS, shared_to_wire
+from transport import codec
+from transport.bridge import Bridge, open_bridge
+from transport.codec import CommandMsg, PoseMsg, RejectCounter, Rejected, StateMsg
+from transport.errors import TransportError
+from transport.keys import Keys
+from transport.session import client
+
+FAILSAFE_PERIODS = 3  # periods without a pose before the robot stops
+WORLD_GRACE = 2.0  # wall s the robot waits, stopped, after the world vanished
+PARENT_CHECK = 0.5  # wall s between checks that the launcher is still there
+MAX_LATENCY_SAMPLES = 50_000
+LOG_PREFIX = "agent-"
+
+EXIT_OK = 0
+EXIT_SETUP = 2  # no setup from the world, or a bad one
+EXIT_WORLD_LOST = 3
+EXIT_ORPHANED = 4
+
+
+class AgentError(Exception):
+    """An agent could not start: no world, or a setup it cannot use."""
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    """How to run one robot.
+
+    Attributes:
+        robot: its id, 0..n-1.
+        run: the run's name (its key prefix).
+        connect: the world's endpoints.
+        log_dir: where to write its own log, or None.
+        parent_pid: exit if this process (the launcher) goes away.
+        setup_timeout: wall seconds to wait for the world.
+    """
+
+    robot: int
+    run: str
+    connect: tuple[str, ...]
+    log_dir: Path | None = None
+    parent_pid: int | None = None
+    setup_timeout: float = 60.0
+
+
+@dataclass(frozen=True)
+class Setup:
+    """What the world tells a robot before the run."""
+
+    mode: str
+    law: LawParams
+    K: int
+    heading: float
+    phi: float
+
+
+def parse_setup(data: bytes, robot: int) -> Setup:
+    """Decode the world's setup reply (Rejected if it is unusable)."""
+    obj = codec.decode_map(data)
+    law = obj.get("law")
+    if not isinstance(law, dict):
+        raise Rejected("type", "law is not a map")
+    n = codec.integer(law, "n", 1, codec.MAX_ROBOTS)
+    values: dict[str, Any] = {"n": n, "settle_steps": codec.integer(law, "settle_steps", 1)}
+    for name in LAW_FIELDS:
+        if name not in values:
+            values[name] = codec.number(law, name)
+            if values[name] < 0 or (name == "T" and values[name] <= 0):
+                raise Rejected("range", f"law.{name}")
+    mode = obj.get("mode")
+    if mode not in ("lockstep", "async"):
+        raise Rejected("range", f"mode {mode!r}")
+    return Setup(
+        mode=mode,
+        law=LawParams(**values),
+        K=codec.integer(obj, "K", 1, n),
+        heading=codec.number(obj, "heading", 1e3),
+        phi=codec.number(obj, "phi", 1e3),
+    )
+
+
+class AgentLog:
+    """The robot's own append-only msgpack log (flushed per record: it is small)."""
+
+    def __init__(self, path: Path | None) -> None:
+        self._file: BinaryIO | None = open(path, "ab") if path is not None else None
+
+    def write(self, record: dict[str, Any]) -> None:
+        """Append and flush one record."""
+        if self._file is not None:
+            self._file.write(msgpack.packb(record, use_bin_type=True))
+            self._file.flush()
+
+    def close(self) -> None:
+        """Close the file."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+class Agent:
+    """One robot, bridged to the world; driven by the bridge's handlers.
+
+    Args:
+        options: how it runs.
+        setup: what the world told it.
+        bridge: its Zenoh session.
+        log: its own log.
+    """
+
+    def __init__(self, options: AgentOptions, setup: Setup, bridge: Bridge, log: AgentLog) -> None:
+        self.id = options.robot
+        self.options = options
+        self.setup = setup
+        self.law = setup.law
+        self.n = setup.law.n
+        self.bridge = bridge
+        self.log = log
+        self.keys = Keys(options.run)
+        self.state = AgentState.initial(self.id, setup.K, setup.heading, setup.phi)
+        self.table = NeighbourTable()
+        self.rejected = RejectCounter()
+        self.pose: PoseMsg | None = None
+        self.pose_wall = 0.0  # wall time the pose arrived
+        self.command = (0.0, 0.0)
+        self.failsafe: str | None = None
+        self.stepped = -1  # last lockstep step answered
+        self.latencies: list[float] = []
+        self.wall0 = 0.0
+        self.speed = 1.0
+        self.started = asyncio.Event()
+        self.stopped = asyncio.Event()
+        self.exit_code = EXIT_OK
+        drop = setup.mode == "async"
+        self._broadcast = bridge.publisher(self.keys.broadcast(self.id), drop=drop)
+        self._command = bridge.publisher(self.keys.command(self.id), drop=drop)
+
+    def wire(self) -> None:
+        """Subscribe to its own keys only."""
+        b, k = self.bridge, self.keys
+        b.subscribe(k.pose(self.id), self._on_pose, codec.MAX_SMALL_BYTES)
+        b.subscribe(k.deliveries(self.id), self._on_deliveries, codec.MAX_DELIVERY_BYTES)
+        b.subscribe(k.control, self._on_control, codec.MAX_SMALL_BYTES)
+        b.watch_liveliness(k.world_alive, self._on_world)
+
+    def all_rejected(self) -> dict[str, int]:
+        """What this robot has rejected, by reason (the bridge's drops included)."""
+        total = RejectCounter()
+        for counts in (self.rejected.counts, self.bridge.rejected.counts):
+            for reason, count in counts.items():
+                total.add(reason, count)
+        return total.as_dict()
+
+    # ------------------------------------------------------------------ handlers
+
+    def _on_pose(self, _key: str, data: bytes) -> None:
+        msg = codec.decode_counted(codec.decode_pose, self.rejected, data, self.id, self.n)
+        if msg is None:
+            return
+        self.pose, self.pose_wall = msg, time.time()
+        if self.setup.mode == "lockstep":
+            if msg.k <= self.stepped:
+                self.rejected.add("stale")
+                return
+            self._publish_state(msg.k, msg.t, msg.x, msg.y, 0.0, self.state)
+
+    def _on_deliveries(self, _key: str, data: bytes) -> None:
+        batch = codec.decode_counted(codec.decode_delivery, self.rejected, data, self.id, self.n)
+        if batch is None:
+            return
+        received = self._sim_now()
+        for sender, payload in batch.messages:
+            msg = codec.decode_counted(codec.decode_state, self.rejected, payload, sender, self.n)
+            if msg is None:
+                continue
+            if msg.id == self.id:
+                self.rejected.add("id_mismatch")
+                continue
+            self.table.put(msg)
+            if self.setup.mode == "async" and len(self.latencies) < MAX_LATENCY_SAMPLES:
+                self.latencies.append((received - msg.t) / self.speed)
+        if self.setup.mode == "lockstep":
+            self._lockstep_step(batch.k)
+
+    def _on_control(self, _key: str, data: bytes) -> None:
+        msg = codec.decode_counted(codec.decode_control, self.rejected, data)
+        if msg is None:
+            return
+        if msg.command == "start" and not self.started.is_set():
+            self.wall0, self.speed = msg.wall0, msg.speed
+            self.started.set()
+        elif msg.command == "stop":
+            self.log.write({"kind": "stop", "reason": msg.reason})
+            self.stopped.set()
+
+    def _on_world(self, _key: str, alive: bool) -> None:
+        if alive or self.stopped.is_set():
+            return
+        self._enter_failsafe("world lost")
+        asyncio.get_running_loop().call_later(WORLD_GRACE, self._give_up, EXIT_WORLD_LOST)
+
+    def _give_up(self, code: int) -> None:
+        self.exit_code = code
+        self.stopped.set()
+
+    # ------------------------------------------------------------------ stepping
+
+    def _lockstep_step(self, k: int) -> None:
+        pose = self.pose
+        if pose is None or pose.k != k or k <= self.stepped:
+            self.rejected.add("stale")
+            return
+        self.stepped = k
+        result = step(self.state, pose.x, pose.y, self.table.take(), self.law)
+        self.state = result.state
+        self.command = (result.vx, result.vy)
+        self._command.put(codec.encode_command(CommandMsg(self.id, k, result.vx, result.vy)))
+
+    def _publish_state(
+        self, seq: int, t: float, x: float, y: float, late: float, state: AgentState
+    ) -> None:
+        msg = StateMsg(
+            id=self.id,
+            seq=seq,
+            t=t,
+            x=x,
+            y=y,
+            vx=self.command[0],
+            vy=self.command[1],
+            shared=shared_to_wire(state.shared),
+            late=late,
+            rejected=self.all_rejected() or None,
+            failsafe=self.failsafe is not None,
+        )
+        self._broadcast.put(codec.encode_state(msg))
+
+    def _sim_now(self) -> float:
+        return (time.time() - self.wall0) * self.speed if self.wall0 else 0.0
+
+    def _enter_failsafe(self, reason: str) -> None:
+        self.command = (0.0, 0.0)
+        with contextlib.suppress(Exception):  # the session may be going away
+            self._command.put(codec.encode_command(CommandMsg(self.id, 0, 0.0, 0.0)))
+        if self.failsafe != reason:
+            self.failsafe = reason
+            self.log.write({"kind": "failsafe", "t": self._sim_now(), "wall": time.time(),
+                            "agent": self.id, "reason": reason})  # fmt: skip
+
+    async def run_async(self) -> None:
+        """The robot's own control loop at period T, until the world says stop."""
+        await _first(self.started, self.stopped)
+        if self.stopped.is_set():
+            return
+        T, period = self.law.T, self.law.T / self.speed
+        k = 0
+        scheduled = self.wall0
+        while not self.stopped.is_set():
+            await _sleep_until(scheduled, self.stopped)
+            if self.stopped.is_set():
+                return
+            now = time.time()
+            late = (now - scheduled) * self.speed
+            t = (now - self.wall0) * self.speed
+            self._async_step(k, t, now, late, T, period)
+            k += 1
+            scheduled += period
+            if time.time() > scheduled + period:  # fell more than a period behind: skip
+                missed = math.floor((time.time() - scheduled) / period)
+                scheduled += missed * period
+                k += missed
+
+    def _async_step(
+        self, k: int, t: float, now: float, late: float, T: float, period: float
+    ) -> None:
+        pose = self.pose
+        if pose is None or now - self.pose_wall > FAILSAFE_PERIODS * period:
+            if self.failsafe != "world lost":
+                self._enter_failsafe("no pose")
+            return
+        if self.failsafe == "no pose":
+            self.log.write({"kind": "recovered", "t": t, "agent": self.id})
+            self.failsafe = None
+        if self.failsafe is not None:
+            return
+        # The last fix carried forward with the velocity the world was applying.
+        x = pose.x + pose.vx * max(0.0, t - pose.t)
+        y = pose.y + pose.vy * max(0.0, t - pose.t)
+        result = step(self.state, x, y, self.table.take(), self.law)
+        self.state = result.state
+        self.command = (result.vx, result.vy)
+        self._command.put(codec.encode_command(CommandMsg(self.id, k, result.vx, result.vy)))
+        self._publish_state(k, t, x + result.vx * T, y + result.vy * T, late, self.state)
+
+    async def watch_parent(self) -> None:
+        """Stop if the launcher that started this process is gone."""
+        parent = self.options.parent_pid
+        if parent is None:
+            return
+        while not self.stopped.is_set():
+            if os.getppid() != parent:
+                self.log.write({"kind": "orphaned", "agent": self.id})
+                self._give_up(EXIT_ORPHANED)
+                return
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.stopped.wait(), PARENT_CHECK)
+
+
+async def _first(*events: asyncio.Event) -> None:
+    waits = [asyncio.ensure_future(e.wait()) for e in events]
+    try:
+        await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for w in waits:
+            w.cancel()
+
+
+async def _sleep_until(wall: float, stopped: asyncio.Event) -> None:
+    delay = wall - time.time()
+    if delay > 0:
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stopped.wait(), delay)
+
+
+async def _fetch_setup(bridge: Bridge, keys: Keys, robot: int, timeout: float) -> Setup:
+    """Wait for the world's token, then ask it for this robot's setup."""
+    world = asyncio.Event()
+    bridge.watch_liveliness(keys.world_alive, lambda _k, alive: world.set() if alive else None)
+    deadline = time.monotonic() + timeout
+    try:
+        await asyncio.wait_for(world.wait(), timeout)
+    except TimeoutError:
+        raise AgentError(
+            f"robot {robot}: no world on run {keys.run!r} within {timeout:g} s"
+        ) from None
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise AgentError(f"robot {robot}: the world did not answer its setup query")
+        for reply in await bridge.query(keys.setup(robot), min(2.0, left)):
+            try:
+                return parse_setup(reply, robot)
+            except Rejected as exc:
+                raise AgentError(f"robot {robot}: unusable setup from the world ({exc})") from None
+
+
+async def run_agent(options: AgentOptions) -> int:
+    """Run one robot until the world stops it; returns the process exit code."""
+    log_path = None
+    if options.log_dir is not None:
+        log_path = options.log_dir / f"{LOG_PREFIX}{options.robot}.msgpack"
+    log = AgentLog(log_path)
+    log.write({"kind": "start", "agent": options.robot, "pid": os.getpid(), "wall": time.time()})
+    keys = Keys(options.run)
+    agent: Agent | None = None
+    reason = "stopped"
+    try:
+        async with open_bridge(client(*options.connect, timeout=options.setup_timeout)) as bridge:
+            setup = await _fetch_setup(bridge, keys, options.robot, options.setup_timeout)
+            agent = Agent(options, setup, bridge, log)
+            agent.wire()
+            bridge.declare_token(keys.agent_alive(options.robot))
+            tasks = [asyncio.ensure_future(agent.watch_parent())]
+            if setup.mode == "async":
+                tasks.append(asyncio.ensure_future(agent.run_async()))
+            try:
+                await agent.stopped.wait()
+            finally:
+                for task in tasks:
+                    task.cancel()
+                await asyncio.gather(*tasks, return_exceptions=True)
+            reason = agent.failsafe or "stopped"
+            return agent.exit_code
+    except (AgentError, TransportError) as exc:
+        reason = str(exc)
+        log.write({"kind": "error", "message": str(exc)})
+        raise
+    finally:
+        end: dict[str, Any] = {"kind": "end", "agent": options.robot, "reason": reason}
+        if agent is not None:
+            end["rejected"] = agent.all_rejected()
+            end["latency"] = agent.latencies
+        log.write(end)
+        log.close()

@@ -1,0 +1,562 @@
+"""`zenform launch`, `zenform world`, `zenform agent`: the distributed run as processes.
+
+The launcher picks a free loopback port, starts the world (the Zenoh hub) and waits for
+its ready line, starts one agent process per robot, waits for every liveliness token,
+shows progress from the world's snapshot queryable, and ends everything: at the end of
+the run, on Ctrl-C / SIGTERM, or when a child dies unexpectedly (named, with its exit
+code). Every child is gone within `STOP_DEADLINE` seconds; the world writes the log and
+summary.json, and the launcher adds the process ids to it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+import queue
+import re
+import secrets
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from agents.runtime import AgentError, AgentOptions, run_agent
+from experiments import rundir
+from experiments.config import Config
+from experiments.errors import ExperimentError
+from experiments.plots import plot_trajectories
+from experiments.progress import Progress
+from experiments.simulate import (
+    FINAL_TOLERANCE,
+    MAX_TRAJECTORY_FLOATS,
+    initial_conditions,
+    law_params,
+    params_dict,
+    summarise,
+)
+from transport import codec
+from transport.bridge import open_bridge
+from transport.errors import TransportError
+from transport.keys import Keys, robot_of
+from transport.session import client, free_port, loopback
+from world.broker import Broker, BrokerSettings
+from world.runlog import LOG_NAME, read_log
+
+READY = "zenform-world ready"  # the world's first line on stdout once it listens
+STOP_DEADLINE = 5.0  # wall s from the stop request until every child is gone
+WORLD_GRACE = 3.0  # of which the world gets this long to write its log and summary
+POLL = 0.25  # wall s between looks at the children and the world's snapshot
+STDERR_NAME = "stderr.log"
+
+
+class LaunchError(ExperimentError):
+    """A launched run failed: a process died or did not come up."""
+
+
+# --------------------------------------------------------------------------- the world
+
+
+def broker_settings(
+    config: Config, run: str, listen: Sequence[str], out: Path | None
+) -> BrokerSettings:
+    """The broker's settings for `config`."""
+    law = law_params(config)
+    steps = max(1, math.ceil(config.run.duration / law.T))
+    return BrokerSettings(
+        run=run,
+        mode=config.run.mode,
+        law=law,
+        r=config.params.r,
+        initial=initial_conditions(config),
+        duration=config.run.duration,
+        stop_when_formed=config.run.stop_when_formed,
+        final_tolerance=FINAL_TOLERANCE * min(law.s1, law.s2),
+        speed=config.run.speed,
+        metric_period=config.run.metric_period,
+        sense_period=config.run.sense_period,
+        step_timeout=config.run.step_timeout,
+        start_timeout=config.run.start_timeout,
+        listen=tuple(listen),
+        log_path=out / LOG_NAME if out is not None else None,
+        stride=max(1, steps * config.swarm.n * 2 // MAX_TRAJECTORY_FLOATS),
+    )
+
+
+def run_world(
+    config: Config, out: Path, listen: Sequence[str], run: str, quiet: bool = True
+) -> dict[str, Any]:
+    """Serve one run as the world process; writes the log, summary.json and the plot."""
+    out = rundir.prepare(out, config)
+    settings = broker_settings(config, run, listen, out)
+    ic = settings.initial
+    progress = None if quiet else Progress()
+    log_head = {
+        "kind": "run",
+        "schema": 1,
+        "n": ic.n,
+        "mode": config.run.mode,
+        "seed": config.seed,
+        "name": config.name,
+        "run": run,
+        "params": params_dict(config),
+    }
+
+    def ready() -> None:
+        print(f"{READY} {run} {' '.join(listen)}", flush=True)
+
+    def status(snap: dict[str, Any]) -> None:
+        if progress is not None:
+            progress.update(status_line(snap, None))
+
+    broker = Broker(settings, status=status)
+    if broker.log is not None:
+        broker.log.write(log_head)
+    try:
+        result = asyncio.run(broker.run(ready))
+    finally:
+        if progress is not None:
+            progress.close()
+    tracker = result.tracker
+    if tracker.fit is None:
+        tracker.measure(result.steps, result.t, result.positions, result.shared)
+    summary = summarise(
+        config,
+        config.run.mode,
+        result.steps,
+        result.t,
+        result.positions,
+        result.shared,
+        tracker,
+        result.reason,
+        result.rejected,
+    )
+    if result.error is not None:
+        summary["error"] = result.error
+    rundir.write_summary(out, summary)
+    tracker.trajectory.append(result.positions.copy())
+    _plot(
+        config,
+        out,
+        summary,
+        np.stack(tracker.trajectory),
+        tracker.fit.sites if tracker.fit else None,
+    )
+    return summary
+
+
+def _plot(
+    config: Config, out: Path, summary: dict[str, Any], trajectory: np.ndarray, sites: Any
+) -> None:
+    rows = "-".join(str(r) for r in summary["rows"])
+    title = (
+        f"{config.name} ({summary['mode']}): n = {config.swarm.n}, K̄ = {summary['K']}, rows {rows}, "
+        f"{'formed' if summary['formed'] else 'not formed'}, t = {summary['final_time']:.1f} s"
+    )
+    plot_trajectories(
+        trajectory,
+        out / rundir.TRAJECTORIES_NAME,
+        title,
+        sites=sites if summary["formed"] else None,
+    )
+
+
+# --------------------------------------------------------------------------- the agents
+
+
+def run_agents(
+    ids: Sequence[int],
+    run: str,
+    connect: Sequence[str],
+    log_dir: Path | None,
+    parent_pid: int | None,
+    timeout: float,
+) -> int:
+    """Run robots `ids`: in this process for one id, else one child process per id."""
+    if len(ids) == 1:
+        options = AgentOptions(ids[0], run, tuple(connect), log_dir, parent_pid, timeout)
+        try:
+            return asyncio.run(run_agent(options))
+        except (AgentError, TransportError) as exc:
+            raise ExperimentError(str(exc)) from exc
+    children = Children(None)
+    code = 0
+    try:
+        for i in ids:
+            argv = _agent_argv(i, run, connect, log_dir, os.getpid(), timeout)
+            children.start(f"robot {i}", argv)
+        while children.running():
+            children.wait_any(1.0)
+        for child in children.all:
+            code = code or (child.process.returncode or 0)
+    except KeyboardInterrupt:
+        code = 130
+    finally:
+        children.stop_all(STOP_DEADLINE)
+    return code
+
+
+def _agent_argv(
+    robot: int,
+    run: str,
+    connect: Sequence[str],
+    log_dir: Path | None,
+    parent_pid: int,
+    timeout: float,
+) -> list[str]:
+    argv = [sys.executable, "-m", "experiments.cli", "agent", "--run", run, "--id", str(robot)]
+    for endpoint in connect:
+        argv += ["--connect", endpoint]
+    if log_dir is not None:
+        argv += ["--log-dir", str(log_dir)]
+    return [*argv, "--parent-pid", str(parent_pid), "--timeout", str(timeout)]
+
+
+def parse_ids(texts: Sequence[str]) -> list[int]:
+    """Robot ids from ``--id`` values: ``3``, ``0-6`` or ``1,4,5``."""
+    ids: list[int] = []
+    for text in texts:
+        for part in text.split(","):
+            m = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
+            if m is None:
+                raise ExperimentError(f"--id {text!r}: expected e.g. 3, 0-6 or 1,4,5")
+            lo, hi = int(m[1]), int(m[2] if m[2] is not None else m[1])
+            if hi < lo:
+                raise ExperimentError(f"--id {text!r}: {hi} < {lo}")
+            ids.extend(range(lo, hi + 1))
+    if len(set(ids)) != len(ids):
+        raise ExperimentError("--id: an id is given twice")
+    return ids
+
+
+# --------------------------------------------------------------------------- children
+
+
+@dataclass
+class Child:
+    """A started process and what it is."""
+
+    name: str
+    process: subprocess.Popen[bytes]
+    expected_exit: bool = False
+
+
+@dataclass
+class Children:
+    """The processes a launcher started; all of them go in `stop_all`."""
+
+    stderr: IO[bytes] | None
+    all: list[Child] = field(default_factory=list)
+
+    def start(self, name: str, argv: list[str], stdout: int | None = None) -> Child:
+        """Spawn a process (fork+exec, before this process opens any Zenoh session)."""
+        process = subprocess.Popen(
+            argv,
+            stdout=stdout if stdout is not None else subprocess.DEVNULL,
+            stderr=self.stderr,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,  # Ctrl-C reaches the launcher only; it stops them in order
+        )
+        child = Child(name, process)
+        self.all.append(child)
+        return child
+
+    def running(self) -> list[Child]:
+        """The children still running."""
+        return [c for c in self.all if c.process.poll() is None]
+
+    def wait_any(self, timeout: float) -> None:
+        """Return when any child exits or after `timeout` seconds."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if any(c.process.poll() is not None for c in self.all if not c.expected_exit):
+                return
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.all[0].process.wait(min(0.05, max(0.0, deadline - time.monotonic())))
+
+    def stop_all(self, deadline: float, first: Child | None = None) -> None:
+        """Stop every child within `deadline` seconds: SIGINT, then SIGTERM, then SIGKILL."""
+        end = time.monotonic() + deadline
+        if first is not None and first.process.poll() is None:
+            first.process.send_signal(signal.SIGINT)
+            _wait_until([first], time.monotonic() + min(WORLD_GRACE, deadline * 0.6))
+        for child in self.running():
+            with contextlib.suppress(ProcessLookupError):
+                child.process.send_signal(signal.SIGTERM)
+        _wait_until(self.all, end - 0.3)
+        for child in self.running():
+            with contextlib.suppress(ProcessLookupError):
+                child.process.kill()
+        for child in self.all:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                child.process.wait(max(0.05, end - time.monotonic()))
+
+
+def _wait_until(children: list[Child], deadline: float) -> None:
+    for child in children:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            child.process.wait(left)
+
+
+def _read_lines(stream: IO[bytes], lines: queue.Queue[str | None]) -> None:
+    for raw in stream:
+        lines.put(raw.decode(errors="replace").rstrip("\n"))
+    lines.put(None)
+
+
+# --------------------------------------------------------------------------- launcher
+
+
+def run_name(config: Config) -> str:
+    """A run name unique to this launch, so that runs on one machine never mix."""
+    stem = re.sub(r"[^A-Za-z0-9_.-]+", "-", config.name).strip("-") or "run"
+    return f"{stem}-{os.getpid()}-{secrets.token_hex(3)}"
+
+
+def status_line(snap: dict[str, Any], rate: float | None) -> str:
+    """The live progress line of a launched run."""
+    error = snap.get("error")
+    text = (
+        f"t = {snap.get('t', 0.0):7.1f} / {snap.get('duration', 0.0):.0f} s"
+        f"  stage 1: {snap.get('stage1', 0):3d}  stage 2: {snap.get('stage2', 0):3d}"
+        f"  error {error if error is not None else float('nan'):8.4f} m"
+        f"  {'formed' if snap.get('formed') else '      '}"
+    )
+    if rate is not None:
+        text += f"  {rate:8.0f} msg/s"
+    return text
+
+
+@dataclass
+class _Launch:
+    config: Config
+    out: Path
+    run: str
+    endpoint: str
+    children: Children
+    world: Child
+    agents: list[Child]
+    progress: Progress | None
+    stop: asyncio.Event = field(default_factory=asyncio.Event)
+    failure: str | None = None
+
+
+async def _monitor(launch: _Launch) -> str:
+    """Wait for every robot's token, then watch the run until it ends; returns why."""
+    keys = Keys(launch.run)
+    n = launch.config.swarm.n
+    alive: set[int] = set()
+    everyone = asyncio.Event()
+
+    def on_token(key: str, up: bool) -> None:
+        robot = robot_of(key)
+        if robot is None:
+            return
+        if up:
+            alive.add(robot)
+        else:
+            alive.discard(robot)
+        if len(alive) == n:
+            everyone.set()
+
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, launch.stop.set)
+    try:
+        timeout = launch.config.run.start_timeout
+        async with open_bridge(client(launch.endpoint, timeout=timeout)) as bridge:
+            bridge.watch_liveliness(keys.all_agents_alive, on_token)
+            deadline = time.monotonic() + timeout
+            while not everyone.is_set():
+                if launch.stop.is_set():
+                    return "interrupted"
+                if (dead := _dead_child(launch)) is not None:
+                    return dead
+                if time.monotonic() > deadline:
+                    missing = sorted(set(range(n)) - alive)
+                    launch.failure = f"robots {', '.join(map(str, missing))} did not come up within {timeout:g} s"
+                    return "error"
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(everyone.wait(), POLL)
+            last: tuple[float, int] | None = None
+            while True:
+                if launch.stop.is_set():
+                    return "interrupted"
+                if launch.world.process.poll() is not None:
+                    code = launch.world.process.returncode
+                    if code == 0:
+                        return "finished"
+                    launch.failure = (
+                        f"the world (pid {launch.world.process.pid}) exited with code {code}"
+                    )
+                    return "error"
+                if (dead := _dead_child(launch)) is not None:
+                    return dead
+                replies = await bridge.query(keys.snapshot, 1.0)
+                if replies and launch.progress is not None:
+                    with contextlib.suppress(codec.Rejected):
+                        snap = codec.decode_map(replies[0], codec.MAX_DELIVERY_BYTES)
+                        now, count = time.monotonic(), int(snap.get("delivered", 0))
+                        rate = (count - last[1]) / (now - last[0]) if last else None
+                        last = (now, count)
+                        launch.progress.update(status_line(snap, rate))
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(launch.stop.wait(), POLL)
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+
+
+def _dead_child(launch: _Launch) -> str | None:
+    """Name a child that died; an agent that exits 0 was told to stop by the world."""
+    for child in [launch.world, *launch.agents]:
+        code = child.process.poll()
+        if code is not None and (code != 0 or child is launch.world):
+            launch.failure = f"{child.name} (pid {child.process.pid}) exited with code {code}"
+            return "error"
+    return None
+
+
+def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
+    """Run `config` as a world process and one process per robot; returns the summary.
+
+    Raises:
+        LaunchError: a process died or did not come up (the summary says so too).
+        KeyboardInterrupt: on Ctrl-C, after every child is gone and the summary written.
+    """
+    out = rundir.prepare(out, config)
+    run = run_name(config)
+    endpoint = loopback(free_port())
+    progress = None if quiet else Progress()
+    with open(out / STDERR_NAME, "ab") as stderr:
+        children = Children(stderr)
+        world = children.start(
+            "the world",
+            [
+                sys.executable,
+                "-m",
+                "experiments.cli",
+                "world",
+                str(out / rundir.CONFIG_NAME),
+                "--out",
+                str(out),
+                "--listen",
+                endpoint,
+                "--run",
+                run,
+                "--quiet",
+            ],  # fmt: skip
+            stdout=subprocess.PIPE,
+        )
+        reason = "error"
+        failure: str | None = None
+        agents: list[Child] = []
+        try:
+            _await_ready(world, config.run.start_timeout)
+            for i in range(config.swarm.n):
+                argv = _agent_argv(i, run, [endpoint], out, os.getpid(), config.run.start_timeout)
+                agents.append(children.start(f"robot {i}", argv))
+            state = _Launch(config, out, run, endpoint, children, world, agents, progress)
+            reason = asyncio.run(_monitor(state))
+            failure = state.failure
+        except LaunchError as exc:
+            failure = str(exc)
+        except KeyboardInterrupt:
+            reason = "interrupted"
+        finally:
+            if progress is not None:
+                progress.close()
+            if reason == "finished":
+                _wait_until(agents, time.monotonic() + STOP_DEADLINE - 0.5)
+            children.stop_all(STOP_DEADLINE, first=world)
+    summary = _final_summary(config, out, world, agents, failure)
+    if reason == "interrupted":
+        raise KeyboardInterrupt
+    if failure is not None:
+        raise LaunchError(failure)
+    return summary
+
+
+def _await_ready(world: Child, timeout: float) -> None:
+    """Wait for the world's ready line (it listens then), under a deadline."""
+    lines: queue.Queue[str | None] = queue.Queue()
+    stdout = world.process.stdout
+    if stdout is None:
+        raise LaunchError("the world has no stdout")
+    threading.Thread(target=_read_lines, args=(stdout, lines), daemon=True).start()
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise LaunchError(f"the world did not come up within {timeout:g} s")
+        try:
+            line = lines.get(timeout=min(left, POLL))
+        except queue.Empty:
+            continue
+        if line is None:
+            code = world.process.wait()
+            raise LaunchError(f"the world exited with code {code} before it was ready")
+        if line.startswith(READY):
+            return
+
+
+def _final_summary(
+    config: Config, out: Path, world: Child, agents: list[Child], failure: str | None
+) -> dict[str, Any]:
+    """The world's summary.json with the process ids (and any failure) added."""
+    path = out / rundir.SUMMARY_NAME
+    try:
+        import json
+
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        summary = _summary_from_log(config, out)
+    summary["processes"] = {"world": world.process.pid, "agents": [a.process.pid for a in agents]}
+    summary["exit_codes"] = {
+        "world": world.process.returncode,
+        "agents": [a.process.returncode for a in agents],
+    }
+    if failure is not None:
+        summary["error"] = failure
+    rundir.write_summary(out, summary)
+    return summary
+
+
+def _summary_from_log(config: Config, out: Path) -> dict[str, Any]:
+    """What can be said of a run whose world died before writing its summary."""
+    log_path = out / LOG_NAME
+    contents = read_log(log_path) if log_path.exists() else None
+    poses = list(contents.of_kind("pose")) if contents is not None else []
+    metrics = list(contents.of_kind("metric")) if contents is not None else []
+    last = poses[-1] if poses else None
+    return {
+        "name": config.name,
+        "n": config.swarm.n,
+        "mode": config.run.mode,
+        "seed": config.seed,
+        "K": metrics[-1]["K"] if metrics else None,
+        "formed": bool(metrics and metrics[-1]["formed"]),
+        "formation_error": metrics[-1]["error"] if metrics else None,
+        "time_to_form": next((m["t"] for m in metrics if m["formed"]), None),
+        "steps": last["k"] if last else 0,
+        "final_time": last["t"] if last else 0.0,
+        "stop_reason": "error",
+        "final_positions": [list(p) for p in zip(last["x"], last["y"], strict=True)]
+        if last
+        else [],
+        "rows": [],
+        "messages": {"sent": 0, "delivered": 0, "dropped": 0, "rejected": {}, "rejected_total": 0},
+        "params": params_dict(config),
+        "log_bytes_read": contents.bytes_read if contents is not None else 0,
+    }

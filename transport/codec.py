@@ -1,0 +1,455 @@
+"""The msgpack wire format: one schema version, strict decoding, rejection by reason.
+
+Every message is a msgpack map with ``"v"`` (the schema version) and short field names.
+Decoding checks, in order: the size (before msgpack sees a byte), msgpack itself, the
+version, the types of every field, that floats are finite, that values are in range, and
+that any ``"id"`` in the payload equals the id in the key it arrived on (the key wins:
+a payload naming another robot is dropped). A failure raises `Rejected` with one of
+`REASONS`; receivers count it and drop the message (`RejectCounter`), never letting it
+reach their loop.
+
+The shared coordination variables travel as a fixed-order list (`SHARED_FIELDS`); the
+agents package turns it into its own dataclass, so this package knows their types and
+ranges but nothing of the law.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, Final, TypeVar
+
+import msgpack
+
+SCHEMA: Final = 1
+MAX_STATE_BYTES: Final = 4096  # one broadcast; a real one is ~150 bytes
+MAX_SMALL_BYTES: Final = 1024  # pose, command, control
+MAX_DELIVERY_BYTES: Final = 1 << 20  # a batch of up to a few thousand broadcasts
+MAX_SETUP_BYTES: Final = 1 << 16
+MAX_COORD: Final = 1e7  # m; no position or offset is larger
+MAX_SPEED: Final = 1e4  # m/s; commands are clipped to vmax by the world anyway
+MAX_ROBOTS: Final = 1 << 20
+
+REASONS: Final = (
+    "oversize",  # larger than the message kind allows
+    "malformed",  # not one msgpack value
+    "schema",  # no or unknown schema version
+    "type",  # not the expected kind, a missing field or a field of the wrong type
+    "nonfinite",  # NaN or infinity
+    "range",  # a value outside its range
+    "id_mismatch",  # the payload names a robot other than its key
+    "unknown_id",  # a key naming no robot of the run
+    "stale",  # a well-formed message for a step that is not the current one
+    "overflow",  # arrived faster than the receiver's queue could hold
+)
+
+
+class Rejected(Exception):
+    """A message failed decoding; `reason` is one of `REASONS`."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+class RejectCounter:
+    """Counts rejected messages by reason."""
+
+    def __init__(self) -> None:
+        self.counts: collections.Counter[str] = collections.Counter()
+
+    def add(self, reason: str, count: int = 1) -> None:
+        """Count `count` messages rejected for `reason`."""
+        self.counts[reason] += count
+
+    @property
+    def total(self) -> int:
+        """Messages rejected so far."""
+        return sum(self.counts.values())
+
+    def as_dict(self) -> dict[str, int]:
+        """The counts, by reason, omitting zeros."""
+        return {k: v for k, v in sorted(self.counts.items()) if v}
+
+
+_M = TypeVar("_M")
+
+
+def decode_counted(decode: Callable[..., _M], counter: RejectCounter, *args: Any) -> _M | None:
+    """`decode(*args)`, or None with the reason counted if it is rejected."""
+    try:
+        return decode(*args)
+    except Rejected as exc:
+        counter.add(exc.reason)
+        return None
+
+
+# --------------------------------------------------------------------------- messages
+
+Relay = tuple[float, float, int]  # dq, dc, hops: see agents.state.Relay
+Shared = tuple[int, float, float, int, int, int, bool, bool, bool, int, Relay | None, Relay | None]
+SHARED_FIELDS: Final = (
+    "K", "psi", "phi", "xi", "N", "stage", "calm", "anchor", "descending", "arrival", "w1", "w2",
+)  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True)
+class StateMsg:
+    """A robot's broadcast: what its neighbours receive.
+
+    Attributes:
+        id: the sender (from the key).
+        seq: the sender's step number, 0, 1, 2, ...
+        t: simulated time of the step, s.
+        x: the position it believes it is at, m.
+        y: the position it believes it is at, m.
+        vx: its velocity command, m/s.
+        vy: its velocity command, m/s.
+        shared: its coordination variables, in `SHARED_FIELDS` order.
+        late: how late its step started against its own schedule, s.
+        rejected: what it has rejected so far, by reason.
+        failsafe: it is holding still because it lost its pose.
+    """
+
+    id: int
+    seq: int
+    t: float
+    x: float
+    y: float
+    vx: float
+    vy: float
+    shared: Shared
+    late: float = 0.0
+    rejected: Mapping[str, int] | None = None
+    failsafe: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class CommandMsg:
+    """A robot's velocity command for step `k` (m/s)."""
+
+    id: int
+    k: int
+    vx: float
+    vy: float
+
+
+@dataclass(frozen=True, slots=True)
+class PoseMsg:
+    """A robot's own pose at simulated time `t`, and the velocity the world applies."""
+
+    id: int
+    k: int
+    t: float
+    x: float
+    y: float
+    vx: float = 0.0
+    vy: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class DeliveryMsg:
+    """The broadcasts that reached robot `id`: (sender, encoded StateMsg) pairs."""
+
+    id: int
+    k: int
+    t: float
+    messages: tuple[tuple[int, bytes], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class ControlMsg:
+    """The world's announcement to every robot.
+
+    Attributes:
+        command: ``"start"`` or ``"stop"``.
+        wall0: wall-clock time (Unix seconds) at simulated time 0.
+        speed: simulated seconds per wall-clock second.
+        reason: why the run stops.
+    """
+
+    command: str
+    wall0: float = 0.0
+    speed: float = 1.0
+    reason: str = ""
+
+
+CONTROL_COMMANDS: Final = ("start", "stop")
+
+
+# --------------------------------------------------------------------------- encoding
+
+_packer_opts: Final = {"use_bin_type": True}
+
+
+def _pack(obj: Mapping[str, Any]) -> bytes:
+    return msgpack.packb({"v": SCHEMA, **obj}, **_packer_opts)
+
+
+def _relay_out(relay: Relay | None) -> list[Any] | None:
+    return None if relay is None else [float(relay[0]), float(relay[1]), int(relay[2])]
+
+
+def encode_state(msg: StateMsg) -> bytes:
+    """The wire form of a broadcast."""
+    s = msg.shared
+    body: dict[str, Any] = {
+        "id": msg.id,
+        "seq": msg.seq,
+        "t": msg.t,
+        "x": msg.x,
+        "y": msg.y,
+        "vx": msg.vx,
+        "vy": msg.vy,
+        "s": [*s[:10], _relay_out(s[10]), _relay_out(s[11])],
+        "late": msg.late,
+    }
+    if msg.rejected:
+        body["rej"] = dict(msg.rejected)
+    if msg.failsafe:
+        body["fs"] = True
+    return _pack(body)
+
+
+def encode_command(msg: CommandMsg) -> bytes:
+    """The wire form of a velocity command."""
+    return _pack({"id": msg.id, "k": msg.k, "vx": msg.vx, "vy": msg.vy})
+
+
+def encode_pose(msg: PoseMsg) -> bytes:
+    """The wire form of a pose."""
+    return _pack(
+        {"id": msg.id, "k": msg.k, "t": msg.t, "x": msg.x, "y": msg.y, "vx": msg.vx, "vy": msg.vy}
+    )
+
+
+def encode_delivery(robot: int, k: int, t: float, messages: list[tuple[int, bytes]]) -> bytes:
+    """The wire form of a batch of deliveries to `robot` (payloads are passed through)."""
+    return _pack({"id": robot, "k": k, "t": t, "m": [[s, p] for s, p in messages]})
+
+
+def encode_control(msg: ControlMsg) -> bytes:
+    """The wire form of a control announcement."""
+    return _pack({"cmd": msg.command, "wall0": msg.wall0, "speed": msg.speed, "reason": msg.reason})
+
+
+def encode_map(obj: Mapping[str, Any]) -> bytes:
+    """The wire form of a free-form map (setup and snapshot replies)."""
+    return _pack(obj)
+
+
+# --------------------------------------------------------------------------- decoding
+
+
+def _unpack(data: bytes, max_bytes: int) -> dict[str, Any]:
+    """Size check, msgpack, schema version: the envelope of every message."""
+    if len(data) > max_bytes:
+        raise Rejected("oversize", f"{len(data)} bytes > {max_bytes}")
+    try:
+        obj = msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            max_str_len=max_bytes,
+            max_bin_len=max_bytes,
+            max_array_len=max_bytes,
+            max_map_len=max_bytes,
+            max_ext_len=0,
+        )
+    except (msgpack.UnpackException, ValueError, TypeError) as exc:
+        raise Rejected("malformed", type(exc).__name__) from None
+    if not isinstance(obj, dict):
+        raise Rejected("type", "not a map")
+    version = obj.get("v")
+    if type(version) is not int or version != SCHEMA:
+        raise Rejected("schema", f"version {version!r}, expected {SCHEMA}")
+    return obj
+
+
+def _field(obj: Mapping[str, Any], key: str) -> Any:
+    try:
+        return obj[key]
+    except KeyError:
+        raise Rejected("type", f"missing {key!r}") from None
+
+
+def _int(value: Any, name: str, lo: int, hi: int) -> int:
+    if type(value) is not int:  # bool is not an int here
+        raise Rejected("type", f"{name} is not an int")
+    if not lo <= value <= hi:
+        raise Rejected("range", f"{name} = {value} not in [{lo}, {hi}]")
+    return value
+
+
+def _float(value: Any, name: str, bound: float) -> float:
+    if type(value) is int:
+        value = float(value)
+    elif type(value) is not float:
+        raise Rejected("type", f"{name} is not a number")
+    if not math.isfinite(value):
+        raise Rejected("nonfinite", name)
+    if abs(value) > bound:
+        raise Rejected("range", f"|{name}| > {bound}")
+    return value
+
+
+def _bool(value: Any, name: str) -> bool:
+    if type(value) is not bool:
+        raise Rejected("type", f"{name} is not a bool")
+    return value
+
+
+def _id(obj: Mapping[str, Any], key_id: int, n: int) -> int:
+    """The payload's id, which must equal the key's (the key wins; a mismatch is dropped)."""
+    if not 0 <= key_id < n:
+        raise Rejected("unknown_id", f"key names robot {key_id}, the run has {n}")
+    if "id" in obj and obj["id"] != key_id:
+        raise Rejected("id_mismatch", f"payload id {obj['id']!r} on robot {key_id}'s key")
+    return key_id
+
+
+def _relay_in(value: Any, name: str, n: int) -> Relay | None:
+    if value is None:
+        return None
+    if type(value) is not list or len(value) != 3:
+        raise Rejected("type", f"{name} is not [dq, dc, hops]")
+    return (
+        _float(value[0], f"{name}.dq", MAX_COORD),
+        _float(value[1], f"{name}.dc", MAX_COORD),
+        _int(value[2], f"{name}.hops", 0, n + 1),
+    )
+
+
+def decode_shared(value: Any, n: int) -> Shared:
+    """The coordination variables of a broadcast, checked against a run of n robots."""
+    if type(value) is not list or len(value) != len(SHARED_FIELDS):
+        raise Rejected("type", f"shared is not a list of {len(SHARED_FIELDS)}")
+    K, psi, phi, xi, N, stage, calm, anchor, descending, arrival, w1, w2 = value
+    return (
+        _int(K, "K", 1, n),
+        _float(psi, "psi", 1e3),
+        _float(phi, "phi", 1e3),
+        _int(xi, "xi", 1, n),
+        _int(N, "N", 0, n),
+        _int(stage, "stage", 1, 2),
+        _bool(calm, "calm"),
+        _bool(anchor, "anchor"),
+        _bool(descending, "descending"),
+        _int(arrival, "arrival", 0, 1 << 62),
+        _relay_in(w1, "w1", n),
+        _relay_in(w2, "w2", n),
+    )
+
+
+def _rejections(value: Any) -> dict[str, int] | None:
+    if value is None:
+        return None
+    if type(value) is not dict or len(value) > len(REASONS):
+        raise Rejected("type", "rej is not a map of reasons")
+    out = {}
+    for reason, count in value.items():
+        if reason not in REASONS:
+            raise Rejected("range", f"unknown reason {reason!r}")
+        out[reason] = _int(count, f"rej.{reason}", 0, 1 << 62)
+    return out
+
+
+def decode_state(data: bytes, key_id: int, n: int) -> StateMsg:
+    """A broadcast that arrived on robot `key_id`'s key in a run of `n` robots."""
+    obj = _unpack(data, MAX_STATE_BYTES)
+    return StateMsg(
+        id=_id(obj, key_id, n),
+        seq=_int(_field(obj, "seq"), "seq", 0, 1 << 62),
+        t=_float(_field(obj, "t"), "t", 1e12),
+        x=_float(_field(obj, "x"), "x", MAX_COORD),
+        y=_float(_field(obj, "y"), "y", MAX_COORD),
+        vx=_float(_field(obj, "vx"), "vx", MAX_SPEED),
+        vy=_float(_field(obj, "vy"), "vy", MAX_SPEED),
+        shared=decode_shared(_field(obj, "s"), n),
+        late=_float(obj.get("late", 0.0), "late", 1e12),
+        rejected=_rejections(obj.get("rej")),
+        failsafe=_bool(obj.get("fs", False), "fs"),
+    )
+
+
+def decode_command(data: bytes, key_id: int, n: int) -> CommandMsg:
+    """A velocity command that arrived on robot `key_id`'s key."""
+    obj = _unpack(data, MAX_SMALL_BYTES)
+    return CommandMsg(
+        id=_id(obj, key_id, n),
+        k=_int(_field(obj, "k"), "k", 0, 1 << 62),
+        vx=_float(_field(obj, "vx"), "vx", MAX_SPEED),
+        vy=_float(_field(obj, "vy"), "vy", MAX_SPEED),
+    )
+
+
+def decode_pose(data: bytes, key_id: int, n: int) -> PoseMsg:
+    """A pose that arrived on robot `key_id`'s pose key."""
+    obj = _unpack(data, MAX_SMALL_BYTES)
+    return PoseMsg(
+        id=_id(obj, key_id, n),
+        k=_int(_field(obj, "k"), "k", 0, 1 << 62),
+        t=_float(_field(obj, "t"), "t", 1e12),
+        x=_float(_field(obj, "x"), "x", MAX_COORD),
+        y=_float(_field(obj, "y"), "y", MAX_COORD),
+        vx=_float(obj.get("vx", 0.0), "vx", MAX_SPEED),
+        vy=_float(obj.get("vy", 0.0), "vy", MAX_SPEED),
+    )
+
+
+def decode_delivery(data: bytes, key_id: int, n: int) -> DeliveryMsg:
+    """A batch of deliveries to robot `key_id`; the inner payloads are checked later."""
+    obj = _unpack(data, MAX_DELIVERY_BYTES)
+    raw = _field(obj, "m")
+    if type(raw) is not list:
+        raise Rejected("type", "m is not a list")
+    messages = []
+    for entry in raw:
+        if type(entry) is not list or len(entry) != 2 or type(entry[1]) is not bytes:
+            raise Rejected("type", "a delivery is not [sender, payload]")
+        messages.append((_int(entry[0], "sender", 0, n - 1), entry[1]))
+    return DeliveryMsg(
+        id=_id(obj, key_id, n),
+        k=_int(_field(obj, "k"), "k", 0, 1 << 62),
+        t=_float(_field(obj, "t"), "t", 1e12),
+        messages=tuple(messages),
+    )
+
+
+def decode_control(data: bytes) -> ControlMsg:
+    """A control announcement."""
+    obj = _unpack(data, MAX_SMALL_BYTES)
+    command = _field(obj, "cmd")
+    if command not in CONTROL_COMMANDS:
+        raise Rejected("range", f"cmd {command!r}")
+    reason = obj.get("reason", "")
+    if type(reason) is not str:
+        raise Rejected("type", "reason is not a string")
+    speed = _float(obj.get("speed", 1.0), "speed", 1e6)
+    if speed <= 0:
+        raise Rejected("range", "speed <= 0")
+    return ControlMsg(
+        command=command,
+        wall0=_float(obj.get("wall0", 0.0), "wall0", 1e12),
+        speed=speed,
+        reason=reason[:200],
+    )
+
+
+def decode_map(data: bytes, max_bytes: int = MAX_SETUP_BYTES) -> dict[str, Any]:
+    """A free-form map (setup and snapshot replies): the envelope checks only."""
+    obj = _unpack(data, max_bytes)
+    del obj["v"]
+    return obj
+
+
+def number(obj: Mapping[str, Any], key: str, bound: float = 1e12) -> float:
+    """A finite number field of a free-form map (Rejected if absent or bad)."""
+    return _float(_field(obj, key), key, bound)
+
+
+def integer(obj: Mapping[str, Any], key: str, lo: int = 0, hi: int = 1 << 62) -> int:
+    """An int field of a free-form map (Rejected if absent or bad)."""
+    return _int(_field(obj, key), key, lo, hi)

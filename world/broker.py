@@ -1,0 +1,654 @@
+"""The world broker: ground truth, range-limited delivery and the clock of a launched run.
+
+It is the Zenoh hub every agent connects to. It owns the robots' true positions,
+integrates (1) with each robot's last command, tells each robot its own pose, and hands
+each broadcast only to the robots within r of the sender (through a `Channel`).
+
+- lockstep: step k is pose(k) to all -> every broadcast(k) -> deliveries(k) -> every
+  command(k) -> integrate. The messages carry exactly what `sim` passes in memory, so
+  the trajectories are the same. A robot that does not answer within
+  `step_timeout` stops the run with its id.
+- async: simulated time runs at `speed` x wall clock; poses go out every
+  `sense_period`; a broadcast is delivered when it arrives, to whoever is in range then;
+  positions follow each robot's last command (zero-order hold).
+
+Everything it sees goes to the same log as `sim`, plus every delivery decision.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import math
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from agents.law import LawParams
+from agents.state import STAGE_RECTANGLE, AgentState, Broadcast
+from agents.wire import law_to_wire, shared_from_wire
+from transport import codec
+from transport.bridge import Bridge, Publisher, open_bridge
+from transport.codec import ControlMsg, PoseMsg, RejectCounter, StateMsg
+from transport.keys import Keys, robot_of
+from transport.session import hub
+from world.delivery import Channel, PerfectChannel
+from world.errors import BrokerError
+from world.initial import InitialConditions
+from world.kinematics import clip_velocities, integrate
+from world.runlog import DELIVERED, LOST, LogWriter, deliveries_record, pose_record
+from world.spatial import neighbourhoods
+from world.tracking import RunTracker
+
+START_LEAD = 0.5  # wall s between the start announcement and simulated time 0
+STATUS_PERIOD = 1.0  # wall s between progress reports
+MAX_BATCH = 2000  # deliveries per message to one robot
+
+
+@dataclass(frozen=True)
+class BrokerSettings:
+    """Everything the broker needs; built from a config by the launcher's CLI.
+
+    Attributes:
+        run: the run's name in its key expressions.
+        mode: ``"lockstep"`` or ``"async"``.
+        law: the law's parameters (sent to each agent at setup).
+        r: communication radius, m.
+        initial: the initial conditions.
+        duration: simulated seconds to run at most.
+        stop_when_formed: stop once formed within `final_tolerance`, all in stage two.
+        final_tolerance: formation error that counts as finished, m.
+        speed: simulated seconds per wall second (async).
+        metric_period: simulated seconds between formation-error evaluations.
+        sense_period: simulated seconds between poses (async).
+        step_timeout: wall seconds to wait for a robot before stopping the run.
+        start_timeout: wall seconds to wait for every robot to come up.
+        listen: the endpoints of the hub.
+        log_path: the run log, or None.
+        stride: keep every stride-th sample for the trajectory plot.
+    """
+
+    run: str
+    mode: Literal["lockstep", "async"]
+    law: LawParams
+    r: float
+    initial: InitialConditions
+    duration: float
+    stop_when_formed: bool
+    final_tolerance: float
+    speed: float
+    metric_period: float
+    sense_period: float
+    step_timeout: float
+    start_timeout: float
+    listen: tuple[str, ...]
+    log_path: Path | None = None
+    stride: int = 1
+
+
+@dataclass
+class BrokerResult:
+    """A run as the broker ends it.
+
+    Attributes:
+        steps: lockstep steps done, or periods T elapsed (async).
+        t: simulated time at the end, s.
+        positions: ground truth at the end, (n, 2).
+        shared: every robot's last broadcast variables.
+        tracker: the run's measurements.
+        reason: why it ended (``duration``, ``formed``, ``interrupted``, ``error``).
+        rejected: messages rejected by every process, by reason.
+        error: what went wrong, if reason is ``error``.
+    """
+
+    steps: int
+    t: float
+    positions: np.ndarray
+    shared: list[Broadcast]
+    tracker: RunTracker
+    reason: str
+    rejected: dict[str, int]
+    error: str | None = None
+
+
+@dataclass
+class _Pending:
+    """Robots still to answer in the current lockstep phase."""
+
+    waiting: set[int] = field(default_factory=set)
+    done: asyncio.Event = field(default_factory=asyncio.Event)
+
+    def expect(self, robots: range) -> None:
+        self.waiting = set(robots)
+        self.done.clear()
+
+    def answer(self, robot: int) -> bool:
+        if robot not in self.waiting:
+            return False
+        self.waiting.discard(robot)
+        if not self.waiting:
+            self.done.set()
+        return True
+
+
+Status = Callable[[dict[str, Any]], None]
+
+
+class Broker:
+    """One run of the world; `run()` it inside an event loop.
+
+    Args:
+        settings: what to run.
+        channel: the delivery decisions (fault-free by default).
+        status: called about once a second with the snapshot (progress display).
+    """
+
+    def __init__(
+        self,
+        settings: BrokerSettings,
+        channel: Channel | None = None,
+        status: Status | None = None,
+    ) -> None:
+        self.s = settings
+        self.channel = channel if channel is not None else PerfectChannel()
+        self.status = status
+        self.keys = Keys(settings.run)
+        ic = settings.initial
+        self.n = ic.n
+        self.positions = ic.positions.astype(float).copy()
+        self.velocities = np.zeros_like(self.positions)
+        self.shared: list[Broadcast] = [
+            AgentState.initial(i, int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i])).shared
+            for i in range(self.n)
+        ]
+        self.rejected = RejectCounter()
+        self.agent_rejected: dict[int, dict[str, int]] = {}
+        self.alive: set[int] = set()
+        self.ever_alive: set[int] = set()
+        self.log = LogWriter(settings.log_path) if settings.log_path is not None else None
+        self.tracker = RunTracker(settings.law.s1, settings.law.s2, self.log, settings.stride)
+        self.k = 0
+        self.t = 0.0
+        self.error: BrokerError | None = None
+        self._stop = asyncio.Event()
+        self._stop_reason = "interrupted"
+        self._everyone = asyncio.Event()
+        self._bridge: Bridge | None = None
+        self._poses: list[Publisher] = []
+        self._deliveries: list[Publisher] = []
+        # lockstep
+        self._phase = ""
+        self._pending = _Pending()
+        self._raw: list[bytes] = [b""] * self.n
+        self._commands = np.zeros_like(self.positions)
+        # async
+        self._wall0 = 0.0
+        self._t_integrated = 0.0
+        self._batches: dict[int, list[tuple[int, bytes]]] = collections.defaultdict(list)
+        self._flush_scheduled = False
+        self._decisions: dict[str, list[Any]] = _empty_decisions()
+        self._last_step_t: dict[int, float] = {}
+        self._logged_rejections: dict[str, int] = {}
+
+    # ------------------------------------------------------------------ public
+
+    def stop(self, reason: str = "interrupted") -> None:
+        """Ask the run to end at the next opportunity (SIGINT/SIGTERM call this)."""
+        self._stop_reason = reason
+        self._stop.set()
+
+    async def run(self, ready: Callable[[], None] | None = None) -> BrokerResult:
+        """Serve the run until it ends; `ready` is called once the hub listens."""
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, self.stop)
+        reason = "error"
+        try:
+            async with open_bridge(hub(*self.s.listen)) as bridge:
+                self._bridge = bridge
+                self._declare(bridge)
+                if self.log is not None:
+                    self.log.flush()
+                if ready is not None:
+                    ready()
+                control = bridge.publisher(self.keys.control, drop=False)
+                try:
+                    await self._wait_for_everyone()
+                    if self.s.mode == "lockstep":
+                        reason = await self._lockstep()
+                    else:
+                        reason = await self._async(control)
+                except BrokerError as exc:
+                    self.error = exc
+                    reason = "error"
+                finally:
+                    control.put(codec.encode_control(ControlMsg("stop", reason=reason)))
+        finally:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(sig)
+            self._finish_log(reason)
+        return BrokerResult(
+            steps=self.k,
+            t=self.t,
+            positions=self.positions.copy(),
+            shared=list(self.shared),
+            tracker=self.tracker,
+            reason=reason,
+            rejected=self.all_rejected(),
+            error=str(self.error) if self.error is not None else None,
+        )
+
+    def all_rejected(self) -> dict[str, int]:
+        """Messages rejected so far by the world and by every agent, by reason."""
+        total: collections.Counter[str] = collections.Counter(self.rejected.counts)
+        if self._bridge is not None:
+            total.update(self._bridge.rejected.counts)
+        for counts in self.agent_rejected.values():
+            total.update(counts)
+        return {k: v for k, v in sorted(total.items()) if v}
+
+    def snapshot(self) -> dict[str, Any]:
+        """The state of the run now: what the snapshot queryable answers."""
+        stages = collections.Counter(s.stage for s in self.shared)
+        fit = self.tracker.fit
+        return {
+            "mode": self.s.mode,
+            "n": self.n,
+            "k": self.k,
+            "t": self.t,
+            "duration": self.s.duration,
+            "stage1": stages.get(1, 0),
+            "stage2": stages.get(STAGE_RECTANGLE, 0),
+            "K": [s.K for s in self.shared],
+            "error": fit.error if fit is not None else None,
+            "formed": self.tracker.formed,
+            "alive": len(self.alive),
+            "sent": self.tracker.sent,
+            "delivered": self.tracker.delivered,
+            "dropped": self.tracker.dropped,
+            "rejected": sum(self.all_rejected().values()),
+            "positions": self.positions.tolist(),
+        }
+
+    # ------------------------------------------------------------------ wiring
+
+    def _declare(self, bridge: Bridge) -> None:
+        keys = self.keys
+        self._poses = [bridge.publisher(keys.pose(i), drop=self._droppable) for i in range(self.n)]
+        self._deliveries = [
+            bridge.publisher(keys.deliveries(i), drop=self._droppable) for i in range(self.n)
+        ]
+        bridge.subscribe(keys.all_broadcasts, self._on_broadcast, codec.MAX_STATE_BYTES)
+        bridge.subscribe(keys.all_commands, self._on_command, codec.MAX_SMALL_BYTES)
+        bridge.watch_liveliness(keys.all_agents_alive, self._on_liveliness)
+        bridge.answer(keys.all_setups, self._on_setup)
+        bridge.answer(keys.snapshot, lambda _key: codec.encode_map(self.snapshot()))
+        bridge.declare_token(keys.world_alive)
+
+    @property
+    def _droppable(self) -> bool:
+        # Lockstep messages must arrive (a lost one stalls the step); async state streams
+        # must never stall the broker behind a slow robot.
+        return self.s.mode == "async"
+
+    def _robot(self, key: str) -> int | None:
+        robot = robot_of(key)
+        if robot is None or not 0 <= robot < self.n:
+            self.rejected.add("unknown_id")
+            return None
+        return robot
+
+    def _on_setup(self, key: str) -> bytes | None:
+        robot = self._robot(key)
+        if robot is None:
+            return None
+        ic = self.s.initial
+        return codec.encode_map(
+            {
+                "id": robot,
+                "mode": self.s.mode,
+                "law": law_to_wire(self.s.law),
+                "K": int(ic.K[robot]),
+                "heading": float(ic.headings[robot]),
+                "phi": float(ic.phi[robot]),
+                "speed": self.s.speed,
+            }
+        )
+
+    def _on_liveliness(self, key: str, alive: bool) -> None:
+        robot = self._robot(key)
+        if robot is None:
+            return
+        if alive:
+            self.alive.add(robot)
+            self.ever_alive.add(robot)
+            if len(self.alive) == self.n:
+                self._everyone.set()
+            return
+        self.alive.discard(robot)
+        if self.log is not None:
+            self.log.write({"kind": "lost", "t": self.t, "agent": robot})
+        if self.s.mode == "lockstep" and self.ever_alive == set(range(self.n)):
+            gone = f"robot {robot} is gone (its liveliness token vanished)"
+            self._fail(BrokerError(gone, (robot,)))
+        else:
+            self._advance_to(self._now())
+            self.velocities[robot] = 0.0  # a robot whose process died stops where it is
+
+    def _fail(self, error: BrokerError) -> None:
+        if self.error is None:
+            self.error = error
+        self._stop_reason = "error"
+        self._stop.set()
+        self._pending.done.set()
+
+    async def _wait_for_everyone(self) -> None:
+        try:
+            await asyncio.wait_for(self._wait_event(self._everyone), self.s.start_timeout)
+        except TimeoutError:
+            missing = tuple(sorted(set(range(self.n)) - self.alive))
+            raise BrokerError(
+                f"robots {_ids(missing)} did not come up within {self.s.start_timeout:g} s",
+                missing,
+            ) from None
+        if self.error is not None:
+            raise self.error
+
+    async def _wait_event(self, event: asyncio.Event) -> None:
+        """Wait for `event` or for a stop, whichever comes first."""
+        stop = asyncio.ensure_future(self._stop.wait())
+        wanted = asyncio.ensure_future(event.wait())
+        try:
+            await asyncio.wait({stop, wanted}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stop.cancel()
+            wanted.cancel()
+
+    # ------------------------------------------------------------------ lockstep
+
+    async def _lockstep(self) -> str:
+        s, law = self.s, self.s.law
+        steps = max(1, math.ceil(s.duration / law.T - 1e-9))
+        metric_every = max(1, round(s.metric_period / law.T))
+        last_status = time.monotonic()
+        while True:
+            self.t = self.k * law.T
+            await self._phase_round("broadcast", self._publish_poses)
+            if self.k > 0 and (self.k % metric_every == 0 or self.k == steps):
+                fit = self.tracker.measure(self.k, self.t, self.positions, self.shared)
+                if self._finished(fit.error):
+                    return "formed"
+            if self.k >= steps:
+                return "duration"
+            if self._stop.is_set():
+                return self._stop_reason
+            links = neighbourhoods(self.positions, s.r)
+            self.tracker.observe(self.k, self.t, self.positions, self.shared, links)
+            senders, start = links.senders.tolist(), links.start.tolist()
+
+            def deliver(senders: list[int] = senders, start: list[int] = start) -> None:
+                for i in range(self.n):
+                    batch = [(j, self._raw[j]) for j in senders[start[i] : start[i + 1]]]
+                    self._deliveries[i].put(codec.encode_delivery(i, self.k, self.t, batch))
+
+            await self._phase_round("command", deliver)
+            self.positions = integrate(self.positions, self._commands, law.T, law.vmax)
+            self.k += 1
+            if self.log is not None:
+                self.log.flush()
+            if self.status is not None and time.monotonic() - last_status >= STATUS_PERIOD:
+                last_status = time.monotonic()
+                self.status(self.snapshot())
+
+    def _publish_poses(self) -> None:
+        for i, (x, y) in enumerate(self.positions.tolist()):
+            self._poses[i].put(codec.encode_pose(PoseMsg(i, self.k, self.t, x, y)))
+
+    async def _phase_round(self, phase: str, send: Callable[[], None]) -> None:
+        """Send one phase's messages and wait for every robot's answer."""
+        self._phase = phase
+        self._pending.expect(range(self.n))
+        send()
+        try:
+            await asyncio.wait_for(self._wait_event(self._pending.done), self.s.step_timeout)
+        except TimeoutError:
+            missing = tuple(sorted(self._pending.waiting))
+            raise BrokerError(
+                f"step {self.k}: no {phase} from robots {_ids(missing)} "
+                f"within {self.s.step_timeout:g} s",
+                missing,
+            ) from None
+        finally:
+            self._phase = ""
+        if self.error is not None:
+            raise self.error
+        if self._pending.waiting and self._stop.is_set():
+            raise BrokerError(f"step {self.k}: stopped while waiting for robots")
+
+    def _finished(self, error: float) -> bool:
+        return (
+            self.s.stop_when_formed
+            and self.tracker.formed
+            and error <= self.s.final_tolerance
+            and all(b.stage == STAGE_RECTANGLE for b in self.shared)
+        )
+
+    # ------------------------------------------------------------------ inbound
+
+    def _decode_state(self, key: str, data: bytes) -> StateMsg | None:
+        robot = self._robot(key)
+        if robot is None:
+            return None
+        msg = codec.decode_counted(codec.decode_state, self.rejected, data, robot, self.n)
+        if msg is not None and msg.rejected is not None:
+            self.agent_rejected[robot] = dict(msg.rejected)
+        return msg
+
+    def _on_broadcast(self, key: str, data: bytes) -> None:
+        msg = self._decode_state(key, data)
+        if msg is None:
+            return
+        if self.s.mode == "lockstep":
+            if self._phase != "broadcast" or msg.seq != self.k:
+                self.rejected.add("stale")
+                return
+            if self._pending.answer(msg.id):
+                self._raw[msg.id] = data
+                self.shared[msg.id] = shared_from_wire(msg.shared)
+            return
+        self._relay(msg, data)
+
+    def _on_command(self, key: str, data: bytes) -> None:
+        robot = self._robot(key)
+        if robot is None:
+            return
+        msg = codec.decode_counted(codec.decode_command, self.rejected, data, robot, self.n)
+        if msg is None:
+            return
+        if self.s.mode == "lockstep":
+            if self._phase != "command" or msg.k != self.k:
+                self.rejected.add("stale")
+                return
+            if self._pending.answer(msg.id):
+                self._commands[msg.id] = msg.vx, msg.vy
+            return
+        self._advance_to(self._now())
+        self.velocities[msg.id] = msg.vx, msg.vy
+
+    # ------------------------------------------------------------------ async
+
+    def _now(self) -> float:
+        """Simulated time now (async), s."""
+        if self._wall0 == 0.0:
+            return 0.0
+        return max(0.0, (time.time() - self._wall0) * self.s.speed)
+
+    def _advance_to(self, t: float) -> None:
+        """Integrate every robot's held command up to simulated time t."""
+        dt = t - self._t_integrated
+        if dt > 0:
+            self.positions = integrate(self.positions, self.velocities, dt, self.s.law.vmax)
+            self._t_integrated = t
+
+    def _relay(self, msg: StateMsg, data: bytes) -> None:
+        """Deliver one broadcast to every robot in range of its sender now."""
+        t = self._now()
+        self._advance_to(t)
+        i = msg.id
+        self.shared[i] = shared_from_wire(msg.shared)
+        self._timing(msg, t)
+        self.tracker.sent += 1
+        d = self.positions - self.positions[i]
+        in_range = np.flatnonzero(np.hypot(d[:, 0], d[:, 1]) <= self.s.r)
+        dec = self._decisions
+        for j in in_range.tolist():
+            if j == i:
+                continue
+            delay = self.channel.delay(i, j, msg.seq)
+            dec["sender"].append(i)
+            dec["receiver"].append(j)
+            dec["seq"].append(msg.seq)
+            if delay is None:
+                dec["outcome"].append(LOST)
+                dec["delay"].append(None)
+                self.tracker.dropped += 1
+                continue
+            dec["outcome"].append(DELIVERED)
+            dec["delay"].append(delay)
+            self.tracker.delivered += 1
+            if delay <= 0.0:
+                self._queue_delivery(j, i, data)
+            else:
+                asyncio.get_running_loop().call_later(
+                    delay / self.s.speed, self._queue_delivery, j, i, data
+                )
+
+    def _queue_delivery(self, receiver: int, sender: int, data: bytes) -> None:
+        self._batches[receiver].append((sender, data))
+        if not self._flush_scheduled:
+            self._flush_scheduled = True
+            # After the bridge has run every message that is waiting: one batch each.
+            asyncio.get_running_loop().call_soon(self._flush_deliveries)
+
+    def _flush_deliveries(self) -> None:
+        self._flush_scheduled = False
+        t = self._now()
+        batches, self._batches = self._batches, collections.defaultdict(list)
+        for receiver, batch in batches.items():
+            for at in range(0, len(batch), MAX_BATCH):
+                payload = codec.encode_delivery(receiver, self.k, t, batch[at : at + MAX_BATCH])
+                self._deliveries[receiver].put(payload)
+
+    def _timing(self, msg: StateMsg, t: float) -> None:
+        previous = self._last_step_t.get(msg.id)
+        self._last_step_t[msg.id] = msg.t
+        if self.log is not None and previous is not None:
+            self.log.write(
+                {
+                    "kind": "timing",
+                    "t": msg.t,
+                    "agent": msg.id,
+                    "k": msg.seq,
+                    "interval": msg.t - previous,
+                    "lateness": msg.late,
+                    "received": t,
+                }
+            )
+        if msg.failsafe and self.log is not None:
+            self.log.write({"kind": "failsafe", "t": msg.t, "agent": msg.id, "reason": "no pose"})
+
+    async def _async(self, control: Publisher) -> str:
+        s, law = self.s, self.s.law
+        self._wall0 = time.time() + START_LEAD
+        control.put(codec.encode_control(ControlMsg("start", wall0=self._wall0, speed=s.speed)))
+        metric_every = max(1, round(s.metric_period / law.T))
+        sense_every = s.sense_period
+        next_sense = 0.0
+        next_sample = 0  # index of the next period T to log
+        last_status = time.monotonic()
+        while True:
+            now = self._now()
+            if now >= next_sense:
+                self._advance_to(now)
+                self.t = now
+                self._publish_sensed(now)
+                next_sense += sense_every
+                if next_sense < now:  # fell behind: skip, do not burst
+                    next_sense = now + sense_every
+            while now >= next_sample * law.T:
+                self._sample(next_sample, now)
+                if next_sample > 0 and next_sample % metric_every == 0:
+                    fit = self.tracker.measure(next_sample, now, self.positions, self.shared)
+                    if self._finished(fit.error):
+                        return "formed"
+                next_sample += 1
+                self.k = next_sample - 1
+            if now >= s.duration:
+                self.tracker.measure(self.k, now, self.positions, self.shared)
+                return "duration"
+            if self._stop.is_set():
+                self.tracker.measure(self.k, now, self.positions, self.shared)
+                return self._stop_reason
+            if self.status is not None and time.monotonic() - last_status >= STATUS_PERIOD:
+                last_status = time.monotonic()
+                self.status(self.snapshot())
+            wake = min(next_sense, next_sample * law.T, s.duration)
+            delay = max(0.0, (wake - self._now()) / s.speed)
+            try:
+                await asyncio.wait_for(self._stop.wait(), delay)
+            except TimeoutError:
+                pass
+
+    def _publish_sensed(self, t: float) -> None:
+        v = clip_velocities(self.velocities, self.s.law.vmax)
+        for i in self.alive:
+            (x, y), (vx, vy) = self.positions[i].tolist(), v[i].tolist()
+            self._poses[i].put(codec.encode_pose(PoseMsg(i, self.k, t, x, y, vx, vy)))
+
+    def _sample(self, k: int, t: float) -> None:
+        """Log one period: ground truth, latest variables, the period's decisions."""
+        self.tracker.observe(k, t, self.positions, self.shared)
+        if self.log is None:
+            return
+        dec, self._decisions = self._decisions, _empty_decisions()
+        record = deliveries_record(
+            k, t, np.asarray(dec["sender"], dtype=int), np.asarray(dec["receiver"], dtype=int),
+            dec["outcome"],
+        )  # fmt: skip
+        record["seq"] = dec["seq"]
+        record["delay"] = dec["delay"]
+        self.log.write(record)
+        rejected = self.all_rejected()
+        if rejected != self._logged_rejections:
+            self._logged_rejections = rejected
+            self.log.write({"kind": "rejected", "t": t, "reasons": rejected})
+        self.log.flush()
+
+    # ------------------------------------------------------------------ end
+
+    def _finish_log(self, reason: str) -> None:
+        if self.log is None:
+            return
+        self.log.write(pose_record(self.k, self.t, self.positions))
+        rejected = self.all_rejected()
+        if rejected:
+            self.log.write({"kind": "rejected", "t": self.t, "reasons": rejected})
+        end: dict[str, Any] = {"kind": "end", "steps": self.k, "final_time": self.t}
+        end["reason"] = reason
+        if self.error is not None:
+            end["error"] = str(self.error)
+        self.log.write(end)
+        self.log.close()
+
+
+def _empty_decisions() -> dict[str, list[Any]]:
+    return {"sender": [], "receiver": [], "outcome": [], "seq": [], "delay": []}
+
+
+def _ids(ids: tuple[int, ...]) -> str:
+    return ", ".join(str(i) for i in ids)

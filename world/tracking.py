@@ -1,0 +1,111 @@
+"""What a run accumulates while it goes: the log, the metric, the moments that matter.
+
+Used alike by the in-process simulator and by the world broker, so that `sim` and
+`launch` runs are measured and logged the same way.
+"""
+
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.state import STAGE_RECTANGLE, Broadcast
+from world.formation import LatticeFit, fit_lattice, is_formed
+from world.runlog import LogWriter, agents_record, deliveries_record, pose_record
+from world.spatial import Neighbourhoods
+
+
+def consensus_K(shared: list[Broadcast]) -> int | None:
+    """K̄ if every robot holds the same K, else None."""
+    first = shared[0].K
+    return first if all(s.K == first for s in shared) else None
+
+
+@dataclass
+class RunTracker:
+    """Accumulates the measurements of one run and writes its log records.
+
+    Attributes:
+        s1: spacing within a row, m.
+        s2: spacing between rows, m.
+        log: the run log, or None.
+        stride: keep every stride-th pose sample for the trajectory plot.
+    """
+
+    s1: float
+    s2: float
+    log: LogWriter | None
+    stride: int
+    trajectory: list[np.ndarray] = field(default_factory=list)
+    sent: int = 0
+    delivered: int = 0
+    dropped: int = 0
+    disconnected_at: float | None = None
+    stage_two_at: float | None = None
+    time_to_form: float | None = None
+    fit: LatticeFit | None = None
+    formed: bool = False
+    measured_at: int = -1  # sample index of the last measurement
+    centroids: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, centroid)
+
+    def observe(
+        self,
+        k: int,
+        t: float,
+        positions: np.ndarray,
+        shared: list[Broadcast],
+        links: Neighbourhoods | None = None,
+    ) -> None:
+        """Record sample k: ground truth and every robot's variables (and a sync round)."""
+        if self.stage_two_at is None and any(s.stage == STAGE_RECTANGLE for s in shared):
+            self.stage_two_at = t
+        if k % self.stride == 0:
+            self.trajectory.append(positions.copy())
+        if self.log is not None:
+            self.log.write(pose_record(k, t, positions))
+            self.log.write(agents_record(k, t, shared))
+        if links is not None:
+            self.round(k, t, links)
+
+    def round(self, k: int, t: float, links: Neighbourhoods) -> None:
+        """Record one synchronous broadcast round: every link delivered."""
+        self.sent += links.n
+        self.delivered += links.links
+        if self.disconnected_at is None and not links.connected():
+            self.disconnected_at = t
+        if self.log is not None:
+            self.log.write(
+                deliveries_record(k, t, links.senders, links.receivers, [0] * links.links)
+            )
+
+    def measure(
+        self, k: int, t: float, positions: np.ndarray, shared: list[Broadcast]
+    ) -> LatticeFit:
+        """Evaluate Definition 2.1 now, and log it."""
+        agreed = consensus_K(shared)
+        K = (
+            agreed
+            if agreed is not None
+            else collections.Counter(s.K for s in shared).most_common(1)[0][0]
+        )
+        fit = fit_lattice(positions, self.s1, self.s2, min(K, len(shared)))
+        self.fit = fit
+        self.measured_at = k
+        self.centroids = [*self.centroids[-1:], (t, positions.mean(axis=0))]
+        self.formed = is_formed(fit, self.s1, self.s2, agreed)
+        if self.formed and self.time_to_form is None:
+            self.time_to_form = t
+        if self.log is not None:
+            self.log.write(
+                {"kind": "metric", "t": t, "error": fit.error, "K": agreed, "formed": self.formed}
+            )
+        return fit
+
+    def velocity(self) -> list[float]:
+        """The swarm centroid's velocity over the last metric period, m/s."""
+        if len(self.centroids) != 2:
+            return [0.0, 0.0]
+        (t0, c0), (t1, c1) = self.centroids
+        return ((c1 - c0) / (t1 - t0)).tolist() if t1 > t0 else [0.0, 0.0]
