@@ -1,30 +1,64 @@
-"""The neighbour table: what a robot has heard from its neighbours since its last step."""
+"""The neighbour table: which of its neighbours' messages a robot uses at a sample.
+
+A broadcast sent at a neighbour's sample k carries its variables for sample k + 1, the
+position it was at when it sampled and the velocity it then commanded. At its own sample
+at time t a robot uses, from each neighbour, the latest message sent between T/2 and
+3T/2 before t: the one meant for this sample. A message sent less than T/2 ago is meant
+for the next sample (with aligned clocks the neighbours' broadcasts of this very sample
+race with it), and one sent 3T/2 or more ago is of a period that is over: the paper's
+robot has no memory, so a neighbour not heard in the last period is no neighbour now.
+
+The position handed to the law is the neighbour's position at t, carried forward from
+its sample with the velocity it commanded (the world holds that velocity): with
+unsynchronised sampling this is what the paper's p_j(kT) means at the robot's own
+sample. With equal clocks and no delay it is exactly what `sim` passes.
+"""
 
 from __future__ import annotations
+
+import collections
 
 from agents.state import NeighbourMsg
 from agents.wire import neighbour
 from transport.codec import StateMsg
 
+KEEP = 4  # messages kept per neighbour; more than enough for the 3T/2 window
+
 
 class NeighbourTable:
-    """The paper's information pattern: each neighbour's latest message of this period.
+    """The messages heard from each neighbour, chosen per sample by send time.
 
-    Entries are kept from one step of the robot to the next only: a neighbour that was
-    not heard since the last step is not a neighbour now (N_i(k) in the paper).
+    Args:
+        period: the sampling period T, s.
     """
 
-    def __init__(self) -> None:
-        self._latest: dict[int, StateMsg] = {}
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self._heard: dict[int, collections.deque[StateMsg]] = {}
 
     def put(self, msg: StateMsg) -> None:
-        """Keep `msg` as its sender's latest message (a later one replaces it)."""
-        self._latest[msg.id] = msg
+        """Keep `msg` among its sender's latest messages."""
+        heard = self._heard.get(msg.id)
+        if heard is None:
+            heard = self._heard[msg.id] = collections.deque(maxlen=KEEP)
+        heard.append(msg)
+
+    def at(self, t: float) -> list[NeighbourMsg]:
+        """The neighbours for the sample at time t (s), by id; older messages are forgotten."""
+        lo, hi = t - 1.5 * self.period, t - 0.5 * self.period
+        chosen: list[NeighbourMsg] = []
+        for sender in sorted(self._heard):
+            heard = self._heard[sender]
+            while heard and heard[0].t <= lo:
+                heard.popleft()
+            usable = [m for m in heard if m.t <= hi]
+            if usable:
+                chosen.append(neighbour(max(usable, key=lambda m: m.t), at=t))
+            if not heard:
+                del self._heard[sender]
+        return chosen
 
     def take(self) -> list[NeighbourMsg]:
-        """The neighbours heard since the last call, by id; the table is emptied."""
-        latest, self._latest = self._latest, {}
-        return [neighbour(latest[i]) for i in sorted(latest)]
-
-    def __len__(self) -> int:
-        return len(self._latest)
+        """Every neighbour's latest message, by id, and forget them (lockstep rounds)."""
+        heard, self._heard = self._heard, {}
+        return [neighbour(heard[i][-1]) for i in sorted(heard)]

@@ -7,9 +7,9 @@ announces itself with a liveliness token and then runs:
   runs one step of the law and answers with its command;
 - async: its own loop at period T from the world's start time. Each step reads its
   latest pose (carried forward with the velocity the world reported), takes the
-  neighbour table, runs the law, and publishes its command and its broadcast. The
-  broadcast's position is where the robot will be at its next sample (p + V T): what
-  the paper's synchronous neighbours would see at that sample.
+  neighbour table (agents.neighbours: each neighbour's message meant for this sample,
+  its position carried forward to now), runs the law, and publishes its command and its
+  broadcast (the position it sampled, the velocity it commands, its new variables).
 
 Failsafe: no pose for `FAILSAFE_PERIODS` periods, or the world's token gone, and the
 robot commands zero velocity and says so in its own log (``agent-<id>.msgpack``).
@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import math
 import os
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -151,7 +152,7 @@ class Agent:
         self.log = log
         self.keys = Keys(options.run)
         self.state = AgentState.initial(self.id, setup.K, setup.heading, setup.phi)
-        self.table = NeighbourTable()
+        self.table = NeighbourTable(setup.law.T)
         self.rejected = RejectCounter()
         self.pose: PoseMsg | None = None
         self.pose_wall = 0.0  # wall time the pose arrived
@@ -232,6 +233,12 @@ class Agent:
         self._enter_failsafe("world lost")
         asyncio.get_running_loop().call_later(WORLD_GRACE, self._give_up, EXIT_WORLD_LOST)
 
+    def stop(self, reason: str) -> None:
+        """End the robot's run (a signal): stop moving, then leave."""
+        self.log.write({"kind": "stop", "reason": reason})
+        self._halt()
+        self.stopped.set()
+
     def _give_up(self, code: int) -> None:
         self.exit_code = code
         self.stopped.set()
@@ -270,10 +277,14 @@ class Agent:
     def _sim_now(self) -> float:
         return (time.time() - self.wall0) * self.speed if self.wall0 else 0.0
 
-    def _enter_failsafe(self, reason: str) -> None:
+    def _halt(self) -> None:
+        """Command zero velocity."""
         self.command = (0.0, 0.0)
         with contextlib.suppress(Exception):  # the session may be going away
             self._command.put(codec.encode_command(CommandMsg(self.id, 0, 0.0, 0.0)))
+
+    def _enter_failsafe(self, reason: str) -> None:
+        self._halt()
         if self.failsafe != reason:
             self.failsafe = reason
             self.log.write({"kind": "failsafe", "t": self._sim_now(), "wall": time.time(),
@@ -284,7 +295,7 @@ class Agent:
         await _first(self.started, self.stopped)
         if self.stopped.is_set():
             return
-        T, period = self.law.T, self.law.T / self.speed
+        period = self.law.T / self.speed
         k = 0
         scheduled = self.wall0
         while not self.stopped.is_set():
@@ -294,7 +305,7 @@ class Agent:
             now = time.time()
             late = (now - scheduled) * self.speed
             t = (now - self.wall0) * self.speed
-            self._async_step(k, t, now, late, T, period)
+            self._async_step(k, t, now, late, period)
             k += 1
             scheduled += period
             if time.time() > scheduled + period:  # fell more than a period behind: skip
@@ -303,7 +314,7 @@ class Agent:
                 k += missed
 
     def _async_step(
-        self, k: int, t: float, now: float, late: float, T: float, period: float
+        self, k: int, t: float, now: float, late: float, period: float
     ) -> None:
         pose = self.pose
         if pose is None or now - self.pose_wall > FAILSAFE_PERIODS * period:
@@ -318,11 +329,11 @@ class Agent:
         # The last fix carried forward with the velocity the world was applying.
         x = pose.x + pose.vx * max(0.0, t - pose.t)
         y = pose.y + pose.vy * max(0.0, t - pose.t)
-        result = step(self.state, x, y, self.table.take(), self.law)
+        result = step(self.state, x, y, self.table.at(t), self.law)
         self.state = result.state
         self.command = (result.vx, result.vy)
         self._command.put(codec.encode_command(CommandMsg(self.id, k, result.vx, result.vy)))
-        self._publish_state(k, t, x + result.vx * T, y + result.vy * T, late, self.state)
+        self._publish_state(k, t, x, y, late, self.state)
 
     async def watch_parent(self) -> None:
         """Stop if the launcher that started this process is gone."""
@@ -390,6 +401,9 @@ async def run_agent(options: AgentOptions) -> int:
         async with open_bridge(client(*options.connect, timeout=options.setup_timeout)) as bridge:
             setup = await _fetch_setup(bridge, keys, options.robot, options.setup_timeout)
             agent = Agent(options, setup, bridge, log)
+            loop = asyncio.get_running_loop()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, agent.stop, f"signal {sig.name}")
             agent.wire()
             bridge.declare_token(keys.agent_alive(options.robot))
             tasks = [asyncio.ensure_future(agent.watch_parent())]

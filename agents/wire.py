@@ -31,9 +31,18 @@ def shared_from_wire(s: Shared) -> Broadcast:
     )
 
 
-def neighbour(msg: StateMsg) -> NeighbourMsg:
-    """A decoded broadcast as the law's view of that neighbour."""
-    return NeighbourMsg(msg.id, msg.x, msg.y, shared_from_wire(msg.shared))
+def neighbour(msg: StateMsg, at: float | None = None) -> NeighbourMsg:
+    """A decoded broadcast as the law's view of that neighbour.
+
+    Args:
+        msg: the broadcast.
+        at: carry its position forward to this time (s) with its commanded velocity;
+            None takes the position as sent (lockstep, where no time passes).
+    """
+    x, y = msg.x, msg.y
+    if at is not None:
+        x, y = x + msg.vx * (at - msg.t), y + msg.vy * (at - msg.t)
+    return NeighbourMsg(msg.id, x, y, shared_from_wire(msg.shared))
 
 
 LAW_FIELDS = (

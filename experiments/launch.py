@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import math
 import os
 import queue
@@ -55,7 +56,8 @@ READY = "zenform-world ready"  # the world's first line on stdout once it listen
 STOP_DEADLINE = 5.0  # wall s from the stop request until every child is gone
 WORLD_GRACE = 3.0  # of which the world gets this long to write its log and summary
 POLL = 0.25  # wall s between looks at the children and the world's snapshot
-STDERR_NAME = "stderr.log"
+STDERR_NAME = "stderr.log"  # every child's stderr
+LAUNCH_NAME = "launch.json"  # the run's name and endpoint, written at the start
 
 
 class LaunchError(ExperimentError):
@@ -439,6 +441,11 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
     run = run_name(config)
     endpoint = loopback(free_port())
     progress = None if quiet else Progress()
+    # Where the run can be reached while it goes (tools, the fuzz test, a second shell).
+    where = {"run": run, "endpoint": endpoint, "launcher": os.getpid()}
+    rundir.write_atomic(out / LAUNCH_NAME, json.dumps(where, indent=2) + "\n")
+    if not quiet:
+        print(f"run {run} on {endpoint}; run directory {out}", file=sys.stderr)
     with open(out / STDERR_NAME, "ab") as stderr:
         children = Children(stderr)
         world = children.start(
@@ -517,8 +524,6 @@ def _final_summary(
     """The world's summary.json with the process ids (and any failure) added."""
     path = out / rundir.SUMMARY_NAME
     try:
-        import json
-
         summary = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         summary = _summary_from_log(config, out)

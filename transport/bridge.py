@@ -13,6 +13,7 @@ import asyncio
 import collections
 import contextlib
 import functools
+import traceback
 from collections.abc import AsyncIterator, Callable
 
 import zenoh
@@ -21,6 +22,7 @@ from transport.codec import RejectCounter
 from transport.errors import TransportError
 from transport.session import Endpoints, open_session
 
+MAX_REPORTED_ERRORS = 10  # handler tracebacks printed to stderr; the rest are counted
 QUEUE_CAP = 200_000  # items waiting for the loop; beyond this new ones are dropped
 
 OnBytes = Callable[[str, bytes], None]
@@ -59,6 +61,7 @@ class Bridge:
         self._overflow = 0  # written on Zenoh's threads, read on the loop
         self._oversize = 0
         self.rejected = RejectCounter()
+        self.handler_errors = 0
 
     # ------------------------------------------------------------------ Zenoh's side
 
@@ -84,7 +87,12 @@ class Bridge:
             self._wake.clear()
             while queue:
                 item = queue.popleft()
-                item()
+                try:
+                    item()
+                except Exception:  # a bug in one handler must not stop all delivery
+                    self.handler_errors += 1
+                    if self.handler_errors <= MAX_REPORTED_ERRORS:
+                        traceback.print_exc()
             self._collect_drops()
 
     def _collect_drops(self) -> None:

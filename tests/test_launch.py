@@ -1,0 +1,232 @@
+"""The distributed runtime end to end: real processes, real Zenoh sessions on loopback."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from transport.session import free_port, loopback
+from world.runlog import read_log
+
+ROOT = Path(__file__).resolve().parent.parent
+FIG2 = ROOT / "experiments" / "configs" / "paper_fig2.toml"
+ZENFORM = [sys.executable, "-m", "experiments.cli"]
+STOP_DEADLINE = 5.0  # s: every child gone after SIGINT to the launcher
+
+
+def zenform(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [*ZENFORM, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT
+    )
+
+
+def children_of(pid: int) -> dict[int, str]:
+    """The live child processes of `pid` with their command lines, from /proc."""
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()
+        if int(fields[1]) == pid and fields[0] != "Z":
+            found[int(entry.name)] = cmdline
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return state[state.rindex(")") + 2] != "Z"
+
+
+def wait_for(predicate, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def count_kind(path: Path, kind: str) -> int:
+    if not path.exists():
+        return 0
+    return sum(1 for _ in read_log(path).of_kind(kind))
+
+
+def test_lockstep_launch_equals_sim(tmp_path):
+    sim = zenform("sim", str(FIG2), "--out", str(tmp_path / "sim"), "--quiet")
+    assert sim.returncode == 0, sim.stderr
+    ls = zenform(
+        "launch", str(FIG2), "--set", 'run.mode="lockstep"', "--out", str(tmp_path / "ls"),
+        "--quiet",
+    )  # fmt: skip
+    assert ls.returncode == 0, ls.stderr + (tmp_path / "ls" / "stderr.log").read_text()
+
+    a = json.loads((tmp_path / "sim" / "summary.json").read_text())
+    b = json.loads((tmp_path / "ls" / "summary.json").read_text())
+    assert b["mode"] == "lockstep" and b["formed"] and b["rows"] == [6, 6, 2]
+    assert b["steps"] == a["steps"]
+    diff = np.abs(np.array(a["final_positions"]) - np.array(b["final_positions"])).max()
+    assert diff <= 1e-9
+
+    log_a, log_b = (
+        read_log(tmp_path / "sim" / "log.msgpack"),
+        read_log(tmp_path / "ls" / "log.msgpack"),
+    )
+    assert log_b.complete
+    for kind, fields in (
+        ("pose", ("x", "y")),
+        ("agents", ("K", "psi", "phi", "xi", "N", "stage", "anchor", "descending", "calm")),
+    ):
+        ra, rb = list(log_a.of_kind(kind)), list(log_b.of_kind(kind))
+        assert len(ra) == len(rb) > 400
+        for x, y in zip(ra, rb, strict=True):
+            assert x["k"] == y["k"]
+            for f in fields:
+                np.testing.assert_allclose(np.array(y[f], float), np.array(x[f], float), atol=1e-9)
+    # same links delivered in every round
+    da, db = list(log_a.of_kind("deliveries")), list(log_b.of_kind("deliveries"))
+    assert [r["sender"] for r in da] == [r["sender"] for r in db]
+
+    processes = b["processes"]
+    assert isinstance(processes["world"], int) and len(set(processes["agents"])) == 14
+    assert b["exit_codes"] == {"world": 0, "agents": [0] * 14}
+    assert not children_of(os.getpid())  # nothing left behind
+
+
+def start_launch(out: Path, *sets: str) -> subprocess.Popen[str]:
+    args = [*ZENFORM, "launch", str(FIG2), "--out", str(out), "--quiet"]
+    for s in ('run.mode="async"', *sets):
+        args += ["--set", s]
+    return subprocess.Popen(
+        args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def test_sigint_to_the_launcher_stops_every_child_within_5_s(tmp_path):
+    out = tmp_path / "run"
+    launcher = start_launch(out)
+    try:
+        wait_for(lambda: count_kind(out / "log.msgpack", "timing") > 14 * 5, 60, "agents stepping")
+        kids = children_of(launcher.pid)
+        assert len(kids) == 15  # the world and 14 agents
+        launcher.send_signal(signal.SIGINT)
+        sent = time.monotonic()
+        wait_for(lambda: not any(alive(p) for p in kids), STOP_DEADLINE + 1, "children to exit")
+        gone_after = time.monotonic() - sent
+        launcher.wait(10)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    assert gone_after <= STOP_DEADLINE
+    assert launcher.returncode == 130
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stop_reason"] == "interrupted"
+    assert set(summary["processes"]["agents"]) | {summary["processes"]["world"]} == set(kids)
+    log = read_log(out / "log.msgpack")
+    assert log.complete and list(log.of_kind("end"))
+
+
+def test_kill_9_of_the_world_keeps_the_log_and_the_agents_stop(tmp_path):
+    out = tmp_path / "run"
+    launcher = start_launch(out)
+    try:
+        wait_for(lambda: count_kind(out / "log.msgpack", "timing") > 14 * 5, 60, "agents stepping")
+        kids = children_of(launcher.pid)
+        (world,) = [pid for pid, cmd in kids.items() if " world " in cmd]
+        before = count_kind(out / "log.msgpack", "pose")
+        os.kill(world, signal.SIGKILL)
+        _, stderr = launcher.communicate(timeout=30)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    assert launcher.returncode == 1
+    assert "the world" in stderr and "-9" in stderr
+    assert not any(alive(p) for p in kids)
+
+    log = read_log(out / "log.msgpack")
+    poses = list(log.of_kind("pose"))
+    assert len(poses) >= before > 0
+    assert not list(log.of_kind("end"))  # it died: the log stops at that moment
+    summary = json.loads((out / "summary.json").read_text())
+    assert "world" in summary["error"] and summary["exit_codes"]["world"] == -9
+
+    # Every agent noticed the world's token vanish and stopped commanding motion.
+    for robot in range(14):
+        records = list(read_log(out / f"agent-{robot}.msgpack").records)
+        failsafe = [r for r in records if r["kind"] == "failsafe"]
+        assert any(r["reason"] == "world lost" for r in failsafe), (robot, records)
+
+
+def test_world_and_agents_started_separately_over_an_endpoint(tmp_path):
+    """The multi-host recipe of the README, on loopback: three commands, one endpoint."""
+    endpoint = loopback(free_port())
+    out = tmp_path / "run"
+    world = subprocess.Popen(
+        [*ZENFORM, "world", str(FIG2), "--set", 'run.mode="lockstep"', "--listen", endpoint,
+         "--run", "two-hosts", "--out", str(out), "--quiet"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    agents = [
+        subprocess.Popen(
+            [*ZENFORM, "agent", "--run", "two-hosts", "--connect", endpoint, "--id", ids],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        for ids in ("0-6", "7-13")
+    ]
+    try:
+        _, world_err = world.communicate(timeout=180)
+        codes = [a.wait(30) for a in agents]
+    finally:
+        for p in (world, *agents):
+            if p.poll() is None:
+                p.kill()
+    assert world.returncode == 0, world_err
+    assert codes == [0, 0]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["formed"] and summary["rows"] == [6, 6, 2]
+
+
+def test_a_missing_robot_is_named_and_the_run_stops(tmp_path):
+    """A world whose robots never come: the error names them; nothing hangs."""
+    out = tmp_path / "run"
+    result = zenform(
+        "world", str(FIG2), "--set", "run.start_timeout=2.0", "--listen",
+        loopback(free_port()), "--run", "lonely", "--out", str(out), "--quiet",
+        timeout=60,
+    )  # fmt: skip
+    assert result.returncode == 1
+    assert "robots 0, 1, 2" in result.stderr and "did not come up" in result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stop_reason"] == "error"
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["agent", "--run", "x", "--id", "3-1"], "--id"),
+        (["agent", "--run", "a/b", "--id", "1", "--timeout", "1"], "run name"),
+        (["agent", "--run", "x", "--id", "1", "--connect", "localhost"], "endpoint"),
+    ],
+)
+def test_bad_agent_arguments_exit_2_with_one_line(args, message):
+    result = zenform(*args, timeout=30)
+    assert result.returncode == 2
+    assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1

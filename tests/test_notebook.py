@@ -1,0 +1,158 @@
+"""experiments/analysis.ipynb runs top to bottom, headless, on fresh runs of every mode.
+
+The kernel is the `python3` kernel of the interpreter running the tests (ipykernel is
+installed beside it), started with ZENFORM_RUN (and ZENFORM_SWEEP) in its environment.
+The runs made by `zenform launch` (lockstep; async with faults) take a minute or so of
+wall time between them: they run when ZENFORM_LAUNCH_TESTS=1 is set and `launch` exists.
+"""
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import nbformat
+import pytest
+from fakeruns import faulty_async_copy
+from nbclient import NotebookClient
+
+from experiments.config import load_config
+from experiments.simulate import run_sim
+
+ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOK = ROOT / "experiments" / "analysis.ipynb"
+FIG2 = ROOT / "experiments" / "configs" / "paper_fig2.toml"
+CELL_TIMEOUT = 120  # s per cell; a guard, not a wait
+LAUNCH_TIMEOUT = 600  # s
+_SCRIPT = Path(sys.executable).with_name("zenform")
+ZENFORM = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "experiments.cli"]
+ASYNC_FAULTY = [
+    "run.mode=async",
+    "run.duration=10",
+    "faults.loss=0.1",
+    "faults.delay=0.02",
+    "faults.jitter=0.01",
+    "clocks.skew=0.05",
+    "clocks.jitter=0.1",
+    "clocks.phase=random",
+]
+
+
+def _execute(run_dir: Path, cwd: Path, sweep_dir: Path | None = None) -> nbformat.NotebookNode:
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    env = {"ZENFORM_RUN": str(run_dir)}
+    if sweep_dir is not None:
+        env["ZENFORM_SWEEP"] = str(sweep_dir)
+    saved = {key: os.environ.get(key) for key in ("ZENFORM_RUN", "ZENFORM_SWEEP")}
+    os.environ.pop("ZENFORM_SWEEP", None)
+    os.environ.update(env)  # the kernel inherits the environment when it starts
+    try:
+        client = NotebookClient(
+            nb,
+            kernel_name="python3",
+            timeout=CELL_TIMEOUT,
+            resources={"metadata": {"path": str(cwd)}},
+        )
+        client.execute()
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+    return nb
+
+
+def _check(nb: nbformat.NotebookNode, figures_expected: bool = True) -> None:
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    for cell in code:
+        errors = [o for o in cell.outputs if o.output_type == "error"]
+        assert not errors, f"{cell.source!r}: {errors}"
+    figure_cells = [c for c in code if "figure" in c.metadata.get("tags", [])]
+    assert len(figure_cells) >= 5
+    for cell in figure_cells:
+        images = [o for o in cell.outputs if "image/png" in o.get("data", {})]
+        assert images, f"no image from {cell.source!r}"
+
+
+def _sweep_cell(nb: nbformat.NotebookNode) -> nbformat.NotebookNode:
+    (cell,) = [c for c in nb.cells if "sweep" in c.metadata.get("tags", [])]
+    return cell
+
+
+@pytest.fixture(scope="module")
+def fig2(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("fig2") / "run"
+    run_sim(load_config(FIG2), out)
+    return out
+
+
+def test_the_committed_notebook_has_no_outputs() -> None:
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    nbformat.validate(nb)
+    for cell in nb.cells:
+        if cell.cell_type == "code":
+            assert cell.outputs == [] and cell.execution_count is None
+
+
+def test_the_notebook_runs_on_a_sim_run(fig2: Path, tmp_path: Path) -> None:
+    nb = _execute(fig2, tmp_path)
+    _check(nb)
+    setup = next(c for c in nb.cells if "setup" in c.metadata.get("tags", []))
+    overview = "".join(o["data"].get("text/markdown", "") for o in setup.outputs)
+    assert "6, 6, 2" in overview and "the log is complete" in overview
+    sweep = _sweep_cell(nb)
+    assert "no sweep" in "".join(o.get("text", "") for o in sweep.outputs)
+
+
+def test_the_notebook_runs_on_a_faulty_async_run_and_a_sweep(fig2: Path, tmp_path: Path) -> None:
+    run_dir = faulty_async_copy(fig2, tmp_path / "async")
+    sweep_dir = tmp_path / "sweep"
+    sweep_dir.mkdir()
+    losses = [0.0] * 4 + [0.1] * 4 + [0.2] * 4
+    cases = [
+        {
+            "case": i,
+            "faults": {"loss": loss},
+            "formed": bool(i % 4) or loss == 0.0,
+            "time_to_form": 40.0 + i,
+        }
+        for i, loss in enumerate(losses)
+    ]
+    (sweep_dir / "results.jsonl").write_text("\n".join(json.dumps(c) for c in cases))
+    nb = _execute(run_dir, tmp_path, sweep_dir)
+    _check(nb)
+    sweep = _sweep_cell(nb)
+    assert any("image/png" in o.get("data", {}) for o in sweep.outputs)
+
+
+def _launch_available() -> bool:
+    return importlib.util.find_spec("experiments.launch") is not None
+
+
+launch_tests = pytest.mark.skipif(
+    os.environ.get("ZENFORM_LAUNCH_TESTS") != "1" or not _launch_available(),
+    reason="runs over Zenoh take a minute: set ZENFORM_LAUNCH_TESTS=1 (needs `zenform launch`)",
+)
+
+
+@launch_tests
+@pytest.mark.parametrize(
+    "mode, overrides",
+    [("lockstep", ["run.duration=20"]), ("async", ASYNC_FAULTY)],
+    ids=["lockstep", "async-faulty"],
+)
+def test_the_notebook_runs_on_a_launch_run(mode: str, overrides: list[str], tmp_path: Path) -> None:
+    out = tmp_path / mode
+    sets = [arg for o in overrides for arg in ("--set", o)]
+    done = subprocess.run(
+        [*ZENFORM, "launch", str(FIG2), "--out", str(out), "--quiet", *sets],
+        capture_output=True,
+        text=True,
+        timeout=LAUNCH_TIMEOUT,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    nb = _execute(out, tmp_path)
+    _check(nb)
