@@ -128,8 +128,6 @@ def run_world(
         if progress is not None:
             progress.close()
     tracker = result.tracker
-    if tracker.fit is None:
-        tracker.measure(result.steps, result.t, result.positions, result.shared)
     summary = summarise(
         config,
         config.run.mode,
@@ -160,7 +158,8 @@ def _plot(
 ) -> None:
     rows = "-".join(str(r) for r in summary["rows"])
     title = (
-        f"{config.name} ({summary['mode']}): n = {config.swarm.n}, K̄ = {summary['K']}, rows {rows}, "
+        f"{config.name} ({summary['mode']}): n = {config.swarm.n}, K̄ = {summary['K']}, "
+        f"rows {rows}, "
         f"{'formed' if summary['formed'] else 'not formed'}, t = {summary['final_time']:.1f} s"
     )
     plot_trajectories(
@@ -387,7 +386,8 @@ async def _monitor(launch: _Launch) -> str:
                     return dead
                 if time.monotonic() > deadline:
                     missing = sorted(set(range(n)) - alive)
-                    launch.failure = f"robots {', '.join(map(str, missing))} did not come up within {timeout:g} s"
+                    ids = ", ".join(map(str, missing))
+                    launch.failure = f"robots {ids} did not come up within {timeout:g} s"
                     return "error"
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(everyone.wait(), POLL)
@@ -463,7 +463,7 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
                 "--run",
                 run,
                 "--quiet",
-            ],  # fmt: skip
+            ],
             stdout=subprocess.PIPE,
         )
         reason = "error"

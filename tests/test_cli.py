@@ -235,7 +235,8 @@ def test_fig2_writes_the_run_directory(good_runs: dict[str, Run]) -> None:
     assert all(type(v) is int and v >= 0 for v in messages.values())
     assert messages["sent"] == 14 * summary["steps"]  # one broadcast per robot per step
     assert messages["delivered"] > 0
-    assert messages["dropped"] == 0 and messages["rejected"] == {} and messages["rejected_total"] == 0
+    assert messages["dropped"] == 0
+    assert messages["rejected"] == {} and messages["rejected_total"] == 0
 
     p = original.params
     assert summary["params"] == {

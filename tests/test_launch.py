@@ -188,7 +188,7 @@ def test_world_and_agents_started_separately_over_an_endpoint(tmp_path):
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
-        )  # fmt: skip
+        )
         for ids in ("0-6", "7-13")
     ]
     try:

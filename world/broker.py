@@ -632,6 +632,8 @@ class Broker:
     # ------------------------------------------------------------------ end
 
     def _finish_log(self, reason: str) -> None:
+        if self.tracker.fit is None:  # ended before the first metric period: measure once
+            self.tracker.measure(self.k, self.t, self.positions, self.shared)
         if self.log is None:
             return
         self.log.write(pose_record(self.k, self.t, self.positions))
