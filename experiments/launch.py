@@ -139,6 +139,7 @@ def run_world(
         result.reason,
         result.rejected,
     )
+    summary["wall_seconds"] = result.wall_seconds
     if result.error is not None:
         summary["error"] = result.error
     rundir.write_summary(out, summary)

@@ -230,3 +230,30 @@ def test_bad_agent_arguments_exit_2_with_one_line(args, message):
     result = zenform(*args, timeout=30)
     assert result.returncode == 2
     assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_bad_input_on_every_key_is_counted_and_the_swarm_still_forms(tmp_path):
+    out = tmp_path / "run"
+    launcher = start_launch(out, "run.duration=150.0")
+    try:
+        wait_for(lambda: count_kind(out / "log.msgpack", "timing") > 14 * 3, 60, "agents stepping")
+        where = json.loads((out / "launch.json").read_text())
+        fuzzer = subprocess.run(
+            [sys.executable, str(ROOT / "tests" / "fuzzer.py"), where["endpoint"], where["run"],
+             "14"],
+            cwd=ROOT, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert fuzzer.returncode == 0, fuzzer.stderr
+        assert int(fuzzer.stdout) > 500
+        _, stderr = launcher.communicate(timeout=240)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    assert launcher.returncode == 0, stderr + (out / "stderr.log").read_text()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["exit_codes"] == {"world": 0, "agents": [0] * 14}  # everyone stayed up
+    assert summary["formed"] and summary["rows"] == [6, 6, 2]
+    rejected = summary["messages"]["rejected"]
+    for reason in ("malformed", "type", "nonfinite", "range", "oversize", "schema",
+                   "id_mismatch", "unknown_id"):  # fmt: skip
+        assert rejected.get(reason, 0) > 0, (reason, rejected)

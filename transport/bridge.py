@@ -23,6 +23,7 @@ from transport.errors import TransportError
 from transport.session import Endpoints, open_session
 
 MAX_REPORTED_ERRORS = 10  # handler tracebacks printed to stderr; the rest are counted
+FAIR_SHARE = 256  # items run before the pump yields to the loop's other tasks
 QUEUE_CAP = 200_000  # items waiting for the loop; beyond this new ones are dropped
 
 OnBytes = Callable[[str, bytes], None]
@@ -85,7 +86,13 @@ class Bridge:
         while True:
             await self._wake.wait()
             self._wake.clear()
+            done = 0
             while queue:
+                if done == FAIR_SHARE:  # under a flood, let the loop's other tasks run too
+                    done = 0
+                    await asyncio.sleep(0)
+                    continue
+                done += 1
                 item = queue.popleft()
                 try:
                     item()

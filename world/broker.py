@@ -104,6 +104,7 @@ class BrokerResult:
         reason: why it ended (``duration``, ``formed``, ``interrupted``, ``error``).
         rejected: messages rejected by every process, by reason.
         error: what went wrong, if reason is ``error``.
+        wall_seconds: wall time of the run proper (after every robot came up), s.
     """
 
     steps: int
@@ -114,6 +115,7 @@ class BrokerResult:
     reason: str
     rejected: dict[str, int]
     error: str | None = None
+    wall_seconds: float = 0.0
 
 
 @dataclass
@@ -175,6 +177,7 @@ class Broker:
         self.k = 0
         self.t = 0.0
         self.error: BrokerError | None = None
+        self.wall_seconds = 0.0  # wall time from the start of stepping to the end
         self._stop = asyncio.Event()
         self._stop_reason = "interrupted"
         self._everyone = asyncio.Event()
@@ -193,6 +196,7 @@ class Broker:
         self._flush_scheduled = False
         self._decisions: dict[str, list[Any]] = _empty_decisions()
         self._last_step_t: dict[int, float] = {}
+        self._latest: dict[int, codec.Shared] = {}
         self._logged_rejections: dict[str, int] = {}
 
     # ------------------------------------------------------------------ public
@@ -219,10 +223,12 @@ class Broker:
                 control = bridge.publisher(self.keys.control, drop=False)
                 try:
                     await self._wait_for_everyone()
+                    started = time.perf_counter()
                     if self.s.mode == "lockstep":
                         reason = await self._lockstep()
                     else:
                         reason = await self._async(control)
+                    self.wall_seconds = time.perf_counter() - started
                 except BrokerError as exc:
                     self.error = exc
                     reason = "error"
@@ -241,6 +247,7 @@ class Broker:
             reason=reason,
             rejected=self.all_rejected(),
             error=str(self.error) if self.error is not None else None,
+            wall_seconds=self.wall_seconds,
         )
 
     def all_rejected(self) -> dict[str, int]:
@@ -500,7 +507,7 @@ class Broker:
         t = self._now()
         self._advance_to(t)
         i = msg.id
-        self.shared[i] = shared_from_wire(msg.shared)
+        self._latest[i] = msg.shared  # turned into a Broadcast when a sample needs it
         self._timing(msg, t)
         self.tracker.sent += 1
         d = self.positions - self.positions[i]
@@ -589,9 +596,11 @@ class Broker:
                 next_sample += 1
                 self.k = next_sample - 1
             if now >= s.duration:
+                self._take_latest()
                 self.tracker.measure(self.k, now, self.positions, self.shared)
                 return "duration"
             if self._stop.is_set():
+                self._take_latest()
                 self.tracker.measure(self.k, now, self.positions, self.shared)
                 return self._stop_reason
             if self.status is not None and time.monotonic() - last_status >= STATUS_PERIOD:
@@ -610,8 +619,15 @@ class Broker:
             (x, y), (vx, vy) = self.positions[i].tolist(), v[i].tolist()
             self._poses[i].put(codec.encode_pose(PoseMsg(i, self.k, t, x, y, vx, vy)))
 
+    def _take_latest(self) -> None:
+        """Bring every robot's variables up to its latest broadcast."""
+        for i, shared in self._latest.items():
+            self.shared[i] = shared_from_wire(shared)
+        self._latest.clear()
+
     def _sample(self, k: int, t: float) -> None:
         """Log one period: ground truth, latest variables, the period's decisions."""
+        self._take_latest()
         self.tracker.observe(k, t, self.positions, self.shared)
         if self.log is None:
             return

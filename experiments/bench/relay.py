@@ -1,0 +1,226 @@
+"""Relay throughput: deliveries/s through the world broker against raw Zenoh pub -> sub.
+
+What it measures, in one run, on loopback, each party a process of its own:
+
+* raw: two processes. A sender (a Zenoh client) publishes N broadcast-sized payloads as
+  fast as Zenoh takes them to a receiver that is itself the hub (a router session, as
+  the world is) and counts them through the same asyncio bridge the agents use.
+  Messages/s at the receiver.
+* broker: three processes. The same sender and receiver, both clients, as robots 0
+  and 1 of an async run (1 m apart, r = 3 m) of the real world broker (`zenform world`, log on). The sender publishes N
+  valid broadcasts on its key; the broker decodes each, checks the range, logs its
+  delivery decision and forwards it in the receiver's delivery batch. Deliveries/s at
+  the receiver.
+
+Rates are counted between the receiver's first and last message. The senders use BLOCK
+congestion control; the broker forwards with DROP, as it does in every async run, so
+under overload some deliveries are dropped: the script prints how many, and the rate
+counts only what arrived. The
+ratio broker/raw is printed against the target >= 0.5.
+
+Run: `.venv/bin/python experiments/bench/relay.py [--messages N] [--repeats R]`.
+A benchmark, not a test: it prints its figures and exits 0 either way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from transport import codec
+from transport.bridge import open_bridge
+from transport.codec import StateMsg
+from transport.keys import Keys
+from transport.session import client, free_port, hub, loopback
+
+ROOT = Path(__file__).resolve().parents[2]
+RAW_KEY = "bench/raw"
+RUN = "relay-bench"
+SHARED = (2, 0.3, 1.2, 1, 0, 1, False, False, False, 0, (1.5, 0.0, 2), None)
+TIMEOUT = 120.0  # s for any one party
+IDLE = 2.0  # s without a message after which the receiver stops counting
+
+
+def broadcast(seq: int) -> bytes:
+    """A valid broadcast of robot 0 (about the size of a real one)."""
+    return codec.encode_state(StateMsg(0, seq, seq * 1e-4, 0.0, 0.0, 0.1, 0.0, SHARED))
+
+
+# --------------------------------------------------------------------------- roles
+
+
+async def role_receive(endpoint: str, mode: str, expected: int) -> None:
+    """Count what arrives (raw messages, or the deliveries in the broker's batches)."""
+    keys = Keys(RUN)
+    times: list[float] = []
+    last = [0.0]  # time of the latest message
+    count = 0
+    done = asyncio.Event()
+
+    def on_raw(_key: str, _data: bytes) -> None:
+        nonlocal count
+        count += 1
+        if count == 1:
+            times.append(time.perf_counter())
+        last[0] = time.perf_counter()
+        if count >= expected:
+            done.set()
+
+    def on_delivery(key: str, data: bytes) -> None:
+        nonlocal count
+        batch = codec.decode_delivery(data, 1, 2)
+        for sender, payload in batch.messages:
+            codec.decode_state(payload, sender, 2)  # the receiving agent decodes each
+        if count == 0:
+            times.append(time.perf_counter())
+        count += len(batch.messages)
+        last[0] = time.perf_counter()
+        if count >= expected:
+            done.set()
+
+    endpoints = hub(endpoint) if mode == "raw" else client(endpoint)
+    async with open_bridge(endpoints) as bridge:
+        if mode == "raw":
+            bridge.subscribe(RAW_KEY, on_raw, codec.MAX_STATE_BYTES)
+        else:
+            bridge.subscribe(keys.deliveries(1), on_delivery, codec.MAX_DELIVERY_BYTES)
+            bridge.subscribe(keys.pose(1), lambda _k, _d: None, codec.MAX_SMALL_BYTES)
+            bridge.declare_token(keys.agent_alive(1))
+        print("ready", flush=True)
+        deadline = time.monotonic() + TIMEOUT
+        seen = -1
+        while not done.is_set() and time.monotonic() < deadline:
+            if count and count == seen:  # nothing new for IDLE seconds: the rest was dropped
+                break
+            seen = count
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(done.wait(), IDLE)
+    elapsed = last[0] - times[0] if times else float("nan")
+    print(json.dumps({"count": count, "seconds": elapsed}), flush=True)
+
+
+async def role_send(endpoint: str, mode: str, messages: int) -> None:
+    """Publish `messages` broadcasts of robot 0 as fast as Zenoh takes them."""
+    keys = Keys(RUN)
+    payloads = [broadcast(seq) for seq in range(messages)]
+    async with open_bridge(client(endpoint)) as bridge:
+        if mode == "raw":
+            pub = bridge.publisher(RAW_KEY, drop=False)
+        else:
+            started = asyncio.Event()
+            bridge.subscribe(keys.control, lambda _k, _d: started.set(), codec.MAX_SMALL_BYTES)
+            bridge.subscribe(keys.pose(0), lambda _k, _d: None, codec.MAX_SMALL_BYTES)
+            bridge.declare_token(keys.agent_alive(0))
+            await asyncio.wait_for(started.wait(), TIMEOUT)
+            pub = bridge.publisher(keys.broadcast(0), drop=False)
+        for i, payload in enumerate(payloads):
+            pub.put(payload)
+            if i % 256 == 0:
+                await asyncio.sleep(0)  # let the bridge run, as an agent's loop would
+        print("sent", flush=True)
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def _spawn(*args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, __file__, *args],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+
+
+def _await_line(p: subprocess.Popen[str], want: str) -> None:
+    line = p.stdout.readline() if p.stdout else ""
+    if not line.startswith(want):
+        raise RuntimeError(f"expected {want!r} from a bench process, got {line!r}")
+
+
+def measure(mode: str, messages: int, workdir: Path) -> float:
+    """Messages (raw) or deliveries (broker) per second at the receiver."""
+    endpoint = loopback(free_port())
+    server = None
+    if mode == "broker":
+        config = workdir / "relay.toml"
+        config.write_text(
+            'name = "relay"\nseed = 1\n[swarm]\nn = 2\nK0 = [2, 2]\n'
+            "positions = [[0.0, 0.0], [1.0, 0.0]]\n[params]\nr = 3.0\n"
+            '[run]\nmode = "async"\nduration = 3600.0\nstop_when_formed = false\n'
+            "metric_period = 1.0\n"
+        )
+        server = subprocess.Popen(
+            [sys.executable, "-m", "experiments.cli", "world", str(config), "--listen",
+             endpoint, "--run", RUN, "--out", str(workdir / "run"), "--quiet"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True, cwd=ROOT,
+        )  # fmt: skip
+        _await_line(server, "zenform-world ready")
+    receiver = _spawn("--role", "receive", "--endpoint", endpoint, "--mode", mode,
+                      "--messages", str(messages))  # fmt: skip
+    _await_line(receiver, "ready")
+    sender = _spawn("--role", "send", "--endpoint", endpoint, "--mode", mode,
+                    "--messages", str(messages))  # fmt: skip
+    try:
+        out, _ = receiver.communicate(timeout=TIMEOUT + 10)
+        sender.communicate(timeout=TIMEOUT)
+    finally:
+        for p in (sender, receiver):
+            if p.poll() is None:
+                p.kill()
+        if server is not None:
+            server.terminate()
+            server.communicate(timeout=10)
+    result = json.loads(out.strip().splitlines()[-1])
+    if result["count"] < messages:
+        lost = 1 - result["count"] / messages
+        print(f"  {mode}: {result['count']} of {messages} arrived ({lost:.1%} dropped under load)")
+    return result["count"] / result["seconds"]
+
+
+def main(messages: int, repeats: int) -> None:
+    """Measure both paths `repeats` times, alternating, and print the medians and ratio."""
+    raw, broker = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(repeats):
+            raw.append(measure("raw", messages, Path(tmp)))
+            broker.append(measure("broker", messages, Path(tmp)))
+            print(
+                f"repeat {r + 1}: raw {raw[-1]:9.0f} msg/s   "
+                f"broker {broker[-1]:9.0f} deliveries/s"
+            )
+    raw_m, broker_m = statistics.median(raw), statistics.median(broker)
+    ratio = broker_m / raw_m
+    print(f"raw Zenoh pub -> sub     : {raw_m:9.0f} messages/s (median of {repeats})")
+    print(f"through the world broker : {broker_m:9.0f} deliveries/s (median of {repeats})")
+    verdict = "met" if ratio >= 0.5 else "NOT met"
+    print(f"ratio broker / raw       : {ratio:.2f}  (target >= 0.5: {verdict})")
+
+
+def _cli() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--role", choices=("receive", "send"))
+    parser.add_argument("--endpoint")
+    parser.add_argument("--mode", choices=("raw", "broker"))
+    parser.add_argument("--messages", type=int, default=50_000)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    if args.role == "receive":
+        asyncio.run(role_receive(args.endpoint, args.mode, args.messages))
+    elif args.role == "send":
+        asyncio.run(role_send(args.endpoint, args.mode, args.messages))
+    else:
+        main(args.messages, args.repeats)
+
+
+if __name__ == "__main__":
+    _cli()

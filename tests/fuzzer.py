@@ -1,0 +1,72 @@
+"""Publish bad payloads onto every key a run's world and agents subscribe to.
+
+Run as a process of its own (a real Zenoh client of the world):
+    python tests/fuzzer.py ENDPOINT RUN N
+It prints how many payloads it published. Used by tests/test_fuzz.py.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import random
+import sys
+
+import msgpack
+
+from transport import codec
+from transport.bridge import open_bridge
+from transport.keys import Keys
+from transport.session import client
+
+BIG = 10 * 1024 * 1024  # bytes
+
+
+def payloads(robot: int, rng: random.Random) -> list[bytes]:
+    """Bad payloads for robot `robot`'s keys: each fails decoding for a known reason."""
+    pose = {"v": 1, "id": robot, "k": 1, "t": 0.1, "x": 0.0, "y": 0.0}
+    good = msgpack.packb(pose)
+    return [
+        b"",  # malformed
+        bytes(rng.getrandbits(8) for _ in range(64)),  # random bytes
+        good[: len(good) // 2],  # truncated msgpack
+        msgpack.packb({**pose, "x": "zero", "seq": [], "s": {}, "cmd": 3, "m": 5}),  # types
+        msgpack.packb({**pose, "x": math.nan, "vx": math.nan, "seq": 1, "t": math.inf}),
+        msgpack.packb({**pose, "id": (robot + 1) % 14}),  # another robot's id
+        msgpack.packb({**pose, "v": 99}),  # unknown schema version
+        msgpack.packb([1, 2, 3]),  # not a map
+        msgpack.packb({**pose, "k": -5, "seq": -5, "cmd": "explode"}),  # out of range
+    ]
+
+
+async def fuzz(endpoint: str, run: str, n: int) -> int:
+    keys = Keys(run)
+    rng = random.Random(5)
+    sent = 0
+    async with open_bridge(client(endpoint, timeout=10)) as bridge:
+        targets = [keys.control]
+        for robot in range(n):
+            targets += [keys.broadcast(robot), keys.command(robot), keys.pose(robot),
+                        keys.deliveries(robot)]  # fmt: skip
+        targets += [keys.broadcast(99), keys.command(99)]  # a robot the run does not have
+        publishers = {key: bridge.publisher(key, drop=False) for key in targets}
+        for key, pub in publishers.items():
+            robot = int(key.split("/")[3]) if "/agent/" in key or "/world/" in key else 0
+            for payload in payloads(robot, rng):
+                pub.put(payload)
+                sent += 1
+        # A delivery batch whose inner payloads are bad, and 10 MB payloads on some keys.
+        bad_inner = codec.encode_delivery(2, 0, 0.0, [(3, b"\xc1"), (4, b"")])
+        publishers[keys.deliveries(2)].put(bad_inner)
+        sent += 1
+        for key in (keys.control, keys.broadcast(0), keys.command(1), keys.pose(2),
+                    keys.deliveries(3)):  # fmt: skip
+            publishers[key].put(b"\x00" * BIG)
+            sent += 1
+            await asyncio.sleep(0)  # let the session breathe between big payloads
+    return sent
+
+
+if __name__ == "__main__":
+    endpoint, run, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    print(asyncio.run(fuzz(endpoint, run, n)))
