@@ -8,9 +8,9 @@ What it measures, in one run, on loopback, each party a process of its own:
   Messages/s at the receiver.
 * broker: three processes. The same sender and receiver, both clients, as robots 0
   and 1 of an async run (1 m apart, r = 3 m) of the real world broker (`zenform
-  world`, log on). The sender publishes N valid broadcasts on its key; the broker decodes each, checks the range, logs its
-  delivery decision and forwards it in the receiver's delivery batch. Deliveries/s at
-  the receiver.
+  world`, log on). The sender publishes N valid broadcasts on its key; the broker
+  decodes each, checks the range, logs its delivery decision and forwards it in the
+  receiver's delivery batch. Deliveries/s at the receiver.
 
 Rates are counted between the receiver's first and last message. The senders use BLOCK
 congestion control; the broker forwards with DROP, as it does in every async run, so
