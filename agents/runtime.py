@@ -86,6 +86,7 @@ class Setup:
     K: int
     heading: float
     phi: float
+    phase: float = 0.0  # s of simulated time of its first sample, in [0, T)
 
 
 def parse_setup(data: bytes, robot: int) -> Setup:
@@ -110,7 +111,15 @@ def parse_setup(data: bytes, robot: int) -> Setup:
         K=codec.integer(obj, "K", 1, n),
         heading=codec.number(obj, "heading", 1e3),
         phi=codec.number(obj, "phi", 1e3),
+        phase=_phase(obj, values["T"]),
     )
+
+
+def _phase(obj: dict[str, Any], T: float) -> float:
+    phase = codec.number(obj, "phase", 1e6) if "phase" in obj else 0.0
+    if not 0.0 <= phase < T:
+        raise Rejected("range", f"phase {phase} not in [0, T)")
+    return phase
 
 
 class AgentLog:
@@ -297,7 +306,7 @@ class Agent:
             return
         period = self.law.T / self.speed
         k = 0
-        scheduled = self.wall0
+        scheduled = self.wall0 + self.setup.phase / self.speed
         while not self.stopped.is_set():
             await _sleep_until(scheduled, self.stopped)
             if self.stopped.is_set():

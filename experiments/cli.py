@@ -87,7 +87,7 @@ def world(args: argparse.Namespace) -> int:
 
 def agent(args: argparse.Namespace) -> int:
     """Run robots as agents of a world reached through Zenoh endpoints."""
-    from experiments.launch import parse_ids, run_agents
+    from experiments.fleet import parse_ids, run_agents
 
     if args.timeout <= 0:
         raise ExperimentError(f"--timeout {args.timeout}: expected > 0 seconds")

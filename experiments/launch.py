@@ -26,19 +26,27 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
-from agents.runtime import AgentError, AgentOptions, run_agent
 from experiments import rundir
 from experiments.config import Config
 from experiments.errors import ExperimentError
+from experiments.fleet import (
+    STOP_DEADLINE,
+    Child,
+    Children,
+    agent_argv,
+    read_lines,
+    wait_until,
+)
 from experiments.plots import plot_trajectories
 from experiments.progress import Progress
 from experiments.simulate import (
     FINAL_TOLERANCE,
     MAX_TRAJECTORY_FLOATS,
+    check_sim_supported,
     initial_conditions,
     law_params,
     params_dict,
@@ -46,15 +54,13 @@ from experiments.simulate import (
 )
 from transport import codec
 from transport.bridge import open_bridge
-from transport.errors import TransportError
 from transport.keys import Keys, robot_of
 from transport.session import client, free_port, loopback
 from world.broker import Broker, BrokerSettings
 from world.runlog import LOG_NAME, read_log
+from world.seeds import CLOCK_PHASES, stream
 
 READY = "zenform-world ready"  # the world's first line on stdout once it listens
-STOP_DEADLINE = 5.0  # wall s from the stop request until every child is gone
-WORLD_GRACE = 3.0  # of which the world gets this long to write its log and summary
 POLL = 0.25  # wall s between looks at the children and the world's snapshot
 STDERR_NAME = "stderr.log"  # every child's stderr
 LAUNCH_NAME = "launch.json"  # the run's name and endpoint, written at the start
@@ -70,8 +76,13 @@ class LaunchError(ExperimentError):
 def broker_settings(
     config: Config, run: str, listen: Sequence[str], out: Path | None
 ) -> BrokerSettings:
-    """The broker's settings for `config`."""
+    """The broker's settings for `config` (a ConfigError for what launch cannot run)."""
+    check_sim_supported(config, phase=True)  # faults and skew come with the faults issue
     law = law_params(config)
+    n = config.swarm.n
+    phases = np.zeros(n)
+    if config.clocks.phase == "random":
+        phases = stream(config.seed, CLOCK_PHASES).random(n)
     steps = max(1, math.ceil(config.run.duration / law.T))
     return BrokerSettings(
         run=run,
@@ -89,7 +100,8 @@ def broker_settings(
         start_timeout=config.run.start_timeout,
         listen=tuple(listen),
         log_path=out / LOG_NAME if out is not None else None,
-        stride=max(1, steps * config.swarm.n * 2 // MAX_TRAJECTORY_FLOATS),
+        stride=max(1, steps * n * 2 // MAX_TRAJECTORY_FLOATS),
+        phases=tuple(float(f) * law.T for f in phases),
     )
 
 
@@ -169,152 +181,6 @@ def _plot(
         title,
         sites=sites if summary["formed"] else None,
     )
-
-
-# --------------------------------------------------------------------------- the agents
-
-
-def run_agents(
-    ids: Sequence[int],
-    run: str,
-    connect: Sequence[str],
-    log_dir: Path | None,
-    parent_pid: int | None,
-    timeout: float,
-) -> int:
-    """Run robots `ids`: in this process for one id, else one child process per id."""
-    if len(ids) == 1:
-        options = AgentOptions(ids[0], run, tuple(connect), log_dir, parent_pid, timeout)
-        try:
-            return asyncio.run(run_agent(options))
-        except (AgentError, TransportError) as exc:
-            raise ExperimentError(str(exc)) from exc
-    children = Children(None)
-    code = 0
-    try:
-        for i in ids:
-            argv = _agent_argv(i, run, connect, log_dir, os.getpid(), timeout)
-            children.start(f"robot {i}", argv)
-        while children.running():
-            children.wait_any(1.0)
-        for child in children.all:
-            code = code or (child.process.returncode or 0)
-    except KeyboardInterrupt:
-        code = 130
-    finally:
-        children.stop_all(STOP_DEADLINE)
-    return code
-
-
-def _agent_argv(
-    robot: int,
-    run: str,
-    connect: Sequence[str],
-    log_dir: Path | None,
-    parent_pid: int,
-    timeout: float,
-) -> list[str]:
-    argv = [sys.executable, "-m", "experiments.cli", "agent", "--run", run, "--id", str(robot)]
-    for endpoint in connect:
-        argv += ["--connect", endpoint]
-    if log_dir is not None:
-        argv += ["--log-dir", str(log_dir)]
-    return [*argv, "--parent-pid", str(parent_pid), "--timeout", str(timeout)]
-
-
-def parse_ids(texts: Sequence[str]) -> list[int]:
-    """Robot ids from ``--id`` values: ``3``, ``0-6`` or ``1,4,5``."""
-    ids: list[int] = []
-    for text in texts:
-        for part in text.split(","):
-            m = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
-            if m is None:
-                raise ExperimentError(f"--id {text!r}: expected e.g. 3, 0-6 or 1,4,5")
-            lo, hi = int(m[1]), int(m[2] if m[2] is not None else m[1])
-            if hi < lo:
-                raise ExperimentError(f"--id {text!r}: {hi} < {lo}")
-            ids.extend(range(lo, hi + 1))
-    if len(set(ids)) != len(ids):
-        raise ExperimentError("--id: an id is given twice")
-    return ids
-
-
-# --------------------------------------------------------------------------- children
-
-
-@dataclass
-class Child:
-    """A started process and what it is."""
-
-    name: str
-    process: subprocess.Popen[bytes]
-    expected_exit: bool = False
-
-
-@dataclass
-class Children:
-    """The processes a launcher started; all of them go in `stop_all`."""
-
-    stderr: IO[bytes] | None
-    all: list[Child] = field(default_factory=list)
-
-    def start(self, name: str, argv: list[str], stdout: int | None = None) -> Child:
-        """Spawn a process (fork+exec, before this process opens any Zenoh session)."""
-        process = subprocess.Popen(
-            argv,
-            stdout=stdout if stdout is not None else subprocess.DEVNULL,
-            stderr=self.stderr,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,  # Ctrl-C reaches the launcher only; it stops them in order
-        )
-        child = Child(name, process)
-        self.all.append(child)
-        return child
-
-    def running(self) -> list[Child]:
-        """The children still running."""
-        return [c for c in self.all if c.process.poll() is None]
-
-    def wait_any(self, timeout: float) -> None:
-        """Return when any child exits or after `timeout` seconds."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if any(c.process.poll() is not None for c in self.all if not c.expected_exit):
-                return
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.all[0].process.wait(min(0.05, max(0.0, deadline - time.monotonic())))
-
-    def stop_all(self, deadline: float, first: Child | None = None) -> None:
-        """Stop every child within `deadline` seconds: SIGINT, then SIGTERM, then SIGKILL."""
-        end = time.monotonic() + deadline
-        if first is not None and first.process.poll() is None:
-            first.process.send_signal(signal.SIGINT)
-            _wait_until([first], time.monotonic() + min(WORLD_GRACE, deadline * 0.6))
-        for child in self.running():
-            with contextlib.suppress(ProcessLookupError):
-                child.process.send_signal(signal.SIGTERM)
-        _wait_until(self.all, end - 0.3)
-        for child in self.running():
-            with contextlib.suppress(ProcessLookupError):
-                child.process.kill()
-        for child in self.all:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                child.process.wait(max(0.05, end - time.monotonic()))
-
-
-def _wait_until(children: list[Child], deadline: float) -> None:
-    for child in children:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            return
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            child.process.wait(left)
-
-
-def _read_lines(stream: IO[bytes], lines: queue.Queue[str | None]) -> None:
-    for raw in stream:
-        lines.put(raw.decode(errors="replace").rstrip("\n"))
-    lines.put(None)
 
 
 # --------------------------------------------------------------------------- launcher
@@ -473,7 +339,7 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
         try:
             _await_ready(world, config.run.start_timeout)
             for i in range(config.swarm.n):
-                argv = _agent_argv(i, run, [endpoint], out, os.getpid(), config.run.start_timeout)
+                argv = agent_argv(i, run, [endpoint], out, os.getpid(), config.run.start_timeout)
                 agents.append(children.start(f"robot {i}", argv))
             state = _Launch(config, out, run, endpoint, children, world, agents, progress)
             reason = asyncio.run(_monitor(state))
@@ -486,7 +352,7 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
             if progress is not None:
                 progress.close()
             if reason == "finished":
-                _wait_until(agents, time.monotonic() + STOP_DEADLINE - 0.5)
+                wait_until(agents, time.monotonic() + STOP_DEADLINE - 0.5)
             children.stop_all(STOP_DEADLINE, first=world)
     summary = _final_summary(config, out, world, agents, failure)
     if reason == "interrupted":
@@ -502,7 +368,7 @@ def _await_ready(world: Child, timeout: float) -> None:
     stdout = world.process.stdout
     if stdout is None:
         raise LaunchError("the world has no stdout")
-    threading.Thread(target=_read_lines, args=(stdout, lines), daemon=True).start()
+    threading.Thread(target=read_lines, args=(stdout, lines), daemon=True).start()
     deadline = time.monotonic() + timeout
     while True:
         left = deadline - time.monotonic()

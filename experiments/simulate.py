@@ -73,7 +73,7 @@ def initial_conditions(config: Config) -> InitialConditions:
         ) from exc
 
 
-def check_sim_supported(config: Config) -> None:
+def check_sim_supported(config: Config, phase: bool = False) -> None:
     """Stop with a ConfigError if the config asks for faults or clocks `sim` cannot run.
 
     The fault channel and unsynchronised clocks are not built yet; `sim` runs the
@@ -85,7 +85,7 @@ def check_sim_supported(config: Config) -> None:
             value = getattr(values, key, 0.0)
             if value != 0.0:
                 raise ConfigError(config.source, f"{section}.{key}", expected, value)
-    if config.clocks.phase != "aligned":
+    if config.clocks.phase != "aligned" and not phase:
         raise ConfigError(
             config.source,
             "clocks.phase",

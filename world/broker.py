@@ -71,6 +71,7 @@ class BrokerSettings:
         listen: the endpoints of the hub.
         log_path: the run log, or None.
         stride: keep every stride-th sample for the trajectory plot.
+        phases: each robot's first sample time in [0, T) (async), s; empty = all 0.
     """
 
     run: str
@@ -89,6 +90,7 @@ class BrokerSettings:
     listen: tuple[str, ...]
     log_path: Path | None = None
     stride: int = 1
+    phases: tuple[float, ...] = ()
 
 
 @dataclass
@@ -324,6 +326,7 @@ class Broker:
                 "heading": float(ic.headings[robot]),
                 "phi": float(ic.phi[robot]),
                 "speed": self.s.speed,
+                "phase": self.s.phases[robot] if self.s.phases else 0.0,
             }
         )
 

@@ -14,6 +14,7 @@ HEADINGS = 1  # initial headings Theta_i(0) = psi_i(0)
 ORIENTATIONS = 2  # initial phi_i(0)
 ROW_LENGTHS = 3  # initial K_i(0)
 SWEEP_CASES = 4  # random cases of a sweep
+CLOCK_PHASES = 5  # each robot's sampling phase (clocks.phase = "random")
 
 
 def stream(seed: int, *key: int) -> np.random.Generator:
