@@ -14,7 +14,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/zenform sim experiments/configs/paper_fig2.toml --out runs/paper-fig2
+	$(BIN)/zenform launch experiments/configs/paper_fig2.toml --set 'run.mode="async"' --out runs/paper-fig2
+	$(BIN)/zenform report runs/paper-fig2
 
 test: $(STAMP)
 	$(BIN)/ruff check .
@@ -25,6 +26,9 @@ sweep: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python experiments/bench/sim_scaling.py
+	$(BIN)/python experiments/bench/lockstep.py
+	$(BIN)/python experiments/bench/relay.py
+	$(BIN)/python experiments/bench/scale.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache

@@ -308,7 +308,8 @@ class Agent:
         k = 0
         scheduled = self.wall0 + self.setup.phase / self.speed
         while not self.stopped.is_set():
-            await _sleep_until(scheduled, self.stopped)
+            # A plain timer: the task is cancelled when the robot stops.
+            await asyncio.sleep(max(0.0, scheduled - time.time()))
             if self.stopped.is_set():
                 return
             now = time.time()
@@ -365,13 +366,6 @@ async def _first(*events: asyncio.Event) -> None:
     finally:
         for w in waits:
             w.cancel()
-
-
-async def _sleep_until(wall: float, stopped: asyncio.Event) -> None:
-    delay = wall - time.time()
-    if delay > 0:
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(stopped.wait(), delay)
 
 
 async def _fetch_setup(bridge: Bridge, keys: Keys, robot: int, timeout: float) -> Setup:

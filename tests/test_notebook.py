@@ -2,11 +2,10 @@
 
 The kernel is the `python3` kernel of the interpreter running the tests (ipykernel is
 installed beside it), started with ZENFORM_RUN (and ZENFORM_SWEEP) in its environment.
-The runs made by `zenform launch` (lockstep; async with faults) take a minute or so of
-wall time between them: they run when ZENFORM_LAUNCH_TESTS=1 is set and `launch` exists.
+Two runs are made by `zenform launch` (lockstep, and async with random phases) as real
+processes over Zenoh.
 """
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -28,16 +27,9 @@ CELL_TIMEOUT = 120  # s per cell; a guard, not a wait
 LAUNCH_TIMEOUT = 600  # s
 _SCRIPT = Path(sys.executable).with_name("zenform")
 ZENFORM = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "experiments.cli"]
-ASYNC_FAULTY = [
-    "run.mode=async",
-    "run.duration=10",
-    "faults.loss=0.1",
-    "faults.delay=0.02",
-    "faults.jitter=0.01",
-    "clocks.skew=0.05",
-    "clocks.jitter=0.1",
-    "clocks.phase=random",
-]
+# Launch refuses faults until the channel model lands; the faulty case is covered by the
+# synthetic copy below. This run is async with random phases, over real processes.
+ASYNC = ["run.mode=async", "run.duration=10", 'clocks.phase="random"']
 
 
 def _execute(run_dir: Path, cwd: Path, sweep_dir: Path | None = None) -> nbformat.NotebookNode:
@@ -128,21 +120,10 @@ def test_the_notebook_runs_on_a_faulty_async_run_and_a_sweep(fig2: Path, tmp_pat
     assert any("image/png" in o.get("data", {}) for o in sweep.outputs)
 
 
-def _launch_available() -> bool:
-    return importlib.util.find_spec("experiments.launch") is not None
-
-
-launch_tests = pytest.mark.skipif(
-    os.environ.get("ZENFORM_LAUNCH_TESTS") != "1" or not _launch_available(),
-    reason="runs over Zenoh take a minute: set ZENFORM_LAUNCH_TESTS=1 (needs `zenform launch`)",
-)
-
-
-@launch_tests
 @pytest.mark.parametrize(
     "mode, overrides",
-    [("lockstep", ["run.duration=20"]), ("async", ASYNC_FAULTY)],
-    ids=["lockstep", "async-faulty"],
+    [("lockstep", ["run.duration=20"]), ("async", ASYNC)],
+    ids=["lockstep", "async"],
 )
 def test_the_notebook_runs_on_a_launch_run(mode: str, overrides: list[str], tmp_path: Path) -> None:
     out = tmp_path / mode

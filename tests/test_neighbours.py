@@ -1,0 +1,59 @@
+import pytest
+
+from agents.neighbours import NeighbourTable
+from agents.state import Broadcast, Relay
+from agents.wire import neighbour, shared_from_wire, shared_to_wire
+from transport.codec import StateMsg
+
+T = 0.1
+
+
+def msg(sender: int, t: float, x: float = 0.0, vx: float = 0.0, K: int = 3) -> StateMsg:
+    return StateMsg(
+        sender, round(t / T), t, x, 0.0, vx, 0.0, shared_to_wire(Broadcast(K, 0.0, 0.0))
+    )
+
+
+def test_the_message_of_the_previous_period_is_used_not_the_racing_one():
+    table = NeighbourTable(T)
+    table.put(msg(1, 1.0, K=4))  # sent at the last sample: meant for this one
+    table.put(msg(1, 1.1 - 1e-4, K=5))  # sent "now", racing this sample: for the next one
+    (seen,) = table.at(1.1)
+    assert seen.shared.K == 4
+    (seen,) = table.at(1.2)  # at the next sample the newer one counts
+    assert seen.shared.K == 5
+
+
+def test_a_neighbour_not_heard_for_a_period_is_no_neighbour():
+    table = NeighbourTable(T)
+    table.put(msg(2, 1.0))
+    assert [m.id for m in table.at(1.1)] == [2]
+    assert table.at(1.25) == []  # sent 1.5 T ago: that period is over, and it is forgotten
+    assert table.at(1.11) == []
+
+
+def test_positions_are_carried_forward_with_the_commanded_velocity():
+    table = NeighbourTable(T)
+    table.put(msg(3, 2.0, x=1.0, vx=0.5))
+    (seen,) = table.at(2.13)
+    assert seen.x == pytest.approx(1.0 + 0.5 * 0.13)
+
+
+def test_neighbours_come_sorted_by_id_and_take_empties_the_table():
+    table = NeighbourTable(T)
+    for sender in (5, 1, 3):
+        table.put(msg(sender, 1.0))
+    assert [m.id for m in table.at(1.1)] == [1, 3, 5]
+    lockstep = NeighbourTable(T)
+    for sender in (4, 2, 4):
+        lockstep.put(msg(sender, 1.0, x=float(sender)))
+    assert [(m.id, m.x) for m in lockstep.take()] == [(2, 2.0), (4, 4.0)]
+    assert lockstep.take() == []
+
+
+def test_shared_variables_survive_the_wire_form():
+    b = Broadcast(7, 0.1, -0.2, 3, 9, 2, True, True, False, 4, Relay(1.0, -2.0, 3), None)
+    assert shared_from_wire(shared_to_wire(b)) == b
+    m = StateMsg(8, 1, 0.1, 2.0, 3.0, 0.0, 0.0, shared_to_wire(b))
+    n = neighbour(m)
+    assert (n.id, n.x, n.y, n.shared) == (8, 2.0, 3.0, b)
