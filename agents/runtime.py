@@ -3,8 +3,10 @@
 The robot asks the world for its parameters and initial state (``setup/<id>``),
 announces itself with a liveliness token and then runs:
 
-- lockstep: on pose(k) it broadcasts its variables and position; on deliveries(k) it
-  runs one step of the law and answers with its command;
+- lockstep: on its first pose it broadcasts its variables and position; then on each
+  deliveries(k), which carry its own position, it runs one step of the law and answers
+  with its command and its broadcast for step k + 1 (its new variables and the position
+  (1) gives it at (k + 1)T);
 - async: its own loop at period T from the world's start time. Each step reads its
   latest pose (carried forward with the velocity the world reported), takes the
   neighbour table (agents.neighbours: each neighbour's message meant for this sample,
@@ -30,6 +32,7 @@ from typing import Any, BinaryIO
 import msgpack
 
 from agents.law import LawParams, step
+from agents.motion import predict
 from agents.neighbours import NeighbourTable
 from agents.state import AgentState
 from agents.wire import LAW_FIELDS, shared_to_wire
@@ -202,10 +205,10 @@ class Agent:
             return
         self.pose, self.pose_wall = msg, time.time()
         if self.setup.mode == "lockstep":
-            if msg.k <= self.stepped:
+            if msg.k != 0 or self.stepped >= 0:  # the world sends poses at step 0 only
                 self.rejected.add("stale")
                 return
-            self._publish_state(msg.k, msg.t, msg.x, msg.y, 0.0, self.state)
+            self._publish_state(0, msg.t, msg.x, msg.y, 0.0, self.state)
 
     def _on_deliveries(self, _key: str, data: bytes) -> None:
         batch = codec.decode_counted(codec.decode_delivery, self.rejected, data, self.id, self.n)
@@ -223,7 +226,7 @@ class Agent:
             if self.setup.mode == "async" and len(self.latencies) < MAX_LATENCY_SAMPLES:
                 self.latencies.append((received - msg.t) / self.speed)
         if self.setup.mode == "lockstep":
-            self._lockstep_step(batch.k)
+            self._lockstep_step(batch.k, batch.pose)
 
     def _on_control(self, _key: str, data: bytes) -> None:
         msg = codec.decode_counted(codec.decode_control, self.rejected, data)
@@ -254,16 +257,21 @@ class Agent:
 
     # ------------------------------------------------------------------ stepping
 
-    def _lockstep_step(self, k: int) -> None:
-        pose = self.pose
-        if pose is None or pose.k != k or k <= self.stepped:
+    def _lockstep_step(self, k: int, pose: tuple[float, float] | None) -> None:
+        """Step k: the law on what arrived, then command(k) and the broadcast of k + 1."""
+        if pose is None or k <= self.stepped:
             self.rejected.add("stale")
+            self.table.take()
             return
         self.stepped = k
-        result = step(self.state, pose.x, pose.y, self.table.take(), self.law)
+        x, y = pose
+        result = step(self.state, x, y, self.table.take(), self.law)
         self.state = result.state
         self.command = (result.vx, result.vy)
         self._command.put(codec.encode_command(CommandMsg(self.id, k, result.vx, result.vy)))
+        # Where (1) puts this robot at (k + 1)T: what the world will also compute.
+        nx, ny = predict(x, y, result.vx, result.vy, self.law.T, self.law.vmax)
+        self._publish_state(k + 1, (k + 1) * self.law.T, nx, ny, 0.0, self.state)
 
     def _publish_state(
         self, seq: int, t: float, x: float, y: float, late: float, state: AgentState

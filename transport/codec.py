@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import collections
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Final, TypeVar
 
@@ -151,12 +151,16 @@ class PoseMsg:
 
 @dataclass(frozen=True, slots=True)
 class DeliveryMsg:
-    """The broadcasts that reached robot `id`: (sender, encoded StateMsg) pairs."""
+    """The broadcasts that reached robot `id`: (sender, encoded StateMsg) pairs.
+
+    In lockstep runs it also carries the robot's own position at step k (`pose`).
+    """
 
     id: int
     k: int
     t: float
     messages: tuple[tuple[int, bytes], ...]
+    pose: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -225,9 +229,21 @@ def encode_pose(msg: PoseMsg) -> bytes:
     )
 
 
-def encode_delivery(robot: int, k: int, t: float, messages: list[tuple[int, bytes]]) -> bytes:
-    """The wire form of a batch of deliveries to `robot` (payloads are passed through)."""
-    return _pack({"id": robot, "k": k, "t": t, "m": [[s, p] for s, p in messages]})
+def encode_delivery(
+    robot: int,
+    k: int,
+    t: float,
+    messages: list[tuple[int, bytes]],
+    pose: Sequence[float] | None = None,
+) -> bytes:
+    """The wire form of a batch of deliveries to `robot` (payloads are passed through).
+
+    `pose`, the robot's own (x, y), rides along in lockstep runs: one message a step.
+    """
+    body: dict[str, Any] = {"id": robot, "k": k, "t": t, "m": [[s, p] for s, p in messages]}
+    if pose is not None:
+        body["x"], body["y"] = float(pose[0]), float(pose[1])
+    return _pack(body)
 
 
 def encode_control(msg: ControlMsg) -> bytes:
@@ -410,11 +426,18 @@ def decode_delivery(data: bytes, key_id: int, n: int) -> DeliveryMsg:
         if type(entry) is not list or len(entry) != 2 or type(entry[1]) is not bytes:
             raise Rejected("type", "a delivery is not [sender, payload]")
         messages.append((_int(entry[0], "sender", 0, n - 1), entry[1]))
+    pose = None
+    if "x" in obj or "y" in obj:
+        pose = (
+            _float(_field(obj, "x"), "x", MAX_COORD),
+            _float(_field(obj, "y"), "y", MAX_COORD),
+        )
     return DeliveryMsg(
         id=_id(obj, key_id, n),
         k=_int(_field(obj, "k"), "k", 0, 1 << 62),
         t=_float(_field(obj, "t"), "t", 1e12),
         messages=tuple(messages),
+        pose=pose,
     )
 
 

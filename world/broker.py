@@ -4,10 +4,11 @@ It is the Zenoh hub every agent connects to. It owns the robots' true positions,
 integrates (1) with each robot's last command, tells each robot its own pose, and hands
 each broadcast only to the robots within r of the sender (through a `Channel`).
 
-- lockstep: step k is pose(k) to all -> every broadcast(k) -> deliveries(k) -> every
-  command(k) -> integrate. The messages carry exactly what `sim` passes in memory, so
-  the trajectories are the same. A robot that does not answer within
-  `step_timeout` stops the run with its id.
+- lockstep: pose(0) to all -> every broadcast(0); then step k is deliveries(k) (with
+  each robot's own p(kT)) -> every command(k) and broadcast(k + 1) -> integrate. The
+  messages carry exactly what `sim` passes in memory, so the trajectories are the same;
+  each broadcast's position for step k + 1 is checked against the world's. A robot that
+  does not answer within `step_timeout` stops the run with its id.
 - async: simulated time runs at `speed` x wall clock; poses go out every
   `sense_period`; a broadcast is delivered when it arrives, to whoever is in range then;
   positions follow each robot's last command (zero-order hold).
@@ -122,19 +123,19 @@ class BrokerResult:
 
 @dataclass
 class _Pending:
-    """Robots still to answer in the current lockstep phase."""
+    """Answers still to come in the current lockstep phase: (robot, kind) pairs."""
 
-    waiting: set[int] = field(default_factory=set)
+    waiting: set[tuple[int, str]] = field(default_factory=set)
     done: asyncio.Event = field(default_factory=asyncio.Event)
 
-    def expect(self, robots: range) -> None:
-        self.waiting = set(robots)
+    def expect(self, answers: list[tuple[int, str]]) -> None:
+        self.waiting = set(answers)
         self.done.clear()
 
-    def answer(self, robot: int) -> bool:
-        if robot not in self.waiting:
+    def answer(self, robot: int, kind: str) -> bool:
+        if (robot, kind) not in self.waiting:
             return False
-        self.waiting.discard(robot)
+        self.waiting.discard((robot, kind))
         if not self.waiting:
             self.done.set()
         return True
@@ -190,6 +191,7 @@ class Broker:
         self._phase = ""
         self._pending = _Pending()
         self._raw: list[bytes] = [b""] * self.n
+        self._said: list[tuple[float, float]] = [(0.0, 0.0)] * self.n  # broadcast positions
         self._commands = np.zeros_like(self.positions)
         # async
         self._wall0 = 0.0
@@ -386,9 +388,11 @@ class Broker:
         steps = max(1, math.ceil(s.duration / law.T - 1e-9))
         metric_every = max(1, round(s.metric_period / law.T))
         last_status = time.monotonic()
+        # k = 0: each robot learns p(0) and answers with its broadcast of step 0. From then
+        # on one round trip a step: deliveries(k) with the robot's own p(kT) -> its
+        # command(k) and its broadcast of step k + 1 (its variables and p((k+1)T)).
+        await self._phase_round("broadcast", self._publish_poses, with_broadcast=True)
         while True:
-            self.t = self.k * law.T
-            await self._phase_round("broadcast", self._publish_poses)
             if self.k > 0 and (self.k % metric_every == 0 or self.k == steps):
                 fit = self.tracker.measure(self.k, self.t, self.positions, self.shared)
                 if self._finished(fit.error):
@@ -400,36 +404,67 @@ class Broker:
             links = neighbourhoods(self.positions, s.r)
             self.tracker.observe(self.k, self.t, self.positions, self.shared, links)
             senders, start = links.senders.tolist(), links.start.tolist()
+            raw, positions = list(self._raw), self.positions.tolist()
 
-            def deliver(senders: list[int] = senders, start: list[int] = start) -> None:
+            def deliver(
+                senders: list[int] = senders,
+                start: list[int] = start,
+                raw: list[bytes] = raw,
+                positions: list[list[float]] = positions,
+            ) -> None:
                 for i in range(self.n):
-                    batch = [(j, self._raw[j]) for j in senders[start[i] : start[i + 1]]]
-                    self._deliveries[i].put(codec.encode_delivery(i, self.k, self.t, batch))
+                    batch = [(j, raw[j]) for j in senders[start[i] : start[i + 1]]]
+                    payload = codec.encode_delivery(i, self.k, self.t, batch, pose=positions[i])
+                    self._deliveries[i].put(payload)
 
-            await self._phase_round("command", deliver)
+            await self._phase_round("command", deliver, with_broadcast=True)
             self.positions = integrate(self.positions, self._commands, law.T, law.vmax)
             self.k += 1
+            self.t = self.k * law.T
+            self._check_predictions()
             if self.log is not None:
                 self.log.flush()
             if self.status is not None and time.monotonic() - last_status >= STATUS_PERIOD:
                 last_status = time.monotonic()
                 self.status(self.snapshot())
 
+    def _check_predictions(self) -> None:
+        """Each broadcast of step k + 1 carries where its robot said it would be: check it."""
+        for i, (x, y) in enumerate(self.positions.tolist()):
+            if (x, y) != self._said[i]:
+                self._fail(
+                    BrokerError(
+                        f"step {self.k}: robot {i} broadcast position {self._said[i]}, "
+                        f"the world has it at {(x, y)}",
+                        (i,),
+                    )
+                )
+
     def _publish_poses(self) -> None:
         for i, (x, y) in enumerate(self.positions.tolist()):
             self._poses[i].put(codec.encode_pose(PoseMsg(i, self.k, self.t, x, y)))
 
-    async def _phase_round(self, phase: str, send: Callable[[], None]) -> None:
-        """Send one phase's messages and wait for every robot's answer."""
+    async def _phase_round(
+        self, phase: str, send: Callable[[], None], with_broadcast: bool = False
+    ) -> None:
+        """Send one phase's messages and wait for every robot's answers.
+
+        The "broadcast" phase waits for each robot's broadcast, the "command" phase for
+        its command and (with_broadcast) its next broadcast.
+        """
         self._phase = phase
-        self._pending.expect(range(self.n))
+        answers = [(i, phase) for i in range(self.n)]
+        if phase == "command" and with_broadcast:
+            answers += [(i, "broadcast") for i in range(self.n)]
+        self._pending.expect(answers)
         send()
         try:
             await asyncio.wait_for(self._wait_event(self._pending.done), self.s.step_timeout)
         except TimeoutError:
-            missing = tuple(sorted(self._pending.waiting))
+            missing = tuple(sorted({i for i, _ in self._pending.waiting}))
+            kinds = " and ".join(sorted({kind for _, kind in self._pending.waiting}))
             raise BrokerError(
-                f"step {self.k}: no {phase} from robots {_ids(missing)} "
+                f"step {self.k}: no {kinds} from robots {_ids(missing)} "
                 f"within {self.s.step_timeout:g} s",
                 missing,
             ) from None
@@ -464,11 +499,14 @@ class Broker:
         if msg is None:
             return
         if self.s.mode == "lockstep":
-            if self._phase != "broadcast" or msg.seq != self.k:
+            # step 0's broadcast in the first phase; step k + 1's with command(k)
+            expected = self.k if self._phase == "broadcast" else self.k + 1
+            if self._phase == "" or msg.seq != expected:
                 self.rejected.add("stale")
                 return
-            if self._pending.answer(msg.id):
+            if self._pending.answer(msg.id, "broadcast"):
                 self._raw[msg.id] = data
+                self._said[msg.id] = (msg.x, msg.y)
                 self.shared[msg.id] = shared_from_wire(msg.shared)
             return
         self._relay(msg, data)
@@ -484,7 +522,7 @@ class Broker:
             if self._phase != "command" or msg.k != self.k:
                 self.rejected.add("stale")
                 return
-            if self._pending.answer(msg.id):
+            if self._pending.answer(msg.id, "command"):
                 self._commands[msg.id] = msg.vx, msg.vy
             return
         self._advance_to(self._now())

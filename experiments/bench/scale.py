@@ -123,7 +123,7 @@ def _cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
 
 
-def config_for(n: int, duration: float, seed: int, phase: str):
+def config_for(n: int, duration: float, seed: int, phase: str, sense_period: float = 0.05):
     """An async run of n robots at Fig. 2's density that runs its full duration."""
     side = math.sqrt(n / DENSITY)
     return config_from_dict(
@@ -137,6 +137,7 @@ def config_for(n: int, duration: float, seed: int, phase: str):
                 "duration": duration,
                 "stop_when_formed": False,
                 "start_timeout": 300.0,
+                "sense_period": sense_period,
             },
             "clocks": {"phase": phase},
         },
@@ -144,9 +145,11 @@ def config_for(n: int, duration: float, seed: int, phase: str):
     )
 
 
-def measure(n: int, duration: float, seed: int, phase: str, workdir: Path) -> dict[str, Any]:
+def measure(
+    n: int, duration: float, seed: int, phase: str, workdir: Path, sense_period: float = 0.05
+) -> dict[str, Any]:
     """Launch one run of n agents and return its figures."""
-    config = config_for(n, duration, seed, phase)
+    config = config_for(n, duration, seed, phase, sense_period)
     out = workdir / f"n{n}-{phase}"
     sampler = ProcSampler(os.getpid(), out / "log.msgpack")
     thread = threading.Thread(target=sampler.run, daemon=True)
@@ -193,9 +196,14 @@ def measure(n: int, duration: float, seed: int, phase: str, workdir: Path) -> di
     }
 
 
-def main(sizes: list[int], duration: float, seed: int, phases: list[str]) -> None:
+def main(
+    sizes: list[int], duration: float, seed: int, phases: list[str], sense_period: float
+) -> None:
     """Measure every size and print the table and the verdict on the target."""
-    print(f"{os.cpu_count()} cores; T = 0.1 s; {duration:g} s of simulated time per run")
+    print(
+        f"{os.cpu_count()} cores; T = 0.1 s; poses every {sense_period:g} s; "
+        f"{duration:g} s of simulated time per run"
+    )
     header = (
         f"{'N':>5} {'phase':>8} {'steps':>7} {'late p50':>9} {'late p99':>9} {'broker':>7} "
         f"{'deliv p50':>10} {'deliv p99':>10} {'RSS/agent':>14} {'agents':>7}"
@@ -209,7 +217,7 @@ def main(sizes: list[int], duration: float, seed: int, phases: list[str]) -> Non
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
             for phase in phases:
-                row = measure(n, duration, seed, phase, Path(tmp))
+                row = measure(n, duration, seed, phase, Path(tmp), sense_period)
                 rows.append(row)
                 _print_row(row)
     for row in (r for r in rows if r["n"] == 100):
@@ -236,5 +244,6 @@ if __name__ == "__main__":
     parser.add_argument(
         "--phases", nargs="+", default=["aligned", "random"], choices=["aligned", "random"]
     )
+    parser.add_argument("--sense-period", type=float, default=0.05, help="run.sense_period, s")
     args = parser.parse_args()
-    main(args.sizes, args.duration, args.seed, args.phases)
+    main(args.sizes, args.duration, args.seed, args.phases, args.sense_period)
