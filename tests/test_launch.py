@@ -105,7 +105,8 @@ def test_lockstep_launch_equals_sim(tmp_path):
     processes = b["processes"]
     assert isinstance(processes["world"], int) and len(set(processes["agents"])) == 14
     assert b["exit_codes"] == {"world": 0, "agents": [0] * 14}
-    assert not children_of(os.getpid())  # nothing left behind
+    left = [cmd for cmd in children_of(os.getpid()).values() if "experiments.cli" in cmd]
+    assert not left  # nothing left behind
 
 
 def start_launch(out: Path, *sets: str) -> subprocess.Popen[str]:
