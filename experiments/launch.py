@@ -195,10 +195,11 @@ def run_name(config: Config) -> str:
 def status_line(snap: dict[str, Any], rate: float | None) -> str:
     """The live progress line of a launched run."""
     error = snap.get("error")
+    shown = f"{error:8.4f}" if isinstance(error, float) else "       —"  # before the first metric
     text = (
         f"t = {snap.get('t', 0.0):7.1f} / {snap.get('duration', 0.0):.0f} s"
         f"  stage 1: {snap.get('stage1', 0):3d}  stage 2: {snap.get('stage2', 0):3d}"
-        f"  error {error if error is not None else float('nan'):8.4f} m"
+        f"  error {shown} m"
         f"  {'formed' if snap.get('formed') else '      '}"
     )
     if rate is not None:

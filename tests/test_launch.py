@@ -258,3 +258,23 @@ def test_bad_input_on_every_key_is_counted_and_the_swarm_still_forms(tmp_path):
     for reason in ("malformed", "type", "nonfinite", "range", "oversize", "schema",
                    "id_mismatch", "unknown_id"):  # fmt: skip
         assert rejected.get(reason, 0) > 0, (reason, rejected)
+
+
+def test_a_robot_that_dies_is_named_with_its_exit_code(tmp_path):
+    out = tmp_path / "run"
+    launcher = start_launch(out)
+    try:
+        wait_for(lambda: count_kind(out / "log.msgpack", "timing") > 14 * 3, 60, "agents stepping")
+        kids = children_of(launcher.pid)
+        victim = next(pid for pid, cmd in kids.items() if "--id 5 " in cmd)
+        os.kill(victim, signal.SIGKILL)
+        _, stderr = launcher.communicate(timeout=30)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    assert launcher.returncode == 1
+    assert f"robot 5 (pid {victim}) exited with code -9" in stderr
+    assert not any(alive(p) for p in kids)
+    summary = json.loads((out / "summary.json").read_text())
+    assert "robot 5" in summary["error"] and summary["exit_codes"]["agents"][5] == -9
+    assert any(r["agent"] == 5 for r in read_log(out / "log.msgpack").of_kind("lost"))
