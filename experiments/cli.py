@@ -27,15 +27,7 @@ def sim(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> 
     from experiments.simulate import run_sim
 
     summary = run_sim(config, out, progress=None if quiet else Progress())
-    rows = "-".join(str(r) for r in summary["rows"])
-    state = "formed" if summary["formed"] else "NOT formed"
-    ttf = summary["time_to_form"]
-    print(
-        f"{config.name}: {state}, rows {rows}, K̄ = {summary['K']}, "
-        f"error {summary['formation_error']:.2e} m"
-        + (f", formed at t = {ttf:.1f} s" if ttf is not None else "")
-        + f", {summary['steps']} steps"
-    )
+    _report(config.name, summary)
     if not summary["connected"]:
         print(
             f"the r-disk graph lost connectivity at t = {summary['disconnected_at']:.1f} s "
@@ -106,7 +98,8 @@ def _report(name: str, summary: dict[str, object]) -> None:
     state = "formed" if summary["formed"] else "NOT formed"
     ttf = summary["time_to_form"]
     print(
-        f"{name} ({summary['mode']}): {state}, rows {rows}, K̄ = {summary['K']}, "
+        f"{name}{'' if summary['mode'] == 'sim' else ' (' + summary['mode'] + ')'}: "
+        f"{state}, rows {rows}, K̄ = {summary['K']}, "
         f"error {summary['formation_error']:.2e} m"
         + (f", formed at t = {ttf:.1f} s" if ttf is not None else "")
         + f", {summary['steps']} steps"

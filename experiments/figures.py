@@ -47,7 +47,7 @@ from experiments.analysis import (
     success_table,
     sweep_parameter,
 )
-from experiments.plots import robot_colours
+from experiments.plots import draw_sites, robot_colours
 from world.formation import FORMED_TOLERANCE, formation_error
 
 DPI = 120  # dots per inch of the PNG files
@@ -229,16 +229,7 @@ def trajectories(run: Run) -> Figure:
     _robots(ax, xy[-1], colours, "o", 30)
     fit = final_fit(run)
     if fit is not None:
-        ax.scatter(
-            fit.sites[:, 0],
-            fit.sites[:, 1],
-            marker="o",
-            s=110,
-            facecolors="none",
-            edgecolors="0.4",
-            linewidths=0.8,
-            zorder=2,
-        )
+        draw_sites(ax, fit.sites)
         entries.append(("o", f"fitted lattice (error {fit.error:.3f} m)", True))
     _label_ids(ax, xy[-1], _ids(run), colours)
     _set_limits(ax, xy)
@@ -307,16 +298,7 @@ def snapshots(run: Run) -> Figure:
         if letter == "d":
             fit = final_fit(run)
             if fit is not None:
-                ax.scatter(
-                    fit.sites[:, 0],
-                    fit.sites[:, 1],
-                    marker="o",
-                    s=100,
-                    facecolors="none",
-                    edgecolors="0.4",
-                    linewidths=0.8,
-                    zorder=2,
-                )
+                draw_sites(ax, fit.sites, size=100)
             counted = final_rows(run)
             if counted:
                 what = "rows " + ", ".join(str(r) for r in counted)

@@ -10,6 +10,7 @@ matplotlib.use("Agg")  # headless: files only, never a window
 
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.axes import Axes
 
 
 def robot_colours(n: int) -> np.ndarray:
@@ -18,6 +19,21 @@ def robot_colours(n: int) -> np.ndarray:
     if n <= 20:
         return np.array([cmap(i % 20) for i in range(n)])
     return cmap(np.linspace(0.0, 1.0, n))
+
+
+def draw_sites(ax: Axes, sites: np.ndarray, size: float = 110, label: str | None = None) -> None:
+    """Draw lattice sites as grey rings around where the robots should be."""
+    ax.scatter(
+        sites[:, 0],
+        sites[:, 1],
+        marker="o",
+        s=size,
+        facecolors="none",
+        edgecolors="0.4",
+        linewidths=0.8,
+        zorder=2,
+        label=label,
+    )
 
 
 def plot_trajectories(
@@ -47,17 +63,7 @@ def plot_trajectories(
     ax.scatter(first[:, 0], first[:, 1], marker="^", s=46, zorder=3, label="initial", **robots)
     ax.scatter(last[:, 0], last[:, 1], marker="o", s=30, zorder=4, label="final", **robots)
     if sites is not None:
-        ax.scatter(
-            sites[:, 0],
-            sites[:, 1],
-            marker="o",
-            s=110,
-            facecolors="none",
-            edgecolors="0.4",
-            linewidths=0.8,
-            zorder=2,
-            label="fitted lattice",
-        )
+        draw_sites(ax, sites, label="fitted lattice")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")

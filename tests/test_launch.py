@@ -1,5 +1,6 @@
 """The distributed runtime end to end: real processes, real Zenoh sessions on loopback."""
 
+import contextlib
 import json
 import os
 import signal
@@ -11,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from experiments.fleet import child_processes
 from transport.session import free_port, loopback
 from world.runlog import read_log
 
@@ -24,23 +26,6 @@ def zenform(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str
     return subprocess.run(
         [*ZENFORM, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT
     )
-
-
-def children_of(pid: int) -> dict[int, str]:
-    """The live child processes of `pid` with their command lines, from /proc."""
-    found = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2 :].split()
-        if int(fields[1]) == pid and fields[0] != "Z":
-            found[int(entry.name)] = cmdline
-    return found
 
 
 def alive(pid: int) -> bool:
@@ -105,34 +90,37 @@ def test_lockstep_launch_equals_sim(tmp_path):
     processes = b["processes"]
     assert isinstance(processes["world"], int) and len(set(processes["agents"])) == 14
     assert b["exit_codes"] == {"world": 0, "agents": [0] * 14}
-    left = [cmd for cmd in children_of(os.getpid()).values() if "experiments.cli" in cmd]
+    left = [cmd for cmd in child_processes(os.getpid()).values() if "experiments.cli" in cmd]
     assert not left  # nothing left behind
 
 
-def start_launch(out: Path, *sets: str) -> subprocess.Popen[str]:
+@contextlib.contextmanager
+def stepping_launch(out: Path, *sets: str):
+    """An async launch of paper_fig2, once its agents step: (launcher, its children)."""
     args = [*ZENFORM, "launch", str(FIG2), "--out", str(out), "--quiet"]
     for s in ('run.mode="async"', *sets):
         args += ["--set", s]
-    return subprocess.Popen(
+    launcher = subprocess.Popen(
         args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
+    try:
+        wait_for(lambda: count_kind(out / "log.msgpack", "timing") > 14 * 3, 60, "agents stepping")
+        yield launcher, child_processes(launcher.pid)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait(10)
 
 
 def test_sigint_to_the_launcher_stops_every_child_within_5_s(tmp_path):
     out = tmp_path / "run"
-    launcher = start_launch(out)
-    try:
-        wait_for(lambda: count_kind(out / "log.msgpack", "timing") > 14 * 5, 60, "agents stepping")
-        kids = children_of(launcher.pid)
+    with stepping_launch(out) as (launcher, kids):
         assert len(kids) == 15  # the world and 14 agents
         launcher.send_signal(signal.SIGINT)
         sent = time.monotonic()
         wait_for(lambda: not any(alive(p) for p in kids), STOP_DEADLINE + 1, "children to exit")
         gone_after = time.monotonic() - sent
         launcher.wait(10)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
     assert gone_after <= STOP_DEADLINE
     assert launcher.returncode == 130
     summary = json.loads((out / "summary.json").read_text())
@@ -144,17 +132,11 @@ def test_sigint_to_the_launcher_stops_every_child_within_5_s(tmp_path):
 
 def test_kill_9_of_the_world_keeps_the_log_and_the_agents_stop(tmp_path):
     out = tmp_path / "run"
-    launcher = start_launch(out)
-    try:
-        wait_for(lambda: count_kind(out / "log.msgpack", "timing") > 14 * 5, 60, "agents stepping")
-        kids = children_of(launcher.pid)
+    with stepping_launch(out) as (launcher, kids):
         (world,) = [pid for pid, cmd in kids.items() if " world " in cmd]
         before = count_kind(out / "log.msgpack", "pose")
         os.kill(world, signal.SIGKILL)
         _, stderr = launcher.communicate(timeout=30)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
     assert launcher.returncode == 1
     assert "the world" in stderr and "-9" in stderr
     assert not any(alive(p) for p in kids)
@@ -235,9 +217,7 @@ def test_bad_agent_arguments_exit_2_with_one_line(args, message):
 
 def test_bad_input_on_every_key_is_counted_and_the_swarm_still_forms(tmp_path):
     out = tmp_path / "run"
-    launcher = start_launch(out, "run.duration=150.0")
-    try:
-        wait_for(lambda: count_kind(out / "log.msgpack", "timing") > 14 * 3, 60, "agents stepping")
+    with stepping_launch(out, "run.duration=150.0") as (launcher, _):
         where = json.loads((out / "launch.json").read_text())
         fuzzer = subprocess.run(
             [sys.executable, str(ROOT / "tests" / "fuzzer.py"), where["endpoint"], where["run"],
@@ -247,9 +227,6 @@ def test_bad_input_on_every_key_is_counted_and_the_swarm_still_forms(tmp_path):
         assert fuzzer.returncode == 0, fuzzer.stderr
         assert int(fuzzer.stdout) > 500
         _, stderr = launcher.communicate(timeout=240)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
     assert launcher.returncode == 0, stderr + (out / "stderr.log").read_text()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["exit_codes"] == {"world": 0, "agents": [0] * 14}  # everyone stayed up
@@ -262,16 +239,10 @@ def test_bad_input_on_every_key_is_counted_and_the_swarm_still_forms(tmp_path):
 
 def test_a_robot_that_dies_is_named_with_its_exit_code(tmp_path):
     out = tmp_path / "run"
-    launcher = start_launch(out)
-    try:
-        wait_for(lambda: count_kind(out / "log.msgpack", "timing") > 14 * 3, 60, "agents stepping")
-        kids = children_of(launcher.pid)
+    with stepping_launch(out) as (launcher, kids):
         victim = next(pid for pid, cmd in kids.items() if "--id 5 " in cmd)
         os.kill(victim, signal.SIGKILL)
         _, stderr = launcher.communicate(timeout=30)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
     assert launcher.returncode == 1
     assert f"robot 5 (pid {victim}) exited with code -9" in stderr
     assert not any(alive(p) for p in kids)

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from experiments.config import config_from_dict
+from experiments.fleet import child_processes
 from experiments.launch import launch
 from world.runlog import read_log
 
@@ -68,7 +69,7 @@ class ProcSampler:
     def run(self) -> None:
         """Sample until `stop` is set (runs in a thread)."""
         while not self.stop.wait(SAMPLE):
-            for pid, cmd in _children(self.parent).items():
+            for pid, cmd in child_processes(self.parent).items():
                 if " agent " in cmd:
                     rss = _rss_kb(pid)
                     if rss:
@@ -87,21 +88,6 @@ class ProcSampler:
                     else:
                         self.world_cpu = (self.world_cpu[0], cpu)
                         self.world_wall = (self.world_wall[0], now)  # type: ignore[index]
-
-
-def _children(parent: int) -> dict[int, str]:
-    found = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            if int(stat[stat.rindex(")") + 2 :].split()[1]) != parent:
-                continue
-            found[int(entry.name)] = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except (OSError, ValueError):
-            continue
-    return found
 
 
 def _rss_kb(pid: int) -> int:
