@@ -7,11 +7,14 @@ announces itself with a liveliness token and then runs:
   deliveries(k), which carry its own position, it runs one step of the law and answers
   with its command and its broadcast for step k + 1 (its new variables and the position
   (1) gives it at (k + 1)T);
-- async: its own loop at period T from the world's start time. Each step reads its
-  latest pose (carried forward with the velocity the world reported), takes the
+- async: its own loop at period T from the world's start time. The world sends it one
+  message a period, shortly before its sample: its pose, the velocity the world applies
+  and the broadcasts that reached it. Each step reads that pose (carried forward to the
+  sample with that velocity), takes the
   neighbour table (agents.neighbours: each neighbour's message meant for this sample,
-  its position carried forward to now), runs the law, and publishes its command and its
-  broadcast (the position it sampled, the velocity it commands, its new variables).
+  its position carried forward to now), runs the law, and publishes its broadcast: the
+  position it sampled, the velocity it commands (the world applies it from there), its
+  new variables.
 
 Failsafe: no pose for `FAILSAFE_PERIODS` periods, or the world's token gone, and the
 robot commands zero velocity and says so in its own log (``agent-<id>.msgpack``).
@@ -172,6 +175,8 @@ class Agent:
         self.failsafe: str | None = None
         self.stepped = -1  # last lockstep step answered
         self.latencies: list[float] = []
+        self.arrivals = 0  # deliveries received (async)
+        self.late_arrivals = 0  # of which after the sample they were meant for
         self.wall0 = 0.0
         self.speed = 1.0
         self.started = asyncio.Event()
@@ -215,6 +220,11 @@ class Agent:
         if batch is None:
             return
         received = self._sim_now()
+        if batch.pose is not None and self.setup.mode == "async":
+            x, y = batch.pose
+            vx, vy = batch.velocity
+            self.pose = PoseMsg(self.id, batch.k, batch.t, x, y, vx, vy)
+            self.pose_wall = time.time()
         for sender, payload in batch.messages:
             msg = codec.decode_counted(codec.decode_state, self.rejected, payload, sender, self.n)
             if msg is None:
@@ -223,10 +233,20 @@ class Agent:
                 self.rejected.add("id_mismatch")
                 continue
             self.table.put(msg)
-            if self.setup.mode == "async" and len(self.latencies) < MAX_LATENCY_SAMPLES:
-                self.latencies.append((received - msg.t) / self.speed)
+            if self.setup.mode == "async":
+                self._count_arrival(msg.t, received)
         if self.setup.mode == "lockstep":
             self._lockstep_step(batch.k, batch.pose)
+
+    def _count_arrival(self, sent: float, received: float) -> None:
+        """Latency of one delivery, and whether it came after the sample that needed it."""
+        if len(self.latencies) < MAX_LATENCY_SAMPLES:
+            self.latencies.append((received - sent) / self.speed)
+        T, phase = self.law.T, self.setup.phase
+        needed = phase + math.ceil((sent + T / 2 - phase) / T - 1e-9) * T  # agents.neighbours
+        self.arrivals += 1
+        if received > needed:
+            self.late_arrivals += 1
 
     def _on_control(self, _key: str, data: bytes) -> None:
         msg = codec.decode_counted(codec.decode_control, self.rejected, data)
@@ -350,7 +370,7 @@ class Agent:
         result = step(self.state, x, y, self.table.at(t), self.law)
         self.state = result.state
         self.command = (result.vx, result.vy)
-        self._command.put(codec.encode_command(CommandMsg(self.id, k, result.vx, result.vy)))
+        # One message: the broadcast carries the command, and the world applies it.
         self._publish_state(k, t, x, y, late, self.state)
 
     async def watch_parent(self) -> None:
@@ -437,5 +457,7 @@ async def run_agent(options: AgentOptions) -> int:
         if agent is not None:
             end["rejected"] = agent.all_rejected()
             end["latency"] = agent.latencies
+            end["arrivals"] = agent.arrivals
+            end["late_arrivals"] = agent.late_arrivals
         log.write(end)
         log.close()

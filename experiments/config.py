@@ -130,8 +130,6 @@ class RunConfig:
         speed: Wall-clock speed multiplier of async runs (> 0; default 1.0).
         metric_period: Simulated seconds between evaluations of the formation error
             (> 0; default 1.0).
-        sense_period: Simulated seconds between the poses the world sends each robot in
-            async runs (> 0; default 0.05).
         step_timeout: Wall-clock seconds the world waits for every robot in one lockstep
             phase, and for a robot's liveliness in async runs, before it stops the run
             naming the missing ids (> 0; default 10.0).
@@ -144,7 +142,6 @@ class RunConfig:
     stop_when_formed: bool = True
     speed: float = 1.0
     metric_period: float = 1.0
-    sense_period: float = 0.05
     step_timeout: float = 10.0
     start_timeout: float = 60.0
 
@@ -486,7 +483,6 @@ def _run(t: _Table) -> RunConfig:
         stop_when_formed=t.get_bool("stop_when_formed", d.stop_when_formed),
         speed=t.get_float("speed", d.speed, _GT0),
         metric_period=t.get_float("metric_period", d.metric_period, _GT0),
-        sense_period=t.get_float("sense_period", d.sense_period, _GT0),
         step_timeout=t.get_float("step_timeout", d.step_timeout, _GT0),
         start_timeout=t.get_float("start_timeout", d.start_timeout, _GT0),
     )

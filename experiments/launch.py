@@ -95,7 +95,6 @@ def broker_settings(
         final_tolerance=FINAL_TOLERANCE * min(law.s1, law.s2),
         speed=config.run.speed,
         metric_period=config.run.metric_period,
-        sense_period=config.run.sense_period,
         step_timeout=config.run.step_timeout,
         start_timeout=config.run.start_timeout,
         listen=tuple(listen),

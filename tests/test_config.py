@@ -214,8 +214,8 @@ def test_config_to_dict_is_complete_without_none(tmp_path):
     assert data["swarm"]["K0"] == [1, 3]
     assert set(data["params"]) == {"s1", "s2", "r", "T", "v0", "vmax"}
     assert set(data["run"]) == {
-        "mode", "duration", "stop_when_formed", "speed", "metric_period", "sense_period",
-        "step_timeout", "start_timeout",
+        "mode", "duration", "stop_when_formed", "speed", "metric_period", "step_timeout",
+        "start_timeout",
     }  # fmt: skip
     assert set(data["agent"]) == {"settle_steps", "settle_tol", "phi_tol", "cross_tol"}
     assert set(data["faults"]) == {"loss", "delay", "jitter", "duplicate", "reorder"}
@@ -731,7 +731,7 @@ def test_r_must_exceed_both_spacings(tmp_path):
     assert str(path) in str(info.value)
 
 
-@pytest.mark.parametrize("key", ["sense_period", "step_timeout", "start_timeout"])
+@pytest.mark.parametrize("key", ["step_timeout", "start_timeout"])
 @pytest.mark.parametrize("value", [0.0, -1.0])
 def test_run_timings_must_be_positive(key, value):
     with pytest.raises(ConfigError, match=f"run.{key}"):

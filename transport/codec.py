@@ -153,7 +153,8 @@ class PoseMsg:
 class DeliveryMsg:
     """The broadcasts that reached robot `id`: (sender, encoded StateMsg) pairs.
 
-    In lockstep runs it also carries the robot's own position at step k (`pose`).
+    It may also carry the robot's own position at t (`pose`) and the velocity the world
+    applies to it (`velocity`, async runs).
     """
 
     id: int
@@ -161,6 +162,7 @@ class DeliveryMsg:
     t: float
     messages: tuple[tuple[int, bytes], ...]
     pose: tuple[float, float] | None = None
+    velocity: tuple[float, float] = (0.0, 0.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -235,14 +237,18 @@ def encode_delivery(
     t: float,
     messages: list[tuple[int, bytes]],
     pose: Sequence[float] | None = None,
+    velocity: Sequence[float] | None = None,
 ) -> bytes:
     """The wire form of a batch of deliveries to `robot` (payloads are passed through).
 
-    `pose`, the robot's own (x, y), rides along in lockstep runs: one message a step.
+    `pose`, the robot's own (x, y) at t, rides along (one message a step), and in async
+    runs `velocity`, the (vx, vy) the world applies to it.
     """
     body: dict[str, Any] = {"id": robot, "k": k, "t": t, "m": [[s, p] for s, p in messages]}
     if pose is not None:
         body["x"], body["y"] = float(pose[0]), float(pose[1])
+    if velocity is not None:
+        body["vx"], body["vy"] = float(velocity[0]), float(velocity[1])
     return _pack(body)
 
 
@@ -432,12 +438,17 @@ def decode_delivery(data: bytes, key_id: int, n: int) -> DeliveryMsg:
             _float(_field(obj, "x"), "x", MAX_COORD),
             _float(_field(obj, "y"), "y", MAX_COORD),
         )
+    velocity = (
+        _float(obj.get("vx", 0.0), "vx", MAX_SPEED),
+        _float(obj.get("vy", 0.0), "vy", MAX_SPEED),
+    )
     return DeliveryMsg(
         id=_id(obj, key_id, n),
         k=_int(_field(obj, "k"), "k", 0, 1 << 62),
         t=_float(_field(obj, "t"), "t", 1e12),
         messages=tuple(messages),
         pose=pose,
+        velocity=velocity,
     )
 
 

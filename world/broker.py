@@ -9,9 +9,13 @@ each broadcast only to the robots within r of the sender (through a `Channel`).
   messages carry exactly what `sim` passes in memory, so the trajectories are the same;
   each broadcast's position for step k + 1 is checked against the world's. A robot that
   does not answer within `step_timeout` stops the run with its id.
-- async: simulated time runs at `speed` x wall clock; poses go out every
-  `sense_period`; a broadcast is delivered when it arrives, to whoever is in range then;
-  positions follow each robot's last command (zero-order hold).
+- async: simulated time runs at `speed` x wall clock; positions follow each robot's
+  last command (zero-order hold). A broadcast's fate is decided when it arrives: every
+  robot in range of its sender then gets it. Each robot gets one message a period, a
+  quarter period before its sample: its pose (and the velocity the world applies) and
+  the broadcasts that reached it since the last one. A neighbour's message is used at
+  the first sample at least T/2 after it was sent (agents.neighbours), so holding it
+  until then changes nothing the law sees and saves the robot a message per neighbour.
 
 Everything it sees goes to the same log as `sim`, plus every delivery decision.
 """
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import math
 import signal
 import time
@@ -47,6 +52,7 @@ from world.spatial import neighbourhoods
 from world.tracking import RunTracker
 
 START_LEAD = 0.5  # wall s between the start announcement and simulated time 0
+TICK_LEAD = 0.25  # x T: a robot's tick (pose + deliveries) goes out this long before its sample
 STATUS_PERIOD = 1.0  # wall s between progress reports
 MAX_BATCH = 2000  # deliveries per message to one robot
 
@@ -66,7 +72,6 @@ class BrokerSettings:
         final_tolerance: formation error that counts as finished, m.
         speed: simulated seconds per wall second (async).
         metric_period: simulated seconds between formation-error evaluations.
-        sense_period: simulated seconds between poses (async).
         step_timeout: wall seconds to wait for a robot before stopping the run.
         start_timeout: wall seconds to wait for every robot to come up.
         listen: the endpoints of the hub.
@@ -85,7 +90,6 @@ class BrokerSettings:
     final_tolerance: float
     speed: float
     metric_period: float
-    sense_period: float
     step_timeout: float
     start_timeout: float
     listen: tuple[str, ...]
@@ -197,7 +201,7 @@ class Broker:
         self._wall0 = 0.0
         self._t_integrated = 0.0
         self._batches: dict[int, list[tuple[int, bytes]]] = collections.defaultdict(list)
-        self._flush_scheduled = False
+        self._ticking = True
         self._decisions: dict[str, list[Any]] = _empty_decisions()
         self._last_step_t: dict[int, float] = {}
         self._latest: dict[int, codec.Shared] = {}
@@ -548,6 +552,10 @@ class Broker:
         t = self._now()
         self._advance_to(t)
         i = msg.id
+        if msg.failsafe:
+            self.velocities[i] = 0.0
+        else:
+            self.velocities[i] = msg.vx, msg.vy  # the broadcast carries its command
         self._latest[i] = msg.shared  # turned into a Broadcast when a sample needs it
         self._timing(msg, t)
         self.tracker.sent += 1
@@ -577,20 +585,9 @@ class Broker:
                 )
 
     def _queue_delivery(self, receiver: int, sender: int, data: bytes) -> None:
+        # Held until the receiver's next tick: one message per robot per period, and
+        # everything sent at least T/2 before a sample is there by that sample.
         self._batches[receiver].append((sender, data))
-        if not self._flush_scheduled:
-            self._flush_scheduled = True
-            # After the bridge has run every message that is waiting: one batch each.
-            asyncio.get_running_loop().call_soon(self._flush_deliveries)
-
-    def _flush_deliveries(self) -> None:
-        self._flush_scheduled = False
-        t = self._now()
-        batches, self._batches = self._batches, collections.defaultdict(list)
-        for receiver, batch in batches.items():
-            for at in range(0, len(batch), MAX_BATCH):
-                payload = codec.encode_delivery(receiver, self.k, t, batch[at : at + MAX_BATCH])
-                self._deliveries[receiver].put(payload)
 
     def _timing(self, msg: StateMsg, t: float) -> None:
         previous = self._last_step_t.get(msg.id)
@@ -614,51 +611,64 @@ class Broker:
         s, law = self.s, self.s.law
         self._wall0 = time.time() + START_LEAD
         control.put(codec.encode_control(ControlMsg("start", wall0=self._wall0, speed=s.speed)))
+        loop = asyncio.get_running_loop()
+        for robot in range(self.n):
+            self._schedule_tick(loop, robot, 0)
         metric_every = max(1, round(s.metric_period / law.T))
-        sense_every = s.sense_period
-        next_sense = 0.0
         next_sample = 0  # index of the next period T to log
         last_status = time.monotonic()
-        while True:
-            now = self._now()
-            if now >= next_sense:
+        try:
+            while True:
+                now = self._now()
                 self._advance_to(now)
                 self.t = now
-                self._publish_sensed(now)
-                next_sense += sense_every
-                if next_sense < now:  # fell behind: skip, do not burst
-                    next_sense = now + sense_every
-            while now >= next_sample * law.T:
-                self._sample(next_sample, now)
-                if next_sample > 0 and next_sample % metric_every == 0:
-                    fit = self.tracker.measure(next_sample, now, self.positions, self.shared)
-                    if self._finished(fit.error):
-                        return "formed"
-                next_sample += 1
-                self.k = next_sample - 1
-            if now >= s.duration:
-                self._take_latest()
-                self.tracker.measure(self.k, now, self.positions, self.shared)
-                return "duration"
-            if self._stop.is_set():
-                self._take_latest()
-                self.tracker.measure(self.k, now, self.positions, self.shared)
-                return self._stop_reason
-            if self.status is not None and time.monotonic() - last_status >= STATUS_PERIOD:
-                last_status = time.monotonic()
-                self.status(self.snapshot())
-            wake = min(next_sense, next_sample * law.T, s.duration)
-            delay = max(0.0, (wake - self._now()) / s.speed)
-            try:
-                await asyncio.wait_for(self._stop.wait(), delay)
-            except TimeoutError:
-                pass
+                while now >= next_sample * law.T:
+                    self._sample(next_sample, now)
+                    if next_sample > 0 and next_sample % metric_every == 0:
+                        fit = self.tracker.measure(next_sample, now, self.positions, self.shared)
+                        if self._finished(fit.error):
+                            return "formed"
+                    next_sample += 1
+                    self.k = next_sample - 1
+                if now >= s.duration or self._stop.is_set():
+                    self._take_latest()
+                    self.tracker.measure(self.k, now, self.positions, self.shared)
+                    return "duration" if now >= s.duration else self._stop_reason
+                if self.status is not None and time.monotonic() - last_status >= STATUS_PERIOD:
+                    last_status = time.monotonic()
+                    self.status(self.snapshot())
+                wake = min(next_sample * law.T, s.duration)
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._stop.wait(), max(0.0, (wake - now) / s.speed))
+        finally:
+            self._ticking = False
 
-    def _publish_sensed(self, t: float) -> None:
-        v = clip_velocities(self.velocities, self.s.law.vmax)
-        for i in self.alive:
-            (x, y), (vx, vy) = self.positions[i].tolist(), v[i].tolist()
-            self._poses[i].put(codec.encode_pose(PoseMsg(i, self.k, t, x, y, vx, vy)))
+    def _schedule_tick(self, loop: asyncio.AbstractEventLoop, robot: int, k: int) -> None:
+        """Call `_tick(robot, k)` TICK_LEAD before the robot's sample k."""
+        s = self.s
+        phase = s.phases[robot] if s.phases else 0.0
+        sample = self._wall0 + (phase + k * s.law.T - TICK_LEAD * s.law.T) / s.speed
+        loop.call_at(loop.time() + sample - time.time(), self._tick, loop, robot, k)
+
+    def _tick(self, loop: asyncio.AbstractEventLoop, robot: int, k: int) -> None:
+        """Send a robot, shortly before its sample, its pose and what reached it since."""
+        if not self._ticking:
+            return
+        self._schedule_tick(loop, robot, k + 1)
+        if robot not in self.alive:
+            self._batches.pop(robot, None)
+            return
+        t = self._now()
+        self._advance_to(t)
+        v = clip_velocities(self.velocities[robot : robot + 1], self.s.law.vmax)[0].tolist()
+        batch = self._batches.pop(robot, [])
+        pose = self.positions[robot].tolist()
+        publisher = self._deliveries[robot]
+        publisher.put(
+            codec.encode_delivery(robot, k, t, batch[:MAX_BATCH], pose=pose, velocity=v)
+        )
+        for at in range(MAX_BATCH, len(batch), MAX_BATCH):
+            publisher.put(codec.encode_delivery(robot, k, t, batch[at : at + MAX_BATCH]))
 
     def _take_latest(self) -> None:
         """Bring every robot's variables up to its latest broadcast."""

@@ -11,7 +11,11 @@ Fig. 2 (14 robots in 6 m x 6 m, r = 3 m), and prints:
   fraction of one core (from /proc, sampled every 0.5 s);
 * delivery latency p50 / p99: from a neighbour's sample to the moment the receiving
   agent decoded its broadcast (every agent keeps its samples, `agent-<id>.msgpack`),
-  in ms;
+  in ms. The world holds deliveries until the receiver's next tick (a quarter period
+  before its sample), so this is mostly that hold: up to T by design;
+* too late: the share of deliveries that arrived after the sample they were meant for
+  (the first sample at least T/2 after they were sent): the figure that matters to the
+  law;
 * RSS per agent: the median and the largest VmRSS of the agent processes, MB;
 * agents: the CPU all agent processes used together, in cores (after start-up).
 
@@ -109,7 +113,7 @@ def _cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
 
 
-def config_for(n: int, duration: float, seed: int, phase: str, sense_period: float = 0.05):
+def config_for(n: int, duration: float, seed: int, phase: str):
     """An async run of n robots at Fig. 2's density that runs its full duration."""
     side = math.sqrt(n / DENSITY)
     return config_from_dict(
@@ -123,7 +127,6 @@ def config_for(n: int, duration: float, seed: int, phase: str, sense_period: flo
                 "duration": duration,
                 "stop_when_formed": False,
                 "start_timeout": 300.0,
-                "sense_period": sense_period,
             },
             "clocks": {"phase": phase},
         },
@@ -131,11 +134,9 @@ def config_for(n: int, duration: float, seed: int, phase: str, sense_period: flo
     )
 
 
-def measure(
-    n: int, duration: float, seed: int, phase: str, workdir: Path, sense_period: float = 0.05
-) -> dict[str, Any]:
+def measure(n: int, duration: float, seed: int, phase: str, workdir: Path) -> dict[str, Any]:
     """Launch one run of n agents and return its figures."""
-    config = config_for(n, duration, seed, phase, sense_period)
+    config = config_for(n, duration, seed, phase)
     out = workdir / f"n{n}-{phase}"
     sampler = ProcSampler(os.getpid(), out / "log.msgpack")
     thread = threading.Thread(target=sampler.run, daemon=True)
@@ -149,9 +150,12 @@ def measure(
     log = read_log(out / "log.msgpack")
     lateness = np.array([r["lateness"] for r in log.of_kind("timing")])
     latency: list[float] = []
+    arrivals = late = 0
     for robot in range(n):
         for record in read_log(out / f"agent-{robot}.msgpack").of_kind("end"):
             latency.extend(record.get("latency", []))
+            arrivals += record.get("arrivals", 0)
+            late += record.get("late_arrivals", 0)
     lat = np.array(latency)
     cpu_share = float("nan")
     if sampler.world_cpu and sampler.world_wall and sampler.world_wall[1] > sampler.world_wall[0]:
@@ -179,31 +183,27 @@ def measure(
         "rss_max": float(rss.max()) if len(rss) else float("nan"),
         "wall": summary.get("wall_seconds", float("nan")),
         "agents_cpu": agents_cpu,
+        "late": late / arrivals if arrivals else float("nan"),
     }
 
 
-def main(
-    sizes: list[int], duration: float, seed: int, phases: list[str], sense_period: float
-) -> None:
+def main(sizes: list[int], duration: float, seed: int, phases: list[str]) -> None:
     """Measure every size and print the table and the verdict on the target."""
-    print(
-        f"{os.cpu_count()} cores; T = 0.1 s; poses every {sense_period:g} s; "
-        f"{duration:g} s of simulated time per run"
-    )
+    print(f"{os.cpu_count()} cores; T = 0.1 s; {duration:g} s of simulated time per run")
     header = (
         f"{'N':>5} {'phase':>8} {'steps':>7} {'late p50':>9} {'late p99':>9} {'broker':>7} "
-        f"{'deliv p50':>10} {'deliv p99':>10} {'RSS/agent':>14} {'agents':>7}"
+        f"{'deliv p50':>10} {'deliv p99':>10} {'too late':>9} {'RSS/agent':>14} {'agents':>7}"
     )
     print(header)
     print(
         f"{'':>5} {'':>8} {'':>7} {'(xT)':>9} {'(xT)':>9} {'(cores)':>7} {'(ms)':>10} "
-        f"{'(ms)':>10} {'(MB, med/max)':>14} {'(cores)':>7}"
+        f"{'(ms)':>10} {'':>9} {'(MB, med/max)':>14} {'(cores)':>7}"
     )
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
             for phase in phases:
-                row = measure(n, duration, seed, phase, Path(tmp), sense_period)
+                row = measure(n, duration, seed, phase, Path(tmp))
                 rows.append(row)
                 _print_row(row)
     for row in (r for r in rows if r["n"] == 100):
@@ -217,6 +217,7 @@ def _print_row(row: dict[str, Any]) -> None:
         f"{row['n']:>5} {row['phase']:>8} {int(row['steps']):>7} "
         f"{row['late_p50']:>9.3f} {row['late_p99']:>9.3f} "
         f"{row['cpu']:>7.2f} {row['lat_p50']:>10.2f} {row['lat_p99']:>10.2f} "
+        f"{row['late']:>9.2%} "
         f"{row['rss_med']:>9.1f}/{row['rss_max']:<4.1f} {row['agents_cpu']:>7.2f}",
         flush=True,
     )
@@ -230,6 +231,5 @@ if __name__ == "__main__":
     parser.add_argument(
         "--phases", nargs="+", default=["aligned", "random"], choices=["aligned", "random"]
     )
-    parser.add_argument("--sense-period", type=float, default=0.05, help="run.sense_period, s")
     args = parser.parse_args()
-    main(args.sizes, args.duration, args.seed, args.phases, args.sense_period)
+    main(args.sizes, args.duration, args.seed, args.phases)
