@@ -6,7 +6,6 @@ Kept apart from the launcher so that an agent process imports only what a robot 
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import os
 import queue
@@ -19,6 +18,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
+
+import uvloop
 
 from agents.runtime import AgentError, AgentOptions, run_agent
 from experiments.errors import ExperimentError
@@ -43,7 +44,7 @@ def run_agents(
     if len(ids) == 1:
         options = AgentOptions(ids[0], run, tuple(connect), log_dir, parent_pid, timeout)
         try:
-            return asyncio.run(run_agent(options))
+            return uvloop.run(run_agent(options))
         except (AgentError, TransportError) as exc:
             raise ExperimentError(str(exc)) from exc
     children = Children(None)

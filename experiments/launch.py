@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import uvloop
 
 from experiments import rundir
 from experiments.config import Config
@@ -134,7 +135,7 @@ def run_world(
     if broker.log is not None:
         broker.log.write(log_head)
     try:
-        result = asyncio.run(broker.run(ready))
+        result = uvloop.run(broker.run(ready))
     finally:
         if progress is not None:
             progress.close()
@@ -272,7 +273,7 @@ async def _monitor(launch: _Launch) -> str:
                     return "error"
                 if (dead := _dead_child(launch)) is not None:
                     return dead
-                replies = await bridge.query(keys.snapshot, 1.0)
+                replies = await bridge.query(keys.snapshot, 1.0) if launch.progress else []
                 if replies and launch.progress is not None:
                     with contextlib.suppress(codec.Rejected):
                         snap = codec.decode_map(replies[0], codec.MAX_DELIVERY_BYTES)
@@ -304,6 +305,7 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
         LaunchError: a process died or did not come up (the summary says so too).
         KeyboardInterrupt: on Ctrl-C, after every child is gone and the summary written.
     """
+    check_sim_supported(config, phase=True)  # before any process starts
     out = rundir.prepare(out, config)
     run = run_name(config)
     endpoint = loopback(free_port())
@@ -342,7 +344,7 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
                 argv = agent_argv(i, run, [endpoint], out, os.getpid(), config.run.start_timeout)
                 agents.append(children.start(f"robot {i}", argv))
             state = _Launch(config, out, run, endpoint, children, world, agents, progress)
-            reason = asyncio.run(_monitor(state))
+            reason = uvloop.run(_monitor(state))
             failure = state.failure
         except LaunchError as exc:
             failure = str(exc)

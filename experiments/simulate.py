@@ -74,12 +74,13 @@ def initial_conditions(config: Config) -> InitialConditions:
 
 
 def check_sim_supported(config: Config, phase: bool = False) -> None:
-    """Stop with a ConfigError if the config asks for faults or clocks `sim` cannot run.
+    """Stop with a ConfigError if the config asks for faults or clocks not built yet.
 
-    The fault channel and unsynchronised clocks are not built yet; `sim` runs the
-    paper's fault-free synchronous system and refuses rather than ignore a setting.
+    The fault channel and clock skew and jitter are not built yet: `sim` runs the paper's
+    fault-free synchronous system and `launch` (`phase=True`: it runs random phases)
+    runs it fault-free, and both refuse rather than ignore a setting.
     """
-    expected = "0 (faults and clocks are not implemented yet: sim runs the fault-free paper system)"
+    expected = "0 (the fault channel and clock skew/jitter are not implemented yet)"
     for section, values in (("faults", config.faults), ("clocks", config.clocks)):
         for key in ("loss", "delay", "jitter", "duplicate", "reorder", "skew"):
             value = getattr(values, key, 0.0)

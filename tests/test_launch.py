@@ -249,3 +249,13 @@ def test_a_robot_that_dies_is_named_with_its_exit_code(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert "robot 5" in summary["error"] and summary["exit_codes"]["agents"][5] == -9
     assert any(r["agent"] == 5 for r in read_log(out / "log.msgpack").of_kind("lost"))
+
+
+@pytest.mark.parametrize("setting", ["faults.loss=0.1", "clocks.skew=0.05", "swarm.n=0"])
+def test_launch_refuses_what_it_cannot_run_before_starting_anything(tmp_path, setting):
+    out = tmp_path / "run"
+    result = zenform("launch", str(FIG2), "--set", setting, "--out", str(out), timeout=60)
+    assert result.returncode == 2
+    assert setting.split("=")[0] in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert not out.exists()
