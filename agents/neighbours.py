@@ -9,9 +9,12 @@ race with it), and one sent 3T/2 or more ago is of a period that is over: the pa
 robot has no memory, so a neighbour not heard in the last period is no neighbour now.
 
 The position handed to the law is the neighbour's position at t, carried forward from
-its sample with the velocity it commanded (the world holds that velocity): with
-unsynchronised sampling this is what the paper's p_j(kT) means at the robot's own
-sample. With equal clocks and no delay it is exactly what `sim` passes.
+its newest message with the velocity it then commanded (the world holds that velocity
+until the neighbour's next sample): with unsynchronised sampling this is what the
+paper's p_j(kT) means at the robot's own sample, and the newest message is the one
+carried forward the least and across no later change of velocity. With equal clocks and
+no delay it is exactly what `sim` passes. If no message falls in the window (a neighbour
+that came into range, or whose last message was late), its newest message stands in.
 """
 
 from __future__ import annotations
@@ -52,8 +55,12 @@ class NeighbourTable:
             while heard and heard[0].t <= lo:
                 heard.popleft()
             usable = [m for m in heard if m.t <= hi]
-            if usable:
-                chosen.append(neighbour(max(usable, key=lambda m: m.t), at=t))
+            if heard:
+                newest = max(heard, key=lambda m: m.t)
+                meant = max(usable, key=lambda m: m.t) if usable else newest
+                # variables from the message meant for this sample, position from the
+                # newest: carried forward the least, across no later change of velocity
+                chosen.append(neighbour(meant, at=t, position=newest))
             if not heard:
                 del self._heard[sender]
         return chosen

@@ -31,17 +31,21 @@ def shared_from_wire(s: Shared) -> Broadcast:
     )
 
 
-def neighbour(msg: StateMsg, at: float | None = None) -> NeighbourMsg:
+def neighbour(
+    msg: StateMsg, at: float | None = None, position: StateMsg | None = None
+) -> NeighbourMsg:
     """A decoded broadcast as the law's view of that neighbour.
 
     Args:
-        msg: the broadcast.
-        at: carry its position forward to this time (s) with its commanded velocity;
+        msg: the broadcast whose variables the law uses.
+        at: carry the position forward to this time (s) with the commanded velocity;
             None takes the position as sent (lockstep, where no time passes).
+        position: the broadcast to take the position from (default `msg`).
     """
-    x, y = msg.x, msg.y
+    p = position if position is not None else msg
+    x, y = p.x, p.y
     if at is not None:
-        x, y = x + msg.vx * (at - msg.t), y + msg.vy * (at - msg.t)
+        x, y = x + p.vx * (at - p.t), y + p.vy * (at - p.t)
     return NeighbourMsg(msg.id, x, y, shared_from_wire(msg.shared))
 
 

@@ -259,3 +259,17 @@ def test_launch_refuses_what_it_cannot_run_before_starting_anything(tmp_path, se
     assert setting.split("=")[0] in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_async_fig3_with_random_phases_forms_the_papers_rows(tmp_path):
+    fig3 = ROOT / "experiments" / "configs" / "paper_fig3.toml"
+    out = tmp_path / "run"
+    result = zenform(
+        "launch", str(fig3), "--set", 'run.mode="async"', "--set", 'clocks.phase="random"',
+        "--out", str(out), "--quiet",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["formed"] and summary["rows"] == [10, 5] and summary["K"] == 10
+    timing = list(read_log(out / "log.msgpack").of_kind("timing"))
+    assert len({round(r["t"] % 0.1, 3) for r in timing}) > 5  # the robots sample apart

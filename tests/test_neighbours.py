@@ -57,3 +57,19 @@ def test_shared_variables_survive_the_wire_form():
     m = StateMsg(8, 1, 0.1, 2.0, 3.0, 0.0, 0.0, shared_to_wire(b))
     n = neighbour(m)
     assert (n.id, n.x, n.y, n.shared) == (8, 2.0, 3.0, b)
+
+
+def test_the_position_comes_from_the_newest_message_the_variables_from_the_meant_one():
+    table = NeighbourTable(T)
+    table.put(msg(1, 1.00, x=0.0, vx=1.0, K=4))  # meant for the sample at 1.1 (sent T ago)
+    table.put(msg(1, 1.07, x=0.2, vx=0.0, K=5))  # newer: the neighbour stopped at x = 0.2
+    (seen,) = table.at(1.1)
+    assert seen.shared.K == 4  # its variables of the previous period
+    assert seen.x == pytest.approx(0.2)  # where it is: it stopped at 1.07, not at x = 0.1
+
+
+def test_a_neighbour_heard_only_just_now_stands_in_with_its_newest_message():
+    table = NeighbourTable(T)
+    table.put(msg(6, 1.08, x=3.0, K=2))  # just came into range
+    (seen,) = table.at(1.1)
+    assert (seen.id, seen.shared.K, seen.x) == (6, 2, 3.0)
