@@ -64,6 +64,7 @@ from world.seeds import CLOCK_PHASES, stream
 READY = "zenform-world ready"  # the world's first line on stdout once it listens
 POLL = 0.25  # wall s between looks at the children and the world's snapshot
 STDERR_NAME = "stderr.log"  # every child's stderr
+PORT_ATTEMPTS = 3  # free ports tried for the world
 LAUNCH_NAME = "launch.json"  # the run's name and endpoint, written at the start
 
 
@@ -308,38 +309,20 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
     check_sim_supported(config, phase=True)  # before any process starts
     out = rundir.prepare(out, config)
     run = run_name(config)
-    endpoint = loopback(free_port())
     progress = None if quiet else Progress()
-    # Where the run can be reached while it goes (tools, the fuzz test, a second shell).
-    where = {"run": run, "endpoint": endpoint, "launcher": os.getpid()}
-    rundir.write_atomic(out / LAUNCH_NAME, json.dumps(where, indent=2) + "\n")
-    if not quiet:
-        print(f"run {run} on {endpoint}; run directory {out}", file=sys.stderr)
     with open(out / STDERR_NAME, "ab") as stderr:
         children = Children(stderr)
-        world = children.start(
-            "the world",
-            [
-                sys.executable,
-                "-m",
-                "experiments.cli",
-                "world",
-                str(out / rundir.CONFIG_NAME),
-                "--out",
-                str(out),
-                "--listen",
-                endpoint,
-                "--run",
-                run,
-                "--quiet",
-            ],
-            stdout=subprocess.PIPE,
-        )
         reason = "error"
         failure: str | None = None
+        world: Child | None = None
         agents: list[Child] = []
         try:
-            _await_ready(world, config.run.start_timeout)
+            world, endpoint = _start_world(children, out, run, config.run.start_timeout)
+            # Where the run can be reached while it goes (tools, the fuzz test, a shell).
+            where = {"run": run, "endpoint": endpoint, "launcher": os.getpid()}
+            rundir.write_atomic(out / LAUNCH_NAME, json.dumps(where, indent=2) + "\n")
+            if not quiet:
+                print(f"run {run} on {endpoint}; run directory {out}", file=sys.stderr)
             for i in range(config.swarm.n):
                 argv = agent_argv(i, run, [endpoint], out, os.getpid(), config.run.start_timeout)
                 agents.append(children.start(f"robot {i}", argv))
@@ -362,6 +345,27 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
     if failure is not None:
         raise LaunchError(failure)
     return summary
+
+
+def _start_world(children: Children, out: Path, run: str, timeout: float) -> tuple[Child, str]:
+    """Start the world on a free loopback port and wait until it listens.
+
+    The port is free when chosen but could be taken before the world binds it: then the
+    world exits at once and another port is tried.
+    """
+    for attempt in range(PORT_ATTEMPTS):
+        endpoint = loopback(free_port())
+        argv = [sys.executable, "-m", "experiments.cli", "world", str(out / rundir.CONFIG_NAME)]
+        argv += ["--out", str(out), "--listen", endpoint, "--run", run, "--quiet"]
+        world = children.start("the world", argv, stdout=subprocess.PIPE)
+        try:
+            _await_ready(world, timeout)
+            return world, endpoint
+        except LaunchError:
+            if world.process.poll() is None or attempt == PORT_ATTEMPTS - 1:
+                raise
+            children.all.remove(world)
+    raise AssertionError("unreachable")
 
 
 def _await_ready(world: Child, timeout: float) -> None:
@@ -388,7 +392,7 @@ def _await_ready(world: Child, timeout: float) -> None:
 
 
 def _final_summary(
-    config: Config, out: Path, world: Child, agents: list[Child], failure: str | None
+    config: Config, out: Path, world: Child | None, agents: list[Child], failure: str | None
 ) -> dict[str, Any]:
     """The world's summary.json with the process ids (and any failure) added."""
     path = out / rundir.SUMMARY_NAME
@@ -396,9 +400,12 @@ def _final_summary(
         summary = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         summary = _summary_from_log(config, out)
-    summary["processes"] = {"world": world.process.pid, "agents": [a.process.pid for a in agents]}
+    summary["processes"] = {
+        "world": world.process.pid if world is not None else None,
+        "agents": [a.process.pid for a in agents],
+    }
     summary["exit_codes"] = {
-        "world": world.process.returncode,
+        "world": world.process.returncode if world is not None else None,
         "agents": [a.process.returncode for a in agents],
     }
     if failure is not None:

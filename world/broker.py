@@ -294,7 +294,8 @@ class Broker:
 
     def _declare(self, bridge: Bridge) -> None:
         keys = self.keys
-        self._poses = [bridge.publisher(keys.pose(i), drop=self._droppable) for i in range(self.n)]
+        if self.s.mode == "lockstep":  # step 0 only; async poses ride on the ticks
+            self._poses = [bridge.publisher(keys.pose(i), drop=False) for i in range(self.n)]
         self._deliveries = [
             bridge.publisher(keys.deliveries(i), drop=self._droppable) for i in range(self.n)
         ]
