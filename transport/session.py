@@ -94,4 +94,5 @@ def open_session(endpoints: Endpoints) -> zenoh.Session:
     except zenoh.ZError as exc:
         where = ", ".join(endpoints.listen or endpoints.connect)
         verb = "listen on" if endpoints.mode == "router" else "connect to"
-        raise TransportError(f"cannot {verb} {where}: {exc}") from exc
+        reason = str(exc).split(" at /", 1)[0]  # Zenoh appends its own source location
+        raise TransportError(f"cannot {verb} {where}: {reason}") from exc
