@@ -53,7 +53,6 @@ MAX_LATENCY_SAMPLES = 50_000
 LOG_PREFIX = "agent-"
 
 EXIT_OK = 0
-EXIT_SETUP = 2  # no setup from the world, or a bad one
 EXIT_WORLD_LOST = 3
 EXIT_ORPHANED = 4
 

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from agents.state import STAGE_RECTANGLE
 from experiments.errors import ExperimentError
 from experiments.rundir import CONFIG_NAME, SUMMARY_NAME
 from world.formation import LatticeFit, fit_lattice
@@ -45,8 +46,6 @@ DEFAULT_RUN = Path("runs") / "paper-fig2"  # the demo's run (`make demo`), from 
 ENV_RUN = "ZENFORM_RUN"
 ENV_SWEEP = "ZENFORM_SWEEP"
 
-STAGE_RECTANGLE = 2  # the `stage` value of stage two (agents.state.STAGE_RECTANGLE)
-OUTCOME_LOSS = 1  # deliveries outcome: dropped by the loss model
 WILSON_Z = 1.959963984540054  # standard normal quantile of a 95 % two-sided interval
 MESSAGE_BINS = 200  # time bins of the message counts over a run
 BIN_EDGE_NUDGE = 1e-6  # fraction of a bin: rounding slack of times on bin edges
