@@ -31,6 +31,9 @@ class LawParams:
         settle_tol: |Q - q| and |M - F| below this count as calm, m.
         phi_tol: neighbours' phi within this of one's own count as equal, rad.
         cross_tol: how far a target may pass a side line before the robot changes row, m.
+        gain: kappa, the share of each correction (15)/(23) applied in one period; the
+            paper's is 1 (deadbeat). Below 1 the robot moves part of the way each step,
+            which damps the overshoot of stale or delayed neighbours.
     """
 
     n: int
@@ -43,6 +46,7 @@ class LawParams:
     settle_tol: float = 0.002
     phi_tol: float = 1e-4
     cross_tol: float = 0.1
+    gain: float = 1.0
 
     @property
     def landed_tol(self) -> float:
@@ -186,8 +190,9 @@ def step(
             )
 
     # (15) / (23), then (16) as a vector: v_i l(theta_i) = v̄ l(phi - pi/2) + v̂ l(phi).
-    v_bar = (Q_hat - q_i) / p.T
-    v_hat = (M_hat - F) / p.T
+    # gain = 1 is the paper's deadbeat step exactly (1.0 * x == x in floating point).
+    v_bar = p.gain * (Q_hat - q_i) / p.T
+    v_hat = p.gain * (M_hat - F) / p.T
     vx = v_bar * sin_phi + v_hat * cos_phi + p.v0 * math.cos(me.psi)
     vy = -v_bar * cos_phi + v_hat * sin_phi + p.v0 * math.sin(me.psi)
     vx, vy = clip_speed(vx, vy, p.vmax)

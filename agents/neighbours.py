@@ -2,30 +2,133 @@
 
 A broadcast sent at a neighbour's sample k carries its variables for sample k + 1, the
 position it was at when it sampled and the velocity it then commanded. At its own sample
-at time t a robot uses, from each neighbour, the latest message sent between T/2 and
-3T/2 before t: the one meant for this sample. A message sent less than T/2 ago is meant
-for the next sample (with aligned clocks the neighbours' broadcasts of this very sample
-race with it), and one sent 3T/2 or more ago is of a period that is over: the paper's
-robot has no memory, so a neighbour not heard in the last period is no neighbour now.
+at time t a robot uses, from each neighbour, the latest message sent at least T/2
+before t: the one meant for this sample. A message sent less than T/2 ago is meant for
+the next sample (with aligned clocks the neighbours' broadcasts of this very sample race
+with it). If none is that old, the newest stands in (a neighbour that just came into
+range, or whose last message was late).
 
 The position handed to the law is the neighbour's position at t, carried forward from
 its newest message with the velocity it then commanded (the world holds that velocity
 until the neighbour's next sample): with unsynchronised sampling this is what the
 paper's p_j(kT) means at the robot's own sample, and the newest message is the one
 carried forward the least and across no later change of velocity. With equal clocks and
-no delay it is exactly what `sim` passes. If no message falls in the window (a neighbour
-that came into range, or whose last message was late), its newest message stands in.
+no delay it is exactly what `sim` passes.
+
+How long a message counts is the difference between the variants:
+
+- paper: the paper's robot has no memory. A message sent 3T/2 or more ago is of a
+  period that is over, and a neighbour not heard in the last period is no neighbour now.
+- robust: a neighbour's messages count for `ttl` periods; its position is carried
+  forward over all that time (`extrapolate`) the way the law moves a robot, and a
+  message older than or equal to one already heard from that sender, by sequence
+  number, is dropped (`dedup`).
+
+Carrying a position forward by its commanded velocity is exact for the period that
+velocity is held, and badly wrong after: the law's command is a correction that lands
+the robot on its target in one period (a share `gain` of it, with the rest left for
+the next periods), plus the drift v0 l(psi). So the robust robot carries a stale
+neighbour the way the law would move it if its target stayed put: the correction
+decays by (1 - gain) a period, the drift goes on.
 """
 
 from __future__ import annotations
 
 import collections
+import math
+from dataclasses import dataclass
 
-from agents.state import NeighbourMsg
-from agents.wire import neighbour
-from transport.codec import StateMsg
+from agents.state import Broadcast, NeighbourMsg
 
-KEEP = 4  # messages kept per neighbour; more than enough for the 3T/2 window
+PAPER_WINDOW = 1.5  # periods: the paper's robot forgets a message this old
+MEANT_AGE = 0.5  # periods: a message this old is meant for this sample
+KEEP = 4  # messages kept per neighbour beyond the ttl's worth
+
+
+@dataclass(frozen=True, slots=True)
+class Heard:
+    """One decoded broadcast of a neighbour (see transport.codec.StateMsg).
+
+    Attributes:
+        id: the sender.
+        seq: its step number.
+        t: when it sampled, s.
+        x: where it was then, m.
+        y: where it was then, m.
+        vx: the velocity it commanded, m/s.
+        vy: the velocity it commanded, m/s.
+        shared: its variables for its next sample.
+    """
+
+    id: int
+    seq: int
+    t: float
+    x: float
+    y: float
+    vx: float
+    vy: float
+    shared: Broadcast
+
+    def seen(self, at: float | None = None, position: Heard | None = None) -> NeighbourMsg:
+        """The law's view of this neighbour, its position carried forward to `at` (s).
+
+        Args:
+            at: the time to carry the position to; None takes it as sent.
+            position: the message to take the position from (default this one).
+        """
+        p = position if position is not None else self
+        x, y = p.x, p.y
+        if at is not None:
+            x, y = x + p.vx * (at - p.t), y + p.vy * (at - p.t)
+        return NeighbourMsg(self.id, x, y, self.shared)
+
+    def predicted(self, at: float, meant: Heard, T: float, v0: float, gain: float) -> NeighbourMsg:
+        """The law's view of this neighbour at `at`, moved as the law would move it.
+
+        Args:
+            at: the time to carry the position to, s.
+            meant: the message whose variables the law uses.
+            T: the period, s.
+            v0: the formation's speed, m/s.
+            gain: the share of a correction made per period, in (0, 1].
+        """
+        dx, dy = carry(self.vx, self.vy, self.shared.psi, at - self.t, T, v0, gain)
+        return NeighbourMsg(self.id, self.x + dx, self.y + dy, meant.shared)
+
+
+def carry(
+    vx: float, vy: float, psi: float, dt: float, T: float, v0: float, gain: float
+) -> tuple[float, float]:
+    """How far the law moves a robot in dt (s) after commanding (vx, vy), its target fixed.
+
+    The command is the drift v0 l(psi) plus a share `gain` of the correction c to its
+    target; each period makes `gain` of what is left of c.
+    """
+    drift_x, drift_y = v0 * math.cos(psi), v0 * math.sin(psi)
+    ux, uy = vx - drift_x, vy - drift_y  # gain * c / T
+    periods = max(0.0, dt) / T
+    m = math.floor(periods)
+    left = (1.0 - gain) ** m if m else 1.0
+    share = (1.0 - left) / gain + left * (periods - m)  # in units of gain * c
+    return drift_x * dt + ux * T * share, drift_y * dt + uy * T * share
+
+
+@dataclass(frozen=True, slots=True)
+class Memory:
+    """How a robot keeps its neighbours' messages.
+
+    Attributes:
+        ttl: periods a message counts (the paper's robot: 1.5).
+        extrapolate: carry positions forward to the sample time.
+        dedup: drop a message not newer, by seq, than one already heard from its sender.
+    """
+
+    ttl: float = PAPER_WINDOW
+    extrapolate: bool = True
+    dedup: bool = False
+
+
+PAPER_MEMORY = Memory()
 
 
 class NeighbourTable:
@@ -33,39 +136,69 @@ class NeighbourTable:
 
     Args:
         period: the sampling period T, s.
+        memory: how long and how messages count (default: the paper's robot).
+        v0: the formation's speed, m/s (robust extrapolation).
+        gain: the law's gain (robust extrapolation).
     """
 
-    def __init__(self, period: float) -> None:
+    def __init__(
+        self, period: float, memory: Memory = PAPER_MEMORY, v0: float = 0.0, gain: float = 1.0
+    ) -> None:
         self.period = period
-        self._heard: dict[int, collections.deque[StateMsg]] = {}
+        self.memory = memory
+        self.v0 = v0
+        self.gain = gain
+        self._keep = KEEP + int(memory.ttl)
+        self._heard: dict[int, collections.deque[Heard]] = {}
+        self._newest_seq: dict[int, int] = {}
+        self.dropped = 0  # old or duplicate messages dropped (dedup)
 
-    def put(self, msg: StateMsg) -> None:
+    def put(self, msg: Heard) -> None:
         """Keep `msg` among its sender's latest messages."""
+        if self.memory.dedup:
+            newest = self._newest_seq.get(msg.id)
+            if newest is not None and msg.seq <= newest:
+                self.dropped += 1
+                return
+            self._newest_seq[msg.id] = msg.seq
         heard = self._heard.get(msg.id)
         if heard is None:
-            heard = self._heard[msg.id] = collections.deque(maxlen=KEEP)
+            heard = self._heard[msg.id] = collections.deque(maxlen=self._keep)
         heard.append(msg)
 
     def at(self, t: float) -> list[NeighbourMsg]:
-        """The neighbours for the sample at time t (s), by id; older messages are forgotten."""
-        lo, hi = t - 1.5 * self.period, t - 0.5 * self.period
+        """The neighbours for the sample at time t (s), by id; expired messages are forgotten."""
+        lo = t - self.memory.ttl * self.period
+        hi = t - MEANT_AGE * self.period
+        extrapolate = self.memory.extrapolate
         chosen: list[NeighbourMsg] = []
         for sender in sorted(self._heard):
             heard = self._heard[sender]
-            while heard and heard[0].t <= lo:
-                heard.popleft()
-            usable = [m for m in heard if m.t <= hi]
-            if heard:
-                newest = max(heard, key=lambda m: m.t)
-                meant = max(usable, key=lambda m: m.t) if usable else newest
-                # variables from the message meant for this sample, position from the
-                # newest: carried forward the least, across no later change of velocity
-                chosen.append(neighbour(meant, at=t, position=newest))
-            if not heard:
+            kept = [m for m in heard if m.t > lo]
+            if len(kept) != len(heard):
+                heard.clear()
+                heard.extend(kept)
+            if not kept:
                 del self._heard[sender]
+                continue
+            newest = max(kept, key=_sent)
+            usable = [m for m in kept if m.t <= hi]
+            meant = max(usable, key=_sent) if usable else newest
+            # variables from the message meant for this sample, position from the
+            # newest: carried forward the least, across no later change of velocity
+            if not extrapolate:
+                chosen.append(meant.seen(position=newest))
+            elif self.memory.ttl > PAPER_WINDOW:
+                chosen.append(newest.predicted(t, meant, self.period, self.v0, self.gain))
+            else:
+                chosen.append(meant.seen(at=t, position=newest))
         return chosen
 
     def take(self) -> list[NeighbourMsg]:
         """Every neighbour's latest message, by id, and forget them (lockstep rounds)."""
         heard, self._heard = self._heard, {}
-        return [neighbour(heard[i][-1]) for i in sorted(heard)]
+        return [heard[i][-1].seen() for i in sorted(heard)]
+
+
+def _sent(m: Heard) -> float:
+    return m.t

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 import os
 import signal
 import time
@@ -34,11 +33,12 @@ from typing import Any, BinaryIO
 
 import msgpack
 
+from agents.clock import SampleClock
+from agents.controller import PAPER, VARIANTS, Controller, Variant
 from agents.law import LawParams, step
 from agents.motion import predict
-from agents.neighbours import NeighbourTable
 from agents.state import AgentState
-from agents.wire import LAW_FIELDS, shared_to_wire
+from agents.wire import LAW_FIELDS, heard, shared_to_wire
 from transport import codec
 from transport.bridge import Bridge, open_bridge
 from transport.codec import CommandMsg, PoseMsg, RejectCounter, Rejected, StateMsg
@@ -92,6 +92,12 @@ class Setup:
     heading: float
     phi: float
     phase: float = 0.0  # s of simulated time of its first sample, in [0, T)
+    rate: float = 0.0  # e_i: its period is T (1 + e_i)
+    jitter: float = 0.0  # per-step jitter, fraction of T
+    clock_key: int = 0  # key of its jitter draws
+    variant: Variant = PAPER
+    wall0: float = 0.0  # wall time of simulated 0 if the run has started (a restart)
+    speed: float = 1.0  # simulated seconds per wall second
 
 
 def parse_setup(data: bytes, robot: int) -> Setup:
@@ -110,6 +116,11 @@ def parse_setup(data: bytes, robot: int) -> Setup:
     mode = obj.get("mode")
     if mode not in ("lockstep", "async"):
         raise Rejected("range", f"mode {mode!r}")
+    if not 0.0 < values["gain"] <= 1.0:
+        raise Rejected("range", "law.gain")
+    clock = obj.get("clock", {})
+    if not isinstance(clock, dict):
+        raise Rejected("type", "clock is not a map")
     return Setup(
         mode=mode,
         law=LawParams(**values),
@@ -117,6 +128,31 @@ def parse_setup(data: bytes, robot: int) -> Setup:
         heading=codec.number(obj, "heading", 1e3),
         phi=codec.number(obj, "phi", 1e3),
         phase=_phase(obj, values["T"]),
+        rate=codec.number(clock, "rate", 0.999) if "rate" in clock else 0.0,
+        jitter=codec.number(clock, "jitter", 0.5) if "jitter" in clock else 0.0,
+        clock_key=codec.integer(clock, "key", 0, 2**64 - 1) if "key" in clock else 0,
+        variant=_variant(obj.get("variant")),
+        wall0=codec.number(obj, "wall0", 1e12) if "wall0" in obj else 0.0,
+        speed=codec.number(obj, "speed", 1e6) if "speed" in obj else 1.0,
+    )
+
+
+def _variant(obj: Any) -> Variant:
+    if obj is None:
+        return PAPER
+    if not isinstance(obj, dict):
+        raise Rejected("type", "variant is not a map")
+    name = obj.get("name")
+    if name not in VARIANTS:
+        raise Rejected("range", f"variant {name!r}")
+    flags = {key: obj.get(key, True) for key in ("extrapolate", "dedup")}
+    if not all(isinstance(v, bool) for v in flags.values()):
+        raise Rejected("type", "variant flags")
+    return Variant(
+        name,
+        ttl=codec.integer(obj, "ttl", 1, 10_000),
+        gain=codec.number(obj, "gain", 1.0),
+        **flags,
     )
 
 
@@ -165,8 +201,11 @@ class Agent:
         self.bridge = bridge
         self.log = log
         self.keys = Keys(options.run)
-        self.state = AgentState.initial(self.id, setup.K, setup.heading, setup.phi)
-        self.table = NeighbourTable(setup.law.T)
+        initial = AgentState.initial(self.id, setup.K, setup.heading, setup.phi)
+        self.controller = Controller(initial, setup.law, setup.variant)
+        self.clock = SampleClock(
+            self.id, setup.law.T, setup.phase, setup.rate, setup.jitter, setup.clock_key
+        )
         self.rejected = RejectCounter()
         self.pose: PoseMsg | None = None
         self.pose_wall = 0.0  # wall time the pose arrived
@@ -176,9 +215,11 @@ class Agent:
         self.latencies: list[float] = []
         self.arrivals = 0  # deliveries received (async)
         self.late_arrivals = 0  # of which after the sample they were meant for
-        self.wall0 = 0.0
-        self.speed = 1.0
+        self.wall0 = setup.wall0
+        self.speed = setup.speed
         self.started = asyncio.Event()
+        if setup.wall0 > 0.0:  # restarted into a run that goes on: join it now
+            self.started.set()
         self.stopped = asyncio.Event()
         self.exit_code = EXIT_OK
         drop = setup.mode == "async"
@@ -212,7 +253,7 @@ class Agent:
             if msg.k != 0 or self.stepped >= 0:  # the world sends poses at step 0 only
                 self.rejected.add("stale")
                 return
-            self._publish_state(0, msg.t, msg.x, msg.y, 0.0, self.state)
+            self._publish_state(0, msg.t, msg.x, msg.y, 0.0, self.controller.state)
 
     def _on_deliveries(self, _key: str, data: bytes) -> None:
         batch = codec.decode_counted(codec.decode_delivery, self.rejected, data, self.id, self.n)
@@ -231,7 +272,7 @@ class Agent:
             if msg.id == self.id:
                 self.rejected.add("id_mismatch")
                 continue
-            self.table.put(msg)
+            self.controller.hear(heard(msg))
             if self.setup.mode == "async":
                 self._count_arrival(msg.t, received)
         if self.setup.mode == "lockstep":
@@ -241,8 +282,7 @@ class Agent:
         """Latency of one delivery, and whether it came after the sample that needed it."""
         if len(self.latencies) < MAX_LATENCY_SAMPLES:
             self.latencies.append((received - sent) / self.speed)
-        T, phase = self.law.T, self.setup.phase
-        needed = phase + math.ceil((sent + T / 2 - phase) / T - 1e-9) * T  # agents.neighbours
+        needed = self.clock.time(self.clock.first_after(sent + self.law.T / 2))  # agents.neighbours
         self.arrivals += 1
         if received > needed:
             self.late_arrivals += 1
@@ -278,19 +318,20 @@ class Agent:
 
     def _lockstep_step(self, k: int, pose: tuple[float, float] | None) -> None:
         """Step k: the law on what arrived, then command(k) and the broadcast of k + 1."""
+        c = self.controller
         if pose is None or k <= self.stepped:
             self.rejected.add("stale")
-            self.table.take()
+            c.table.take()
             return
         self.stepped = k
         x, y = pose
-        result = step(self.state, x, y, self.table.take(), self.law)
-        self.state = result.state
+        result = step(c.state, x, y, c.table.take(), c.law)
+        c.state = result.state
         self.command = (result.vx, result.vy)
         self._command.put(codec.encode_command(CommandMsg(self.id, k, result.vx, result.vy)))
         # Where (1) puts this robot at (k + 1)T: what the world will also compute.
         nx, ny = predict(x, y, result.vx, result.vy, self.law.T, self.law.vmax)
-        self._publish_state(k + 1, (k + 1) * self.law.T, nx, ny, 0.0, self.state)
+        self._publish_state(k + 1, (k + 1) * self.law.T, nx, ny, 0.0, c.state)
 
     def _publish_state(
         self, seq: int, t: float, x: float, y: float, late: float, state: AgentState
@@ -332,9 +373,10 @@ class Agent:
         if self.stopped.is_set():
             return
         period = self.law.T / self.speed
-        k = 0
-        scheduled = self.wall0 + self.setup.phase / self.speed
+        clock = self.clock
+        k = clock.first_after(self._sim_now())  # 0, or the next sample of a restart
         while not self.stopped.is_set():
+            scheduled = self.wall0 + clock.time(k) / self.speed
             # A plain timer: the task is cancelled when the robot stops.
             await asyncio.sleep(max(0.0, scheduled - time.time()))
             if self.stopped.is_set():
@@ -344,15 +386,10 @@ class Agent:
             t = (now - self.wall0) * self.speed
             self._async_step(k, t, now, late, period)
             k += 1
-            scheduled += period
-            if time.time() > scheduled + period:  # fell more than a period behind: skip
-                missed = math.floor((time.time() - scheduled) / period)
-                scheduled += missed * period
-                k += missed
+            if time.time() > self.wall0 + clock.time(k) / self.speed + period:
+                k = clock.first_after(self._sim_now())  # fell more than a period behind: skip
 
-    def _async_step(
-        self, k: int, t: float, now: float, late: float, period: float
-    ) -> None:
+    def _async_step(self, k: int, t: float, now: float, late: float, period: float) -> None:
         pose = self.pose
         if pose is None or now - self.pose_wall > FAILSAFE_PERIODS * period:
             if self.failsafe != "world lost":
@@ -366,11 +403,10 @@ class Agent:
         # The last fix carried forward with the velocity the world was applying.
         x = pose.x + pose.vx * max(0.0, t - pose.t)
         y = pose.y + pose.vy * max(0.0, t - pose.t)
-        result = step(self.state, x, y, self.table.at(t), self.law)
-        self.state = result.state
+        result = self.controller.sample(t, x, y)
         self.command = (result.vx, result.vy)
         # One message: the broadcast carries the command, and the world applies it.
-        self._publish_state(k, t, x, y, late, self.state)
+        self._publish_state(k, t, x, y, late, result.state)
 
     async def watch_parent(self) -> None:
         """Stop if the launcher that started this process is gone."""

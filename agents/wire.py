@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from agents.law import LawParams
-from agents.state import Broadcast, NeighbourMsg, Relay
+from agents.neighbours import Heard
+from agents.state import Broadcast, Relay
 from transport.codec import Shared, StateMsg
 
 
@@ -31,26 +32,14 @@ def shared_from_wire(s: Shared) -> Broadcast:
     )
 
 
-def neighbour(
-    msg: StateMsg, at: float | None = None, position: StateMsg | None = None
-) -> NeighbourMsg:
-    """A decoded broadcast as the law's view of that neighbour.
-
-    Args:
-        msg: the broadcast whose variables the law uses.
-        at: carry the position forward to this time (s) with the commanded velocity;
-            None takes the position as sent (lockstep, where no time passes).
-        position: the broadcast to take the position from (default `msg`).
-    """
-    p = position if position is not None else msg
-    x, y = p.x, p.y
-    if at is not None:
-        x, y = x + p.vx * (at - p.t), y + p.vy * (at - p.t)
-    return NeighbourMsg(msg.id, x, y, shared_from_wire(msg.shared))
+def heard(msg: StateMsg) -> Heard:
+    """A decoded broadcast as the neighbour table keeps it."""
+    return Heard(msg.id, msg.seq, msg.t, msg.x, msg.y, msg.vx, msg.vy, shared_from_wire(msg.shared))
 
 
 LAW_FIELDS = (
     "n", "s1", "s2", "T", "v0", "vmax", "settle_steps", "settle_tol", "phi_tol", "cross_tol",
+    "gain",
 )  # fmt: skip
 
 

@@ -93,6 +93,33 @@ def agent(args: argparse.Namespace) -> int:
     )
 
 
+def sweep(args: argparse.Namespace) -> int:
+    """Run a sweep file (a grid of configs over many seeds) and print its success table."""
+    from experiments.sweep import (
+        default_workers,
+        load_summaries,
+        output_paths,
+        read_sweep,
+        run_sweep,
+    )
+
+    spec = read_sweep(args.sweep_file, args.overrides)
+    out = args.out or Path("runs") / args.sweep_file.stem
+    workers = args.workers if args.workers is not None else default_workers(spec.mode)
+    run_sweep(spec, out, workers, args.quiet)
+    paths = output_paths(spec, out)
+    print(f"table:   {paths.table_md} ({paths.table_csv.name}; runs: {paths.results_csv.name})")
+    for plot in paths.plots:
+        print(f"plot:    {plot}")
+    print()
+    print(paths.table_md.read_text(encoding="utf-8"), end="")
+    errors = sum(cell.errors for cell in load_summaries(spec, out))
+    if errors:
+        print(f"{errors} runs raised an error: see the error column of {paths.results_csv}")
+        return EXIT_RUN_FAILED
+    return 0
+
+
 def _report(name: str, summary: dict[str, object]) -> None:
     rows = "-".join(str(r) for r in summary["rows"])  # type: ignore[attr-defined]
     state = "formed" if summary["formed"] else "NOT formed"
@@ -159,6 +186,23 @@ def _parser() -> argparse.ArgumentParser:
     p_agent.add_argument(
         "--timeout", type=float, default=60.0, help="seconds to wait for the world (default 60)"
     )
+    p_sweep = commands.add_parser(
+        "sweep", help="run a sweep file: a grid of configs over many seeds, tabulated"
+    )
+    p_sweep.add_argument("sweep_file", type=Path, help="the sweep (TOML)")
+    p_sweep.add_argument("--out", type=Path, help="sweep directory (default: runs/<file stem>)")
+    p_sweep.add_argument(
+        "--workers", type=int, help="worker processes (default: cores in sim mode, 1 in launch)"
+    )
+    p_sweep.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key of every run (TOML value)",
+    )
+    p_sweep.add_argument("--quiet", action="store_true", help="no progress line")
     p_report = commands.add_parser(
         "report", help="write a run's figures, an animation and report.md into its directory"
     )
@@ -183,6 +227,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return world(args)
         if args.command == "agent":
             return agent(args)
+        if args.command == "sweep":
+            return sweep(args)
         if args.command == "report":
             from experiments.report import report_command  # matplotlib: loaded only here
 

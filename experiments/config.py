@@ -14,12 +14,19 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
     # headings = [...]    # explicit initial headings, n floats in [0, pi) (default random)
 
     [params]              # s1, s2, r, T, v0, vmax (metres, seconds, m/s)
-    [run]                 # mode, duration, stop_when_formed, speed, metric_period
-    [agent]               # settle_steps, settle_tol, phi_tol, cross_tol
-    [faults]              # loss, delay, jitter, duplicate, reorder
+    [run]                 # mode, duration, stop_when_formed, speed, metric_period,
+                          # step_timeout, start_timeout
+    [agent]               # settle_steps, settle_tol, phi_tol, cross_tol,
+                          # variant, ttl, extrapolate, dedup, gain
+    [faults]              # loss, delay, jitter, delay_dist, duplicate, reorder, pose_noise
+    [faults.burst]        # p, r, h, k: Gilbert-Elliott burst loss (optional sub-table)
+    [[faults.events]]     # kind, at, robots, restart_after, duration (one table per event)
     [clocks]              # skew, jitter, phase
 
-The dataclasses below document every key, its default and its valid range.
+The dataclasses below document every key, its default and its valid range. Faults and
+clock imperfections need asynchronous timing: under ``run.mode = "lockstep"`` every
+``[faults]`` key but ``delay_dist``, ``clocks.skew`` and ``clocks.jitter`` must keep its
+default and ``clocks.phase`` must be ``"aligned"`` (the ``[agent]`` section is free).
 :func:`load_config` reads a file, applies ``--set KEY=VALUE`` overrides and validates;
 any problem raises :class:`~experiments.errors.ConfigError`, whose one-line message
 names the file, the key, what was expected and what was found.
@@ -33,7 +40,7 @@ import math
 import re
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Final, Literal
 
@@ -42,8 +49,10 @@ from experiments.errors import MISSING, ConfigError
 __all__ = [
     "OVERRIDE_FILE",
     "AgentConfig",
+    "BurstConfig",
     "ClocksConfig",
     "Config",
+    "FaultEvent",
     "FaultsConfig",
     "ParamsConfig",
     "RunConfig",
@@ -61,9 +70,15 @@ OVERRIDE_FILE: Final = "--set"
 
 Mode = Literal["lockstep", "async"]
 Phase = Literal["aligned", "random"]
+Variant = Literal["paper", "robust"]
+DelayDist = Literal["uniform", "normal", "pareto"]
+EventKind = Literal["kill", "pause", "partition"]
 
 _MODES: Final[tuple[Mode, ...]] = ("lockstep", "async")
 _PHASES: Final[tuple[Phase, ...]] = ("aligned", "random")
+_VARIANTS: Final[tuple[Variant, ...]] = ("paper", "robust")
+_DELAY_DISTS: Final[tuple[DelayDist, ...]] = ("uniform", "normal", "pareto")
+_EVENT_KINDS: Final[tuple[EventKind, ...]] = ("kill", "pause", "partition")
 
 
 # --------------------------------------------------------------------------- dataclasses
@@ -148,9 +163,10 @@ class RunConfig:
 
 @dataclass(frozen=True)
 class AgentConfig:
-    """The ``[agent]`` section: thresholds of each agent's local "line formed" detector.
+    """The ``[agent]`` section: the agent's variant and its "line formed" detector.
 
-    Tolerances of lengths are fractions of ``params.s1``.
+    Tolerances of lengths are fractions of ``params.s1``. Under ``variant = "paper"``
+    the keys ``ttl``, ``extrapolate``, ``dedup`` and ``gain`` are not used.
 
     Attributes:
         settle_steps: Consecutive steps the criteria must hold (int >= 1; default 10).
@@ -159,31 +175,115 @@ class AgentConfig:
         phi_tol: Largest heading disagreement in radians (> 0; default 1e-4).
         cross_tol: Largest cross-line offset, as a fraction of s1 (in (0, 0.5);
             default 0.1).
+        variant: ``"paper"`` (the control law exactly as published) or ``"robust"``
+            (tolerates lost, late, duplicate and stale messages); default ``"robust"``.
+        ttl: Robust variant: control periods a neighbour's last message is kept after it
+            was received (int >= 1; default 5).
+        extrapolate: Robust variant: carry a stale neighbour position forward with the
+            velocity the sender broadcast (default ``True``).
+        dedup: Robust variant: drop old and duplicate messages by their sequence number
+            (default ``True``).
+        gain: Robust variant: the gain κ on the corrections (in (0, 1]; default 1.0, the
+            paper's deadbeat gain).
     """
 
     settle_steps: int = 10
     settle_tol: float = 0.002
     phi_tol: float = 1e-4
     cross_tol: float = 0.1
+    variant: Variant = "robust"
+    ttl: int = 5
+    extrapolate: bool = True
+    dedup: bool = True
+    gain: float = 1.0
+
+
+@dataclass(frozen=True)
+class BurstConfig:
+    """The ``[faults.burst]`` sub-table: Gilbert-Elliott burst loss (netem's parameters).
+
+    A two-state Markov chain, stepped once per message, decides whether it is delivered.
+
+    Attributes:
+        p: Probability of moving from the good state to the bad one (in [0, 1];
+            required).
+        r: Probability of moving from the bad state to the good one (in [0, 1]; default
+            ``1 - p``, like netem). ``p + r`` must be > 0, or the chain would never move.
+        h: Probability that a message is delivered in the bad state (in [0, 1];
+            default 0.0).
+        k: Probability that a message is delivered in the good state (in [0, 1];
+            default 1.0).
+    """
+
+    p: float
+    r: float
+    h: float = 0.0
+    k: float = 1.0
+
+
+@dataclass(frozen=True)
+class FaultEvent:
+    """One ``[[faults.events]]`` table: a scheduled fault of some robots.
+
+    Every event must be healed by the end of the run: a pause or partition ends
+    (``at + duration``), and a restart happens (``at + restart_after``), no later than
+    ``run.duration``.
+
+    Attributes:
+        kind: ``"kill"`` (the robots' processes are killed), ``"pause"`` (they are
+            suspended) or ``"partition"`` (they are cut off from the other robots);
+            required.
+        at: When the event starts, in simulated seconds (>= 0 and < ``run.duration``;
+            required).
+        robots: The robots it strikes: a non-empty list of distinct ids in
+            ``[0, swarm.n)`` (required). A partition may not contain every robot.
+        restart_after: Kill only: restart the robots' processes this many simulated
+            seconds after the kill (> 0). ``None`` (absent) is a permanent crash.
+        duration: Simulated seconds a pause or partition lasts (> 0; required for
+            ``"pause"`` and ``"partition"``, not allowed for ``"kill"``, where it is
+            ``None``).
+    """
+
+    kind: EventKind
+    at: float
+    robots: tuple[int, ...]
+    restart_after: float | None = None
+    duration: float | None = None
 
 
 @dataclass(frozen=True)
 class FaultsConfig:
-    """The ``[faults]`` section: faults injected into message delivery.
+    """The ``[faults]`` section: faults injected into message delivery and the robots.
+
+    Every key must keep its default unless ``run.mode = "async"`` (``delay_dist``
+    excepted).
 
     Attributes:
         loss: Probability that a delivery is dropped (in [0, 1]; default 0.0).
         delay: Mean delivery delay in seconds (>= 0; default 0.0).
         jitter: Delivery-delay jitter in seconds (>= 0; default 0.0).
+        delay_dist: Distribution of the delay jitter: ``"uniform"``, ``"normal"`` or
+            ``"pareto"`` (default ``"uniform"``).
         duplicate: Probability that a delivery is duplicated (in [0, 1]; default 0.0).
         reorder: Probability that a delivery is reordered (in [0, 1]; default 0.0).
+        pose_noise: Standard deviation in metres of the noise on the pose a robot is told
+            (>= 0; default 0.0).
+        burst: Gilbert-Elliott burst loss, the optional ``[faults.burst]`` sub-table;
+            ``None`` when absent.
+        events: Scheduled robot faults, the ``[[faults.events]]`` array of tables, in file
+            order (default none). Events cannot be set by ``--set`` key by key; a whole
+            array of inline tables can (see :func:`apply_overrides`).
     """
 
     loss: float = 0.0
     delay: float = 0.0
     jitter: float = 0.0
+    delay_dist: DelayDist = "uniform"
     duplicate: float = 0.0
     reorder: float = 0.0
+    pose_noise: float = 0.0
+    burst: BurstConfig | None = None
+    events: tuple[FaultEvent, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -193,9 +293,13 @@ class ClocksConfig:
     Attributes:
         skew: Largest relative deviation of an agent's period from T (in [0, 1);
             default 0.0).
-        jitter: Per-tick timing jitter as a fraction of T (in [0, 1); default 0.0).
+        jitter: Per-tick timing jitter as a fraction of T (in [0, 0.5): a sample moves
+            by less than half a period, so samples stay in order; default 0.0).
         phase: ``"aligned"`` (all agents tick together) or ``"random"`` (random initial
             phases); default ``"aligned"``.
+
+    ``skew`` and ``jitter`` must be 0 and ``phase`` ``"aligned"`` unless
+    ``run.mode = "async"``.
     """
 
     skew: float = 0.0
@@ -243,6 +347,11 @@ _SECTION_TYPES: Final[dict[str, type]] = {
 _SECTION_KEYS: Final[dict[str, tuple[str, ...]]] = {
     section: tuple(f.name for f in fields(cls)) for section, cls in _SECTION_TYPES.items()
 }
+_SUBTABLE_KEYS: Final[dict[str, tuple[str, ...]]] = {
+    "faults.burst": tuple(f.name for f in fields(BurstConfig)),
+}
+"""The keys of each sub-table that ``--set section.table.key=...`` can reach."""
+_EVENT_KEYS: Final = tuple(f.name for f in fields(FaultEvent))
 _TOP_SCALARS: Final = ("name", "seed")
 _TOP_KEYS: Final = (*_TOP_SCALARS, *_SECTION_TYPES)
 
@@ -257,6 +366,8 @@ _GE1: Final[_Check] = (">= 1", lambda x: x >= 1)
 _GT0: Final[_Check] = ("> 0", lambda x: x > 0)
 _UNIT: Final[_Check] = ("in [0, 1]", lambda x: 0 <= x <= 1)
 _UNIT_OPEN: Final[_Check] = ("in [0, 1)", lambda x: 0 <= x < 1)
+_GAIN: Final[_Check] = ("in (0, 1]", lambda x: 0 < x <= 1)
+_BELOW_HALF: Final[_Check] = ("in [0, 0.5)", lambda x: 0 <= x < 0.5)
 _HALF_OPEN: Final[_Check] = ("in (0, 0.5)", lambda x: 0 < x < 0.5)
 _HEADING: Final[_Check] = ("in [0, pi)", lambda x: 0 <= x < math.pi)
 
@@ -333,14 +444,17 @@ class _Table:
             raise self.error(key, expected, value)
         return int(value)
 
-    def get_float(self, key: str, default: float, check: _Check) -> float:
-        """Return the finite float ``key`` (an int is accepted)."""
+    def get_float(self, key: str, default: float | None, check: _Check) -> float:
+        """Return the finite float ``key`` (an int is accepted; required if ``default`` is None)."""
+        expected = f"finite float {check[0]}"
         value = self.raw(key)
         if value is MISSING:
+            if default is None:
+                raise self.error(key, expected, MISSING)
             return default
         result = _as_finite_float(value)
         if result is None or not check[1](result):
-            raise self.error(key, f"finite float {check[0]}", value)
+            raise self.error(key, expected, value)
         return result
 
     def get_bool(self, key: str, default: bool) -> bool:
@@ -352,13 +466,16 @@ class _Table:
             raise self.error(key, "true or false", value)
         return value
 
-    def choice(self, key: str, default: str, choices: Sequence[str]) -> Any:
-        """Return the string ``key``, which must be one of ``choices``."""
+    def choice(self, key: str, default: str | None, choices: Sequence[str]) -> Any:
+        """Return the string ``key``, one of ``choices`` (required when ``default`` is ``None``)."""
+        expected = "one of " + ", ".join(f'"{c}"' for c in choices)
         value = self.raw(key)
         if value is MISSING:
+            if default is None:
+                raise self.error(key, expected, MISSING)
             return default
         if not isinstance(value, str) or value not in choices:
-            raise self.error(key, "one of " + ", ".join(f'"{c}"' for c in choices), value)
+            raise self.error(key, expected, value)
         return value
 
     def items(
@@ -496,18 +613,132 @@ def _agent(t: _Table) -> AgentConfig:
         settle_tol=t.get_float("settle_tol", d.settle_tol, _GT0),
         phi_tol=t.get_float("phi_tol", d.phi_tol, _GT0),
         cross_tol=t.get_float("cross_tol", d.cross_tol, _HALF_OPEN),
+        variant=t.choice("variant", d.variant, _VARIANTS),
+        ttl=t.get_int("ttl", d.ttl, _GE1),
+        extrapolate=t.get_bool("extrapolate", d.extrapolate),
+        dedup=t.get_bool("dedup", d.dedup),
+        gain=t.get_float("gain", d.gain, _GAIN),
     )
 
 
-def _faults(t: _Table) -> FaultsConfig:
-    """Validate the ``[faults]`` table."""
+def _burst(t: _Table) -> BurstConfig | None:
+    """Validate the optional ``[faults.burst]`` sub-table of the ``[faults]`` table ``t``."""
+    table = t.raw("burst")
+    if table is MISSING:
+        return None
+    if not isinstance(table, Mapping):
+        raise t.error("burst", "a table [faults.burst]", table)
+    b = _Table(t.file, t.key("burst"), table, _SUBTABLE_KEYS["faults.burst"])
+    p = b.get_float("p", None, _UNIT)
+    r = b.get_float("r", 1.0 - p, _UNIT)
+    if not p + r > 0:
+        raise b.error(
+            "r",
+            f"finite float in (0, 1] since {b.key('p')} = {p!r}",
+            b.raw("r"),
+            reason="p + r must be > 0 (the chain would never move)",
+        )
+    return BurstConfig(p=p, r=r, h=b.get_float("h", 0.0, _UNIT), k=b.get_float("k", 1.0, _UNIT))
+
+
+def _event(t: _Table, n: int, duration: float) -> FaultEvent:
+    """Validate one ``[[faults.events]]`` table ``t`` of a swarm of ``n`` robots.
+
+    ``duration`` is ``run.duration``, by which every event must be healed.
+    """
+    kind = t.choice("kind", None, _EVENT_KINDS)
+    at = t.get_float(
+        "at", None, (f"in [0, run.duration = {duration!r})", lambda x: 0 <= x < duration)
+    )
+
+    expected = f"a non-empty list of distinct robot ids, ints in [0, swarm.n = {n})"
+    robots = t.raw("robots")
+    if robots is MISSING or not _is_list(robots) or not robots:
+        raise t.error("robots", expected, robots)
+    seen: set[int] = set()
+    for i, robot in enumerate(robots):
+        if not _is_int(robot) or not 0 <= robot < n:
+            raise t.error("robots", expected, robots, reason=f"bad item [{i}] = {robot!r}")
+        if robot in seen:
+            raise t.error("robots", expected, robots, reason=f"robot {robot} is listed twice")
+        seen.add(int(robot))
+    if kind == "partition" and len(seen) == n:
+        raise t.error(
+            "robots",
+            f"fewer than swarm.n = {n} robots",
+            robots,
+            reason="a partition of every robot cuts nobody off",
+        )
+
+    ids = tuple(int(robot) for robot in robots)
+    restart_after = None
+    if kind == "kill":
+        if t.raw("duration") is not MISSING:
+            raise t.error(
+                "duration",
+                "no duration for a kill (restart_after restarts the robots)",
+                t.raw("duration"),
+                reason='not allowed for kind = "kill"',
+            )
+        if t.raw("restart_after") is not MISSING:
+            restart_after = t.get_float("restart_after", None, _GT0)
+            if not at + restart_after <= duration:
+                raise t.error(
+                    "restart_after",
+                    f"at + restart_after <= run.duration = {duration!r}",
+                    restart_after,
+                    reason="the robots would not be restarted by the end of the run",
+                )
+        return FaultEvent(kind=kind, at=at, robots=ids, restart_after=restart_after)
+
+    if t.raw("restart_after") is not MISSING:
+        raise t.error(
+            "restart_after",
+            'no restart_after (it is for kind = "kill")',
+            t.raw("restart_after"),
+            reason=f'not allowed for kind = "{kind}"',
+        )
+    length = t.get_float("duration", None, _GT0)
+    if not at + length <= duration:
+        raise t.error(
+            "duration",
+            f"at + duration <= run.duration = {duration!r}",
+            length,
+            reason=f"the {kind} would not end by the end of the run",
+        )
+    return FaultEvent(kind=kind, at=at, robots=ids, duration=length)
+
+
+def _events(t: _Table, n: int, duration: float) -> tuple[FaultEvent, ...]:
+    """Validate the ``[[faults.events]]`` array of tables of the ``[faults]`` table ``t``."""
+    events = t.raw("events")
+    if events is MISSING:
+        return ()
+    expected = "an array of tables [[faults.events]]"
+    if not _is_list(events):
+        raise t.error("events", expected, events)
+    result = []
+    for i, event in enumerate(events):
+        if not isinstance(event, Mapping):
+            raise t.error("events", expected, events, reason=f"bad item [{i}] = {event!r}")
+        table = _Table(t.file, f"{t.key('events')}[{i}]", event, _EVENT_KEYS)
+        result.append(_event(table, n, duration))
+    return tuple(result)
+
+
+def _faults(t: _Table, n: int, duration: float) -> FaultsConfig:
+    """Validate the ``[faults]`` table of a swarm of ``n`` robots run for ``duration`` s."""
     d = FaultsConfig()
     return FaultsConfig(
         loss=t.get_float("loss", d.loss, _UNIT),
         delay=t.get_float("delay", d.delay, _GE0),
         jitter=t.get_float("jitter", d.jitter, _GE0),
+        delay_dist=t.choice("delay_dist", d.delay_dist, _DELAY_DISTS),
         duplicate=t.get_float("duplicate", d.duplicate, _UNIT),
         reorder=t.get_float("reorder", d.reorder, _UNIT),
+        pose_noise=t.get_float("pose_noise", d.pose_noise, _GE0),
+        burst=_burst(t),
+        events=_events(t, n, duration),
     )
 
 
@@ -516,9 +747,45 @@ def _clocks(t: _Table) -> ClocksConfig:
     d = ClocksConfig()
     return ClocksConfig(
         skew=t.get_float("skew", d.skew, _UNIT_OPEN),
-        jitter=t.get_float("jitter", d.jitter, _UNIT_OPEN),
+        jitter=t.get_float("jitter", d.jitter, _BELOW_HALF),
         phase=t.choice("phase", d.phase, _PHASES),
     )
+
+
+_ASYNC_ONLY: Final = (
+    *(("faults", key) for key in ("loss", "delay", "jitter", "duplicate", "reorder")),
+    *(("faults", key) for key in ("pose_noise", "burst", "events")),
+    *(("clocks", key) for key in ("skew", "jitter", "phase")),
+)
+"""The keys that must keep their default under ``run.mode = "lockstep"``, in check order."""
+
+
+def _check_lockstep(run: RunConfig, sections: Mapping[str, tuple[_Table, Any]]) -> None:
+    """Raise if a lockstep ``run`` sets a fault or clock key (see ``_ASYNC_ONLY``).
+
+    ``sections`` maps ``"faults"`` and ``"clocks"`` to their table and validated section.
+    """
+    if run.mode != "lockstep":
+        return
+    for section, key in _ASYNC_ONLY:
+        table, value = sections[section]
+        default = getattr(_SECTION_TYPES[section](), key)
+        if getattr(value, key) != default:
+            raise table.error(
+                key,
+                f'its default, {_describe(default)} (faults and clocks need run.mode = "async")',
+                table.raw(key),
+                reason='not allowed with run.mode = "lockstep"',
+            )
+
+
+def _describe(default: Any) -> str:
+    """Return a default value in words for an error message."""
+    if default is None:
+        return "absent"
+    if default == ():
+        return "no events"
+    return _toml_value(default)
 
 
 def config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Config:
@@ -537,7 +804,10 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Confi
 
     Raises:
         ConfigError: On an unknown key or section, a section that is not a table, a
-            missing ``swarm.n``, or a value of the wrong type or out of range.
+            missing required key (``swarm.n``, ``faults.burst.p``, or ``kind``, ``at``,
+            ``robots`` or ``duration`` of an event), a value of the wrong type or out of
+            range, or a fault or clock key away from its default in a lockstep run.
+            Errors inside an event name ``faults.events[i].KEY`` (``i`` from 0).
     """
     if not isinstance(data, Mapping):
         raise ConfigError(source, "<root>", "a table", data)
@@ -550,15 +820,24 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Confi
         raise top.error("name", "a non-empty string", name)
     seed = top.get_int("seed", 0, _GE0)
 
+    swarm = _swarm(_section_table(source, data, "swarm"))
+    params = _params(_section_table(source, data, "params"))
+    run = _run(_section_table(source, data, "run"))
+    agent = _agent(_section_table(source, data, "agent"))
+    faults_table = _section_table(source, data, "faults")
+    faults = _faults(faults_table, swarm.n, run.duration)
+    clocks_table = _section_table(source, data, "clocks")
+    clocks = _clocks(clocks_table)
+    _check_lockstep(run, {"faults": (faults_table, faults), "clocks": (clocks_table, clocks)})
     return Config(
         name=name,
         seed=seed,
-        swarm=_swarm(_section_table(source, data, "swarm")),
-        params=_params(_section_table(source, data, "params")),
-        run=_run(_section_table(source, data, "run")),
-        agent=_agent(_section_table(source, data, "agent")),
-        faults=_faults(_section_table(source, data, "faults")),
-        clocks=_clocks(_section_table(source, data, "clocks")),
+        swarm=swarm,
+        params=params,
+        run=run,
+        agent=agent,
+        faults=faults,
+        clocks=clocks,
         source=source,
     )
 
@@ -569,11 +848,13 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Confi
 def parse_override(text: str) -> tuple[str, Any]:
     """Parse one ``--set`` override, ``KEY=VALUE``.
 
-    KEY is a top-level key (``seed``) or ``section.key`` (``swarm.K0``); surrounding
-    whitespace is stripped. VALUE is parsed as a TOML value (``3``, ``[4, 4]``,
-    ``false``, ``"random"``); if it is not one, it is taken as a bare string (with
-    surrounding whitespace stripped), so ``clocks.phase=random`` works after the shell
-    has removed the quotes. Whether KEY exists is checked by :func:`apply_overrides`.
+    KEY is a top-level key (``seed``), ``section.key`` (``swarm.K0``) or
+    ``section.table.key`` (``faults.burst.p``); surrounding whitespace is stripped.
+    VALUE is parsed as a TOML value (``3``, ``[4, 4]``, ``false``, ``"random"``,
+    ``{p = 0.1}``, ``[{kind = "kill", at = 5, robots = [0]}]``); if it is not one, it is
+    taken as a bare string (with surrounding whitespace stripped), so
+    ``clocks.phase=random`` works after the shell has removed the quotes. Whether KEY
+    exists is checked by :func:`apply_overrides`.
 
     Args:
         text: The override as given on the command line.
@@ -618,6 +899,15 @@ def _thaw(value: Any) -> Any:
 def _unknown_override(key: str, value: Any) -> ConfigError:
     """Return the error for an override of a key that does not exist."""
     section, _, sub = key.partition(".")
+    table, dot, _ = key.rpartition(".")
+    if dot and table in _SUBTABLE_KEYS:
+        return ConfigError(
+            OVERRIDE_FILE,
+            key,
+            f"a key of [{table}]: one of ({', '.join(_SUBTABLE_KEYS[table])})",
+            value,
+            reason="unknown key",
+        )
     if section in _SECTION_KEYS:
         keys = ", ".join(_SECTION_KEYS[section])
         if not sub:
@@ -653,6 +943,12 @@ def apply_overrides(
     Overrides are applied in order (a later one wins). Values are not validated here;
     :func:`config_from_dict` does that, and its errors name the config file.
 
+    A key of a sub-table is set with a three-part KEY (``faults.burst.p=0.1``), which
+    creates the sub-table if it is absent; a whole sub-table can be set as an inline
+    table (``faults.burst={p = 0.1, r = 0.5}``). Fault events are not set one key at a
+    time: ``faults.events=[{...}, ...]`` replaces the whole array with the given inline
+    tables (``faults.events=[]`` removes every event).
+
     Args:
         data: The parsed config; it is not modified.
         overrides: The ``KEY=VALUE`` texts (see :func:`parse_override`).
@@ -664,8 +960,8 @@ def apply_overrides(
 
     Raises:
         ConfigError: If an override is malformed or names an unknown key (``file`` is
-            ``--set``), or if its section in ``data`` is not a table (``file`` is
-            ``source``).
+            ``--set``), or if its section or sub-table in ``data`` is not a table
+            (``file`` is ``source``).
     """
     result: dict[str, Any] = _thaw(data)
     for text in overrides:
@@ -676,12 +972,23 @@ def apply_overrides(
                 raise _unknown_override(key, value)
             result[key] = value
             continue
-        if section not in _SECTION_KEYS or sub not in _SECTION_KEYS[section]:
+        path = [section]
+        subtable, dot, leaf = sub.partition(".")
+        if dot:
+            if leaf not in _SUBTABLE_KEYS.get(f"{section}.{subtable}", ()):
+                raise _unknown_override(key, value)
+            path.append(subtable)
+        elif section not in _SECTION_KEYS or sub not in _SECTION_KEYS[section]:
             raise _unknown_override(key, value)
-        table = result.setdefault(section, {})
-        if not isinstance(table, dict):
-            raise ConfigError(source, section, f"a table [{section}]", table)
-        table[sub] = value
+        else:
+            leaf = sub
+        table = result
+        for depth in range(len(path)):
+            table = table.setdefault(path[depth], {})
+            if not isinstance(table, dict):
+                name = ".".join(path[: depth + 1])
+                raise ConfigError(source, name, f"a table [{name}]", table)
+        table[leaf] = value
     return result
 
 
@@ -719,9 +1026,18 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
 
 
 def _plain(value: Any) -> Any:
-    """Return ``value`` with tuples turned into lists, recursively."""
+    """Return ``value`` as plain data, recursively.
+
+    Tuples become lists and dataclasses dicts of their fields that are not ``None``.
+    """
     if isinstance(value, tuple | list):
         return [_plain(v) for v in value]
+    if is_dataclass(value) and not isinstance(value, type):
+        return {
+            f.name: _plain(getattr(value, f.name))
+            for f in fields(value)
+            if getattr(value, f.name) is not None
+        }
     return value
 
 
@@ -729,7 +1045,9 @@ def config_to_dict(config: Config) -> dict[str, Any]:
     """Return the fully resolved config as plain data (the shape of a parsed TOML file).
 
     Every key is present with its resolved value (defaults included), lists are lists,
-    and optional keys that are absent (``None``) are omitted. ``source`` is not included.
+    and optional keys that are absent (``None``) are omitted. ``faults.burst`` is a
+    nested dict (omitted when ``None``) and ``faults.events`` a list of dicts (``[]``
+    when there are none), each without its ``None`` fields. ``source`` is not included.
     :func:`config_from_dict` turns the result back into an equal :class:`Config`.
 
     Args:
@@ -740,12 +1058,7 @@ def config_to_dict(config: Config) -> dict[str, Any]:
     """
     result: dict[str, Any] = {"name": config.name, "seed": config.seed}
     for section in _SECTION_TYPES:
-        obj = getattr(config, section)
-        result[section] = {
-            f.name: _plain(getattr(obj, f.name))
-            for f in fields(obj)
-            if getattr(obj, f.name) is not None
-        }
+        result[section] = _plain(getattr(config, section))
     return result
 
 
@@ -800,6 +1113,8 @@ def config_to_toml(config: Config) -> str:
     Every key is written explicitly (defaults included; absent optional keys omitted),
     floats with their shortest round-tripping repr, so :func:`load_config` reads the
     text back to a :class:`Config` equal to ``config``, whatever the file is called.
+    A section's sub-tables follow its plain keys: ``[faults.burst]``, then one
+    ``[[faults.events]]`` table per event (``events = []`` when there are none).
 
     Args:
         config: The config.
@@ -812,5 +1127,16 @@ def config_to_toml(config: Config) -> str:
     parts += [_toml_pair(key, data[key]) for key in _TOP_SCALARS]
     for section in _SECTION_TYPES:
         parts.append(f"\n[{section}]\n")
-        parts += [_toml_pair(key, value) for key, value in data[section].items()]
+        tables = []
+        for key, value in data[section].items():
+            if isinstance(value, dict):
+                tables.append(f"\n[{section}.{key}]\n")
+                tables += [_toml_pair(k, v) for k, v in value.items()]
+            elif value and isinstance(value, list) and all(isinstance(v, dict) for v in value):
+                for item in value:
+                    tables.append(f"\n[[{section}.{key}]]\n")
+                    tables += [_toml_pair(k, v) for k, v in item.items()]
+            else:
+                parts.append(_toml_pair(key, value))
+        parts += tables
     return "".join(parts)

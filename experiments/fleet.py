@@ -178,8 +178,6 @@ def read_lines(stream: IO[bytes], lines: queue.Queue[str | None]) -> None:
     lines.put(None)
 
 
-
-
 def child_processes(parent: int) -> dict[int, str]:
     """The live (not zombie) child processes of `parent` and their command lines (/proc)."""
     found = {}

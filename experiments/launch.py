@@ -42,12 +42,13 @@ from experiments.fleet import (
     read_lines,
     wait_until,
 )
+from experiments.nemesis import Nemesis
 from experiments.plots import plot_trajectories
 from experiments.progress import Progress
+from experiments.scenario import channel_of, clocks_of, outages_of, variant_of
 from experiments.simulate import (
     FINAL_TOLERANCE,
     MAX_TRAJECTORY_FLOATS,
-    check_sim_supported,
     initial_conditions,
     law_params,
     params_dict,
@@ -59,7 +60,6 @@ from transport.keys import Keys, robot_of
 from transport.session import client, free_port, loopback
 from world.broker import Broker, BrokerSettings
 from world.runlog import LOG_NAME, read_log
-from world.seeds import CLOCK_PHASES, stream
 
 READY = "zenform-world ready"  # the world's first line on stdout once it listens
 POLL = 0.25  # wall s between looks at the children and the world's snapshot
@@ -78,13 +78,9 @@ class LaunchError(ExperimentError):
 def broker_settings(
     config: Config, run: str, listen: Sequence[str], out: Path | None
 ) -> BrokerSettings:
-    """The broker's settings for `config` (a ConfigError for what launch cannot run)."""
-    check_sim_supported(config, phase=True)  # faults and skew come with the faults issue
+    """The broker's settings for `config` (a ConfigError for a start that cannot be had)."""
     law = law_params(config)
     n = config.swarm.n
-    phases = np.zeros(n)
-    if config.clocks.phase == "random":
-        phases = stream(config.seed, CLOCK_PHASES).random(n)
     steps = max(1, math.ceil(config.run.duration / law.T))
     return BrokerSettings(
         run=run,
@@ -102,7 +98,8 @@ def broker_settings(
         listen=tuple(listen),
         log_path=out / LOG_NAME if out is not None else None,
         stride=max(1, steps * n * 2 // MAX_TRAJECTORY_FLOATS),
-        phases=tuple(float(f) * law.T for f in phases),
+        clocks=clocks_of(config),
+        variant=variant_of(config),
     )
 
 
@@ -132,7 +129,7 @@ def run_world(
         if progress is not None:
             progress.update(status_line(snap, None))
 
-    broker = Broker(settings, status=status)
+    broker = Broker(settings, channel=channel_of(config), status=status)
     if broker.log is not None:
         broker.log.write(log_head)
     try:
@@ -218,8 +215,17 @@ class _Launch:
     world: Child
     agents: list[Child]
     progress: Progress | None
+    nemesis: Nemesis | None = None
     stop: asyncio.Event = field(default_factory=asyncio.Event)
     failure: str | None = None
+    clock: tuple[float, float] | None = None  # the world's (wall0, speed) once it started
+
+    def sim_time(self) -> float | None:
+        """The run's simulated time now, or None before it started."""
+        if self.clock is None:
+            return None
+        wall0, speed = self.clock
+        return max(0.0, (time.time() - wall0) * speed)
 
 
 async def _monitor(launch: _Launch) -> str:
@@ -240,6 +246,12 @@ async def _monitor(launch: _Launch) -> str:
         if len(alive) == n:
             everyone.set()
 
+    def on_control(_key: str, data: bytes) -> None:
+        with contextlib.suppress(codec.Rejected):
+            msg = codec.decode_control(data)
+            if msg.command == "start":
+                launch.clock = (msg.wall0, msg.speed)
+
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, launch.stop.set)
@@ -247,6 +259,7 @@ async def _monitor(launch: _Launch) -> str:
         timeout = launch.config.run.start_timeout
         async with open_bridge(client(launch.endpoint, timeout=timeout)) as bridge:
             bridge.watch_liveliness(keys.all_agents_alive, on_token)
+            bridge.subscribe(keys.control, on_control, codec.MAX_SMALL_BYTES)
             deadline = time.monotonic() + timeout
             while not everyone.is_set():
                 if launch.stop.is_set():
@@ -282,8 +295,14 @@ async def _monitor(launch: _Launch) -> str:
                         rate = (count - last[1]) / (now - last[0]) if last else None
                         last = (now, count)
                         launch.progress.update(status_line(snap, rate))
+                wait = POLL
+                if launch.nemesis is not None and (now := launch.sim_time()) is not None:
+                    launch.nemesis.act(now)
+                    due = launch.nemesis.next_at()
+                    if due is not None:
+                        wait = min(POLL, max(0.0, (due - now) / launch.clock[1]))
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(launch.stop.wait(), POLL)
+                    await asyncio.wait_for(launch.stop.wait(), wait)
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
@@ -293,6 +312,8 @@ def _dead_child(launch: _Launch) -> str | None:
     """Name a child that died; an agent that exits 0 was told to stop by the world."""
     for child in [launch.world, *launch.agents]:
         code = child.process.poll()
+        if child.expected_exit:  # killed by the nemesis
+            continue
         if code is not None and (code != 0 or child is launch.world):
             launch.failure = f"{child.name} (pid {child.process.pid}) exited with code {code}"
             return "error"
@@ -306,7 +327,6 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
         LaunchError: a process died or did not come up (the summary says so too).
         KeyboardInterrupt: on Ctrl-C, after every child is gone and the summary written.
     """
-    check_sim_supported(config, phase=True)  # before any process starts
     out = rundir.prepare(out, config)
     run = run_name(config)
     progress = None if quiet else Progress()
@@ -316,6 +336,7 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
         failure: str | None = None
         world: Child | None = None
         agents: list[Child] = []
+        nemesis: Nemesis | None = None
         try:
             world, endpoint = _start_world(children, out, run, config.run.start_timeout)
             # Where the run can be reached while it goes (tools, the fuzz test, a shell).
@@ -323,10 +344,16 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
             rundir.write_atomic(out / LAUNCH_NAME, json.dumps(where, indent=2) + "\n")
             if not quiet:
                 print(f"run {run} on {endpoint}; run directory {out}", file=sys.stderr)
-            for i in range(config.swarm.n):
+
+            def start_agent(i: int) -> Child:
                 argv = agent_argv(i, run, [endpoint], out, os.getpid(), config.run.start_timeout)
-                agents.append(children.start(f"robot {i}", argv))
-            state = _Launch(config, out, run, endpoint, children, world, agents, progress)
+                return children.start(f"robot {i}", argv)
+
+            agents.extend(start_agent(i) for i in range(config.swarm.n))
+            outages = outages_of(config)
+            if outages:
+                nemesis = Nemesis(outages, agents, start_agent, out)
+            state = _Launch(config, out, run, endpoint, children, world, agents, progress, nemesis)
             reason = uvloop.run(_monitor(state))
             failure = state.failure
         except LaunchError as exc:
@@ -334,12 +361,17 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
         except KeyboardInterrupt:
             reason = "interrupted"
         finally:
+            if nemesis is not None:
+                nemesis.close()
             if progress is not None:
                 progress.close()
             if reason == "finished":
                 wait_until(agents, time.monotonic() + STOP_DEADLINE - 0.5)
             children.stop_all(STOP_DEADLINE, first=world)
     summary = _final_summary(config, out, world, agents, failure)
+    if nemesis is not None:
+        summary["nemesis"] = nemesis.done
+        rundir.write_summary(out, summary)
     if reason == "interrupted":
         raise KeyboardInterrupt
     if failure is not None:

@@ -1,8 +1,9 @@
-"""`zenform sim`: run the in-process synchronous simulator on a config.
+"""`zenform sim`: run a config in process, synchronously or in virtual time.
 
 Builds the law's parameters and the initial conditions from a config, steps the
-Simulator, evaluates Definition 2.1 every `run.metric_period`, streams the log, and
-returns the summary of the run-directory contract.
+synchronous Simulator (`run.mode = "lockstep"`) or the event simulator (`"async"`:
+clocks, faults, nemesis), evaluates Definition 2.1 every `run.metric_period`, streams
+the log, and returns the summary of the run-directory contract.
 """
 
 from __future__ import annotations
@@ -15,13 +16,15 @@ from typing import Any
 import numpy as np
 
 from agents.law import LawParams
-from agents.state import STAGE_RECTANGLE, Broadcast
+from agents.state import Broadcast
 from experiments import rundir
 from experiments.config import Config
 from experiments.errors import ConfigError
 from experiments.plots import plot_trajectories
 from experiments.progress import Progress
+from experiments.scenario import channel_of, clocks_of, outages_of, variant_of
 from world.errors import InitialConditionError
+from world.eventsim import EventSettings, EventSimulator
 from world.formation import FORMED_TOLERANCE, LatticeFit
 from world.initial import InitialConditions, draw_initial
 from world.runlog import LOG_NAME, LogWriter, pose_record
@@ -49,6 +52,7 @@ def law_params(config: Config) -> LawParams:
         settle_tol=a.settle_tol * p.s1,
         phi_tol=a.phi_tol,
         cross_tol=a.cross_tol * p.s1,
+        gain=a.gain if a.variant == "robust" else 1.0,
     )
 
 
@@ -73,30 +77,13 @@ def initial_conditions(config: Config) -> InitialConditions:
         ) from exc
 
 
-def check_sim_supported(config: Config, phase: bool = False) -> None:
-    """Stop with a ConfigError if the config asks for faults or clocks not built yet.
-
-    The fault channel and clock skew and jitter are not built yet: `sim` runs the paper's
-    fault-free synchronous system and `launch` (`phase=True`: it runs random phases)
-    runs it fault-free, and both refuse rather than ignore a setting.
-    """
-    expected = "0 (the fault channel and clock skew/jitter are not implemented yet)"
-    for section, values in (("faults", config.faults), ("clocks", config.clocks)):
-        for key in ("loss", "delay", "jitter", "duplicate", "reorder", "skew"):
-            value = getattr(values, key, 0.0)
-            if value != 0.0:
-                raise ConfigError(config.source, f"{section}.{key}", expected, value)
-    if config.clocks.phase != "aligned" and not phase:
-        raise ConfigError(
-            config.source,
-            "clocks.phase",
-            '"aligned" (clocks not implemented yet)',
-            config.clocks.phase,
-        )
-
-
 def run_sim(config: Config, out: Path | None, progress: Progress | None = None) -> dict[str, Any]:
-    """Run `config` in the synchronous simulator.
+    """Run `config` in process: the synchronous simulator, or the event simulator.
+
+    `run.mode = "lockstep"` runs the paper's synchronous system (world.sim);
+    `run.mode = "async"` runs the robots' own clocks, the faulty channel and the
+    nemesis schedule in virtual time (world.eventsim), as `zenform launch` runs them
+    for real.
 
     Args:
         config: a validated config.
@@ -107,16 +94,12 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
         The summary (the dict written to summary.json).
 
     Raises:
-        ConfigError: the config asks for what sim cannot run, or has no connected start.
+        ConfigError: the config has no connected start.
     """
-    check_sim_supported(config)
     ic = initial_conditions(config)
     params = law_params(config)
-    sim = Simulator(params, config.params.r, ic)
     steps = max(1, math.ceil(config.run.duration / params.T - 1e-9))
-    metric_every = max(1, round(config.run.metric_period / params.T))
     stride = max(1, steps * ic.n * 2 // MAX_TRAJECTORY_FLOATS)
-    tol_final = FINAL_TOLERANCE * min(params.s1, params.s2)
     log = None
     if out is not None:
         out = rundir.prepare(out, config)
@@ -127,11 +110,67 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
                 "schema": 1,
                 "n": ic.n,
                 "mode": "sim",
+                "timing": config.run.mode,
+                "variant": config.agent.variant,
                 "seed": config.seed,
                 "name": config.name,
                 "params": params_dict(config),
             }
         )
+    try:
+        if config.run.mode == "async":
+            k, t, positions, shared, tracker, reason = _run_events(
+                config, ic, params, stride, log, progress
+            )
+        else:
+            k, t, positions, shared, tracker, reason = _run_lockstep(
+                config, ic, params, steps, stride, log, progress
+            )
+    except BaseException:
+        if log is not None:
+            log.close()  # keep every step written so far
+        raise
+    tracker.trajectory.append(positions.copy())
+    summary = summarise(config, "sim", k, t, positions, shared, tracker, reason)
+    if log is not None:
+        log.write(pose_record(k, t, positions))
+        log.write({"kind": "end", "steps": k, "final_time": t, "reason": reason})
+        log.close()
+    if out is not None:
+        rundir.write_summary(out, summary)
+        rows = "-".join(str(r) for r in summary["rows"])
+        title = (
+            f"{config.name}: n = {ic.n}, K̄ = {summary['K']}, rows {rows}, "
+            f"{'formed' if summary['formed'] else 'not formed'}, t = {t:.1f} s"
+        )
+        fit = tracker.fit
+        plot_trajectories(
+            np.stack(tracker.trajectory),
+            out / rundir.TRAJECTORIES_NAME,
+            title,
+            sites=fit.sites if summary["formed"] and fit is not None else None,
+        )
+    if reason == "interrupted":
+        raise KeyboardInterrupt
+    return summary
+
+
+_Outcome = tuple[int, float, np.ndarray, list[Broadcast], RunTracker, str]
+
+
+def _run_lockstep(
+    config: Config,
+    ic: InitialConditions,
+    params: LawParams,
+    steps: int,
+    stride: int,
+    log: LogWriter | None,
+    progress: Progress | None,
+) -> _Outcome:
+    """The paper's synchronous system, step by step."""
+    sim = Simulator(params, config.params.r, ic)
+    metric_every = max(1, round(config.run.metric_period / params.T))
+    tol_final = FINAL_TOLERANCE * min(params.s1, params.s2)
     tracker = RunTracker(params.s1, params.s2, log, stride)
 
     def observe(snap: SwarmSnapshot) -> None:
@@ -148,12 +187,11 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
             if sim.k % metric_every == 0 or sim.k == steps:
                 fit = measure()
                 if progress is not None:
-                    progress.update(_status(sim, fit, tracker.formed))
-                if (
-                    config.run.stop_when_formed
-                    and tracker.formed
-                    and fit.error <= tol_final
-                    and all(s.shared.stage == STAGE_RECTANGLE for s in sim.states)
+                    progress.update(
+                        _status(sim.t, fit, [s.shared for s in sim.states], tracker.formed)
+                    )
+                if config.run.stop_when_formed and tracker.finished(
+                    sim.t, tol_final, [s.shared for s in sim.states]
                 ):
                     reason = "formed"
                     break
@@ -161,41 +199,55 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
                 log.flush()
     except KeyboardInterrupt:
         reason = "interrupted"
-    except BaseException:
-        if log is not None:
-            log.close()  # keep every step written so far
-        raise
-
     fit = tracker.fit
     if fit is None or tracker.measured_at != sim.k:
         fit = measure()
     if progress is not None:
-        progress.update(_status(sim, fit, tracker.formed), force=True)
+        progress.update(
+            _status(sim.t, fit, [s.shared for s in sim.states], tracker.formed), force=True
+        )
         progress.close()
-    tracker.trajectory.append(sim.positions.copy())
-    summary = summarise(
-        config, "sim", sim.k, sim.t, sim.positions, [s.shared for s in sim.states], tracker, reason
+    shared = [s.shared for s in sim.states]
+    return sim.k, sim.t, sim.positions, shared, tracker, reason
+
+
+def _run_events(
+    config: Config,
+    ic: InitialConditions,
+    params: LawParams,
+    stride: int,
+    log: LogWriter | None,
+    progress: Progress | None,
+) -> _Outcome:
+    """The robots' own clocks, the channel and the nemesis schedule, in virtual time."""
+    settings = EventSettings(
+        law=params,
+        r=config.params.r,
+        initial=ic,
+        clocks=clocks_of(config),
+        duration=config.run.duration,
+        metric_period=config.run.metric_period,
+        stop_when_formed=config.run.stop_when_formed,
+        final_tolerance=FINAL_TOLERANCE * min(params.s1, params.s2),
+        variant=variant_of(config),
+        outages=outages_of(config),
+        stride=stride,
     )
-    if log is not None:
-        log.write(pose_record(sim.k, sim.t, sim.positions))
-        log.write({"kind": "end", "steps": sim.k, "final_time": sim.t, "reason": reason})
-        log.close()
-    if out is not None:
-        rundir.write_summary(out, summary)
-        rows = "-".join(str(r) for r in summary["rows"])
-        title = (
-            f"{config.name}: n = {ic.n}, K̄ = {summary['K']}, rows {rows}, "
-            f"{'formed' if summary['formed'] else 'not formed'}, t = {sim.t:.1f} s"
-        )
-        plot_trajectories(
-            np.stack(tracker.trajectory),
-            out / rundir.TRAJECTORIES_NAME,
-            title,
-            sites=fit.sites if summary["formed"] else None,
-        )
-    if reason == "interrupted":
-        raise KeyboardInterrupt
-    return summary
+    simulator = EventSimulator(settings, channel_of(config), log)
+
+    def show(t: float, fit: LatticeFit, shared: list[Broadcast], formed: bool) -> None:
+        if progress is not None:
+            progress.update(_status(t, fit, shared, formed))
+
+    result = simulator.run(show)
+    if progress is not None:
+        fit = result.tracker.fit
+        if fit is not None:
+            progress.update(
+                _status(result.t, fit, result.shared, result.tracker.formed), force=True
+            )
+        progress.close()
+    return result.steps, result.t, result.positions, result.shared, result.tracker, result.reason
 
 
 def params_dict(config: Config) -> dict[str, float]:
@@ -204,10 +256,10 @@ def params_dict(config: Config) -> dict[str, float]:
     return {"s1": p.s1, "s2": p.s2, "r": p.r, "T": p.T, "v0": p.v0, "vmax": p.vmax}
 
 
-def _status(sim: Simulator, fit: LatticeFit, formed: bool) -> str:
-    stages = collections.Counter(s.shared.stage for s in sim.states)
+def _status(t: float, fit: LatticeFit, shared: list[Broadcast], formed: bool) -> str:
+    stages = collections.Counter(s.stage for s in shared)
     return (
-        f"t = {sim.t:8.1f} s  stage 1: {stages.get(1, 0):3d}  stage 2: {stages.get(2, 0):3d}"
+        f"t = {t:8.1f} s  stage 1: {stages.get(1, 0):3d}  stage 2: {stages.get(2, 0):3d}"
         f"  error {fit.error:9.4f} m  {'formed' if formed else ''}"
     )
 
@@ -232,6 +284,8 @@ def summarise(
         "name": config.name,
         "n": config.swarm.n,
         "mode": mode,
+        "timing": config.run.mode,
+        "variant": config.agent.variant,
         "seed": config.seed,
         "K": consensus_K(shared),
         "formed": tracker.formed,

@@ -9,8 +9,10 @@ from hypothesis import strategies as st
 
 from experiments.config import (
     AgentConfig,
+    BurstConfig,
     ClocksConfig,
     Config,
+    FaultEvent,
     FaultsConfig,
     ParamsConfig,
     RunConfig,
@@ -56,13 +58,49 @@ settle_steps = 20
 settle_tol = 0.01
 phi_tol = 1e-6
 cross_tol = 0.25
+variant = "paper"
+ttl = 3
+extrapolate = false
+dedup = false
+gain = 0.5
 
 [faults]
 loss = 0.1
 delay = 0.02
 jitter = 0.005
+delay_dist = "pareto"
 duplicate = 0.05
 reorder = 1
+pose_noise = 0.01
+
+[faults.burst]
+p = 0.05
+r = 0.4
+h = 0.1
+k = 0.99
+
+[[faults.events]]
+kind = "kill"
+at = 10
+robots = [3]
+restart_after = 5.5
+
+[[faults.events]]
+kind = "pause"
+at = 20.5
+robots = [0, 2]
+duration = 3
+
+[[faults.events]]
+kind = "partition"
+at = 30.0
+robots = [1, 2, 0]
+duration = 90  # ends exactly at run.duration
+
+[[faults.events]]
+kind = "kill"
+at = 100
+robots = [1]
 
 [clocks]
 skew = 0.01
@@ -107,12 +145,50 @@ def test_minimal_file_fills_in_every_default(tmp_path):
         mode="lockstep", duration=600.0, stop_when_formed=True, speed=1.0, metric_period=1.0
     )
     assert config.agent == AgentConfig(
-        settle_steps=10, settle_tol=0.002, phi_tol=1e-4, cross_tol=0.1
+        settle_steps=10,
+        settle_tol=0.002,
+        phi_tol=1e-4,
+        cross_tol=0.1,
+        variant="robust",
+        ttl=5,
+        extrapolate=True,
+        dedup=True,
+        gain=1.0,
     )
     assert config.faults == FaultsConfig(
-        loss=0.0, delay=0.0, jitter=0.0, duplicate=0.0, reorder=0.0
+        loss=0.0,
+        delay=0.0,
+        jitter=0.0,
+        delay_dist="uniform",
+        duplicate=0.0,
+        reorder=0.0,
+        pose_noise=0.0,
+        burst=None,
+        events=(),
     )
     assert config.clocks == ClocksConfig(skew=0.0, jitter=0.0, phase="aligned")
+
+
+def test_defaults_of_the_agent_variant_and_fault_keys(tmp_path):
+    config = load_config(write(tmp_path, "[swarm]\nn = 3\n"))
+    agent, faults = config.agent, config.faults
+    assert (agent.variant, agent.ttl, agent.extrapolate, agent.dedup) == ("robust", 5, True, True)
+    assert agent.gain == 1.0 and type(agent.gain) is float
+    assert faults.delay_dist == "uniform"
+    assert faults.pose_noise == 0.0
+    assert faults.burst is None
+    assert faults.events == ()
+
+
+def test_burst_defaults_follow_netem(tmp_path):
+    text = '[swarm]\nn = 3\n[run]\nmode = "async"\n[faults.burst]\np = 0.25\n'
+    assert load_config(write(tmp_path, text)).faults.burst == BurstConfig(
+        p=0.25, r=0.75, h=0.0, k=1.0
+    )
+    text = '[swarm]\nn = 3\n[run]\nmode = "async"\n[faults]\nburst = {p = 0, h = 0.5}\n'
+    burst = load_config(write(tmp_path, text)).faults.burst
+    assert burst == BurstConfig(p=0.0, r=1.0, h=0.5, k=1.0)
+    assert all(type(v) is float for v in (burst.p, burst.r, burst.h, burst.k))
 
 
 def test_full_file_is_read_with_exact_values_and_types(tmp_path):
@@ -138,11 +214,36 @@ def test_full_file_is_read_with_exact_values_and_types(tmp_path):
         mode="async", duration=120.0, stop_when_formed=False, speed=4.0, metric_period=0.5
     )
     assert config.agent == AgentConfig(
-        settle_steps=20, settle_tol=0.01, phi_tol=1e-6, cross_tol=0.25
+        settle_steps=20,
+        settle_tol=0.01,
+        phi_tol=1e-6,
+        cross_tol=0.25,
+        variant="paper",
+        ttl=3,
+        extrapolate=False,
+        dedup=False,
+        gain=0.5,
     )
     assert config.faults == FaultsConfig(
-        loss=0.1, delay=0.02, jitter=0.005, duplicate=0.05, reorder=1.0
+        loss=0.1,
+        delay=0.02,
+        jitter=0.005,
+        delay_dist="pareto",
+        duplicate=0.05,
+        reorder=1.0,
+        pose_noise=0.01,
+        burst=BurstConfig(p=0.05, r=0.4, h=0.1, k=0.99),
+        events=(
+            FaultEvent(kind="kill", at=10.0, robots=(3,), restart_after=5.5, duration=None),
+            FaultEvent(kind="pause", at=20.5, robots=(0, 2), restart_after=None, duration=3.0),
+            FaultEvent(kind="partition", at=30.0, robots=(1, 2, 0), duration=90.0),
+            FaultEvent(kind="kill", at=100.0, robots=(1,)),
+        ),
     )
+    events = config.faults.events
+    assert all(type(e.at) is float for e in events)
+    assert type(events[1].duration) is float and type(events[0].restart_after) is float
+    assert events[3].restart_after is None and events[3].duration is None
     assert config.clocks == ClocksConfig(skew=0.01, jitter=0.1, phase="random")
 
 
@@ -193,12 +294,27 @@ def test_edge_values_of_ranges_are_accepted():
             "seed": 0,
             "swarm": {"n": 1, "K0": [1, 1], "K_init": [1]},
             "params": {"v0": 0.0},
-            "agent": {"settle_steps": 1},
-            "faults": {"loss": 1.0, "duplicate": 0, "reorder": 0.0, "delay": 0},
-            "clocks": {"skew": 0.999, "jitter": 0.0},
+            "run": {"mode": "async"},
+            "agent": {"settle_steps": 1, "ttl": 1, "gain": 1},
+            "faults": {
+                "loss": 1.0,
+                "duplicate": 0,
+                "reorder": 0.0,
+                "delay": 0,
+                "pose_noise": 0,
+                "burst": {"p": 1, "r": 0, "h": 1, "k": 0},
+                "events": [
+                    {"kind": "kill", "at": 0, "robots": [0], "restart_after": 600},
+                    {"kind": "pause", "at": 599, "robots": [0], "duration": 1},
+                ],
+            },
+            "clocks": {"skew": 0.999, "jitter": math.nextafter(0.5, 0.0)},
         }
     )
     assert config.faults.loss == 1.0
+    assert config.faults.burst == BurstConfig(p=1.0, r=0.0, h=1.0, k=0.0)
+    assert config.faults.events[0].restart_after == 600.0
+    assert config.agent.gain == 1.0 and config.agent.ttl == 1
     assert config.params.v0 == 0.0
     assert config.swarm.K_init == (1,)
 
@@ -217,8 +333,15 @@ def test_config_to_dict_is_complete_without_none(tmp_path):
         "mode", "duration", "stop_when_formed", "speed", "metric_period", "step_timeout",
         "start_timeout",
     }  # fmt: skip
-    assert set(data["agent"]) == {"settle_steps", "settle_tol", "phi_tol", "cross_tol"}
-    assert set(data["faults"]) == {"loss", "delay", "jitter", "duplicate", "reorder"}
+    assert set(data["agent"]) == {
+        "settle_steps", "settle_tol", "phi_tol", "cross_tol", "variant", "ttl", "extrapolate",
+        "dedup", "gain",
+    }  # fmt: skip
+    assert set(data["faults"]) == {
+        "loss", "delay", "jitter", "delay_dist", "duplicate", "reorder", "pose_noise", "events",
+    }  # fmt: skip
+    assert "burst" not in data["faults"]  # None: omitted
+    assert data["faults"]["events"] == []
     assert set(data["clocks"]) == {"skew", "jitter", "phase"}
 
     def no_none(value):
@@ -237,6 +360,13 @@ def test_config_to_dict_full_lists_are_lists(tmp_path):
     assert data["swarm"]["positions"] == [[0.0, 0.0], [1.5, 0.0], [3.0, 1.0], [-2.25, 4.0]]
     assert data["swarm"]["K_init"] == [1, 2, 3, 4]
     assert "source" not in data
+    assert data["faults"]["burst"] == {"p": 0.05, "r": 0.4, "h": 0.1, "k": 0.99}
+    assert data["faults"]["events"] == [
+        {"kind": "kill", "at": 10.0, "robots": [3], "restart_after": 5.5},
+        {"kind": "pause", "at": 20.5, "robots": [0, 2], "duration": 3.0},
+        {"kind": "partition", "at": 30.0, "robots": [1, 2, 0], "duration": 90.0},
+        {"kind": "kill", "at": 100.0, "robots": [1]},
+    ]
 
 
 def test_toml_round_trip_of_full_file(tmp_path):
@@ -246,6 +376,59 @@ def test_toml_round_trip_of_full_file(tmp_path):
     assert again == config
     assert again.name == "paper-fig2"  # written explicitly, not taken from the new stem
     assert tomllib.loads(text) == config_to_dict(config)
+
+
+def test_toml_writes_burst_and_events_as_tables_after_the_faults_keys(tmp_path):
+    config = load_config(write(tmp_path, FULL))
+    assert config.faults.burst is not None and len(config.faults.events) == 4
+    text = config_to_toml(config)
+    lines = text.splitlines()
+    faults, burst, clocks = (lines.index(h) for h in ("[faults]", "[faults.burst]", "[clocks]"))
+    events = [i for i, line in enumerate(lines) if line == "[[faults.events]]"]
+    assert len(events) == 4
+    assert faults < lines.index("pose_noise = 0.01") < burst < events[0] < clocks
+    assert events[-1] < clocks
+    assert "events = " not in text
+    again = load_config(write(tmp_path, text, name="resolved.toml"))
+    assert again.faults == config.faults
+    assert again == config
+
+
+def test_toml_round_trip_of_burst_and_three_events(tmp_path):
+    config = config_from_dict(
+        {
+            "swarm": {"n": 3},
+            "run": {"mode": "async", "duration": 50.0},
+            "faults": {
+                "burst": {"p": 0.1 + 0.2},
+                "events": [
+                    {"kind": "partition", "at": 1 / 3, "robots": [2], "duration": 10},
+                    {"kind": "kill", "at": 5, "robots": [0, 1], "restart_after": 1e-3},
+                    {"kind": "pause", "at": 0, "robots": [1], "duration": 50},
+                ],
+            },
+        }
+    )
+    assert config.faults.burst == BurstConfig(p=0.1 + 0.2, r=1.0 - (0.1 + 0.2))
+    text = config_to_toml(config)
+    assert text.count("[[faults.events]]") == 3 and text.count("[faults.burst]") == 1
+    again = load_config(write(tmp_path, text))
+    assert again == config
+    assert again.faults.events[0].at == 1 / 3
+    assert tomllib.loads(text)["faults"]["events"][1] == {
+        "kind": "kill",
+        "at": 5.0,
+        "robots": [0, 1],
+        "restart_after": 1e-3,
+    }
+
+
+def test_toml_without_burst_or_events(tmp_path):
+    config = load_config(write(tmp_path, "[swarm]\nn = 3\n"))
+    text = config_to_toml(config)
+    assert "[faults.burst]" not in text and "[[faults.events]]" not in text
+    assert "events = []" in text
+    assert load_config(write(tmp_path, text)) == config
 
 
 def test_toml_round_trip_of_awkward_floats_and_strings(tmp_path):
@@ -271,6 +454,22 @@ finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 positive = st.floats(min_value=1e-300, max_value=1e300, allow_nan=False)
 unit = st.floats(min_value=0.0, max_value=1.0)
 unit_open = st.floats(min_value=0.0, max_value=1.0, exclude_max=True)
+below_half = st.floats(min_value=0.0, max_value=0.5, exclude_max=True)
+
+
+@st.composite
+def fault_events(draw, n, duration):
+    kind = draw(st.sampled_from(["kill", "pause", "partition"] if n > 1 else ["kill", "pause"]))
+    most = n - 1 if kind == "partition" else n
+    robots = draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=most, unique=True))
+    # fractions that keep every end well inside the run, even after rounding
+    event = {"kind": kind, "at": duration * draw(st.floats(0.0, 0.4)), "robots": robots}
+    length = duration * draw(st.floats(0.01, 0.4))
+    if kind != "kill":
+        event["duration"] = length
+    elif draw(st.booleans()):
+        event["restart_after"] = length
+    return event
 
 
 @st.composite
@@ -295,6 +494,28 @@ def config_dicts(draw):
         )
     v0 = draw(st.floats(min_value=0.0, max_value=10.0))
     vmax = draw(st.floats(min_value=v0, max_value=20.0, exclude_min=True))
+    mode = draw(st.sampled_from(["lockstep", "async"]))
+    duration = draw(positive)
+    faults = {"delay_dist": draw(st.sampled_from(["uniform", "normal", "pareto"]))}
+    clocks = {}
+    if mode == "async":  # lockstep runs keep the faults and clocks at their defaults
+        faults |= {
+            "loss": draw(unit),
+            "delay": draw(st.floats(0.0, 1e6)),
+            "reorder": draw(unit),
+            "pose_noise": draw(st.floats(0.0, 1e3)),
+            "events": draw(st.lists(fault_events(n, duration), max_size=4)),
+        }
+        if draw(st.booleans()):
+            p = draw(st.floats(0.0, 1.0, exclude_min=True))
+            faults["burst"] = {"p": p, "h": draw(unit), "k": draw(unit)}
+            if draw(st.booleans()):
+                faults["burst"]["r"] = draw(unit)
+        clocks = {
+            "skew": draw(unit_open),
+            "jitter": draw(below_half),
+            "phase": draw(st.sampled_from(["aligned", "random"])),
+        }
     return {
         "name": draw(st.text(min_size=1, max_size=20)),
         "seed": draw(st.integers(min_value=0, max_value=2**63 - 1)),
@@ -306,24 +527,20 @@ def config_dicts(draw):
             "v0": v0,
             "vmax": vmax,
         },
-        "run": {
-            "mode": draw(st.sampled_from(["lockstep", "async"])),
-            "duration": draw(positive),
-            "stop_when_formed": draw(st.booleans()),
-        },
+        "run": {"mode": mode, "duration": duration, "stop_when_formed": draw(st.booleans())},
         "agent": {
             "settle_steps": draw(st.integers(min_value=1, max_value=10**6)),
             "phi_tol": draw(positive),
             "cross_tol": draw(
                 st.floats(min_value=0.0, max_value=0.5, exclude_min=True, exclude_max=True)
             ),
+            "variant": draw(st.sampled_from(["paper", "robust"])),
+            "ttl": draw(st.integers(min_value=1, max_value=1000)),
+            "dedup": draw(st.booleans()),
+            "gain": draw(st.floats(min_value=0.0, max_value=1.0, exclude_min=True)),
         },
-        "faults": {"loss": draw(unit), "delay": draw(st.floats(0.0, 1e6)), "reorder": draw(unit)},
-        "clocks": {
-            "skew": draw(unit_open),
-            "jitter": draw(unit_open),
-            "phase": draw(st.sampled_from(["aligned", "random"])),
-        },
+        "faults": faults,
+        "clocks": clocks,
     }
 
 
@@ -445,6 +662,178 @@ def test_invalid_config_names_file_and_key(tmp_path, text, key):
     assert str(error).startswith(f"{path}: {key}: ")
     assert "expected " in str(error)
     assert_one_line(error)
+
+
+ASYNC = '[swarm]\nn = 3\n[run]\nmode = "async"\nduration = 100\n'
+EVENT = ASYNC + "[[faults.events]]\n"
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        # [agent]
+        ("[swarm]\nn = 3\n[agent]\ngain = 0\n", "agent.gain"),
+        ("[swarm]\nn = 3\n[agent]\ngain = 1.5\n", "agent.gain"),
+        ("[swarm]\nn = 3\n[agent]\ngain = -0.5\n", "agent.gain"),
+        ("[swarm]\nn = 3\n[agent]\nttl = 0\n", "agent.ttl"),
+        ("[swarm]\nn = 3\n[agent]\nttl = 2.0\n", "agent.ttl"),
+        ('[swarm]\nn = 3\n[agent]\nvariant = "Paper"\n', "agent.variant"),
+        ('[swarm]\nn = 3\n[agent]\nextrapolate = "yes"\n', "agent.extrapolate"),
+        ("[swarm]\nn = 3\n[agent]\ndedup = 0\n", "agent.dedup"),
+        # [faults] scalars, in an async run
+        (ASYNC + "[faults]\nloss = 1.01\n", "faults.loss"),
+        (ASYNC + "[faults]\ndelay = -0.01\n", "faults.delay"),
+        (ASYNC + '[faults]\ndelay_dist = "lognormal"\n', "faults.delay_dist"),
+        (ASYNC + "[faults]\npose_noise = -0.1\n", "faults.pose_noise"),
+        (ASYNC + "[faults]\npose_noise = inf\n", "faults.pose_noise"),
+        # [faults.burst]
+        (ASYNC + "[faults.burst]\np = 0\nr = 0\n", "faults.burst.r"),
+        (ASYNC + "[faults.burst]\np = 1.5\n", "faults.burst.p"),
+        (ASYNC + "[faults.burst]\np = -0.1\n", "faults.burst.p"),
+        (ASYNC + "[faults.burst]\nr = 0.5\n", "faults.burst.p"),
+        (ASYNC + "[faults.burst]\np = 0.1\nr = 1.1\n", "faults.burst.r"),
+        (ASYNC + "[faults.burst]\np = 0.1\nh = 2\n", "faults.burst.h"),
+        (ASYNC + "[faults.burst]\np = 0.1\nk = -1\n", "faults.burst.k"),
+        (ASYNC + "[faults.burst]\np = 0.1\nq = 0.5\n", "faults.burst.q"),
+        (ASYNC + "[faults]\nburst = 0.1\n", "faults.burst"),
+        # [[faults.events]]
+        (ASYNC + "[faults]\nevents = 3\n", "faults.events"),
+        (ASYNC + "[faults]\nevents = [1, 2]\n", "faults.events"),
+        (ASYNC + '[faults]\nevents = "kill"\n', "faults.events"),
+        (EVENT + 'kind = "kill"\nat = 1\nrobots = [3]\n', "faults.events[0].robots"),
+        (EVENT + 'kind = "kill"\nat = 1\nrobots = [-1]\n', "faults.events[0].robots"),
+        (EVENT + 'kind = "kill"\nat = 1\nrobots = [0, 1, 0]\n', "faults.events[0].robots"),
+        (EVENT + 'kind = "kill"\nat = 1\nrobots = []\n', "faults.events[0].robots"),
+        (EVENT + 'kind = "kill"\nat = 1\nrobots = 1\n', "faults.events[0].robots"),
+        (EVENT + 'kind = "kill"\nat = 1\nrobots = [1.0]\n', "faults.events[0].robots"),
+        (EVENT + 'kind = "kill"\nat = 1\nrobots = [true]\n', "faults.events[0].robots"),
+        (EVENT + 'kind = "kill"\nat = 1\n', "faults.events[0].robots"),
+        (EVENT + 'kind = "kill"\nat = 1\nrobots = [0]\nduration = 5\n',
+         "faults.events[0].duration"),
+        (EVENT + 'kind = "pause"\nat = 1\nrobots = [0]\n', "faults.events[0].duration"),
+        (EVENT + 'kind = "pause"\nat = 1\nrobots = [0]\nduration = 0\n',
+         "faults.events[0].duration"),
+        (EVENT + 'kind = "partition"\nat = 1\nrobots = [0]\n', "faults.events[0].duration"),
+        (EVENT + 'kind = "partition"\nat = 1\nrobots = [2, 0, 1]\nduration = 5\n',
+         "faults.events[0].robots"),
+        (EVENT + 'kind = "kill"\nat = 1\nrobots = [0]\n'
+         '[[faults.events]]\nkind = "pause"\nat = 90\nrobots = [1]\nduration = 10.5\n',
+         "faults.events[1].duration"),
+        (EVENT + 'kind = "partition"\nat = 60\nrobots = [1]\nduration = 41\n',
+         "faults.events[0].duration"),
+        (EVENT + 'kind = "kill"\nat = 90\nrobots = [1]\nrestart_after = 10.001\n',
+         "faults.events[0].restart_after"),
+        (EVENT + 'kind = "kill"\nat = 9\nrobots = [1]\nrestart_after = 0\n',
+         "faults.events[0].restart_after"),
+        (EVENT + 'kind = "pause"\nat = 9\nrobots = [1]\nduration = 1\nrestart_after = 1\n',
+         "faults.events[0].restart_after"),
+        (EVENT + 'kind = "kill"\nat = 1\nrobots = [0]\nwhen = 3\n', "faults.events[0].when"),
+        (EVENT + 'kind = "crash"\nat = 1\nrobots = [0]\n', "faults.events[0].kind"),
+        (EVENT + "at = 1\nrobots = [0]\n", "faults.events[0].kind"),
+        (EVENT + 'kind = "kill"\nrobots = [0]\n', "faults.events[0].at"),
+        (EVENT + 'kind = "kill"\nat = -1\nrobots = [0]\n', "faults.events[0].at"),
+        (EVENT + 'kind = "kill"\nat = 100\nrobots = [0]\n', "faults.events[0].at"),
+        (EVENT + 'kind = "kill"\nat = "1"\nrobots = [0]\n', "faults.events[0].at"),
+        # [clocks]
+        (ASYNC + "[clocks]\njitter = 0.5\n", "clocks.jitter"),
+        (ASYNC + "[clocks]\njitter = 0.75\n", "clocks.jitter"),
+        (ASYNC + "[clocks]\nskew = 1\n", "clocks.skew"),
+    ],
+)  # fmt: skip
+def test_invalid_agent_fault_and_clock_keys_are_named(tmp_path, text, key):
+    error = load_error(tmp_path, text)
+    path = str(tmp_path / "exp.toml")
+    assert error.file == path
+    assert error.key == key
+    assert error.expected
+    assert str(error).startswith(f"{path}: {key}: ")
+    assert_one_line(error)
+
+
+def test_burst_that_never_moves_says_why(tmp_path):
+    error = load_error(tmp_path, ASYNC + "[faults.burst]\np = 0.0\nr = 0.0\n")
+    assert error.key == "faults.burst.r"
+    assert error.reason == "p + r must be > 0 (the chain would never move)"
+    assert error.got == 0.0
+
+
+def test_event_errors_say_what_is_wrong(tmp_path):
+    error = load_error(tmp_path, EVENT + 'kind = "kill"\nat = 1\nrobots = [0, 2, 2]\n')
+    assert "robot 2 is listed twice" in str(error)
+    assert error.got == [0, 2, 2]
+    error = load_error(tmp_path, EVENT + 'kind = "pause"\nat = 1\nrobots = [0]\n')
+    assert error.got is MISSING
+    error = load_error(tmp_path, EVENT + 'kind = "pause"\nat = 95\nrobots = [0]\nduration = 6\n')
+    assert "run.duration = 100.0" in error.expected
+    assert error.got == 6.0
+    error = load_error(tmp_path, EVENT + 'kind = "kill"\nat = 1\nrobots = [0]\nwhen = 3\n')
+    assert error.reason == "unknown key"
+    for valid in ("kind", "at", "robots", "restart_after", "duration"):
+        assert valid in error.expected
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("[faults]\nloss = 0.1\n", "faults.loss"),
+        ("[faults]\ndelay = 0.01\n", "faults.delay"),
+        ("[faults]\njitter = 0.01\n", "faults.jitter"),
+        ("[faults]\nduplicate = 0.01\n", "faults.duplicate"),
+        ("[faults]\nreorder = 0.01\n", "faults.reorder"),
+        ("[faults]\npose_noise = 0.01\n", "faults.pose_noise"),
+        ("[faults.burst]\np = 0.0\n", "faults.burst"),  # even a burst that never drops
+        ('[[faults.events]]\nkind = "kill"\nat = 1\nrobots = [0]\n', "faults.events"),
+        ("[clocks]\nskew = 0.01\n", "clocks.skew"),
+        ("[clocks]\njitter = 0.01\n", "clocks.jitter"),
+        ('[clocks]\nphase = "random"\n', "clocks.phase"),
+        # the first key found, in that order
+        ("[faults]\nreorder = 0.1\ndelay = 0.1\n[clocks]\nskew = 0.1\n", "faults.delay"),
+        ('[clocks]\nphase = "random"\njitter = 0.1\n', "clocks.jitter"),
+    ],
+)
+def test_lockstep_refuses_faults_and_clocks(tmp_path, text, key):
+    for run in ("", '[run]\nmode = "lockstep"\n'):
+        error = load_error(tmp_path, "[swarm]\nn = 3\n" + run + text)
+        assert error.file == str(tmp_path / "exp.toml")
+        assert error.key == key
+        assert 'run.mode = "async"' in error.expected
+        assert "its default" in error.expected
+        assert_one_line(error)
+
+
+def test_lockstep_error_carries_the_value_as_written(tmp_path):
+    error = load_error(tmp_path, "[swarm]\nn = 3\n[faults]\nloss = 0.1\n")
+    assert error.got == 0.1
+    assert error.expected == 'its default, 0.0 (faults and clocks need run.mode = "async")'
+    error = load_error(tmp_path, '[swarm]\nn = 3\n[clocks]\nphase = "random"\n')
+    assert error.got == "random"
+    assert '"aligned"' in error.expected
+
+
+def test_lockstep_accepts_defaults_written_out_agent_keys_and_delay_dist(tmp_path):
+    text = (
+        '[swarm]\nn = 3\n[run]\nmode = "lockstep"\n'
+        '[agent]\nvariant = "paper"\nttl = 2\ngain = 0.5\ndedup = false\n'
+        '[faults]\nloss = 0\ndelay = 0.0\ndelay_dist = "normal"\nevents = []\n'
+        '[clocks]\nskew = 0\nphase = "aligned"\n'
+    )
+    config = load_config(write(tmp_path, text))
+    assert config.agent.variant == "paper" and config.agent.gain == 0.5
+    assert config.faults == FaultsConfig(delay_dist="normal")
+    assert config.clocks == ClocksConfig()
+
+
+def test_async_accepts_faults_and_clocks(tmp_path):
+    text = (
+        ASYNC + "[faults]\nloss = 0.1\npose_noise = 0.05\n[faults.burst]\np = 0.01\n"
+        '[[faults.events]]\nkind = "pause"\nat = 5\nrobots = [1, 2]\nduration = 2.5\n'
+        '[clocks]\nskew = 0.02\njitter = 0.49\nphase = "random"\n'
+    )
+    config = load_config(write(tmp_path, text))
+    assert config.faults.loss == 0.1 and config.faults.pose_noise == 0.05
+    assert config.faults.burst == BurstConfig(p=0.01, r=0.99)
+    assert config.faults.events == (FaultEvent(kind="pause", at=5.0, robots=(1, 2), duration=2.5),)
+    assert config.clocks == ClocksConfig(skew=0.02, jitter=0.49, phase="random")
 
 
 def test_missing_n_says_missing(tmp_path):
@@ -598,6 +987,11 @@ def test_config_error_pickles():
         ("name=a=b", ("name", "a=b")),
         ("name=", ("name", "")),
         ("swarm.positions=[[0, 0], [1.5, 2]]", ("swarm.positions", [[0, 0], [1.5, 2]])),
+        ("faults.burst.p=0.2", ("faults.burst.p", 0.2)),
+        (
+            'faults.events=[{kind = "kill", at = 1, robots = [0]}]',
+            ("faults.events", [{"kind": "kill", "at": 1, "robots": [0]}]),
+        ),
         ("seed=3\nx = 4", ("seed", "3\nx = 4")),
     ],
 )
@@ -622,6 +1016,7 @@ def test_overrides_are_applied(tmp_path):
         [
             "seed=3",
             "swarm.K0=[4,4]",
+            "run.mode=async",
             "clocks.phase=random",
             "run.stop_when_formed=false",
             "faults.loss=0.25",
@@ -637,6 +1032,77 @@ def test_overrides_are_applied(tmp_path):
     assert config.source == str(path)
 
 
+def test_override_into_burst_sub_table(tmp_path):
+    path = write(tmp_path, ASYNC)
+    assert load_config(path, ["faults.burst.p=0.2"]).faults.burst == BurstConfig(p=0.2, r=0.8)
+    config = load_config(path, ["faults.burst.p=0.2", "faults.burst.r=0.5", "faults.burst.k=0.9"])
+    assert config.faults.burst == BurstConfig(p=0.2, r=0.5, h=0.0, k=0.9)
+    path = write(tmp_path, ASYNC + "[faults.burst]\np = 0.1\nh = 0.3\n")
+    config = load_config(path, ["faults.burst.p=0.2"])
+    assert config.faults.burst == BurstConfig(p=0.2, r=0.8, h=0.3, k=1.0)
+    assert load_config(path, ["faults.burst={p = 0.4}"]).faults.burst == BurstConfig(p=0.4, r=0.6)
+
+
+def test_override_of_burst_is_validated_and_needs_async(tmp_path):
+    path = write(tmp_path, ASYNC)
+    with pytest.raises(ConfigError) as info:
+        load_config(path, ["faults.burst.p=1.2"])
+    assert (info.value.file, info.value.key) == (str(path), "faults.burst.p")
+    with pytest.raises(ConfigError) as info:
+        load_config(path, ["faults.burst.r=0.5"])
+    assert info.value.key == "faults.burst.p" and info.value.got is MISSING
+    with pytest.raises(ConfigError) as info:
+        load_config(path, ["run.mode=lockstep", "faults.burst.p=0.2"])
+    assert info.value.key == "faults.burst"
+
+
+def test_override_of_events_replaces_the_array(tmp_path):
+    path = write(tmp_path, EVENT + 'kind = "kill"\nat = 1\nrobots = [0]\n')
+    assert len(load_config(path).faults.events) == 1
+    config = load_config(
+        path,
+        ['faults.events=[{kind = "pause", at = 2, robots = [1], duration = 3},'
+         ' {kind = "kill", at = 4, robots = [2], restart_after = 1}]'],
+    )  # fmt: skip
+    assert config.faults.events == (
+        FaultEvent(kind="pause", at=2.0, robots=(1,), duration=3.0),
+        FaultEvent(kind="kill", at=4.0, robots=(2,), restart_after=1.0),
+    )
+    assert load_config(path, ["faults.events=[]"]).faults.events == ()
+    with pytest.raises(ConfigError) as info:
+        load_config(path, ['faults.events=[{kind = "kill", at = 1, robots = [7]}]'])
+    assert (info.value.file, info.value.key) == (str(path), "faults.events[0].robots")
+    with pytest.raises(ConfigError) as info:
+        load_config(path, ["faults.events=kill"])  # not TOML: a bare string
+    assert info.value.key == "faults.events"
+
+
+def test_unknown_burst_override_lists_burst_keys(tmp_path):
+    path = write(tmp_path, ASYNC)
+    with pytest.raises(ConfigError) as info:
+        load_config(path, ["faults.burst.q=0.1"])
+    assert info.value.file == "--set"
+    assert "unknown key" in str(info.value)
+    assert info.value.expected == "a key of [faults.burst]: one of (p, r, h, k)"
+
+
+def test_apply_overrides_creates_the_sub_table():
+    data = {"faults": {"loss": 0.1}}
+    assert apply_overrides(data, ["faults.burst.p=0.2"], "a.toml") == {
+        "faults": {"loss": 0.1, "burst": {"p": 0.2}}
+    }
+    assert apply_overrides({}, ["faults.burst.h=0.5"], "a.toml") == {
+        "faults": {"burst": {"h": 0.5}}
+    }
+    assert data == {"faults": {"loss": 0.1}}
+    with pytest.raises(ConfigError) as info:
+        apply_overrides({"faults": {"burst": 3}}, ["faults.burst.p=0.2"], "a.toml")
+    assert (info.value.file, info.value.key) == ("a.toml", "faults.burst")
+    with pytest.raises(ConfigError) as info:
+        apply_overrides({"faults": 3}, ["faults.burst.p=0.2"], "a.toml")
+    assert (info.value.file, info.value.key) == ("a.toml", "faults")
+
+
 def test_later_override_wins(tmp_path):
     path = write(tmp_path, "[swarm]\nn = 5\n")
     assert load_config(path, ["seed=3", "seed=4"]).seed == 4
@@ -649,7 +1115,21 @@ def test_override_can_supply_required_key(tmp_path):
 
 @pytest.mark.parametrize(
     "override",
-    ["swarm.nn=3", "bogus=1", "swarmm.n=3", "seed.x=1", "swarm.n.x=1", "swarm=3", "source=x"],
+    [
+        "swarm.nn=3",
+        "bogus=1",
+        "swarmm.n=3",
+        "seed.x=1",
+        "swarm.n.x=1",
+        "swarm=3",
+        "source=x",
+        "faults.burst.q=0.1",
+        "faults.bursts.p=0.1",
+        "faults.events.0.at=1",
+        "faults.loss.p=1",
+        "faults.burst.p.x=1",
+        "clocks.burst.p=0.1",
+    ],
 )
 def test_unknown_override_key_names_set(tmp_path, override):
     path = write(tmp_path, "[swarm]\nn = 5\n")

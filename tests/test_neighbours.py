@@ -1,17 +1,18 @@
 import pytest
 
-from agents.neighbours import NeighbourTable
+from agents.neighbours import Heard, Memory, NeighbourTable
 from agents.state import Broadcast, Relay
-from agents.wire import neighbour, shared_from_wire, shared_to_wire
+from agents.wire import heard, shared_from_wire, shared_to_wire
 from transport.codec import StateMsg
 
 T = 0.1
 
 
-def msg(sender: int, t: float, x: float = 0.0, vx: float = 0.0, K: int = 3) -> StateMsg:
-    return StateMsg(
-        sender, round(t / T), t, x, 0.0, vx, 0.0, shared_to_wire(Broadcast(K, 0.0, 0.0))
-    )
+def msg(
+    sender: int, t: float, x: float = 0.0, vx: float = 0.0, K: int = 3, seq: int | None = None
+) -> Heard:
+    seq = round(t / T) if seq is None else seq
+    return heard(StateMsg(sender, seq, t, x, 0.0, vx, 0.0, shared_to_wire(Broadcast(K, 0.0, 0.0))))
 
 
 def test_the_message_of_the_previous_period_is_used_not_the_racing_one():
@@ -55,7 +56,7 @@ def test_shared_variables_survive_the_wire_form():
     b = Broadcast(7, 0.1, -0.2, 3, 9, 2, True, True, False, 4, Relay(1.0, -2.0, 3), None)
     assert shared_from_wire(shared_to_wire(b)) == b
     m = StateMsg(8, 1, 0.1, 2.0, 3.0, 0.0, 0.0, shared_to_wire(b))
-    n = neighbour(m)
+    n = heard(m).seen()
     assert (n.id, n.x, n.y, n.shared) == (8, 2.0, 3.0, b)
 
 
@@ -73,3 +74,35 @@ def test_a_neighbour_heard_only_just_now_stands_in_with_its_newest_message():
     table.put(msg(6, 1.08, x=3.0, K=2))  # just came into range
     (seen,) = table.at(1.1)
     assert (seen.id, seen.shared.K, seen.x) == (6, 2, 3.0)
+
+
+def test_the_robust_memory_keeps_a_neighbour_for_its_ttl_and_carries_it_forward():
+    table = NeighbourTable(T, Memory(ttl=5, extrapolate=True, dedup=True))
+    table.put(msg(2, 1.0, x=1.0, vx=0.5, K=4))
+    (seen,) = table.at(1.3)  # 3 T later: the paper's robot has forgotten it
+    assert (seen.id, seen.shared.K) == (2, 4)
+    # the command was a correction that lands in one period (v0 = 0: no drift after it)
+    assert seen.x == pytest.approx(1.0 + 0.5 * T)
+    assert table.at(1.5) == []  # 5 T: expired
+    assert NeighbourTable(T).at(1.3) == []
+
+
+def test_without_extrapolation_a_position_is_taken_as_sent():
+    table = NeighbourTable(T, Memory(ttl=5, extrapolate=False))
+    table.put(msg(2, 1.0, x=1.0, vx=0.5))
+    (seen,) = table.at(1.3)
+    assert seen.x == 1.0
+
+
+def test_dedup_drops_old_and_duplicate_messages_by_sequence_number():
+    table = NeighbourTable(T, Memory(ttl=5, dedup=True))
+    table.put(msg(1, 1.0, K=4, seq=10))
+    table.put(msg(1, 1.0, K=4, seq=10))  # a duplicate
+    table.put(msg(1, 0.9, K=9, seq=9))  # overtaken by the newer one: old
+    assert table.dropped == 2
+    (seen,) = table.at(1.1)
+    assert seen.shared.K == 4
+    paper = NeighbourTable(T)
+    paper.put(msg(1, 1.0, K=4, seq=10))
+    paper.put(msg(1, 1.0, K=4, seq=10))
+    assert paper.dropped == 0

@@ -35,6 +35,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from agents.clock import SampleClock
+from agents.controller import PAPER, Variant
 from agents.law import LawParams
 from agents.state import STAGE_RECTANGLE, AgentState, Broadcast
 from agents.wire import law_to_wire, shared_from_wire
@@ -43,11 +45,11 @@ from transport.bridge import Bridge, Publisher, open_bridge
 from transport.codec import ControlMsg, PoseMsg, RejectCounter, StateMsg
 from transport.keys import Keys, robot_of
 from transport.session import hub
-from world.delivery import Channel, PerfectChannel
+from world.channel import Channel, PerfectChannel
 from world.errors import BrokerError
 from world.initial import InitialConditions
 from world.kinematics import clip_velocities, integrate
-from world.runlog import DELIVERED, LOST, LogWriter, deliveries_record, pose_record
+from world.runlog import DELIVERED, DUPLICATE, LOST, LogWriter, deliveries_record, pose_record
 from world.spatial import neighbourhoods
 from world.tracking import RunTracker
 
@@ -77,7 +79,8 @@ class BrokerSettings:
         listen: the endpoints of the hub.
         log_path: the run log, or None.
         stride: keep every stride-th sample for the trajectory plot.
-        phases: each robot's first sample time in [0, T) (async), s; empty = all 0.
+        clocks: each robot's sampling clock (async); empty = all aligned at period T.
+        variant: which robot the agents run (sent to each at setup).
     """
 
     run: str
@@ -95,7 +98,12 @@ class BrokerSettings:
     listen: tuple[str, ...]
     log_path: Path | None = None
     stride: int = 1
-    phases: tuple[float, ...] = ()
+    clocks: tuple[SampleClock, ...] = ()
+    variant: Variant = PAPER
+
+    def clock(self, robot: int) -> SampleClock:
+        """Robot `robot`'s sampling clock."""
+        return self.clocks[robot] if self.clocks else SampleClock(robot, self.law.T)
 
 
 @dataclass
@@ -164,7 +172,7 @@ class Broker:
         status: Status | None = None,
     ) -> None:
         self.s = settings
-        self.channel = channel if channel is not None else PerfectChannel()
+        self.channel = channel if channel is not None else PerfectChannel(settings.initial.n)
         self.status = status
         self.keys = Keys(settings.run)
         ic = settings.initial
@@ -323,7 +331,7 @@ class Broker:
         robot = self._robot(key)
         if robot is None:
             return None
-        ic = self.s.initial
+        ic, clock, variant = self.s.initial, self.s.clock(robot), self.s.variant
         return codec.encode_map(
             {
                 "id": robot,
@@ -333,7 +341,17 @@ class Broker:
                 "heading": float(ic.headings[robot]),
                 "phi": float(ic.phi[robot]),
                 "speed": self.s.speed,
-                "phase": self.s.phases[robot] if self.s.phases else 0.0,
+                "phase": clock.phase,
+                "clock": {"rate": clock.rate, "jitter": clock.jitter, "key": clock.key},
+                "variant": {
+                    "name": variant.name,
+                    "ttl": variant.ttl,
+                    "extrapolate": variant.extrapolate,
+                    "dedup": variant.dedup,
+                    "gain": variant.gain,
+                },
+                # a robot restarted during the run joins at once, at its next sample
+                "wall0": self._wall0,
             }
         )
 
@@ -399,8 +417,8 @@ class Broker:
         await self._phase_round("broadcast", self._publish_poses, with_broadcast=True)
         while True:
             if self.k > 0 and (self.k % metric_every == 0 or self.k == steps):
-                fit = self.tracker.measure(self.k, self.t, self.positions, self.shared)
-                if self._finished(fit.error):
+                self.tracker.measure(self.k, self.t, self.positions, self.shared)
+                if self._finished(self.t):
                     return "formed"
             if self.k >= steps:
                 return "duration"
@@ -480,12 +498,9 @@ class Broker:
         if self._pending.waiting and self._stop.is_set():
             raise BrokerError(f"step {self.k}: stopped while waiting for robots")
 
-    def _finished(self, error: float) -> bool:
-        return (
-            self.s.stop_when_formed
-            and self.tracker.formed
-            and error <= self.s.final_tolerance
-            and all(b.stage == STAGE_RECTANGLE for b in self.shared)
+    def _finished(self, t: float) -> bool:
+        return self.s.stop_when_formed and self.tracker.finished(
+            t, self.s.final_tolerance, self.shared
         )
 
     # ------------------------------------------------------------------ inbound
@@ -562,28 +577,25 @@ class Broker:
         self.tracker.sent += 1
         d = self.positions - self.positions[i]
         in_range = np.flatnonzero(np.hypot(d[:, 0], d[:, 1]) <= self.s.r)
-        dec = self._decisions
-        for j in in_range.tolist():
-            if j == i:
-                continue
-            delay = self.channel.delay(i, j, msg.seq)
-            dec["sender"].append(i)
-            dec["receiver"].append(j)
-            dec["seq"].append(msg.seq)
-            if delay is None:
-                dec["outcome"].append(LOST)
-                dec["delay"].append(None)
-                self.tracker.dropped += 1
-                continue
-            dec["outcome"].append(DELIVERED)
-            dec["delay"].append(delay)
-            self.tracker.delivered += 1
-            if delay <= 0.0:
+        fate = self.channel.send(i, in_range[in_range != i], msg.seq, msg.t)
+        self.tracker.delivered += int(np.count_nonzero(~fate.duplicate))
+        self.tracker.dropped += len(fate.lost)
+        loop = asyncio.get_running_loop()
+        for j, delay in zip(fate.receivers.tolist(), fate.delays.tolist(), strict=True):
+            # the delay counts from the sample: the hop to the world took some of it
+            wait = msg.t + delay - t
+            if wait <= 0.0:
                 self._queue_delivery(j, i, data)
             else:
-                asyncio.get_running_loop().call_later(
-                    delay / self.s.speed, self._queue_delivery, j, i, data
-                )
+                loop.call_later(wait / self.s.speed, self._queue_delivery, j, i, data)
+        dec, lost = self._decisions, fate.lost.tolist()
+        copies = len(fate.receivers) + len(lost)
+        dec["sender"] += [i] * copies
+        dec["receiver"] += fate.receivers.tolist() + lost
+        dec["seq"] += [msg.seq] * copies
+        dec["outcome"] += [DUPLICATE if c else DELIVERED for c in fate.duplicate.tolist()]
+        dec["outcome"] += [LOST] * len(lost)
+        dec["delay"] += fate.delays.tolist() + [None] * len(lost)
 
     def _queue_delivery(self, receiver: int, sender: int, data: bytes) -> None:
         # Held until the receiver's next tick: one message per robot per period, and
@@ -626,8 +638,8 @@ class Broker:
                 while now >= next_sample * law.T:
                     self._sample(next_sample, now)
                     if next_sample > 0 and next_sample % metric_every == 0:
-                        fit = self.tracker.measure(next_sample, now, self.positions, self.shared)
-                        if self._finished(fit.error):
+                        self.tracker.measure(next_sample, now, self.positions, self.shared)
+                        if self._finished(now):
                             return "formed"
                     next_sample += 1
                     self.k = next_sample - 1
@@ -647,8 +659,8 @@ class Broker:
     def _schedule_tick(self, loop: asyncio.AbstractEventLoop, robot: int, k: int) -> None:
         """Call `_tick(robot, k)` TICK_LEAD before the robot's sample k."""
         s = self.s
-        phase = s.phases[robot] if s.phases else 0.0
-        sample = self._wall0 + (phase + k * s.law.T - TICK_LEAD * s.law.T) / s.speed
+        at = max(0.0, s.clock(robot).time(k) - TICK_LEAD * s.law.T)
+        sample = self._wall0 + at / s.speed
         loop.call_at(loop.time() + sample - time.time(), self._tick, loop, robot, k)
 
     def _tick(self, loop: asyncio.AbstractEventLoop, robot: int, k: int) -> None:
@@ -663,11 +675,11 @@ class Broker:
         self._advance_to(t)
         v = clip_velocities(self.velocities[robot : robot + 1], self.s.law.vmax)[0].tolist()
         batch = self._batches.pop(robot, [])
-        pose = self.positions[robot].tolist()
+        x, y = self.positions[robot].tolist()
+        dx, dy = self.channel.pose_noise(robot, k)
+        pose = [x + dx, y + dy]
         publisher = self._deliveries[robot]
-        publisher.put(
-            codec.encode_delivery(robot, k, t, batch[:MAX_BATCH], pose=pose, velocity=v)
-        )
+        publisher.put(codec.encode_delivery(robot, k, t, batch[:MAX_BATCH], pose=pose, velocity=v))
         for at in range(MAX_BATCH, len(batch), MAX_BATCH):
             publisher.put(codec.encode_delivery(robot, k, t, batch[at : at + MAX_BATCH]))
 

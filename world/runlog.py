@@ -10,8 +10,9 @@ Kinds written by the simulator (schema 1):
   agents      k, t, K[], psi[], phi[], xi[], N[], stage[], anchor[], descending[],
               calm[]: each robot's coordination variables at step k (index = robot id)
   deliveries  k, t, sender[], receiver[], outcome[]: every delivery decision of the
-              broadcast round of step k (outcome 0 = delivered, 1 = lost); async runs
-              add seq[] and delay[] (s) and gather the decisions of one period T
+              broadcast round of step k (outcome 0 = delivered, 1 = lost, 2 = an
+              extra copy delivered); async runs add seq[] and delay[] (s) and gather
+              the decisions of one period T
 
 Kinds added by the world broker of `zenform launch`:
   timing      t, agent, k, interval, lateness: one step of an async agent's loop
@@ -19,6 +20,8 @@ Kinds added by the world broker of `zenform launch`:
   failsafe    t, agent, reason: a robot stopped moving because it lost its pose
   lost        t, agent: a robot's liveliness token vanished
   metric      t, error, K, formed: the formation error of Definition 2.1
+  nemesis     t, agent, event, phase: a kill/pause of the nemesis schedule ("down") or
+              its end ("up")
   end         steps, final_time, reason
 """
 
@@ -39,7 +42,8 @@ from agents.state import Broadcast
 SCHEMA = 1
 LOG_NAME = "log.msgpack"
 DELIVERED = 0  # outcome codes of a delivery decision: delivered,
-LOST = 1  # or never delivered
+LOST = 1  # never delivered,
+DUPLICATE = 2  # or delivered once more (an extra copy, with its own delay)
 
 
 def pose_record(k: int, t: float, positions: np.ndarray) -> dict[str, Any]:

@@ -15,8 +15,18 @@ ORIENTATIONS = 2  # initial phi_i(0)
 ROW_LENGTHS = 3  # initial K_i(0)
 SWEEP_CASES = 4  # random cases of a sweep
 CLOCK_PHASES = 5  # each robot's sampling phase (clocks.phase = "random")
+CLOCK_RATES = 6  # each robot's period deviation e_i (clocks.skew)
+CLOCK_JITTER = 7  # key of the per-step jitter draws (clocks.jitter)
+CHANNEL = 8  # key of the channel's per-(sender, receiver, seq) draws
+POSE_NOISE = 9  # key of the sensing-noise draws
 
 
 def stream(seed: int, *key: int) -> np.random.Generator:
     """The generator of the stream `key` of run `seed`."""
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=key)))
+
+
+def draw_key(seed: int, *key: int) -> int:
+    """The 64-bit key of the counter-based draws (agents.draws) of stream `key`."""
+    state = np.random.SeedSequence(seed, spawn_key=key).generate_state(1, np.uint64)
+    return int(state[0])

@@ -16,6 +16,10 @@ from world.formation import LatticeFit, fit_lattice, is_formed
 from world.runlog import LogWriter, agents_record, deliveries_record, pose_record
 from world.spatial import Neighbourhoods
 
+# A run that stays formed this long counts as finished even if its error never falls to
+# the final tolerance: under faults the robots jitter about their sites for ever.
+FORMED_HOLD = 10.0  # s of simulated time
+
 
 def consensus_K(shared: list[Broadcast]) -> int | None:
     """K̄ if every robot holds the same K, else None."""
@@ -48,6 +52,7 @@ class RunTracker:
     fit: LatticeFit | None = None
     formed: bool = False
     measured_at: int = -1  # sample index of the last measurement
+    formed_since: float | None = None  # start of the current formed stretch, s
     centroids: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, centroid)
 
     def observe(
@@ -97,11 +102,27 @@ class RunTracker:
         self.formed = is_formed(fit, self.s1, self.s2, agreed)
         if self.formed and self.time_to_form is None:
             self.time_to_form = t
+        if not self.formed:
+            self.formed_since = None
+        elif self.formed_since is None:
+            self.formed_since = t
         if self.log is not None:
             self.log.write(
                 {"kind": "metric", "t": t, "error": fit.error, "K": agreed, "formed": self.formed}
             )
         return fit
+
+    def finished(self, t: float, final_tolerance: float, shared: list[Broadcast]) -> bool:
+        """What `run.stop_when_formed` stops on.
+
+        Formed, every robot in stage two, and either within `final_tolerance` (m) or
+        formed for `FORMED_HOLD` s.
+        """
+        if not self.formed or self.fit is None or self.formed_since is None:
+            return False
+        if not all(b.stage == STAGE_RECTANGLE for b in shared):
+            return False
+        return self.fit.error <= final_tolerance or t - self.formed_since >= FORMED_HOLD
 
     def velocity(self) -> list[float]:
         """The swarm centroid's velocity over the last metric period, m/s."""

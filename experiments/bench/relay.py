@@ -195,8 +195,7 @@ def main(messages: int, repeats: int) -> None:
             raw.append(measure("raw", messages, Path(tmp)))
             broker.append(measure("broker", messages, Path(tmp)))
             print(
-                f"repeat {r + 1}: raw {raw[-1]:9.0f} msg/s   "
-                f"broker {broker[-1]:9.0f} deliveries/s"
+                f"repeat {r + 1}: raw {raw[-1]:9.0f} msg/s   broker {broker[-1]:9.0f} deliveries/s"
             )
     raw_m, broker_m = statistics.median(raw), statistics.median(broker)
     ratio = broker_m / raw_m

@@ -1,0 +1,77 @@
+"""One robot's controller between messages: its neighbour table, its state, the law.
+
+The async runtime and the event simulator drive the same object: `hear` each broadcast
+that reaches the robot, `sample` at each of its sampling times. Which variant of the
+robot it is decides how it remembers its neighbours and what gain its law uses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Literal
+
+from agents.law import LawParams, StepResult, step
+from agents.neighbours import PAPER_MEMORY, Heard, Memory, NeighbourTable
+from agents.state import AgentState
+
+VariantName = Literal["paper", "robust"]
+VARIANTS: tuple[VariantName, ...] = ("paper", "robust")
+
+
+@dataclass(frozen=True, slots=True)
+class Variant:
+    """Which robot runs: the paper's, or the robust one and its options.
+
+    Attributes:
+        name: "paper" (exactly the paper's law and memoryless robot) or "robust".
+        ttl: periods a neighbour's message counts (robust).
+        extrapolate: carry stale positions forward with the sender's velocity (robust).
+        dedup: drop old and duplicate messages by sequence number (robust).
+        gain: kappa on the corrections, in (0, 1] (robust; the paper's is 1).
+    """
+
+    name: VariantName = "paper"
+    ttl: int = 5
+    extrapolate: bool = True
+    dedup: bool = True
+    gain: float = 1.0
+
+    @property
+    def memory(self) -> Memory:
+        """How this variant keeps its neighbours' messages."""
+        if self.name == "paper":
+            return PAPER_MEMORY
+        return Memory(ttl=float(self.ttl), extrapolate=self.extrapolate, dedup=self.dedup)
+
+    def law(self, law: LawParams) -> LawParams:
+        """The law's parameters this variant runs with (the paper's gain is 1)."""
+        return replace(law, gain=self.gain if self.name == "robust" else 1.0)
+
+
+PAPER = Variant()
+
+
+class Controller:
+    """The robot's side of an asynchronous run, free of clocks and I/O.
+
+    Args:
+        state: its initial state (its id included).
+        law: the law's parameters.
+        variant: which robot it is.
+    """
+
+    def __init__(self, state: AgentState, law: LawParams, variant: Variant = PAPER) -> None:
+        self.state = state
+        self.variant = variant
+        self.law = variant.law(law)
+        self.table = NeighbourTable(law.T, variant.memory, self.law.v0, self.law.gain)
+
+    def hear(self, msg: Heard) -> None:
+        """Keep a neighbour's broadcast that reached the robot."""
+        self.table.put(msg)
+
+    def sample(self, t: float, x: float, y: float) -> StepResult:
+        """One step of the law at time t (s) from the sensed position (x, y)."""
+        result = step(self.state, x, y, self.table.at(t), self.law)
+        self.state = result.state
+        return result

@@ -1,0 +1,1517 @@
+"""`zenform sweep`: run a grid of configs over many seeds and tabulate how often they form.
+
+A sweep file is TOML::
+
+    name = "loss"                         # optional; default the file's stem
+    base = "../configs/faults/base.toml"  # the config every run starts from, relative
+                                          # to the sweep file (required)
+    seeds = 30                            # int n >= 1: seeds 0..n-1; or [first, count]
+    mode = "sim"                          # "sim" (default): the in-process simulator;
+                                          # "launch": real processes, one run at a time
+                                          # unless --workers says otherwise
+
+    [set]                                 # fixed overrides of every run
+    "run.duration" = 300.0
+
+    [grid]                                # swept keys: every combination x every seed
+    "faults.loss" = [0.0, 0.05, 0.1]
+    "agent.variant" = ["paper", "robust"]
+
+Keys of ``[set]`` and ``[grid]`` are the dotted config keys of ``--set`` (quote them:
+an unquoted ``run.duration`` is a TOML sub-table, and is refused); values are TOML values
+and keep their type (``1`` stays an int, ``1.0`` a float). ``seed`` cannot be set: the
+sweep sets it from ``seeds``. A ``[grid]`` key holds a non-empty list of distinct values;
+without a ``[grid]`` the sweep is one cell (``base``) over the seeds.
+
+Each run is the base config, then ``[set]``, then the command line's ``--set``, then one
+grid cell, then ``seed = <seed>``. Every cell's config is validated (with the first seed)
+before any run starts, so a typo fails at once.
+
+The sweep directory (``--out``) holds:
+
+- ``sweep.json``: the resolved sweep definition (base config included). A directory
+  holding results of a different definition is refused.
+- ``results.jsonl``: one JSON object per finished run, appended as runs finish: ``cell``
+  (its id, e.g. ``faults.loss=0.1,agent.variant=robust``), ``values`` (the cell's grid
+  values), ``seed``, ``formed``, ``time_to_form``, ``formation_error``, ``final_time``,
+  ``connected``, ``stop_reason``, ``wall`` (wall-clock seconds of the run) and ``error``
+  (``null``, or the message of what the run raised; the outcome fields are then
+  ``null``). A rerun of the same sweep skips the (cell, seed) pairs already in it (error
+  rows included: delete their lines to retry them); a torn last line is dropped.
+  ``zenform report DIR`` reads it too.
+- ``results.csv``: the same, one row per run, in cell and seed order.
+- ``table.csv``, ``table.md``: one row per cell: its values, runs (those that did not
+  raise), formed, the success rate with its Wilson 95% interval, the time to form over
+  the formed runs (median, mean, max), how many runs lost connectivity, and errors.
+- ``<key>.png`` per swept key (but ``agent.variant``, which is drawn as one line per
+  value): success rate (Wilson 95%) and median time to form (bars: min-max over the
+  formed runs) against the key's values; one line per combination of the series value
+  and the other keys with more than one value. Values that are not all numbers (strings,
+  lists) are placed at 0, 1, ... with their values as tick labels.
+- ``runs/<cell>/seed-<s>/``: the run directories of ``launch`` mode (``sim`` mode writes
+  none).
+
+Usage::
+
+    zenform sweep SWEEP.toml [--out DIR] [--workers N] [--set KEY=VALUE ...] [--quiet]
+
+``--out`` defaults to ``runs/<sweep file stem>``, ``--workers`` to every core in sim mode
+and 1 in launch mode. A live progress line (done/total, rate, ETA, formed so far) is drawn
+on stderr when it is a terminal, unless ``--quiet``. Ctrl-C stops the pool (pending runs
+are cancelled, running ones interrupted and not recorded) and exits 130; a rerun resumes.
+Exit 2 for a bad sweep file or config, 1 if some run raised, else 0.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import csv
+import hashlib
+import importlib
+import io
+import itertools
+import json
+import math
+import multiprocessing
+import os
+import re
+import signal
+import statistics
+import time
+import tomllib
+from collections.abc import Iterable, Mapping, Sequence
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import Any, Final, Literal
+
+from experiments.config import OVERRIDE_FILE, Config, apply_overrides, config_from_dict
+from experiments.errors import MISSING, ConfigError, ExperimentError
+from experiments.progress import Progress
+from experiments.rundir import write_atomic
+
+__all__ = [
+    "DEFINITION_NAME",
+    "RESULTS_CSV_NAME",
+    "RESULTS_NAME",
+    "SERIES_KEY",
+    "TABLE_CSV_NAME",
+    "TABLE_MD_NAME",
+    "Cell",
+    "CellSummary",
+    "PlotLine",
+    "RunTask",
+    "Sweep",
+    "SweepOutputs",
+    "aggregate",
+    "build_config",
+    "default_workers",
+    "execute_run",
+    "expand_cells",
+    "format_value",
+    "load_summaries",
+    "markdown_table",
+    "output_paths",
+    "parse_sweep",
+    "plot_keys",
+    "plot_lines",
+    "plot_sweep",
+    "read_results",
+    "read_sweep",
+    "result_row",
+    "results_csv",
+    "run_sweep",
+    "sweep_definition",
+    "table_csv",
+    "toml_value",
+    "validate_sweep",
+    "wilson_interval",
+    "write_outputs",
+]
+
+SweepMode = Literal["sim", "launch"]
+
+MODES: Final[tuple[SweepMode, ...]] = ("sim", "launch")
+SWEEP_KEYS: Final = ("name", "base", "seeds", "mode", "set", "grid")
+SERIES_KEY: Final = "agent.variant"  # drawn as one line per value, never on the x axis
+BASE_CELL_ID: Final = "base"  # the id of the only cell of a sweep without a grid
+WILSON_Z: Final = 1.959963984540054  # standard normal quantile of a two-sided 95 % interval
+
+DEFINITION_NAME: Final = "sweep.json"
+RESULTS_NAME: Final = "results.jsonl"
+RESULTS_CSV_NAME: Final = "results.csv"
+TABLE_CSV_NAME: Final = "table.csv"
+TABLE_MD_NAME: Final = "table.md"
+RUNS_DIR_NAME: Final = "runs"
+
+OUTCOME_FIELDS: Final = (
+    "formed",
+    "time_to_form",
+    "formation_error",
+    "final_time",
+    "connected",
+    "stop_reason",
+)
+DODGE: Final = 0.015  # fraction of the x range between neighbouring lines of a plot
+MAX_TICKS: Final = 12  # numeric x values up to this many are each a tick
+MAX_DIR_NAME: Final = 120  # longest run-directory name made from a cell id
+
+_UNSAFE_IN_DIR_NAME: Final = re.compile(r"[^A-Za-z0-9._=,+\-\[\]{}]")
+
+
+# --------------------------------------------------------------------------- the sweep
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A parsed sweep file.
+
+    Attributes:
+        name: The sweep's name (default the sweep file's stem).
+        file: The sweep file, as given.
+        base: The base config file: its path in the sweep file, joined to the sweep file's
+            directory.
+        first_seed: The first seed (int >= 0).
+        seed_count: How many seeds, from ``first_seed`` on (int >= 1).
+        mode: ``"sim"`` (the in-process simulator) or ``"launch"`` (real processes).
+        fixed: The ``[set]`` overrides, ``(dotted key, value)`` in file order.
+        grid: The ``[grid]``, ``(dotted key, values)`` in file order.
+        overrides: The command line's ``--set KEY=VALUE`` texts, applied after ``fixed``.
+    """
+
+    name: str
+    file: Path
+    base: Path
+    first_seed: int
+    seed_count: int
+    mode: SweepMode = "sim"
+    fixed: tuple[tuple[str, Any], ...] = ()
+    grid: tuple[tuple[str, tuple[Any, ...]], ...] = ()
+    overrides: tuple[str, ...] = ()
+
+    @property
+    def seeds(self) -> range:
+        """The seeds of every cell."""
+        return range(self.first_seed, self.first_seed + self.seed_count)
+
+    @property
+    def grid_keys(self) -> tuple[str, ...]:
+        """The swept keys, in file order."""
+        return tuple(key for key, _ in self.grid)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One combination of the grid's values.
+
+    Attributes:
+        values: ``(dotted key, value)`` per grid key, in the grid's order.
+    """
+
+    values: tuple[tuple[str, Any], ...]
+
+    @property
+    def id(self) -> str:
+        """A short stable id: ``key=value,key=value`` (``base`` for a sweep without grid)."""
+        if not self.values:
+            return BASE_CELL_ID
+        return ",".join(f"{key}={format_value(value)}" for key, value in self.values)
+
+    @property
+    def dir_name(self) -> str:
+        """The cell's id made safe (and short enough) as a directory name."""
+        name = _UNSAFE_IN_DIR_NAME.sub("_", self.id)
+        if len(name) > MAX_DIR_NAME:
+            digest = hashlib.sha1(self.id.encode("utf-8")).hexdigest()[:10]
+            name = f"{name[: MAX_DIR_NAME - 11]}-{digest}"
+        return name
+
+    def as_dict(self) -> dict[str, Any]:
+        """The cell's values as plain JSON data, ``{dotted key: value}``."""
+        return {key: _plain(value) for key, value in self.values}
+
+
+def _freeze(value: Any) -> Any:
+    """Return ``value`` with every list turned into a tuple, recursively."""
+    if isinstance(value, list | tuple):
+        return tuple(_freeze(v) for v in value)
+    if isinstance(value, Mapping):
+        return {k: _freeze(v) for k, v in value.items()}
+    return value
+
+
+def _plain(value: Any) -> Any:
+    """Return ``value`` as plain JSON data: tuples become lists, recursively."""
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    return value
+
+
+def format_value(value: Any) -> str:
+    """Return a grid value as it appears in cell ids, tables and plot labels.
+
+    Strings are bare, bools ``true``/``false``, numbers their shortest repr, lists
+    ``[a,b]`` and tables ``{k=v}``.
+
+    Args:
+        value: A TOML value.
+
+    Returns:
+        The text.
+    """
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return value
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(format_value(v) for v in value) + "]"
+    if isinstance(value, Mapping):
+        return "{" + ",".join(f"{k}={format_value(v)}" for k, v in value.items()) + "}"
+    return str(value)
+
+
+def toml_value(value: Any) -> str:
+    """Return ``value`` as a TOML value that reads back with the same type and value.
+
+    Args:
+        value: A str, int, float, bool, or a list or table of them.
+
+    Returns:
+        The TOML text (the VALUE of a ``KEY=VALUE`` override).
+
+    Raises:
+        TypeError: ``value`` is of another type (a TOML date, for example).
+    """
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return int.__repr__(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return float.__repr__(value)
+    if isinstance(value, str):
+        # JSON's escapes are TOML's; DEL is the one control character JSON leaves bare.
+        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, Mapping):
+        pairs = ", ".join(f"{toml_value(str(k))} = {toml_value(v)}" for k, v in value.items())
+        return "{" + pairs + "}"
+    raise TypeError(f"cannot write {type(value).__name__} {value!r} as a config value")
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+def _check_key(file: str, table: str, key: str, value: Any) -> None:
+    """Raise unless ``key`` of ``[table]`` can be a config override."""
+    where = f"[{table}] {key}"
+    if isinstance(value, Mapping) and "." not in key:
+        raise ConfigError(
+            file,
+            where,
+            f'quoted dotted keys, e.g. "{key}.KEY" = VALUE',
+            value,
+            reason="a sub-table (an unquoted dotted key?)",
+        )
+    if "=" in key or not key.strip():
+        raise ConfigError(file, where, "a dotted config key (section.key)", key)
+    if key == "seed":
+        raise ConfigError(
+            file, where, "no seed: the sweep sets it from seeds", value, reason="not settable"
+        )
+
+
+def _supported(file: str, where: str, value: Any) -> None:
+    """Raise unless ``value`` can be written back as a TOML override value."""
+    try:
+        toml_value(value)
+    except TypeError as exc:
+        raise ConfigError(file, where, "a string, number, bool, list or table", value) from exc
+
+
+def _parse_seeds(file: str, value: Any) -> tuple[int, int]:
+    """Return ``(first, count)`` of the ``seeds`` key."""
+    expected = "an int n >= 1 (seeds 0..n-1) or [first, count] with first >= 0, count >= 1"
+
+    def is_int(x: Any) -> bool:
+        return isinstance(x, int) and not isinstance(x, bool)
+
+    if is_int(value) and value >= 1:
+        return 0, int(value)
+    if (
+        isinstance(value, list)
+        and len(value) == 2
+        and all(is_int(x) for x in value)
+        and value[0] >= 0
+        and value[1] >= 1
+    ):
+        return int(value[0]), int(value[1])
+    raise ConfigError(file, "seeds", expected, value)
+
+
+def parse_sweep(data: Mapping[str, Any], file: str | Path, overrides: Sequence[str] = ()) -> Sweep:
+    """Validate a parsed sweep file (as :func:`tomllib.loads` returns it).
+
+    Only the sweep file's own structure is checked here; whether its keys exist in a
+    config and its values are valid is checked by :func:`validate_sweep`.
+
+    Args:
+        data: The sweep file's top-level table.
+        file: The sweep file's path (for messages, the default name and ``base``).
+        overrides: The command line's ``--set KEY=VALUE`` texts.
+
+    Returns:
+        The sweep.
+
+    Raises:
+        ConfigError: An unknown top-level key, a missing or empty ``base``, bad
+            ``seeds``, an unknown ``mode``, a ``[set]`` or ``[grid]`` that is not a table,
+            a grid key whose value is not a non-empty list of distinct values, a key both
+            in ``[set]`` and ``[grid]``, or ``seed`` in either (``file`` is the sweep file).
+    """
+    path = Path(file)
+    source = str(file)
+    for key, value in data.items():
+        if key not in SWEEP_KEYS:
+            raise ConfigError(
+                source, str(key), f"one of ({', '.join(SWEEP_KEYS)})", value, reason="unknown key"
+            )
+
+    name = data.get("name", path.stem or "sweep")
+    if not isinstance(name, str) or not name:
+        raise ConfigError(source, "name", "a non-empty string", name)
+
+    if "base" not in data:
+        raise ConfigError(source, "base", "the path of the base config", MISSING)
+    base = data["base"]
+    if not isinstance(base, str) or not base:
+        raise ConfigError(source, "base", "the path of the base config (a string)", base)
+    base_path = Path(os.path.normpath(path.parent / base))
+
+    if "seeds" not in data:
+        raise ConfigError(source, "seeds", "an int n >= 1 or [first, count]", MISSING)
+    first_seed, seed_count = _parse_seeds(source, data["seeds"])
+
+    mode = data.get("mode", "sim")
+    if mode not in MODES:
+        raise ConfigError(source, "mode", " or ".join(f'"{m}"' for m in MODES), mode)
+
+    fixed_table = data.get("set", {})
+    if not isinstance(fixed_table, Mapping):
+        raise ConfigError(source, "set", "a table [set] of dotted keys", fixed_table)
+    fixed = []
+    for key, value in fixed_table.items():
+        _check_key(source, "set", key, value)
+        _supported(source, f"[set] {key}", value)
+        fixed.append((key, _freeze(value)))
+
+    grid_table = data.get("grid", {})
+    if not isinstance(grid_table, Mapping):
+        raise ConfigError(source, "grid", "a table [grid] of dotted keys", grid_table)
+    grid = []
+    for key, values in grid_table.items():
+        _check_key(source, "grid", key, values)
+        where = f"[grid] {key}"
+        if not isinstance(values, list) or not values:
+            raise ConfigError(source, where, "a non-empty list of the values to sweep", values)
+        for i, value in enumerate(values):
+            _supported(source, where, value)
+            if any(value == earlier for earlier in values[:i]):
+                raise ConfigError(source, where, "distinct values", values, reason="repeated")
+        if key in fixed_table:
+            raise ConfigError(
+                source, where, "a key either in [set] or in [grid]", values, reason="in both"
+            )
+        grid.append((key, _freeze(values)))
+
+    return Sweep(
+        name=name,
+        file=path,
+        base=base_path,
+        first_seed=first_seed,
+        seed_count=seed_count,
+        mode=mode,
+        fixed=tuple(fixed),
+        grid=tuple(grid),
+        overrides=tuple(overrides),
+    )
+
+
+def read_sweep(path: str | Path, overrides: Sequence[str] = ()) -> Sweep:
+    """Read and parse a sweep file (see :func:`parse_sweep`); its base config must exist.
+
+    Args:
+        path: The sweep file.
+        overrides: The command line's ``--set KEY=VALUE`` texts.
+
+    Returns:
+        The sweep.
+
+    Raises:
+        ConfigError: The file cannot be read, is not TOML, is not a valid sweep, or its
+            ``base`` is not a file (``file`` is the sweep file).
+    """
+    file = str(path)
+    try:
+        with open(path, "rb") as stream:
+            data = tomllib.load(stream)
+    except OSError as exc:
+        raise ConfigError(file, "<file>", "a readable TOML sweep file", exc) from exc
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(file, "<file>", "valid UTF-8 TOML", exc) from exc
+    sweep = parse_sweep(data, path, overrides)
+    if not sweep.base.is_file():
+        raise ConfigError(
+            file, "base", "an existing config file (relative to the sweep file)", str(sweep.base)
+        )
+    return sweep
+
+
+def expand_cells(sweep: Sweep) -> list[Cell]:
+    """Every combination of the grid's values, the last key varying fastest.
+
+    Args:
+        sweep: The sweep.
+
+    Returns:
+        The cells (one cell without values for a sweep without grid).
+    """
+    keys = sweep.grid_keys
+    combos = itertools.product(*(values for _, values in sweep.grid))
+    return [Cell(tuple(zip(keys, combo, strict=True))) for combo in combos]
+
+
+# --------------------------------------------------------------------------- configs
+
+
+def _load_base(sweep: Sweep) -> dict[str, Any]:
+    """Read the base config file's TOML (not yet validated)."""
+    file = str(sweep.base)
+    try:
+        with open(sweep.base, "rb") as stream:
+            return tomllib.load(stream)
+    except OSError as exc:
+        raise ConfigError(file, "<file>", "a readable TOML file", exc) from exc
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(file, "<file>", "valid UTF-8 TOML", exc) from exc
+
+
+def _apply_pairs(
+    sweep: Sweep, data: Mapping[str, Any], pairs: Iterable[tuple[str, Any]], table: str
+) -> dict[str, Any]:
+    """Apply ``(dotted key, value)`` overrides; an unknown key names the sweep file."""
+    result = dict(data)
+    for key, value in pairs:
+        try:
+            result = apply_overrides(result, [f"{key}={toml_value(value)}"], str(sweep.base))
+        except ConfigError as exc:
+            if exc.file != OVERRIDE_FILE:
+                raise
+            raise ConfigError(
+                str(sweep.file), f"[{table}] {key}", exc.expected, exc.got, reason=exc.reason
+            ) from exc
+    return result
+
+
+def build_config(sweep: Sweep, base_data: Mapping[str, Any], cell: Cell, seed: int) -> Config:
+    """The config of one run: base, ``[set]``, ``--set``, the cell, then the seed.
+
+    Args:
+        sweep: The sweep.
+        base_data: The base config's parsed TOML.
+        cell: The grid cell.
+        seed: The run's seed.
+
+    Returns:
+        The validated config (its ``source`` is the base config file).
+
+    Raises:
+        ConfigError: A ``[set]`` or ``[grid]`` key is not a config key (``file`` is the
+            sweep file), or a ``--set`` override is malformed or unknown.
+        ExperimentError: The run's config is not valid; the message names the sweep
+            file, the cell and the seed, then the :class:`ConfigError` message.
+    """
+    data = _apply_pairs(sweep, base_data, sweep.fixed, "set")
+    data = apply_overrides(data, sweep.overrides, str(sweep.base))
+    data = _apply_pairs(sweep, data, cell.values, "grid")
+    data = apply_overrides(data, [f"seed={seed}"], str(sweep.base))
+    try:
+        return config_from_dict(data, source=str(sweep.base))
+    except ConfigError as exc:
+        raise ExperimentError(f"{sweep.file}: cell {cell.id}, seed {seed}: {exc}") from exc
+
+
+def validate_sweep(sweep: Sweep, cells: Sequence[Cell]) -> dict[str, Any]:
+    """Check that every cell's config is valid (with the first seed) and read the base.
+
+    Args:
+        sweep: The sweep.
+        cells: Its cells (:func:`expand_cells`).
+
+    Returns:
+        The base config's parsed TOML.
+
+    Raises:
+        ExperimentError: The base cannot be read, or a cell's config is not valid (see
+            :func:`build_config`).
+    """
+    base_data = _load_base(sweep)
+    for cell in cells:
+        build_config(sweep, base_data, cell, sweep.first_seed)
+    return base_data
+
+
+def sweep_definition(sweep: Sweep, base_data: Mapping[str, Any]) -> dict[str, Any]:
+    """The resolved sweep definition: what makes two sweeps' results comparable.
+
+    The name and paths are left out (a renamed or moved sweep file with the same content
+    is the same sweep); the base config's content is in, so an edited base is not.
+
+    Args:
+        sweep: The sweep.
+        base_data: The base config's parsed TOML.
+
+    Returns:
+        Plain JSON data.
+    """
+    return {
+        "mode": sweep.mode,
+        "seeds": [sweep.first_seed, sweep.seed_count],
+        "base_config": json.loads(json.dumps(_plain(base_data), default=str)),
+        "set": [[key, _plain(value)] for key, value in sweep.fixed],
+        "overrides": list(sweep.overrides),
+        "grid": [[key, _plain(values)] for key, values in sweep.grid],
+    }
+
+
+def _canonical(value: Any) -> str:
+    """One text per JSON value, for comparing definitions (NaN equal to NaN)."""
+    return json.dumps(value, sort_keys=True, default=str)
+
+
+def default_workers(mode: SweepMode) -> int:
+    """The default number of worker processes: every core for sim, 1 for launch.
+
+    Args:
+        mode: The sweep's mode.
+
+    Returns:
+        The number of workers.
+    """
+    return 1 if mode == "launch" else (os.cpu_count() or 1)
+
+
+# --------------------------------------------------------------------------- running
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """One run to do, small enough to send to a worker process.
+
+    Attributes:
+        cell: The grid cell.
+        seed: The seed.
+        config: The run's validated config.
+        mode: ``"sim"`` or ``"launch"``.
+        run_dir: The run directory of a launch (``None`` in sim mode).
+    """
+
+    cell: Cell
+    seed: int
+    config: Config
+    mode: SweepMode
+    run_dir: Path | None
+
+
+def _finite_or_none(value: Any) -> Any:
+    """Return ``value``, but ``None`` for a non-finite float (not valid JSON)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def result_row(
+    cell: Cell, seed: int, summary: Mapping[str, Any], wall_seconds: float, error: str | None
+) -> dict[str, Any]:
+    """The ``results.jsonl`` row of one run.
+
+    Args:
+        cell: The grid cell.
+        seed: The seed.
+        summary: The run's summary (empty when it raised).
+        wall_seconds: Wall-clock seconds the run took.
+        error: ``None``, or the message of what the run raised.
+
+    Returns:
+        ``cell``, ``values``, ``seed``, the outcome fields (``None`` after an error),
+        ``wall`` and ``error``.
+    """
+    row: dict[str, Any] = {"cell": cell.id, "values": cell.as_dict(), "seed": seed}
+    for name in OUTCOME_FIELDS:
+        row[name] = None if error is not None else _finite_or_none(summary.get(name))
+    row["wall"] = round(wall_seconds, 4)
+    row["error"] = error
+    return row
+
+
+_RUNNING = False  # in a worker: whether a run is going (Ctrl-C interrupts only runs)
+
+
+def _interrupt_if_running(signum: int, frame: FrameType | None) -> None:
+    """SIGINT handler of a worker: interrupt a run, ignore Ctrl-C between runs."""
+    if _RUNNING:
+        raise KeyboardInterrupt
+
+
+def _init_worker(mode: SweepMode) -> None:
+    """Initialise a worker process for runs of ``mode``.
+
+    Ctrl-C interrupts a run but not an idle worker (which would die with a traceback),
+    and the runner's modules are imported now, so that no run's wall time includes them.
+    """
+    signal.signal(signal.SIGINT, _interrupt_if_running)
+    importlib.import_module("experiments.simulate" if mode == "sim" else "experiments.launch")
+
+
+def _one_line(text: str) -> str:
+    """Return ``text`` with its line breaks replaced by spaces."""
+    return " ".join(text.split("\n")).strip()
+
+
+def execute_run(task: RunTask) -> dict[str, Any]:
+    """Do one run (in a worker process) and return its results row.
+
+    An exception of the run becomes the row's ``error``; Ctrl-C propagates.
+
+    Args:
+        task: The run.
+
+    Returns:
+        The run's row (see :func:`result_row`).
+    """
+    global _RUNNING
+    start = time.perf_counter()
+    error = None
+    summary: dict[str, Any] = {}
+    _RUNNING = True
+    try:
+        if task.mode == "sim":
+            from experiments.simulate import run_sim
+
+            summary = run_sim(task.config, None)
+        else:
+            from experiments.launch import launch
+
+            assert task.run_dir is not None
+            summary = launch(task.config, task.run_dir, quiet=True)
+    except Exception as exc:
+        message = str(exc) if isinstance(exc, ExperimentError) else f"{type(exc).__name__}: {exc}"
+        error = _one_line(message) or type(exc).__name__
+    finally:
+        _RUNNING = False
+    return result_row(task.cell, task.seed, summary, time.perf_counter() - start, error)
+
+
+def read_results(path: Path) -> list[dict[str, Any]]:
+    """Read a ``results.jsonl``; lines that are not a row (a torn last line) are skipped.
+
+    Args:
+        path: The file.
+
+    Returns:
+        The rows, in file order (``[]`` when the file is absent).
+    """
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except FileNotFoundError:
+        return []
+    except OSError as exc:
+        raise ExperimentError(f"{path}: cannot read it: {exc}") from exc
+    rows = []
+    for line in text.splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(row, dict) and isinstance(row.get("cell"), str) and "seed" in row:
+            rows.append(row)
+    return rows
+
+
+def _drop_torn_tail(path: Path) -> None:
+    """Cut a last line without its line break off ``path``, so appends start clean."""
+    with open(path, "rb+") as stream:
+        data = stream.read()
+        if data and not data.endswith(b"\n"):
+            stream.truncate(data.rfind(b"\n") + 1)
+
+
+def _prepare_out(out: Path, definition: Mapping[str, Any], sweep: Sweep) -> list[dict[str, Any]]:
+    """Make the sweep directory or check it holds this sweep; return the rows it has."""
+    if out.exists() and not out.is_dir():
+        raise ExperimentError(f"--out {out}: not a directory")
+    results = out / RESULTS_NAME
+    rows = read_results(results)
+    if rows:
+        try:
+            stored = json.loads((out / DEFINITION_NAME).read_text(encoding="utf-8"))
+            stored = stored["definition"]
+        except (OSError, ValueError, KeyError, TypeError):
+            stored = None
+        if stored is None or _canonical(stored) != _canonical(definition):
+            if isinstance(stored, Mapping):
+                differs = [
+                    k for k in definition if _canonical(stored.get(k)) != _canonical(definition[k])
+                ]
+                what = "different " + ", ".join(differs)
+            else:
+                what = f"no readable {DEFINITION_NAME}"
+            raise ExperimentError(
+                f"--out {out}: holds {len(rows)} results of a different sweep ({what}); "
+                f"remove {out} or choose another --out"
+            )
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if results.exists():
+            _drop_torn_tail(results)
+        record = {
+            "name": sweep.name,
+            "definition": definition,
+            "sweep_file": str(sweep.file.resolve()),
+            "base_file": str(sweep.base.resolve()),
+        }
+        write_atomic(out / DEFINITION_NAME, json.dumps(record, indent=2) + "\n")
+    except OSError as exc:
+        raise ExperimentError(f"--out {out}: cannot write the sweep directory: {exc}") from exc
+    return rows
+
+
+@dataclass
+class _Tally:
+    """Counts of a sweep going on, for the progress line."""
+
+    name: str
+    total: int
+    done: int
+    formed: int
+    errors: int
+    started: float
+    new: int = 0
+
+    def add(self, row: Mapping[str, Any]) -> None:
+        self.done += 1
+        self.new += 1
+        self.formed += bool(row.get("formed"))
+        self.errors += row.get("error") is not None
+
+    def line(self) -> str:
+        width = 24
+        filled = round(width * self.done / self.total) if self.total else width
+        elapsed = time.monotonic() - self.started
+        rate = self.new / elapsed if self.new and elapsed > 0 else None
+        left = self.total - self.done
+        eta = _clock(left / rate) if rate else "?"
+        shown_rate = f"{rate:.2f} runs/s" if rate else "- runs/s"
+        text = (
+            f"{self.name} [{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total}"
+            f"  {shown_rate}  ETA {eta}  formed {self.formed}/{self.done - self.errors}"
+        )
+        return text + (f"  errors {self.errors}" if self.errors else "")
+
+
+def _clock(seconds: float) -> str:
+    """Return seconds as ``h:mm:ss``."""
+    s = round(seconds)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def _append(stream: io.TextIOBase, row: Mapping[str, Any]) -> None:
+    """Append one row to results.jsonl, whole, and flush it."""
+    stream.write(json.dumps(row) + "\n")
+    stream.flush()
+
+
+def _interrupt_workers(pool: cf.ProcessPoolExecutor) -> None:
+    """Pass Ctrl-C on to the workers (a terminal's Ctrl-C reaches them anyway).
+
+    The executor has no public handle on its processes; without one, the running runs
+    are waited for instead.
+    """
+    processes = getattr(pool, "_processes", None) or {}
+    for process in list(processes.values()):
+        with contextlib.suppress(OSError, ValueError, AttributeError, TypeError):
+            os.kill(process.pid, signal.SIGINT)
+
+
+def _run_pool(
+    tasks: Sequence[RunTask],
+    results: Path,
+    workers: int,
+    tally: _Tally,
+    progress: Progress | None,
+) -> list[dict[str, Any]]:
+    """Run the tasks in spawned workers, appending each row to ``results`` as it ends."""
+    rows: list[dict[str, Any]] = []
+    if not tasks:
+        return rows
+    futures: list[cf.Future[dict[str, Any]]] = []
+    recorded: set[cf.Future[dict[str, Any]]] = set()
+
+    def record(future: cf.Future[dict[str, Any]], stream: io.TextIOBase) -> None:
+        row = future.result()
+        _append(stream, row)
+        recorded.add(future)
+        rows.append(row)
+        tally.add(row)
+        if progress is not None:
+            progress.update(tally.line())
+
+    with open(results, "a", encoding="utf-8") as stream:
+        pool = cf.ProcessPoolExecutor(
+            max_workers=min(workers, len(tasks)),
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(tasks[0].mode,),
+        )
+        try:
+            for task in tasks:
+                futures.append(pool.submit(execute_run, task))
+            for future in cf.as_completed(futures):
+                record(future, stream)
+        except KeyboardInterrupt:
+            for future in futures:
+                future.cancel()
+            _interrupt_workers(pool)
+            pool.shutdown(wait=True, cancel_futures=True)
+            for future in futures:  # runs that finished while the pool stopped
+                if future.done() and not future.cancelled() and future not in recorded:
+                    if future.exception() is None:
+                        record(future, stream)
+            raise
+        except BrokenProcessPool as exc:
+            raise ExperimentError(
+                f"a worker process died ({exc}); {len(rows)} runs were recorded, "
+                "run the sweep again to do the rest"
+            ) from exc
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+            if progress is not None:
+                progress.update(tally.line(), force=True)
+                progress.close()
+    return rows
+
+
+def run_sweep(sweep: Sweep, out: Path, workers: int, quiet: bool) -> list[dict[str, Any]]:
+    """Run a sweep's runs not yet in ``out`` and write its results, table and plots.
+
+    Every cell's config is validated before anything is written. Runs go to a pool of
+    spawned worker processes, seed by seed (so a partial sweep covers every cell); each
+    finished run is appended to ``out/results.jsonl`` at once. At the end (also when
+    nothing was left to do) results.csv, table.csv, table.md and the plots are written
+    from every row in results.jsonl.
+
+    Args:
+        sweep: The sweep.
+        out: The sweep directory; made if absent. If it holds results of a different
+            sweep definition, nothing is run.
+        workers: Worker processes (>= 1).
+        quiet: No live progress line on stderr.
+
+    Returns:
+        The rows of the runs done by this call (not those skipped as already done).
+
+    Raises:
+        ExperimentError: An invalid cell, a bad ``workers``, a directory holding another
+            sweep, or a worker process that died.
+        KeyboardInterrupt: On Ctrl-C, once the pool is stopped; every finished run is in
+            results.jsonl.
+    """
+    if workers < 1:
+        raise ExperimentError(f"--workers {workers}: expected an int >= 1")
+    cells = expand_cells(sweep)
+    base_data = validate_sweep(sweep, cells)
+    previous = _prepare_out(out, sweep_definition(sweep, base_data), sweep)
+
+    cell_ids = {cell.id for cell in cells}
+    done = {
+        (row["cell"], row["seed"])
+        for row in previous
+        if row["cell"] in cell_ids and row["seed"] in sweep.seeds
+    }
+    tasks = [
+        RunTask(
+            cell=cell,
+            seed=seed,
+            config=build_config(sweep, base_data, cell, seed),
+            mode=sweep.mode,
+            run_dir=(
+                out / RUNS_DIR_NAME / cell.dir_name / f"seed-{seed}"
+                if sweep.mode == "launch"
+                else None
+            ),
+        )
+        for seed in sweep.seeds
+        for cell in cells
+        if (cell.id, seed) not in done
+    ]
+    total = len(cells) * sweep.seed_count
+    if done:
+        print(
+            f"{sweep.name}: {len(done)} of {total} runs already in {out / RESULTS_NAME}; "
+            f"skipping them, {len(tasks)} to run"
+        )
+    kept = _unique_rows(previous, cells, sweep.seeds)
+    tally = _Tally(
+        name=sweep.name,
+        total=total,
+        done=len(kept),
+        formed=sum(bool(r.get("formed")) for r in kept),
+        errors=sum(r.get("error") is not None for r in kept),
+        started=time.monotonic(),
+    )
+    progress = None if quiet or not tasks else Progress()
+    if progress is not None:
+        progress.update(tally.line(), force=True)
+    new_rows = _run_pool(tasks, out / RESULTS_NAME, workers, tally, progress)
+    write_outputs(sweep, out, cells, [*kept, *new_rows])
+    return new_rows
+
+
+def _unique_rows(
+    rows: Iterable[Mapping[str, Any]], cells: Sequence[Cell], seeds: range
+) -> list[dict[str, Any]]:
+    """The first row of each (cell, seed) of the sweep, in cell then seed order."""
+    order = {cell.id: i for i, cell in enumerate(cells)}
+    first: dict[tuple[str, int], dict[str, Any]] = {}
+    for row in rows:
+        if row["cell"] in order and row["seed"] in seeds:
+            first.setdefault((row["cell"], row["seed"]), dict(row))
+    return [first[key] for key in sorted(first, key=lambda k: (order[k[0]], k[1]))]
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def wilson_interval(successes: int, n: int, z: float = WILSON_Z) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95 % for the default ``z``).
+
+    Args:
+        successes: Runs that succeeded (0 <= successes <= n).
+        n: Runs.
+        z: The standard normal quantile of the interval's confidence.
+
+    Returns:
+        ``(lo, hi)`` within [0, 1]; exactly 0 (1) at 0 (n) successes; ``(0.0, 1.0)`` for
+        ``n = 0`` (nothing is known).
+
+    Raises:
+        ValueError: ``successes`` is not within 0..n.
+    """
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes {successes} not within 0..n = {n}")
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    z2 = z * z
+    denominator = 1.0 + z2 / n
+    centre = (p + z2 / (2 * n)) / denominator
+    half = z * math.sqrt(p * (1.0 - p) / n + z2 / (4 * n * n)) / denominator
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)
+    hi = 1.0 if successes == n else min(1.0, centre + half)
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class CellSummary:
+    """The outcome of one cell over its seeds (a row of table.csv).
+
+    Attributes:
+        cell: The cell.
+        runs: Runs that did not raise.
+        formed: Runs that formed.
+        success_rate: ``formed / runs`` (``None`` without runs).
+        wilson_lo: Lower end of the Wilson 95 % interval of the success rate.
+        wilson_hi: Upper end of it.
+        time_to_form_median: Median time to form over the formed runs (s; ``None`` if none).
+        time_to_form_mean: Mean of it (s).
+        time_to_form_min: Smallest (s).
+        time_to_form_max: Largest (s).
+        disconnected: Runs whose r-disk graph lost connectivity.
+        errors: Runs that raised.
+    """
+
+    cell: Cell
+    runs: int
+    formed: int
+    success_rate: float | None
+    wilson_lo: float
+    wilson_hi: float
+    time_to_form_median: float | None
+    time_to_form_mean: float | None
+    time_to_form_min: float | None
+    time_to_form_max: float | None
+    disconnected: int
+    errors: int
+
+
+def aggregate(cells: Sequence[Cell], rows: Iterable[Mapping[str, Any]]) -> list[CellSummary]:
+    """Summarise the rows of each cell.
+
+    Args:
+        cells: The cells, in table order.
+        rows: results.jsonl rows; those of other cells are ignored.
+
+    Returns:
+        One summary per cell, in ``cells`` order (a cell without rows has ``runs = 0``).
+    """
+    by_cell: dict[str, list[Mapping[str, Any]]] = {cell.id: [] for cell in cells}
+    for row in rows:
+        if row.get("cell") in by_cell:
+            by_cell[row["cell"]].append(row)
+    summaries = []
+    for cell in cells:
+        finished = [r for r in by_cell[cell.id] if r.get("error") is None]
+        formed = [r for r in finished if r.get("formed") is True]
+        times = sorted(
+            float(r["time_to_form"])
+            for r in formed
+            if isinstance(r.get("time_to_form"), int | float)
+        )
+        lo, hi = wilson_interval(len(formed), len(finished))
+        summaries.append(
+            CellSummary(
+                cell=cell,
+                runs=len(finished),
+                formed=len(formed),
+                success_rate=len(formed) / len(finished) if finished else None,
+                wilson_lo=lo,
+                wilson_hi=hi,
+                time_to_form_median=statistics.median(times) if times else None,
+                time_to_form_mean=statistics.fmean(times) if times else None,
+                time_to_form_min=times[0] if times else None,
+                time_to_form_max=times[-1] if times else None,
+                disconnected=sum(r.get("connected") is False for r in finished),
+                errors=len(by_cell[cell.id]) - len(finished),
+            )
+        )
+    return summaries
+
+
+def _csv_value(value: Any) -> str:
+    """A value as a CSV field: blank for ``None``, else :func:`format_value`."""
+    return "" if value is None else format_value(value)
+
+
+def _csv_text(header: Sequence[str], records: Iterable[Sequence[Any]]) -> str:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(header)
+    for record in records:
+        writer.writerow([_csv_value(v) for v in record])
+    return buffer.getvalue()
+
+
+def results_csv(sweep: Sweep, rows: Sequence[Mapping[str, Any]]) -> str:
+    """The text of results.csv: one row per run.
+
+    Args:
+        sweep: The sweep (its grid keys are columns).
+        rows: results.jsonl rows, in the order wanted.
+
+    Returns:
+        The CSV text: cell, the grid keys, seed, the outcome fields, wall, error.
+    """
+    keys = sweep.grid_keys
+    header = ["cell", *keys, "seed", *OUTCOME_FIELDS, "wall", "error"]
+    records = (
+        [
+            row["cell"],
+            *(row.get("values", {}).get(key) for key in keys),
+            row["seed"],
+            *(row.get(name) for name in OUTCOME_FIELDS),
+            row.get("wall"),
+            row.get("error"),
+        ]
+        for row in rows
+    )
+    return _csv_text(header, records)
+
+
+TABLE_COLUMNS: Final = (
+    "runs",
+    "formed",
+    "success_rate",
+    "wilson_lo",
+    "wilson_hi",
+    "time_to_form_median",
+    "time_to_form_mean",
+    "time_to_form_max",
+    "disconnected",
+    "errors",
+)
+
+
+def table_csv(sweep: Sweep, summaries: Sequence[CellSummary]) -> str:
+    """The text of table.csv: one row per cell.
+
+    Args:
+        sweep: The sweep (its grid keys are columns).
+        summaries: From :func:`aggregate`.
+
+    Returns:
+        The CSV text: cell, the grid keys, then :data:`TABLE_COLUMNS`.
+    """
+    keys = sweep.grid_keys
+    records = (
+        [s.cell.id, *(dict(s.cell.values)[key] for key in keys)]
+        + [getattr(s, name) for name in TABLE_COLUMNS]
+        for s in summaries
+    )
+    return _csv_text(["cell", *keys, *TABLE_COLUMNS], records)
+
+
+def _seconds(value: float | None) -> str:
+    return "" if value is None else f"{value:.1f}"
+
+
+def markdown_table(sweep: Sweep, summaries: Sequence[CellSummary]) -> str:
+    """The text of table.md: the success table, to paste into documentation.
+
+    Args:
+        sweep: The sweep (its grid keys are columns).
+        summaries: From :func:`aggregate`.
+
+    Returns:
+        A GitHub-flavoured markdown table, one row per cell, ending in a line break.
+    """
+    keys = list(sweep.grid_keys) or ["cell"]
+    header = [
+        *keys,
+        "runs",
+        "formed",
+        "success rate",
+        "Wilson 95%",
+        "t_form median (s)",
+        "t_form mean (s)",
+        "t_form max (s)",
+        "lost connectivity",
+        "errors",
+    ]
+    body = []
+    for s in summaries:
+        values = dict(s.cell.values)
+        cells = [format_value(values[k]) for k in keys] if sweep.grid else [s.cell.id]
+        rate = "" if s.success_rate is None else f"{s.success_rate:.3f}"
+        interval = "" if not s.runs else f"[{s.wilson_lo:.3f}, {s.wilson_hi:.3f}]"
+        body.append(
+            [
+                *cells,
+                str(s.runs),
+                str(s.formed),
+                rate,
+                interval,
+                _seconds(s.time_to_form_median),
+                _seconds(s.time_to_form_mean),
+                _seconds(s.time_to_form_max),
+                str(s.disconnected),
+                str(s.errors),
+            ]
+        )
+    widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
+    numeric = [False] * len(keys) + [True] * (len(header) - len(keys))
+
+    def line(texts: Sequence[str]) -> str:
+        padded = [
+            t.rjust(w) if right else t.ljust(w)
+            for t, w, right in zip(texts, widths, numeric, strict=True)
+        ]
+        return "| " + " | ".join(padded) + " |"
+
+    rule = (
+        "|"
+        + "|".join(
+            "-" * (w + 1) + ":" if right else "-" * (w + 2)
+            for w, right in zip(widths, numeric, strict=True)
+        )
+        + "|"
+    )
+    return "\n".join([line(header), rule, *(line(r) for r in body)]) + "\n"
+
+
+# --------------------------------------------------------------------------- plots
+
+
+def plot_keys(sweep: Sweep) -> list[str]:
+    """The grid keys that get a plot: every one but :data:`SERIES_KEY`.
+
+    A grid of only the series key plots it on the x axis.
+
+    Args:
+        sweep: The sweep.
+
+    Returns:
+        The keys, in grid order.
+    """
+    keys = [key for key in sweep.grid_keys if key != SERIES_KEY]
+    return keys or [key for key in sweep.grid_keys if key == SERIES_KEY]
+
+
+@dataclass(frozen=True)
+class PlotLine:
+    """One line of a sweep plot: a series value and/or a combination of other grid keys.
+
+    Attributes:
+        label: What the line holds (``key=value, ...``; ``""`` for the only line).
+        x: The x positions of its points (the key's values, or their indices when they
+            are not all numbers).
+        rate: Success rate per point (NaN without runs).
+        rate_lo: Lower end of its Wilson 95 % interval.
+        rate_hi: Upper end.
+        time: Median time to form per point (NaN without formed runs).
+        time_lo: Shortest time to form.
+        time_hi: Longest.
+    """
+
+    label: str
+    x: tuple[float, ...]
+    rate: tuple[float, ...]
+    rate_lo: tuple[float, ...]
+    rate_hi: tuple[float, ...]
+    time: tuple[float, ...]
+    time_lo: tuple[float, ...]
+    time_hi: tuple[float, ...]
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _nan_if_none(value: float | None) -> float:
+    return math.nan if value is None else float(value)
+
+
+def plot_lines(
+    sweep: Sweep, summaries: Sequence[CellSummary], key: str
+) -> tuple[list[PlotLine], list[str] | None]:
+    """The lines of the plot of ``key``.
+
+    One line per value of :data:`SERIES_KEY` (if in the grid and not ``key``) times each
+    combination of the other grid keys with more than one value.
+
+    Args:
+        sweep: The sweep.
+        summaries: From :func:`aggregate`, one per cell.
+        key: The grid key on the x axis.
+
+    Returns:
+        ``(lines, tick_labels)``: ``tick_labels`` is ``None`` when the key's values are all
+        numbers (they are the x positions), else the labels of positions 0, 1, ....
+    """
+    grid = dict(sweep.grid)
+    x_values = grid[key]
+    numeric = all(_is_number(v) for v in x_values)
+    positions = (
+        [float(v) for v in x_values] if numeric else [float(i) for i in range(len(x_values))]
+    )
+    line_keys = [SERIES_KEY] if SERIES_KEY in grid and key != SERIES_KEY else []
+    line_keys += [k for k in sweep.grid_keys if k not in (key, SERIES_KEY) and len(grid[k]) > 1]
+    by_values = {tuple(s.cell.values): s for s in summaries}
+    lines = []
+    for combo in itertools.product(*(grid[k] for k in line_keys)):
+        chosen = dict(zip(line_keys, combo, strict=True))
+        found = []
+        for x_value in x_values:
+            wanted = {**chosen, key: x_value}
+            matches = [
+                s
+                for values, s in by_values.items()
+                if all(dict(values)[k] == v for k, v in wanted.items())
+            ]
+            found.append(matches[0] if matches else None)
+        label = ", ".join(f"{k}={format_value(v)}" for k, v in chosen.items())
+        lines.append(
+            PlotLine(
+                label=label,
+                x=tuple(positions),
+                rate=tuple(_nan_if_none(s.success_rate if s else None) for s in found),
+                rate_lo=tuple(s.wilson_lo if s and s.runs else math.nan for s in found),
+                rate_hi=tuple(s.wilson_hi if s and s.runs else math.nan for s in found),
+                time=tuple(_nan_if_none(s.time_to_form_median if s else None) for s in found),
+                time_lo=tuple(_nan_if_none(s.time_to_form_min if s else None) for s in found),
+                time_hi=tuple(_nan_if_none(s.time_to_form_max if s else None) for s in found),
+            )
+        )
+    return lines, None if numeric else [format_value(v) for v in x_values]
+
+
+def _error_bars(
+    centre: Sequence[float], lo: Sequence[float], hi: Sequence[float]
+) -> list[list[float]]:
+    """Matplotlib's ``yerr`` (distances below and above) of intervals around ``centre``."""
+    below = [c - a if math.isfinite(c) else math.nan for c, a in zip(centre, lo, strict=True)]
+    above = [b - c if math.isfinite(c) else math.nan for c, b in zip(centre, hi, strict=True)]
+    return [below, above]
+
+
+def plot_key(sweep: Sweep, summaries: Sequence[CellSummary], key: str, path: Path) -> Path:
+    """Draw the plot of ``key``: success rate and time to form against its values.
+
+    Args:
+        sweep: The sweep.
+        summaries: From :func:`aggregate`.
+        key: The grid key on the x axis.
+        path: The PNG to write.
+
+    Returns:
+        ``path``.
+    """
+    from matplotlib.figure import Figure  # no pyplot: no global state, no window
+
+    lines, ticks = plot_lines(sweep, summaries, key)
+    fig = Figure(figsize=(11.0, 4.2), layout="constrained")
+    rate_ax, time_ax = fig.subplots(1, 2)
+    positions = lines[0].x if lines else ()
+    span = (max(positions) - min(positions)) if ticks is None and len(positions) > 1 else 1.0
+    # Lines side by side, a little apart, so that equal points and bars stay visible.
+    spread = DODGE * span if len(lines) > 1 else 0.0
+    for i, line in enumerate(lines):
+        shift = spread * (i - (len(lines) - 1) / 2)
+        x = [v + shift for v in line.x]
+        label = line.label or None
+        rate_ax.errorbar(
+            x,
+            line.rate,
+            yerr=_error_bars(line.rate, line.rate_lo, line.rate_hi),
+            marker="o",
+            capsize=4,
+            label=label,
+        )
+        time_ax.errorbar(
+            x,
+            line.time,
+            yerr=_error_bars(line.time, line.time_lo, line.time_hi),
+            marker="o",
+            capsize=4,
+            label=label,
+        )
+    for ax in (rate_ax, time_ax):
+        ax.set_xlabel(key)
+        ax.grid(True, alpha=0.3)
+        if ticks is not None:
+            ax.set_xticks(range(len(ticks)), ticks)
+        elif len(positions) <= MAX_TICKS:
+            ax.set_xticks(positions, [format_value(v) for v in dict(sweep.grid)[key]])
+    if any(line.label for line in lines):  # the colours are the same in both panels
+        rate_ax.legend(fontsize="small")
+    rate_ax.set_ylim(-0.03, 1.03)
+    rate_ax.set_ylabel("success rate (Wilson 95%)")
+    rate_ax.set_title(f"success rate (Wilson 95%) vs {key}")
+    time_ax.set_ylabel("time to form (s): median, bars min-max")
+    time_ax.set_title(f"time to form (s) of the formed runs vs {key}")
+    fig.suptitle(f"sweep {sweep.name}: {sweep.seed_count} seeds per point ({sweep.mode})")
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_sweep(sweep: Sweep, summaries: Sequence[CellSummary], out: Path) -> list[Path]:
+    """Draw one PNG per key of :func:`plot_keys` into ``out``.
+
+    Args:
+        sweep: The sweep.
+        summaries: From :func:`aggregate`.
+        out: The sweep directory.
+
+    Returns:
+        The PNGs written.
+    """
+    return [plot_key(sweep, summaries, key, path) for key, path in _plot_paths(sweep, out)]
+
+
+def _plot_paths(sweep: Sweep, out: Path) -> list[tuple[str, Path]]:
+    return [(key, out / f"{key.replace('/', '_')}.png") for key in plot_keys(sweep)]
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+@dataclass(frozen=True)
+class SweepOutputs:
+    """The files a sweep writes at its end.
+
+    Attributes:
+        results_csv: One row per run.
+        table_csv: One row per cell.
+        table_md: The same as a markdown table.
+        plots: One PNG per plotted key.
+    """
+
+    results_csv: Path
+    table_csv: Path
+    table_md: Path
+    plots: tuple[Path, ...]
+
+
+def output_paths(sweep: Sweep, out: Path) -> SweepOutputs:
+    """Where :func:`write_outputs` writes a sweep's files.
+
+    Args:
+        sweep: The sweep.
+        out: The sweep directory.
+
+    Returns:
+        The paths.
+    """
+    return SweepOutputs(
+        results_csv=out / RESULTS_CSV_NAME,
+        table_csv=out / TABLE_CSV_NAME,
+        table_md=out / TABLE_MD_NAME,
+        plots=tuple(path for _, path in _plot_paths(sweep, out)),
+    )
+
+
+def write_outputs(
+    sweep: Sweep, out: Path, cells: Sequence[Cell], rows: Sequence[Mapping[str, Any]]
+) -> SweepOutputs:
+    """Write results.csv, table.csv, table.md and the plots of a sweep's rows.
+
+    Args:
+        sweep: The sweep.
+        out: The sweep directory.
+        cells: The sweep's cells.
+        rows: Its results.jsonl rows.
+
+    Returns:
+        The paths written.
+    """
+    ordered = _unique_rows(rows, cells, sweep.seeds)
+    summaries = aggregate(cells, ordered)
+    paths = output_paths(sweep, out)
+    write_atomic(paths.results_csv, results_csv(sweep, ordered))
+    write_atomic(paths.table_csv, table_csv(sweep, summaries))
+    write_atomic(paths.table_md, markdown_table(sweep, summaries))
+    plot_sweep(sweep, summaries, out)
+    return paths
+
+
+def load_summaries(sweep: Sweep, out: Path) -> list[CellSummary]:
+    """Summarise the rows of ``out/results.jsonl``, one summary per cell of ``sweep``.
+
+    Args:
+        sweep: The sweep.
+        out: Its sweep directory.
+
+    Returns:
+        From :func:`aggregate`.
+    """
+    cells = expand_cells(sweep)
+    return aggregate(cells, _unique_rows(read_results(out / RESULTS_NAME), cells, sweep.seeds))

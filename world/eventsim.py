@@ -1,0 +1,298 @@
+"""The event simulator: an asynchronous run in virtual time, deterministic, no processes.
+
+It plays what `zenform launch` with `run.mode = "async"` does for real, event by event:
+every robot samples on its own clock (agents.clock), runs the same controller as the
+async agent (agents.controller) and broadcasts; the world integrates (1) with each
+robot's last command held (zero-order hold), decides every delivery through the same
+`Channel` as the broker, holds what reached a robot until its tick (its pose, the
+velocity the world applies and those messages, `TICK_LEAD` periods before its sample),
+and applies the nemesis schedule: robots killed (and restarted), paused, partitioned.
+
+Same seed, same events, same floating-point operations: the same run, every time.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.clock import SampleClock
+from agents.controller import PAPER, Controller, Variant
+from agents.law import LawParams
+from agents.neighbours import Heard
+from agents.state import AgentState, Broadcast
+from world.channel import Channel, PerfectChannel
+from world.formation import LatticeFit
+from world.initial import InitialConditions
+from world.kinematics import clip_velocities, integrate
+from world.nemesis import Outage
+from world.runlog import DELIVERED, DUPLICATE, LOST, LogWriter, deliveries_record
+from world.spatial import neighbourhoods
+from world.tracking import RunTracker
+
+TICK_LEAD = 0.25  # x T: a robot's tick (pose + deliveries) comes this long before its sample
+
+# Event kinds, in the order they happen at equal times.
+_OUTAGE, _PERIOD, _TICK, _ARRIVAL, _SAMPLE = range(5)
+
+
+@dataclass(frozen=True)
+class EventSettings:
+    """What to run.
+
+    Attributes:
+        law: the law's parameters.
+        r: communication radius, m.
+        initial: the initial conditions.
+        clocks: each robot's sampling clock.
+        duration: simulated seconds to run at most.
+        metric_period: simulated seconds between formation-error evaluations.
+        stop_when_formed: stop once formed within `final_tolerance`, all in stage two.
+        final_tolerance: formation error that counts as finished, m.
+        variant: which robot runs.
+        outages: robots killed or paused, and when.
+        stride: keep every stride-th period for the trajectory plot.
+    """
+
+    law: LawParams
+    r: float
+    initial: InitialConditions
+    clocks: tuple[SampleClock, ...]
+    duration: float
+    metric_period: float
+    stop_when_formed: bool
+    final_tolerance: float
+    variant: Variant = PAPER
+    outages: tuple[Outage, ...] = ()
+    stride: int = 1
+
+
+@dataclass
+class _Robot:
+    controller: Controller | None
+    clock: SampleClock
+    pose: tuple[float, float, float, float, float] | None = None  # t, x, y, vx, vy
+    batch: list[Heard] = field(default_factory=list)
+    paused: bool = False
+
+
+@dataclass
+class EventResult:
+    """A finished event run.
+
+    Attributes:
+        steps: periods T elapsed.
+        t: simulated time at the end, s.
+        positions: ground truth at the end, (n, 2).
+        shared: every robot's last variables.
+        tracker: the run's measurements.
+        reason: why it ended: "duration", "formed" or "interrupted".
+    """
+
+    steps: int
+    t: float
+    positions: np.ndarray
+    shared: list[Broadcast]
+    tracker: RunTracker
+    reason: str
+
+
+Progress = Callable[[float, LatticeFit, list[Broadcast], bool], None]
+
+
+class EventSimulator:
+    """One asynchronous run in virtual time; `run()` it.
+
+    Args:
+        settings: what to run.
+        channel: the delivery decisions (fault-free by default).
+        log: the run log, or None.
+    """
+
+    def __init__(
+        self, settings: EventSettings, channel: Channel | None = None, log: LogWriter | None = None
+    ) -> None:
+        self.s = settings
+        ic = settings.initial
+        self.n = ic.n
+        self.channel = channel if channel is not None else PerfectChannel(ic.n)
+        self.log = log
+        self.tracker = RunTracker(settings.law.s1, settings.law.s2, log, settings.stride)
+        self.positions = ic.positions.astype(float).copy()
+        self.velocities = np.zeros_like(self.positions)
+        self.t = 0.0
+        self._t_integrated = 0.0
+        self.robots = [_Robot(self._controller(i), settings.clocks[i]) for i in range(self.n)]
+        self.shared = [r.controller.state.shared for r in self.robots if r.controller]
+        self._events: list[tuple[float, int, int, int, int, object]] = []
+        self._order = 0
+        self._decisions: dict[str, list] = _empty_decisions()
+
+    def _controller(self, i: int) -> Controller:
+        ic = self.s.initial
+        state = AgentState.initial(i, int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i]))
+        return Controller(state, self.s.law, self.s.variant)
+
+    def _push(self, t: float, kind: int, robot: int = -1, k: int = 0, data: object = None) -> None:
+        self._order += 1
+        heapq.heappush(self._events, (t, kind, self._order, robot, k, data))
+
+    def _advance_to(self, t: float) -> None:
+        dt = t - self._t_integrated
+        if dt > 0:
+            self.positions = integrate(self.positions, self.velocities, dt, self.s.law.vmax)
+            self._t_integrated = t
+
+    # ------------------------------------------------------------------ the run
+
+    def run(self, progress: Progress | None = None) -> EventResult:
+        """Run until the duration, or until formed (if asked), or Ctrl-C."""
+        s, T = self.s, self.s.law.T
+        for i, robot in enumerate(self.robots):
+            self._push(max(0.0, robot.clock.time(0) - TICK_LEAD * T), _TICK, i, 0)
+            self._push(robot.clock.time(0), _SAMPLE, i, 0)
+        for outage in s.outages:
+            self._push(outage.start, _OUTAGE, outage.robot, 0, ("down", outage))
+            if outage.end is not None:
+                self._push(outage.end, _OUTAGE, outage.robot, 0, ("up", outage))
+        self._push(0.0, _PERIOD, -1, 0)
+        metric_every = max(1, round(s.metric_period / T))
+        reason = "duration"
+        period = 0
+        try:
+            while self._events:
+                t, kind, _, robot, k, data = heapq.heappop(self._events)
+                if t > s.duration:
+                    break
+                self.t = t
+                if kind == _PERIOD:
+                    period = k
+                    self._period(k, t)
+                    if k > 0 and (k % metric_every == 0):
+                        fit = self.tracker.measure(k, t, self.positions, self.shared)
+                        if progress is not None:
+                            progress(t, fit, self.shared, self.tracker.formed)
+                        if self._finished(t):
+                            reason = "formed"
+                            break
+                    self._push((k + 1) * T, _PERIOD, -1, k + 1)
+                elif kind == _TICK:
+                    self._tick(robot, k, t)
+                elif kind == _SAMPLE:
+                    self._sample(robot, k, t)
+                elif kind == _ARRIVAL:
+                    self.robots[robot].batch.append(data)  # type: ignore[arg-type]
+                else:
+                    self._outage(robot, t, *data)  # type: ignore[misc]
+        except KeyboardInterrupt:
+            reason = "interrupted"
+        self._advance_to(self.t)
+        if reason == "duration":
+            self.t = min(self.t, s.duration)
+        if self.tracker.measured_at != period or self.tracker.fit is None:
+            self.tracker.measure(period, self.t, self.positions, self.shared)
+        return EventResult(period, self.t, self.positions, list(self.shared), self.tracker, reason)
+
+    def _finished(self, t: float) -> bool:
+        return self.s.stop_when_formed and self.tracker.finished(
+            t, self.s.final_tolerance, self.shared
+        )
+
+    # ------------------------------------------------------------------ events
+
+    def _period(self, k: int, t: float) -> None:
+        """Log one period: ground truth, latest variables, the period's decisions."""
+        self._advance_to(t)
+        self.tracker.observe(k, t, self.positions, self.shared)
+        if self.tracker.disconnected_at is None:
+            if not neighbourhoods(self.positions, self.s.r).connected():
+                self.tracker.disconnected_at = t
+        if self.log is None:
+            return
+        dec, self._decisions = self._decisions, _empty_decisions()
+        record = deliveries_record(
+            k, t, np.asarray(dec["sender"], dtype=int), np.asarray(dec["receiver"], dtype=int),
+            dec["outcome"],
+        )  # fmt: skip
+        record["seq"] = dec["seq"]
+        record["delay"] = dec["delay"]
+        self.log.write(record)
+        self.log.flush()
+
+    def _tick(self, i: int, k: int, t: float) -> None:
+        """The world tells robot i its pose and hands it what reached it."""
+        robot = self.robots[i]
+        self._push(max(t, robot.clock.time(k + 1) - TICK_LEAD * self.s.law.T), _TICK, i, k + 1)
+        if robot.controller is None:
+            robot.batch.clear()
+            return
+        self._advance_to(t)
+        vx, vy = clip_velocities(self.velocities[i : i + 1], self.s.law.vmax)[0].tolist()
+        x, y = self.positions[i].tolist()
+        dx, dy = self.channel.pose_noise(i, k)
+        robot.pose = (t, x + dx, y + dy, vx, vy)
+        for msg in robot.batch:
+            robot.controller.hear(msg)
+        robot.batch.clear()
+
+    def _sample(self, i: int, k: int, t: float) -> None:
+        """Robot i samples: the law on its pose and table, its broadcast relayed."""
+        robot = self.robots[i]
+        self._push(max(t, robot.clock.time(k + 1)), _SAMPLE, i, k + 1)
+        if robot.controller is None or robot.paused or robot.pose is None:
+            return
+        pt, px, py, pvx, pvy = robot.pose
+        x, y = px + pvx * (t - pt), py + pvy * (t - pt)  # the fix carried to the sample
+        result = robot.controller.sample(t, x, y)
+        self._advance_to(t)
+        self.velocities[i] = result.vx, result.vy
+        self.shared[i] = result.state.shared
+        self._relay(Heard(i, k, t, x, y, result.vx, result.vy, result.state.shared))
+
+    def _relay(self, msg: Heard) -> None:
+        """Hand one broadcast to the channel for every robot in range of its sender now."""
+        i = msg.id
+        self.tracker.sent += 1
+        d = self.positions - self.positions[i]
+        in_range = np.flatnonzero(np.hypot(d[:, 0], d[:, 1]) <= self.s.r)
+        receivers = in_range[in_range != i]
+        fate = self.channel.send(i, receivers, msg.seq, msg.t)
+        self.tracker.delivered += int(np.count_nonzero(~fate.duplicate))
+        self.tracker.dropped += len(fate.lost)
+        for j, delay in zip(fate.receivers.tolist(), fate.delays.tolist(), strict=True):
+            if delay <= 0.0:
+                self.robots[j].batch.append(msg)
+            else:
+                self._push(msg.t + delay, _ARRIVAL, j, 0, msg)
+        if self.log is not None:
+            dec = self._decisions
+            lost = fate.lost.tolist()
+            dec["sender"] += [i] * (len(fate.receivers) + len(lost))
+            dec["receiver"] += fate.receivers.tolist() + lost
+            dec["seq"] += [msg.seq] * (len(fate.receivers) + len(lost))
+            dec["outcome"] += [DUPLICATE if c else DELIVERED for c in fate.duplicate.tolist()]
+            dec["outcome"] += [LOST] * len(lost)
+            dec["delay"] += fate.delays.tolist() + [None] * len(lost)
+
+    def _outage(self, i: int, t: float, what: str, outage: Outage) -> None:
+        robot = self.robots[i]
+        self._advance_to(t)
+        if outage.kind == "pause":
+            robot.paused = what == "down"  # the world holds its last command meanwhile
+        elif what == "down":  # killed: the world stops it where it is
+            robot.controller, robot.pose = None, None
+            robot.batch.clear()
+            self.velocities[i] = 0.0
+        else:  # restarted: a fresh process, its setup from the world again
+            robot.controller = self._controller(i)
+            self.shared[i] = robot.controller.state.shared
+        if self.log is not None:
+            self.log.write({"kind": "nemesis", "t": t, "agent": i, "event": outage.kind,
+                            "phase": what})  # fmt: skip
+
+
+def _empty_decisions() -> dict[str, list]:
+    return {"sender": [], "receiver": [], "outcome": [], "seq": [], "delay": []}
