@@ -24,17 +24,27 @@ class Variant:
 
     Attributes:
         name: "paper" (exactly the paper's law and memoryless robot) or "robust".
-        ttl: periods a neighbour's message counts (robust).
+        ttl: periods a neighbour's message counts (robust). 20 (2 s at T = 0.1 s) rides
+            out runs of lost messages: with 5, at 30% loss a line neighbour vanished
+            every few seconds somewhere in the swarm, alpha/beta jumped by s1 and the
+            line never settled.
         extrapolate: carry stale positions forward with the sender's velocity (robust).
         dedup: drop old and duplicate messages by sequence number (robust).
-        gain: kappa on the corrections, in (0, 1] (robust; the paper's is 1).
+        gain: kappa on the corrections, in (0, 1] (robust; the paper's is 1). 0.8 damps
+            the overshoot of the deadbeat step on late data (at 1·T delay, n = 30, the
+            deadbeat robot lost the graph's connectivity in stage two).
+        settle_scale: factor on the settle detector's tolerance `LawParams.settle_tol`
+            (robust). Lost and late messages leave small residual corrections (a
+            neighbour's prediction misses the corrections it made since its last
+            message), so the robust robot accepts a looser calm; >= 1.
     """
 
     name: VariantName = "paper"
-    ttl: int = 5
+    ttl: int = 20
     extrapolate: bool = True
     dedup: bool = True
-    gain: float = 1.0
+    gain: float = 0.8
+    settle_scale: float = 1.0
 
     @property
     def memory(self) -> Memory:
@@ -45,7 +55,9 @@ class Variant:
 
     def law(self, law: LawParams) -> LawParams:
         """The law's parameters this variant runs with (the paper's gain is 1)."""
-        return replace(law, gain=self.gain if self.name == "robust" else 1.0)
+        if self.name != "robust":
+            return replace(law, gain=1.0)
+        return replace(law, gain=self.gain, settle_tol=law.settle_tol * self.settle_scale)
 
 
 PAPER = Variant()

@@ -20,10 +20,20 @@ _S30, _S27, _S31, _S11 = (np.uint64(s) for s in (30, 27, 31, 11))
 _UNIT = 1.0 / (1 << 53)
 
 
+_MASK = (1 << 64) - 1
+
+
 def _mix(z: np.ndarray) -> np.ndarray:
     z = (z ^ (z >> _S30)) * _M1
     z = (z ^ (z >> _S27)) * _M2
     return z ^ (z >> _S31)
+
+
+def _mix_int(z: int) -> int:
+    """`_mix` on a Python int: the same arithmetic modulo 2**64, without numpy's overhead."""
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK
+    return z ^ (z >> 31)
 
 
 def uniform(key: int, *counters: int | np.ndarray) -> np.ndarray:
@@ -37,9 +47,12 @@ def uniform(key: int, *counters: int | np.ndarray) -> np.ndarray:
     Returns:
         An array of the counters' broadcast shape (a 0-d array for scalar counters).
     """
+    z: int | np.ndarray = int(key) & _MASK
     with np.errstate(over="ignore"):
-        z = np.asarray(np.uint64(key))
         for counter in counters:
+            if isinstance(z, int) and isinstance(counter, int | np.integer):
+                z = _mix_int((z + (int(counter) + 1) * 0x9E3779B97F4A7C15) & _MASK)
+                continue
             c = np.asarray(counter).astype(np.uint64)
-            z = _mix(z + (c + np.uint64(1)) * _GOLDEN)
-        return (z >> _S11).astype(np.float64) * _UNIT
+            z = _mix(np.uint64(z) + (c + np.uint64(1)) * _GOLDEN)
+        return (np.asarray(z, dtype=np.uint64) >> _S11).astype(np.float64) * _UNIT

@@ -17,7 +17,7 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
     [run]                 # mode, duration, stop_when_formed, speed, metric_period,
                           # step_timeout, start_timeout
     [agent]               # settle_steps, settle_tol, phi_tol, cross_tol,
-                          # variant, ttl, extrapolate, dedup, gain
+                          # variant, ttl, extrapolate, dedup, gain, settle_scale
     [faults]              # loss, delay, jitter, delay_dist, duplicate, reorder, pose_noise
     [faults.burst]        # p, r, h, k: Gilbert-Elliott burst loss (optional sub-table)
     [[faults.events]]     # kind, at, robots, restart_after, duration (one table per event)
@@ -178,13 +178,16 @@ class AgentConfig:
         variant: ``"paper"`` (the control law exactly as published) or ``"robust"``
             (tolerates lost, late, duplicate and stale messages); default ``"robust"``.
         ttl: Robust variant: control periods a neighbour's last message is kept after it
-            was received (int >= 1; default 5).
+            was received (int >= 1; default 20: it rides out runs of lost messages).
         extrapolate: Robust variant: carry a stale neighbour position forward with the
             velocity the sender broadcast (default ``True``).
         dedup: Robust variant: drop old and duplicate messages by their sequence number
             (default ``True``).
-        gain: Robust variant: the gain κ on the corrections (in (0, 1]; default 1.0, the
-            paper's deadbeat gain).
+        gain: Robust variant: the gain κ on the corrections (in (0, 1]; default 0.8: the
+            paper's deadbeat gain 1 overshoots on late messages).
+        settle_scale: Robust variant: factor on ``settle_tol`` (>= 1; default 1.0).
+            Larger settles sooner under faults, but may let a robot count itself on a
+            line that is not one yet (2.5 miscounted N at 1·T delay).
     """
 
     settle_steps: int = 10
@@ -192,10 +195,11 @@ class AgentConfig:
     phi_tol: float = 1e-4
     cross_tol: float = 0.1
     variant: Variant = "robust"
-    ttl: int = 5
+    ttl: int = 20
     extrapolate: bool = True
     dedup: bool = True
-    gain: float = 1.0
+    gain: float = 0.8
+    settle_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -618,6 +622,7 @@ def _agent(t: _Table) -> AgentConfig:
         extrapolate=t.get_bool("extrapolate", d.extrapolate),
         dedup=t.get_bool("dedup", d.dedup),
         gain=t.get_float("gain", d.gain, _GAIN),
+        settle_scale=t.get_float("settle_scale", d.settle_scale, _GE1),
     )
 
 

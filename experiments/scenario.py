@@ -18,7 +18,14 @@ from world.nemesis import Outage
 def variant_of(config: Config) -> Variant:
     """The robot the config runs (agent.variant and its options)."""
     a = config.agent
-    return Variant(a.variant, ttl=a.ttl, extrapolate=a.extrapolate, dedup=a.dedup, gain=a.gain)
+    return Variant(
+        a.variant,
+        ttl=a.ttl,
+        extrapolate=a.extrapolate,
+        dedup=a.dedup,
+        gain=a.gain,
+        settle_scale=a.settle_scale,
+    )
 
 
 def clocks_of(config: Config) -> tuple[SampleClock, ...]:

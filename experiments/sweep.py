@@ -17,6 +17,10 @@ A sweep file is TOML::
     "faults.loss" = [0.0, 0.05, 0.1]
     "agent.variant" = ["paper", "robust"]
 
+Keys joined by ``+`` in ``[grid]`` are swept together: ``"faults.delay+faults.jitter" =
+[[0.0, 0.0], [0.05, 0.025]]`` gives each key its own item of each value (plots use the
+first key's item as x).
+
 Keys of ``[set]`` and ``[grid]`` are the dotted config keys of ``--set`` (quote them:
 an unquoted ``run.duration`` is a TOML sub-table, and is refused); values are TOML values
 and keep their type (``1`` stays an int, ``1.0`` a float). ``seed`` cannot be set: the
@@ -157,6 +161,9 @@ OUTCOME_FIELDS: Final = (
 DODGE: Final = 0.015  # fraction of the x range between neighbouring lines of a plot
 MAX_TICKS: Final = 12  # numeric x values up to this many are each a tick
 MAX_DIR_NAME: Final = 120  # longest run-directory name made from a cell id
+
+LINK: Final = "+"
+"""Joins grid keys swept together: ``"faults.delay+faults.jitter" = [[0.1, 0.05], ...]``."""
 
 _UNSAFE_IN_DIR_NAME: Final = re.compile(r"[^A-Za-z0-9._=,+\-\[\]{}]")
 
@@ -424,8 +431,13 @@ def parse_sweep(data: Mapping[str, Any], file: str | Path, overrides: Sequence[s
         where = f"[grid] {key}"
         if not isinstance(values, list) or not values:
             raise ConfigError(source, where, "a non-empty list of the values to sweep", values)
+        linked = len(key.split(LINK))
         for i, value in enumerate(values):
             _supported(source, where, value)
+            if linked > 1 and not (isinstance(value, list) and len(value) == linked):
+                raise ConfigError(
+                    source, where, f"values that are lists of {linked} (one per linked key)", value
+                )
             if any(value == earlier for earlier in values[:i]):
                 raise ConfigError(source, where, "distinct values", values, reason="repeated")
         if key in fixed_table:
@@ -512,8 +524,12 @@ def _apply_pairs(
     """Apply ``(dotted key, value)`` overrides; an unknown key names the sweep file."""
     result = dict(data)
     for key, value in pairs:
+        keys = key.split(LINK)
+        texts = [f"{key}={toml_value(value)}"]
+        if len(keys) > 1:  # linked keys: one value each
+            texts = [f"{k}={toml_value(v)}" for k, v in zip(keys, value, strict=True)]
         try:
-            result = apply_overrides(result, [f"{key}={toml_value(value)}"], str(sweep.base))
+            result = apply_overrides(result, texts, str(sweep.base))
         except ConfigError as exc:
             if exc.file != OVERRIDE_FILE:
                 raise
@@ -1319,9 +1335,11 @@ def plot_lines(
     """
     grid = dict(sweep.grid)
     x_values = grid[key]
-    numeric = all(_is_number(v) for v in x_values)
+    # linked keys (a+b) are drawn against the first one's values
+    firsts = [v[0] for v in x_values] if LINK in key else list(x_values)
+    numeric = all(_is_number(v) for v in firsts)
     positions = (
-        [float(v) for v in x_values] if numeric else [float(i) for i in range(len(x_values))]
+        [float(v) for v in firsts] if numeric else [float(i) for i in range(len(x_values))]
     )
     line_keys = [SERIES_KEY] if SERIES_KEY in grid and key != SERIES_KEY else []
     line_keys += [k for k in sweep.grid_keys if k not in (key, SERIES_KEY) and len(grid[k]) > 1]

@@ -251,6 +251,7 @@ def test_a_robot_that_dies_is_named_with_its_exit_code(tmp_path):
     assert any(r["agent"] == 5 for r in read_log(out / "log.msgpack").of_kind("lost"))
 
 
+# faults and clocks need run.mode = "async" (paper_fig2 is lockstep)
 @pytest.mark.parametrize("setting", ["faults.loss=0.1", "clocks.skew=0.05", "swarm.n=0"])
 def test_launch_refuses_what_it_cannot_run_before_starting_anything(tmp_path, setting):
     out = tmp_path / "run"
@@ -273,3 +274,60 @@ def test_async_fig3_with_random_phases_forms_the_papers_rows(tmp_path):
     assert summary["formed"] and summary["rows"] == [10, 5] and summary["K"] == 10
     timing = list(read_log(out / "log.msgpack").of_kind("timing"))
     assert len({round(r["t"] % 0.1, 3) for r in timing}) > 5  # the robots sample apart
+
+
+FAULTS = ROOT / "experiments" / "configs" / "faults"
+FAST = ["--set", "run.speed=2.0"]  # simulated seconds per wall second: half the wall time
+
+
+def launched(tmp_path: Path, config: str, *sets: str, name: str = "run") -> tuple[Path, dict]:
+    out = tmp_path / name
+    args = [a for s in sets for a in ("--set", s)]
+    result = zenform("launch", str(FAULTS / config), *FAST, *args, "--out", str(out), "--quiet")
+    assert result.returncode == 0, result.stderr
+    return out, json.loads((out / "summary.json").read_text())
+
+
+def link_decisions(out: Path) -> dict[tuple[int, int, int], list[int]]:
+    by_link: dict[tuple[int, int, int], list[int]] = {}
+    for r in read_log(out / "log.msgpack").of_kind("deliveries"):
+        for s, rc, q, o in zip(r["sender"], r["receiver"], r["seq"], r["outcome"], strict=True):
+            by_link.setdefault((s, rc, q), []).append(o)
+    return by_link
+
+
+def test_async_launch_forms_under_10_percent_loss_with_repeatable_decisions(tmp_path):
+    out, summary = launched(tmp_path, "loss-10.toml")
+    assert summary["formed"] and summary["rows"] == [6, 6, 2]
+    assert summary["messages"]["dropped"] > 0
+    # A second launch of the same seed: its timing differs, so which (link, seq) pairs
+    # come up differs a little, but each one that does gets the same decision.
+    again, _ = launched(tmp_path, "loss-10.toml", "run.duration=15.0", name="again")
+    first, second = link_decisions(out), link_decisions(again)
+    common = set(first) & set(second)
+    assert len(common) > 5000
+    assert all(first[key] == second[key] for key in common)
+    lost = sum(first[key][0] == 1 for key in common) / len(common)
+    assert 0.07 < lost < 0.13
+
+
+def test_async_launch_forms_with_skewed_jittered_clocks(tmp_path):
+    out, summary = launched(tmp_path, "clock-skew.toml")
+    assert summary["formed"] and summary["rows"] == [6, 6, 2]
+    intervals: dict[int, list[float]] = {}
+    for r in read_log(out / "log.msgpack").of_kind("timing"):
+        intervals.setdefault(r["agent"], []).append(r["interval"])
+    medians = [float(np.median(v)) for _, v in sorted(intervals.items())]
+    assert max(medians) - min(medians) > 0.01  # periods differ by more than 10 % of T
+
+
+def test_a_robot_killed_and_restarted_in_stage_one_rejoins_and_the_swarm_forms(tmp_path):
+    out, summary = launched(tmp_path, "crash-restart.toml")
+    assert summary["formed"] and summary["rows"] == [6, 6, 2]
+    actions = [(a["robot"], a["action"]) for a in summary["nemesis"]]
+    assert actions == [(3, "kill"), (3, "restart")]
+    assert summary["exit_codes"]["agents"] == [0] * 14  # the restarted robot 3 ended well
+    lost = [r for r in read_log(out / "log.msgpack").of_kind("lost") if r["agent"] == 3]
+    assert lost and 9.5 < lost[0]["t"] < 12.0
+    starts = [r for r in read_log(out / "agent-3.msgpack").records if r["kind"] == "start"]
+    assert len(starts) == 2  # two processes wrote robot 3's log

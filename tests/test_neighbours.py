@@ -1,5 +1,7 @@
 import pytest
 
+from agents.controller import Variant
+from agents.law import LawParams
 from agents.neighbours import Heard, Memory, NeighbourTable
 from agents.state import Broadcast, Relay
 from agents.wire import heard, shared_from_wire, shared_to_wire
@@ -106,3 +108,21 @@ def test_dedup_drops_old_and_duplicate_messages_by_sequence_number():
     paper.put(msg(1, 1.0, K=4, seq=10))
     paper.put(msg(1, 1.0, K=4, seq=10))
     assert paper.dropped == 0
+
+
+def test_the_robust_defaults_ride_out_a_run_of_lost_messages():
+    table = NeighbourTable(T, Variant("robust").memory)
+    table.put(msg(2, 1.0, K=4))
+    (seen,) = table.at(2.5)  # 15 periods without a message
+    assert seen.shared.K == 4
+    assert table.at(3.0) == []  # 20 periods: expired
+
+
+def test_the_paper_variant_runs_the_law_as_given_the_robust_one_its_options():
+    law = LawParams(n=5, s1=1.0, s2=1.0, T=T, v0=0.2, vmax=2.0, settle_tol=0.002)
+    options = {"ttl": 3, "gain": 0.5, "settle_scale": 4.0}
+    assert Variant("paper", **options).law(law) == law
+    assert Variant("paper", **options).memory == Memory()
+    robust = Variant("robust", **options).law(law)
+    assert (robust.gain, robust.settle_tol) == (0.5, pytest.approx(0.008))
+    assert Variant("robust", settle_scale=1.0).law(law).settle_tol == law.settle_tol

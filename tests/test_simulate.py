@@ -29,7 +29,8 @@ def test_tolerances_of_the_detector_scale_with_s1():
     assert p.n == 14
 
 
-def test_sim_refuses_clock_settings_it_cannot_run():
+def test_lockstep_refuses_clock_settings_it_has_no_clocks_for():
     with pytest.raises(ConfigError) as info:
-        run_sim(load_config(FIG2, ["clocks.phase=random"]), None)
+        load_config(FIG2, ["clocks.phase=random"])  # paper_fig2 is lockstep
     assert info.value.key == "clocks.phase"
+    assert "async" in str(info.value)

@@ -196,18 +196,16 @@ class FaultChannel:
     def _burst_passes(self, sender: int, receivers: np.ndarray, seq: int) -> np.ndarray:
         """Move `sender`'s links' chains to `seq` and draw whether each message passes."""
         b = self.faults.burst
-        assert b is not None
-        everyone = self._everyone
-        bad = self._bad.get(sender)
-        moved = self._moved_to.get(sender, -1)
-        if bad is None:
-            bad = self._draw(sender, everyone, 0, _BURST_MOVE) < b.p / (b.p + b.r)
-            moved = 0
+        if b is None:
+            return np.ones(len(receivers), dtype=bool)
+        bad, moved = self._bad.get(sender), self._moved_to.get(sender, -1)
+        if bad is None or seq < moved:  # first, or asked about the past: from the start
+            bad, moved = self._draw(sender, self._everyone, 0, _BURST_MOVE) < b.p / (b.p + b.r), 0
         for s in range(moved + 1, seq + 1):  # one move per seq: the state at s is keyed
-            u = self._draw(sender, everyone, s, _BURST_MOVE)
+            u = self._draw(sender, self._everyone, s, _BURST_MOVE)
             bad = np.where(bad, u >= b.r, u < b.p)
-        self._bad[sender] = bad
-        self._moved_to[sender] = max(moved, seq)
+        if seq >= self._moved_to.get(sender, -1):
+            self._bad[sender], self._moved_to[sender] = bad, seq
         passes = np.where(bad[receivers], b.h, b.k)
         return self._draw(sender, receivers, seq, _BURST_PASS) < passes
 

@@ -77,6 +77,7 @@ class _Robot:
     pose: tuple[float, float, float, float, float] | None = None  # t, x, y, vx, vy
     batch: list[Heard] = field(default_factory=list)
     paused: bool = False
+    sampled: float | None = None  # time of its last sample
 
 
 @dataclass
@@ -250,6 +251,11 @@ class EventSimulator:
         self._advance_to(t)
         self.velocities[i] = result.vx, result.vy
         self.shared[i] = result.state.shared
+        if self.log is not None and robot.sampled is not None:  # as the broker logs it
+            interval = t - robot.sampled
+            self.log.write({"kind": "timing", "t": t, "agent": i, "k": k, "interval": interval,
+                            "lateness": 0.0, "received": t})  # fmt: skip
+        robot.sampled = t
         self._relay(Heard(i, k, t, x, y, result.vx, result.vy, result.state.shared))
 
     def _relay(self, msg: Heard) -> None:
@@ -283,7 +289,7 @@ class EventSimulator:
         if outage.kind == "pause":
             robot.paused = what == "down"  # the world holds its last command meanwhile
         elif what == "down":  # killed: the world stops it where it is
-            robot.controller, robot.pose = None, None
+            robot.controller, robot.pose, robot.sampled = None, None, None
             robot.batch.clear()
             self.velocities[i] = 0.0
         else:  # restarted: a fresh process, its setup from the world again

@@ -1,0 +1,130 @@
+"""The event simulator: clocks, the faulty channel and the nemesis in virtual time."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.config import load_config
+from experiments.scenario import channel_of, clocks_of
+from experiments.simulate import run_sim
+from world.formation import fit_lattice
+from world.runlog import DELIVERED, DUPLICATE, LOG_NAME, LOST, read_log
+
+CONFIGS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
+FIG2 = CONFIGS / "paper_fig2.toml"
+FAULTS = CONFIGS / "faults"
+
+
+def decisions(out: Path) -> list[tuple]:
+    rows = []
+    for r in read_log(out / LOG_NAME).of_kind("deliveries"):
+        rows += list(
+            zip(r["sender"], r["receiver"], r["seq"], r["outcome"], r["delay"], strict=True)
+        )
+    return rows
+
+
+def test_fault_free_async_forms_as_the_synchronous_system_does():
+    sync = run_sim(load_config(FIG2), None)
+    events = run_sim(load_config(FIG2, ['run.mode="async"']), None)
+    assert sync["rows"] == events["rows"] == [6, 6, 2]
+    assert events["formed"] and events["time_to_form"] == sync["time_to_form"]
+    # aligned clocks and no delay: each robot uses the paper's p_j(kT), up to the rounding
+    # of carrying positions forward, so the two end on the same lattice, within tolerance
+    gap = np.abs(np.array(sync["final_positions"]) - np.array(events["final_positions"]))
+    assert gap.max() < sync["formed_tolerance"]
+
+
+def test_the_same_seed_gives_the_same_decisions_and_final_positions(tmp_path):
+    sets = ["faults.loss=0.2", "faults.delay=0.03", "faults.jitter=0.02", "faults.duplicate=0.05",
+            "run.duration=20.0"]  # fmt: skip
+    runs = [run_sim(load_config(FAULTS / "loss-10.toml", sets), tmp_path / f"r{i}") for i in (0, 1)]
+    first, second = decisions(tmp_path / "r0"), decisions(tmp_path / "r1")
+    assert len(first) > 10_000
+    assert first == second
+    assert runs[0]["final_positions"] == runs[1]["final_positions"]
+    outcomes = {o for *_, o, _ in first}
+    assert outcomes == {DELIVERED, LOST, DUPLICATE}
+    other = run_sim(load_config(FAULTS / "loss-10.toml", [*sets, "seed=8"]), tmp_path / "r2")
+    assert decisions(tmp_path / "r2") != first
+    assert other["final_positions"] != runs[0]["final_positions"]
+
+
+def test_every_logged_decision_is_the_channels_answer_for_its_link_and_seq(tmp_path):
+    config = load_config(FAULTS / "loss-30.toml", ["run.duration=10.0"])
+    run_sim(config, tmp_path / "run")
+    fresh = channel_of(config)  # asked one link at a time, in another order
+    logged = decisions(tmp_path / "run")
+    for sender, receiver, seq, outcome, _ in reversed(logged[::7]):
+        fate = fresh.send(sender, np.array([receiver]), seq, 0.0)
+        assert (outcome == LOST) == (len(fate.lost) == 1)
+    lost = sum(o == LOST for *_, o, _ in logged) / len(logged)
+    assert abs(lost - 0.3) < 0.02
+
+
+def test_each_robot_samples_with_its_own_skewed_period(tmp_path):
+    config = load_config(FAULTS / "clock-skew.toml", ["run.duration=20.0", "clocks.jitter=0.0"])
+    run_sim(config, tmp_path / "run")
+    intervals: dict[int, list[float]] = {}
+    for r in read_log(tmp_path / "run" / LOG_NAME).of_kind("timing"):
+        intervals.setdefault(r["agent"], []).append(r["interval"])
+    rates = [c.rate for c in clocks_of(config)]
+    assert max(rates) - min(rates) > 0.1  # drawn within +-10 %
+    for robot, rate in enumerate(rates):
+        assert np.median(intervals[robot]) == pytest.approx(0.1 * (1 + rate), rel=1e-6)
+
+
+def test_a_robot_killed_and_restarted_during_stage_one_does_not_stop_the_swarm(tmp_path):
+    summary = run_sim(load_config(FAULTS / "crash-restart.toml"), tmp_path / "run")
+    assert summary["formed"] and summary["rows"] == [6, 6, 2]
+    assert summary["stage_two_at"] > 15.0  # the restart (t = 15 s) came in stage one
+    events = list(read_log(tmp_path / "run" / LOG_NAME).of_kind("nemesis"))
+    assert [(e["t"], e["agent"], e["phase"]) for e in events] == [
+        (10.0, 3, "down"),
+        (15.0, 3, "up"),
+    ]
+
+
+def test_after_a_permanent_crash_the_survivors_cruise_as_one_counted_line(tmp_path):
+    # The documented behaviour (docs/robustness.md): stage two starts when the rightmost
+    # robot counts N = n, so n - 1 survivors align, count 1..n-1 and go on as a line.
+    kill = 'faults.events=[{kind = "kill", at = 10.0, robots = [3]}]'
+    config = load_config(FAULTS / "crash-restart.toml", [kill, "run.duration=150.0"])
+    summary = run_sim(config, tmp_path / "run")
+    assert not summary["formed"]
+    survivors = [i for i in range(14) if i != 3]
+    assert sorted(summary["ids"][i] for i in survivors) == list(range(1, 14))
+    assert all(summary["robot_rows"][i] == 1 for i in survivors)
+    line = fit_lattice(np.array(summary["final_positions"])[survivors], 1.0, 1.0, 13)
+    assert line.rows == (13,) and line.error < 0.05
+    dead = np.array(summary["final_positions"][3])
+    assert np.hypot(*(line.sites.mean(axis=0) - dead)) > 15.0  # left where it died
+
+
+def test_a_partition_during_stage_one_heals_and_the_swarm_forms(tmp_path):
+    summary = run_sim(load_config(FAULTS / "partition.toml"), tmp_path / "run")
+    assert summary["formed"] and summary["rows"] == [6, 6, 2]
+    assert summary["messages"]["dropped"] > 0
+
+
+def test_a_paused_robot_keeps_its_last_command(tmp_path):
+    pause = 'faults.events=[{kind = "pause", at = 5.0, robots = [2], duration = 2.0}]'
+    run_sim(load_config(FAULTS / "base-n14.toml", [pause, "run.duration=12.0"]), tmp_path / "run")
+    poses = {
+        r["k"]: (r["x"][2], r["y"][2])
+        for r in read_log(tmp_path / "run" / LOG_NAME).of_kind("pose")
+    }
+    steps = [np.subtract(poses[k + 1], poses[k]) for k in range(52, 68)]  # inside the pause
+    assert np.allclose(steps, steps[0], atol=1e-12)
+    timing = [
+        r["t"] for r in read_log(tmp_path / "run" / LOG_NAME).of_kind("timing") if r["agent"] == 2
+    ]
+    assert not [t for t in timing if 5.0 <= t < 7.0]  # it did not sample while paused
+
+
+def test_the_robust_variant_forms_under_loss_where_the_papers_robot_does_not():
+    sets = ["faults.loss=0.1", "run.duration=120.0"]
+    paper = run_sim(load_config(FAULTS / "loss-10.toml", [*sets, 'agent.variant="paper"']), None)
+    robust = run_sim(load_config(FAULTS / "loss-10.toml", [*sets, 'agent.variant="robust"']), None)
+    assert robust["formed"] and not paper["formed"]
