@@ -1338,9 +1338,7 @@ def plot_lines(
     # linked keys (a+b) are drawn against the first one's values
     firsts = [v[0] for v in x_values] if LINK in key else list(x_values)
     numeric = all(_is_number(v) for v in firsts)
-    positions = (
-        [float(v) for v in firsts] if numeric else [float(i) for i in range(len(x_values))]
-    )
+    positions = [float(v) for v in firsts] if numeric else [float(i) for i in range(len(x_values))]
     line_keys = [SERIES_KEY] if SERIES_KEY in grid and key != SERIES_KEY else []
     line_keys += [k for k in sweep.grid_keys if k not in (key, SERIES_KEY) and len(grid[k]) > 1]
     by_values = {tuple(s.cell.values): s for s in summaries}
@@ -1422,13 +1420,16 @@ def plot_key(sweep: Sweep, summaries: Sequence[CellSummary], key: str, path: Pat
             capsize=4,
             label=label,
         )
+    first, *linked = key.split(LINK)
     for ax in (rate_ax, time_ax):
-        ax.set_xlabel(key)
+        ax.set_xlabel(f"{first} (with {', '.join(linked)})" if linked else key)
         ax.grid(True, alpha=0.3)
         if ticks is not None:
             ax.set_xticks(range(len(ticks)), ticks)
         elif len(positions) <= MAX_TICKS:
-            ax.set_xticks(positions, [format_value(v) for v in dict(sweep.grid)[key]])
+            values = dict(sweep.grid)[key]
+            firsts = [v[0] for v in values] if LINK in key else values
+            ax.set_xticks(positions, [format_value(v) for v in firsts])
     if any(line.label for line in lines):  # the colours are the same in both panels
         rate_ax.legend(fontsize="small")
     rate_ax.set_ylim(-0.03, 1.03)

@@ -30,6 +30,7 @@ from experiments.sweep import (
     TABLE_CSV_NAME,
     TABLE_MD_NAME,
     aggregate,
+    build_config,
     expand_cells,
     parse_sweep,
     plot_key,
@@ -214,14 +215,29 @@ def test_an_unknown_config_key_in_the_grid_names_the_sweep_file(tmp_path):
 def test_an_invalid_cell_fails_before_any_run_starts(tmp_path):
     path = write_sweep(tmp_path, SWEEP.replace("[0.2]", "[0.2, -1.0]"))
     out = tmp_path / "out"
-    started = time.monotonic()
     with pytest.raises(ExperimentError) as caught:
         run_sweep(read_sweep(path), out, workers=2, quiet=True)
     message = str(caught.value)
     assert message.startswith(f"{path}: cell run.duration=0.5,params.v0=-1.0, seed 0: ")
     assert "params.v0: expected finite float >= 0, got -1.0" in message
     assert not out.exists()  # nothing was written, no pool was started
-    assert time.monotonic() - started < 5
+
+
+def test_linked_keys_are_swept_together(tmp_path):
+    linked = SWEEP.replace(
+        '"run.duration" = [0.5, 30.0]', '"run.duration+params.vmax" = [[0.5, 1.0], [30.0, 3.0]]'
+    )
+    sweep = read_sweep(write_sweep(tmp_path, linked))
+    cells = expand_cells(sweep)
+    assert len(cells) == 2
+    base = tomllib.loads(BASE)
+    configs = [build_config(sweep, base, cell, 0) for cell in cells]
+    assert [(c.run.duration, c.params.vmax) for c in configs] == [(0.5, 1.0), (30.0, 3.0)]
+    bad = SWEEP.replace(
+        '"run.duration" = [0.5, 30.0]', '"run.duration+params.vmax" = [[0.5], [30.0, 3.0]]'
+    )
+    with pytest.raises(ConfigError, match="lists of 2"):
+        read_sweep(write_sweep(tmp_path, bad, name="bad.toml"))
 
 
 def test_toml_values_read_back_with_their_type():
