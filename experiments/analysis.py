@@ -38,7 +38,7 @@ from agents.state import STAGE_RECTANGLE
 from experiments.errors import ExperimentError
 from experiments.rundir import CONFIG_NAME, SUMMARY_NAME
 from world.formation import LatticeFit, fit_lattice
-from world.runlog import DELIVERED, LOG_NAME, read_log
+from world.runlog import DELIVERED, DUPLICATE, LOG_NAME, read_log
 
 RESULTS_JSONL = "results.jsonl"
 RESULTS_CSV = "results.csv"
@@ -232,7 +232,8 @@ class Run:
         poses: ground-truth poses.
         agents: coordination variables.
         deliveries: one row per delivery decision: t, k, sender, receiver, outcome
-            (0 = delivered, else dropped: 1 lost, 2 out of range or other), seq (the
+            (0 = delivered, 1 lost; the extra copies of duplicated messages, outcome 2,
+            are left out), seq (the
             sender's sequence number, NaN if not logged), delay (s, NaN if not logged
             or not delivered), delivered (bool).
         metrics: t, error (m), K (consensus or NaN), formed.
@@ -486,6 +487,8 @@ def _deliveries(records: Sequence[Mapping[str, Any]]) -> tuple[pd.DataFrame, int
     frame = pd.DataFrame({c: np.concatenate([p[c] for p in parts]) for c in parts[0]})
     for column in ("sender", "receiver", "outcome"):
         frame[column] = frame[column].fillna(-1).astype(np.int64)
+    # an extra copy (a duplicate) is neither a decision about a message nor a loss
+    frame = frame[frame["outcome"] != DUPLICATE].reset_index(drop=True)
     frame["delivered"] = frame["outcome"] == DELIVERED
     return frame, bad
 

@@ -2,8 +2,8 @@
 
 `faulty_async_copy` rewrites a real `sim` run's log as an async run over a faulty channel
 would write it (the record kinds `zenform launch` adds: timing, rejected, failsafe,
-lost; deliveries with outcome codes 1 and 2, seq[] and delay[] with None for a dropped
-message; summary.json's "rejected" as a dict), so that the loader, the figures, the
+lost; deliveries with outcome codes 0, 1 and 2 (an extra copy), seq[] and delay[] with
+None for a dropped message; summary.json's "rejected" as a dict), so that the loader, the figures, the
 report and the notebook are exercised on every kind without starting Zenoh.
 `tear` cuts a log in the middle of a record, as a kill would.
 """
@@ -17,7 +17,7 @@ import numpy as np
 from world.runlog import LOG_NAME, LogWriter, read_log
 
 LOSS = 0.15  # share of deliveries dropped by "loss" (outcome 1)
-OUT_OF_RANGE = 0.05  # share dropped as out of range (outcome 2)
+DUPLICATE = 0.05  # share delivered twice (the extra copy: outcome 2)
 MEAN_DELAY = 0.03  # s
 SKEW = 0.05  # relative period deviation, at most
 REJECT_EVERY = 50  # steps between `rejected` records
@@ -42,19 +42,17 @@ def faulty_async_copy(sim_run: Path, out: Path, seed: int = 1) -> Path:
                 record = {**record, "mode": "async"}
             elif kind == "deliveries":
                 m = len(record["sender"])
-                outcome = rng.choice(
-                    [0, 1, 2], size=m, p=[1 - LOSS - OUT_OF_RANGE, LOSS, OUT_OF_RANGE]
-                )
+                outcome = rng.choice([0, 1, 2], size=m, p=[1 - LOSS - DUPLICATE, LOSS, DUPLICATE])
                 delay = rng.exponential(MEAN_DELAY, m)
                 record = {
                     **record,
                     "outcome": outcome.tolist(),
                     "seq": [record["k"]] * m,
                     "delay": [
-                        float(d) if o == 0 else None for d, o in zip(delay, outcome, strict=True)
+                        float(d) if o != 1 else None for d, o in zip(delay, outcome, strict=True)
                     ],
                 }
-                dropped += int(np.sum(outcome != 0))
+                dropped += int(np.sum(outcome == 1))
                 delivered += int(np.sum(outcome == 0))
             elif kind == "agents" and record["k"] > 0:
                 for agent in range(n):

@@ -108,7 +108,18 @@ def test_garbage_after_the_records_and_malformed_records_are_skipped(tmp_path: P
         log.write({"kind": "agents", "k": 0, "t": 0.0, "K": [1, 2], "anchor": [None, True]})
         log.write({"kind": "deliveries", "k": 0, "t": 0.0, "sender": [0], "receiver": [1, 0]})
         log.write({"kind": "deliveries", "k": 1, "t": 0.1, "sender": [0, 1], "receiver": [1, 0],
-                   "outcome": [0, 2], "delay": [0.01, None]})  # fmt: skip
+                   "outcome": [0, 1], "delay": [0.01, None]})  # fmt: skip
+        log.write(
+            {
+                "kind": "deliveries",
+                "k": 2,
+                "t": 0.2,
+                "sender": [0, 0],
+                "receiver": [1, 1],
+                "outcome": [0, 2],
+                "delay": [0.01, 0.02],
+            }
+        )  # an extra copy: left out
         log.write({"kind": "metric", "t": 0.1, "error": 1.0, "K": None, "formed": False})
         log.write({"kind": "timing", "t": 0.1, "agent": 1})  # fields missing
         log.write({"kind": "something new", "t": 0.1})
@@ -119,8 +130,8 @@ def test_garbage_after_the_records_and_malformed_records_are_skipped(tmp_path: P
     assert len(run.poses) == 1 and len(run.agents) == 1
     assert np.isnan(run.agents.values["anchor"][0, 0]) and run.agents.values["anchor"][0, 1] == 1
     assert "psi" not in run.agents.values  # a field no record has is not there at all
-    assert run.deliveries["outcome"].tolist() == [0, 2]
-    assert run.deliveries["delivered"].tolist() == [True, False]
+    assert run.deliveries["outcome"].tolist() == [0, 1, 0]
+    assert run.deliveries["delivered"].tolist() == [True, False, True]
     assert math.isnan(run.deliveries["delay"].iloc[1])
     assert math.isnan(run.metrics["K"].iloc[0]) and not run.metrics["formed"].iloc[0]
     assert math.isnan(run.timing["interval"].iloc[0])
@@ -146,7 +157,7 @@ def test_the_kinds_launch_runs_add_are_read(faulty: Path) -> None:
     run = analysis.load_run(faulty)
     assert run.mode == "async"
     d = run.deliveries
-    assert set(d["outcome"].unique()) == {0, 1, 2}
+    assert set(d["outcome"].unique()) == {0, 1}  # the extra copies (2) are left out
     assert (d["delivered"] == (d["outcome"] == 0)).all()
     assert d.loc[~d["delivered"], "delay"].isna().all()
     assert d.loc[d["delivered"], "delay"].notna().all() and d["seq"].notna().all()

@@ -6,7 +6,6 @@ Two runs are made by `zenform launch` (lockstep, and async with random phases) a
 processes over Zenoh.
 """
 
-import json
 import os
 import subprocess
 import sys
@@ -14,11 +13,11 @@ from pathlib import Path
 
 import nbformat
 import pytest
-from fakeruns import faulty_async_copy
 from nbclient import NotebookClient
 
 from experiments.config import load_config
 from experiments.simulate import run_sim
+from experiments.sweep import read_sweep, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOK = ROOT / "experiments" / "analysis.ipynb"
@@ -27,9 +26,20 @@ CELL_TIMEOUT = 120  # s per cell; a guard, not a wait
 LAUNCH_TIMEOUT = 600  # s
 _SCRIPT = Path(sys.executable).with_name("zenform")
 ZENFORM = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "experiments.cli"]
-# Launch refuses faults until the channel model lands; the faulty case is covered by the
-# synthetic copy below. This run is async with random phases, over real processes.
 ASYNC = ["run.mode=async", "run.duration=10", 'clocks.phase="random"']
+LOSS_10 = ROOT / "experiments" / "configs" / "faults" / "loss-10.toml"
+# A real sweep, small: 2 loss values x 2 variants x 2 seeds of a short run.
+SWEEP = f"""\
+base = "{LOSS_10}"
+seeds = 2
+
+[set]
+"run.duration" = 8.0
+
+[grid]
+"faults.loss" = [0.0, 0.3]
+"agent.variant" = ["paper", "robust"]
+"""
 
 
 def _execute(run_dir: Path, cwd: Path, sweep_dir: Path | None = None) -> nbformat.NotebookNode:
@@ -99,21 +109,21 @@ def test_the_notebook_runs_on_a_sim_run(fig2: Path, tmp_path: Path) -> None:
     assert "no sweep" in "".join(o.get("text", "") for o in sweep.outputs)
 
 
-def test_the_notebook_runs_on_a_faulty_async_run_and_a_sweep(fig2: Path, tmp_path: Path) -> None:
-    run_dir = faulty_async_copy(fig2, tmp_path / "async")
+def test_the_notebook_runs_on_a_faulty_async_launch_and_a_sweep(tmp_path: Path) -> None:
+    run_dir = tmp_path / "async"
+    faults = ["faults.loss=0.2", "faults.delay=0.02", "faults.jitter=0.01", "run.duration=10"]
+    sets = [arg for o in faults for arg in ("--set", o)]
+    done = subprocess.run(
+        [*ZENFORM, "launch", str(LOSS_10), "--out", str(run_dir), "--quiet", *sets],
+        capture_output=True,
+        text=True,
+        timeout=LAUNCH_TIMEOUT,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    sweep_file = tmp_path / "sweep.toml"
+    sweep_file.write_text(SWEEP)
     sweep_dir = tmp_path / "sweep"
-    sweep_dir.mkdir()
-    losses = [0.0] * 4 + [0.1] * 4 + [0.2] * 4
-    cases = [
-        {
-            "case": i,
-            "faults": {"loss": loss},
-            "formed": bool(i % 4) or loss == 0.0,
-            "time_to_form": 40.0 + i,
-        }
-        for i, loss in enumerate(losses)
-    ]
-    (sweep_dir / "results.jsonl").write_text("\n".join(json.dumps(c) for c in cases))
+    run_sweep(read_sweep(sweep_file), sweep_dir, workers=2, quiet=True)
     nb = _execute(run_dir, tmp_path, sweep_dir)
     _check(nb)
     sweep = _sweep_cell(nb)
