@@ -3,8 +3,8 @@
 `faulty_async_copy` rewrites a real `sim` run's log as an async run over a faulty channel
 would write it (the record kinds `zenform launch` adds: timing, rejected, failsafe,
 lost; deliveries with outcome codes 0, 1 and 2 (an extra copy), seq[] and delay[] with
-None for a dropped message; summary.json's "rejected" as a dict), so that the loader, the figures, the
-report and the notebook are exercised on every kind without starting Zenoh.
+None for a dropped message; summary.json's "rejected" as a dict), so that the loader,
+the figures and the report are exercised on every kind without starting Zenoh.
 `tear` cuts a log in the middle of a record, as a kill would.
 """
 
