@@ -26,6 +26,7 @@ sweep: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python experiments/bench/sim_scaling.py
+	$(BIN)/python experiments/bench/eventsim.py
 	$(BIN)/python experiments/bench/lockstep.py
 	$(BIN)/python experiments/bench/relay.py
 	$(BIN)/python experiments/bench/scale.py

@@ -30,21 +30,20 @@ class Variant:
             line never settled.
         extrapolate: carry stale positions forward with the sender's velocity (robust).
         dedup: drop old and duplicate messages by sequence number (robust).
-        gain: kappa on the corrections, in (0, 1] (robust; the paper's is 1). 0.8 damps
-            the overshoot of the deadbeat step on late data (at 1·T delay, n = 30, the
-            deadbeat robot lost the graph's connectivity in stage two).
-        settle_scale: factor on the settle detector's tolerance `LawParams.settle_tol`
-            (robust). Lost and late messages leave small residual corrections (a
-            neighbour's prediction misses the corrections it made since its last
-            message), so the robust robot accepts a looser calm; >= 1.
+        gain: kappa on the corrections, in (0, 1] (robust; the paper's is 1). Below 1
+            damps the deadbeat step's overshoot on late data, but forms ~25% slower.
+        keep_count: keep the ID N counted in stage one while the calm flickers (robust).
+            Under loss, stage two spreads slowly; a line robot whose calm broke for a
+            step lost its N, could not join stage two, counted again and took an ID
+            another robot held.
     """
 
     name: VariantName = "paper"
     ttl: int = 20
     extrapolate: bool = True
     dedup: bool = True
-    gain: float = 0.8
-    settle_scale: float = 1.0
+    gain: float = 1.0
+    keep_count: bool = True
 
     @property
     def memory(self) -> Memory:
@@ -56,8 +55,8 @@ class Variant:
     def law(self, law: LawParams) -> LawParams:
         """The law's parameters this variant runs with (the paper's gain is 1)."""
         if self.name != "robust":
-            return replace(law, gain=1.0)
-        return replace(law, gain=self.gain, settle_tol=law.settle_tol * self.settle_scale)
+            return replace(law, gain=1.0, keep_count=False)
+        return replace(law, gain=self.gain, keep_count=self.keep_count)
 
 
 PAPER = Variant()

@@ -31,6 +31,8 @@ class LawParams:
         settle_tol: |Q - q| and |M - F| below this count as calm, m.
         phi_tol: neighbours' phi within this of one's own count as equal, rad.
         cross_tol: how far a target may pass a side line before the robot changes row, m.
+        keep_count: a robot keeps the ID N it counted in stage one while its calm
+            flickers (the robust variant); the paper's robot holds N only while settled.
         gain: kappa, the share of each correction (15)/(23) applied in one period; the
             paper's is 1 (deadbeat). Below 1 the robot moves part of the way each step,
             which damps the overshoot of stale or delayed neighbours.
@@ -47,6 +49,7 @@ class LawParams:
     phi_tol: float = 1e-4
     cross_tol: float = 0.1
     gain: float = 1.0
+    keep_count: bool = False
 
     @property
     def landed_tol(self) -> float:
@@ -249,7 +252,7 @@ def _count_and_start(
     line = [s.msg.shared for s in same if s.msg.shared.stage == STAGE_LINE]
     quiet = all(b.calm and b.K == me.K and abs(b.phi - me.phi) < p.phi_tol for b in line)
     calm_steps = state.calm_steps + 1 if calm and quiet else 0
-    N = 0
+    N = me.N if p.keep_count else 0
     if calm_steps >= p.settle_steps:
         if alpha is None:
             N = 1

@@ -174,16 +174,28 @@ class NeighbourTable:
         chosen: list[NeighbourMsg] = []
         for sender in sorted(self._heard):
             heard = self._heard[sender]
-            kept = [m for m in heard if m.t > lo]
-            if len(kept) != len(heard):
-                heard.clear()
-                heard.extend(kept)
-            if not kept:
-                del self._heard[sender]
-                continue
-            newest = max(kept, key=_sent)
-            usable = [m for m in kept if m.t <= hi]
-            meant = max(usable, key=_sent) if usable else newest
+            if self.memory.dedup:  # kept in order of seq, and so of send time
+                while heard and heard[0].t <= lo:
+                    heard.popleft()
+                if not heard:
+                    del self._heard[sender]
+                    continue
+                newest = meant = heard[-1]
+                for m in reversed(heard):
+                    if m.t <= hi:
+                        meant = m
+                        break
+            else:  # in order of arrival: delays reorder them
+                kept = [m for m in heard if m.t > lo]
+                if len(kept) != len(heard):
+                    heard.clear()
+                    heard.extend(kept)
+                if not kept:
+                    del self._heard[sender]
+                    continue
+                newest = max(kept, key=_sent)
+                usable = [m for m in kept if m.t <= hi]
+                meant = max(usable, key=_sent) if usable else newest
             # variables from the message meant for this sample, position from the
             # newest: carried forward the least, across no later change of velocity
             if not extrapolate:

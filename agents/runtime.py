@@ -145,7 +145,7 @@ def _variant(obj: Any) -> Variant:
     name = obj.get("name")
     if name not in VARIANTS:
         raise Rejected("range", f"variant {name!r}")
-    flags = {key: obj.get(key, True) for key in ("extrapolate", "dedup")}
+    flags = {key: obj.get(key, True) for key in ("extrapolate", "dedup", "keep_count")}
     if not all(isinstance(v, bool) for v in flags.values()):
         raise Rejected("type", "variant flags")
     return Variant(

@@ -40,7 +40,7 @@ def heard(msg: StateMsg) -> Heard:
 LAW_FIELDS = (
     "n", "s1", "s2", "T", "v0", "vmax", "settle_steps", "settle_tol", "phi_tol", "cross_tol",
     "gain",
-)  # fmt: skip
+)  # keep_count travels with the variant  # fmt: skip
 
 
 def law_to_wire(p: LawParams) -> dict[str, float | int]:

@@ -17,7 +17,7 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
     [run]                 # mode, duration, stop_when_formed, speed, metric_period,
                           # step_timeout, start_timeout
     [agent]               # settle_steps, settle_tol, phi_tol, cross_tol,
-                          # variant, ttl, extrapolate, dedup, gain, settle_scale
+                          # variant, ttl, extrapolate, dedup, gain, keep_count
     [faults]              # loss, delay, jitter, delay_dist, duplicate, reorder, pose_noise
     [faults.burst]        # p, r, h, k: Gilbert-Elliott burst loss (optional sub-table)
     [[faults.events]]     # kind, at, robots, restart_after, duration (one table per event)
@@ -183,11 +183,10 @@ class AgentConfig:
             velocity the sender broadcast (default ``True``).
         dedup: Robust variant: drop old and duplicate messages by their sequence number
             (default ``True``).
-        gain: Robust variant: the gain κ on the corrections (in (0, 1]; default 0.8: the
-            paper's deadbeat gain 1 overshoots on late messages).
-        settle_scale: Robust variant: factor on ``settle_tol`` (>= 1; default 1.0).
-            Larger settles sooner under faults, but may let a robot count itself on a
-            line that is not one yet (2.5 miscounted N at 1·T delay).
+        gain: Robust variant: the gain κ on the corrections (in (0, 1]; default 1.0, the
+            paper's deadbeat gain; below 1 damps overshoot on late messages, forms slower).
+        keep_count: Robust variant: a robot that counted its ID N in stage one keeps it
+            while its calm flickers, rather than dropping it to 0 (default ``True``).
     """
 
     settle_steps: int = 10
@@ -198,8 +197,8 @@ class AgentConfig:
     ttl: int = 20
     extrapolate: bool = True
     dedup: bool = True
-    gain: float = 0.8
-    settle_scale: float = 1.0
+    gain: float = 1.0
+    keep_count: bool = True
 
 
 @dataclass(frozen=True)
@@ -622,7 +621,7 @@ def _agent(t: _Table) -> AgentConfig:
         extrapolate=t.get_bool("extrapolate", d.extrapolate),
         dedup=t.get_bool("dedup", d.dedup),
         gain=t.get_float("gain", d.gain, _GAIN),
-        settle_scale=t.get_float("settle_scale", d.settle_scale, _GE1),
+        keep_count=t.get_bool("keep_count", d.keep_count),
     )
 
 

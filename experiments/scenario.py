@@ -24,7 +24,7 @@ def variant_of(config: Config) -> Variant:
         extrapolate=a.extrapolate,
         dedup=a.dedup,
         gain=a.gain,
-        settle_scale=a.settle_scale,
+        keep_count=a.keep_count,
     )
 
 

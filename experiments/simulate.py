@@ -39,9 +39,12 @@ MAX_TRAJECTORY_FLOATS = 4_000_000  # positions kept in memory for the plot
 
 
 def law_params(config: Config) -> LawParams:
-    """The law's parameters from a config (agent tolerances are fractions of s1)."""
+    """The law's parameters from a config, as its variant runs them.
+
+    The agent's tolerances are fractions of s1.
+    """
     p, a = config.params, config.agent
-    return LawParams(
+    law = LawParams(
         n=config.swarm.n,
         s1=p.s1,
         s2=p.s2,
@@ -52,8 +55,8 @@ def law_params(config: Config) -> LawParams:
         settle_tol=a.settle_tol * p.s1,
         phi_tol=a.phi_tol,
         cross_tol=a.cross_tol * p.s1,
-        gain=a.gain if a.variant == "robust" else 1.0,
     )
+    return variant_of(config).law(law)
 
 
 def initial_conditions(config: Config) -> InitialConditions:

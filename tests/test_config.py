@@ -63,7 +63,7 @@ ttl = 3
 extrapolate = false
 dedup = false
 gain = 0.5
-settle_scale = 2
+keep_count = false
 
 [faults]
 loss = 0.1
@@ -154,8 +154,8 @@ def test_minimal_file_fills_in_every_default(tmp_path):
         ttl=20,
         extrapolate=True,
         dedup=True,
-        gain=0.8,
-        settle_scale=1.0,
+        gain=1.0,
+        keep_count=True,
     )
     assert config.faults == FaultsConfig(
         loss=0.0,
@@ -175,8 +175,8 @@ def test_defaults_of_the_agent_variant_and_fault_keys(tmp_path):
     config = load_config(write(tmp_path, "[swarm]\nn = 3\n"))
     agent, faults = config.agent, config.faults
     assert (agent.variant, agent.ttl, agent.extrapolate, agent.dedup) == ("robust", 20, True, True)
-    assert agent.gain == 0.8 and type(agent.gain) is float
-    assert agent.settle_scale == 1.0 and type(agent.settle_scale) is float
+    assert agent.gain == 1.0 and type(agent.gain) is float
+    assert agent.keep_count is True
     assert faults.delay_dist == "uniform"
     assert faults.pose_noise == 0.0
     assert faults.burst is None
@@ -226,7 +226,7 @@ def test_full_file_is_read_with_exact_values_and_types(tmp_path):
         extrapolate=False,
         dedup=False,
         gain=0.5,
-        settle_scale=2.0,
+        keep_count=False,
     )
     assert config.faults == FaultsConfig(
         loss=0.1,
@@ -339,7 +339,7 @@ def test_config_to_dict_is_complete_without_none(tmp_path):
     }  # fmt: skip
     assert set(data["agent"]) == {
         "settle_steps", "settle_tol", "phi_tol", "cross_tol", "variant", "ttl", "extrapolate",
-        "dedup", "gain", "settle_scale",
+        "dedup", "gain", "keep_count",
     }  # fmt: skip
     assert set(data["faults"]) == {
         "loss", "delay", "jitter", "delay_dist", "duplicate", "reorder", "pose_noise", "events",
@@ -542,7 +542,7 @@ def config_dicts(draw):
             "ttl": draw(st.integers(min_value=1, max_value=1000)),
             "dedup": draw(st.booleans()),
             "gain": draw(st.floats(min_value=0.0, max_value=1.0, exclude_min=True)),
-            "settle_scale": draw(st.floats(min_value=1.0, max_value=100.0)),
+            "keep_count": draw(st.booleans()),
         },
         "faults": faults,
         "clocks": clocks,
@@ -681,7 +681,7 @@ EVENT = ASYNC + "[[faults.events]]\n"
         ("[swarm]\nn = 3\n[agent]\ngain = 1.5\n", "agent.gain"),
         ("[swarm]\nn = 3\n[agent]\ngain = -0.5\n", "agent.gain"),
         ("[swarm]\nn = 3\n[agent]\nttl = 0\n", "agent.ttl"),
-        ("[swarm]\nn = 3\n[agent]\nsettle_scale = 0.5\n", "agent.settle_scale"),
+        ("[swarm]\nn = 3\n[agent]\nkeep_count = 1\n", "agent.keep_count"),
         ("[swarm]\nn = 3\n[agent]\nttl = 2.0\n", "agent.ttl"),
         ('[swarm]\nn = 3\n[agent]\nvariant = "Paper"\n', "agent.variant"),
         ('[swarm]\nn = 3\n[agent]\nextrapolate = "yes"\n', "agent.extrapolate"),

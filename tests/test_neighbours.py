@@ -120,9 +120,8 @@ def test_the_robust_defaults_ride_out_a_run_of_lost_messages():
 
 def test_the_paper_variant_runs_the_law_as_given_the_robust_one_its_options():
     law = LawParams(n=5, s1=1.0, s2=1.0, T=T, v0=0.2, vmax=2.0, settle_tol=0.002)
-    options = {"ttl": 3, "gain": 0.5, "settle_scale": 4.0}
+    options = {"ttl": 3, "gain": 0.5, "keep_count": True}
     assert Variant("paper", **options).law(law) == law
     assert Variant("paper", **options).memory == Memory()
     robust = Variant("robust", **options).law(law)
-    assert (robust.gain, robust.settle_tol) == (0.5, pytest.approx(0.008))
-    assert Variant("robust", settle_scale=1.0).law(law).settle_tol == law.settle_tol
+    assert (robust.gain, robust.keep_count, robust.settle_tol) == (0.5, True, law.settle_tol)

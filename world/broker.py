@@ -349,6 +349,7 @@ class Broker:
                     "extrapolate": variant.extrapolate,
                     "dedup": variant.dedup,
                     "gain": variant.gain,
+                    "keep_count": variant.keep_count,
                 },
                 # a robot restarted during the run joins at once, at its next sample
                 "wall0": self._wall0,

@@ -40,6 +40,7 @@ PARETO_SHAPE = 3.0  # tail index of the pareto jitter: finite mean and variance
 
 # purposes: the last counter of a draw
 _LOSS, _BURST_MOVE, _BURST_PASS, _DELAY, _REORDER, _DUPLICATE, _DUPLICATE_DELAY = range(7)
+_PURPOSES = 8
 _NOISE_X, _NOISE_Y = 0, 1
 
 
@@ -176,7 +177,8 @@ class FaultChannel:
         return float(sigma * z[0]), float(sigma * z[1])
 
     def _draw(self, sender: int, receivers: np.ndarray, seq: int, purpose: int) -> np.ndarray:
-        return uniform(self.key, sender, receivers, seq, purpose)
+        # scalars first: they mix as Python ints, and only the receivers as an array
+        return uniform(self.key, sender, seq * _PURPOSES + purpose, receivers)
 
     def _delays(self, sender: int, receivers: np.ndarray, seq: int, purpose: int) -> np.ndarray:
         f = self.faults

@@ -14,6 +14,7 @@ Same seed, same events, same floating-point operations: the same run, every time
 from __future__ import annotations
 
 import heapq
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -27,7 +28,6 @@ from agents.state import AgentState, Broadcast
 from world.channel import Channel, PerfectChannel
 from world.formation import LatticeFit
 from world.initial import InitialConditions
-from world.kinematics import clip_velocities, integrate
 from world.nemesis import Outage
 from world.runlog import DELIVERED, DUPLICATE, LOST, LogWriter, deliveries_record
 from world.spatial import neighbourhoods
@@ -123,9 +123,12 @@ class EventSimulator:
         self.log = log
         self.tracker = RunTracker(settings.law.s1, settings.law.s2, log, settings.stride)
         self.positions = ic.positions.astype(float).copy()
-        self.velocities = np.zeros_like(self.positions)
+        # Zero-order hold, robot by robot: each moves from where it was at its last change
+        # of command with that command (clipped to vmax) ever since.
+        self._held_from = self.positions.copy()
+        self._held_since = np.zeros(self.n)
+        self._held = np.zeros_like(self.positions)
         self.t = 0.0
-        self._t_integrated = 0.0
         self.robots = [_Robot(self._controller(i), settings.clocks[i]) for i in range(self.n)]
         self.shared = [r.controller.state.shared for r in self.robots if r.controller]
         self._events: list[tuple[float, int, int, int, int, object]] = []
@@ -142,10 +145,23 @@ class EventSimulator:
         heapq.heappush(self._events, (t, kind, self._order, robot, k, data))
 
     def _advance_to(self, t: float) -> None:
-        dt = t - self._t_integrated
-        if dt > 0:
-            self.positions = integrate(self.positions, self.velocities, dt, self.s.law.vmax)
-            self._t_integrated = t
+        """Every robot's true position at time t (s), in `positions`."""
+        dt = t - self._held_since
+        self.positions = self._held_from + self._held * dt[:, None]
+
+    def _position(self, i: int, t: float) -> tuple[float, float]:
+        (x, y), (vx, vy) = self._held_from[i].tolist(), self._held[i].tolist()
+        dt = t - float(self._held_since[i])
+        return x + vx * dt, y + vy * dt
+
+    def _hold(self, i: int, t: float, vx: float, vy: float) -> None:
+        """Robot i applies (vx, vy), clipped to vmax, from time t (s)."""
+        self._held_from[i] = self._position(i, t)
+        self._held_since[i] = t
+        speed, vmax = math.hypot(vx, vy), self.s.law.vmax
+        if speed > vmax:
+            vx, vy = vx * vmax / speed, vy * vmax / speed
+        self._held[i] = vx, vy
 
     # ------------------------------------------------------------------ the run
 
@@ -230,9 +246,8 @@ class EventSimulator:
         if robot.controller is None:
             robot.batch.clear()
             return
-        self._advance_to(t)
-        vx, vy = clip_velocities(self.velocities[i : i + 1], self.s.law.vmax)[0].tolist()
-        x, y = self.positions[i].tolist()
+        vx, vy = self._held[i].tolist()
+        x, y = self._position(i, t)
         dx, dy = self.channel.pose_noise(i, k)
         robot.pose = (t, x + dx, y + dy, vx, vy)
         for msg in robot.batch:
@@ -248,8 +263,8 @@ class EventSimulator:
         pt, px, py, pvx, pvy = robot.pose
         x, y = px + pvx * (t - pt), py + pvy * (t - pt)  # the fix carried to the sample
         result = robot.controller.sample(t, x, y)
-        self._advance_to(t)
-        self.velocities[i] = result.vx, result.vy
+        self._hold(i, t, result.vx, result.vy)
+        self._advance_to(t)  # who is in range now
         self.shared[i] = result.state.shared
         if self.log is not None and robot.sampled is not None:  # as the broker logs it
             interval = t - robot.sampled
@@ -285,13 +300,12 @@ class EventSimulator:
 
     def _outage(self, i: int, t: float, what: str, outage: Outage) -> None:
         robot = self.robots[i]
-        self._advance_to(t)
         if outage.kind == "pause":
             robot.paused = what == "down"  # the world holds its last command meanwhile
         elif what == "down":  # killed: the world stops it where it is
             robot.controller, robot.pose, robot.sampled = None, None, None
             robot.batch.clear()
-            self.velocities[i] = 0.0
+            self._hold(i, t, 0.0, 0.0)
         else:  # restarted: a fresh process, its setup from the world again
             robot.controller = self._controller(i)
             self.shared[i] = robot.controller.state.shared
