@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint sweep bench clean
+.PHONY: demo test lint sweep sweeps bench clean
 
 $(STAMP): pyproject.toml
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,9 @@ test: $(STAMP)
 
 sweep: $(STAMP)
 	$(BIN)/python -m experiments.formation_sweep --cases 200
+
+sweeps: $(STAMP)
+	for f in experiments/sweeps/*.toml; do $(BIN)/zenform sweep $$f --out runs/sweeps/$$(basename $$f .toml) || exit 1; done
 
 bench: $(STAMP)
 	$(BIN)/python experiments/bench/sim_scaling.py
