@@ -164,7 +164,16 @@ class NeighbourTable:
         heard = self._heard.get(msg.id)
         if heard is None:
             heard = self._heard[msg.id] = collections.deque(maxlen=self._keep)
-        heard.append(msg)
+        if not heard or heard[-1].t <= msg.t:
+            heard.append(msg)
+            return
+        # overtaken by a later message (delays reorder them): keep the deque in send order
+        if len(heard) == heard.maxlen:
+            heard.popleft()
+        at = len(heard)
+        while at > 0 and heard[at - 1].t > msg.t:
+            at -= 1
+        heard.insert(at, msg)
 
     def at(self, t: float) -> list[NeighbourMsg]:
         """The neighbours for the sample at time t (s), by id; expired messages are forgotten."""
@@ -174,28 +183,16 @@ class NeighbourTable:
         chosen: list[NeighbourMsg] = []
         for sender in sorted(self._heard):
             heard = self._heard[sender]
-            if self.memory.dedup:  # kept in order of seq, and so of send time
-                while heard and heard[0].t <= lo:
-                    heard.popleft()
-                if not heard:
-                    del self._heard[sender]
-                    continue
-                newest = meant = heard[-1]
-                for m in reversed(heard):
-                    if m.t <= hi:
-                        meant = m
-                        break
-            else:  # in order of arrival: delays reorder them
-                kept = [m for m in heard if m.t > lo]
-                if len(kept) != len(heard):
-                    heard.clear()
-                    heard.extend(kept)
-                if not kept:
-                    del self._heard[sender]
-                    continue
-                newest = max(kept, key=_sent)
-                usable = [m for m in kept if m.t <= hi]
-                meant = max(usable, key=_sent) if usable else newest
+            while heard and heard[0].t <= lo:  # kept in order of send time
+                heard.popleft()
+            if not heard:
+                del self._heard[sender]
+                continue
+            newest = meant = heard[-1]
+            for m in reversed(heard):
+                if m.t <= hi:
+                    meant = m
+                    break
             # variables from the message meant for this sample, position from the
             # newest: carried forward the least, across no later change of velocity
             if not extrapolate:
@@ -210,7 +207,3 @@ class NeighbourTable:
         """Every neighbour's latest message, by id, and forget them (lockstep rounds)."""
         heard, self._heard = self._heard, {}
         return [heard[i][-1].seen() for i in sorted(heard)]
-
-
-def _sent(m: Heard) -> float:
-    return m.t

@@ -125,3 +125,17 @@ def test_the_paper_variant_runs_the_law_as_given_the_robust_one_its_options():
     assert Variant("paper", **options).memory == Memory()
     robust = Variant("robust", **options).law(law)
     assert (robust.gain, robust.keep_count, robust.settle_tol) == (0.5, True, law.settle_tol)
+
+
+def test_messages_that_overtook_each_other_are_chosen_by_send_time():
+    sent = [msg(1, t, x=t, K=k) for t, k in ((0.95, 1), (1.0, 2), (1.04, 3), (1.07, 4))]
+    in_order, shuffled = NeighbourTable(T), NeighbourTable(T)
+    for m in sent:
+        in_order.put(m)
+    for i in (2, 0, 3, 1):  # delays reordered them
+        shuffled.put(sent[i])
+    (a,) = in_order.at(1.1)
+    (b,) = shuffled.at(1.1)
+    assert a == b
+    assert a.shared.K == 3  # the latest sent at least T/2 before the sample (1.04)
+    assert a.x == pytest.approx(1.07)  # the position of the newest
