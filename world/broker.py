@@ -45,11 +45,11 @@ from transport.bridge import Bridge, Publisher, open_bridge
 from transport.codec import ControlMsg, PoseMsg, RejectCounter, StateMsg
 from transport.keys import Keys, robot_of
 from transport.session import hub
-from world.channel import Channel, PerfectChannel
+from world.channel import Channel, Decisions, PerfectChannel
 from world.errors import BrokerError
 from world.initial import InitialConditions
 from world.kinematics import clip_velocities, integrate
-from world.runlog import DELIVERED, DUPLICATE, LOST, LogWriter, deliveries_record, pose_record
+from world.runlog import LogWriter, pose_record
 from world.spatial import neighbourhoods
 from world.tracking import RunTracker
 
@@ -210,7 +210,7 @@ class Broker:
         self._t_integrated = 0.0
         self._batches: dict[int, list[tuple[int, bytes]]] = collections.defaultdict(list)
         self._ticking = True
-        self._decisions: dict[str, list[Any]] = _empty_decisions()
+        self._decisions = Decisions()
         self._last_step_t: dict[int, float] = {}
         self._latest: dict[int, codec.Shared] = {}
         self._logged_rejections: dict[str, int] = {}
@@ -589,14 +589,8 @@ class Broker:
                 self._queue_delivery(j, i, data)
             else:
                 loop.call_later(wait / self.s.speed, self._queue_delivery, j, i, data)
-        dec, lost = self._decisions, fate.lost.tolist()
-        copies = len(fate.receivers) + len(lost)
-        dec["sender"] += [i] * copies
-        dec["receiver"] += fate.receivers.tolist() + lost
-        dec["seq"] += [msg.seq] * copies
-        dec["outcome"] += [DUPLICATE if c else DELIVERED for c in fate.duplicate.tolist()]
-        dec["outcome"] += [LOST] * len(lost)
-        dec["delay"] += fate.delays.tolist() + [None] * len(lost)
+        if self.log is not None:
+            self._decisions.add(i, msg.seq, fate)
 
     def _queue_delivery(self, receiver: int, sender: int, data: bytes) -> None:
         # Held until the receiver's next tick: one message per robot per period, and
@@ -696,14 +690,7 @@ class Broker:
         self.tracker.observe(k, t, self.positions, self.shared)
         if self.log is None:
             return
-        dec, self._decisions = self._decisions, _empty_decisions()
-        record = deliveries_record(
-            k, t, np.asarray(dec["sender"], dtype=int), np.asarray(dec["receiver"], dtype=int),
-            dec["outcome"],
-        )  # fmt: skip
-        record["seq"] = dec["seq"]
-        record["delay"] = dec["delay"]
-        self.log.write(record)
+        self.log.write(self._decisions.record(k, t))
         rejected = self.all_rejected()
         if rejected != self._logged_rejections:
             self._logged_rejections = rejected
@@ -727,10 +714,6 @@ class Broker:
             end["error"] = str(self.error)
         self.log.write(end)
         self.log.close()
-
-
-def _empty_decisions() -> dict[str, list[Any]]:
-    return {"sender": [], "receiver": [], "outcome": [], "seq": [], "delay": []}
 
 
 def _ids(ids: tuple[int, ...]) -> str:

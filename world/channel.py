@@ -28,12 +28,13 @@ The faults, each independent of the others (netem's model where netem has one):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from scipy import special
 
 from agents.draws import uniform
+from world.runlog import DELIVERED, DUPLICATE, LOST, deliveries_record
 
 DelayDist = Literal["uniform", "normal", "pareto"]
 PARETO_SHAPE = 3.0  # tail index of the pareto jitter: finite mean and variance
@@ -106,6 +107,41 @@ class Fate:
     delays: np.ndarray
     duplicate: np.ndarray
     lost: np.ndarray
+
+
+class Decisions:
+    """The channel's decisions of one period, gathered for the log's `deliveries` record."""
+
+    def __init__(self) -> None:
+        self._clear()
+
+    def _clear(self) -> None:
+        self.sender: list[int] = []
+        self.receiver: list[int] = []
+        self.seq: list[int] = []
+        self.outcome: list[int] = []
+        self.delay: list[float | None] = []
+
+    def add(self, sender: int, seq: int, fate: Fate) -> None:
+        """Note the fate of broadcast `seq` of `sender` on every link."""
+        lost = fate.lost.tolist()
+        copies = len(fate.receivers) + len(lost)
+        self.sender += [sender] * copies
+        self.receiver += fate.receivers.tolist() + lost
+        self.seq += [seq] * copies
+        self.outcome += [DUPLICATE if c else DELIVERED for c in fate.duplicate.tolist()]
+        self.outcome += [LOST] * len(lost)
+        self.delay += fate.delays.tolist() + [None] * len(lost)
+
+    def record(self, k: int, t: float) -> dict[str, Any]:
+        """The `deliveries` record of period k (at t, s), and start the next period."""
+        record = deliveries_record(
+            k, t, np.asarray(self.sender, dtype=int), np.asarray(self.receiver, dtype=int),
+            self.outcome,
+        )  # fmt: skip
+        record["seq"], record["delay"] = self.seq, self.delay
+        self._clear()
+        return record
 
 
 class Channel(Protocol):

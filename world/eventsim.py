@@ -25,11 +25,11 @@ from agents.controller import PAPER, Controller, Variant
 from agents.law import LawParams
 from agents.neighbours import Heard
 from agents.state import AgentState, Broadcast
-from world.channel import Channel, PerfectChannel
+from world.channel import Channel, Decisions, PerfectChannel
 from world.formation import LatticeFit
 from world.initial import InitialConditions
 from world.nemesis import Outage
-from world.runlog import DELIVERED, DUPLICATE, LOST, LogWriter, deliveries_record
+from world.runlog import LogWriter
 from world.spatial import neighbourhoods
 from world.tracking import RunTracker
 
@@ -133,7 +133,7 @@ class EventSimulator:
         self.shared = [r.controller.state.shared for r in self.robots if r.controller]
         self._events: list[tuple[float, int, int, int, int, object]] = []
         self._order = 0
-        self._decisions: dict[str, list] = _empty_decisions()
+        self._decisions = Decisions()
 
     def _controller(self, i: int) -> Controller:
         ic = self.s.initial
@@ -229,14 +229,7 @@ class EventSimulator:
                 self.tracker.disconnected_at = t
         if self.log is None:
             return
-        dec, self._decisions = self._decisions, _empty_decisions()
-        record = deliveries_record(
-            k, t, np.asarray(dec["sender"], dtype=int), np.asarray(dec["receiver"], dtype=int),
-            dec["outcome"],
-        )  # fmt: skip
-        record["seq"] = dec["seq"]
-        record["delay"] = dec["delay"]
-        self.log.write(record)
+        self.log.write(self._decisions.record(k, t))
         self.log.flush()
 
     def _tick(self, i: int, k: int, t: float) -> None:
@@ -289,14 +282,7 @@ class EventSimulator:
             else:
                 self._push(msg.t + delay, _ARRIVAL, j, 0, msg)
         if self.log is not None:
-            dec = self._decisions
-            lost = fate.lost.tolist()
-            dec["sender"] += [i] * (len(fate.receivers) + len(lost))
-            dec["receiver"] += fate.receivers.tolist() + lost
-            dec["seq"] += [msg.seq] * (len(fate.receivers) + len(lost))
-            dec["outcome"] += [DUPLICATE if c else DELIVERED for c in fate.duplicate.tolist()]
-            dec["outcome"] += [LOST] * len(lost)
-            dec["delay"] += fate.delays.tolist() + [None] * len(lost)
+            self._decisions.add(i, msg.seq, fate)
 
     def _outage(self, i: int, t: float, what: str, outage: Outage) -> None:
         robot = self.robots[i]
@@ -312,7 +298,3 @@ class EventSimulator:
         if self.log is not None:
             self.log.write({"kind": "nemesis", "t": t, "agent": i, "event": outage.kind,
                             "phase": what})  # fmt: skip
-
-
-def _empty_decisions() -> dict[str, list]:
-    return {"sender": [], "receiver": [], "outcome": [], "seq": [], "delay": []}
