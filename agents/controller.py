@@ -32,6 +32,11 @@ class Variant:
         dedup: drop old and duplicate messages by sequence number (robust).
         gain: kappa on the corrections, in (0, 1] (robust; the paper's is 1). Below 1
             damps the deadbeat step's overshoot on late data, but forms ~25% slower.
+        pose_weight: the weight of each sensed pose against where the robot's own
+            commands took it (robust; 1 trusts every pose fully, as the paper does). A
+            noisy pose moves its corrections by the noise, and the line detector's
+            tolerance (2 mm at s1 = 1 m) is below a millimetre of noise; dead reckoning
+            between fixes is exact under zero-order hold.
         keep_count: keep the ID N counted in stage one while the calm flickers (robust).
             Under loss, stage two spreads slowly; a line robot whose calm broke for a
             step lost its N, could not join stage two, counted again and took an ID
@@ -44,6 +49,7 @@ class Variant:
     dedup: bool = True
     gain: float = 1.0
     keep_count: bool = True
+    pose_weight: float = 0.3
 
     @property
     def memory(self) -> Memory:
@@ -76,13 +82,26 @@ class Controller:
         self.variant = variant
         self.law = variant.law(law)
         self.table = NeighbourTable(law.T, variant.memory, self.law.v0, self.law.gain)
+        self.position: tuple[float, float] | None = None  # where it took itself to be
+        self._last: tuple[float, float, float, float, float] | None = None  # t, x, y, vx, vy
 
     def hear(self, msg: Heard) -> None:
         """Keep a neighbour's broadcast that reached the robot."""
         self.table.put(msg)
 
     def sample(self, t: float, x: float, y: float) -> StepResult:
-        """One step of the law at time t (s) from the sensed position (x, y)."""
+        """One step of the law at time t (s) from the sensed position (x, y).
+
+        `position` is then where the robot took itself to be: the sensed position, or
+        (robust, `pose_weight` < 1) that blended with where its own commands took it.
+        """
+        weight = self.variant.pose_weight if self.variant.name == "robust" else 1.0
+        if weight < 1.0 and self._last is not None:
+            t0, x0, y0, vx, vy = self._last
+            px, py = x0 + vx * (t - t0), y0 + vy * (t - t0)  # dead reckoning
+            x, y = px + weight * (x - px), py + weight * (y - py)
         result = step(self.state, x, y, self.table.at(t), self.law)
         self.state = result.state
+        self.position = (x, y)
+        self._last = (t, x, y, result.vx, result.vy)
         return result

@@ -152,6 +152,7 @@ def _variant(obj: Any) -> Variant:
         name,
         ttl=codec.integer(obj, "ttl", 1, 10_000),
         gain=codec.number(obj, "gain", 1.0),
+        pose_weight=codec.number(obj, "pose_weight", 1.0) if "pose_weight" in obj else 1.0,
         **flags,
     )
 
@@ -404,6 +405,7 @@ class Agent:
         x = pose.x + pose.vx * max(0.0, t - pose.t)
         y = pose.y + pose.vy * max(0.0, t - pose.t)
         result = self.controller.sample(t, x, y)
+        x, y = self.controller.position or (x, y)
         self.command = (result.vx, result.vy)
         # One message: the broadcast carries the command, and the world applies it.
         self._publish_state(k, t, x, y, late, result.state)

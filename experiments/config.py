@@ -17,7 +17,8 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
     [run]                 # mode, duration, stop_when_formed, speed, metric_period,
                           # step_timeout, start_timeout
     [agent]               # settle_steps, settle_tol, phi_tol, cross_tol,
-                          # variant, ttl, extrapolate, dedup, gain, keep_count
+                          # variant, ttl, extrapolate, dedup, gain, keep_count,
+                          # pose_weight
     [faults]              # loss, delay, jitter, delay_dist, duplicate, reorder, pose_noise
     [faults.burst]        # p, r, h, k: Gilbert-Elliott burst loss (optional sub-table)
     [[faults.events]]     # kind, at, robots, restart_after, duration (one table per event)
@@ -187,6 +188,9 @@ class AgentConfig:
             paper's deadbeat gain; below 1 damps overshoot on late messages, forms slower).
         keep_count: Robust variant: a robot that counted its ID N in stage one keeps it
             while its calm flickers, rather than dropping it to 0 (default ``True``).
+        pose_weight: Robust variant: the weight of each sensed pose against dead
+            reckoning from the robot's own commands (in (0, 1]; default 0.3; 1 trusts
+            every pose fully, as the paper's robot does).
     """
 
     settle_steps: int = 10
@@ -199,6 +203,7 @@ class AgentConfig:
     dedup: bool = True
     gain: float = 1.0
     keep_count: bool = True
+    pose_weight: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -622,6 +627,7 @@ def _agent(t: _Table) -> AgentConfig:
         dedup=t.get_bool("dedup", d.dedup),
         gain=t.get_float("gain", d.gain, _GAIN),
         keep_count=t.get_bool("keep_count", d.keep_count),
+        pose_weight=t.get_float("pose_weight", d.pose_weight, _GAIN),
     )
 
 

@@ -25,6 +25,7 @@ def variant_of(config: Config) -> Variant:
         dedup=a.dedup,
         gain=a.gain,
         keep_count=a.keep_count,
+        pose_weight=a.pose_weight,
     )
 
 

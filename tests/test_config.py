@@ -176,7 +176,7 @@ def test_defaults_of_the_agent_variant_and_fault_keys(tmp_path):
     agent, faults = config.agent, config.faults
     assert (agent.variant, agent.ttl, agent.extrapolate, agent.dedup) == ("robust", 20, True, True)
     assert agent.gain == 1.0 and type(agent.gain) is float
-    assert agent.keep_count is True
+    assert agent.keep_count is True and agent.pose_weight == 0.3
     assert faults.delay_dist == "uniform"
     assert faults.pose_noise == 0.0
     assert faults.burst is None
@@ -339,7 +339,7 @@ def test_config_to_dict_is_complete_without_none(tmp_path):
     }  # fmt: skip
     assert set(data["agent"]) == {
         "settle_steps", "settle_tol", "phi_tol", "cross_tol", "variant", "ttl", "extrapolate",
-        "dedup", "gain", "keep_count",
+        "dedup", "gain", "keep_count", "pose_weight",
     }  # fmt: skip
     assert set(data["faults"]) == {
         "loss", "delay", "jitter", "delay_dist", "duplicate", "reorder", "pose_noise", "events",
@@ -543,6 +543,7 @@ def config_dicts(draw):
             "dedup": draw(st.booleans()),
             "gain": draw(st.floats(min_value=0.0, max_value=1.0, exclude_min=True)),
             "keep_count": draw(st.booleans()),
+            "pose_weight": draw(st.floats(min_value=0.0, max_value=1.0, exclude_min=True)),
         },
         "faults": faults,
         "clocks": clocks,
@@ -682,6 +683,7 @@ EVENT = ASYNC + "[[faults.events]]\n"
         ("[swarm]\nn = 3\n[agent]\ngain = -0.5\n", "agent.gain"),
         ("[swarm]\nn = 3\n[agent]\nttl = 0\n", "agent.ttl"),
         ("[swarm]\nn = 3\n[agent]\nkeep_count = 1\n", "agent.keep_count"),
+        ("[swarm]\nn = 3\n[agent]\npose_weight = 0\n", "agent.pose_weight"),
         ("[swarm]\nn = 3\n[agent]\nttl = 2.0\n", "agent.ttl"),
         ('[swarm]\nn = 3\n[agent]\nvariant = "Paper"\n', "agent.variant"),
         ('[swarm]\nn = 3\n[agent]\nextrapolate = "yes"\n', "agent.extrapolate"),

@@ -1,9 +1,10 @@
+import numpy as np
 import pytest
 
-from agents.controller import Variant
+from agents.controller import Controller, Variant
 from agents.law import LawParams
 from agents.neighbours import Heard, Memory, NeighbourTable
-from agents.state import Broadcast, Relay
+from agents.state import AgentState, Broadcast, Relay
 from agents.wire import heard, shared_from_wire, shared_to_wire
 from transport.codec import StateMsg
 
@@ -139,3 +140,32 @@ def test_messages_that_overtook_each_other_are_chosen_by_send_time():
     assert a == b
     assert a.shared.K == 3  # the latest sent at least T/2 before the sample (1.04)
     assert a.x == pytest.approx(1.07)  # the position of the newest
+
+
+def test_the_robust_robot_blends_a_noisy_pose_with_dead_reckoning():
+    law = LawParams(n=1, s1=1.0, s2=1.0, T=T, v0=0.2, vmax=2.0)
+    rng = np.random.default_rng(0)
+    errors = {}
+    for name, weight in (("paper", 1.0), ("robust", 0.3)):
+        robot = Controller(
+            AgentState.initial(0, 1, 0.0, 0.0), law, Variant(name, pose_weight=weight)
+        )
+        x, used = 0.0, []
+        for k in range(400):
+            t = k * T
+            result = robot.sample(t, x + rng.normal(0.0, 0.01), rng.normal(0.0, 0.01))
+            used.append(robot.position[0] - x)
+            x += result.vx * T  # the world holds the command for one period
+        errors[name] = float(np.std(used[50:]))
+    assert errors["paper"] == pytest.approx(0.01, rel=0.2)
+    assert errors["robust"] < 0.6 * errors["paper"]
+
+
+def test_without_noise_dead_reckoning_agrees_with_the_pose():
+    law = LawParams(n=1, s1=1.0, s2=1.0, T=T, v0=0.2, vmax=2.0)
+    robot = Controller(AgentState.initial(0, 1, 0.5, 0.0), law, Variant("robust", pose_weight=0.3))
+    x = y = 0.0
+    for k in range(50):
+        result = robot.sample(k * T, x, y)
+        assert robot.position == pytest.approx((x, y), abs=1e-12)
+        x, y = x + result.vx * T, y + result.vy * T

@@ -350,6 +350,7 @@ class Broker:
                     "dedup": variant.dedup,
                     "gain": variant.gain,
                     "keep_count": variant.keep_count,
+                    "pose_weight": variant.pose_weight,
                 },
                 # a robot restarted during the run joins at once, at its next sample
                 "wall0": self._wall0,

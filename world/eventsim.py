@@ -256,6 +256,7 @@ class EventSimulator:
         pt, px, py, pvx, pvy = robot.pose
         x, y = px + pvx * (t - pt), py + pvy * (t - pt)  # the fix carried to the sample
         result = robot.controller.sample(t, x, y)
+        x, y = robot.controller.position or (x, y)
         self._hold(i, t, result.vx, result.vy)
         self._advance_to(t)  # who is in range now
         self.shared[i] = result.state.shared
