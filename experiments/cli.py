@@ -68,6 +68,11 @@ def world(args: argparse.Namespace) -> int:
 
     listen = args.listen or ["tcp/127.0.0.1:7447"]
     run = args.run or config.name
+    signals = sorted({e.kind for e in config.faults.events if e.kind != "partition"})
+    if signals and not args.quiet:
+        # the launcher sends kills and pauses; a world on its own has no robot processes
+        print(f"zenform world: [[faults.events]] of kind {', '.join(signals)} need "
+              "`zenform launch`; this world applies partitions only", file=sys.stderr)  # fmt: skip
     summary = run_world(config, args.out, listen, run, quiet=args.quiet)
     if "error" in summary:
         print(f"zenform world: {summary['error']}", file=sys.stderr)
