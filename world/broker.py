@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import dataclasses
 import math
 import signal
 import time
@@ -343,15 +344,7 @@ class Broker:
                 "speed": self.s.speed,
                 "phase": clock.phase,
                 "clock": {"rate": clock.rate, "jitter": clock.jitter, "key": clock.key},
-                "variant": {
-                    "name": variant.name,
-                    "ttl": variant.ttl,
-                    "extrapolate": variant.extrapolate,
-                    "dedup": variant.dedup,
-                    "gain": variant.gain,
-                    "keep_count": variant.keep_count,
-                    "pose_weight": variant.pose_weight,
-                },
+                "variant": dataclasses.asdict(variant),
                 # a robot restarted during the run joins at once, at its next sample
                 "wall0": self._wall0,
             }
