@@ -15,7 +15,7 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
 
     [params]              # s1, s2, r, T, v0, vmax (metres, seconds, m/s)
     [run]                 # mode, duration, stop_when_formed, speed, metric_period,
-                          # step_timeout, start_timeout
+                          # step_timeout, start_timeout, engine
     [agent]               # settle_steps, settle_tol, phi_tol, cross_tol,
                           # variant, ttl, extrapolate, dedup, gain, keep_count,
                           # pose_weight
@@ -70,12 +70,14 @@ OVERRIDE_FILE: Final = "--set"
 """The ``file`` of a :class:`ConfigError` caused by a ``--set`` override itself."""
 
 Mode = Literal["lockstep", "async"]
+Engine = Literal["fast", "reference"]
 Phase = Literal["aligned", "random"]
 Variant = Literal["paper", "robust"]
 DelayDist = Literal["uniform", "normal", "pareto"]
 EventKind = Literal["kill", "pause", "partition"]
 
 _MODES: Final[tuple[Mode, ...]] = ("lockstep", "async")
+_ENGINES: Final[tuple[Engine, ...]] = ("fast", "reference")
 _PHASES: Final[tuple[Phase, ...]] = ("aligned", "random")
 _VARIANTS: Final[tuple[Variant, ...]] = ("paper", "robust")
 _DELAY_DISTS: Final[tuple[DelayDist, ...]] = ("uniform", "normal", "pareto")
@@ -151,6 +153,10 @@ class RunConfig:
             naming the missing ids (> 0; default 10.0).
         start_timeout: Wall-clock seconds to wait for every process to come up
             (> 0; default 60.0).
+        engine: What runs ``zenform sim``: ``"fast"`` (compiled with numba, the same
+            run bit for bit) or ``"reference"`` (``agents.law.step``, the readable
+            specification); default ``"fast"``. ``zenform launch`` always runs the
+            reference law in every robot's process.
     """
 
     mode: Mode = "lockstep"
@@ -160,6 +166,7 @@ class RunConfig:
     metric_period: float = 1.0
     step_timeout: float = 10.0
     start_timeout: float = 60.0
+    engine: Engine = "fast"
 
 
 @dataclass(frozen=True)
@@ -610,6 +617,7 @@ def _run(t: _Table) -> RunConfig:
         metric_period=t.get_float("metric_period", d.metric_period, _GT0),
         step_timeout=t.get_float("step_timeout", d.step_timeout, _GT0),
         start_timeout=t.get_float("start_timeout", d.start_timeout, _GT0),
+        engine=t.choice("engine", d.engine, _ENGINES),
     )
 
 

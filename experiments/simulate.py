@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from agents.law import LawParams
-from agents.state import Broadcast
+from agents.state import STAGE_RECTANGLE, Broadcast
 from experiments import rundir
 from experiments.config import Config
 from experiments.errors import ConfigError
@@ -25,6 +25,7 @@ from experiments.progress import Progress
 from experiments.scenario import channel_of, clocks_of, outages_of, variant_of
 from world.errors import InitialConditionError
 from world.eventsim import EventSettings, EventSimulator
+from world.fastsim import FastSimulator
 from world.formation import FORMED_TOLERANCE, LatticeFit
 from world.initial import InitialConditions, draw_initial
 from world.runlog import LOG_NAME, LogWriter, pose_record
@@ -170,8 +171,10 @@ def _run_lockstep(
     log: LogWriter | None,
     progress: Progress | None,
 ) -> _Outcome:
-    """The paper's synchronous system, step by step."""
-    sim = Simulator(params, config.params.r, ic)
+    """The paper's synchronous system, step by step, on the engine the config names."""
+    fast = config.run.engine == "fast"
+    engine = FastSimulator if fast else Simulator
+    sim: Simulator | FastSimulator = engine(params, config.params.r, ic)
     metric_every = max(1, round(config.run.metric_period / params.T))
     tol_final = FINAL_TOLERANCE * min(params.s1, params.s2)
     tracker = RunTracker(params.s1, params.s2, log, stride)
@@ -181,20 +184,22 @@ def _run_lockstep(
         tracker.observe(snap.k, snap.t, snap.positions, shared, snap.links)
 
     def measure() -> LatticeFit:
-        return tracker.measure(sim.k, sim.t, sim.positions, [s.shared for s in sim.states])
+        return tracker.measure_K(sim.k, sim.t, sim.positions, sim.Ks())
 
     reason = "duration"
     try:
         while sim.k < steps:
-            sim.advance(observe)
+            if isinstance(sim, FastSimulator):
+                sim.advance(tracker)
+            else:
+                sim.advance(observe)
             if sim.k % metric_every == 0 or sim.k == steps:
                 fit = measure()
+                stages = sim.stages()
                 if progress is not None:
-                    progress.update(
-                        _status(sim.t, fit, [s.shared for s in sim.states], tracker.formed)
-                    )
-                if config.run.stop_when_formed and tracker.finished(
-                    sim.t, tol_final, [s.shared for s in sim.states]
+                    progress.update(_status(sim.t, fit, stages, tracker.formed))
+                if config.run.stop_when_formed and tracker.finished_stages(
+                    sim.t, tol_final, all(s == STAGE_RECTANGLE for s in stages)
                 ):
                     reason = "formed"
                     break
@@ -206,12 +211,9 @@ def _run_lockstep(
     if fit is None or tracker.measured_at != sim.k:
         fit = measure()
     if progress is not None:
-        progress.update(
-            _status(sim.t, fit, [s.shared for s in sim.states], tracker.formed), force=True
-        )
+        progress.update(_status(sim.t, fit, sim.stages(), tracker.formed), force=True)
         progress.close()
-    shared = [s.shared for s in sim.states]
-    return sim.k, sim.t, sim.positions, shared, tracker, reason
+    return sim.k, sim.t, sim.positions, sim.shared(), tracker, reason
 
 
 def _run_events(
@@ -240,15 +242,14 @@ def _run_events(
 
     def show(t: float, fit: LatticeFit, shared: list[Broadcast], formed: bool) -> None:
         if progress is not None:
-            progress.update(_status(t, fit, shared, formed))
+            progress.update(_status(t, fit, [s.stage for s in shared], formed))
 
     result = simulator.run(show)
     if progress is not None:
         fit = result.tracker.fit
         if fit is not None:
-            progress.update(
-                _status(result.t, fit, result.shared, result.tracker.formed), force=True
-            )
+            stages = [s.stage for s in result.shared]
+            progress.update(_status(result.t, fit, stages, result.tracker.formed), force=True)
         progress.close()
     return result.steps, result.t, result.positions, result.shared, result.tracker, result.reason
 
@@ -259,10 +260,10 @@ def params_dict(config: Config) -> dict[str, float]:
     return {"s1": p.s1, "s2": p.s2, "r": p.r, "T": p.T, "v0": p.v0, "vmax": p.vmax}
 
 
-def _status(t: float, fit: LatticeFit, shared: list[Broadcast], formed: bool) -> str:
-    stages = collections.Counter(s.stage for s in shared)
+def _status(t: float, fit: LatticeFit, stages: list[int], formed: bool) -> str:
+    count = collections.Counter(stages)
     return (
-        f"t = {t:8.1f} s  stage 1: {stages.get(1, 0):3d}  stage 2: {stages.get(2, 0):3d}"
+        f"t = {t:8.1f} s  stage 1: {count.get(1, 0):3d}  stage 2: {count.get(2, 0):3d}"
         f"  error {fit.error:9.4f} m  {'formed' if formed else ''}"
     )
 
@@ -289,6 +290,7 @@ def summarise(
         "mode": mode,
         "timing": config.run.mode,
         "variant": config.agent.variant,
+        "engine": config.run.engine if mode == "sim" else "reference",
         "seed": config.seed,
         "K": consensus_K(shared),
         "formed": tracker.formed,

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents.law import LawParams, step
-from agents.state import AgentState, NeighbourMsg
+from agents.state import AgentState, Broadcast, NeighbourMsg
 from world.initial import InitialConditions
 from world.kinematics import integrate
 from world.spatial import Neighbourhoods, neighbourhoods
@@ -59,6 +59,18 @@ class Simulator:
     def t(self) -> float:
         """Simulated time of the current step, s."""
         return self.k * self.params.T
+
+    def Ks(self) -> list[int]:
+        """Every robot's K."""
+        return [s.shared.K for s in self.states]
+
+    def stages(self) -> list[int]:
+        """Every robot's stage."""
+        return [s.shared.stage for s in self.states]
+
+    def shared(self) -> list[Broadcast]:
+        """Every robot's variables."""
+        return [s.shared for s in self.states]
 
     def advance(self, observe: Callable[[SwarmSnapshot], None] | None = None) -> Neighbourhoods:
         """Run step k -> k + 1; `observe` sees the swarm at step k before it moves."""

@@ -7,7 +7,9 @@ Used alike by the in-process simulator and by the world broker, so that `sim` an
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -23,8 +25,13 @@ FORMED_HOLD = 10.0  # s of simulated time
 
 def consensus_K(shared: list[Broadcast]) -> int | None:
     """K̄ if every robot holds the same K, else None."""
-    first = shared[0].K
-    return first if all(s.K == first for s in shared) else None
+    return agreed_K([s.K for s in shared])
+
+
+def agreed_K(Ks: Sequence[int]) -> int | None:
+    """K̄ if every robot holds the same K (Ks: each robot's K), else None."""
+    first = Ks[0]
+    return first if all(k == first for k in Ks) else None
 
 
 @dataclass
@@ -64,13 +71,32 @@ class RunTracker:
         links: Neighbourhoods | None = None,
     ) -> None:
         """Record sample k: ground truth and every robot's variables (and a sync round)."""
-        if self.stage_two_at is None and any(s.stage == STAGE_RECTANGLE for s in shared):
+        self.observe_swarm(
+            k,
+            t,
+            positions,
+            any(s.stage == STAGE_RECTANGLE for s in shared),
+            lambda: agents_record(k, t, shared),
+            links,
+        )
+
+    def observe_swarm(
+        self,
+        k: int,
+        t: float,
+        positions: np.ndarray,
+        stage_two: bool,
+        agents: Callable[[], dict[str, Any]],
+        links: Neighbourhoods | None = None,
+    ) -> None:
+        """`observe` for any engine: whether a robot is in stage two, the `agents` record."""
+        if self.stage_two_at is None and stage_two:
             self.stage_two_at = t
         if k % self.stride == 0:
             self.trajectory.append(positions.copy())
         if self.log is not None:
             self.log.write(pose_record(k, t, positions))
-            self.log.write(agents_record(k, t, shared))
+            self.log.write(agents())
         if links is not None:
             self.round(k, t, links)
 
@@ -89,13 +115,13 @@ class RunTracker:
         self, k: int, t: float, positions: np.ndarray, shared: list[Broadcast]
     ) -> LatticeFit:
         """Evaluate Definition 2.1 now, and log it."""
-        agreed = consensus_K(shared)
-        K = (
-            agreed
-            if agreed is not None
-            else collections.Counter(s.K for s in shared).most_common(1)[0][0]
-        )
-        fit = fit_lattice(positions, self.s1, self.s2, min(K, len(shared)))
+        return self.measure_K(k, t, positions, [s.K for s in shared])
+
+    def measure_K(self, k: int, t: float, positions: np.ndarray, Ks: Sequence[int]) -> LatticeFit:
+        """`measure` for any engine, from each robot's K."""
+        agreed = agreed_K(Ks)
+        K = agreed if agreed is not None else collections.Counter(Ks).most_common(1)[0][0]
+        fit = fit_lattice(positions, self.s1, self.s2, min(K, len(Ks)))
         self.fit = fit
         self.measured_at = k
         self.centroids = [*self.centroids[-1:], (t, positions.mean(axis=0))]
@@ -118,9 +144,15 @@ class RunTracker:
         Formed, every robot in stage two, and either within `final_tolerance` (m) or
         formed for `FORMED_HOLD` s.
         """
+        return self.finished_stages(
+            t, final_tolerance, all(b.stage == STAGE_RECTANGLE for b in shared)
+        )
+
+    def finished_stages(self, t: float, final_tolerance: float, all_stage_two: bool) -> bool:
+        """`finished` for any engine, told whether every robot is in stage two."""
         if not self.formed or self.fit is None or self.formed_since is None:
             return False
-        if not all(b.stage == STAGE_RECTANGLE for b in shared):
+        if not all_stage_two:
             return False
         return self.fit.error <= final_tolerance or t - self.formed_since >= FORMED_HOLD
 

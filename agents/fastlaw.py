@@ -1,0 +1,419 @@
+"""The control law compiled: `agents.law.step` for arrays, bit for bit, with numba.
+
+`agents.law.step` is the specification; `law_step` here mirrors it line by line (the
+same sums in the same order, the same operations) on a robot's shared variables laid
+out as one float64 row, so that the fast engines step thousands of robots without a
+Python object per robot. Integers and booleans are stored as floats (exact below
+2**53). Like the law, it is pure: no I/O, no clock, no random draws.
+
+`py_hypot` is CPython's `math.hypot` (its `vector_norm`: exact squares, compensated
+sums and one correction step), which the reference uses to clip speeds; C's hypot,
+what numba would call otherwise, differs from it in the last bit now and then.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from agents.law import LawParams
+from agents.state import STAGE_LINE, STAGE_RECTANGLE, Broadcast, Relay
+
+# Columns of a shared-state row (Broadcast); W1H/W2H hold the relay's hops, or NO_RELAY.
+K, PSI, PHI, XI, N, STAGE, CALM, ANCHOR, DESC, ARRIVAL, W1H, W1Q, W1C, W2H, W2Q, W2C = range(16)
+NS = 16
+NO_RELAY = -1.0
+
+# Entries of the parameter vector read by the kernel.
+P_N, P_S1, P_S2, P_T, P_V0, P_VMAX, P_SETTLE_STEPS, P_SETTLE_TOL = range(8)
+P_PHI_TOL, P_CROSS_TOL, P_GAIN, P_KEEP_COUNT, P_LANDED_TOL = range(8, 13)
+NP = 13
+
+_LINE = float(STAGE_LINE)
+_RECT = float(STAGE_RECTANGLE)
+_SPLIT = 134217729.0  # 2**27 + 1, Veltkamp's constant: splits a double into halves
+_DBL_MIN = 2.2250738585072014e-308
+
+
+def params_vector(p: LawParams) -> np.ndarray:
+    """The law's parameters as the float64 vector `law_step` reads."""
+    v = np.zeros(NP)
+    v[P_N], v[P_S1], v[P_S2], v[P_T], v[P_V0], v[P_VMAX] = p.n, p.s1, p.s2, p.T, p.v0, p.vmax
+    v[P_SETTLE_STEPS], v[P_SETTLE_TOL], v[P_PHI_TOL] = p.settle_steps, p.settle_tol, p.phi_tol
+    v[P_CROSS_TOL], v[P_GAIN], v[P_KEEP_COUNT] = p.cross_tol, p.gain, float(p.keep_count)
+    v[P_LANDED_TOL] = p.landed_tol
+    return v
+
+
+def pack(b: Broadcast, out: np.ndarray) -> None:
+    """Write `b` into the row `out` (NS floats)."""
+    out[K], out[PSI], out[PHI], out[XI], out[N] = b.K, b.psi, b.phi, b.xi, b.N
+    out[STAGE], out[CALM], out[ANCHOR], out[DESC] = b.stage, b.calm, b.anchor, b.descending
+    out[ARRIVAL] = b.arrival
+    for relay, h, q, c in ((b.w1, W1H, W1Q, W1C), (b.w2, W2H, W2Q, W2C)):
+        if relay is None:
+            out[h], out[q], out[c] = NO_RELAY, 0.0, 0.0
+        else:
+            out[h], out[q], out[c] = relay.hops, relay.dq, relay.dc
+
+
+def pack_all(shared: list[Broadcast]) -> np.ndarray:
+    """Every robot's variables as an (n, NS) array."""
+    rows = np.zeros((len(shared), NS))
+    for i, b in enumerate(shared):
+        pack(b, rows[i])
+    return rows
+
+
+def _relay(hops: float, dq: float, dc: float) -> Relay | None:
+    return None if hops < 0 else Relay(dq, dc, int(hops))
+
+
+def unpack(row: np.ndarray) -> Broadcast:
+    """The Broadcast a row holds (the exact inverse of `pack`)."""
+    v = row.tolist()
+    return Broadcast(
+        K=int(v[K]),
+        psi=v[PSI],
+        phi=v[PHI],
+        xi=int(v[XI]),
+        N=int(v[N]),
+        stage=int(v[STAGE]),
+        calm=bool(v[CALM]),
+        anchor=bool(v[ANCHOR]),
+        descending=bool(v[DESC]),
+        arrival=int(v[ARRIVAL]),
+        w1=_relay(v[W1H], v[W1Q], v[W1C]),
+        w2=_relay(v[W2H], v[W2Q], v[W2C]),
+    )
+
+
+def unpack_all(rows: np.ndarray) -> list[Broadcast]:
+    """Every row as a Broadcast."""
+    return [unpack(row) for row in rows]
+
+
+@njit(cache=True, inline="always")
+def _two_product(x: float, y: float) -> tuple[float, float]:
+    """The product x * y as an exact sum hi + lo (Dekker's, with Veltkamp's split)."""
+    hi = x * y
+    t = _SPLIT * x
+    xh = t - (t - x)
+    xl = x - xh
+    t = _SPLIT * y
+    yh = t - (t - y)
+    yl = y - yh
+    lo = ((xh * yh - hi) + xh * yl + xl * yh) + xl * yl
+    return hi, lo
+
+
+@njit(cache=True)
+def py_hypot(x: float, y: float) -> float:
+    """CPython 3.11's math.hypot(x, y) for finite x, y, bit for bit.
+
+    Subnormal inputs (below 2.2e-308) may differ from it in the last place.
+    """
+    a, b = abs(x), abs(y)
+    big = a if a > b else b
+    if math.isinf(big) or big == 0.0:
+        return big
+    _, max_e = math.frexp(big)
+    if max_e < -1023:  # ldexp(1, -max_e) would overflow: CPython rescales by DBL_MIN
+        return _DBL_MIN * py_hypot(a / _DBL_MIN, b / _DBL_MIN)
+    scale = math.ldexp(1.0, -max_e)
+    csum, frac1, frac2 = 1.0, 0.0, 0.0
+    for v in (a, b):
+        v = v * scale
+        hi, lo = _two_product(v, v)
+        s = csum + hi
+        frac2 += (csum - s) + hi
+        csum = s
+        frac1 += lo
+    h = math.sqrt(csum - 1.0 + (frac1 + frac2))
+    hi, lo = _two_product(-h, h)
+    s = csum + hi
+    frac2 += (csum - s) + hi
+    csum = s
+    frac1 += lo
+    v = csum - 1.0 + (frac1 + frac2)
+    h += v / (2.0 * h)
+    return h / scale
+
+
+@njit(cache=True, inline="always")
+def _line_target(q: float, has_a: bool, qa: float, has_b: bool, qb: float, s1: float) -> float:
+    """(12)-(14), as agents.law.line_target."""
+    if has_a and has_b:
+        return (qa + qb) / 2
+    if has_a:
+        return (qa + q + s1) / 2
+    if has_b:
+        return (qb + q - s1) / 2
+    return q
+
+
+@njit(cache=True, inline="always")
+def _nearest(
+    q_i: float, direction: float, row: float, skip: int, sin_phi: float, cos_phi: float,
+    nb_x: np.ndarray, nb_y: np.ndarray, nb_sh: np.ndarray, m: int,
+) -> tuple[int, float]:  # fmt: skip
+    """agents.law._nearest over the same-row neighbours but `skip`: (index or -1, q)."""
+    best, best_q = -1, 0.0
+    for j in range(m):
+        if j == skip or nb_sh[j, XI] != row:
+            continue
+        qj = sin_phi * nb_x[j] - cos_phi * nb_y[j]
+        gap = direction * (qj - q_i)
+        if gap > 0 and (best < 0 or gap < direction * (best_q - q_i)):
+            best, best_q = j, qj
+    return best, best_q
+
+
+@njit(cache=True, inline="always")
+def _side(
+    is_side: bool, col: int, q_i: float, F: float, sin_phi: float, cos_phi: float,
+    nb_id: np.ndarray, nb_x: np.ndarray, nb_y: np.ndarray, nb_sh: np.ndarray, m: int, n: int,
+    out: np.ndarray,
+) -> tuple[bool, float, float]:  # fmt: skip
+    """agents.law._side_relay: writes the relay into out[col:col+3], returns the position."""
+    if is_side:
+        out[col], out[col + 1], out[col + 2] = 0.0, 0.0, 0.0
+        return True, q_i, F
+    best, best_hops = -1, 0.0
+    for j in range(m):
+        hops = nb_sh[j, col]
+        if hops >= 0 and (
+            best < 0 or hops < best_hops or (hops == best_hops and nb_id[j] < nb_id[best])
+        ):
+            best, best_hops = j, hops
+    if best < 0 or best_hops + 1 > n:
+        out[col], out[col + 1], out[col + 2] = NO_RELAY, 0.0, 0.0
+        return False, 0.0, 0.0
+    x, y = nb_x[best], nb_y[best]
+    wq = (sin_phi * x - cos_phi * y) + nb_sh[best, col + 1]
+    wc = (cos_phi * x + sin_phi * y) + nb_sh[best, col + 2]
+    out[col], out[col + 1], out[col + 2] = best_hops + 1, wq - q_i, wc - F
+    return True, wq, wc
+
+
+@njit(cache=True)
+def law_step(
+    my_id: int, me: np.ndarray, calm_steps: int, x: float, y: float, nb_id: np.ndarray,
+    nb_x: np.ndarray, nb_y: np.ndarray, nb_sh: np.ndarray, m: int, P: np.ndarray,
+    out: np.ndarray,
+) -> tuple[float, float, int]:  # fmt: skip
+    """One step of the law for one robot: agents.law.step on rows, bit for bit.
+
+    Args:
+        my_id: the robot's id.
+        me: its shared row at step k (not written).
+        calm_steps: its private calm counter.
+        x: its sensed position, m.
+        y: its sensed position, m.
+        nb_id: the neighbours' ids, ascending (first m valid).
+        nb_x: their positions, m.
+        nb_y: their positions, m.
+        nb_sh: their shared rows, (>= m, NS).
+        m: how many neighbours.
+        P: `params_vector` of the law.
+        out: receives the robot's shared row for step k + 1 (must not be `me`).
+
+    Returns:
+        The velocity command (vx, vy), m/s, clipped to vmax, and the next calm counter.
+    """
+    n = int(P[P_N])
+    s1, T = P[P_S1], P[P_T]
+    for c in range(NS):
+        out[c] = me[c]
+    sin_phi, cos_phi = math.sin(me[PHI]), math.cos(me[PHI])
+    q_i = sin_phi * x - cos_phi * y
+    F = cos_phi * x + sin_phi * y
+    row = me[XI]
+
+    # (4)-(6)
+    k_sum, psi_sum = 0, 0.0
+    for j in range(m):
+        k_sum += int(nb_sh[j, K])
+        psi_sum += nb_sh[j, PSI]
+    everyone = 1 + m
+    out[K] = (int(me[K]) + k_sum) // everyone
+    out[PSI] = (me[PSI] + psi_sum) / everyone
+
+    # (7)-(11) over same-row neighbours
+    phi_sum, n_same, c_sum, n_on = 0.0, 0, 0.0, 0
+    alpha, alpha_q, beta, beta_q = -1, 0.0, -1, 0.0
+    for j in range(m):
+        if nb_sh[j, XI] != row:
+            continue
+        n_same += 1
+        phi_sum += nb_sh[j, PHI]
+        qj = sin_phi * nb_x[j] - cos_phi * nb_y[j]
+        if nb_sh[j, DESC] == 0.0:
+            c_sum += cos_phi * nb_x[j] + sin_phi * nb_y[j]
+            n_on += 1
+        if qj < q_i and (alpha < 0 or qj > alpha_q):
+            alpha, alpha_q = j, qj
+        elif qj > q_i and (beta < 0 or qj < beta_q):
+            beta, beta_q = j, qj
+    out[PHI] = (me[PHI] + phi_sum) / (1 + n_same)
+    M = (F + c_sum) / (1 + n_on)
+    Q = _line_target(q_i, alpha >= 0, alpha_q, beta >= 0, beta_q, s1)
+
+    my_N = me[N]
+    has_w1, w1q, _ = _side(
+        my_N == 1 and row == 1, W1H, q_i, F, sin_phi, cos_phi, nb_id, nb_x, nb_y, nb_sh, m, n, out
+    )
+    has_w2, w2q, w2c = _side(
+        my_N == me[K] and my_N > 0 and row == 1, W2H, q_i, F, sin_phi, cos_phi,
+        nb_id, nb_x, nb_y, nb_sh, m, n, out,
+    )  # fmt: skip
+
+    if me[STAGE] == _RECT and row >= 2:
+        Q_hat, M_hat = _lower_row(
+            my_id, me, q_i, F, M, sin_phi, cos_phi, nb_id, nb_x, nb_y, nb_sh, m,
+            has_w1, w1q, has_w2, w2q, w2c, P, out,
+        )  # fmt: skip
+        calm_next = calm_steps
+    else:
+        Q_hat, M_hat = Q, M
+        tol = P[P_SETTLE_TOL]
+        calm = abs(Q - q_i) < tol and abs(M - F) < tol
+        out[CALM] = 1.0 if calm else 0.0
+        calm_next = calm_steps
+        if me[STAGE] == _LINE:
+            calm_next = _count_and_start(
+                me, calm_steps, calm, alpha, beta, nb_sh, m, n, P, out
+            )
+
+    gain = P[P_GAIN]
+    v_bar = gain * (Q_hat - q_i) / T
+    v_hat = gain * (M_hat - F) / T
+    v0, psi = P[P_V0], me[PSI]
+    vx = v_bar * sin_phi + v_hat * cos_phi + v0 * math.cos(psi)
+    vy = -v_bar * cos_phi + v_hat * sin_phi + v0 * math.sin(psi)
+    vmax = P[P_VMAX]
+    speed = py_hypot(vx, vy)
+    if speed > vmax:
+        vx, vy = vx * vmax / speed, vy * vmax / speed
+    return vx, vy, calm_next
+
+
+@njit(cache=True)
+def _count_and_start(
+    me: np.ndarray, calm_steps: int, calm: bool, alpha: int, beta: int, nb_sh: np.ndarray,
+    m: int, n: int, P: np.ndarray, out: np.ndarray,
+) -> int:  # fmt: skip
+    """agents.law._count_and_start: the line detector, the count, the start of stage two."""
+    quiet = True
+    for j in range(m):
+        if nb_sh[j, XI] != me[XI] or nb_sh[j, STAGE] != _LINE:
+            continue
+        if not (
+            nb_sh[j, CALM] != 0.0
+            and nb_sh[j, K] == me[K]
+            and abs(nb_sh[j, PHI] - me[PHI]) < P[P_PHI_TOL]
+        ):
+            quiet = False
+            break
+    calm_next = calm_steps + 1 if calm and quiet else 0
+    my_N = me[N] if P[P_KEEP_COUNT] != 0.0 else 0.0
+    if calm_next >= P[P_SETTLE_STEPS]:
+        if alpha < 0:
+            my_N = 1.0
+        elif nb_sh[alpha, N] > 0:
+            my_N = nb_sh[alpha, N] + 1
+    starts = my_N == n and beta < 0
+    joins = False
+    if me[N] > 0:
+        for j in range(m):
+            if nb_sh[j, STAGE] == _RECT:
+                joins = True
+                break
+    if joins:
+        my_N = me[N]
+    out[N] = my_N
+    if my_N > 0 and (starts or joins):
+        lower = my_N > me[K]
+        out[STAGE] = _RECT
+        out[XI] = 2.0 if lower else 1.0
+        leads = lower and my_N == n
+        out[ANCHOR] = 1.0 if leads else 0.0
+        out[ARRIVAL] = 1.0 if leads else 0.0
+    return calm_next
+
+
+@njit(cache=True)
+def _lower_row(
+    my_id: int, me: np.ndarray, q_i: float, F: float, M: float, sin_phi: float,
+    cos_phi: float, nb_id: np.ndarray, nb_x: np.ndarray, nb_y: np.ndarray, nb_sh: np.ndarray,
+    m: int, has_w1: bool, w1q: float, has_w2: bool, w2q: float, w2c: float, P: np.ndarray,
+    out: np.ndarray,
+) -> tuple[float, float]:  # fmt: skip
+    """agents.law._lower_row: Q̂ and M̂ of a robot in row xi >= 2, and its row change."""
+    row = me[XI]
+    s2 = P[P_S2]
+    even = row % 2 == 0
+    down = -1.0 if even else 1.0
+    has_up, up_q = (has_w2, w2q) if even else (has_w1, w1q)
+    has_down, down_q = (has_w1, w1q) if even else (has_w2, w2q)
+    newest, newest_arrival, newest_q = -1, 0.0, 0.0
+    for j in range(m):
+        if nb_sh[j, XI] != row or nb_sh[j, ANCHOR] == 0.0:
+            continue
+        a = nb_sh[j, ARRIVAL]
+        if newest < 0 or a > newest_arrival or (a == newest_arrival and nb_id[j] > nb_id[newest]):
+            newest, newest_arrival = j, a
+            newest_q = sin_phi * nb_x[j] - cos_phi * nb_y[j]
+
+    if me[ANCHOR] != 0.0 and (
+        newest < 0
+        or newest_arrival < me[ARRIVAL]
+        or (newest_arrival == me[ARRIVAL] and nb_id[newest] < my_id)
+    ):
+        ahead, ahead_q = _nearest(q_i, down, row, -1, sin_phi, cos_phi, nb_x, nb_y, nb_sh, m)
+        if not has_up:
+            Q_hat = q_i
+        elif ahead >= 0 and down * (ahead_q - up_q) < 0:
+            Q_hat = (q_i + ahead_q) / 2
+        else:
+            Q_hat = (q_i + up_q) / 2
+        gamma, gamma_dq, gamma_c = -1, 0.0, 0.0
+        for j in range(m):
+            if nb_sh[j, XI] != row - 1:
+                continue
+            dq = abs((sin_phi * nb_x[j] - cos_phi * nb_y[j]) - q_i)
+            c = cos_phi * nb_x[j] + sin_phi * nb_y[j]
+            if gamma < 0 or dq < gamma_dq or (dq == gamma_dq and c < gamma_c):
+                gamma, gamma_dq, gamma_c = j, dq, c
+        if gamma >= 0:
+            M_hat = (gamma_c + F - s2) / 2
+        elif row == 2 and has_w2:
+            M_hat = (w2c + F - s2) / 2
+        else:
+            M_hat = M
+        landed = abs(M_hat - F) <= P[P_LANDED_TOL] / 2
+        out[DESC] = 1.0 if (me[DESC] != 0.0 and not landed) else 0.0
+        return Q_hat, M_hat
+
+    ahead, ahead_q = _nearest(q_i, down, row, newest, sin_phi, cos_phi, nb_x, nb_y, nb_sh, m)
+    behind, q_behind = _nearest(q_i, -down, row, newest, sin_phi, cos_phi, nb_x, nb_y, nb_sh, m)
+    has_behind = behind >= 0
+    if not has_behind and newest >= 0:
+        has_behind, q_behind = True, newest_q
+        if has_up and down * (newest_q - up_q) > 0:
+            q_behind = up_q
+    if even:
+        Q = _line_target(q_i, ahead >= 0, ahead_q, has_behind, q_behind, P[P_S1])
+    else:
+        Q = _line_target(q_i, has_behind, q_behind, ahead >= 0, ahead_q, P[P_S1])
+    if has_down and down * (Q - down_q) > P[P_CROSS_TOL]:
+        below = 0.0
+        for j in range(m):
+            if nb_sh[j, XI] == row + 1 and nb_sh[j, ARRIVAL] > below:
+                below = nb_sh[j, ARRIVAL]
+        out[XI], out[ANCHOR], out[DESC], out[ARRIVAL] = row + 1, 1.0, 1.0, 1 + below
+        return q_i, F - s2
+    out[ANCHOR], out[DESC] = 0.0, 0.0
+    return Q, M

@@ -1,0 +1,185 @@
+"""The fast lockstep engine against the reference: the same law, the same runs, bit for bit."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents import fastlaw
+from agents.law import LawParams, step
+from agents.state import AgentState, Broadcast, NeighbourMsg, Relay
+from experiments.config import load_config
+from experiments.simulate import run_sim
+from world.fastsim import graph_connected, integrate, neighbour_lists
+from world.kinematics import integrate as reference_integrate
+from world.spatial import neighbourhoods
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "experiments" / "configs"
+
+
+def test_py_hypot_is_cpythons_math_hypot_bit_for_bit() -> None:
+    # normal numbers only: on subnormal ones (speeds below 1e-307 m/s) CPython 3.11 rounds
+    # differently in the last place, which no run can meet
+    rng = np.random.default_rng(11)
+    values = np.concatenate(
+        [rng.normal(size=(20_000, 2)) * scale for scale in (1e-290, 1e-8, 1.0, 2.0, 1e8, 1e300)]
+    )
+    values = np.concatenate([values, [[3.0, 4.0], [0.0, -0.0], [0.0, 1e-300], [-2.0, 2.0]]])
+    differ = [(x, y) for x, y in values.tolist() if fastlaw.py_hypot(x, y) != math.hypot(x, y)]
+    assert differ == []
+
+
+def _points(rng: np.random.Generator, trial: int) -> tuple[np.ndarray, float]:
+    n = int(rng.integers(2, 300))
+    if trial % 3 == 0:  # a lattice: many pairs exactly r apart, the k-d tree's edge cases
+        k = int(rng.integers(1, 20))
+        grid = np.array([[i % k, i // k] for i in range(n)], dtype=float)
+        return grid * rng.choice([0.5, 1.0, 1.5]) + rng.uniform(-50, 50, size=2), 3.0
+    if trial % 3 == 1:  # spread thin: coarser cells
+        return rng.uniform(0, 40 * math.sqrt(n), size=(n, 2)), float(rng.uniform(1, 5))
+    return rng.uniform(0, math.sqrt(n / 0.4), size=(n, 2)), float(rng.uniform(1, 5))
+
+
+def test_neighbour_lists_are_the_k_d_trees_pairs() -> None:
+    rng = np.random.default_rng(3)
+    for trial in range(200):
+        pts, r = _points(rng, trial)
+        start, senders = neighbour_lists(pts, r)
+        ref = neighbourhoods(pts, r)
+        assert np.array_equal(start, ref.start), trial
+        assert np.array_equal(senders, ref.senders), trial
+        assert graph_connected(start, senders) == ref.connected(), trial
+
+
+def test_integrate_is_the_worlds_bit_for_bit() -> None:
+    rng = np.random.default_rng(5)
+    pos = rng.uniform(-10, 10, size=(5000, 2))
+    vel = rng.normal(size=(5000, 2)) * 2.0
+    vel[::7] *= 0.01
+    assert np.array_equal(integrate(pos, vel, 0.1, 2.0), reference_integrate(pos, vel, 0.1, 2.0))
+
+
+def _relay(rng: np.random.Generator, n: int) -> Relay | None:
+    if rng.random() < 0.3:
+        return None
+    return Relay(float(rng.normal()), float(rng.normal()), int(rng.integers(0, n + 2)))
+
+
+def _broadcast(rng: np.random.Generator, n: int, like: Broadcast | None) -> Broadcast:
+    """A random set of variables; near `like` often, so that every branch is taken."""
+    stage = int(rng.integers(1, 3))
+    xi = int(rng.integers(1, 5)) if stage == 2 else 1
+    if like is not None and rng.random() < 0.6:
+        xi = like.xi
+    K = int(rng.integers(1, n + 1)) if like is None or rng.random() < 0.3 else like.K
+    phi = float(rng.uniform(0, math.pi)) if like is None or rng.random() < 0.3 else like.phi
+    return Broadcast(
+        K=K,
+        psi=float(rng.uniform(0, math.pi)),
+        phi=phi + (float(rng.normal()) * 1e-5 if rng.random() < 0.3 else 0.0),
+        xi=xi,
+        N=int(rng.integers(0, n + 1)) if rng.random() < 0.7 else 0,
+        stage=stage,
+        calm=bool(rng.random() < 0.6),
+        anchor=bool(rng.random() < 0.4),
+        descending=bool(rng.random() < 0.3),
+        arrival=int(rng.integers(0, 4)),
+        w1=_relay(rng, n),
+        w2=_relay(rng, n),
+    )
+
+
+def test_law_step_is_agents_law_step_bit_for_bit() -> None:
+    rng = np.random.default_rng(17)
+    out = np.zeros(fastlaw.NS)
+    me_row = np.zeros(fastlaw.NS)
+    branches: set[tuple[int, int, bool]] = set()
+    for _ in range(20_000):
+        n = int(rng.integers(2, 30))
+        p = LawParams(
+            n=n, s1=float(rng.choice([1.0, 1.3])), s2=float(rng.choice([1.0, 0.7])), T=0.1,
+            v0=0.2, vmax=float(rng.choice([2.0, 0.05])), settle_steps=int(rng.integers(1, 4)),
+            settle_tol=float(rng.choice([0.002, 5.0])), phi_tol=1e-4,
+            cross_tol=0.1, gain=float(rng.choice([1.0, 0.8])), keep_count=bool(rng.random() < 0.5),
+        )  # fmt: skip
+        me = _broadcast(rng, n, None)
+        state = AgentState(int(rng.integers(0, n)), me, int(rng.integers(0, 4)))
+        x, y = (float(v) for v in rng.uniform(-3, 3, size=2))
+        ids = rng.choice(np.delete(np.arange(n + 5), state.id), size=int(rng.integers(0, min(12, n + 4))),
+                         replace=False)  # fmt: skip
+        nbs = [
+            NeighbourMsg(int(j), *(float(v) for v in rng.uniform(-3, 3, size=2)),
+                         _broadcast(rng, n, me))
+            for j in ids
+        ]  # fmt: skip
+        ref = step(state, x, y, nbs, p)
+        nbs.sort(key=lambda m: m.id)
+        m = len(nbs)
+        nb_sh = np.zeros((max(m, 1), fastlaw.NS))
+        for a, msg in enumerate(nbs):
+            fastlaw.pack(msg.shared, nb_sh[a])
+        fastlaw.pack(me, me_row)
+        vx, vy, calm = fastlaw.law_step(
+            state.id, me_row, state.calm_steps, x, y,
+            np.array([msg.id for msg in nbs] or [0], dtype=np.int64),
+            np.array([msg.x for msg in nbs] or [0.0]), np.array([msg.y for msg in nbs] or [0.0]),
+            nb_sh, m, fastlaw.params_vector(p), out,
+        )  # fmt: skip
+        assert (vx, vy, calm) == (ref.vx, ref.vy, ref.state.calm_steps)
+        assert fastlaw.unpack(out) == ref.state.shared
+        branches.add((me.stage, min(me.xi, 2), me.anchor))
+    assert len(branches) == 6  # stage one, stage two in row 1, anchors and members below
+
+
+def _compare(
+    config_path: Path, overrides: list[str], tmp_path: Path | None = None
+) -> tuple[float, bool]:
+    """Run both engines; check the summaries (and logs) agree; the position gap, formed."""
+    runs = []
+    for engine in ("reference", "fast"):
+        config = load_config(config_path, [*overrides, f'run.engine="{engine}"'])
+        out = None if tmp_path is None else tmp_path / engine
+        runs.append((run_sim(config, out), out))
+    (ref, ref_out), (fast, fast_out) = runs
+    assert fast["engine"] == "fast" and ref["engine"] == "reference"
+    for key in ("ids", "rows", "robot_rows", "K", "stage_two_at", "formed", "time_to_form",
+                "steps", "stop_reason", "connected", "disconnected_at", "messages"):  # fmt: skip
+        assert fast[key] == ref[key], key
+    gap = float(np.abs(np.array(fast["final_positions"]) - np.array(ref["final_positions"])).max())
+    assert gap <= 1e-9
+    if ref_out is not None and fast_out is not None:
+        assert (ref_out / "log.msgpack").read_bytes() == (fast_out / "log.msgpack").read_bytes()
+    return gap, bool(ref["formed"])
+
+
+@pytest.mark.parametrize("name", ["paper_fig2", "paper_fig3"])
+def test_paper_figures_are_the_same_runs_and_the_same_logs(name: str, tmp_path: Path) -> None:
+    assert _compare(CONFIGS / f"{name}.toml", [], tmp_path) == (0.0, True)
+
+
+def test_fifty_random_cases_are_the_same_runs() -> None:
+    rng = np.random.default_rng(2026)
+    gaps, formed = [], 0
+    for case in range(50):
+        n = int(np.exp(rng.uniform(np.log(2), np.log(200))))
+        side = math.sqrt(n / float(rng.uniform(0.3, 0.6)))
+        lo = int(rng.integers(1, n + 1))
+        overrides = [
+            f"seed={case}",
+            f"swarm.n={n}",
+            f"swarm.area=[{side:.3f}, {side:.3f}]",
+            f"swarm.K0=[{lo}, {int(rng.integers(lo, n + 1))}]",
+            f"params.s2={float(rng.choice([1.0, 1.5])):.1f}",
+            f'agent.variant="{"robust" if case % 2 else "paper"}"',
+            f"agent.gain={1.0 if case % 4 < 2 else 0.8}",
+            f"run.duration={60.0 if n <= 30 else 15.0}",
+        ]
+        gap, was_formed = _compare(CONFIGS / "paper_fig2.toml", overrides)
+        gaps.append(gap)
+        formed += was_formed
+    assert max(gaps) == 0.0  # bit for bit, not only within 1e-9
+    assert formed >= 10  # stage two and the formed verdict are compared too

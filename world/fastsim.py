@@ -1,0 +1,283 @@
+"""The fast engine of the synchronous simulator: world.sim.Simulator, compiled.
+
+The same system, step for step and bit for bit: every robot broadcasts with its
+position p_i(kT), the world delivers each broadcast to the robots within r, every robot
+runs the law (`agents.fastlaw.law_step`, the compiled mirror of `agents.law.step`) on
+what it received, and the world integrates (1). The swarm's variables live in one
+(n, NS) array instead of a Broadcast per robot, and the neighbourhoods come from a
+grid of cells r wide instead of a k-d tree, compared exactly as the k-d tree compares
+them (squared distance against r squared).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from agents import fastlaw
+from agents.fastlaw import NS, law_step
+from agents.law import LawParams
+from agents.state import STAGE_RECTANGLE, Broadcast
+from world.initial import InitialConditions
+from world.spatial import Neighbourhoods
+from world.tracking import RunTracker
+
+_TINY = float(np.finfo(float).tiny)
+# cells a little wider than r: two robots r apart can then never round into cells two apart
+CELL_MARGIN = 1.000001
+
+
+@njit(cache=True)
+def _scan(
+    i: int, pos: np.ndarray, r2: float, cx: np.ndarray, cy: np.ndarray, rows: int,
+    order: np.ndarray, cell_start: np.ndarray, out: np.ndarray, at: int,
+) -> int:  # fmt: skip
+    """Robot i's neighbours in the 3 x 3 cells around its own, written at out[at:].
+
+    Returns the index past the last one written.
+    """
+    xi, yi = pos[i, 0], pos[i, 1]
+    for dx in range(-1, 2):
+        key = (cx[i] + dx) * rows + cy[i]  # a column of three cells: consecutive keys
+        for a in range(cell_start[key - 1], cell_start[key + 2]):
+            j = order[a]
+            if j == i:
+                continue
+            ex, ey = xi - pos[j, 0], yi - pos[j, 1]
+            if ex * ex + ey * ey <= r2:
+                out[at] = j
+                at += 1
+    return at
+
+
+@njit(cache=True)
+def neighbour_lists(pos: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+    """The r-disk graph as CSR: senders[start[i]:start[i + 1]] are N_i, ascending.
+
+    The same pairs as scipy's cKDTree.query_pairs(r): dx*dx + dy*dy <= r*r.
+    """
+    n = pos.shape[0]
+    start = np.zeros(n + 1, dtype=np.int64)
+    if n == 0:
+        return start, np.zeros(0, dtype=np.int64)
+    x0, y0 = pos[:, 0].min(), pos[:, 1].min()
+    # cells about r wide, a border of empty cells around; coarser cells when the swarm
+    # is spread so thin that r-cells would outnumber the robots by far (same pairs, more
+    # candidates)
+    width = r * CELL_MARGIN
+    while ((pos[:, 0].max() - x0) / width + 3) * ((pos[:, 1].max() - y0) / width + 3) > 4 * n + 64:
+        width *= 2.0
+    cx = np.empty(n, dtype=np.int64)
+    cy = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        cx[i] = math.floor((pos[i, 0] - x0) / width) + 1
+        cy[i] = math.floor((pos[i, 1] - y0) / width) + 1
+    rows = cy.max() + 2
+    cells = (cx.max() + 2) * rows
+    keys = cx * rows + cy
+    cell_start = np.zeros(cells + 1, dtype=np.int64)
+    for i in range(n):
+        cell_start[keys[i] + 1] += 1
+    for c in range(cells):
+        cell_start[c + 1] += cell_start[c]
+    order = np.empty(n, dtype=np.int64)  # robots by cell (a counting sort, stable)
+    fill = cell_start[:-1].copy()
+    for i in range(n):
+        order[fill[keys[i]]] = i
+        fill[keys[i]] += 1
+    cap = np.zeros(n + 1, dtype=np.int64)  # candidates per robot: room enough
+    for i in range(n):
+        c = 0
+        for dx in range(-1, 2):
+            key = (cx[i] + dx) * rows + cy[i]
+            c += cell_start[key + 2] - cell_start[key - 1]
+        cap[i + 1] = cap[i] + c
+    found = np.empty(cap[n], dtype=np.int64)
+    r2 = r * r
+    for i in range(n):
+        end = _scan(i, pos, r2, cx, cy, rows, order, cell_start, found, cap[i])
+        start[i + 1] = start[i] + end - cap[i]
+    senders = np.empty(start[n], dtype=np.int64)
+    for i in range(n):
+        s0 = start[i]
+        for a in range(start[i + 1] - s0):
+            senders[s0 + a] = found[cap[i] + a]
+        for a in range(s0 + 1, start[i + 1]):  # insertion sort: ascending ids
+            v, b = senders[a], a - 1
+            while b >= s0 and senders[b] > v:
+                senders[b + 1] = senders[b]
+                b -= 1
+            senders[b + 1] = v
+    return start, senders
+
+
+@njit(cache=True)
+def step_all(
+    pos: np.ndarray, rows: np.ndarray, calm: np.ndarray, start: np.ndarray,
+    senders: np.ndarray, P: np.ndarray, new_rows: np.ndarray, new_calm: np.ndarray,
+    vel: np.ndarray,
+) -> None:  # fmt: skip
+    """One step of the law for every robot on what its neighbours broadcast at step k."""
+    n = pos.shape[0]
+    deg = 0
+    for i in range(n):
+        deg = max(deg, start[i + 1] - start[i])
+    nb_id = np.empty(deg, dtype=np.int64)
+    nb_x = np.empty(deg)
+    nb_y = np.empty(deg)
+    nb_sh = np.empty((deg, NS))
+    for i in range(n):
+        m = start[i + 1] - start[i]
+        for a in range(m):
+            j = senders[start[i] + a]
+            nb_id[a], nb_x[a], nb_y[a] = j, pos[j, 0], pos[j, 1]
+            nb_sh[a, :] = rows[j, :]
+        vx, vy, c = law_step(
+            i, rows[i], calm[i], pos[i, 0], pos[i, 1], nb_id, nb_x, nb_y, nb_sh, m, P,
+            new_rows[i],
+        )  # fmt: skip
+        vel[i, 0], vel[i, 1], new_calm[i] = vx, vy, c
+
+
+@njit(cache=True)
+def integrate(pos: np.ndarray, vel: np.ndarray, dt: float, vmax: float) -> np.ndarray:
+    """world.kinematics.integrate, bit for bit (C's hypot, as numpy's)."""
+    out = np.empty_like(pos)
+    for i in range(pos.shape[0]):
+        vx, vy = vel[i, 0], vel[i, 1]
+        speed = math.hypot(vx, vy)
+        scale = vmax / max(speed, _TINY) if speed > vmax else 1.0
+        out[i, 0] = pos[i, 0] + vx * scale * dt
+        out[i, 1] = pos[i, 1] + vy * scale * dt
+    return out
+
+
+@njit(cache=True)
+def graph_connected(start: np.ndarray, senders: np.ndarray) -> bool:
+    """Whether the undirected graph of the CSR lists is connected (Assumption 2.1)."""
+    n = start.shape[0] - 1
+    if n <= 1:
+        return True
+    seen = np.zeros(n, dtype=np.bool_)
+    stack = np.empty(n, dtype=np.int64)
+    stack[0], top, count = 0, 1, 1
+    seen[0] = True
+    while top:
+        top -= 1
+        i = stack[top]
+        for a in range(start[i], start[i + 1]):
+            j = senders[a]
+            if not seen[j]:
+                seen[j] = True
+                stack[top] = j
+                top += 1
+                count += 1
+    return count == n
+
+
+@dataclass(frozen=True)
+class CompiledLinks(Neighbourhoods):
+    """Neighbourhoods whose connectivity is found by compiled code."""
+
+    def connected(self) -> bool:
+        """Whether the undirected graph is connected (Assumption 2.1)."""
+        return bool(graph_connected(self.start, self.senders))
+
+
+def links_of(start: np.ndarray, senders: np.ndarray) -> CompiledLinks:
+    """The CSR lists as world.spatial.Neighbourhoods (receivers sorted, senders ascending)."""
+    n = len(start) - 1
+    receivers = np.repeat(np.arange(n, dtype=np.intp), np.diff(start))
+    return CompiledLinks(n, receivers, senders.astype(np.intp), start.astype(np.intp))
+
+
+def agents_record_rows(k: int, t: float, rows: np.ndarray) -> dict[str, Any]:
+    """world.runlog.agents_record from the rows of every robot: the same record."""
+    ints = rows[:, [fastlaw.K, fastlaw.XI, fastlaw.N, fastlaw.STAGE]].astype(np.int64).T
+    flags = rows[:, [fastlaw.ANCHOR, fastlaw.DESC, fastlaw.CALM]].T != 0.0
+    return {
+        "kind": "agents",
+        "k": k,
+        "t": t,
+        "K": ints[0].tolist(),
+        "psi": rows[:, fastlaw.PSI].tolist(),
+        "phi": rows[:, fastlaw.PHI].tolist(),
+        "xi": ints[1].tolist(),
+        "N": ints[2].tolist(),
+        "stage": ints[3].tolist(),
+        "anchor": flags[0].tolist(),
+        "descending": flags[1].tolist(),
+        "calm": flags[2].tolist(),
+    }
+
+
+class FastSimulator:
+    """Steps all robots synchronously: world.sim.Simulator's system on arrays.
+
+    Args:
+        params: the law's parameters.
+        r: communication radius, m.
+        initial: the initial conditions.
+    """
+
+    def __init__(self, params: LawParams, r: float, initial: InitialConditions) -> None:
+        self.params = params
+        self.r = float(r)
+        self.k = 0
+        self.positions = np.ascontiguousarray(initial.positions, dtype=float).copy()
+        n = initial.n
+        self.rows = np.zeros((n, NS))
+        for i in range(n):
+            fastlaw.pack(
+                Broadcast(K=int(initial.K[i]), psi=float(initial.headings[i]),
+                          phi=float(initial.phi[i])),
+                self.rows[i],
+            )  # fmt: skip
+        self.calm = np.zeros(n, dtype=np.int64)
+        self._P = fastlaw.params_vector(params)
+        self._new_rows = np.empty_like(self.rows)
+        self._new_calm = np.empty_like(self.calm)
+        self._vel = np.empty_like(self.positions)
+        self.start = np.zeros(n + 1, dtype=np.int64)
+        self.senders = np.zeros(0, dtype=np.int64)
+
+    @property
+    def t(self) -> float:
+        """Simulated time of the current step, s."""
+        return self.k * self.params.T
+
+    def advance(self, tracker: RunTracker | None = None) -> None:
+        """Run step k -> k + 1; `tracker` observes the swarm at step k before it moves."""
+        self.start, self.senders = neighbour_lists(self.positions, self.r)
+        if tracker is not None:
+            k, t, rows = self.k, self.t, self.rows
+            tracker.observe_swarm(
+                k,
+                t,
+                self.positions,
+                bool((rows[:, fastlaw.STAGE] == STAGE_RECTANGLE).any()),
+                lambda: agents_record_rows(k, t, rows),
+                links_of(self.start, self.senders),
+            )
+        step_all(self.positions, self.rows, self.calm, self.start, self.senders, self._P,
+                 self._new_rows, self._new_calm, self._vel)  # fmt: skip
+        self.positions = integrate(self.positions, self._vel, self.params.T, self.params.vmax)
+        self.rows, self._new_rows = self._new_rows, self.rows
+        self.calm, self._new_calm = self._new_calm, self.calm
+        self.k += 1
+
+    def Ks(self) -> list[int]:
+        """Every robot's K."""
+        return self.rows[:, fastlaw.K].astype(np.int64).tolist()
+
+    def stages(self) -> list[int]:
+        """Every robot's stage."""
+        return self.rows[:, fastlaw.STAGE].astype(np.int64).tolist()
+
+    def shared(self) -> list[Broadcast]:
+        """Every robot's variables as Broadcasts (for summaries, not every step)."""
+        return fastlaw.unpack_all(self.rows)
