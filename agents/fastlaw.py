@@ -157,14 +157,14 @@ def _line_target(q: float, has_a: bool, qa: float, has_b: bool, qb: float, s1: f
 @njit(cache=True, inline="always")
 def _nearest(
     q_i: float, direction: float, row: float, skip: int, sin_phi: float, cos_phi: float,
-    nb_x: np.ndarray, nb_y: np.ndarray, nb_sh: np.ndarray, m: int,
+    nb: np.ndarray, m: int, xs: np.ndarray, ys: np.ndarray, sh: np.ndarray,
 ) -> tuple[int, float]:  # fmt: skip
     """agents.law._nearest over the same-row neighbours but `skip`: (index or -1, q)."""
     best, best_q = -1, 0.0
     for j in range(m):
-        if j == skip or nb_sh[j, XI] != row:
+        if j == skip or sh[nb[j], XI] != row:
             continue
-        qj = sin_phi * nb_x[j] - cos_phi * nb_y[j]
+        qj = sin_phi * xs[nb[j]] - cos_phi * ys[nb[j]]
         gap = direction * (qj - q_i)
         if gap > 0 and (best < 0 or gap < direction * (best_q - q_i)):
             best, best_q = j, qj
@@ -174,8 +174,8 @@ def _nearest(
 @njit(cache=True, inline="always")
 def _side(
     is_side: bool, col: int, q_i: float, F: float, sin_phi: float, cos_phi: float,
-    nb_id: np.ndarray, nb_x: np.ndarray, nb_y: np.ndarray, nb_sh: np.ndarray, m: int, n: int,
-    out: np.ndarray,
+    nb: np.ndarray, m: int, ids: np.ndarray, xs: np.ndarray, ys: np.ndarray, sh: np.ndarray,
+    n: int, out: np.ndarray,
 ) -> tuple[bool, float, float]:  # fmt: skip
     """agents.law._side_relay: writes the relay into out[col:col+3], returns the position."""
     if is_side:
@@ -183,17 +183,17 @@ def _side(
         return True, q_i, F
     best, best_hops = -1, 0.0
     for j in range(m):
-        hops = nb_sh[j, col]
+        hops = sh[nb[j], col]
         if hops >= 0 and (
-            best < 0 or hops < best_hops or (hops == best_hops and nb_id[j] < nb_id[best])
+            best < 0 or hops < best_hops or (hops == best_hops and ids[nb[j]] < ids[nb[best]])
         ):
             best, best_hops = j, hops
     if best < 0 or best_hops + 1 > n:
         out[col], out[col + 1], out[col + 2] = NO_RELAY, 0.0, 0.0
         return False, 0.0, 0.0
-    x, y = nb_x[best], nb_y[best]
-    wq = (sin_phi * x - cos_phi * y) + nb_sh[best, col + 1]
-    wc = (cos_phi * x + sin_phi * y) + nb_sh[best, col + 2]
+    x, y = xs[nb[best]], ys[nb[best]]
+    wq = (sin_phi * x - cos_phi * y) + sh[nb[best], col + 1]
+    wc = (cos_phi * x + sin_phi * y) + sh[nb[best], col + 2]
     out[col], out[col + 1], out[col + 2] = best_hops + 1, wq - q_i, wc - F
     return True, wq, wc
 
@@ -223,6 +223,22 @@ def law_step(
     Returns:
         The velocity command (vx, vy), m/s, clipped to vmax, and the next calm counter.
     """
+    return law_step_at(
+        my_id, me, calm_steps, x, y, np.arange(m), m, nb_id, nb_x, nb_y, nb_sh, P, out
+    )
+
+
+@njit(cache=True)
+def law_step_at(
+    my_id: int, me: np.ndarray, calm_steps: int, x: float, y: float, nb: np.ndarray, m: int,
+    ids: np.ndarray, xs: np.ndarray, ys: np.ndarray, sh: np.ndarray, P: np.ndarray,
+    out: np.ndarray,
+) -> tuple[float, float, int]:  # fmt: skip
+    """`law_step` with the neighbours given as indices into arrays of messages.
+
+    Neighbour a of the m is message nb[a]: sender ids[nb[a]], position (xs[nb[a]],
+    ys[nb[a]]), variables sh[nb[a]]; ascending by id. No copy is made of them.
+    """
     n = int(P[P_N])
     s1, T = P[P_S1], P[P_T]
     for c in range(NS):
@@ -235,8 +251,8 @@ def law_step(
     # (4)-(6)
     k_sum, psi_sum = 0, 0.0
     for j in range(m):
-        k_sum += int(nb_sh[j, K])
-        psi_sum += nb_sh[j, PSI]
+        k_sum += int(sh[nb[j], K])
+        psi_sum += sh[nb[j], PSI]
     everyone = 1 + m
     out[K] = (int(me[K]) + k_sum) // everyone
     out[PSI] = (me[PSI] + psi_sum) / everyone
@@ -245,13 +261,13 @@ def law_step(
     phi_sum, n_same, c_sum, n_on = 0.0, 0, 0.0, 0
     alpha, alpha_q, beta, beta_q = -1, 0.0, -1, 0.0
     for j in range(m):
-        if nb_sh[j, XI] != row:
+        if sh[nb[j], XI] != row:
             continue
         n_same += 1
-        phi_sum += nb_sh[j, PHI]
-        qj = sin_phi * nb_x[j] - cos_phi * nb_y[j]
-        if nb_sh[j, DESC] == 0.0:
-            c_sum += cos_phi * nb_x[j] + sin_phi * nb_y[j]
+        phi_sum += sh[nb[j], PHI]
+        qj = sin_phi * xs[nb[j]] - cos_phi * ys[nb[j]]
+        if sh[nb[j], DESC] == 0.0:
+            c_sum += cos_phi * xs[nb[j]] + sin_phi * ys[nb[j]]
             n_on += 1
         if qj < q_i and (alpha < 0 or qj > alpha_q):
             alpha, alpha_q = j, qj
@@ -263,16 +279,16 @@ def law_step(
 
     my_N = me[N]
     has_w1, w1q, _ = _side(
-        my_N == 1 and row == 1, W1H, q_i, F, sin_phi, cos_phi, nb_id, nb_x, nb_y, nb_sh, m, n, out
+        my_N == 1 and row == 1, W1H, q_i, F, sin_phi, cos_phi, nb, m, ids, xs, ys, sh, n, out
     )
     has_w2, w2q, w2c = _side(
         my_N == me[K] and my_N > 0 and row == 1, W2H, q_i, F, sin_phi, cos_phi,
-        nb_id, nb_x, nb_y, nb_sh, m, n, out,
+        nb, m, ids, xs, ys, sh, n, out,
     )  # fmt: skip
 
     if me[STAGE] == _RECT and row >= 2:
         Q_hat, M_hat = _lower_row(
-            my_id, me, q_i, F, M, sin_phi, cos_phi, nb_id, nb_x, nb_y, nb_sh, m,
+            my_id, me, q_i, F, M, sin_phi, cos_phi, nb, m, ids, xs, ys, sh,
             has_w1, w1q, has_w2, w2q, w2c, P, out,
         )  # fmt: skip
         calm_next = calm_steps
@@ -284,7 +300,7 @@ def law_step(
         calm_next = calm_steps
         if me[STAGE] == _LINE:
             calm_next = _count_and_start(
-                me, calm_steps, calm, alpha, beta, nb_sh, m, n, P, out
+                me, calm_steps, calm, alpha, beta, nb, m, sh, n, P, out
             )
 
     gain = P[P_GAIN]
@@ -302,18 +318,18 @@ def law_step(
 
 @njit(cache=True)
 def _count_and_start(
-    me: np.ndarray, calm_steps: int, calm: bool, alpha: int, beta: int, nb_sh: np.ndarray,
-    m: int, n: int, P: np.ndarray, out: np.ndarray,
+    me: np.ndarray, calm_steps: int, calm: bool, alpha: int, beta: int, nb: np.ndarray,
+    m: int, sh: np.ndarray, n: int, P: np.ndarray, out: np.ndarray,
 ) -> int:  # fmt: skip
     """agents.law._count_and_start: the line detector, the count, the start of stage two."""
     quiet = True
     for j in range(m):
-        if nb_sh[j, XI] != me[XI] or nb_sh[j, STAGE] != _LINE:
+        if sh[nb[j], XI] != me[XI] or sh[nb[j], STAGE] != _LINE:
             continue
         if not (
-            nb_sh[j, CALM] != 0.0
-            and nb_sh[j, K] == me[K]
-            and abs(nb_sh[j, PHI] - me[PHI]) < P[P_PHI_TOL]
+            sh[nb[j], CALM] != 0.0
+            and sh[nb[j], K] == me[K]
+            and abs(sh[nb[j], PHI] - me[PHI]) < P[P_PHI_TOL]
         ):
             quiet = False
             break
@@ -322,13 +338,13 @@ def _count_and_start(
     if calm_next >= P[P_SETTLE_STEPS]:
         if alpha < 0:
             my_N = 1.0
-        elif nb_sh[alpha, N] > 0:
-            my_N = nb_sh[alpha, N] + 1
+        elif sh[nb[alpha], N] > 0:
+            my_N = sh[nb[alpha], N] + 1
     starts = my_N == n and beta < 0
     joins = False
     if me[N] > 0:
         for j in range(m):
-            if nb_sh[j, STAGE] == _RECT:
+            if sh[nb[j], STAGE] == _RECT:
                 joins = True
                 break
     if joins:
@@ -347,8 +363,8 @@ def _count_and_start(
 @njit(cache=True)
 def _lower_row(
     my_id: int, me: np.ndarray, q_i: float, F: float, M: float, sin_phi: float,
-    cos_phi: float, nb_id: np.ndarray, nb_x: np.ndarray, nb_y: np.ndarray, nb_sh: np.ndarray,
-    m: int, has_w1: bool, w1q: float, has_w2: bool, w2q: float, w2c: float, P: np.ndarray,
+    cos_phi: float, nb: np.ndarray, m: int, ids: np.ndarray, xs: np.ndarray, ys: np.ndarray,
+    sh: np.ndarray, has_w1: bool, w1q: float, has_w2: bool, w2q: float, w2c: float, P: np.ndarray,
     out: np.ndarray,
 ) -> tuple[float, float]:  # fmt: skip
     """agents.law._lower_row: Q̂ and M̂ of a robot in row xi >= 2, and its row change."""
@@ -360,19 +376,23 @@ def _lower_row(
     has_down, down_q = (has_w1, w1q) if even else (has_w2, w2q)
     newest, newest_arrival, newest_q = -1, 0.0, 0.0
     for j in range(m):
-        if nb_sh[j, XI] != row or nb_sh[j, ANCHOR] == 0.0:
+        if sh[nb[j], XI] != row or sh[nb[j], ANCHOR] == 0.0:
             continue
-        a = nb_sh[j, ARRIVAL]
-        if newest < 0 or a > newest_arrival or (a == newest_arrival and nb_id[j] > nb_id[newest]):
+        a = sh[nb[j], ARRIVAL]
+        if (
+            newest < 0
+            or a > newest_arrival
+            or (a == newest_arrival and ids[nb[j]] > ids[nb[newest]])
+        ):
             newest, newest_arrival = j, a
-            newest_q = sin_phi * nb_x[j] - cos_phi * nb_y[j]
+            newest_q = sin_phi * xs[nb[j]] - cos_phi * ys[nb[j]]
 
     if me[ANCHOR] != 0.0 and (
         newest < 0
         or newest_arrival < me[ARRIVAL]
-        or (newest_arrival == me[ARRIVAL] and nb_id[newest] < my_id)
+        or (newest_arrival == me[ARRIVAL] and ids[nb[newest]] < my_id)
     ):
-        ahead, ahead_q = _nearest(q_i, down, row, -1, sin_phi, cos_phi, nb_x, nb_y, nb_sh, m)
+        ahead, ahead_q = _nearest(q_i, down, row, -1, sin_phi, cos_phi, nb, m, xs, ys, sh)
         if not has_up:
             Q_hat = q_i
         elif ahead >= 0 and down * (ahead_q - up_q) < 0:
@@ -381,10 +401,10 @@ def _lower_row(
             Q_hat = (q_i + up_q) / 2
         gamma, gamma_dq, gamma_c = -1, 0.0, 0.0
         for j in range(m):
-            if nb_sh[j, XI] != row - 1:
+            if sh[nb[j], XI] != row - 1:
                 continue
-            dq = abs((sin_phi * nb_x[j] - cos_phi * nb_y[j]) - q_i)
-            c = cos_phi * nb_x[j] + sin_phi * nb_y[j]
+            dq = abs((sin_phi * xs[nb[j]] - cos_phi * ys[nb[j]]) - q_i)
+            c = cos_phi * xs[nb[j]] + sin_phi * ys[nb[j]]
             if gamma < 0 or dq < gamma_dq or (dq == gamma_dq and c < gamma_c):
                 gamma, gamma_dq, gamma_c = j, dq, c
         if gamma >= 0:
@@ -397,8 +417,8 @@ def _lower_row(
         out[DESC] = 1.0 if (me[DESC] != 0.0 and not landed) else 0.0
         return Q_hat, M_hat
 
-    ahead, ahead_q = _nearest(q_i, down, row, newest, sin_phi, cos_phi, nb_x, nb_y, nb_sh, m)
-    behind, q_behind = _nearest(q_i, -down, row, newest, sin_phi, cos_phi, nb_x, nb_y, nb_sh, m)
+    ahead, ahead_q = _nearest(q_i, down, row, newest, sin_phi, cos_phi, nb, m, xs, ys, sh)
+    behind, q_behind = _nearest(q_i, -down, row, newest, sin_phi, cos_phi, nb, m, xs, ys, sh)
     has_behind = behind >= 0
     if not has_behind and newest >= 0:
         has_behind, q_behind = True, newest_q
@@ -411,8 +431,8 @@ def _lower_row(
     if has_down and down * (Q - down_q) > P[P_CROSS_TOL]:
         below = 0.0
         for j in range(m):
-            if nb_sh[j, XI] == row + 1 and nb_sh[j, ARRIVAL] > below:
-                below = nb_sh[j, ARRIVAL]
+            if sh[nb[j], XI] == row + 1 and sh[nb[j], ARRIVAL] > below:
+                below = sh[nb[j], ARRIVAL]
         out[XI], out[ANCHOR], out[DESC], out[ARRIVAL] = row + 1, 1.0, 1.0, 1 + below
         return q_i, F - s2
     out[ANCHOR], out[DESC] = 0.0, 0.0

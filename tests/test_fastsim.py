@@ -48,7 +48,8 @@ def test_neighbour_lists_are_the_k_d_trees_pairs() -> None:
     rng = np.random.default_rng(3)
     for trial in range(200):
         pts, r = _points(rng, trial)
-        start, senders = neighbour_lists(pts, r)
+        start, senders, order = neighbour_lists(pts, r)
+        assert sorted(order.tolist()) == list(range(len(pts)))
         ref = neighbourhoods(pts, r)
         assert np.array_equal(start, ref.start), trial
         assert np.array_equal(senders, ref.senders), trial

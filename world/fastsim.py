@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from agents import fastlaw
-from agents.fastlaw import NS, law_step
+from agents.fastlaw import NS, law_step_at
 from agents.law import LawParams
 from agents.state import STAGE_RECTANGLE, Broadcast
 from world.initial import InitialConditions
@@ -55,15 +55,17 @@ def _scan(
 
 
 @njit(cache=True)
-def neighbour_lists(pos: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+def neighbour_lists(pos: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The r-disk graph as CSR: senders[start[i]:start[i + 1]] are N_i, ascending.
 
-    The same pairs as scipy's cKDTree.query_pairs(r): dx*dx + dy*dy <= r*r.
+    The same pairs as scipy's cKDTree.query_pairs(r): dx*dx + dy*dy <= r*r. Also returns
+    the robots in order of their cells: visiting them in that order, each robot's
+    neighbours were visited just before (what the caches of the processor like).
     """
     n = pos.shape[0]
     start = np.zeros(n + 1, dtype=np.int64)
     if n == 0:
-        return start, np.zeros(0, dtype=np.int64)
+        return start, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     x0, y0 = pos[:, 0].min(), pos[:, 1].min()
     # cells about r wide, a border of empty cells around; coarser cells when the swarm
     # is spread so thin that r-cells would outnumber the robots by far (same pairs, more
@@ -97,10 +99,12 @@ def neighbour_lists(pos: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
             c += cell_start[key + 2] - cell_start[key - 1]
         cap[i + 1] = cap[i] + c
     found = np.empty(cap[n], dtype=np.int64)
+    count = np.empty(n, dtype=np.int64)
     r2 = r * r
+    for i in order:
+        count[i] = _scan(i, pos, r2, cx, cy, rows, order, cell_start, found, cap[i]) - cap[i]
     for i in range(n):
-        end = _scan(i, pos, r2, cx, cy, rows, order, cell_start, found, cap[i])
-        start[i + 1] = start[i] + end - cap[i]
+        start[i + 1] = start[i] + count[i]
     senders = np.empty(start[n], dtype=np.int64)
     for i in range(n):
         s0 = start[i]
@@ -112,34 +116,23 @@ def neighbour_lists(pos: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
                 senders[b + 1] = senders[b]
                 b -= 1
             senders[b + 1] = v
-    return start, senders
+    return start, senders, order
 
 
 @njit(cache=True)
 def step_all(
     pos: np.ndarray, rows: np.ndarray, calm: np.ndarray, start: np.ndarray,
-    senders: np.ndarray, P: np.ndarray, new_rows: np.ndarray, new_calm: np.ndarray,
-    vel: np.ndarray,
+    senders: np.ndarray, order: np.ndarray, P: np.ndarray, new_rows: np.ndarray,
+    new_calm: np.ndarray, vel: np.ndarray,
 ) -> None:  # fmt: skip
-    """One step of the law for every robot on what its neighbours broadcast at step k."""
-    n = pos.shape[0]
-    deg = 0
-    for i in range(n):
-        deg = max(deg, start[i + 1] - start[i])
-    nb_id = np.empty(deg, dtype=np.int64)
-    nb_x = np.empty(deg)
-    nb_y = np.empty(deg)
-    nb_sh = np.empty((deg, NS))
-    for i in range(n):
-        m = start[i + 1] - start[i]
-        for a in range(m):
-            j = senders[start[i] + a]
-            nb_id[a], nb_x[a], nb_y[a] = j, pos[j, 0], pos[j, 1]
-            nb_sh[a, :] = rows[j, :]
-        vx, vy, c = law_step(
-            i, rows[i], calm[i], pos[i, 0], pos[i, 1], nb_id, nb_x, nb_y, nb_sh, m, P,
-            new_rows[i],
-        )  # fmt: skip
+    """One step of the law for every robot (in `order`) on what its neighbours broadcast."""
+    xs, ys = pos[:, 0].copy(), pos[:, 1].copy()
+    ids = np.arange(pos.shape[0])
+    for i in order:
+        nb = senders[start[i] : start[i + 1]]
+        vx, vy, c = law_step_at(
+            i, rows[i], calm[i], xs[i], ys[i], nb, nb.shape[0], ids, xs, ys, rows, P, new_rows[i]
+        )
         vel[i, 0], vel[i, 1], new_calm[i] = vx, vy, c
 
 
@@ -244,6 +237,7 @@ class FastSimulator:
         self._vel = np.empty_like(self.positions)
         self.start = np.zeros(n + 1, dtype=np.int64)
         self.senders = np.zeros(0, dtype=np.int64)
+        self.order = np.arange(n, dtype=np.int64)
 
     @property
     def t(self) -> float:
@@ -252,7 +246,7 @@ class FastSimulator:
 
     def advance(self, tracker: RunTracker | None = None) -> None:
         """Run step k -> k + 1; `tracker` observes the swarm at step k before it moves."""
-        self.start, self.senders = neighbour_lists(self.positions, self.r)
+        self.start, self.senders, self.order = neighbour_lists(self.positions, self.r)
         if tracker is not None:
             k, t, rows = self.k, self.t, self.rows
             tracker.observe_swarm(
@@ -263,8 +257,8 @@ class FastSimulator:
                 lambda: agents_record_rows(k, t, rows),
                 links_of(self.start, self.senders),
             )
-        step_all(self.positions, self.rows, self.calm, self.start, self.senders, self._P,
-                 self._new_rows, self._new_calm, self._vel)  # fmt: skip
+        step_all(self.positions, self.rows, self.calm, self.start, self.senders, self.order,
+                 self._P, self._new_rows, self._new_calm, self._vel)  # fmt: skip
         self.positions = integrate(self.positions, self._vel, self.params.T, self.params.vmax)
         self.rows, self._new_rows = self._new_rows, self.rows
         self.calm, self._new_calm = self._new_calm, self.calm
