@@ -25,6 +25,7 @@ from experiments.progress import Progress
 from experiments.scenario import channel_of, clocks_of, outages_of, variant_of
 from world.errors import InitialConditionError
 from world.eventsim import EventSettings, EventSimulator
+from world.fastevents import FastEventSimulator
 from world.fastsim import FastSimulator
 from world.formation import FORMED_TOLERANCE, LatticeFit
 from world.initial import InitialConditions, draw_initial
@@ -238,7 +239,8 @@ def _run_events(
         outages=outages_of(config),
         stride=stride,
     )
-    simulator = EventSimulator(settings, channel_of(config), log)
+    engine = FastEventSimulator if config.run.engine == "fast" else EventSimulator
+    simulator = engine(settings, channel_of(config), log)
 
     def show(t: float, fit: LatticeFit, shared: list[Broadcast], formed: bool) -> None:
         if progress is not None:
