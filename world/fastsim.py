@@ -23,6 +23,7 @@ from agents.fastlaw import NS, law_step_at
 from agents.law import LawParams
 from agents.state import STAGE_RECTANGLE, Broadcast
 from world.initial import InitialConditions
+from world.interrupts import signals_held
 from world.spatial import Neighbourhoods
 from world.tracking import RunTracker
 
@@ -246,7 +247,8 @@ class FastSimulator:
 
     def advance(self, tracker: RunTracker | None = None) -> None:
         """Run step k -> k + 1; `tracker` observes the swarm at step k before it moves."""
-        self.start, self.senders, self.order = neighbour_lists(self.positions, self.r)
+        with signals_held():
+            self.start, self.senders, self.order = neighbour_lists(self.positions, self.r)
         if tracker is not None:
             k, t, rows = self.k, self.t, self.rows
             tracker.observe_swarm(
@@ -257,9 +259,10 @@ class FastSimulator:
                 lambda: agents_record_rows(k, t, rows),
                 links_of(self.start, self.senders),
             )
-        step_all(self.positions, self.rows, self.calm, self.start, self.senders, self.order,
-                 self._P, self._new_rows, self._new_calm, self._vel)  # fmt: skip
-        self.positions = integrate(self.positions, self._vel, self.params.T, self.params.vmax)
+        with signals_held():
+            step_all(self.positions, self.rows, self.calm, self.start, self.senders, self.order,
+                     self._P, self._new_rows, self._new_calm, self._vel)  # fmt: skip
+            self.positions = integrate(self.positions, self._vel, self.params.T, self.params.vmax)
         self.rows, self._new_rows = self._new_rows, self.rows
         self.calm, self._new_calm = self._new_calm, self.calm
         self.k += 1
