@@ -28,6 +28,7 @@ sweeps: $(STAMP)
 	for f in experiments/sweeps/*.toml; do $(BIN)/zenform sweep $$f --out runs/sweeps/$$(basename $$f .toml) || exit 1; done
 
 bench: $(STAMP)
+	$(BIN)/python experiments/bench/engine.py
 	$(BIN)/python experiments/bench/sim_scaling.py
 	$(BIN)/python experiments/bench/eventsim.py
 	$(BIN)/python experiments/bench/lockstep.py
