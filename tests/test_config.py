@@ -335,7 +335,7 @@ def test_config_to_dict_is_complete_without_none(tmp_path):
     assert set(data["params"]) == {"s1", "s2", "r", "T", "v0", "vmax"}
     assert set(data["run"]) == {
         "mode", "duration", "stop_when_formed", "speed", "metric_period", "step_timeout",
-        "start_timeout",
+        "start_timeout", "engine",
     }  # fmt: skip
     assert set(data["agent"]) == {
         "settle_steps", "settle_tol", "phi_tol", "cross_tol", "variant", "ttl", "extrapolate",
@@ -651,6 +651,7 @@ def test_toml_round_trip_property(tmp_path, data):
         # bad choices
         ('[swarm]\nn = 3\n[run]\nmode = "sync"\n', "run.mode"),
         ("[swarm]\nn = 3\n[run]\nmode = 1\n", "run.mode"),
+        ('[swarm]\nn = 3\n[run]\nengine = "turbo"\n', "run.engine"),
         ('[swarm]\nn = 3\n[clocks]\nphase = "Random"\n', "clocks.phase"),
         # sections that are not tables
         ("swarm = 3\n", "swarm"),
