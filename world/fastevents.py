@@ -25,15 +25,18 @@ import math
 import numpy as np
 from numba import njit
 
-from agents.fastlaw import NS, STAGE, law_step, pack, params_vector, py_hypot, unpack_all
+from agents.fastlaw import NS, PSI, STAGE, law_step, pack, params_vector, py_hypot, unpack_all
 from agents.fasttable import (
+    MSG_COS,
     MSG_SHARED,
+    MSG_SIN,
     MSG_T,
     MSG_VX,
     MSG_VY,
     MSG_X,
     MSG_Y,
     FastTables,
+    decay_powers,
     table_at,
     table_clear,
     table_put,
@@ -59,13 +62,15 @@ _AT_PERIOD, _AT_END, _NEEDS_ROOM = 0, 1, 2
  R_LT, R_LX, R_LY, R_LVX, R_LVY) = range(16)  # fmt: skip
 NRF = 16
 # Columns of the robots' int state.
-(I_ALIVE, I_PAUSED, I_POSE, I_SAMPLED, I_LAST, I_CALM, I_HEAD, I_TAIL, I_BATCH) = range(9)
-NRI = 9
+I_ALIVE, I_PAUSED, I_POSE, I_SAMPLED, I_LAST, I_CALM = range(6)
+NRI = 6
+# Columns of a message waiting in a robot's batch for its tick.
+B_SERIAL, B_SENDER, B_SEQ, B_T = range(4)
 # Columns of the clocks: phase, rate, jitter, T.
 C_PHASE, C_RATE, C_JITTER, C_T = range(4)
 
 # Counters.
-(N_ORDER, N_SERIAL, N_HEAP, N_REC_FREE, N_NODE_FREE, N_SENT, N_DELIVERED, N_DROPPED,
+(N_ORDER, N_SERIAL, N_HEAP, N_REC_FREE, N_BATCH_MAX, N_SENT, N_DELIVERED, N_DROPPED,
  N_DECISIONS, N_RECORDS, N_PERIOD, N_LOGGING) = range(12)  # fmt: skip
 NCTR = 12
 # Scalars: the time of the last event, the period's time, the law's T, r, vmax, the
@@ -254,37 +259,32 @@ def _hold(rf, i, t, vx, vy, vmax):
     rf[i, R_VX], rf[i, R_VY] = vx, vy
 
 
-@njit(cache=True)
-def _batch_clear(ri, node, node_free, ctr, i):
-    q = ri[i, I_HEAD]
-    while q >= 0:
-        nxt = node[q, 0]
-        node_free[ctr[N_NODE_FREE]] = q
-        ctr[N_NODE_FREE] += 1
-        q = nxt
-    ri[i, I_HEAD], ri[i, I_TAIL], ri[i, I_BATCH] = -1, -1, 0
-
-
-@njit(cache=True)
-def _batch_append(ri, node, node_t, node_free, ctr, j, serial, sender, seq, mt):
-    ctr[N_NODE_FREE] -= 1
-    q = node_free[ctr[N_NODE_FREE]]
-    node[q, 0], node[q, 1], node[q, 2], node[q, 3] = -1, serial, sender, seq
-    node_t[q] = mt
-    if ri[j, I_TAIL] >= 0:
-        node[ri[j, I_TAIL], 0] = q
-    else:
-        ri[j, I_HEAD] = q
-    ri[j, I_TAIL] = q
-    ri[j, I_BATCH] += 1
+@njit(cache=True, inline="always")
+def _batch_append(
+    batch_n: np.ndarray,
+    batch: np.ndarray,
+    ctr: np.ndarray,
+    j: int,
+    serial: int,
+    sender: int,
+    seq: int,
+    mt: float,
+) -> None:
+    """A message reaches robot j: it waits in j's batch (in order) until j's tick."""
+    q = batch_n[j]
+    batch[j, q, B_SERIAL], batch[j, q, B_SENDER], batch[j, q, B_SEQ] = serial, sender, seq
+    batch[j, q, B_T] = mt
+    batch_n[j] = q + 1
+    if q + 1 > ctr[N_BATCH_MAX]:
+        ctr[N_BATCH_MAX] = q + 1
 
 
 @njit(cache=True)
 def _run(
     sc, ctr, rf, ri, shared, initial, clocks, clock_keys, P,
     heap, rec, rec_t, rec_free,
-    node, node_t, node_free,
-    tab, newest_seq, epoch, dedup, mode,
+    batch_n, batch,
+    tab, dedup, mode, lefts,
     pool, pool_serial,
     chan, chains, noise_key, sigma,
     outages,
@@ -299,7 +299,7 @@ def _run(
     might not fit the next event: the caller grows it and calls again.
     """
     heap_t, heap_k, heap_r = heap
-    snd_n, snd_id, snd_slot, slot_t, slot_serial, slot_head, slot_len, free_slots, counts = tab
+    ent_n, ent, counts = tab[0], tab[1], tab[5]
     key, fp, ip, cut_start, cut_end, cut_member = chan
     in_range, out_recv, out_delay, out_lost = scratch
     n = rf.shape[0]
@@ -312,7 +312,7 @@ def _run(
         if (
             ctr[N_HEAP] + 2 * n + 4 > heap_t.shape[0]
             or ctr[N_REC_FREE] < 2 * n + 4
-            or ctr[N_NODE_FREE] < 2 * n + 2
+            or ctr[N_BATCH_MAX] + 2 > batch.shape[1]
             or (logging and ctr[N_DECISIONS] + 2 * n + 2 > dec.shape[0])
             or (logging and ctr[N_RECORDS] + 2 > logs.shape[0])
         ):
@@ -321,8 +321,8 @@ def _run(
         kind = hkey >> _KIND_SHIFT
         robot = rec[h, 0]
         if kind == _TICK and ri[robot, I_ALIVE] != 0:
-            more = ri[robot, I_BATCH]
-            if snd_n[robot] + more > snd_id.shape[1] or counts[0] < more:
+            more = batch_n[robot]
+            if ent_n[robot] + more > ent.shape[1] or counts[0] < more:
                 return _NEEDS_ROOM
         if t > sc[S_DURATION]:
             return _AT_END
@@ -336,6 +336,7 @@ def _run(
             sc[S_PERIOD_T] = t
             _positions_at(rf, n, t, pos)
             _build_grid(pos, n, sc[S_CELL], grid_f, cell_of, cell_start, cell_items)
+            ctr[N_BATCH_MAX] = batch_n.max()
             _push(heap_t, heap_k, heap_r, rec, rec_t, rec_free, ctr, (k + 1) * T, _PERIOD,
                   -1, k + 1, 0, 0, 0.0)  # fmt: skip
             return _AT_PERIOD
@@ -345,7 +346,7 @@ def _run(
             _push(heap_t, heap_k, heap_r, rec, rec_t, rec_free, ctr, nxt if nxt > t else t,
                   _TICK, i, k + 1, 0, 0, 0.0)  # fmt: skip
             if ri[i, I_ALIVE] == 0:
-                _batch_clear(ri, node, node_free, ctr, i)
+                batch_n[i] = 0
                 continue
             vx, vy = rf[i, R_VX], rf[i, R_VY]
             dt = t - rf[i, R_HS]
@@ -354,14 +355,10 @@ def _run(
             rf[i, R_PT], rf[i, R_PX], rf[i, R_PY] = t, x + dx, y + dy
             rf[i, R_PVX], rf[i, R_PVY] = vx, vy
             ri[i, I_POSE] = 1
-            base = ((epoch[i] * n) + i) * n if dedup else -1
-            q = ri[i, I_HEAD]
-            while q >= 0:
-                table_put(snd_n, snd_id, snd_slot, slot_t, slot_serial, slot_head, slot_len,
-                          free_slots, counts, newest_seq, base, i, node[q, 2], node[q, 3],
-                          node_t[q], node[q, 1])  # fmt: skip
-                q = node[q, 0]
-            _batch_clear(ri, node, node_free, ctr, i)
+            for q in range(batch_n[i]):
+                table_put(tab, dedup, i, int(batch[i, q, B_SENDER]), int(batch[i, q, B_SEQ]),
+                          batch[i, q, B_T], int(batch[i, q, B_SERIAL]))  # fmt: skip
+            batch_n[i] = 0
         elif kind == _SAMPLE:
             i = robot
             nxt = _clock_time(clocks, clock_keys, i, k + 1)
@@ -377,10 +374,9 @@ def _run(
                 px = rf[i, R_LX] + rf[i, R_LVX] * (t - t0)
                 py = rf[i, R_LY] + rf[i, R_LVY] * (t - t0)
                 x, y = px + weight * (x - px), py + weight * (y - py)
-            if snd_n[i] > nb_id.shape[0]:
-                return _NEEDS_ROOM  # never: the caller sizes nb_* with the tables
-            m = table_at(snd_n, snd_id, snd_slot, slot_t, slot_serial, slot_head, slot_len,
-                         free_slots, counts, pool, pool_serial, i, t, ttl, mode, T, v0, gain,
+            if ent_n[i] > nb_id.shape[0]:
+                raise RuntimeError("fast event simulator: neighbour scratch smaller than a table")
+            m = table_at(tab, pool, pool_serial, i, t, ttl, mode, T, v0, gain, lefts,
                          nb_id, nb_x, nb_y, nb_sh)  # fmt: skip
             vx, vy, calm = law_step(i, shared[i], ri[i, I_CALM], x, y, nb_id, nb_x, nb_y,
                                     nb_sh, m, P, out_row)  # fmt: skip
@@ -400,9 +396,10 @@ def _run(
             # _relay: the broadcast into the pool, then to everyone in range now
             serial = ctr[N_SERIAL]
             ctr[N_SERIAL] = serial + 1
-            row = serial % pool_serial.shape[0]
+            row = serial & (pool_serial.shape[0] - 1)
             pool[row, MSG_X], pool[row, MSG_Y], pool[row, MSG_VX], pool[row, MSG_VY] = x, y, vx, vy
             pool[row, MSG_T] = t
+            pool[row, MSG_COS], pool[row, MSG_SIN] = math.cos(out_row[PSI]), math.sin(out_row[PSI])
             for c in range(NS):
                 pool[row, MSG_SHARED + c] = out_row[c]
             pool_serial[row] = serial
@@ -441,7 +438,7 @@ def _run(
             for c in range(copies):
                 j, delay = out_recv[c], out_delay[c]
                 if delay <= 0.0:
-                    _batch_append(ri, node, node_t, node_free, ctr, j, serial, i, k, t)
+                    _batch_append(batch_n, batch, ctr, j, serial, i, k, t)
                 else:
                     # an arrival's record: its receiver, the seq, the serial, the sender
                     _push(heap_t, heap_k, heap_r, rec, rec_t, rec_free, ctr, t + delay,
@@ -459,7 +456,7 @@ def _run(
                     w += 1
                 ctr[N_DECISIONS] = w
         elif kind == _ARRIVAL:
-            _batch_append(ri, node, node_t, node_free, ctr, robot, a, b, k, mt)
+            _batch_append(batch_n, batch, ctr, robot, a, b, k, mt)
         else:  # _OUTAGE: a = its index in `outages`, b = 0 down / 1 up
             i = robot
             down = b == 0
@@ -467,12 +464,11 @@ def _run(
                 ri[i, I_PAUSED] = 1 if down else 0
             elif down:  # killed: the world stops it where it is
                 ri[i, I_ALIVE], ri[i, I_POSE], ri[i, I_SAMPLED] = 0, 0, 0
-                _batch_clear(ri, node, node_free, ctr, i)
+                batch_n[i] = 0
                 _hold(rf, i, t, 0.0, 0.0, vmax)
             else:  # restarted: a fresh process, its setup from the world again
                 ri[i, I_ALIVE], ri[i, I_LAST], ri[i, I_CALM] = 1, 0, 0
-                table_clear(snd_n, snd_slot, free_slots, counts, i)
-                epoch[i] += 1
+                table_clear(tab, i)
                 for c in range(NS):
                     shared[i, c] = initial[i, c]
             if logging:
@@ -571,7 +567,6 @@ class FastEventSimulator:
         self.positions = ic.positions.astype(float).copy()
         self.ri = np.zeros((n, NRI), dtype=np.int64)
         self.ri[:, I_ALIVE] = 1
-        self.ri[:, I_HEAD] = self.ri[:, I_TAIL] = -1
         self.initial = np.zeros((n, NS))
         for i in range(n):
             state = AgentState.initial(i, int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i]))
@@ -583,6 +578,7 @@ class FastEventSimulator:
         self.P = params_vector(controller_law)
         memory = variant.memory
         self.tables = FastTables(n, memory, _pool_size(settings, memory.ttl))
+        self.lefts = decay_powers(controller_law.gain, int(memory.ttl) + 4)
         self.sc = np.zeros(NSC)
         self.sc[S_T], self.sc[S_R], self.sc[S_VMAX] = law.T, settings.r, law.vmax
         self.sc[S_WEIGHT] = variant.pose_weight if variant.name == "robust" else 1.0
@@ -597,11 +593,8 @@ class FastEventSimulator:
         self.rec_t = np.zeros(size)
         self.rec_free = np.arange(size - 1, -1, -1, dtype=np.int64)
         self.ctr[N_REC_FREE] = size
-        nodes = 16 * n + 64
-        self.node = np.zeros((nodes, 4), dtype=np.int64)
-        self.node_t = np.zeros(nodes)
-        self.node_free = np.arange(nodes - 1, -1, -1, dtype=np.int64)
-        self.ctr[N_NODE_FREE] = nodes
+        self.batch_n = np.zeros(n, dtype=np.int64)
+        self.batch = np.zeros((n, 32, 4))
         self.outages = np.array(
             [[o.robot, _OUTAGE_KINDS.index(o.kind)] for o in settings.outages], dtype=np.int64
         ).reshape(-1, 2)
@@ -617,7 +610,7 @@ class FastEventSimulator:
             np.zeros(2 * n + 2),
             np.zeros(n + 1, dtype=np.int64),
         )
-        self._neighbour_room(self.tables.snd_id.shape[1])
+        self._neighbour_room(self.tables.ent.shape[1])
         self.out_row = np.zeros(NS)
         logged = 4 * n + 64 if log is not None else 1
         self.dec = np.zeros((logged, 4), dtype=np.int64)
@@ -714,16 +707,15 @@ class FastEventSimulator:
 
     def _kernel(self) -> int:
         t = self.tables
-        tab = (t.snd_n, t.snd_id, t.snd_slot, t.slot_t, t.slot_serial, t.slot_head, t.slot_len,
-               t.free_slots, t.counts)  # fmt: skip
+        tab = t.arrays()
         c = self.channel
         chan = (c.key, c.fp, c.ip, c.cut_start, c.cut_end, c.cut_member)
         return int(
             _run(
                 self.sc, self.ctr, self.rf, self.ri, self.shared, self.initial, self.clocks,
                 self.clock_keys, self.P, self.heap, self.rec, self.rec_t, self.rec_free,
-                self.node, self.node_t, self.node_free,
-                tab, t.newest_seq, t.epoch, t.memory.dedup, t.mode, t.pool, t.pool_serial,
+                self.batch_n, self.batch,
+                tab, t.memory.dedup, t.mode, self.lefts, t.pool, t.pool_serial,
                 chan, c.chains, c.noise_key, c.sigma, self.outages,
                 self.grid_f, self.cell_of, self.cell_start, self.cell_items, self.pos,
                 self.scratch, self.nb_id, self.nb_x, self.nb_y, self.nb_sh, self.out_row,
@@ -742,12 +734,10 @@ class FastEventSimulator:
             self.rec, self.rec_t = _grown(self.rec, new), _grown(self.rec_t, new)
             self.rec_free = _grown_stack(self.rec_free, int(ctr[N_REC_FREE]), size, new)
             ctr[N_REC_FREE] += new - size
-        nodes = self.node.shape[0]
-        if ctr[N_NODE_FREE] < 2 * n + 2:
-            new = 2 * nodes
-            self.node, self.node_t = _grown(self.node, new), _grown(self.node_t, new)
-            self.node_free = _grown_stack(self.node_free, int(ctr[N_NODE_FREE]), nodes, new)
-            ctr[N_NODE_FREE] += new - nodes
+        if ctr[N_BATCH_MAX] + 2 > self.batch.shape[1]:
+            batch = np.zeros((n, 2 * self.batch.shape[1], 4))
+            batch[:, : self.batch.shape[1]] = self.batch
+            self.batch = batch
         if self.log is not None:
             if ctr[N_DECISIONS] + 2 * n + 2 > self.dec.shape[0]:
                 new = 2 * self.dec.shape[0]
@@ -757,9 +747,9 @@ class FastEventSimulator:
                 self.logs, self.log_f = _grown(self.logs, new), _grown(self.log_f, new)
         robot = int(self.rec[heap_r[0], 0])
         if int(heap_k[0]) >> _KIND_SHIFT == _TICK:
-            self.tables.reserve(robot, int(self.ri[robot, I_BATCH]))
-            if self.tables.snd_id.shape[1] > self.nb_id.shape[0]:
-                self._neighbour_room(self.tables.snd_id.shape[1])
+            self.tables.reserve(robot, int(self.batch_n[robot]))
+        if self.tables.ent.shape[1] > self.nb_id.shape[0]:
+            self._neighbour_room(self.tables.ent.shape[1])
 
     # ------------------------------------------------------------------ per period
 
