@@ -16,8 +16,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from agents.jit import njit
 from agents.law import LawParams
 from agents.state import STAGE_LINE, STAGE_RECTANGLE, Broadcast, Relay
 
@@ -29,7 +29,8 @@ NO_RELAY = -1.0
 # Entries of the parameter vector read by the kernel.
 P_N, P_S1, P_S2, P_T, P_V0, P_VMAX, P_SETTLE_STEPS, P_SETTLE_TOL = range(8)
 P_PHI_TOL, P_CROSS_TOL, P_GAIN, P_KEEP_COUNT, P_LANDED_TOL = range(8, 13)
-NP = 13
+P_ANCHOR_FIRST, P_GAMMA_ACROSS, P_ROW_CHANGE_BOTH = range(13, 16)  # the readings, as 0 / 1
+NP = 16
 
 _LINE = float(STAGE_LINE)
 _RECT = float(STAGE_RECTANGLE)
@@ -44,6 +45,9 @@ def params_vector(p: LawParams) -> np.ndarray:
     v[P_SETTLE_STEPS], v[P_SETTLE_TOL], v[P_PHI_TOL] = p.settle_steps, p.settle_tol, p.phi_tol
     v[P_CROSS_TOL], v[P_GAIN], v[P_KEEP_COUNT] = p.cross_tol, p.gain, float(p.keep_count)
     v[P_LANDED_TOL] = p.landed_tol
+    v[P_ANCHOR_FIRST] = p.anchor == "first"
+    v[P_GAMMA_ACROSS] = p.gamma == "across"
+    v[P_ROW_CHANGE_BOTH] = p.row_change == "both"
     return v
 
 
@@ -360,6 +364,12 @@ def _count_and_start(
     return calm_next
 
 
+@njit(cache=True, inline="always")
+def _before(arrival_a: float, id_a: int, arrival_b: float, id_b: int) -> bool:
+    """(arrival_a, id_a) < (arrival_b, id_b), as Python compares the tuples."""
+    return arrival_a < arrival_b or (arrival_a == arrival_b and id_a < id_b)
+
+
 @njit(cache=True)
 def _lower_row(
     my_id: int, me: np.ndarray, q_i: float, F: float, M: float, sin_phi: float,
@@ -374,24 +384,26 @@ def _lower_row(
     down = -1.0 if even else 1.0
     has_up, up_q = (has_w2, w2q) if even else (has_w1, w1q)
     has_down, down_q = (has_w1, w1q) if even else (has_w2, w2q)
-    newest, newest_arrival, newest_q = -1, 0.0, 0.0
+    first = P[P_ANCHOR_FIRST] != 0.0
+    lead, lead_arrival, lead_q = -1, 0.0, 0.0  # the row's lead anchor among the neighbours
     for j in range(m):
         if sh[nb[j], XI] != row or sh[nb[j], ANCHOR] == 0.0:
             continue
         a = sh[nb[j], ARRIVAL]
-        if (
-            newest < 0
-            or a > newest_arrival
-            or (a == newest_arrival and ids[nb[j]] > ids[nb[newest]])
+        if lead < 0 or (
+            _before(a, ids[nb[j]], lead_arrival, ids[nb[lead]])
+            if first
+            else _before(lead_arrival, ids[nb[lead]], a, ids[nb[j]])
         ):
-            newest, newest_arrival = j, a
-            newest_q = sin_phi * xs[nb[j]] - cos_phi * ys[nb[j]]
+            lead, lead_arrival = j, a
+            lead_q = sin_phi * xs[nb[j]] - cos_phi * ys[nb[j]]
+    outranked = lead >= 0 and (
+        _before(lead_arrival, ids[nb[lead]], me[ARRIVAL], my_id)
+        if first
+        else _before(me[ARRIVAL], my_id, lead_arrival, ids[nb[lead]])
+    )
 
-    if me[ANCHOR] != 0.0 and (
-        newest < 0
-        or newest_arrival < me[ARRIVAL]
-        or (newest_arrival == me[ARRIVAL] and ids[nb[newest]] < my_id)
-    ):
+    if me[ANCHOR] != 0.0 and not outranked:
         ahead, ahead_q = _nearest(q_i, down, row, -1, sin_phi, cos_phi, nb, m, xs, ys, sh)
         if not has_up:
             Q_hat = q_i
@@ -399,12 +411,16 @@ def _lower_row(
             Q_hat = (q_i + ahead_q) / 2
         else:
             Q_hat = (q_i + up_q) / 2
+        across = P[P_GAMMA_ACROSS] != 0.0
         gamma, gamma_dq, gamma_c = -1, 0.0, 0.0
         for j in range(m):
             if sh[nb[j], XI] != row - 1:
                 continue
-            dq = abs((sin_phi * xs[nb[j]] - cos_phi * ys[nb[j]]) - q_i)
             c = cos_phi * xs[nb[j]] + sin_phi * ys[nb[j]]
+            if across:
+                dq = abs(c - F)
+            else:
+                dq = abs((sin_phi * xs[nb[j]] - cos_phi * ys[nb[j]]) - q_i)
             if gamma < 0 or dq < gamma_dq or (dq == gamma_dq and c < gamma_c):
                 gamma, gamma_dq, gamma_c = j, dq, c
         if gamma >= 0:
@@ -417,18 +433,20 @@ def _lower_row(
         out[DESC] = 1.0 if (me[DESC] != 0.0 and not landed) else 0.0
         return Q_hat, M_hat
 
-    ahead, ahead_q = _nearest(q_i, down, row, newest, sin_phi, cos_phi, nb, m, xs, ys, sh)
-    behind, q_behind = _nearest(q_i, -down, row, newest, sin_phi, cos_phi, nb, m, xs, ys, sh)
+    ahead, ahead_q = _nearest(q_i, down, row, lead, sin_phi, cos_phi, nb, m, xs, ys, sh)
+    behind, q_behind = _nearest(q_i, -down, row, lead, sin_phi, cos_phi, nb, m, xs, ys, sh)
     has_behind = behind >= 0
-    if not has_behind and newest >= 0:
-        has_behind, q_behind = True, newest_q
-        if has_up and down * (newest_q - up_q) > 0:
+    if not has_behind and lead >= 0:
+        has_behind, q_behind = True, lead_q
+        if has_up and down * (lead_q - up_q) > 0:
             q_behind = up_q
     if even:
         Q = _line_target(q_i, ahead >= 0, ahead_q, has_behind, q_behind, P[P_S1])
     else:
         Q = _line_target(q_i, has_behind, q_behind, ahead >= 0, ahead_q, P[P_S1])
-    if has_down and down * (Q - down_q) > P[P_CROSS_TOL]:
+    passes_down = has_down and down * (Q - down_q) > P[P_CROSS_TOL]
+    passes_up = P[P_ROW_CHANGE_BOTH] != 0.0 and has_up and down * (up_q - Q) > P[P_CROSS_TOL]
+    if passes_down or passes_up:
         below = 0.0
         for j in range(m):
             if sh[nb[j], XI] == row + 1 and sh[nb[j], ARRIVAL] > below:

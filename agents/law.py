@@ -12,8 +12,16 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from typing import Literal
 
 from agents.state import STAGE_LINE, STAGE_RECTANGLE, AgentState, Broadcast, NeighbourMsg, Relay
+
+Anchor = Literal["newest", "first"]
+Gamma = Literal["along", "across"]
+RowChange = Literal["downstream", "both"]
+ANCHORS: tuple[Anchor, ...] = ("newest", "first")
+GAMMAS: tuple[Gamma, ...] = ("along", "across")
+ROW_CHANGES: tuple[RowChange, ...] = ("downstream", "both")
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,6 +44,15 @@ class LawParams:
         gain: kappa, the share of each correction (15)/(23) applied in one period; the
             paper's is 1 (deadbeat). Below 1 the robot moves part of the way each step,
             which damps the overshoot of stale or delayed neighbours.
+        anchor: which arrival in a row of stage two holds its upstream side line:
+            "newest" (the robot that dropped in last) or "first" (the text's "there are
+            no other robots in S_i on W1": the one already there); docs/algorithm.md.
+        gamma: gamma_i, the robot of the row above an anchor keeps s2 from: nearest
+            "along" the row (|q_j - q_i|) or "across" it (|c_j - c_i|, the argmin of
+            the paper's text).
+        row_change: when a robot of row xi >= 2 moves down a row, (20)-(22): when its
+            target passes the row's "downstream" side line only, or "both" side lines
+            ((22) as printed).
     """
 
     n: int
@@ -50,6 +67,9 @@ class LawParams:
     cross_tol: float = 0.1
     gain: float = 1.0
     keep_count: bool = False
+    anchor: Anchor = "newest"
+    gamma: Gamma = "along"
+    row_change: RowChange = "downstream"
 
     @property
     def landed_tol(self) -> float:
@@ -329,19 +349,27 @@ def _lower_row(
     ones. The anchor of a row holds its upstream side line (W2 for even rows, W1 for
     odd) s2 below the row above; the others keep spacing s1, and one whose target
     would pass the downstream side line moves down by s2 and joins the next row, where
-    it becomes the anchor (the newest arrival wins; of two that arrived in the same step,
-    the higher id).
+    it becomes the anchor: the newest arrival (of two that arrived in the same step, the
+    higher id), or with `anchor = "first"` the first (the lower id).
     """
     even = me.xi % 2 == 0
     down_dir = -1.0 if even else 1.0  # along q: even rows flow left, odd rows right
     upstream = w2_pos if even else w1_pos
     downstream = w1_pos if even else w2_pos
     anchors = [s for s in same if s.msg.shared.anchor]
-    newest = max(anchors, key=lambda s: (s.msg.shared.arrival, s.msg.id), default=None)
+    # the row's lead anchor; an anchor that sees one ranked before itself lets go
+    if p.anchor == "first":
+        lead = min(anchors, key=lambda s: (s.msg.shared.arrival, s.msg.id), default=None)
+        outranked = lead is not None and (lead.msg.shared.arrival, lead.msg.id) < (
+            me.arrival, my_id
+        )
+    else:
+        lead = max(anchors, key=lambda s: (s.msg.shared.arrival, s.msg.id), default=None)
+        outranked = lead is not None and (lead.msg.shared.arrival, lead.msg.id) > (
+            me.arrival, my_id
+        )
 
-    if me.anchor and (
-        newest is None or (newest.msg.shared.arrival, newest.msg.id) < (me.arrival, my_id)
-    ):
+    if me.anchor and not outranked:
         ahead = _nearest(q_i, same, down_dir)
         if upstream is None:
             Q_hat = q_i  # its side line is not known (yet): hold, chase nobody
@@ -349,13 +377,15 @@ def _lower_row(
             Q_hat = (q_i + ahead.q) / 2  # (17): chase the next robot while it is upstream
         else:
             Q_hat = (q_i + upstream[0]) / 2  # placed at its side line, Q = q_eta
+        across = p.gamma == "across"
         above = [
-            (abs(frame.q(m.x, m.y) - q_i), frame.c(m.x, m.y))
+            (abs(frame.c(m.x, m.y) - F) if across else abs(frame.q(m.x, m.y) - q_i),
+             frame.c(m.x, m.y))
             for m in neighbours
             if m.shared.xi == me.xi - 1
-        ]
+        ]  # fmt: skip
         if above:
-            c_gamma = min(above)[1]  # gamma_i: nearest along the row in row xi - 1
+            c_gamma = min(above)[1]  # gamma_i: the nearest robot of row xi - 1
             M_hat = (c_gamma + F - p.s2) / 2  # M̄_i
         elif me.xi == 2 and w2_pos is not None:
             M_hat = (w2_pos[1] + F - p.s2) / 2  # (17) with z_K̄'s relayed position
@@ -364,20 +394,26 @@ def _lower_row(
         landed = abs(M_hat - F) <= p.landed_tol / 2  # M̂ - F is half the way still to go
         return Q_hat, M_hat, replace(shared, descending=me.descending and not landed)
 
-    # A member: the row's newest anchor counts as its upstream end, wherever it stands,
+    # A member: the row's lead anchor counts as its upstream end, wherever it stands,
     # and no further downstream than the side line it is heading for (an arrival lands a
     # little downstream of it; taken at face value it would push a robot out too many).
-    members = [s for s in same if s is not newest]
+    members = [s for s in same if s is not lead]
     ahead = _nearest(q_i, members, down_dir)
     behind = _nearest(q_i, members, -down_dir)
     q_behind = _q(behind)
-    if behind is None and newest is not None:
-        q_behind = newest.q
-        if upstream is not None and down_dir * (newest.q - upstream[0]) > 0:
+    if behind is None and lead is not None:
+        q_behind = lead.q
+        if upstream is not None and down_dir * (lead.q - upstream[0]) > 0:
             q_behind = upstream[0]
     q_left, q_right = (_q(ahead), q_behind) if even else (q_behind, _q(ahead))
     Q = line_target(q_i, q_left, q_right, p.s1)
-    if downstream is not None and down_dir * (Q - downstream[0]) > p.cross_tol:
+    passes_down = downstream is not None and down_dir * (Q - downstream[0]) > p.cross_tol
+    passes_up = (  # (22) as printed: the upstream side line too
+        p.row_change == "both"
+        and upstream is not None
+        and down_dir * (upstream[0] - Q) > p.cross_tol
+    )
+    if passes_down or passes_up:
         # (20)-(22): the target passes the downstream side: move down s2, join the next row.
         below = [m.shared.arrival for m in neighbours if m.shared.xi == me.xi + 1]
         shared = replace(

@@ -38,7 +38,7 @@ from agents.controller import PAPER, VARIANTS, Controller, Variant
 from agents.law import LawParams, step
 from agents.motion import predict
 from agents.state import AgentState
-from agents.wire import LAW_FIELDS, heard, shared_to_wire
+from agents.wire import LAW_FIELDS, LAW_READINGS, heard, shared_to_wire
 from transport import codec
 from transport.bridge import Bridge, open_bridge
 from transport.codec import CommandMsg, PoseMsg, RejectCounter, Rejected, StateMsg
@@ -113,6 +113,10 @@ def parse_setup(data: bytes, robot: int) -> Setup:
             values[name] = codec.number(law, name)
             if values[name] < 0 or (name == "T" and values[name] <= 0):
                 raise Rejected("range", f"law.{name}")
+    for name, choices in LAW_READINGS.items():
+        values[name] = law.get(name, choices[0])
+        if values[name] not in choices:
+            raise Rejected("range", f"law.{name}")
     mode = obj.get("mode")
     if mode not in ("lockstep", "async"):
         raise Rejected("range", f"mode {mode!r}")

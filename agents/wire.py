@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from agents.law import LawParams
+from agents.law import ANCHORS, GAMMAS, ROW_CHANGES, LawParams
 from agents.neighbours import Heard
 from agents.state import Broadcast, Relay
 from transport.codec import Shared, StateMsg
@@ -41,8 +41,9 @@ LAW_FIELDS = (
     "n", "s1", "s2", "T", "v0", "vmax", "settle_steps", "settle_tol", "phi_tol", "cross_tol",
     "gain",
 )  # keep_count travels with the variant  # fmt: skip
+LAW_READINGS = {"anchor": ANCHORS, "gamma": GAMMAS, "row_change": ROW_CHANGES}  # name: choices
 
 
-def law_to_wire(p: LawParams) -> dict[str, float | int]:
+def law_to_wire(p: LawParams) -> dict[str, float | int | str]:
     """LawParams as a plain map (the world's setup reply)."""
-    return {name: getattr(p, name) for name in LAW_FIELDS}
+    return {name: getattr(p, name) for name in (*LAW_FIELDS, *LAW_READINGS)}

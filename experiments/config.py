@@ -18,7 +18,7 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
                           # step_timeout, start_timeout, engine
     [agent]               # settle_steps, settle_tol, phi_tol, cross_tol,
                           # variant, ttl, extrapolate, dedup, gain, keep_count,
-                          # pose_weight
+                          # pose_weight, anchor, gamma, row_change
     [faults]              # loss, delay, jitter, delay_dist, duplicate, reorder, pose_noise
     [faults.burst]        # p, r, h, k: Gilbert-Elliott burst loss (optional sub-table)
     [[faults.events]]     # kind, at, robots, restart_after, duration (one table per event)
@@ -45,6 +45,7 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Final, Literal
 
+from agents.law import ANCHORS, GAMMAS, ROW_CHANGES, Anchor, Gamma, RowChange
 from experiments.errors import MISSING, ConfigError
 
 __all__ = [
@@ -198,6 +199,13 @@ class AgentConfig:
         pose_weight: Robust variant: the weight of each sensed pose against dead
             reckoning from the robot's own commands (in (0, 1]; default 0.3; 1 trusts
             every pose fully, as the paper's robot does).
+        anchor: Which arrival in a row of stage two anchors it: ``"newest"`` or
+            ``"first"`` (docs/algorithm.md, "readings"; default ``"newest"``).
+        gamma: Whose offset an anchor keeps s2 from: the robot of the row above nearest
+            ``"along"`` the row or ``"across"`` it (default ``"along"``).
+        row_change: A robot moves down a row when its target passes the
+            ``"downstream"`` side line, or ``"both"`` ((22) as printed; default
+            ``"downstream"``).
     """
 
     settle_steps: int = 10
@@ -211,6 +219,9 @@ class AgentConfig:
     gain: float = 1.0
     keep_count: bool = True
     pose_weight: float = 0.3
+    anchor: Anchor = "newest"
+    gamma: Gamma = "along"
+    row_change: RowChange = "downstream"
 
 
 @dataclass(frozen=True)
@@ -636,6 +647,9 @@ def _agent(t: _Table) -> AgentConfig:
         gain=t.get_float("gain", d.gain, _GAIN),
         keep_count=t.get_bool("keep_count", d.keep_count),
         pose_weight=t.get_float("pose_weight", d.pose_weight, _GAIN),
+        anchor=t.choice("anchor", d.anchor, ANCHORS),
+        gamma=t.choice("gamma", d.gamma, GAMMAS),
+        row_change=t.choice("row_change", d.row_change, ROW_CHANGES),
     )
 
 

@@ -57,6 +57,9 @@ def law_params(config: Config) -> LawParams:
         settle_tol=a.settle_tol * p.s1,
         phi_tol=a.phi_tol,
         cross_tol=a.cross_tol * p.s1,
+        anchor=a.anchor,
+        gamma=a.gamma,
+        row_change=a.row_change,
     )
     return variant_of(config).law(law)
 

@@ -339,7 +339,7 @@ def test_config_to_dict_is_complete_without_none(tmp_path):
     }  # fmt: skip
     assert set(data["agent"]) == {
         "settle_steps", "settle_tol", "phi_tol", "cross_tol", "variant", "ttl", "extrapolate",
-        "dedup", "gain", "keep_count", "pose_weight",
+        "dedup", "gain", "keep_count", "pose_weight", "anchor", "gamma", "row_change",
     }  # fmt: skip
     assert set(data["faults"]) == {
         "loss", "delay", "jitter", "delay_dist", "duplicate", "reorder", "pose_noise", "events",
@@ -652,6 +652,9 @@ def test_toml_round_trip_property(tmp_path, data):
         ('[swarm]\nn = 3\n[run]\nmode = "sync"\n', "run.mode"),
         ("[swarm]\nn = 3\n[run]\nmode = 1\n", "run.mode"),
         ('[swarm]\nn = 3\n[run]\nengine = "turbo"\n', "run.engine"),
+        ('[swarm]\nn = 3\n[agent]\nanchor = "last"\n', "agent.anchor"),
+        ('[swarm]\nn = 3\n[agent]\ngamma = "diagonal"\n', "agent.gamma"),
+        ('[swarm]\nn = 3\n[agent]\nrow_change = "upstream"\n', "agent.row_change"),
         ('[swarm]\nn = 3\n[clocks]\nphase = "Random"\n', "clocks.phase"),
         # sections that are not tables
         ("swarm = 3\n", "swarm"),

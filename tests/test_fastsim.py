@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from agents import fastlaw
-from agents.law import LawParams, step
+from agents.law import ANCHORS, GAMMAS, ROW_CHANGES, LawParams, step
 from agents.state import AgentState, Broadcast, NeighbourMsg, Relay
 from experiments.config import load_config
 from experiments.simulate import run_sim
@@ -106,6 +106,8 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             v0=0.2, vmax=float(rng.choice([2.0, 0.05])), settle_steps=int(rng.integers(1, 4)),
             settle_tol=float(rng.choice([0.002, 5.0])), phi_tol=1e-4,
             cross_tol=0.1, gain=float(rng.choice([1.0, 0.8])), keep_count=bool(rng.random() < 0.5),
+            anchor=str(rng.choice(ANCHORS)), gamma=str(rng.choice(GAMMAS)),
+            row_change=str(rng.choice(ROW_CHANGES)),
         )  # fmt: skip
         me = _broadcast(rng, n, None)
         state = AgentState(int(rng.integers(0, n)), me, int(rng.integers(0, 4)))

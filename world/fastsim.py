@@ -16,10 +16,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from agents import fastlaw
 from agents.fastlaw import NS, law_step_at
+from agents.jit import njit
 from agents.law import LawParams
 from agents.state import STAGE_RECTANGLE, Broadcast
 from world.initial import InitialConditions

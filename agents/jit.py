@@ -1,0 +1,44 @@
+"""numba for the fast engine, with its compiled kernels cached under a key of their sources.
+
+numba caches a compiled function on disk and checks only that function's own file when
+it loads it again: a kernel that calls the law from another file would run the old law
+after the law changed. So every kernel of the fast engine is cached in one directory
+named by a digest of all their source files, and any change to any of them compiles
+them all anew. `NUMBA_CACHE_DIR`, if set, is where those directories go.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+import numba
+
+_ROOT = Path(__file__).resolve().parents[1]
+KERNEL_SOURCES = (
+    "agents/fastlaw.py",
+    "agents/fasttable.py",
+    "world/fastsim.py",
+    "world/fastchannel.py",
+    "world/fastevents.py",
+)
+
+
+def _digest() -> str:
+    h = hashlib.sha256(numba.__version__.encode())
+    for name in KERNEL_SOURCES:
+        path = _ROOT / name
+        if path.exists():
+            h.update(name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("NUMBA_CACHE_DIR") or os.environ.get("XDG_CACHE_HOME")
+    root = Path(base) if base else Path.home() / ".cache"
+    return root / "zenform" / f"kernels-{_digest()}"
+
+
+numba.config.CACHE_DIR = str(_cache_dir())
+njit = numba.njit
