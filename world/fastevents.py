@@ -681,7 +681,10 @@ class FastEventSimulator:
         self.t = float(self.sc[S_NOW])
         rf = self.rf
         dt = self.t - rf[:, R_HS]
-        self.positions = rf[:, [R_HX, R_HY]] + rf[:, [R_VX, R_VY]] * dt[:, None]
+        # C-ordered, as the reference's: numpy's reductions (the fit's) may round otherwise
+        held_from = np.ascontiguousarray(rf[:, R_HX : R_HY + 1])
+        held = np.ascontiguousarray(rf[:, R_VX : R_VY + 1])
+        self.positions = held_from + held * dt[:, None]
         if reason == "duration":
             self.t = min(self.t, s.duration)
         if self.tracker.measured_at != period or self.tracker.fit is None:

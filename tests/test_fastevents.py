@@ -1,0 +1,174 @@
+"""The fast event simulator against the reference: the same runs, event for event, bit for bit.
+
+Each case runs both engines on the same settings, channel and log, and compares what
+they return (steps, time, reason, every robot's variables: IDs, rows, K), what the
+tracker measured (stage-two start, formed, time to form, the fit, the message counts,
+the disconnection) and the log they wrote, byte for byte: the same positions every
+period, the same variables, the same channel decisions (sender, receiver, seq,
+outcome, delay), the same timing and nemesis records.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.config import Config, load_config
+from experiments.scenario import channel_of, clocks_of, outages_of, variant_of
+from experiments.simulate import FINAL_TOLERANCE, initial_conditions, law_params
+from world.eventsim import EventResult, EventSettings, EventSimulator
+from world.fastevents import FastEventSimulator
+from world.runlog import DUPLICATE, LOST, LogWriter, read_log
+
+CONFIGS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
+BASE = CONFIGS / "faults" / "base-n30.toml"
+
+
+def _settings(config: Config) -> EventSettings:
+    params = law_params(config)
+    return EventSettings(
+        law=params,
+        r=config.params.r,
+        initial=initial_conditions(config),
+        clocks=clocks_of(config),
+        duration=config.run.duration,
+        metric_period=config.run.metric_period,
+        stop_when_formed=config.run.stop_when_formed,
+        final_tolerance=FINAL_TOLERANCE * min(params.s1, params.s2),
+        variant=variant_of(config),
+        outages=outages_of(config),
+        stride=3,
+    )
+
+
+def _run(engine: type, config: Config, log_path: Path) -> EventResult:
+    with LogWriter(log_path) as log:
+        return engine(_settings(config), channel_of(config), log).run()
+
+
+def assert_same_run(config: Config, tmp_path: Path) -> tuple[EventResult, bytes]:
+    """Run both engines on `config`; everything they return and log must be equal."""
+    ref = _run(EventSimulator, config, tmp_path / "reference.msgpack")
+    fast = _run(FastEventSimulator, config, tmp_path / "fast.msgpack")
+    assert (fast.steps, fast.t, fast.reason) == (ref.steps, ref.t, ref.reason)
+    assert fast.shared == ref.shared  # IDs N, rows xi, K, every variable
+    a, b = ref.tracker, fast.tracker
+    assert (b.stage_two_at, b.formed, b.time_to_form) == (a.stage_two_at, a.formed, a.time_to_form)
+    assert (b.sent, b.delivered, b.dropped) == (a.sent, a.delivered, a.dropped)
+    assert b.disconnected_at == a.disconnected_at
+    assert a.fit is not None and b.fit is not None
+    assert (b.fit.rows, b.fit.error) == (a.fit.rows, a.fit.error)
+    assert np.abs(fast.positions - ref.positions).max() <= 1e-9
+    assert np.array_equal(fast.positions, ref.positions)  # in fact bit for bit
+    assert len(b.trajectory) == len(a.trajectory)
+    assert all(np.array_equal(p, q) for p, q in zip(a.trajectory, b.trajectory, strict=True))
+    logged = (tmp_path / "reference.msgpack").read_bytes()
+    assert (tmp_path / "fast.msgpack").read_bytes() == logged
+    return ref, logged
+
+
+def _decisions(log: Path) -> list[tuple]:
+    rows = []
+    for r in read_log(log).of_kind("deliveries"):
+        rows += zip(r["sender"], r["receiver"], r["seq"], r["outcome"], r["delay"], strict=True)
+    return rows
+
+
+@pytest.mark.parametrize(
+    ("name", "sets"),
+    [
+        ("paper_fig2.toml", ['run.mode="async"']),
+        ("paper_fig2.toml", ['run.mode="async"', 'clocks.phase="random"']),
+        ("paper_fig3.toml", ['run.mode="async"', 'clocks.phase="random"']),
+    ],
+)
+def test_the_paper_figures_run_the_same_on_both_engines(name, sets, tmp_path):
+    ref, _ = assert_same_run(load_config(CONFIGS / name, sets), tmp_path)
+    assert ref.tracker.formed and ref.reason == "formed"  # the whole run, to its formation
+
+
+def test_a_faulty_run_logs_every_kind_of_decision_the_same(tmp_path):
+    sets = ["faults.loss=0.2", "faults.delay=0.03", "faults.jitter=0.02",
+            "faults.duplicate=0.05", "faults.reorder=0.1", "run.duration=8.0"]  # fmt: skip
+    assert_same_run(load_config(CONFIGS / "faults" / "loss-10.toml", sets), tmp_path)
+    decisions = _decisions(tmp_path / "fast.msgpack")
+    assert len(decisions) > 5000
+    assert {o for *_, o, _ in decisions} == {0, LOST, DUPLICATE}
+    assert any(d is not None and d > 0 for *_, d in decisions)
+    assert any(d == 0.0 for *_, d in decisions)  # reordered: at once
+
+
+def _random_case(rng: np.random.Generator, case: int) -> list[str]:
+    """A random event-mode config: swarm, variant, faults, clocks and nemesis."""
+    n = [2, 3, 5, 8, 12, 20, 30, 45][case % 8] if case < 28 else [100, 200][case % 2]
+    duration = float(rng.uniform(2.0, 6.0)) if n < 100 else 2.0
+    side = math.sqrt(n / 0.37)
+    k = int(rng.integers(1, n + 1))
+    sets = [f"seed={1000 + case}", f"swarm.n={n}", f"swarm.K0=[{k},{k}]",
+            f"swarm.area=[{side:.3f},{side:.3f}]", f"run.duration={duration:.2f}",
+            "run.stop_when_formed=false", f"run.metric_period={rng.choice([0.5, 1.0])}",
+            f'agent.variant="{rng.choice(["paper", "robust"])}"']  # fmt: skip
+    if rng.random() < 0.5:
+        sets += [f"agent.ttl={int(rng.integers(1, 25))}", f"agent.gain={rng.uniform(0.3, 1):.3f}",
+                 f"agent.extrapolate={str(rng.random() < 0.7).lower()}",
+                 f"agent.dedup={str(rng.random() < 0.7).lower()}",
+                 f"agent.keep_count={str(rng.random() < 0.5).lower()}",
+                 f"agent.pose_weight={rng.uniform(0.1, 1):.3f}"]  # fmt: skip
+    if case % 5 == 0:
+        return sets  # fault-free
+    if rng.random() < 0.6:
+        sets.append(f"faults.loss={rng.uniform(0, 0.4):.3f}")
+    if rng.random() < 0.3:
+        sets.append(f"faults.burst={{p = {rng.uniform(0.01, 0.3):.3f}, r = 0.4, h = 0.1}}")
+    if rng.random() < 0.6:
+        dist = rng.choice(["uniform", "normal", "pareto"])
+        sets += [f"faults.delay={rng.uniform(0, 0.08):.3f}", f'faults.delay_dist="{dist}"',
+                 f"faults.jitter={rng.uniform(0, 0.06):.3f}"]  # fmt: skip
+    for key in ("reorder", "duplicate"):
+        if rng.random() < 0.3:
+            sets.append(f"faults.{key}={rng.uniform(0, 0.3):.3f}")
+    if rng.random() < 0.3:
+        sets.append(f"faults.pose_noise={rng.uniform(0, 0.01):.4f}")
+    if rng.random() < 0.5:
+        sets += [f"clocks.skew={rng.uniform(0, 0.1):.3f}",
+                 f"clocks.jitter={rng.uniform(0, 0.3):.3f}"]  # fmt: skip
+    if rng.random() < 0.6:
+        sets.append('clocks.phase="random"')
+    events = []
+    robots = rng.choice(n, size=max(1, n // 3), replace=False).tolist()
+    at = float(rng.uniform(0, duration / 2))
+    length = round((duration - at) * 0.6, 2)  # healed before the end
+    kind = rng.choice(["kill", "kill-restart", "pause", "partition"]) if n > 1 else "pause"
+    if kind == "kill":
+        events.append(f'{{kind = "kill", at = {at:.2f}, robots = {robots}}}')
+    elif kind == "kill-restart":
+        events.append(
+            f'{{kind = "kill", at = {at:.2f}, robots = {robots}, restart_after = {length}}}'
+        )
+    elif rng.random() < 0.7:
+        events.append(
+            f'{{kind = "{kind}", at = {at:.2f}, robots = {robots}, duration = {length}}}'
+        )
+    if events:
+        sets.append(f"faults.events=[{', '.join(events)}]")
+    return sets
+
+
+@pytest.mark.parametrize("case", range(30))
+def test_random_event_runs_are_the_same_on_both_engines(case, tmp_path):
+    sets = _random_case(np.random.default_rng(case), case)
+    assert_same_run(load_config(BASE, sets), tmp_path)
+
+
+def test_the_random_cases_cover_both_variants_every_fault_clock_and_nemesis():
+    keys = " ".join(" ".join(_random_case(np.random.default_rng(c), c)) for c in range(30))
+    wanted = ['"paper"', '"robust"', "faults.loss", "faults.burst", '"uniform"', '"normal"',
+              '"pareto"', "faults.reorder", "faults.duplicate", "faults.pose_noise",
+              '"partition"', '"pause"', "restart_after", "clocks.skew", "clocks.jitter",
+              'clocks.phase="random"', "agent.ttl", "agent.dedup=false",
+              "agent.extrapolate=false", "swarm.n=2 ", "swarm.n=200 "]  # fmt: skip
+    assert [w for w in wanted if w not in keys + " "] == []
+    assert keys.count('kind = "kill"') > keys.count("restart_after")  # kills for good too
