@@ -39,14 +39,16 @@ def sim(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> 
     return 0
 
 
-def launch(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> int:
+def launch(
+    config_path: Path, out: Path, overrides: Sequence[str], quiet: bool, view: bool = False
+) -> int:
     """Run a config as processes over Zenoh (lockstep or async) and write the run directory."""
     config = load_config(config_path, overrides)
     from experiments.launch import LaunchError
     from experiments.launch import launch as run_launch
 
     try:
-        summary = run_launch(config, out, quiet=quiet)
+        summary = run_launch(config, out, quiet=quiet, view=view)
     except LaunchError as exc:
         print(f"zenform: the run failed: {exc}", file=sys.stderr)
         print(f"summary: {out / SUMMARY_NAME}", file=sys.stderr)
@@ -161,6 +163,9 @@ def _parser() -> argparse.ArgumentParser:
         "launch", help="run a config as a world process and one process per robot over Zenoh"
     )
     _add_config_args(p_launch)
+    p_launch.add_argument(
+        "--view", action="store_true", help="serve the run's live page too (address printed)"
+    )
     p_world = commands.add_parser("world", help="serve a run as the world (the Zenoh hub)")
     _add_config_args(p_world)
     p_world.add_argument(
@@ -215,6 +220,14 @@ def _parser() -> argparse.ArgumentParser:
     p_report.add_argument(
         "--animation", choices=("gif", "mp4", "none"), default="gif", help="default gif"
     )
+    p_view = commands.add_parser(
+        "view", help="watch a run in the browser: replay its log, or follow it live (--live)"
+    )
+    p_view.add_argument("run_dir", type=Path, help="the run directory")
+    p_view.add_argument(
+        "--live", action="store_true", help="watch the launched run over Zenoh as it goes"
+    )
+    p_view.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: free)")
     return parser
 
 
@@ -227,7 +240,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "sim":
             return sim(args.config, args.out, args.overrides, args.quiet)
         if args.command == "launch":
-            return launch(args.config, args.out, args.overrides, args.quiet)
+            return launch(args.config, args.out, args.overrides, args.quiet, args.view)
         if args.command == "world":
             return world(args)
         if args.command == "agent":
@@ -238,6 +251,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from experiments.report import report_command  # matplotlib: loaded only here
 
             return report_command(args.run_dir, args.animation)
+        if args.command == "view":
+            from experiments.view.server import view_command  # aiohttp: loaded only here
+
+            return view_command(args.run_dir, args.live, args.port)
     except ExperimentError as exc:
         print(f"zenform: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

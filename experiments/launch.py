@@ -320,8 +320,11 @@ def _dead_child(launch: _Launch) -> str | None:
     return None
 
 
-def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
+def launch(config: Config, out: Path, quiet: bool = False, view: bool = False) -> dict[str, Any]:
     """Run `config` as a world process and one process per robot; returns the summary.
+
+    With `view`, a `zenform view --live` process serves the run's page beside it (its
+    address printed), stopped with the rest at the end.
 
     Raises:
         LaunchError: a process died or did not come up (the summary says so too).
@@ -344,6 +347,8 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
             rundir.write_atomic(out / LAUNCH_NAME, json.dumps(where, indent=2) + "\n")
             if not quiet:
                 print(f"run {run} on {endpoint}; run directory {out}", file=sys.stderr)
+            if view:
+                _start_view(children, out)
 
             def start_agent(i: int) -> Child:
                 argv = agent_argv(i, run, [endpoint], out, os.getpid(), config.run.start_timeout)
@@ -377,6 +382,19 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
     if failure is not None:
         raise LaunchError(failure)
     return summary
+
+
+def _start_view(children: Children, out: Path) -> Child:
+    """Start the live view of the run on a free port and print its address.
+
+    The view is an observer: if it fails (the port was taken meanwhile) the run goes on
+    and stderr.log says why.
+    """
+    port = free_port()
+    argv = [sys.executable, "-m", "experiments.cli", "view", "--live", str(out)]
+    child = children.start("the view", [*argv, "--port", str(port)])
+    print(f"view: http://127.0.0.1:{port}/", file=sys.stderr, flush=True)
+    return child
 
 
 def _start_world(children: Children, out: Path, run: str, timeout: float) -> tuple[Child, str]:

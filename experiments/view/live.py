@@ -1,0 +1,334 @@
+"""Live: a launched run watched over Zenoh as a read-only observer.
+
+The observer is a plain client of the run's world (the hub named in `launch.json`): it
+subscribes to every robot's broadcast (stage, N, ξ, K, ψ, φ, ...), watches the
+liveliness tokens (who is up, when the world goes), asks the world's snapshot queryable
+for the true positions and the message counters ten times a second, and, for runs
+small enough, subscribes to the world's deliveries to know whom each robot last heard.
+It publishes nothing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from experiments.errors import ExperimentError
+from experiments.launch import LAUNCH_NAME
+from experiments.view.frames import (
+    FLAG_ANCHOR,
+    FLAG_CALM,
+    FLAG_DESCENDING,
+    STATUS_DOWN,
+    STATUS_FAILSAFE,
+    STATUS_PARTITIONED,
+    STATUS_PAUSED,
+    Frame,
+    finite_or_none,
+)
+from experiments.view.runinfo import (
+    nemesis_actions,
+    outages_of,
+    read_config,
+    read_summary,
+    run_info,
+)
+from transport import codec
+from transport.bridge import Bridge, open_bridge
+from transport.errors import TransportError
+from transport.keys import Keys, robot_of
+from transport.session import client
+
+SNAPSHOT_PERIOD_S = 0.1  # wall s between questions to the world's snapshot queryable
+SNAPSHOT_TIMEOUT_S = 1.0
+CONNECT_TIMEOUT_S = 10.0
+HEARD_MAX_N = 200  # above this the observer does not take every delivery batch
+_ACTION_CHANGE = {"kill": "down", "restart": "up", "pause": "pause", "resume": "resume"}
+
+
+@contextlib.asynccontextmanager
+async def connect_observer(
+    endpoint: str, timeout: float = CONNECT_TIMEOUT_S, credentials: Path | None = None
+) -> AsyncIterator[Bridge]:
+    """The viewer's Zenoh session to a run's world: the one place it is set up.
+
+    Args:
+        endpoint: the world's endpoint, e.g. ``tcp/127.0.0.1:7447``.
+        timeout: seconds to keep trying to reach it.
+        credentials: the run's read-only observer credentials. Runs carry none yet; this
+            is where they will be used once the launcher issues them.
+
+    Raises:
+        ExperimentError: credentials were given (not supported yet), or the world
+            cannot be reached.
+    """
+    if credentials is not None:
+        raise ExperimentError(f"{credentials}: observer credentials are not supported yet")
+    try:
+        async with open_bridge(client(endpoint, timeout=timeout)) as bridge:
+            yield bridge
+    except TransportError as exc:
+        raise ExperimentError(f"cannot watch the run at {endpoint}: {exc}") from exc
+
+
+class LiveRun:
+    """What an observer knows of a launched run now.
+
+    Args:
+        run_dir: the run directory of a `zenform launch` still going.
+
+    Raises:
+        ExperimentError: the directory has no readable `launch.json` or config.
+    """
+
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = run_dir
+        try:
+            where = json.loads((run_dir / LAUNCH_NAME).read_text(encoding="utf-8"))
+            self.run, self.endpoint = str(where["run"]), str(where["endpoint"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ExperimentError(
+                f"{run_dir}: no readable {LAUNCH_NAME}: not a launched run ({exc})"
+            ) from exc
+        self.config = read_config(run_dir)
+        n = self.config.get("swarm", {}).get("n")
+        if not isinstance(n, int) or n < 1:
+            raise ExperimentError(f"{run_dir}: its config.toml names no swarm.n")
+        self.n = n
+        self.keys = Keys(self.run)
+        self.schedule = outages_of(self.config)
+        self.x = np.zeros(n)
+        self.y = np.zeros(n)
+        self.have_positions = False
+        self.variables = {
+            "stage": np.ones(n, dtype=np.uint8),
+            "N": np.zeros(n, dtype=np.uint16),
+            "xi": np.ones(n, dtype=np.uint16),
+            "K": np.ones(n, dtype=np.uint16),
+            "psi": np.zeros(n, dtype=np.float32),
+            "phi": np.zeros(n, dtype=np.float32),
+            "flags": np.zeros(n, dtype=np.uint8),
+        }
+        self.reported = np.zeros(n, dtype=bool)  # robots heard from at least once
+        self.failsafe = np.zeros(n, dtype=bool)
+        self.latest: dict[int, codec.StateMsg] = {}
+        self.heard: dict[int, tuple[float, list[int]]] = {}
+        self.alive: set[int] = set()
+        self.world_up = False
+        self.t = 0.0
+        self.k = 0
+        self.snapshot: dict[str, Any] = {}
+        self._rates: tuple[float, int, int] | None = None  # wall s, delivered, dropped
+        self.counters: dict[str, Any] = {}
+        self.version = 0
+        self.state = "connecting"  # connecting, live, ended, error
+        self.message: str | None = None
+
+    def info(self) -> dict[str, Any]:
+        """The page's first message."""
+        return {**run_info(self.run_dir, None, "live"), "run": self.run, "endpoint": self.endpoint}
+
+    def status(self) -> dict[str, Any]:
+        """The connection's state for the page."""
+        return {"type": "status", "state": self.state, "message": self.message}
+
+    # ------------------------------------------------------------------ Zenoh side
+
+    async def watch(self, stop: asyncio.Event) -> None:
+        """Follow the run until it ends or `stop` is set; never raises (says why instead)."""
+        try:
+            async with connect_observer(self.endpoint) as bridge:
+                self._declare(bridge)
+                self.state, self.message = "live", None
+                self.version += 1
+                while not stop.is_set() and self.state == "live":
+                    replies = await bridge.query(self.keys.snapshot, SNAPSHOT_TIMEOUT_S)
+                    if replies:
+                        with contextlib.suppress(codec.Rejected):
+                            self._take_snapshot(
+                                codec.decode_map(replies[0], codec.MAX_DELIVERY_BYTES)
+                            )
+                    self._check_end()
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(stop.wait(), SNAPSHOT_PERIOD_S)
+        except ExperimentError as exc:
+            self.state, self.message = "error", str(exc)
+        self.version += 1
+
+    def _declare(self, bridge: Bridge) -> None:
+        keys = self.keys
+        bridge.subscribe(keys.all_broadcasts, self._on_broadcast, codec.MAX_STATE_BYTES)
+        bridge.watch_liveliness(keys.all_agents_alive, self._on_token)
+        bridge.watch_liveliness(keys.world_alive, self._on_world)
+        if self.n <= HEARD_MAX_N:
+            bridge.subscribe(
+                f"{keys.root}/world/*/deliveries", self._on_deliveries, codec.MAX_DELIVERY_BYTES
+            )
+
+    def _on_broadcast(self, key: str, data: bytes) -> None:
+        robot = robot_of(key)
+        if robot is None or robot >= self.n:
+            return
+        try:
+            msg = codec.decode_state(data, robot, self.n)
+        except codec.Rejected:
+            return
+        K, psi, phi, xi, N, stage, calm, anchor, descending = msg.shared[:9]
+        v = self.variables
+        v["K"][robot], v["psi"][robot], v["phi"][robot] = K, psi, phi
+        v["xi"][robot], v["N"][robot], v["stage"][robot] = xi, N, stage
+        v["flags"][robot] = calm * FLAG_CALM + anchor * FLAG_ANCHOR + descending * FLAG_DESCENDING
+        self.failsafe[robot] = msg.failsafe
+        self.reported[robot] = True
+        self.latest[robot] = msg
+
+    def _on_deliveries(self, key: str, data: bytes) -> None:
+        robot = robot_of(key)
+        if robot is None or robot >= self.n:
+            return
+        with contextlib.suppress(codec.Rejected):
+            batch = codec.decode_delivery(data, robot, self.n)
+            self.heard[robot] = (batch.t, sorted({sender for sender, _ in batch.messages}))
+
+    def _on_token(self, key: str, up: bool) -> None:
+        robot = robot_of(key)
+        if robot is None:
+            return
+        if up:
+            self.alive.add(robot)
+        else:
+            self.alive.discard(robot)
+        self.version += 1
+
+    def _on_world(self, _key: str, up: bool) -> None:
+        if up:
+            self.world_up = True
+        elif self.world_up:
+            self._end("the world left")
+
+    def _take_snapshot(self, snap: dict[str, Any]) -> None:
+        positions = np.asarray(snap.get("positions", ()), dtype=np.float64)
+        if positions.shape == (self.n, 2):
+            self.x, self.y = positions[:, 0].copy(), positions[:, 1].copy()
+            self.have_positions = True
+        self.t = float(snap.get("t", self.t))
+        self.k = int(snap.get("k", self.k))
+        self.snapshot = snap
+        now, delivered, dropped = time.monotonic(), snap.get("delivered", 0), snap.get("dropped", 0)
+        rate = lost_rate = None
+        if self._rates is not None and now > self._rates[0]:
+            span = now - self._rates[0]
+            rate = (delivered - self._rates[1]) / span
+            lost_rate = (dropped - self._rates[2]) / span
+            if span < 1.0:  # keep the older sample: rates over about a second
+                rate = lost_rate = None
+        if rate is not None or self._rates is None or now - self._rates[0] >= 1.0:
+            self._rates = (now, delivered, dropped)
+            if rate is not None:
+                self.counters["delivered_per_s"] = rate
+                self.counters["dropped_per_s"] = lost_rate
+        self.counters.update({
+            "stage1": snap.get("stage1"),
+            "stage2": snap.get("stage2"),
+            "delivered": delivered,
+            "dropped": dropped,
+            "rejected": snap.get("rejected", 0),
+            "sent": snap.get("sent", 0),
+            "error": finite_or_none(snap.get("error")),
+            "formed": bool(snap.get("formed")),
+            "alive": snap.get("alive"),
+        })  # fmt: skip
+        self.version += 1
+
+    def _check_end(self) -> None:
+        summary = read_summary(self.run_dir)
+        if summary is not None and self.state == "live":
+            self._end(f"the run ended ({summary.get('stop_reason', 'finished')})")
+
+    def _end(self, why: str) -> None:
+        if self.state == "live":
+            summary = read_summary(self.run_dir)
+            if summary is not None and "stop_reason" in summary:
+                formed = "formed" if summary.get("formed") else "not formed"
+                why = f"the run ended: {summary['stop_reason']}, {formed}"
+            self.state, self.message = "ended", why
+            self.version += 1
+
+    # ------------------------------------------------------------------ what it shows
+
+    def frame(self) -> Frame | None:
+        """The run as the observer knows it now, or None before the first snapshot."""
+        if not self.have_positions:
+            return None
+        status = np.zeros(self.n, dtype=np.uint8)
+        if self.alive or self.state != "connecting":
+            for robot in range(self.n):
+                if robot not in self.alive and self.state == "live":
+                    status[robot] |= STATUS_DOWN
+        for action in nemesis_actions(self.run_dir):
+            robot, change = action["robot"], _ACTION_CHANGE.get(action["action"])
+            if not 0 <= robot < self.n:
+                continue
+            if change == "pause":
+                status[robot] |= STATUS_PAUSED
+            elif change == "resume":
+                status[robot] &= ~np.uint8(STATUS_PAUSED)
+        for outage in self.schedule:
+            if outage.kind == "partition" and outage.at <= self.t < (outage.until or np.inf):
+                for robot in outage.robots:
+                    if 0 <= robot < self.n:
+                        status[robot] |= STATUS_PARTITIONED
+        status[self.failsafe] |= STATUS_FAILSAFE
+        counters = {**self.counters, "down": int(np.count_nonzero(status & STATUS_DOWN))}
+        return Frame(
+            t=self.t,
+            k=self.k,
+            x=self.x,
+            y=self.y,
+            variables=self.variables if self.reported.any() else {},
+            status=status,
+            counters=counters,
+        )
+
+    def events(self) -> list[list[Any]]:
+        """What the nemesis did so far: [t, robot, change] (nemesis.jsonl)."""
+        return [
+            [a["t"], a["robot"], _ACTION_CHANGE.get(a["action"], a["action"])]
+            for a in nemesis_actions(self.run_dir)
+        ]
+
+    def robot(self, robot: int) -> dict[str, Any] | None:
+        """Robot `robot`'s last broadcast and whom it last heard, or None."""
+        msg = self.latest.get(robot)
+        if msg is None:
+            return None
+        K, psi, phi, xi, N, stage, calm, anchor, descending = msg.shared[:9]
+        heard_t, heard = self.heard.get(robot, (None, []))
+        return {
+            "type": "robot",
+            "id": robot,
+            "t": msg.t,
+            "x": msg.x,
+            "y": msg.y,
+            "K": K,
+            "psi": psi,
+            "phi": phi,
+            "xi": xi,
+            "N": N,
+            "stage": stage,
+            "calm": calm,
+            "anchor": anchor,
+            "descending": descending,
+            "late": msg.late,
+            "failsafe": msg.failsafe,
+            "heard_t": heard_t,
+            "heard": heard if self.n <= HEARD_MAX_N else None,
+            "missed": None,
+        }

@@ -1,0 +1,151 @@
+"""The view server without a browser: frames, the log reader, bad input, a real server."""
+
+import json
+import socket
+import subprocess
+
+import aiohttp
+import msgpack
+import numpy as np
+import pytest
+
+from experiments.view.frames import DeltaEncoder, Frame, unpack
+from experiments.view.replay import RunLog
+from tests.viewhelp import ROOT, ZENFORM, Served
+from world.runlog import LOG_NAME, LogWriter
+
+
+def synthetic_log(path, n=5, steps=20, every=1, end=True):
+    """A small log: robots on a line drifting in x, one record per `every` steps."""
+    with LogWriter(path) as log:
+        log.write({"kind": "run", "schema": 1, "n": n, "mode": "sim", "seed": 1,
+                   "params": {"s1": 1.0, "s2": 1.0, "r": 3.0, "T": 0.1, "v0": 0.2, "vmax": 2.0}})
+        for k in range(0, steps, every):
+            t = 0.1 * k
+            log.write({"kind": "pose", "k": k, "t": t, "x": [i + 0.1 * k for i in range(n)],
+                       "y": [0.0] * n})
+            log.write({"kind": "agents", "k": k, "t": t, "K": [n] * n, "psi": [0.0] * n,
+                       "phi": [0.0] * n, "xi": [1] * n, "N": [i + 1 if k >= 10 else 0 for i in range(n)],
+                       "stage": [1] * n, "anchor": [False] * n, "descending": [False] * n,
+                       "calm": [True] * n})
+            log.write({"kind": "deliveries", "k": k, "t": t, "sender": [0, 1], "receiver": [1, 0],
+                       "outcome": [0, 1]})
+        if end:
+            log.write({"kind": "end", "steps": steps, "final_time": 0.1 * steps, "reason": "duration"})
+
+
+def test_frame_round_trip_and_deltas():
+    x = np.array([0.0, 1.5, 3.25])
+    variables = {"stage": np.array([1, 2, 2]), "N": np.array([0, 2, 3])}
+    frame = Frame(t=1.0, k=10, x=x, y=-x, variables=variables, counters={"delivered": 7})
+    encoder = DeltaEncoder()
+    header, arrays = unpack(encoder.encode(frame))
+    assert header["t"] == 1.0 and header["counters"] == {"delivered": 7}
+    np.testing.assert_array_equal(arrays["x"], x.astype(np.float32))
+    np.testing.assert_array_equal(arrays["N"], [0, 2, 3])
+    # the same variables again: left out; positions always go
+    header, arrays = unpack(encoder.encode(frame))
+    assert set(arrays) == {"x", "y"}
+    moved = Frame(t=1.1, k=11, x=x, y=x, variables={**variables, "N": np.array([1, 2, 3])})
+    header, arrays = unpack(encoder.encode(moved))
+    assert set(arrays) == {"x", "y", "N"}
+
+
+def test_replay_frames_by_time_in_a_decimated_log(tmp_path):
+    path = tmp_path / LOG_NAME
+    synthetic_log(path, steps=30, every=3)
+    log = RunLog(path)
+    assert log.poll()
+    assert log.state() == "complete"
+    frame = log.frame(1.0, (), [], lattice=False)  # no record at 1.0: the one at 0.9
+    assert frame.k == 9 and frame.t == pytest.approx(0.9)
+    np.testing.assert_allclose(frame.x, np.arange(5) + 0.9)
+    assert frame.counters["stage1"] == 5
+    assert frame.counters["dropped"] == 4  # one lost per record, records at 0, 3, 6, 9
+    np.testing.assert_array_equal(frame.lost_links, [1, 0])
+    robot = log.robot(1.0, 1)  # 0 -> 1 got through, 1 -> 0 was lost
+    assert robot["heard"] == [0] and robot["missed"] == [] and robot["N"] == 0
+    robot = log.robot(1.0, 0)
+    assert robot["heard"] == [] and robot["missed"] == [1]
+    log.close()
+
+
+def test_a_torn_log_reads_up_to_its_last_record_then_grows(tmp_path):
+    whole = tmp_path / "whole.msgpack"
+    synthetic_log(whole, steps=20)
+    data = whole.read_bytes()
+    path = tmp_path / LOG_NAME
+    path.write_bytes(data[: len(data) // 2 + 3])  # cut inside a record
+    log = RunLog(path)
+    log.poll()
+    first = len(log.poses.t)
+    assert 0 < first < 20 and log.bytes_pending > 0 and log.state() == "growing"
+    timeline = log.timeline(torn_tail=True)
+    assert timeline["state"] == "torn" and timeline["t1"] == log.poses.t[-1]
+    with open(path, "ab") as f:  # the writer goes on
+        f.write(data[len(data) // 2 + 3 :])
+    assert log.poll()
+    assert len(log.poses.t) == 20 and log.state() == "complete"
+    log.close()
+
+
+def test_corrupt_bytes_stop_the_reader_with_a_reason(tmp_path):
+    path = tmp_path / LOG_NAME
+    synthetic_log(path, steps=5, end=False)
+    with open(path, "ab") as f:
+        f.write(msgpack.packb([1, 2, 3]))  # not a map
+    log = RunLog(path)
+    log.poll()
+    assert log.state() == "corrupt" and "not a map" in log.corrupt
+    assert len(log.poses.t) == 5
+    log.close()
+
+
+def zenform(*args):
+    return subprocess.run([*ZENFORM, *args], capture_output=True, text=True, timeout=60, cwd=ROOT)
+
+
+def test_bad_targets_are_one_line_errors(tmp_path):
+    missing = zenform("view", str(tmp_path / "nope"))
+    assert missing.returncode == 2
+    assert missing.stderr.strip() == f"zenform: {tmp_path / 'nope'}: no such run directory"
+    no_log = zenform("view", str(tmp_path))
+    assert no_log.returncode == 2 and f"no readable {LOG_NAME}" in no_log.stderr
+    not_launched = zenform("view", "--live", str(tmp_path))
+    assert not_launched.returncode == 2 and "not a launched run" in not_launched.stderr
+
+
+def test_a_port_in_use_is_a_clear_error(tmp_path):
+    synthetic_log(tmp_path / LOG_NAME)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        result = zenform("view", str(tmp_path), "--port", str(port))
+    assert result.returncode == 2
+    assert result.stderr.startswith(f"zenform: --port {port}: cannot listen on 127.0.0.1:{port}")
+
+
+async def test_the_server_outlives_a_page_that_leaves_or_talks_nonsense(tmp_path):
+    synthetic_log(tmp_path / LOG_NAME, steps=20)
+    with Served(str(tmp_path)) as served:
+        async with aiohttp.ClientSession() as http:
+            page = await http.get(served.url)
+            assert page.status == 200 and "<canvas" in await page.text()
+            rude = await http.ws_connect(served.url + "ws")
+            assert (await rude.receive_json())["type"] == "info"
+            await rude.send_str("{not json")
+            while (reply := await rude.receive_json())["type"] != "error":
+                pass
+            assert reply["message"].startswith("bad request")
+            await rude.send_str(json.dumps({"type": "frame", "t": 0.5}))
+            await rude.close()  # gone while its frame was on the way
+            async with http.ws_connect(served.url + "ws") as ws:
+                info = await ws.receive_json()
+                assert info["n"] == 5 and info["source"] == "replay"
+                await ws.send_str(json.dumps({"type": "frame", "t": 1.25}))
+                while (message := await ws.receive()).type != aiohttp.WSMsgType.BINARY:
+                    pass
+                header, arrays = unpack(message.data)
+                assert header["k"] == 12 and arrays["N"].tolist() == [1, 2, 3, 4, 5]
+        assert served.process.poll() is None
