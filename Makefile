@@ -18,6 +18,7 @@ demo: $(STAMP)
 	$(BIN)/zenform report runs/paper-fig2
 
 test: $(STAMP)
+	command -v chromium >/dev/null || (apt-get update && apt-get install -y chromium)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 

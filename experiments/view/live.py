@@ -49,6 +49,7 @@ from transport.session import client
 SNAPSHOT_PERIOD_S = 0.1  # wall s between questions to the world's snapshot queryable
 SNAPSHOT_TIMEOUT_S = 1.0
 CONNECT_TIMEOUT_S = 10.0
+SUMMARY_WAIT_S = 10.0  # wall s to wait for summary.json once the world left
 HEARD_MAX_N = 200  # above this the observer does not take every delivery batch
 _ACTION_CHANGE = {"kill": "down", "restart": "up", "pause": "pause", "resume": "resume"}
 
@@ -76,6 +77,12 @@ async def connect_observer(
             yield bridge
     except TransportError as exc:
         raise ExperimentError(f"cannot watch the run at {endpoint}: {exc}") from exc
+
+
+def ended_message(summary: dict[str, Any]) -> str:
+    """How a run ended, from its summary.json."""
+    formed = "formed" if summary.get("formed") else "not formed"
+    return f"the run ended: {summary.get('stop_reason', 'finished')}, {formed}"
 
 
 class LiveRun:
@@ -161,6 +168,16 @@ class LiveRun:
         except ExperimentError as exc:
             self.state, self.message = "error", str(exc)
         self.version += 1
+        # The world leaves a moment before its summary is written: say how the run ended.
+        deadline = time.monotonic() + SUMMARY_WAIT_S
+        while self.state == "ended" and not stop.is_set() and time.monotonic() < deadline:
+            summary = read_summary(self.run_dir)
+            if summary is not None:
+                self.message = ended_message(summary)
+                self.version += 1
+                return
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), SNAPSHOT_PERIOD_S)
 
     def _declare(self, bridge: Bridge) -> None:
         keys = self.keys
@@ -211,7 +228,7 @@ class LiveRun:
         if up:
             self.world_up = True
         elif self.world_up:
-            self._end("the world left")
+            self._end("the run ended: the world left")
 
     def _take_snapshot(self, snap: dict[str, Any]) -> None:
         positions = np.asarray(snap.get("positions", ()), dtype=np.float64)
@@ -249,15 +266,11 @@ class LiveRun:
 
     def _check_end(self) -> None:
         summary = read_summary(self.run_dir)
-        if summary is not None and self.state == "live":
-            self._end(f"the run ended ({summary.get('stop_reason', 'finished')})")
+        if summary is not None:
+            self._end(ended_message(summary))
 
     def _end(self, why: str) -> None:
         if self.state == "live":
-            summary = read_summary(self.run_dir)
-            if summary is not None and "stop_reason" in summary:
-                formed = "formed" if summary.get("formed") else "not formed"
-                why = f"the run ended: {summary['stop_reason']}, {formed}"
             self.state, self.message = "ended", why
             self.version += 1
 
