@@ -46,6 +46,9 @@ VARIABLE_DTYPES: Mapping[str, str] = {
 }
 _NUMPY_DTYPES = {"f4": "<f4", "u1": "u1", "u2": "<u2", "u4": "<u4"}
 _ALIGN_BYTES = 4  # Float32Array and Uint32Array views need 4-byte offsets
+# Above this many robots a lattice fit takes long (0.4 s at 300, 4 s at 1000): the page
+# asks for one only while paused, and a live run shows none.
+LATTICE_EVERY_FRAME_MAX_N = 100
 
 
 @dataclass(frozen=True)
@@ -164,3 +167,23 @@ def finite_or_none(value: Any) -> float | None:
     if isinstance(value, int | float) and np.isfinite(value):
         return float(value)
     return None
+
+
+def lattice_sites(
+    x: np.ndarray, y: np.ndarray, K: np.ndarray | None, s1: float | None, s2: float | None
+) -> np.ndarray | None:
+    """The sites of the lattice fitted to the robots (row length: the most common K).
+
+    Returns x0, y0, x1, y1, ... as float32 (index = robot id), or None without spacings.
+    """
+    if not s1 or not s2 or len(x) == 0:
+        return None
+    from world.formation import fit_lattice  # scipy: a second to load, only needed here
+
+    if K is not None and len(K) == len(x):
+        values, counts = np.unique(np.asarray(K, dtype=np.int64), return_counts=True)
+        row = int(values[np.argmax(counts)])
+    else:
+        row = 1
+    fit = fit_lattice(np.stack([x, y], axis=1), s1, s2, min(max(row, 1), len(x)))
+    return fit.sites.ravel().astype(np.float32)

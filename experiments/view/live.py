@@ -21,17 +21,18 @@ from typing import Any
 import numpy as np
 
 from experiments.errors import ExperimentError
-from experiments.launch import LAUNCH_NAME
 from experiments.view.frames import (
     FLAG_ANCHOR,
     FLAG_CALM,
     FLAG_DESCENDING,
+    LATTICE_EVERY_FRAME_MAX_N,
     STATUS_DOWN,
     STATUS_FAILSAFE,
     STATUS_PARTITIONED,
     STATUS_PAUSED,
     Frame,
     finite_or_none,
+    lattice_sites,
 )
 from experiments.view.runinfo import (
     nemesis_actions,
@@ -96,6 +97,8 @@ class LiveRun:
     """
 
     def __init__(self, run_dir: Path) -> None:
+        from experiments.launch import LAUNCH_NAME  # matplotlib & co: loaded for --live only
+
         self.run_dir = run_dir
         try:
             where = json.loads((run_dir / LAUNCH_NAME).read_text(encoding="utf-8"))
@@ -114,6 +117,7 @@ class LiveRun:
         self.x = np.zeros(n)
         self.y = np.zeros(n)
         self.have_positions = False
+        self.lattice: np.ndarray | None = None
         self.variables = {
             "stage": np.ones(n, dtype=np.uint8),
             "N": np.zeros(n, dtype=np.uint16),
@@ -235,6 +239,10 @@ class LiveRun:
         if positions.shape == (self.n, 2):
             self.x, self.y = positions[:, 0].copy(), positions[:, 1].copy()
             self.have_positions = True
+            if self.n <= LATTICE_EVERY_FRAME_MAX_N:
+                params = self.config.get("params", {})
+                K = self.variables["K"] if self.reported.all() else None
+                self.lattice = lattice_sites(self.x, self.y, K, params.get("s1"), params.get("s2"))
         self.t = float(snap.get("t", self.t))
         self.k = int(snap.get("k", self.k))
         self.snapshot = snap
@@ -307,6 +315,7 @@ class LiveRun:
             y=self.y,
             variables=self.variables if self.reported.any() else {},
             status=status,
+            lattice=self.lattice,
             counters=counters,
         )
 

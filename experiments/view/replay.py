@@ -30,10 +30,10 @@ from experiments.view.frames import (
     STATUS_PAUSED,
     Frame,
     finite_or_none,
+    lattice_sites,
     stage_counts,
 )
 from experiments.view.runinfo import Outage
-from world.formation import fit_lattice
 from world.runlog import LOST
 
 LOSS_WINDOW_S = 0.5  # simulated s of lost deliveries drawn at each instant
@@ -380,12 +380,7 @@ class RunLog:
         """The sites of the lattice fitted to pose record i (cached: fitting is costly)."""
         if i not in self._fits:
             params = (self.head or {}).get("params", {})
-            s1, s2 = params.get("s1"), params.get("s2")
-            if not s1 or not s2 or len(x) == 0:
-                return None
-            row = int(collections.Counter(K.tolist()).most_common(1)[0][0]) if K is not None else 1
-            fit = fit_lattice(np.stack([x, y], axis=1), s1, s2, min(max(row, 1), len(x)))
-            self._fits[i] = fit.sites.ravel().astype(np.float32)
+            self._fits[i] = lattice_sites(x, y, K, params.get("s1"), params.get("s2"))
         return self._fits[i]
 
     def robot(self, t: float, robot: int) -> dict[str, Any] | None:

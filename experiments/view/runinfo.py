@@ -10,6 +10,7 @@ from typing import Any
 
 from experiments.nemesis import NEMESIS_NAME
 from experiments.rundir import CONFIG_NAME, SUMMARY_NAME
+from experiments.view.frames import LATTICE_EVERY_FRAME_MAX_N
 
 
 @dataclass(frozen=True)
@@ -118,4 +119,5 @@ def run_info(run_dir: Path, head: dict[str, Any] | None, source: str) -> dict[st
         "duration": config.get("run", {}).get("duration"),
         "faults": fault_settings(config),
         "schedule": [o.as_json() for o in outages_of(config)],
+        "lattice_every_frame_max_n": LATTICE_EVERY_FRAME_MAX_N,
     }

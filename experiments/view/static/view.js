@@ -48,7 +48,9 @@ const S = {
 // What a test reads: counters of what was received and drawn.
 const stats = {
   framesReceived: 0,
-  framesDrawn: 0,
+  bytesReceived: 0,
+  framesDrawn: 0, // frames drawn, each a new one from the server
+  repaints: 0, // every repaint of the canvas
   robotsDrawn: 0,
   draws: [],
   t: null,
@@ -60,6 +62,14 @@ const stats = {
     return this.draws.length / (FPS_WINDOW_MS / 1000);
   },
 };
+// Where robot i is drawn, in the page's coordinates (for a test's clicks), or null.
+stats.robotAt = (i) => {
+  const f = S.frame, T = S.transform;
+  if (!f || !T || i >= f.n) return null;
+  const rect = canvas.getBoundingClientRect();
+  return [rect.left + T.sx(f.x[i]), rect.top + T.sy(f.y[i])];
+};
+stats.selected = () => S.selected;
 window.zenformView = stats;
 
 // ------------------------------------------------------------------ connection
@@ -92,6 +102,9 @@ function onJson(msg) {
     S.live = msg.source === "live";
     S.seeking = true;
     $("player").hidden = S.live;
+    if (msg.n > msg.lattice_every_frame_max_n) {
+      $("lattice-note").textContent = S.live ? "(not at this n)" : "(fitted while paused at this n)";
+    }
     $("title").textContent = `${msg.name}`;
     const p = msg.params || {};
     $("subtitle").textContent = `${msg.source}${msg.run ? " " + msg.run : ""} · n = ${msg.n} · `
@@ -160,7 +173,9 @@ function onFrame(buf) {
   };
   S.pending = false;
   S.dirty = true;
+  S.newFrame = true;
   stats.framesReceived += 1;
+  stats.bytesReceived += buf.byteLength;
   stats.t = header.t;
   stats.counters = header.counters;
   if (S.live) S.playT = header.t;
@@ -224,8 +239,10 @@ function consensusK() {
 
 function renderFaults() {
   const faults = (S.info && S.info.faults) || {};
+  const shown = (v) => (typeof v === "object"
+    ? Object.entries(v).map(([k, x]) => `${k} = ${x}`).join(", ") : String(v));
   const rows = Object.entries(faults).map(([k, v]) =>
-    `<tr><td>${k}</td><td class="num">${typeof v === "object" ? JSON.stringify(v) : v}</td></tr>`);
+    `<tr><td>${k.replace(/^(faults|clocks|agent)\./, "$1 ")}</td><td class="num">${shown(v)}</td></tr>`);
   $("faults").innerHTML = rows.length ? rows.join("") : "<tr><td>none: a perfect network</td></tr>";
 }
 
@@ -382,7 +399,7 @@ function draw() {
     ctx.fill();
     ctx.stroke();
   }
-  if ($("show-heading").checked && V.psi) {
+  if ($("show-heading").checked && V.psi && radius >= 4) {
     ctx.strokeStyle = "rgba(0,0,0,.7)";
     ctx.lineWidth = 1.2;
     ctx.beginPath();
@@ -523,7 +540,8 @@ function drawTimeline() {
     m.forEach((e, i) => (i ? tctx.lineTo(tx(e[0]), ty(e[1])) : tctx.moveTo(tx(e[0]), ty(e[1]))));
     tctx.stroke();
     tctx.fillStyle = "#777"; tctx.font = "10px system-ui, sans-serif"; tctx.textBaseline = "top";
-    tctx.fillText("formation error (log)", 4, 1);
+    tctx.textAlign = "right";
+    tctx.fillText("formation error (log scale); green: formed", w - 4, 1);
   }
   for (const [t, , change] of S.events) { // what the nemesis did: ticks
     tctx.strokeStyle = change === "down" ? "#d62728" : change === "pause" ? "#7b3fa0" : "#2ca02c";
@@ -546,7 +564,9 @@ function tick(now) {
         if (S.timeline.state !== "growing") setPlaying(false);
       }
     }
-    const lattice = $("show-lattice").checked;
+    // A large swarm's lattice takes seconds to fit: asked for only while paused.
+    const lattice = $("show-lattice").checked
+      && (!S.playing || S.info.n <= S.info.lattice_every_frame_max_n);
     if (!S.pending && S.playT !== S.askedT) {
       if (send({ type: "frame", t: S.playT, lattice })) { S.pending = true; S.askedT = S.playT; }
     }
@@ -554,11 +574,15 @@ function tick(now) {
   if (S.dirty) {
     S.dirty = false;
     if (draw()) {
-      stats.framesDrawn += 1;
+      stats.repaints += 1;
       stats.robotsDrawn = S.frame.n;
-      stats.draws.push(now);
-      document.body.dataset.frames = stats.framesDrawn;
       document.body.dataset.robots = stats.robotsDrawn;
+      if (S.newFrame) { // repaints of the same frame (the view easing) are not counted here
+        S.newFrame = false;
+        stats.framesDrawn += 1;
+        stats.draws.push(now);
+        document.body.dataset.frames = stats.framesDrawn;
+      }
     }
   }
   requestAnimationFrame(tick);
@@ -566,6 +590,7 @@ function tick(now) {
 
 function setPlaying(on) {
   S.playing = on;
+  S.askedT = null; // ask again: with the lattice, if it is only fitted while paused
   $("play").textContent = on ? "❚❚" : "▶";
   if (on && S.timeline && S.playT >= S.timeline.t1 && S.timeline.state !== "growing") S.playT = S.timeline.t0;
 }
