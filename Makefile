@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint sweep sweeps bench clean
+.PHONY: demo test lint sweep sweeps bench notebook view clean
 
 $(STAMP): pyproject.toml
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
@@ -21,6 +21,21 @@ test: $(STAMP)
 	command -v chromium >/dev/null || (apt-get update && apt-get install -y chromium)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# The analysis notebook in JupyterLab (the `notebook` extra) on a run: make notebook RUN=runs/x
+RUN ?= runs/paper-fig2
+NOTEBOOK_STAMP := $(VENV)/.notebook
+$(NOTEBOOK_STAMP): $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[test,notebook]'
+	touch $(NOTEBOOK_STAMP)
+
+notebook: $(NOTEBOOK_STAMP)
+	@test -d $(RUN) || (echo "make notebook: $(RUN): no such run directory (make demo makes runs/paper-fig2)"; exit 2)
+	ZENFORM_RUN=$(RUN) ZENFORM_SWEEP=$(SWEEP) $(BIN)/jupyter lab experiments/analysis.ipynb $(if $(filter 0,$(shell id -u)),--allow-root)
+
+# Watch a run in the browser: make view RUN=runs/x (the address is printed)
+view: $(STAMP)
+	$(BIN)/zenform view $(RUN)
 
 sweep: $(STAMP)
 	$(BIN)/python -m experiments.formation_sweep --cases 200
