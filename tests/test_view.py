@@ -94,7 +94,7 @@ def test_replay_frames_by_time_in_a_decimated_log(tmp_path):
     log = RunLog(path)
     assert log.poll()
     assert log.state() == "complete"
-    frame = log.frame(1.0, (), [], lattice=False)  # no record at 1.0: the one at 0.9
+    frame = log.frame(1.0, (), [])  # no record at 1.0: the one at 0.9
     assert frame.k == 9 and frame.t == pytest.approx(0.9)
     np.testing.assert_allclose(frame.x, np.arange(5) + 0.9)
     assert frame.counters["stage1"] == 5
@@ -150,6 +150,10 @@ def test_bad_targets_are_one_line_errors(tmp_path):
     assert no_log.returncode == 2 and f"no readable {LOG_NAME}" in no_log.stderr
     not_launched = zenform("view", "--live", str(tmp_path))
     assert not_launched.returncode == 2 and "not a launched run" in not_launched.stderr
+    (tmp_path / "launch.json").write_text('{"run": "x", "endpoint": "tcp/127.0.0.1:9"}')
+    (tmp_path / "summary.json").write_text("{}")
+    over = zenform("view", "--live", str(tmp_path))
+    assert over.returncode == 2 and "the run has ended" in over.stderr
 
 
 def test_a_port_in_use_is_a_clear_error(tmp_path):

@@ -17,7 +17,9 @@ import pytest
 from matplotlib import image
 from playwright.sync_api import Page, sync_playwright
 
+from tests.test_view import synthetic_log
 from tests.viewhelp import ROOT, URL, ZENFORM, Served
+from world.runlog import LOG_NAME
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [
@@ -115,6 +117,18 @@ def test_replay_draws_the_run_and_follows_the_slider(browser, tmp_path):
         page.select_option("#speed", "10")
         page.click("#play")
         wait_view(page, f"v.framesDrawn > {drawn} + 20 && v.t > 1.0")
+        assert page.errors == []
+
+
+def test_a_torn_log_plays_up_to_its_last_record_and_says_so(browser, tmp_path):
+    synthetic_log(tmp_path / "whole", steps=20)
+    data = (tmp_path / "whole").read_bytes()
+    (tmp_path / LOG_NAME).write_bytes(data[: len(data) - 5])  # the end record, cut
+    (tmp_path / "summary.json").write_text("{}")  # the writer is done: the tail stays torn
+    with Served(str(tmp_path)) as served:
+        page = open_page(browser, served.url)
+        wait_view(page, "v.robotsDrawn === 5 && v.state === 'torn'")
+        assert page.locator("#banner").inner_text().startswith("torn log: showing what was")
         assert page.errors == []
 
 

@@ -8,8 +8,9 @@ and range of `--runs` runs, and the mean frame size on the wire.
     python experiments/bench/view.py [--runs 3] [--seconds 3] [--n1000 DIR] [--screenshots DIR]
 
 `--n1000 DIR` reuses a run of 1000 robots (else one is simulated: 5 s of a 50 m square,
-which takes minutes with today's engine); `--screenshots DIR` also saves view-replay.png,
-view-n1000.png and view-live.png there (the live one from a real `zenform launch`).
+about 20 s with today's engine); `--screenshots DIR` also saves view-replay.png (loss-10
+in stage two), view-n1000.png and view-live.png (crash-restart launched for real, robot
+3 down) there.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ CHROMIUM_ARGS = [
 ]  # fmt: skip
 FIG2 = ROOT / "experiments" / "configs" / "paper_fig2.toml"
 CRASH = ROOT / "experiments" / "configs" / "faults" / "crash-restart.toml"
+LOSS10 = ROOT / "experiments" / "configs" / "faults" / "loss-10.toml"
 N1000 = ["--set", "swarm.n=1000", "--set", "swarm.area=[50.0,50.0]", "--set", "run.duration=5"]
 N1000 += ["--set", "swarm.K0=[30,30]"]
 VIEWPORT = {"width": 1400, "height": 860}
@@ -92,6 +94,11 @@ def seek(page: Page, t: float) -> None:
                   " s.dispatchEvent(new Event('input')); })()")  # fmt: skip
 
 
+def view_t(page: Page) -> float:
+    """The time of the frame the page shows, s."""
+    return float(page.evaluate("window.zenformView.t"))
+
+
 def measure(page: Page, seconds: float) -> tuple[float, float]:
     """Frames drawn per second over `seconds`, and the mean frame size in bytes."""
     f0, ms0, r0, b0 = counts(page)
@@ -122,13 +129,32 @@ def replay_rate(browser: Browser, run: Path, n: int, speed: str, args: argparse.
               f"(runs {', '.join(f'{r:.1f}' for r in rates)}), "
               f"{statistics.mean(sizes) / 1024:.1f} kB a frame")  # fmt: skip
         if shot is not None:
-            seek(page, shot_at)
-            wait(page, f"Math.abs(v.t - {shot_at}) < 0.2")
-            page.click("#show-lattice")
-            page.mouse.click(*page.evaluate("window.zenformView.robotAt(3)"))
-            time.sleep(1.0)
-            page.screenshot(path=str(shot))
-            print(f"screenshot: {shot}")
+            screenshot(page, shot, shot_at, lattice=n <= 100)
+        page.close()
+
+
+def screenshot(page: Page, path: Path, t: float, lattice: bool = True) -> None:
+    """Save the page at time t, with the fitted lattice if asked and robot 3 selected."""
+    seek(page, t)
+    wait(page, f"Math.abs(v.t - {t}) < 0.2")
+    if lattice:
+        page.click("#show-lattice")
+        wait(page, "v.lattice")
+    page.mouse.click(*page.evaluate("window.zenformView.robotAt(3)"))
+    page.mouse.move(5, 5)  # no tooltip over the picture
+    time.sleep(1.0)
+    page.screenshot(path=str(path))
+    print(f"screenshot: {path}")
+
+
+def replay_shot(browser: Browser, run: Path, path: Path) -> None:
+    """A replay of a lossy run in stage two: rows, IDs, lost deliveries."""
+    summary = json.loads((run / "summary.json").read_text())
+    with served(str(run)) as url:
+        page = browser.new_page(viewport=VIEWPORT)
+        page.goto(url)
+        wait(page, "v.robotsDrawn > 0")
+        screenshot(page, path, summary["stage_two_at"] + 6.0)
         page.close()
 
 
@@ -150,17 +176,18 @@ def live_rate(browser: Browser, work: Path, args: argparse.Namespace, shot: Path
             page = browser.new_page(viewport=VIEWPORT)
             page.goto(url)
             wait(page, "v.robotsDrawn === 14 && v.state === 'live'")
+            if shot is not None:  # robot 3 is down from 10 s to 15 s
+                wait(page, "v.t >= 10.5 && v.counters.down >= 1")
+                page.mouse.click(*page.evaluate("window.zenformView.robotAt(5)"))
+                page.mouse.move(5, 5)
+                wait(page, "v.framesDrawn > 0")
+                page.screenshot(path=str(shot))
+                print(f"screenshot: {shot} at t = {view_t(page):.1f} s")
             rates = [measure(page, args.seconds) for _ in range(args.runs)]
             fps = [r for r, _ in rates]
             print(f"live   n =   14:       {statistics.median(fps):6.1f} frames/s drawn "
                   f"(runs {', '.join(f'{r:.1f}' for r in fps)}; the server pushes at most 10/s), "
                   f"{statistics.mean(s for _, s in rates) / 1024:.1f} kB a frame")  # fmt: skip
-            if shot is not None:
-                wait(page, "v.t >= 11.0")  # robot 3 is down from 10 s to 15 s
-                page.mouse.click(*page.evaluate("window.zenformView.robotAt(5)"))
-                time.sleep(1.0)
-                page.screenshot(path=str(shot))
-                print(f"screenshot: {shot}")
             page.close()
     finally:
         if launcher.poll() is None:
@@ -182,8 +209,9 @@ def main() -> None:
         browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         shots = args.screenshots
         fig2 = sim(FIG2, work / "fig2")
-        replay_rate(browser, fig2, 14, "10", args, shots / "view-replay.png" if shots else None,
-                    30.0)  # fmt: skip
+        replay_rate(browser, fig2, 14, "10", args, None, 0.0)
+        if shots is not None:
+            replay_shot(browser, sim(LOSS10, work / "loss10"), shots / "view-replay.png")
         big = args.n1000 or sim(FIG2, work / "n1000", *N1000)
         n = json.loads((big / "summary.json").read_text())["n"]
         replay_rate(browser, big, n, "1", args, shots / "view-n1000.png" if shots else None, 5.0)

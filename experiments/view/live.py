@@ -107,6 +107,13 @@ class LiveRun:
             raise ExperimentError(
                 f"{run_dir}: no readable {LAUNCH_NAME}: not a launched run ({exc})"
             ) from exc
+        if (
+            read_summary(run_dir) is not None
+        ):  # written at the end of a launch, removed at its start
+            raise ExperimentError(
+                f"{run_dir}: the run has ended (summary.json is written): "
+                f"replay it with `zenform view {run_dir}`"
+            )
         self.config = read_config(run_dir)
         n = self.config.get("swarm", {}).get("n")
         if not isinstance(n, int) or n < 1:

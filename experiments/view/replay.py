@@ -10,8 +10,10 @@ decimated log replays the same way, only coarser.
 
 from __future__ import annotations
 
+import asyncio
 import bisect
 import collections
+import dataclasses
 import functools
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -252,7 +254,7 @@ class RunLog:
         }
 
     def frame(
-        self, t: float, schedule: tuple[Outage, ...], extra_events: list[Event], lattice: bool
+        self, t: float, schedule: tuple[Outage, ...], extra_events: list[Event]
     ) -> Frame | None:
         """The frame at simulated time t (the last positions at or before it), or None."""
         i = self.poses.at(t)
@@ -273,7 +275,6 @@ class RunLog:
             **self._metric_at(now),
             "down": int(np.count_nonzero(status & STATUS_DOWN)),
         }
-        sites = self._lattice(i, x, y, variables.get("K")) if lattice else None
         return Frame(
             t=now,
             k=self.poses.k[i],
@@ -282,7 +283,6 @@ class RunLog:
             variables=variables,
             status=status,
             lost_links=self._lost_links(now),
-            lattice=sites,
             counters=counters,
         )
 
@@ -374,14 +374,21 @@ class RunLog:
             return np.zeros(0, dtype=np.uint32)
         return np.unique(np.concatenate(pairs).reshape(-1, 2), axis=0).ravel()
 
-    def _lattice(
-        self, i: int, x: np.ndarray, y: np.ndarray, K: np.ndarray | None
-    ) -> np.ndarray | None:
-        """The sites of the lattice fitted to pose record i (cached: fitting is costly)."""
+    async def with_lattice(self, frame: Frame) -> Frame:
+        """`frame` with the sites of the lattice fitted to it (cached per pose record).
+
+        The fit runs in a thread (seconds at n = 1000), so the server keeps serving.
+        """
+        i = self.poses.at(frame.t)
+        if i is None:
+            return frame
         if i not in self._fits:
             params = (self.head or {}).get("params", {})
-            self._fits[i] = lattice_sites(x, y, K, params.get("s1"), params.get("s2"))
-        return self._fits[i]
+            K = frame.variables.get("K")
+            self._fits[i] = await asyncio.to_thread(
+                lattice_sites, frame.x, frame.y, K, params.get("s1"), params.get("s2")
+            )
+        return dataclasses.replace(frame, lattice=self._fits[i])
 
     def robot(self, t: float, robot: int) -> dict[str, Any] | None:
         """Robot `robot`'s variables at time t and whom it last heard, or None."""

@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import msgpack
 from aiohttp import WSMsgType, web
 
 from experiments.errors import ExperimentError
@@ -129,7 +130,12 @@ class ViewServer:
                 except ValueError as exc:
                     await ws.send_json({"type": "error", "message": f"bad request: {exc}"})
                     continue
-                await self._answer(ws, encoder, request_)
+                try:
+                    await self._answer(ws, encoder, request_)
+                except (OSError, ValueError, KeyError, TypeError, msgpack.UnpackException) as exc:
+                    # a bug or a log that changed under us: this request fails, not the page
+                    print(f"zenform view: {request_}: {exc!r}", file=sys.stderr)
+                    await ws.send_json({"type": "error", "message": f"{type(exc).__name__}: {exc}"})
         except (ConnectionResetError, asyncio.CancelledError):
             pass  # the page went away: nothing to tell anyone
         finally:
@@ -149,10 +155,9 @@ class ViewServer:
             if not isinstance(t, int | float):
                 await ws.send_json({"type": "error", "message": "frame: t must be a number"})
                 return
-            lattice = bool(request.get("lattice"))
-            frame = await asyncio.to_thread(
-                source.log.frame, float(t), source.schedule, source.actions, lattice
-            )
+            frame = source.log.frame(float(t), source.schedule, source.actions)
+            if frame is not None and request.get("lattice"):
+                frame = await source.log.with_lattice(frame)
             if frame is None:
                 await ws.send_json({"type": "empty", "message": "the log has no positions yet"})
                 return

@@ -177,6 +177,7 @@ function onFrame(buf) {
   stats.framesReceived += 1;
   stats.bytesReceived += buf.byteLength;
   stats.t = header.t;
+  stats.lattice = S.frame.lattice !== null;
   stats.counters = header.counters;
   if (S.live) S.playT = header.t;
   renderCounters();
@@ -355,7 +356,7 @@ function draw() {
     for (let i = 0; i < L.length / 2; i++) {
       const x = sx(L[2 * i]), y = sy(L[2 * i + 1]);
       ctx.rect(x - a, y - a, 2 * a, 2 * a);
-      ctx.moveTo(x, y); ctx.lineTo(sx(X[i]), sy(Y[i]));
+      if (n <= S.info.lattice_every_frame_max_n) { ctx.moveTo(x, y); ctx.lineTo(sx(X[i]), sy(Y[i])); }
     }
     ctx.stroke();
   }
