@@ -1,5 +1,6 @@
 """The view server without a browser: frames, the log reader, bad input, a real server."""
 
+import collections
 import json
 import socket
 import subprocess
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 from experiments.view.frames import DeltaEncoder, Frame, unpack
+from experiments.view.live import rates
 from experiments.view.replay import RunLog
 from tests.viewhelp import ROOT, ZENFORM, Served
 from world.runlog import LOG_NAME, LogWriter
@@ -190,3 +192,35 @@ async def test_the_server_outlives_a_page_that_leaves_or_talks_nonsense(tmp_path
                 header, arrays = unpack(message.data)
                 assert header["k"] == 12 and arrays["N"].tolist() == [1, 2, 3, 4, 5]
         assert served.process.poll() is None
+
+
+def test_live_rates_are_over_a_full_second():
+    history = collections.deque()
+    assert rates(history, 0.0, (0, 0, 0)) == {}
+    assert rates(history, 0.5, (50, 5, 0)) == {}  # half a second: not yet
+    assert rates(history, 1.0, (100, 10, 1)) == {
+        "delivered_per_s": 100.0, "dropped_per_s": 10.0, "rejected_per_s": 1.0,
+    }  # fmt: skip
+    # later samples are measured against the newest one a full second older
+    assert rates(history, 1.6, (250, 10, 1))["delivered_per_s"] == pytest.approx(200 / 1.1)
+    assert len(history) <= 3
+
+
+async def test_a_log_being_written_grows_on_the_page(tmp_path):
+    synthetic_log(tmp_path / "whole", steps=20)
+    data = (tmp_path / "whole").read_bytes()
+    path = tmp_path / LOG_NAME
+    path.write_bytes(data[: len(data) // 3])
+    with Served(str(tmp_path)) as served:
+        async with aiohttp.ClientSession() as http, http.ws_connect(served.url + "ws") as ws:
+            first = None
+            while first is None:
+                message = await ws.receive_json()
+                first = message if message["type"] == "timeline" else None
+            assert first["state"] == "growing" and first["steps"] < 20
+            with open(path, "ab") as f:  # the writer goes on and finishes
+                f.write(data[len(data) // 3 :])
+            while (message := await ws.receive_json())["type"] != "timeline":
+                pass
+            assert message["steps"] == 20 and message["state"] == "complete"
+            assert message["t1"] > first["t1"]

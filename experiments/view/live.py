@@ -11,6 +11,7 @@ It publishes nothing.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import json
 import time
@@ -52,6 +53,8 @@ SNAPSHOT_TIMEOUT_S = 1.0
 CONNECT_TIMEOUT_S = 10.0
 SUMMARY_WAIT_S = 10.0  # wall s to wait for summary.json once the world left
 HEARD_MAX_N = 200  # above this the observer does not take every delivery batch
+RATE_WINDOW_S = 1.0  # wall s over which messages/s are counted
+_RATED = ("delivered", "dropped", "rejected")  # the snapshot's counters shown per second
 _ACTION_CHANGE = {"kill": "down", "restart": "up", "pause": "pause", "resume": "resume"}
 
 
@@ -78,6 +81,26 @@ async def connect_observer(
             yield bridge
     except TransportError as exc:
         raise ExperimentError(f"cannot watch the run at {endpoint}: {exc}") from exc
+
+
+def rates(
+    history: collections.deque[tuple[float, tuple[int, ...]]], now: float, counts: tuple[int, ...]
+) -> dict[str, float]:
+    """Per-second rates of cumulative `counts` over the last `RATE_WINDOW_S` or more.
+
+    `history` holds earlier (time, counts) samples; this one is added, and samples older
+    than needed are dropped. Empty until a sample a full window old exists.
+    """
+    history.append((now, counts))
+    while len(history) > 2 and now - history[1][0] >= RATE_WINDOW_S:
+        history.popleft()
+    then, before = history[0]
+    if now - then < RATE_WINDOW_S:
+        return {}
+    return {
+        f"{name}_per_s": (c - b) / (now - then)
+        for name, c, b in zip(_RATED, counts, before, strict=True)
+    }
 
 
 def ended_message(summary: dict[str, Any]) -> str:
@@ -143,7 +166,7 @@ class LiveRun:
         self.t = 0.0
         self.k = 0
         self.snapshot: dict[str, Any] = {}
-        self._rates: tuple[float, int, int] | None = None  # wall s, delivered, dropped
+        self._history: collections.deque[tuple[float, tuple[int, ...]]] = collections.deque()
         self.counters: dict[str, Any] = {}
         self.version = 0
         self.state = "connecting"  # connecting, live, ended, error
@@ -253,25 +276,14 @@ class LiveRun:
         self.t = float(snap.get("t", self.t))
         self.k = int(snap.get("k", self.k))
         self.snapshot = snap
-        now, delivered, dropped = time.monotonic(), snap.get("delivered", 0), snap.get("dropped", 0)
-        rate = lost_rate = None
-        if self._rates is not None and now > self._rates[0]:
-            span = now - self._rates[0]
-            rate = (delivered - self._rates[1]) / span
-            lost_rate = (dropped - self._rates[2]) / span
-            if span < 1.0:  # keep the older sample: rates over about a second
-                rate = lost_rate = None
-        if rate is not None or self._rates is None or now - self._rates[0] >= 1.0:
-            self._rates = (now, delivered, dropped)
-            if rate is not None:
-                self.counters["delivered_per_s"] = rate
-                self.counters["dropped_per_s"] = lost_rate
+        counts = tuple(int(snap.get(name, 0)) for name in _RATED)
+        self.counters.update(rates(self._history, time.monotonic(), counts))
         self.counters.update({
             "stage1": snap.get("stage1"),
             "stage2": snap.get("stage2"),
-            "delivered": delivered,
-            "dropped": dropped,
-            "rejected": snap.get("rejected", 0),
+            "delivered": counts[0],
+            "dropped": counts[1],
+            "rejected": counts[2],
             "sent": snap.get("sent", 0),
             "error": finite_or_none(snap.get("error")),
             "formed": bool(snap.get("formed")),

@@ -338,14 +338,22 @@ class RunLog:
         if j is not None and window > 0:
             rate = (delivered - (self._delivered[before] if before is not None else 0)) / window
             lost_rate = (lost - (self._lost[before] if before is not None else 0)) / window
-        r = bisect.bisect_right(self._rejected_t, t) - 1
+        rejected = self._rejected_at(t)
         return {
             "delivered": delivered,
             "dropped": lost,
-            "rejected": self._rejected_total[r] if r >= 0 else 0,
+            "rejected": rejected,
             "delivered_per_s": rate,
             "dropped_per_s": lost_rate,
+            "rejected_per_s": (rejected - self._rejected_at(t - window)) / window
+            if window > 0
+            else None,
         }
+
+    def _rejected_at(self, t: float) -> int:
+        """Messages rejected up to time t (the records are cumulative)."""
+        r = bisect.bisect_right(self._rejected_t, t) - 1
+        return self._rejected_total[r] if r >= 0 else 0
 
     def _metric_at(self, t: float) -> dict[str, Any]:
         times = [m["t"] for m in self.metrics]  # a few per simulated second: cheap

@@ -208,7 +208,7 @@ function renderCounters() {
     ["error", c.error == null ? "—" : `${c.error.toExponential(2)} m${c.formed ? "  formed" : ""}`],
     ["delivered", `${fmt(c.delivered)}  (${fmt(c.delivered_per_s)}/s)`],
     ["dropped", `${fmt(c.dropped)}  (${fmt(c.dropped_per_s)}/s)`],
-    ["rejected", fmt(c.rejected)],
+    ["rejected", `${fmt(c.rejected)}  (${fmt(c.rejected_per_s)}/s)`],
     ["down", fmt(c.down)],
   ];
   $("counters").innerHTML = rows.map(([k, v]) => `<tr><td>${k}</td><td class="num">${v}</td></tr>`).join("");
