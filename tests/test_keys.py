@@ -13,6 +13,7 @@ def test_keys_are_under_the_run_prefix_and_carry_the_robot():
         assert robot_of(key) == 3
     assert robot_of(keys.control) is None
     assert robot_of(keys.world_alive) is None
+    assert keys.all_deliveries == "zenform/fig2-1/world/*/deliveries"
 
 
 @pytest.mark.parametrize("segment", ["03", "-1", "x", "", "1.0", "٣"])

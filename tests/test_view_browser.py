@@ -107,6 +107,18 @@ def test_replay_draws_the_run_and_follows_the_slider(browser, tmp_path):
         assert view(page, "v.counters.delivered") == summary["messages"]["delivered"]
         assert view(page, "v.counters.dropped") == summary["messages"]["dropped"] == 0
         assert counter(page, "error").endswith("formed")
+        # robot 3, clicked, shows the ID and row the summary gives it
+        page.mouse.click(*view(page, "v.robotAt(3)"))
+        inspector = "#robot tr"
+        page.wait_for_function(
+            "document.querySelectorAll('#robot tr').length > 5", timeout=DEADLINE_MS
+        )
+        assert page.locator(inspector, has_text="N (ID)").locator("td").nth(1).inner_text() == (
+            str(summary["ids"][3])
+        )
+        assert page.locator(inspector, has_text="ξ (row)").locator("td").nth(1).inner_text() == (
+            str(summary["robot_rows"][3])
+        )
         # play from the start: frames keep coming and time goes on
         page.evaluate(
             "(() => { const s = document.getElementById('slider'); s.value = 0;"
@@ -155,6 +167,17 @@ def test_live_view_of_a_launched_run(browser, tmp_path):
             wait_view(page, f"v.t > {t0} + 2 && v.counters.delivered > {delivered0}")
             assert changed(first, canvas_pixels(page)) > 0.002
             assert int(counter(page, "delivered").split()[0]) > delivered0
+            # a robot clicked shows its broadcast variables and whom the world delivered to it
+            page.mouse.click(*view(page, "v.robotAt(5)"))
+            page.wait_for_function(
+                "document.getElementById('robot-id').textContent === '5'", timeout=DEADLINE_MS
+            )
+            page.wait_for_function(
+                "(() => { const r = [...document.querySelectorAll('#robot tr')]"
+                ".find((tr) => tr.textContent.startsWith('last heard'));"
+                " return r && /^\\d+(, \\d+)*$/.test(r.cells[1].textContent); })()",
+                timeout=DEADLINE_MS,
+            )
             other = open_page(browser, beside.group(0))  # the page `launch --view` serves
             wait_view(other, "v.robotsDrawn === 14 && v.counters.delivered > 0")
             other.close()

@@ -98,6 +98,11 @@ class Keys:
         return f"{self.root}/agent/*/command"
 
     @property
+    def all_deliveries(self) -> str:
+        """Wildcard over every robot's deliveries key (what an observer may watch)."""
+        return f"{self.root}/world/*/deliveries"
+
+    @property
     def all_setups(self) -> str:
         """Wildcard over every robot's setup key."""
         return f"{self.root}/setup/*"

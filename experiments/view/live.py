@@ -219,9 +219,7 @@ class LiveRun:
         bridge.watch_liveliness(keys.all_agents_alive, self._on_token)
         bridge.watch_liveliness(keys.world_alive, self._on_world)
         if self.n <= HEARD_MAX_N:
-            bridge.subscribe(
-                f"{keys.root}/world/*/deliveries", self._on_deliveries, codec.MAX_DELIVERY_BYTES
-            )
+            bridge.subscribe(keys.all_deliveries, self._on_deliveries, codec.MAX_DELIVERY_BYTES)
 
     def _on_broadcast(self, key: str, data: bytes) -> None:
         robot = robot_of(key)

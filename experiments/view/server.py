@@ -136,7 +136,7 @@ class ViewServer:
                     # a bug or a log that changed under us: this request fails, not the page
                     print(f"zenform view: {request_}: {exc!r}", file=sys.stderr)
                     await ws.send_json({"type": "error", "message": f"{type(exc).__name__}: {exc}"})
-        except (ConnectionResetError, asyncio.CancelledError):
+        except ConnectionResetError:
             pass  # the page went away: nothing to tell anyone
         finally:
             pusher.cancel()
