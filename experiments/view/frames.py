@@ -99,10 +99,6 @@ class DeltaEncoder:
     def __init__(self) -> None:
         self._sent: dict[str, bytes] = {}
 
-    def reset(self) -> None:
-        """Send every variable again with the next frame (e.g. after a seek)."""
-        self._sent.clear()
-
     def encode(self, frame: Frame, extra: Mapping[str, Any] | None = None) -> bytes:
         """The binary message of `frame`; `extra` goes into its header as it is."""
         arrays: list[tuple[str, str, bytes, int]] = [

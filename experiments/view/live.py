@@ -165,7 +165,6 @@ class LiveRun:
         self.world_up = False
         self.t = 0.0
         self.k = 0
-        self.snapshot: dict[str, Any] = {}
         self._history: collections.deque[tuple[float, tuple[int, ...]]] = collections.deque()
         self.counters: dict[str, Any] = {}
         self.version = 0
@@ -273,7 +272,6 @@ class LiveRun:
                 self.lattice = lattice_sites(self.x, self.y, K, params.get("s1"), params.get("s2"))
         self.t = float(snap.get("t", self.t))
         self.k = int(snap.get("k", self.k))
-        self.snapshot = snap
         counts = tuple(int(snap.get(name, 0)) for name in _RATED)
         self.counters.update(rates(self._history, time.monotonic(), counts))
         self.counters.update({

@@ -213,14 +213,6 @@ class RunLog:
             return 0.0, 0.0
         return self.poses.t[0], self.poses.t[-1]
 
-    def n(self) -> int:
-        """Robots in the run."""
-        if self.head is not None and isinstance(self.head.get("n"), int):
-            return int(self.head["n"])
-        if self.poses.t:
-            return len(self._decode(self.poses.start[0], self.poses.end[0])["x"])
-        return 0
-
     def state(self) -> str:
         """``complete``, ``torn``, ``corrupt`` or ``growing`` (no end record yet)."""
         if self.corrupt is not None:

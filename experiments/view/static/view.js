@@ -69,7 +69,6 @@ stats.robotAt = (i) => {
   const rect = canvas.getBoundingClientRect();
   return [rect.left + T.sx(f.x[i]), rect.top + T.sy(f.y[i])];
 };
-stats.selected = () => S.selected;
 window.zenformView = stats;
 
 // ------------------------------------------------------------------ connection
