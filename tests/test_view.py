@@ -13,64 +13,8 @@ import pytest
 from experiments.view.frames import DeltaEncoder, Frame, unpack
 from experiments.view.live import rates
 from experiments.view.replay import RunLog
-from tests.viewhelp import ROOT, ZENFORM, Served
-from world.runlog import LOG_NAME, LogWriter
-
-
-def synthetic_log(path, n=5, steps=20, every=1, end=True):
-    """A small log: robots on a line drifting in x, one record per `every` steps."""
-    with LogWriter(path) as log:
-        log.write(
-            {
-                "kind": "run",
-                "schema": 1,
-                "n": n,
-                "mode": "sim",
-                "seed": 1,
-                "params": {"s1": 1.0, "s2": 1.0, "r": 3.0, "T": 0.1, "v0": 0.2, "vmax": 2.0},
-            }
-        )
-        for k in range(0, steps, every):
-            t = 0.1 * k
-            log.write(
-                {
-                    "kind": "pose",
-                    "k": k,
-                    "t": t,
-                    "x": [i + 0.1 * k for i in range(n)],
-                    "y": [0.0] * n,
-                }
-            )
-            log.write(
-                {
-                    "kind": "agents",
-                    "k": k,
-                    "t": t,
-                    "K": [n] * n,
-                    "psi": [0.0] * n,
-                    "phi": [0.0] * n,
-                    "xi": [1] * n,
-                    "N": [i + 1 if k >= 10 else 0 for i in range(n)],
-                    "stage": [1] * n,
-                    "anchor": [False] * n,
-                    "descending": [False] * n,
-                    "calm": [True] * n,
-                }
-            )
-            log.write(
-                {
-                    "kind": "deliveries",
-                    "k": k,
-                    "t": t,
-                    "sender": [0, 1],
-                    "receiver": [1, 0],
-                    "outcome": [0, 1],
-                }
-            )
-        if end:
-            log.write(
-                {"kind": "end", "steps": steps, "final_time": 0.1 * steps, "reason": "duration"}
-            )
+from tests.viewhelp import ROOT, ZENFORM, Served, synthetic_log
+from world.runlog import LOG_NAME
 
 
 def test_frame_round_trip_and_deltas():

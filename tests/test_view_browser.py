@@ -17,8 +17,7 @@ import pytest
 from matplotlib import image
 from playwright.sync_api import Page, sync_playwright
 
-from tests.test_view import synthetic_log
-from tests.viewhelp import ROOT, URL, ZENFORM, Served
+from tests.viewhelp import ROOT, URL, ZENFORM, Served, synthetic_log
 from world.runlog import LOG_NAME
 
 CHROMIUM = Path("/usr/bin/chromium")
