@@ -49,6 +49,7 @@ bench: $(STAMP)
 	$(BIN)/python experiments/bench/lockstep.py
 	$(BIN)/python experiments/bench/relay.py
 	$(BIN)/python experiments/bench/scale.py
+	$(BIN)/python experiments/bench/view.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache
