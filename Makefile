@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint sweep sweeps bench clean
+.PHONY: demo test lint sweep sweeps bench notebook view clean
 
 $(STAMP): pyproject.toml
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
@@ -18,8 +18,24 @@ demo: $(STAMP)
 	$(BIN)/zenform report runs/paper-fig2
 
 test: $(STAMP)
+	command -v chromium >/dev/null || (apt-get update && apt-get install -y chromium)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# The analysis notebook in JupyterLab (the `notebook` extra) on a run: make notebook RUN=runs/x
+RUN ?= runs/paper-fig2
+NOTEBOOK_STAMP := $(VENV)/.notebook
+$(NOTEBOOK_STAMP): $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[test,notebook]'
+	touch $(NOTEBOOK_STAMP)
+
+notebook: $(NOTEBOOK_STAMP)
+	@test -d $(RUN) || (echo "make notebook: $(RUN): no such run directory (make demo makes runs/paper-fig2)"; exit 2)
+	ZENFORM_RUN=$(RUN) ZENFORM_SWEEP=$(SWEEP) $(BIN)/jupyter lab experiments/analysis.ipynb $(if $(filter 0,$(shell id -u)),--allow-root)
+
+# Watch a run in the browser: make view RUN=runs/x (the address is printed)
+view: $(STAMP)
+	$(BIN)/zenform view $(RUN)
 
 sweep: $(STAMP)
 	$(BIN)/python -m experiments.formation_sweep --cases 200
@@ -34,6 +50,7 @@ bench: $(STAMP)
 	$(BIN)/python experiments/bench/lockstep.py
 	$(BIN)/python experiments/bench/relay.py
 	$(BIN)/python experiments/bench/scale.py
+	$(BIN)/python experiments/bench/view.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache
