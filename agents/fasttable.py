@@ -31,9 +31,12 @@ from agents.state import NeighbourMsg
 MSG_X, MSG_Y, MSG_VX, MSG_VY, MSG_T, MSG_COS, MSG_SIN, MSG_SHARED = range(8)
 NM = MSG_SHARED + NS
 
-# Columns of a receiver's entry per sender: its id, its slot (-1: none), its newest seq
-# (dedup; -1 without).
-E_SENDER, E_SLOT, E_SEQ = range(3)
+# Columns of a receiver's entry per sender (floats, exact for ints): its id, its slot
+# (-1: none), its newest seq (dedup; -1 without), its ring's head and length, and copies
+# of the ring's first send time, last send time and last serial (most puts and choices
+# then touch the entry only, which stays in cache while the receiver works).
+E_SENDER, E_SLOT, E_SEQ, E_HEAD, E_LEN, E_FIRST_T, E_LAST_T, E_LAST_SERIAL = range(8)
+NE = 8
 
 # How a table carries a neighbour's position to the sample (Memory -> mode).
 AS_SENT, PREDICTED, CARRIED = 0, 1, 2
@@ -69,6 +72,20 @@ def _wrap(at: int, keep: int) -> int:
     return at - keep if at >= keep else at
 
 
+@njit(cache=True, inline="always")
+def _refresh(ent: np.ndarray, slot_e: np.ndarray, receiver: int, s: int) -> None:
+    """Re-read the entry's copies of its ring's first and last messages."""
+    slot, head, length = int(ent[receiver, s, E_SLOT]), int(ent[receiver, s, E_HEAD]), int(
+        ent[receiver, s, E_LEN]
+    )
+    if length == 0:
+        return
+    last = _wrap(head + length - 1, slot_e.shape[1])
+    ent[receiver, s, E_FIRST_T] = slot_e[slot, head, 0]
+    ent[receiver, s, E_LAST_T] = slot_e[slot, last, 0]
+    ent[receiver, s, E_LAST_SERIAL] = slot_e[slot, last, 1]
+
+
 @njit(cache=True)
 def table_put(
     tab: tuple, dedup: bool, receiver: int, sender: int, seq: int, t: float, serial: int
@@ -81,40 +98,44 @@ def table_put(
     Returns:
         Whether the message was kept.
     """
-    ent_n, ent, slot_e, slot_hl, free_slots, counts = tab
+    ent_n, ent, slot_e, free_slots, counts = tab
     keep = slot_e.shape[1]
     count = ent_n[receiver]
-    at = _find(ent, receiver, count, sender)
-    if at < count and ent[receiver, at, E_SENDER] == sender:
+    s = _find(ent, receiver, count, sender)
+    if s < count and ent[receiver, s, E_SENDER] == sender:
         if dedup:
-            if seq <= ent[receiver, at, E_SEQ]:
+            if seq <= ent[receiver, s, E_SEQ]:
                 counts[1] += 1
                 return False
-            ent[receiver, at, E_SEQ] = seq
-        slot = ent[receiver, at, E_SLOT]
-        if slot < 0:  # heard before, but nothing of it counts any more
+            ent[receiver, s, E_SEQ] = seq
+        if ent[receiver, s, E_SLOT] < 0:  # heard before, but nothing of it counts any more
             counts[0] -= 1
-            slot = free_slots[counts[0]]
-            slot_hl[slot, 0], slot_hl[slot, 1] = 0, 0
-            ent[receiver, at, E_SLOT] = slot
+            ent[receiver, s, E_SLOT] = free_slots[counts[0]]
+            ent[receiver, s, E_HEAD], ent[receiver, s, E_LEN] = 0.0, 0.0
     else:
-        counts[0] -= 1
-        slot = free_slots[counts[0]]
-        slot_hl[slot, 0], slot_hl[slot, 1] = 0, 0
-        for q in range(count, at, -1):
-            for c in range(3):
+        for q in range(count, s, -1):
+            for c in range(NE):
                 ent[receiver, q, c] = ent[receiver, q - 1, c]
-        ent[receiver, at, E_SENDER], ent[receiver, at, E_SLOT] = sender, slot
-        ent[receiver, at, E_SEQ] = seq if dedup else -1
+        counts[0] -= 1
+        ent[receiver, s, E_SENDER], ent[receiver, s, E_SLOT] = sender, free_slots[counts[0]]
+        ent[receiver, s, E_SEQ] = seq if dedup else -1
+        ent[receiver, s, E_HEAD], ent[receiver, s, E_LEN] = 0.0, 0.0
         ent_n[receiver] = count + 1
-    head, length = slot_hl[slot, 0], slot_hl[slot, 1]
-    if length == 0 or slot_e[slot, _wrap(head + length - 1, keep), 0] <= t:
-        if length == keep:  # a full deque drops its oldest
+    slot = int(ent[receiver, s, E_SLOT])
+    head, length = int(ent[receiver, s, E_HEAD]), int(ent[receiver, s, E_LEN])
+    if length == 0 or ent[receiver, s, E_LAST_T] <= t:
+        full = length == keep
+        if full:  # a full deque drops its oldest
             head = _wrap(head + 1, keep)
             length -= 1
         pos = _wrap(head + length, keep)
         slot_e[slot, pos, 0], slot_e[slot, pos, 1] = t, serial
-        slot_hl[slot, 0], slot_hl[slot, 1] = head, length + 1
+        ent[receiver, s, E_HEAD], ent[receiver, s, E_LEN] = head, length + 1
+        if length == 0:
+            ent[receiver, s, E_FIRST_T] = t
+        elif full:
+            ent[receiver, s, E_FIRST_T] = slot_e[slot, head, 0]
+        ent[receiver, s, E_LAST_T], ent[receiver, s, E_LAST_SERIAL] = t, serial
         return True
     # overtaken by a later message (delays reorder them): keep the ring in send order
     if length == keep:
@@ -128,7 +149,8 @@ def table_put(
         slot_e[slot, dst, 0], slot_e[slot, dst, 1] = slot_e[slot, src, 0], slot_e[slot, src, 1]
     dst = _wrap(head + pos, keep)
     slot_e[slot, dst, 0], slot_e[slot, dst, 1] = t, serial
-    slot_hl[slot, 0], slot_hl[slot, 1] = head, length + 1
+    ent[receiver, s, E_HEAD], ent[receiver, s, E_LEN] = head, length + 1
+    _refresh(ent, slot_e, receiver, s)
     return True
 
 
@@ -164,7 +186,7 @@ def table_at(
     newest seq stays, with dedup). `lefts[m]` is (1 - gain) ** m (`carry`'s decay), as
     far as it is tabulated.
     """
-    ent_n, ent, slot_e, slot_hl, free_slots, counts = tab
+    ent_n, ent, slot_e, free_slots, counts = tab
     keep = slot_e.shape[1]
     lo = t - ttl * T
     hi = t - MEANT_AGE * T
@@ -172,32 +194,40 @@ def table_at(
     kept = 0
     m = 0
     for s in range(count):
-        sender, slot, seq = ent[receiver, s, 0], ent[receiver, s, 1], ent[receiver, s, 2]
-        if slot >= 0:
-            head, length = slot_hl[slot, 0], slot_hl[slot, 1]
-            while length > 0 and slot_e[slot, head, 0] <= lo:  # kept in order of send time
+        live = ent[receiver, s, E_SLOT] >= 0
+        if live and ent[receiver, s, E_FIRST_T] <= lo:  # kept in order of send time
+            slot = int(ent[receiver, s, E_SLOT])
+            head, length = int(ent[receiver, s, E_HEAD]), int(ent[receiver, s, E_LEN])
+            while length > 0 and slot_e[slot, head, 0] <= lo:
                 head = _wrap(head + 1, keep)
                 length -= 1
-            slot_hl[slot, 0], slot_hl[slot, 1] = head, length
-            if length == 0:
+            ent[receiver, s, E_HEAD], ent[receiver, s, E_LEN] = head, length
+            if length > 0:
+                ent[receiver, s, E_FIRST_T] = slot_e[slot, head, 0]
+            else:
                 free_slots[counts[0]] = slot
                 counts[0] += 1
-                slot = -1
-                if seq < 0:  # no newest seq to remember: the sender leaves the table
+                ent[receiver, s, E_SLOT] = -1.0
+                live = False
+                if ent[receiver, s, E_SEQ] < 0:  # no newest seq to keep: the sender leaves
                     continue
-        ent[receiver, kept, 0], ent[receiver, kept, 1], ent[receiver, kept, 2] = sender, slot, seq
+        if kept != s:
+            for c in range(NE):
+                ent[receiver, kept, c] = ent[receiver, s, c]
+        s = kept
         kept += 1
-        if slot < 0:
+        if not live:
             continue
-        newest = _wrap(head + length - 1, keep)
-        meant = newest
-        for q in range(length - 1, -1, -1):
-            pos = _wrap(head + q, keep)
-            if slot_e[slot, pos, 0] <= hi:
-                meant = pos
-                break
-        a = _pooled(pool_serial, slot_e[slot, newest, 1])
-        b = a if meant == newest else _pooled(pool_serial, slot_e[slot, meant, 1])
+        a = _pooled(pool_serial, ent[receiver, s, E_LAST_SERIAL])
+        b = a
+        if ent[receiver, s, E_LAST_T] > hi:  # the newest is meant for the next sample
+            slot = int(ent[receiver, s, E_SLOT])
+            head, length = int(ent[receiver, s, E_HEAD]), int(ent[receiver, s, E_LEN])
+            for q in range(length - 2, -1, -1):
+                pos = _wrap(head + q, keep)
+                if slot_e[slot, pos, 0] <= hi:
+                    b = _pooled(pool_serial, slot_e[slot, pos, 1])
+                    break
         x, y = pool[a, MSG_X], pool[a, MSG_Y]
         if mode == PREDICTED:
             dx, dy = _carry_cached(
@@ -208,7 +238,7 @@ def table_at(
         elif mode == CARRIED:
             dt = t - pool[a, MSG_T]
             x, y = x + pool[a, MSG_VX] * dt, y + pool[a, MSG_VY] * dt
-        nb_id[m] = sender
+        nb_id[m] = int(ent[receiver, s, E_SENDER])
         nb_x[m], nb_y[m] = x, y
         for c in range(NS):
             nb_sh[m, c] = pool[b, MSG_SHARED + c]
@@ -260,10 +290,10 @@ def decay_powers(gain: float, count: int) -> np.ndarray:
 @njit(cache=True)
 def table_clear(tab: tuple, receiver: int) -> None:
     """Forget everything `receiver` holds, newest seqs included (its process died)."""
-    ent_n, ent, _, _, free_slots, counts = tab
+    ent_n, ent, _, free_slots, counts = tab
     for s in range(ent_n[receiver]):
         if ent[receiver, s, E_SLOT] >= 0:
-            free_slots[counts[0]] = ent[receiver, s, E_SLOT]
+            free_slots[counts[0]] = int(ent[receiver, s, E_SLOT])
             counts[0] += 1
     ent_n[receiver] = 0
 
@@ -287,10 +317,9 @@ class FastTables:
         self.keep = keep_of(memory)
         self.mode = position_mode(memory)
         self.ent_n = np.zeros(n, dtype=np.int64)
-        self.ent = np.zeros((n, senders, 3), dtype=np.int64)
+        self.ent = np.zeros((n, senders, NE))
         slots = max(16, n * senders // 2)
         self.slot_e = np.zeros((slots, self.keep, 2))
-        self.slot_hl = np.zeros((slots, 2), dtype=np.int64)
         self.free_slots = np.arange(slots, dtype=np.int64)[::-1].copy()
         self.counts = np.array([slots, 0], dtype=np.int64)  # free slots, dropped by dedup
         size = 1 << max(4, (pool_size - 1).bit_length())
@@ -299,7 +328,7 @@ class FastTables:
 
     def arrays(self) -> tuple[np.ndarray, ...]:
         """The tables' arrays, as the kernels take them (`tab`)."""
-        return (self.ent_n, self.ent, self.slot_e, self.slot_hl, self.free_slots, self.counts)
+        return (self.ent_n, self.ent, self.slot_e, self.free_slots, self.counts)
 
     @property
     def dropped(self) -> int:
@@ -314,7 +343,7 @@ class FastTables:
         """Make room for `more` new senders at `receiver`."""
         if self.ent_n[receiver] + more > self.ent.shape[1]:
             width = max(2 * self.ent.shape[1], int(self.ent_n[receiver]) + more)
-            ent = np.zeros((self.n, width, 3), dtype=np.int64)
+            ent = np.zeros((self.n, width, NE))
             ent[:, : self.ent.shape[1]] = self.ent
             self.ent = ent
         free = int(self.counts[0])
@@ -322,7 +351,6 @@ class FastTables:
             old = self.slot_e.shape[0]
             size = max(2 * old, old + more)
             self.slot_e = _lengthen(self.slot_e, size)
-            self.slot_hl = _lengthen(self.slot_hl, size)
             added = np.arange(size - 1, old - 1, -1, dtype=np.int64)
             self.free_slots = np.concatenate(
                 [added, self.free_slots[:free], np.zeros(old - free, dtype=np.int64)]

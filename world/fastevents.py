@@ -299,7 +299,7 @@ def _run(
     might not fit the next event: the caller grows it and calls again.
     """
     heap_t, heap_k, heap_r = heap
-    ent_n, ent, counts = tab[0], tab[1], tab[5]
+    ent_n, ent, counts = tab[0], tab[1], tab[4]
     key, fp, ip, cut_start, cut_end, cut_member = chan
     in_range, out_recv, out_delay, out_lost = scratch
     n = rf.shape[0]
