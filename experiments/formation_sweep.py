@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from experiments.config import Config, config_from_dict
+from experiments.config import Config, apply_overrides, config_from_dict
 from experiments.simulate import run_sim
 from world import seeds
 
@@ -63,8 +63,13 @@ class CaseResult:
         )
 
 
-def case_config(index: int, sweep_seed: int = SWEEP_SEED) -> Config:
-    """The config of case `index`: parameters drawn from the sweep's own stream."""
+def case_config(
+    index: int, sweep_seed: int = SWEEP_SEED, overrides: Sequence[str] = ()
+) -> Config:
+    """The config of case `index`: parameters drawn from the sweep's own stream.
+
+    `overrides` are `--set KEY=VALUE` texts applied on top (e.g. a reading of the law).
+    """
     rng = seeds.stream(sweep_seed, seeds.SWEEP_CASES, index)
     n = int(rng.integers(2, 41))
     K = int(rng.integers(1, n + 1))
@@ -84,12 +89,18 @@ def case_config(index: int, sweep_seed: int = SWEEP_SEED) -> Config:
         "params": {"s1": s1, "s2": s2, "r": r, "T": 0.1, "v0": 0.2, "vmax": 2.0 * max(s1, s2)},
         "run": {"duration": DURATION, "stop_when_formed": True, "metric_period": 1.0},
     }
-    return config_from_dict(data, source=f"sweep case {index}")
+    source = f"sweep case {index}"
+    return config_from_dict(apply_overrides(data, overrides, source), source=source)
 
 
-def run_case(index: int, sweep_seed: int = SWEEP_SEED, out: Path | None = None) -> CaseResult:
+def run_case(
+    index: int,
+    sweep_seed: int = SWEEP_SEED,
+    out: Path | None = None,
+    overrides: Sequence[str] = (),
+) -> CaseResult:
     """Run one case (in a worker process) and boil its summary down."""
-    config = case_config(index, sweep_seed)
+    config = case_config(index, sweep_seed, overrides)
     start = time.perf_counter()
     s = run_sim(config, out)
     p = config.params
@@ -112,12 +123,17 @@ def run_case(index: int, sweep_seed: int = SWEEP_SEED, out: Path | None = None) 
     )
 
 
-def sweep(cases: Sequence[int], jobs: int, sweep_seed: int = SWEEP_SEED) -> list[CaseResult]:
+def sweep(
+    cases: Sequence[int],
+    jobs: int,
+    sweep_seed: int = SWEEP_SEED,
+    overrides: Sequence[str] = (),
+) -> list[CaseResult]:
     """Run the cases in `jobs` spawned worker processes, printing each as it ends."""
     results: list[CaseResult] = []
     context = multiprocessing.get_context("spawn")
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
-        futures = [pool.submit(run_case, i, sweep_seed) for i in cases]
+        futures = [pool.submit(run_case, i, sweep_seed, None, tuple(overrides)) for i in cases]
         for done, future in enumerate(cf.as_completed(futures), start=1):
             res = future.result()
             results.append(res)
@@ -168,9 +184,9 @@ def report(results: Sequence[CaseResult]) -> dict[str, Any]:
     }
 
 
-def main(cases: int, first: int, jobs: int, sweep_seed: int) -> int:
+def main(cases: int, first: int, jobs: int, sweep_seed: int, overrides: Sequence[str] = ()) -> int:
     """Run cases first..first+cases-1; exit 1 if the rate over connected cases is < 99%."""
-    results = sweep(range(first, first + cases), jobs, sweep_seed)
+    results = sweep(range(first, first + cases), jobs, sweep_seed, overrides)
     figures = report(results)
     return 0 if figures["rate"] >= 0.99 else 1
 
@@ -183,13 +199,17 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=SWEEP_SEED, help="the sweep's seed")
     parser.add_argument("--case", type=int, help="run only this case, in this process")
     parser.add_argument("--out", type=Path, help="with --case: write its run directory here")
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+        help="a config override for every case, e.g. agent.anchor=first",
+    )  # fmt: skip
     return parser.parse_args(argv)
 
 
 if __name__ == "__main__":
     args = _parse(None)
     if args.case is not None:
-        res = run_case(args.case, args.seed, args.out)
+        res = run_case(args.case, args.seed, args.out, args.overrides)
         print(res.params, "->", "formed" if res.formed else res.cause)
         sys.exit(0 if res.formed else 1)
-    sys.exit(main(args.cases, args.first, args.jobs, args.seed))
+    sys.exit(main(args.cases, args.first, args.jobs, args.seed, args.overrides))

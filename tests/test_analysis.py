@@ -17,6 +17,7 @@ from experiments.simulate import run_sim
 from world.runlog import LOG_NAME, LogWriter
 
 FIG2 = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "paper_fig2.toml"
+FIG2_FIXED_K = FIG2.with_name("paper_fig2_fixedK.toml")
 
 
 @pytest.fixture(scope="module")
@@ -238,7 +239,8 @@ def test_a_results_jsonl_sweep_loads_with_success_rates(tmp_path: Path) -> None:
 def test_a_directory_of_run_directories_is_a_sweep(tmp_path: Path) -> None:
     for n in (2, 3, 4):
         config = load_config(
-            FIG2, [f"swarm.n={n}", f"swarm.K0=[{n},{n}]", "swarm.area=[2.0,2.0]", "run.duration=2"]
+            FIG2_FIXED_K,
+            [f"swarm.n={n}", f"swarm.K0=[{n},{n}]", "swarm.area=[2.0,2.0]", "run.duration=2"],
         )
         run_sim(config, tmp_path / f"case-n{n}")
     (tmp_path / "case-n4" / "summary.json").write_text('{"n": 4, "formed": tr')  # unreadable

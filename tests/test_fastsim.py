@@ -112,8 +112,8 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
         me = _broadcast(rng, n, None)
         state = AgentState(int(rng.integers(0, n)), me, int(rng.integers(0, 4)))
         x, y = (float(v) for v in rng.uniform(-3, 3, size=2))
-        ids = rng.choice(np.delete(np.arange(n + 5), state.id), size=int(rng.integers(0, min(12, n + 4))),
-                         replace=False)  # fmt: skip
+        others = np.delete(np.arange(n + 5), state.id)
+        ids = rng.choice(others, size=int(rng.integers(0, min(12, n + 4))), replace=False)
         nbs = [
             NeighbourMsg(int(j), *(float(v) for v in rng.uniform(-3, 3, size=2)),
                          _broadcast(rng, n, me))
@@ -181,7 +181,7 @@ def test_fifty_random_cases_are_the_same_runs() -> None:
             f"agent.gain={1.0 if case % 4 < 2 else 0.8}",
             f"run.duration={60.0 if n <= 30 else 15.0}",
         ]
-        gap, was_formed = _compare(CONFIGS / "paper_fig2.toml", overrides)
+        gap, was_formed = _compare(CONFIGS / "paper_fig2_fixedK.toml", overrides)
         gaps.append(gap)
         formed += was_formed
     assert max(gaps) == 0.0  # bit for bit, not only within 1e-9

@@ -212,7 +212,7 @@ def main() -> None:
         replay_rate(browser, fig2, 14, "10", args, None, 0.0)
         if shots is not None:
             replay_shot(browser, sim(LOSS10, work / "loss10"), shots / "view-replay.png")
-        big = args.n1000 or sim(FIG2, work / "n1000", *N1000)
+        big = args.n1000 or sim(FIG2.with_name("paper_fig2_fixedK.toml"), work / "n1000", *N1000)
         n = json.loads((big / "summary.json").read_text())["n"]
         replay_rate(browser, big, n, "1", args, shots / "view-n1000.png" if shots else None, 5.0)
         live_rate(browser, work, args, shots / "view-live.png" if shots else None)
