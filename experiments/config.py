@@ -200,9 +200,11 @@ class AgentConfig:
             reckoning from the robot's own commands (in (0, 1]; default 0.3; 1 trusts
             every pose fully, as the paper's robot does).
         anchor: Which arrival in a row of stage two anchors it: ``"newest"`` or
-            ``"first"`` (docs/algorithm.md, "readings"; default ``"newest"``).
+            ``"first"`` (docs/algorithm.md, "Readings"; default: ``"first"``, the text's,
+            for the paper variant, ``"newest"`` for the robust one).
         gamma: Whose offset an anchor keeps s2 from: the robot of the row above nearest
-            ``"along"`` the row or ``"across"`` it (default ``"along"``).
+            ``"along"`` the row or ``"across"`` it (default: ``"across"``, the text's,
+            for the paper variant, ``"along"`` for the robust one).
         row_change: A robot moves down a row when its target passes the
             ``"downstream"`` side line, or ``"both"`` ((22) as printed; default
             ``"downstream"``).
@@ -635,20 +637,22 @@ def _run(t: _Table) -> RunConfig:
 def _agent(t: _Table) -> AgentConfig:
     """Validate the ``[agent]`` table."""
     d = AgentConfig()
+    variant = t.choice("variant", d.variant, _VARIANTS)
+    paper = variant == "paper"  # the paper's robot reads the paper's text where that forms
     return AgentConfig(
         settle_steps=t.get_int("settle_steps", d.settle_steps, _GE1),
         settle_tol=t.get_float("settle_tol", d.settle_tol, _GT0),
         phi_tol=t.get_float("phi_tol", d.phi_tol, _GT0),
         cross_tol=t.get_float("cross_tol", d.cross_tol, _HALF_OPEN),
-        variant=t.choice("variant", d.variant, _VARIANTS),
+        variant=variant,
         ttl=t.get_int("ttl", d.ttl, _GE1),
         extrapolate=t.get_bool("extrapolate", d.extrapolate),
         dedup=t.get_bool("dedup", d.dedup),
         gain=t.get_float("gain", d.gain, _GAIN),
         keep_count=t.get_bool("keep_count", d.keep_count),
         pose_weight=t.get_float("pose_weight", d.pose_weight, _GAIN),
-        anchor=t.choice("anchor", d.anchor, ANCHORS),
-        gamma=t.choice("gamma", d.gamma, GAMMAS),
+        anchor=t.choice("anchor", "first" if paper else d.anchor, ANCHORS),
+        gamma=t.choice("gamma", "across" if paper else d.gamma, GAMMAS),
         row_change=t.choice("row_change", d.row_change, ROW_CHANGES),
     )
 
