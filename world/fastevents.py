@@ -24,6 +24,7 @@ import math
 
 import numpy as np
 from numba import njit
+from numba.typed import Dict
 
 from agents.fastlaw import NS, PSI, STAGE, law_step, pack, params_vector, py_hypot, unpack_all
 from agents.fasttable import (
@@ -86,6 +87,8 @@ _OUTAGE_KINDS = ("kill", "pause")
 _PHASES = ("down", "up")
 _MOVE_MARGIN = 1e-6  # relative slack on vmax T in the grid's cell size
 
+Arr = np.ndarray
+
 
 # ---------------------------------------------------------------------------- the heap
 
@@ -96,7 +99,10 @@ def _before(ta: float, ka: int, tb: float, kb: int) -> bool:
 
 
 @njit(cache=True)
-def _push(heap_t, heap_k, heap_r, rec, rec_t, rec_free, ctr, t, kind, robot, k, a, b, mt):
+def _push(
+    heap_t: Arr, heap_k: Arr, heap_r: Arr, rec: Arr, rec_t: Arr, rec_free: Arr, ctr: Arr,
+    t: float, kind: int, robot: int, k: int, a: int, b: int, mt: float,
+) -> None:  # fmt: skip
     """Push an event (the reference's `_push`: the next push order breaks ties)."""
     ctr[N_ORDER] += 1
     key = (kind << _KIND_SHIFT) | ctr[N_ORDER]
@@ -117,7 +123,7 @@ def _push(heap_t, heap_k, heap_r, rec, rec_t, rec_free, ctr, t, kind, robot, k, 
 
 
 @njit(cache=True)
-def _pop(heap_t, heap_k, heap_r, ctr):
+def _pop(heap_t: Arr, heap_k: Arr, heap_r: Arr, ctr: Arr) -> tuple[float, int, int]:
     """Remove the earliest event; its (time, key, record)."""
     t, key, r = heap_t[0], heap_k[0], heap_r[0]
     size = ctr[N_HEAP] - 1
@@ -146,7 +152,7 @@ def _pop(heap_t, heap_k, heap_r, ctr):
 
 
 @njit(cache=True)
-def _clock_time(clocks, clock_keys, robot, k):
+def _clock_time(clocks: Arr, clock_keys: Arr, robot: int, k: int) -> float:
     """SampleClock.time(k) of `robot`, the same operations."""
     t = clocks[robot, C_PHASE] + k * clocks[robot, C_T] * (1.0 + clocks[robot, C_RATE])
     jitter = clocks[robot, C_JITTER]
@@ -160,7 +166,9 @@ def _clock_time(clocks, clock_keys, robot, k):
 
 
 @njit(cache=True)
-def _build_grid(pos, n, cell, grid_f, cell_of, cell_start, cell_items):
+def _build_grid(
+    pos: Arr, n: int, cell: float, grid_f: Arr, cell_of: Arr, cell_start: Arr, cell_items: Arr
+) -> None:
     """Bucket every robot by its cell (counting sort, ascending ids in each cell).
 
     grid_f holds x0, y0, the cell size and the columns and rows of cells; cell_start
@@ -197,7 +205,7 @@ def _build_grid(pos, n, cell, grid_f, cell_of, cell_start, cell_items):
 
 
 @njit(cache=True)
-def _positions_at(rf, n, t, pos):
+def _positions_at(rf: Arr, n: int, t: float, pos: Arr) -> None:
     """`_advance_to(t)`: every robot's true position at t, into pos."""
     for i in range(n):
         dt = t - rf[i, R_HS]
@@ -206,7 +214,10 @@ def _positions_at(rf, n, t, pos):
 
 
 @njit(cache=True)
-def _connected(pos, n, r, grid_f, cell_of, cell_start, cell_items, parent):
+def _connected(
+    pos: Arr, n: int, r: float, grid_f: Arr, cell_of: Arr, cell_start: Arr, cell_items: Arr,
+    parent: Arr,
+) -> bool:  # fmt: skip
     """Whether the r-disk graph is surely connected (links clearly within r only).
 
     False means "not sure": the caller asks the reference's test.
@@ -248,7 +259,7 @@ def _connected(pos, n, r, grid_f, cell_of, cell_start, cell_items, parent):
 
 
 @njit(cache=True)
-def _hold(rf, i, t, vx, vy, vmax):
+def _hold(rf: Arr, i: int, t: float, vx: float, vy: float, vmax: float) -> None:
     """Robot i applies (vx, vy), clipped to vmax, from time t (s)."""
     dt = t - rf[i, R_HS]
     x, y = rf[i, R_HX] + rf[i, R_VX] * dt, rf[i, R_HY] + rf[i, R_VY] * dt
@@ -261,9 +272,9 @@ def _hold(rf, i, t, vx, vy, vmax):
 
 @njit(cache=True, inline="always")
 def _batch_append(
-    batch_n: np.ndarray,
-    batch: np.ndarray,
-    ctr: np.ndarray,
+    batch_n: Arr,
+    batch: Arr,
+    ctr: Arr,
     j: int,
     serial: int,
     sender: int,
@@ -281,17 +292,18 @@ def _batch_append(
 
 @njit(cache=True)
 def _run(
-    sc, ctr, rf, ri, shared, initial, clocks, clock_keys, P,
-    heap, rec, rec_t, rec_free,
-    batch_n, batch,
-    tab, dedup, mode, lefts,
-    pool, pool_serial,
-    chan, chains, noise_key, sigma,
-    outages,
-    grid_f, cell_of, cell_start, cell_items, pos,
-    scratch, nb_id, nb_x, nb_y, nb_sh, out_row,
-    dec, dec_delay, logs, log_f,
-):  # fmt: skip
+    sc: Arr, ctr: Arr, rf: Arr, ri: Arr, shared: Arr, initial: Arr, clocks: Arr,
+    clock_keys: Arr, P: Arr,
+    heap: tuple[Arr, ...], rec: Arr, rec_t: Arr, rec_free: Arr,
+    batch_n: Arr, batch: Arr,
+    tab: tuple[Arr, ...], dedup: bool, mode: int, lefts: Arr,
+    pool: Arr, pool_serial: Arr,
+    chan: tuple, chains: Dict, noise_key: np.uint64, sigma: float,
+    outages: Arr,
+    grid_f: Arr, cell_of: Arr, cell_start: Arr, cell_items: Arr, pos: Arr,
+    scratch: tuple[Arr, ...], nb_id: Arr, nb_x: Arr, nb_y: Arr, nb_sh: Arr, out_row: Arr,
+    dec: Arr, dec_delay: Arr, logs: Arr, log_f: Arr,
+) -> int:  # fmt: skip
     """Run events until the next period's (handled, its successor pushed), or the end.
 
     Returns `_AT_PERIOD` with the period's k and time in ctr/sc, `_AT_END` when the next

@@ -1,7 +1,7 @@
 """Event simulator engines side by side: robot-steps per second, fast against reference.
 
 What it measures: the event simulator (`run.mode = "async"`) of
-`experiments/configs/faults/base-n30.toml` (robust variant) at constant density (30
+`experiments/configs/faults/base-n30.toml`, both variants, at constant density (30
 robots on 9 m x 9 m, 0.37 robots/m^2: the area grows with n), without faults and with
 20 % loss, for `--seconds` of simulated time, once per engine, each case in a fresh
 process (so that its peak RSS is its own). One robot-step is one sample of one robot:
@@ -16,14 +16,16 @@ user pays it once per process), and the peak RSS. The formation metric
 work: its time is printed apart and taken out of the rates, and at n >= 5000 it is not
 run at all (`--metric-below`), so the run measures the engine only.
 
-Run: `.venv/bin/python experiments/bench/engine_events.py [--sizes 100 1000]
-[--seconds S] [--reference-below N]`. A benchmark, not a test: it prints its figures and
-exits 0 either way.
+Run: `.venv/bin/python experiments/bench/engine_events.py [--sizes 100 1000 10000]
+[--variants paper robust] [--seconds S] [--reference-below N]` (the reference is not
+run at n >= 5000 by default: at ~8,000 robot-steps/s it would take hours). A
+benchmark, not a test: it prints its figures and exits 0 either way.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import resource
@@ -38,7 +40,7 @@ DENSITY = 30 / 81.0  # robots per m^2 of base-n30
 ENGINES = ("reference", "fast")
 
 
-def _config(n: int, loss: float, seconds: float) -> Any:
+def _config(n: int, loss: float, seconds: float, variant: str) -> Any:
     from experiments.config import load_config
 
     side = math.sqrt(n / DENSITY)
@@ -52,6 +54,7 @@ def _config(n: int, loss: float, seconds: float) -> Any:
             "run.stop_when_formed=false",
             f"run.duration={seconds}",
             f"run.metric_period={seconds}",
+            f'agent.variant="{variant}"',
         ],
     )
 
@@ -80,12 +83,14 @@ def _simulator(engine: str, config: Any) -> Any:
     return engine_class(settings, channel_of(config), None)
 
 
-def case(engine: str, n: int, loss: float, seconds: float, metric: bool) -> dict[str, Any]:
+def case(
+    engine: str, variant: str, n: int, loss: float, seconds: float, metric: bool
+) -> dict[str, Any]:
     """One run of one engine in this process; its figures."""
     started = time.perf_counter()
-    _simulator(engine, _config(4, loss, 1.0)).run()  # imports, kernels, a first tiny run
+    _simulator(engine, _config(4, loss, 1.0, variant)).run()  # imports, kernels, a tiny run
     warm_up = time.perf_counter() - started
-    sim = _simulator(engine, _config(n, loss, seconds))
+    sim = _simulator(engine, _config(n, loss, seconds, variant))
     measure, measuring = sim.tracker.measure_K, [0.0, 0.0]
 
     def timed_measure(*args: Any) -> Any:
@@ -116,42 +121,45 @@ def case(engine: str, n: int, loss: float, seconds: float, metric: bool) -> dict
     }
 
 
-def _in_child(engine: str, n: int, loss: float, seconds: float, metric: bool) -> dict[str, Any]:
-    cmd = [sys.executable, __file__, "--case", engine, str(n), str(loss), str(seconds)]
+def _in_child(
+    engine: str, variant: str, n: int, loss: float, seconds: float, metric: bool
+) -> dict[str, Any]:
+    cmd = [sys.executable, __file__, "--case", engine, variant, str(n), str(loss), str(seconds)]
     if not metric:
         cmd.append("--no-metric")
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
-def main(sizes: list[int], seconds: float, reference_below: int, metric_below: int) -> None:
+def main(
+    sizes: list[int], variants: list[str], seconds: float, reference_below: int, metric_below: int
+) -> None:
     """Run every case, each in its own process, and print the table."""
     with open("/proc/loadavg") as f:
         load = f.read().split()[:3]
-    print(f"event simulator engines: base-n30 scaled, robust, {seconds:g} s simulated")
+    print(f"event simulator engines: base-n30 scaled to n, {seconds:g} s simulated")
     print(f"load average before: {' '.join(load)}")
     print(
-        f"{'n':>6} {'loss':>5} {'engine':>9} {'steps/s wall':>13} {'steps/s cpu':>12} "
-        f"{'warm-up s':>9} {'metric s':>9} {'peak MB':>8} {'speed-up (cpu)':>14}"
+        f"{'variant':>7} {'n':>6} {'loss':>5} {'engine':>9} {'steps/s wall':>13} "
+        f"{'steps/s cpu':>12} {'warm-up s':>9} {'metric s':>9} {'peak MB':>8} {'speed-up':>9}"
     )
-    for n in sizes:
-        for loss in (0.0, 0.2):
-            rows = {}
-            for engine in ENGINES:
-                if engine == "reference" and n >= reference_below:
-                    continue
-                rows[engine] = row = _in_child(engine, n, loss, seconds, n < metric_below)
-                gain = ""
-                if engine == "fast" and "reference" in rows:
-                    ratio = row["steps_per_cpu_s"] / rows["reference"]["steps_per_cpu_s"]
-                    gain = f"{ratio:.1f}x"
-                metric = "-" if row["metric_s"] is None else f"{row['metric_s']:.2f}"
-                print(
-                    f"{n:>6} {loss:>5.2f} {engine:>9} {row['steps_per_wall_s']:>13,.0f} "
-                    f"{row['steps_per_cpu_s']:>12,.0f} {row['warm_up_s']:>9.2f} {metric:>9} "
-                    f"{row['peak_rss_mb']:>8.0f} {gain:>14}",
-                    flush=True,
-                )
+    for variant, n, loss in itertools.product(variants, sizes, (0.0, 0.2)):
+        rows = {}
+        for engine in ENGINES:
+            if engine == "reference" and n >= reference_below:
+                continue
+            rows[engine] = row = _in_child(engine, variant, n, loss, seconds, n < metric_below)
+            gain = ""
+            if engine == "fast" and "reference" in rows:
+                ratio = row["steps_per_cpu_s"] / rows["reference"]["steps_per_cpu_s"]
+                gain = f"{ratio:.1f}x"
+            metric = "-" if row["metric_s"] is None else f"{row['metric_s']:.2f}"
+            print(
+                f"{variant:>7} {n:>6} {loss:>5.2f} {engine:>9} {row['steps_per_wall_s']:>13,.0f} "
+                f"{row['steps_per_cpu_s']:>12,.0f} {row['warm_up_s']:>9.2f} {metric:>9} "
+                f"{row['peak_rss_mb']:>8.0f} {gain:>9}",
+                flush=True,
+            )
     with open("/proc/loadavg") as f:
         print(f"load average after: {' '.join(f.read().split()[:3])}")
 
@@ -159,14 +167,16 @@ def main(sizes: list[int], seconds: float, reference_below: int, metric_below: i
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000])
+    parser.add_argument("--variants", nargs="+", default=["paper", "robust"])
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--reference-below", type=int, default=5000)
     parser.add_argument("--metric-below", type=int, default=5000)
-    parser.add_argument("--case", nargs=4, metavar=("ENGINE", "N", "LOSS", "SECONDS"))
+    parser.add_argument("--case", nargs=5, metavar=("ENGINE", "VARIANT", "N", "LOSS", "SECONDS"))
     parser.add_argument("--no-metric", action="store_true")
     args = parser.parse_args()
     if args.case:
-        engine, n, loss, seconds = args.case
-        print(json.dumps(case(engine, int(n), float(loss), float(seconds), not args.no_metric)))
+        engine, variant, n, loss, seconds = args.case
+        figures = case(engine, variant, int(n), float(loss), float(seconds), not args.no_metric)
+        print(json.dumps(figures))
     else:
-        main(args.sizes, args.seconds, args.reference_below, args.metric_below)
+        main(args.sizes, args.variants, args.seconds, args.reference_below, args.metric_below)
