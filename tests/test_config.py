@@ -227,6 +227,8 @@ def test_full_file_is_read_with_exact_values_and_types(tmp_path):
         dedup=False,
         gain=0.5,
         keep_count=False,
+        anchor="first",  # the paper variant's readings of the text
+        gamma="across",
     )
     assert config.faults == FaultsConfig(
         loss=0.1,
@@ -1228,3 +1230,19 @@ def test_r_must_exceed_both_spacings(tmp_path):
 def test_run_timings_must_be_positive(key, value):
     with pytest.raises(ConfigError, match=f"run.{key}"):
         config_from_dict({"swarm": {"n": 3}, "run": {key: value}})
+
+
+@pytest.mark.parametrize(
+    ("agent", "expected"),
+    [
+        ('variant = "paper"', ("first", "across", "downstream")),
+        ('variant = "robust"', ("newest", "along", "downstream")),
+        ("", ("newest", "along", "downstream")),
+        ('variant = "paper"\nanchor = "newest"\nrow_change = "both"', ("newest", "across", "both")),
+    ],
+)
+def test_each_variant_has_its_readings_and_a_key_given_wins(tmp_path, agent, expected):
+    config = load_config(write(tmp_path, f"[swarm]\nn = 3\n[agent]\n{agent}\n"))
+    a = config.agent
+    assert (a.anchor, a.gamma, a.row_change) == expected
+    assert config_from_dict(config_to_dict(config)) == config
