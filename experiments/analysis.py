@@ -38,7 +38,7 @@ from agents.state import STAGE_RECTANGLE
 from experiments.errors import ExperimentError
 from experiments.rundir import CONFIG_NAME, SUMMARY_NAME
 from world.formation import LatticeFit, fit_lattice
-from world.runlog import DELIVERED, DUPLICATE, LOG_NAME, read_log
+from world.runlog import DELIVERED, DUPLICATE, FULL_LOG, LOG_NAME, LogPolicy, read_log
 
 RESULTS_JSONL = "results.jsonl"
 RESULTS_CSV = "results.csv"
@@ -241,6 +241,9 @@ class Run:
         rejected: t, reason, count: cumulative count of rejected messages per reason.
         failsafe: t, agent, reason: a robot stopped moving (it lost its pose).
         lost: t, agent: a robot's liveliness token vanished (launch runs).
+        sampling: which periods' records the log kept (the run record's `log`; a log
+            without one kept every record): poses and variables every
+            `state_every`-th step, deliveries and timing every `decisions_every`-th.
     """
 
     path: Path
@@ -260,6 +263,7 @@ class Run:
     rejected: pd.DataFrame
     failsafe: pd.DataFrame
     lost: pd.DataFrame
+    sampling: LogPolicy = FULL_LOG
 
     @property
     def T(self) -> float | None:
@@ -343,7 +347,19 @@ def load_run(path: str | os.PathLike[str]) -> Run:
         rejected=_rejected(by_kind.get("rejected", [])),
         failsafe=_table(by_kind.get("failsafe", []), FAILSAFE_COLUMNS),
         lost=_table(by_kind.get("lost", []), LOST_COLUMNS),
+        sampling=_sampling(info),
     )
+
+
+def _sampling(info: Mapping[str, Any]) -> LogPolicy:
+    """The log's decimation, from its run record (a malformed entry: every record)."""
+    log = info.get("log")
+    if not isinstance(log, Mapping):
+        return FULL_LOG
+    state, decisions = _number(log.get("state_every")), _number(log.get("decisions_every"))
+    if state is None or decisions is None or state < 1 or decisions < 1:
+        return FULL_LOG
+    return LogPolicy(int(state), int(decisions))
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -627,7 +643,9 @@ def message_counts(run: Run, bin_width: float | None = None) -> pd.DataFrame:
 
     Returns:
         One row per bin; `rejected` counts the increase of the cumulative rejected
-        counts within the bin (0 when the log has no `rejected` records).
+        counts within the bin (0 when the log has no `rejected` records). A log that
+        kept the decisions of every m-th period only (`Run.sampling`) has bins of a
+        whole number of m periods and its counts scaled by m: estimates.
     """
     d = run.deliveries
     times = [d["t"].dropna()] if not d.empty else []
@@ -636,16 +654,17 @@ def message_counts(run: Run, bin_width: float | None = None) -> pd.DataFrame:
     if not times or all(s.empty for s in times):
         return pd.DataFrame(columns=["t", "width", "delivered", "dropped", "rejected"], dtype=float)
     lo = min(float(s.min()) for s in times if not s.empty)
-    end = max(float(s.max()) for s in times if not s.empty) + (run.T or 0.0)
-    width = bin_width or _bin_width(end - lo, run.T)
+    every = run.sampling.decisions_every
+    end = max(float(s.max()) for s in times if not s.empty) + (run.T or 0.0) * every
+    width = bin_width or _bin_width(end - lo, run.T * every if run.T else None)
     starts = lo + width * np.arange(max(1, math.ceil((end - lo) / width - BIN_EDGE_NUDGE)))
     out = pd.DataFrame({"t": starts, "width": np.minimum(starts + width, end) - starts})
     out.loc[out["width"] <= 0.0, "width"] = width  # a log of one instant (T unknown)
     if not d.empty:
         index = _bin_index(d["t"].to_numpy(), lo, width, len(out))
         ok = d["delivered"].to_numpy(dtype=bool)
-        out["delivered"] = np.bincount(index[ok], minlength=len(out))
-        out["dropped"] = np.bincount(index[~ok], minlength=len(out))
+        out["delivered"] = np.bincount(index[ok], minlength=len(out)) * every
+        out["dropped"] = np.bincount(index[~ok], minlength=len(out)) * every
     else:
         out["delivered"] = out["dropped"] = 0
     out["rejected"] = 0.0
@@ -703,9 +722,10 @@ def message_totals(run: Run) -> dict[str, Any]:
             out["rejected"] = float(sum(reasons.values()))
         else:
             out["rejected"] = _number(rejected)
-    if out["delivered"] is None and not run.deliveries.empty:
-        out["delivered"] = float(run.deliveries["delivered"].sum())
-        out["dropped"] = float((~run.deliveries["delivered"]).sum())
+    if out["delivered"] is None and not run.deliveries.empty:  # scaled if decimated
+        every = run.sampling.decisions_every
+        out["delivered"] = float(run.deliveries["delivered"].sum()) * every
+        out["dropped"] = float((~run.deliveries["delivered"]).sum()) * every
     if out["rejected"] is None and reasons:
         out["rejected"] = float(sum(reasons.values()))
     out["rejected_reasons"] = reasons

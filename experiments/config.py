@@ -15,7 +15,8 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
 
     [params]              # s1, s2, r, T, v0, vmax (metres, seconds, m/s)
     [run]                 # mode, duration, stop_when_formed, speed, metric_period,
-                          # step_timeout, start_timeout
+                          # step_timeout, start_timeout,
+                          # log, log_budget, log_every, decisions_every
     [agent]               # settle_steps, settle_tol, phi_tol, cross_tol,
                           # variant, ttl, extrapolate, dedup, gain, keep_count,
                           # pose_weight
@@ -70,12 +71,14 @@ OVERRIDE_FILE: Final = "--set"
 """The ``file`` of a :class:`ConfigError` caused by a ``--set`` override itself."""
 
 Mode = Literal["lockstep", "async"]
+LogLevel = Literal["budget", "full"]
 Phase = Literal["aligned", "random"]
 Variant = Literal["paper", "robust"]
 DelayDist = Literal["uniform", "normal", "pareto"]
 EventKind = Literal["kill", "pause", "partition"]
 
 _MODES: Final[tuple[Mode, ...]] = ("lockstep", "async")
+_LOG_LEVELS: Final[tuple[LogLevel, ...]] = ("budget", "full")
 _PHASES: Final[tuple[Phase, ...]] = ("aligned", "random")
 _VARIANTS: Final[tuple[Variant, ...]] = ("paper", "robust")
 _DELAY_DISTS: Final[tuple[DelayDist, ...]] = ("uniform", "normal", "pareto")
@@ -151,6 +154,19 @@ class RunConfig:
             naming the missing ids (> 0; default 10.0).
         start_timeout: Wall-clock seconds to wait for every process to come up
             (> 0; default 60.0).
+        log: How much of the periodic records (poses, variables, delivery decisions,
+            timing) the run log keeps: ``"budget"`` (default) keeps every one if the
+            run's estimated log fits ``log_budget``, else every m-th period of each
+            stream, m as small as fits (in practice: every record up to n = 30 for
+            600 s, decimated beyond); ``"full"`` keeps every record.
+        log_budget: Target size of the log of a run of ``duration`` seconds under
+            ``log = "budget"``, in MB (10**6 bytes; > 0; default 200.0). An estimate
+            from n, duration and the neighbours in range, not a hard cap.
+        log_every: Periods T between the kept ``pose``/``agents`` records (int >= 0;
+            default 0 = as ``log`` decides); a value >= 1 overrides ``log``.
+        decisions_every: Periods T between the kept ``deliveries`` records and robot
+            samples between the kept ``timing`` records (int >= 0; default 0 = as ``log``
+            decides); a value >= 1 overrides ``log``.
     """
 
     mode: Mode = "lockstep"
@@ -160,6 +176,10 @@ class RunConfig:
     metric_period: float = 1.0
     step_timeout: float = 10.0
     start_timeout: float = 60.0
+    log: LogLevel = "budget"
+    log_budget: float = 200.0
+    log_every: int = 0
+    decisions_every: int = 0
 
 
 @dataclass(frozen=True)
@@ -610,6 +630,10 @@ def _run(t: _Table) -> RunConfig:
         metric_period=t.get_float("metric_period", d.metric_period, _GT0),
         step_timeout=t.get_float("step_timeout", d.step_timeout, _GT0),
         start_timeout=t.get_float("start_timeout", d.start_timeout, _GT0),
+        log=t.choice("log", d.log, _LOG_LEVELS),
+        log_budget=t.get_float("log_budget", d.log_budget, _GT0),
+        log_every=t.get_int("log_every", d.log_every, _GE0),
+        decisions_every=t.get_int("decisions_every", d.decisions_every, _GE0),
     )
 
 

@@ -51,6 +51,7 @@ from experiments.simulate import (
     MAX_TRAJECTORY_FLOATS,
     initial_conditions,
     law_params,
+    log_policy,
     params_dict,
     summarise,
 )
@@ -82,12 +83,13 @@ def broker_settings(
     law = law_params(config)
     n = config.swarm.n
     steps = max(1, math.ceil(config.run.duration / law.T))
+    initial = initial_conditions(config)
     return BrokerSettings(
         run=run,
         mode=config.run.mode,
         law=law,
         r=config.params.r,
-        initial=initial_conditions(config),
+        initial=initial,
         duration=config.run.duration,
         stop_when_formed=config.run.stop_when_formed,
         final_tolerance=FINAL_TOLERANCE * min(law.s1, law.s2),
@@ -97,6 +99,7 @@ def broker_settings(
         start_timeout=config.run.start_timeout,
         listen=tuple(listen),
         log_path=out / LOG_NAME if out is not None else None,
+        log_policy=log_policy(config, initial),
         stride=max(1, steps * n * 2 // MAX_TRAJECTORY_FLOATS),
         clocks=clocks_of(config),
         variant=variant_of(config),
@@ -121,6 +124,8 @@ def run_world(
         "run": run,
         "params": params_dict(config),
     }
+    if not settings.log_policy.full:  # a full log's run record is what it always was
+        log_head["log"] = settings.log_policy.as_record()
 
     def ready() -> None:
         print(f"{READY} {run} {' '.join(listen)}", flush=True)

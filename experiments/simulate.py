@@ -27,8 +27,9 @@ from world.errors import InitialConditionError
 from world.eventsim import EventSettings, EventSimulator
 from world.formation import FORMED_TOLERANCE, LatticeFit
 from world.initial import InitialConditions, draw_initial
-from world.runlog import LOG_NAME, LogWriter, pose_record
+from world.runlog import FULL_LOG, LOG_NAME, LogEstimate, LogPolicy, LogWriter, pose_record
 from world.sim import Simulator, SwarmSnapshot
+from world.spatial import neighbourhoods
 from world.tracking import RunTracker, consensus_K
 
 # stop_when_formed stops once the run is formed, its error is below this fraction of
@@ -36,6 +37,7 @@ from world.tracking import RunTracker, consensus_K
 # already is a lattice: the run goes on to show the algorithm fold it).
 FINAL_TOLERANCE = 0.01
 MAX_TRAJECTORY_FLOATS = 4_000_000  # positions kept in memory for the plot
+BYTES_PER_MB = 1_000_000
 
 
 def law_params(config: Config) -> LawParams:
@@ -80,6 +82,44 @@ def initial_conditions(config: Config) -> InitialConditions:
         ) from exc
 
 
+def lattice_degree(n: int, s1: float, s2: float, r: float) -> float:
+    """Mean neighbours within r of the robots on the squarest lattice of n sites."""
+    K = max(1, round(math.sqrt(n * s2 / s1)))
+    i = np.arange(n)
+    sites = np.column_stack(((i % K) * s1, (i // K) * s2)).astype(float)
+    return neighbourhoods(sites, r).links / n
+
+
+def log_estimate(config: Config, ic: InitialConditions) -> LogEstimate:
+    """The estimated size of the full log of `config`'s run of `run.duration` s.
+
+    The receivers of one broadcast are taken as the larger of the start's mean degree
+    and that of a square lattice of n robots (the swarm gathers into one), with the
+    duplicated copies on top: an upper estimate for most runs.
+    """
+    p, n = config.params, ic.n
+    start_degree = neighbourhoods(ic.positions, p.r).links / n
+    degree = min(n - 1, max(start_degree, lattice_degree(n, p.s1, p.s2, p.r)))
+    return LogEstimate.of(
+        n,
+        max(1, math.ceil(config.run.duration / p.T - 1e-9)),
+        degree * (1.0 + config.faults.duplicate),
+        timing=config.run.mode == "async",
+    )
+
+
+def log_policy(config: Config, ic: InitialConditions) -> LogPolicy:
+    """Which periodic records the run log of `config` keeps (`run.log` and its keys)."""
+    run = config.run
+    auto = FULL_LOG
+    if run.log == "budget":
+        auto = LogPolicy.within(run.log_budget * BYTES_PER_MB, log_estimate(config, ic))
+    return LogPolicy(
+        state_every=run.log_every or auto.state_every,
+        decisions_every=run.decisions_every or auto.decisions_every,
+    )
+
+
 def run_sim(config: Config, out: Path | None, progress: Progress | None = None) -> dict[str, Any]:
     """Run `config` in process: the synchronous simulator, or the event simulator.
 
@@ -106,20 +146,22 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
     log = None
     if out is not None:
         out = rundir.prepare(out, config)
-        log = LogWriter(out / LOG_NAME)
-        log.write(
-            {
-                "kind": "run",
-                "schema": 1,
-                "n": ic.n,
-                "mode": "sim",
-                "timing": config.run.mode,
-                "variant": config.agent.variant,
-                "seed": config.seed,
-                "name": config.name,
-                "params": params_dict(config),
-            }
-        )
+        policy = log_policy(config, ic)
+        log = LogWriter(out / LOG_NAME, policy)
+        head = {
+            "kind": "run",
+            "schema": 1,
+            "n": ic.n,
+            "mode": "sim",
+            "timing": config.run.mode,
+            "variant": config.agent.variant,
+            "seed": config.seed,
+            "name": config.name,
+            "params": params_dict(config),
+        }
+        if not policy.full:  # a full log's run record is what it always was
+            head["log"] = policy.as_record()
+        log.write(head)
     try:
         if config.run.mode == "async":
             k, t, positions, shared, tracker, reason = _run_events(
@@ -136,7 +178,7 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
     tracker.trajectory.append(positions.copy())
     summary = summarise(config, "sim", k, t, positions, shared, tracker, reason)
     if log is not None:
-        log.write(pose_record(k, t, positions))
+        log.write(pose_record(k, t, positions), always=True)
         log.write({"kind": "end", "steps": k, "final_time": t, "reason": reason})
         log.close()
     if out is not None:

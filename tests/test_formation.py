@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from world import formation
 from world.formation import (
     FORMED_TOLERANCE,
     LatticeFit,
@@ -456,3 +457,65 @@ def test_partial_row_first_is_the_mirror_image_and_accepted():
     fit = fit_lattice(points, s1, s2)
     assert (fit.K, fit.rows) == (6, (6, 6, 2))
     assert fit.error < 1e-9
+
+
+# --------------------------------------------------------------------------- at scale
+
+
+def _turned_lattice(n: int, K: int, noise: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    i = np.arange(n)
+    sites = np.column_stack((i % K, i // K)).astype(float) * (1.0, 1.5)
+    c, s = math.cos(0.4), math.sin(0.4)
+    points = sites @ np.array([[c, s], [-s, c]]) + (3.0, -7.0)
+    return (points + rng.normal(0.0, noise, points.shape))[rng.permutation(n)]
+
+
+def _dense(monkeypatch: pytest.MonkeyPatch, points: np.ndarray, K: int) -> LatticeFit:
+    """The fit of the dense n x n assignment, whatever n (today's path up to 200)."""
+    with monkeypatch.context() as m:
+        m.setattr(formation, "DENSE_MAX_ROBOTS", 10**9)
+        return fit_lattice(points, 1.0, 1.5, K)
+
+
+@pytest.mark.parametrize(("n", "K", "noise"), [(201, 20, 0.0), (450, 30, 0.005), (900, 31, 0.01)])
+def test_above_200_a_formed_swarm_fits_as_the_dense_assignment_does(monkeypatch, n, K, noise):
+    points = _turned_lattice(n, K, noise, seed=n)
+    fit, dense = fit_lattice(points, 1.0, 1.5, K), _dense(monkeypatch, points, K)
+    assert fit.error == pytest.approx(dense.error, abs=1e-12)
+    assert (fit.K, fit.rows) == (dense.K, dense.rows)
+    assert fit.theta == pytest.approx(dense.theta, abs=1e-12)
+    assert np.array_equal(fit.row_of, dense.row_of) and np.array_equal(fit.col_of, dense.col_of)
+    assert np.allclose(fit.sites, dense.sites, atol=1e-12, rtol=0.0)
+    assert is_formed(fit, 1.0, 1.5, K)
+
+
+def test_above_200_a_scattered_swarm_reads_as_not_formed(monkeypatch):
+    n, K = 400, 20
+    points = np.random.default_rng(3).uniform(0.0, 32.0, (n, 2))
+    fit, dense = fit_lattice(points, 1.0, 1.5, K), _dense(monkeypatch, points, K)
+    assert not is_formed(fit, 1.0, 1.5, K)
+    assert fit.error >= dense.error - 1e-12  # one to one: never below the optimum's
+    assert sorted(zip(fit.row_of.tolist(), fit.col_of.tolist(), strict=True)) == sorted(
+        (j // K, j % K) for j in range(n)
+    )  # every site taken once
+
+
+def test_a_few_stragglers_keep_the_fit_one_to_one():
+    n, K = 600, 24
+    points = _turned_lattice(n, K, 0.01, seed=5)
+    points[:5] += 4.0  # five robots off their sites, their nearest sites taken
+    fit = fit_lattice(points, 1.0, 1.5, K)
+    assert len(set(zip(fit.row_of.tolist(), fit.col_of.tolist(), strict=True))) == n
+    assert fit.error == pytest.approx(float(np.hypot(*(points - fit.sites).T).max()))
+    assert not is_formed(fit, 1.0, 1.5, K)
+
+
+def test_ten_thousand_robots_formed_and_scattered():
+    n, K = 10_000, 100
+    points = _turned_lattice(n, K, 0.005, seed=7)
+    fit = fit_lattice(points, 1.0, 1.5, K)
+    assert is_formed(fit, 1.0, 1.5, K)
+    assert fit.error < 0.05
+    scattered = np.random.default_rng(8).uniform(0.0, 160.0, (n, 2))
+    assert not is_formed(fit_lattice(scattered, 1.0, 1.5, K), 1.0, 1.5, K)

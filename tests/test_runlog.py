@@ -7,9 +7,10 @@ import msgpack
 import numpy as np
 import pytest
 
+from experiments.analysis import load_run, message_counts
 from experiments.config import load_config
-from experiments.simulate import run_sim
-from world.runlog import DELIVERED, LOG_NAME, LogWriter, read_log
+from experiments.simulate import initial_conditions, log_estimate, log_policy, run_sim
+from world.runlog import DELIVERED, LOG_NAME, LogEstimate, LogPolicy, LogWriter, read_log
 
 FIG2 = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "paper_fig2.toml"
 
@@ -240,3 +241,97 @@ def test_log_of_a_real_sim_run(tmp_path: Path) -> None:
         assert isinstance(m["error"], float) and m["error"] >= 0.0
         assert isinstance(m["formed"], bool)
     assert metrics[-1]["error"] == summary["formation_error"]
+
+
+# --------------------------------------------------------------------------- decimation
+
+
+def test_policy_keeps_every_mth_record_of_each_stream(tmp_path: Path) -> None:
+    policy = LogPolicy(state_every=3, decisions_every=2)
+    path = tmp_path / LOG_NAME
+    with LogWriter(path, policy) as log:
+        for k in range(7):
+            for kind in ("pose", "agents", "deliveries", "timing", "metric"):
+                log.write({"kind": kind, "k": k})
+        log.write({"kind": "pose", "k": 7}, always=True)  # a run's final pose
+    kept = read_log(path).records
+    ks = {kind: [r["k"] for r in kept if r["kind"] == kind] for kind in ("pose", "agents")}
+    assert ks == {"pose": [0, 3, 6, 7], "agents": [0, 3, 6]}
+    assert [r["k"] for r in kept if r["kind"] == "deliveries"] == [0, 2, 4, 6]
+    assert [r["k"] for r in kept if r["kind"] == "timing"] == [0, 2, 4, 6]
+    assert [r["k"] for r in kept if r["kind"] == "metric"] == list(range(7))
+
+
+def test_within_keeps_everything_that_fits_and_splits_the_rest() -> None:
+    estimate = LogEstimate(state_bytes=60e6, decision_bytes=100e6)
+    assert LogPolicy.within(200e6, estimate).full
+    # states fit in half the budget: decisions get what the states leave
+    assert LogPolicy.within(130e6, estimate) == LogPolicy(1, math.ceil(100 / 70))
+    both = LogPolicy.within(50e6, estimate)
+    assert both == LogPolicy(math.ceil(60 / 25), math.ceil(100 / 25))
+    assert estimate.decimated(both) <= 50e6
+    with pytest.raises(ValueError):
+        LogPolicy(state_every=0)
+
+
+def test_small_runs_log_in_full_large_ones_decimated() -> None:
+    fig2 = load_config(FIG2)  # n = 14, 600 s
+    assert log_policy(fig2, initial_conditions(fig2)).full
+    n30 = load_config(FIG2, ["swarm.n=30", "swarm.area=[8.0,8.0]", 'run.mode="async"'])
+    assert log_policy(n30, initial_conditions(n30)).full
+    big = load_config(
+        FIG2, ["swarm.n=1000", "swarm.area=[50.0,50.0]", "run.duration=2000", 'run.mode="async"']
+    )
+    ic = initial_conditions(big)
+    policy = log_policy(big, ic)
+    assert policy.state_every > 1 and policy.decisions_every > 1
+    assert log_estimate(big, ic).decimated(policy) <= 200e6
+    assert log_policy(load_config(FIG2, ['run.log="full"', *big_sets(big)]), ic).full
+    explicit = load_config(FIG2, ["run.log_every=4", "run.decisions_every=9", *big_sets(big)])
+    assert log_policy(explicit, ic) == LogPolicy(4, 9)
+
+
+def big_sets(config) -> list[str]:
+    """The --set overrides of the 1000-robot config above."""
+    return [
+        f"swarm.n={config.swarm.n}",
+        "swarm.area=[50.0,50.0]",
+        f"run.duration={config.run.duration}",
+        f'run.mode="{config.run.mode}"',
+    ]
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "async"])
+def test_a_decimated_run_logs_every_mth_period_and_reads_back(tmp_path: Path, mode: str) -> None:
+    sets = ["run.duration=6.0", "run.log_every=4", "run.decisions_every=3", f'run.mode="{mode}"']
+    config = load_config(FIG2, sets)
+    summary = run_sim(config, tmp_path / "run")
+    contents = read_log(tmp_path / "run" / LOG_NAME)
+    head = contents.records[0]
+    assert head["log"] == {"state_every": 4, "decisions_every": 3}
+    steps = summary["steps"]
+    observed = range(0, steps + 1 if mode == "async" else steps, 4)  # async: period `steps` too
+    pose_ks = [r["k"] for r in contents.of_kind("pose")]
+    assert pose_ks[:-1] == list(observed)  # then the final pose, always
+    final = list(contents.of_kind("pose"))[-1]
+    assert [list(p) for p in zip(final["x"], final["y"], strict=True)] == summary["final_positions"]
+    assert [r["k"] for r in contents.of_kind("agents")] == list(observed)
+    delivery_ks = [r["k"] for r in contents.of_kind("deliveries")]
+    assert delivery_ks and all(k % 3 == 0 for k in delivery_ks)
+    assert all(r["k"] % 3 == 0 for r in contents.of_kind("timing"))
+    assert len(list(contents.of_kind("metric"))) == round(6.0 / config.run.metric_period)
+
+    run = load_run(tmp_path / "run")
+    assert run.sampling == LogPolicy(4, 3)
+    assert np.array_equal(run.poses.k[:-1], np.asarray(observed))
+    assert np.allclose(run.poses.t[:-1], run.poses.k[:-1] * config.params.T)
+    if mode == "lockstep":  # fault-free: the scaled counts estimate the true total
+        counts = message_counts(run)
+        assert counts["delivered"].sum() == pytest.approx(summary["messages"]["delivered"], rel=0.2)
+
+
+def test_a_full_log_has_no_sampling_entry(tmp_path: Path) -> None:
+    run_sim(load_config(FIG2, ["run.duration=1.0"]), tmp_path / "run")
+    head = read_log(tmp_path / "run" / LOG_NAME).records[0]
+    assert "log" not in head  # byte-identical to the logs written before decimation
+    assert load_run(tmp_path / "run").sampling.full

@@ -50,7 +50,7 @@ from world.channel import Channel, Decisions, PerfectChannel
 from world.errors import BrokerError
 from world.initial import InitialConditions
 from world.kinematics import clip_velocities, integrate
-from world.runlog import LogWriter, pose_record
+from world.runlog import FULL_LOG, LogPolicy, LogWriter, pose_record
 from world.spatial import neighbourhoods
 from world.tracking import RunTracker
 
@@ -79,6 +79,7 @@ class BrokerSettings:
         start_timeout: wall seconds to wait for every robot to come up.
         listen: the endpoints of the hub.
         log_path: the run log, or None.
+        log_policy: which periodic records the log keeps.
         stride: keep every stride-th sample for the trajectory plot.
         clocks: each robot's sampling clock (async); empty = all aligned at period T.
         variant: which robot the agents run (sent to each at setup).
@@ -98,6 +99,7 @@ class BrokerSettings:
     start_timeout: float
     listen: tuple[str, ...]
     log_path: Path | None = None
+    log_policy: LogPolicy = FULL_LOG
     stride: int = 1
     clocks: tuple[SampleClock, ...] = ()
     variant: Variant = PAPER
@@ -188,7 +190,11 @@ class Broker:
         self.agent_rejected: dict[int, dict[str, int]] = {}
         self.alive: set[int] = set()
         self.ever_alive: set[int] = set()
-        self.log = LogWriter(settings.log_path) if settings.log_path is not None else None
+        self.log = (
+            LogWriter(settings.log_path, settings.log_policy)
+            if settings.log_path is not None
+            else None
+        )
         self.tracker = RunTracker(settings.law.s1, settings.law.s2, self.log, settings.stride)
         self.k = 0
         self.t = 0.0
@@ -594,7 +600,11 @@ class Broker:
     def _timing(self, msg: StateMsg, t: float) -> None:
         previous = self._last_step_t.get(msg.id)
         self._last_step_t[msg.id] = msg.t
-        if self.log is not None and previous is not None:
+        if (
+            self.log is not None
+            and previous is not None
+            and self.log.policy.keeps_decisions(msg.seq)
+        ):
             self.log.write(
                 {
                     "kind": "timing",
@@ -698,7 +708,7 @@ class Broker:
             self.tracker.measure(self.k, self.t, self.positions, self.shared)
         if self.log is None:
             return
-        self.log.write(pose_record(self.k, self.t, self.positions))
+        self.log.write(pose_record(self.k, self.t, self.positions), always=True)
         rejected = self.all_rejected()
         if rejected:
             self.log.write({"kind": "rejected", "t": self.t, "reasons": rejected})

@@ -260,7 +260,11 @@ class EventSimulator:
         self._hold(i, t, result.vx, result.vy)
         self._advance_to(t)  # who is in range now
         self.shared[i] = result.state.shared
-        if self.log is not None and robot.sampled is not None:  # as the broker logs it
+        if (
+            self.log is not None
+            and robot.sampled is not None
+            and self.log.policy.keeps_decisions(k)
+        ):
             interval = t - robot.sampled
             self.log.write({"kind": "timing", "t": t, "agent": i, "k": k, "interval": interval,
                             "lateness": 0.0, "received": t})  # fmt: skip

@@ -29,8 +29,21 @@ Algorithm (iterative closest point with an optimal one-to-one assignment):
    changing (or the squared error stops improving).
 5. Report the candidate with the smallest maximum robot-to-site distance.
 
+Above ``DENSE_MAX_ROBOTS`` robots the n x n assignment is replaced (its cost matrix alone
+is 800 MB at n = 10,000): when every robot's nearest site is a different one, that is
+the optimal assignment itself; when at most ``CONFLICT_MAX_ROBOTS`` robots share their
+nearest site, the others keep theirs and those robots get the sites left over by an
+optimal assignment among themselves; beyond that, a one-to-one assignment by rank
+(robots sorted across the rows, cut into rows, sorted along each). Every one is one to
+one, so the reported error is still the largest distance of a robot from its own site:
+a swarm on a lattice gets the same assignment, hence the same fit, as the dense path;
+a scattered one can only read a larger error than the optimal assignment would give,
+never a smaller, so it still reads as not formed. (The sparse LAPJVsp of
+scipy.sparse.csgraph was tried first: it did not return on some lattice inputs.)
+
 The error is always finite (the robots may be anywhere), and 0 up to rounding for robots
-on a lattice of the requested shape. Time per call at n = 40 is about 1 ms.
+on a lattice of the requested shape. Time per call at n = 40 is about 1 ms
+(`experiments/bench/metric.py` measures n = 100 to 10,000).
 """
 
 from __future__ import annotations
@@ -82,6 +95,13 @@ DEDUP_DECIMALS: int = 9
 MAX_ABS_VALUE: float = 1e100
 """Largest accepted magnitude of a coordinate or spacing (same units as ``s1``): beyond it
 squared distances could overflow and the error would stop being finite."""
+
+DENSE_MAX_ROBOTS: int = 200
+"""Largest swarm whose assignments are solved densely (n x n, exactly as always)."""
+
+CONFLICT_MAX_ROBOTS: int = 200
+"""Most robots sharing their nearest site whose sites are assigned optimally among the
+sites left over (a dense problem of that many robots); beyond, by rank."""
 
 _TWO_PI: float = 2.0 * math.pi
 
@@ -311,7 +331,7 @@ def _fit_fixed_k(pts: NDArray[np.float64], s1: float, s2: float, k: int) -> Latt
     for _, index in proxies[:SCREEN_CANDIDATES]:
         layout, u = starts[index]
         w = layout.sites
-        assign = _assign(z, w * u)
+        assign = _assign(z, w, u)
         best.offer(z, w, u, assign)
         u = _kabsch(z, w[assign], u)
         sse = best.offer(z, w, u, assign)
@@ -320,7 +340,7 @@ def _fit_fixed_k(pts: NDArray[np.float64], s1: float, s2: float, k: int) -> Latt
     for sse, index, assign, u in screened[:REFINE_CANDIDATES]:
         w = starts[index][0].sites
         for _ in range(MAX_ICP_ITERATIONS - 1):
-            new_assign = _assign(z, w * u)
+            new_assign = _assign(z, w, u)
             if np.array_equal(new_assign, assign):
                 break
             assign = new_assign
@@ -415,12 +435,65 @@ class _Best:
         return float(sq.sum())
 
 
-def _assign(z: NDArray[np.complex128], placed: NDArray[np.complex128]) -> NDArray[np.intp]:
-    """Site index for each robot minimising the total squared distance (one to one)."""
-    d = z[:, None] - placed[None, :]
-    cost = d.real * d.real + d.imag * d.imag
-    _, cols = linear_sum_assignment(cost)
-    return cols
+def _assign(z: NDArray[np.complex128], w: NDArray[np.complex128], u: complex) -> NDArray[np.intp]:
+    """Site index for each robot (one to one) for the sites ``w`` turned by ``u``.
+
+    Minimises the total squared distance: densely up to ``DENSE_MAX_ROBOTS`` robots,
+    above that as the module docstring says.
+    """
+    placed = w * u
+    if z.shape[0] <= DENSE_MAX_ROBOTS:
+        d = z[:, None] - placed[None, :]
+        cost = d.real * d.real + d.imag * d.imag
+        _, cols = linear_sum_assignment(cost)
+        return cols
+    return _assign_sparse(z, w, u, placed)
+
+
+def _assign_sparse(
+    z: NDArray[np.complex128],
+    w: NDArray[np.complex128],
+    u: complex,
+    placed: NDArray[np.complex128],
+) -> NDArray[np.intp]:
+    n = z.shape[0]
+    robots = np.column_stack((z.real, z.imag))
+    _, nearest = cKDTree(np.column_stack((placed.real, placed.imag))).query(robots, k=1)
+    nearest = np.asarray(nearest, dtype=np.intp)
+    claims = np.bincount(nearest, minlength=n)
+    contested = np.flatnonzero(claims[nearest] > 1)  # robots sharing their nearest site
+    if contested.size == 0:  # each its own nearest site: that is the optimum
+        return nearest
+    if contested.size > CONFLICT_MAX_ROBOTS:
+        return _assign_by_rank(z / u, w)
+    # The rest keep their sites; the contested robots share the sites left over.
+    free = np.flatnonzero(claims != 1)
+    d = z[contested][:, None] - placed[free][None, :]
+    _, cols = linear_sum_assignment(d.real * d.real + d.imag * d.imag)
+    assign = nearest.copy()
+    assign[contested] = free[cols]
+    return assign
+
+
+def _assign_by_rank(z: NDArray[np.complex128], w: NDArray[np.complex128]) -> NDArray[np.intp]:
+    """A one-to-one assignment in the lattice's frame: rows by rank, columns by rank.
+
+    The robots sorted across the rows are cut into groups of the rows' sizes (in the
+    rows' order), and each group sorted along the row is matched with its row's sites.
+    """
+    n = z.shape[0]
+    across = np.round(w.imag / max(float(np.ptp(w.imag)), 1.0), DEDUP_DECIMALS)
+    sites = np.lexsort((w.real, across))  # row by row, along each row
+    _, row_sizes = np.unique(across, return_counts=True)
+    robots = np.argsort(z.imag, kind="stable")
+    assign = np.empty(n, dtype=np.intp)
+    start = 0
+    for size in row_sizes.tolist():
+        group = robots[start : start + size]
+        group = group[np.argsort(z.real[group], kind="stable")]
+        assign[group] = sites[start : start + size]
+        start += size
+    return assign
 
 
 def _kabsch(z: NDArray[np.complex128], w: NDArray[np.complex128], u: complex) -> complex:

@@ -34,7 +34,7 @@ class RunTracker:
     Attributes:
         s1: spacing within a row, m.
         s2: spacing between rows, m.
-        log: the run log, or None.
+        log: the run log, or None; its `LogPolicy` decides which records are kept.
         stride: keep every stride-th pose sample for the trajectory plot.
     """
 
@@ -68,7 +68,7 @@ class RunTracker:
             self.stage_two_at = t
         if k % self.stride == 0:
             self.trajectory.append(positions.copy())
-        if self.log is not None:
+        if self.log is not None and self.log.policy.keeps_state(k):  # built only if kept
             self.log.write(pose_record(k, t, positions))
             self.log.write(agents_record(k, t, shared))
         if links is not None:
@@ -80,7 +80,7 @@ class RunTracker:
         self.delivered += links.links
         if self.disconnected_at is None and not links.connected():
             self.disconnected_at = t
-        if self.log is not None:
+        if self.log is not None and self.log.policy.keeps_decisions(k):
             self.log.write(
                 deliveries_record(k, t, links.senders, links.receivers, [0] * links.links)
             )
