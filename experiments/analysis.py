@@ -476,13 +476,12 @@ def _deliveries(records: Sequence[Mapping[str, Any]]) -> tuple[pd.DataFrame, int
     parts: list[dict[str, np.ndarray]] = []
     bad = 0
     for record in records:
-        sender = _floats(record.get("sender"))
+        sender = _ids_of(record.get("sender"))
         if sender is None:
             bad += 1
             continue
         m = len(sender)
-        receiver = _floats(record.get("receiver"), m)
-        outcome = _floats(record.get("outcome"), m)
+        receiver, outcome = _ids_of(record.get("receiver"), m), _ids_of(record.get("outcome"), m)
         if receiver is None or outcome is None:
             bad += 1
             continue
@@ -500,13 +499,25 @@ def _deliveries(records: Sequence[Mapping[str, Any]]) -> tuple[pd.DataFrame, int
         )
     if not parts:
         return _empty(DELIVERY_COLUMNS), bad
-    frame = pd.DataFrame({c: np.concatenate([p[c] for p in parts]) for c in parts[0]})
-    for column in ("sender", "receiver", "outcome"):
-        frame[column] = frame[column].fillna(-1).astype(np.int64)
+    columns = {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
+    parts.clear()  # a large log's decisions: let the pieces go before the frame is built
     # an extra copy (a duplicate) is neither a decision about a message nor a loss
-    frame = frame[frame["outcome"] != DUPLICATE].reset_index(drop=True)
-    frame["delivered"] = frame["outcome"] == DELIVERED
-    return frame, bad
+    real = columns["outcome"] != DUPLICATE
+    if not real.all():
+        columns = {c: v[real] for c, v in columns.items()}
+    columns["delivered"] = columns["outcome"] == DELIVERED
+    return pd.DataFrame(columns, copy=False), bad
+
+
+def _ids_of(values: Any, length: int | None = None) -> np.ndarray | None:
+    """A list of ints as int64 (a missing one: -1); None if it is not a list of numbers."""
+    if isinstance(values, list) and (length is None or len(values) == length):
+        try:
+            return np.asarray(values, dtype=np.int64)
+        except (TypeError, ValueError, OverflowError):
+            pass
+    floats = _floats(values, length)
+    return None if floats is None else np.nan_to_num(floats, nan=-1.0).astype(np.int64)
 
 
 def _rejected(records: Sequence[Mapping[str, Any]]) -> pd.DataFrame:
@@ -745,6 +756,14 @@ def overview(run: Run) -> list[tuple[str, str]]:
         ("robots", str(run.n)),
         ("log", run.log.describe()),
     ]
+    if not run.sampling.full:
+        rows.append(
+            (
+                "log sampling (run.log)",
+                f"poses and variables every {run.sampling.state_every} periods, delivery "
+                f"decisions and timing every {run.sampling.decisions_every}",
+            )
+        )
     if not s:
         rows.append(("summary.json", "absent: the run did not finish (values below from the log)"))
     K = consensus_K(run)

@@ -31,6 +31,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.animation import FFMpegWriter
 from matplotlib.axes import Axes
+from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from PIL import Image
@@ -56,6 +57,13 @@ MAX_ROBOT_LEGEND = 20  # robots beyond this get no legend entries (their colour 
 MAX_FIT_ROBOTS = 60  # error-from-poses curve only up to this many robots (fits are O(n^3))
 MAX_LABELLED_ROBOTS = 40  # robots beyond this get no ID labels (they would cover each other)
 MAX_TRAILED_ROBOTS = 200  # robots beyond this get no trails in the animation
+MANY_ROBOTS = 60  # beyond this, per-robot time series become percentile bands
+SAMPLED_ROBOTS = 8  # robots still drawn one by one over the bands (evenly spaced ids)
+BAND_PERCENTILES = (5.0, 95.0)  # the inner band; the outer one is min to max
+MARKER_ROBOTS = 40  # up to this many robots markers keep their full size
+PATH_POINTS = 400  # pose samples per robot path at most (the paths are subsampled)
+MAX_ROW_LABELS = 12  # rows up to which each row gets a tick and its robot count
+TIMING_BINS = 200  # time bins of the timing bands of many agents
 ERROR_SAMPLES = 200  # pose samples the error-from-poses curve is evaluated at, at most
 SPREAD_FLOOR = 1e-16  # rad: a disagreement of 0 is drawn at this height on the log scale
 ROW_OFFSET = 0.3  # spread (in rows) of the robots' xi lines so that coincident rows show
@@ -152,8 +160,21 @@ def _title(run: Run) -> str:
     if K is not None:
         text += f", K̄ = {K}"
     if rows:
-        text += ", rows " + "-".join(str(r) for r in rows)
+        text += ", rows " + _rows_text(rows)
     return text
+
+
+def _rows_text(rows: list[int], sep: str = "-") -> str:
+    """Robots per row, "6-6-2"; beyond MAX_ROW_LABELS rows, runs of equal rows counted."""
+    if len(rows) <= MAX_ROW_LABELS:
+        return sep.join(str(r) for r in rows)
+    runs: list[list[int]] = []
+    for r in rows:
+        if runs and runs[-1][0] == r:
+            runs[-1][1] += 1
+        else:
+            runs.append([r, 1])
+    return ", ".join(f"{count} × {r}" if count > 1 else str(r) for r, count in runs)
 
 
 def _label_ids(ax: Axes, xy: np.ndarray, ids: np.ndarray, colours: np.ndarray) -> None:
@@ -181,9 +202,65 @@ def _robots(ax: Axes, xy: np.ndarray, colours: np.ndarray, marker: str, size: fl
         s=size,
         c=colours,
         edgecolors="k",
-        linewidths=0.5,
+        linewidths=_width(len(xy), 0.5),
         zorder=4,
     )
+
+
+def _area(n: int, size: float) -> float:
+    """A marker's area (pt²) for n robots: full size up to MARKER_ROBOTS, then ~ 1/√n."""
+    return size * min(1.0, (MARKER_ROBOTS / max(n, 1)) ** 0.5)
+
+
+def _width(n: int, width: float) -> float:
+    """A robot path's line width (pt) for n robots: thinner as they crowd."""
+    return width * min(1.0, (MARKER_ROBOTS / max(n, 1)) ** 0.5)
+
+
+def _paths(ax: Axes, xy: np.ndarray, colours: np.ndarray, width: float, alpha: float) -> None:
+    """Every robot's path through the samples xy (F, n, 2), as one collection."""
+    if len(xy) < 2:
+        return
+    keep = np.unique(np.linspace(0, len(xy) - 1, min(len(xy), PATH_POINTS)).round().astype(int))
+    segments = np.swapaxes(xy[keep], 0, 1)  # (n, F', 2)
+    ax.add_collection(
+        LineCollection(
+            segments, colors=colours, linewidths=_width(len(colours), width), alpha=alpha
+        )
+    )
+
+
+def _per_robot(
+    ax: Axes,
+    t: np.ndarray,
+    values: np.ndarray,
+    colours: np.ndarray,
+    steps: bool = False,
+    legend: bool = True,
+) -> None:
+    """Each robot's value over time; beyond MANY_ROBOTS, bands and a sample of robots.
+
+    The bands are the 5-95 % and the min-max range over the robots at each time, the
+    median a black line, and SAMPLED_ROBOTS robots (evenly spaced ids) keep their lines.
+    """
+    style = "steps-post" if steps else "default"
+    n = values.shape[1]
+    if n <= MANY_ROBOTS:
+        for i in range(n):
+            ax.plot(t, values[:, i], color=colours[i], lw=0.9, drawstyle=style)
+        return
+    step = "post" if steps else None
+    low, high = np.nanpercentile(values, BAND_PERCENTILES, axis=1)
+    ax.fill_between(t, np.nanmin(values, axis=1), np.nanmax(values, axis=1), step=step,
+                    color="0.88", lw=0, label="min to max over the robots")  # fmt: skip
+    ax.fill_between(t, low, high, step=step, color="0.7", lw=0,
+                    label=f"{BAND_PERCENTILES[0]:g} to {BAND_PERCENTILES[1]:g} %")  # fmt: skip
+    for i in np.linspace(0, n - 1, SAMPLED_ROBOTS).round().astype(int):
+        ax.plot(t, values[:, i], color=colours[i], lw=0.7, drawstyle=style)
+    ax.plot(t, np.nanmedian(values, axis=1), color="k", lw=1.0, drawstyle=style, label="median")
+    if legend:
+        ax.legend(loc="upper right", fontsize=6, title=f"{n:,} robots, {SAMPLED_ROBOTS} drawn",
+                  title_fontsize=6)  # fmt: skip
 
 
 def _marker_legend(ax: Axes, entries: list[tuple[str, str, bool]]) -> None:
@@ -209,27 +286,34 @@ def trajectories(run: Run) -> Figure:
         _no_data(ax, "no pose records")
         return fig
     xy, colours, times = run.poses.xy, robot_colours(run.n), stage_times(run)
-    for i in range(run.n):
-        ax.plot(xy[:, i, 0], xy[:, i, 1], "-", color=colours[i], lw=0.8, alpha=0.7)
-    entries = [("^", "initial", False), ("o", "final (label: ID N)", False)]
-    _robots(ax, xy[0], colours, "^", 46)
+    if run.n <= MANY_ROBOTS:
+        for i in range(run.n):
+            ax.plot(xy[:, i, 0], xy[:, i, 1], "-", color=colours[i], lw=0.8, alpha=0.7)
+    else:
+        _paths(ax, xy, colours, 0.8, 0.5)
+    labelled = run.n <= MAX_LABELLED_ROBOTS
+    entries = [
+        ("^", "initial", False),
+        ("o", "final" + (" (label: ID N)" if labelled else ""), False),
+    ]
+    _robots(ax, xy[0], colours, "^", _area(run.n, 46))
     if times.first_stage_two is not None:
         line = run.poses.at(times.first_stage_two)
         ax.scatter(
             line[:, 0],
             line[:, 1],
             marker="s",
-            s=30,
+            s=_area(run.n, 30),
             facecolors="none",
             edgecolors=colours,
-            linewidths=1.0,
+            linewidths=_width(run.n, 1.0),
             zorder=3,
         )
         entries.append(("s", f"the line, t = {times.first_stage_two:.1f} s", True))
-    _robots(ax, xy[-1], colours, "o", 30)
+    _robots(ax, xy[-1], colours, "o", _area(run.n, 30))
     fit = final_fit(run)
     if fit is not None:
-        draw_sites(ax, fit.sites)
+        draw_sites(ax, fit.sites, size=_area(run.n, 110))
         entries.append(("o", f"fitted lattice (error {fit.error:.3f} m)", True))
     _label_ids(ax, xy[-1], _ids(run), colours)
     _set_limits(ax, xy)
@@ -280,35 +364,39 @@ def snapshots(run: Run) -> Figure:
         frame = int(np.argmin(np.abs(run.poses.t - t)))
         xy = run.poses.xy[frame]
         past = (run.poses.t >= previous) & (run.poses.t <= t)
-        for i in range(run.n):
-            ax.plot(
-                run.poses.xy[past, i, 0],
-                run.poses.xy[past, i, 1],
-                "-",
-                color=colours[i],
-                lw=0.6,
-                alpha=0.5,
-            )
+        if run.n <= MANY_ROBOTS:
+            for i in range(run.n):
+                ax.plot(
+                    run.poses.xy[past, i, 0],
+                    run.poses.xy[past, i, 1],
+                    "-",
+                    color=colours[i],
+                    lw=0.6,
+                    alpha=0.5,
+                )
+        else:
+            _paths(ax, run.poses.xy[past], colours, 0.6, 0.4)
         step = int(np.argmin(np.abs(run.agents.t - t))) if len(run.agents) else None
         ids = _at_step(run, "N", step)
         rows = _at_step(run, "xi", step)
         _join_rows(ax, xy, ids, rows)
-        _robots(ax, xy, colours, "^" if letter == "a" else "o", 30)
+        _robots(ax, xy, colours, "^" if letter == "a" else "o", _area(run.n, 30))
         _label_ids(ax, xy, ids.astype(int), colours)
         if letter == "d":
             fit = final_fit(run)
             if fit is not None:
-                draw_sites(ax, fit.sites, size=100)
+                draw_sites(ax, fit.sites, size=_area(run.n, 100))
             counted = final_rows(run)
             if counted:
-                what = "rows " + ", ".join(str(r) for r in counted)
+                what = "rows " + _rows_text(counted, ", ")
         _set_limits(ax, run.poses.xy[past])
         ax.set_title(f"({letter}) t = {run.poses.t[frame]:.1f} s: {what}", fontsize=9)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.grid(True, lw=0.3, alpha=0.5)
         previous = t
-    fig.suptitle(_title(run) + " — labels: ID N; grey: robots of one row", fontsize=10)
+    labels = "labels: ID N; " if run.n <= MAX_LABELLED_ROBOTS else ""
+    fig.suptitle(_title(run) + f" — {labels}grey: robots of one row", fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -325,7 +413,8 @@ def _join_rows(ax: Axes, xy: np.ndarray, ids: np.ndarray, rows: np.ndarray) -> N
         members = np.flatnonzero((rows == r) & (ids > 0))
         if len(members) > 1:
             order = members[np.argsort(ids[members])]
-            ax.plot(xy[order, 0], xy[order, 1], "-", color="0.55", lw=1.2, zorder=1)
+            ax.plot(xy[order, 0], xy[order, 1], "-", color="0.55", lw=_width(len(xy), 1.2),
+                    zorder=1)  # fmt: skip
 
 
 # --------------------------------------------------------------------------- error
@@ -437,14 +526,7 @@ def consensus(run: Run) -> Figure:
         if values is None:
             _no_data(ax, f"no {name} in the agents records")
             continue
-        for i in range(run.n):
-            ax.plot(
-                t,
-                values[:, i],
-                color=colours[i],
-                lw=0.9,
-                drawstyle="steps-post" if name == "K" else "default",
-            )
+        _per_robot(ax, t, values, colours, steps=name == "K", legend=name == "K")
         ax.set_ylabel(label)
         _mark_stages(ax, times)
         ax.grid(True, lw=0.3, alpha=0.5)
@@ -493,10 +575,16 @@ def rows_and_ids(run: Run) -> Figure:
         _no_data(axes[0], "no xi in the agents records")
     else:
         offsets = (np.arange(run.n) - (run.n - 1) / 2) * (ROW_OFFSET / max(run.n - 1, 1))
-        for i in range(run.n):
-            axes[0].plot(t, xi[:, i] + offsets[i], color=colours[i], lw=0.9, drawstyle="steps-post")
+        if run.n <= MANY_ROBOTS:
+            for i in range(run.n):
+                axes[0].plot(
+                    t, xi[:, i] + offsets[i], color=colours[i], lw=0.9, drawstyle="steps-post"
+                )
+        else:
+            _per_robot(axes[0], t, xi, colours, steps=True)
         final = xi[-1][np.isfinite(xi[-1])].astype(int)
-        for row in np.unique(final):
+        top = int(np.nanmax(xi))
+        for row in np.unique(final) if top <= MAX_ROW_LABELS else ():
             axes[0].annotate(
                 f"{int(np.sum(final == row))} robots",
                 (t[-1], row),
@@ -505,18 +593,15 @@ def rows_and_ids(run: Run) -> Figure:
                 va="center",
                 fontsize=8,
             )
-        top = int(np.nanmax(xi))
-        axes[0].set_yticks(range(1, top + 1))
+        if top <= MAX_ROW_LABELS:
+            axes[0].set_yticks(range(1, top + 1))
         axes[0].set_ylim(top + 0.6, 0.4)  # row 1 on top, as the rows stack on a page
         axes[0].set_ylabel("row ξ (1 = first row)")
-        axes[0].set_title(
-            "rows at the end: " + ", ".join(str(r) for r in final_rows(run)), fontsize=8
-        )
+        axes[0].set_title("rows at the end: " + _rows_text(final_rows(run), ", "), fontsize=8)
     if N is None:
         _no_data(axes[1], "no N in the agents records")
     else:
-        for i in range(run.n):
-            axes[1].plot(t, N[:, i], color=colours[i], lw=0.9, drawstyle="steps-post")
+        _per_robot(axes[1], t, N, colours, steps=True, legend=False)
         axes[1].set_ylabel("ID N (0 = not counted)")
         axes[1].set_ylim(-0.5, run.n + 0.5)
     for ax in axes:
@@ -546,6 +631,8 @@ def messages(run: Run) -> Figure:
     else:
         width = float(counts["width"].max())
         centre = counts["t"] + counts["width"] / 2
+        every = run.sampling.decisions_every
+        about = "≈ " if every > 1 else ""  # counted on 1 period in `every`, scaled
         for column, colour in (
             ("delivered", "tab:blue"),
             ("dropped", "tab:red"),
@@ -556,10 +643,12 @@ def messages(run: Run) -> Figure:
                 counts[column] / counts["width"],
                 color=colour,
                 lw=1.0,
-                label=f"{column} ({int(counts[column].sum()):,} in all)",
+                label=f"{column} ({about}{int(counts[column].sum()):,} in all)",
             )
         rate_ax.set_xlabel("time t (s)")
         rate_ax.set_ylabel(f"messages per second\n({width:g} s bins)")
+        if every > 1:
+            rate_ax.set_title(f"the log kept 1 period in {every}: counts scaled", fontsize=8)
         rate_ax.legend(loc="best", fontsize=7)
         rate_ax.grid(True, lw=0.3, alpha=0.5)
         _mark_stages(rate_ax, stage_times(run))
@@ -594,6 +683,8 @@ def _loss_panel(fig: Figure, ax: Axes, run: Run) -> None:
         return
     dropped = int(links["dropped"].sum())
     title = f"per-link loss: {dropped:,} of {int(links['decisions'].sum()):,} dropped"
+    if run.sampling.decisions_every > 1:
+        title += f" (logged: 1 period in {run.sampling.decisions_every})"
     if run.n <= MAX_LOSS_MATRIX:
         matrix = np.full((run.n, run.n), np.nan)
         ok = (links["sender"] < run.n) & (links["receiver"] < run.n) & (links["sender"] >= 0)
@@ -639,6 +730,9 @@ def timing(run: Run) -> Figure:
         return fig
     colours = robot_colours(run.n)
     agents = sorted(int(a) for a in frame["agent"].unique())
+    if len(agents) > MANY_ROBOTS:
+        _timing_of_many(fig, axes, run, frame)
+        return fig
     for a in agents:
         rows = frame[frame["agent"] == a].sort_values("t")
         colour = colours[a] if 0 <= a < run.n else "k"
@@ -670,6 +764,48 @@ def timing(run: Run) -> Figure:
     fig.suptitle(_title(run) + ": agent clocks", fontsize=9)
     fig.tight_layout()
     return fig
+
+
+def _timing_of_many(fig: Figure, axes: Any, run: Run, frame: pd.DataFrame) -> None:
+    """The timing figure beyond MANY_ROBOTS agents: bands over time, a dot per agent."""
+    t = frame["t"].to_numpy(dtype=float)
+    edges = np.linspace(float(t.min()), float(t.max()) + 1e-9, TIMING_BINS + 1)
+    which = np.clip(np.searchsorted(edges, t, side="right") - 1, 0, TIMING_BINS - 1)
+    grouped = (frame["interval"] * 1e3).groupby(which)
+    centre = (edges[:-1] + edges[1:])[grouped.size().index.to_numpy()] / 2
+    low, high = (
+        grouped.quantile(BAND_PERCENTILES[0] / 100),
+        grouped.quantile(BAND_PERCENTILES[1] / 100),
+    )
+    axes[0].fill_between(centre, grouped.min(), grouped.max(), color="0.88", lw=0,
+                         label="min to max")  # fmt: skip
+    axes[0].fill_between(centre, low, high, color="0.7", lw=0,
+                         label=f"{BAND_PERCENTILES[0]:g} to {BAND_PERCENTILES[1]:g} %")  # fmt: skip
+    axes[0].plot(centre, grouped.median(), color="k", lw=1.0, label="median")
+    if run.T is not None:
+        axes[0].axhline(run.T * 1e3, color="tab:blue", ls="--", lw=0.8,
+                        label=f"T = {run.T * 1e3:g} ms")  # fmt: skip
+    axes[0].legend(loc="upper right", fontsize=7)
+    axes[0].set_xlabel("time t (s)")
+    axes[0].set_ylabel("sampling interval (ms)")
+    axes[0].set_title(
+        f"sampling interval over the {frame['agent'].nunique():,} agents ({TIMING_BINS} time bins)",
+        fontsize=9,
+    )
+    axes[0].grid(True, lw=0.3, alpha=0.5)
+    late = (frame["lateness"] * 1e3).groupby(frame["agent"].astype(int))
+    ids = late.median().index.to_numpy()
+    colours = robot_colours(run.n)[np.clip(ids, 0, max(run.n - 1, 0))]
+    size = _area(len(ids), 16)
+    axes[1].scatter(ids, late.quantile(0.95), s=size, color="0.6", label="95th percentile")
+    axes[1].scatter(ids, late.median(), s=size, c=colours, label="median")
+    axes[1].legend(loc="upper right", fontsize=7)
+    axes[1].set_xlabel("agent (robot id)")
+    axes[1].set_ylabel("lateness of its steps (ms)")
+    axes[1].set_title("how late each agent's steps started", fontsize=9)
+    axes[1].grid(True, axis="y", lw=0.3, alpha=0.5)
+    fig.suptitle(_title(run) + ": agent clocks", fontsize=9)
+    fig.tight_layout()
 
 
 # --------------------------------------------------------------------------- sweep

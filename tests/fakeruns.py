@@ -5,16 +5,31 @@ would write it (the record kinds `zenform launch` adds: timing, rejected, failsa
 lost; deliveries with outcome codes 0, 1 and 2 (an extra copy), seq[] and delay[] with
 None for a dropped message; summary.json's "rejected" as a dict), so that the loader,
 the figures and the report are exercised on every kind without starting Zenoh.
-`tear` cuts a log in the middle of a record, as a kill would.
+`tear` cuts a log in the middle of a record, as a kill would. `large_run` writes a
+synthetic run of many robots (n = 1000, 2000 s) with the default, decimated log.
 """
 
 import json
+import math
 import shutil
 from pathlib import Path
 
 import numpy as np
 
-from world.runlog import LOG_NAME, LogWriter, read_log
+from agents.state import Broadcast
+from experiments.simulate import lattice_degree
+from world.runlog import (
+    DELIVERED,
+    LOG_NAME,
+    LogEstimate,
+    LogPolicy,
+    LogWriter,
+    agents_record,
+    deliveries_record,
+    pose_record,
+    read_log,
+)
+from world.spatial import neighbourhoods
 
 LOSS = 0.15  # share of deliveries dropped by "loss" (outcome 1)
 DUPLICATE = 0.05  # share delivered twice (the extra copy: outcome 2)
@@ -103,3 +118,95 @@ def tear(run_dir: Path, fraction: float = 0.6) -> tuple[int, int]:
         cut += 1
         log.write_bytes(data[:cut])
     return cut, len(data)
+
+
+def large_run(out: Path, n: int, duration: float, seed: int = 0) -> Path:
+    """A synthetic lockstep run of n robots for `duration` s, logged as the default does.
+
+    Robots start uniform at 0.4 robots/m², agree on K̄ = round(sqrt(n)), enter stage two
+    over the first quarter, move smoothly onto a lattice of that row length (formed by
+    60 % of the run) and then travel at v0. Its log is written with the real LogWriter,
+    record functions and the LogPolicy a real run of that size gets (200 MB budget), so
+    that the loader, the figures and the report meet a log of the right size and shape.
+    """
+    rng = np.random.default_rng(seed)
+    T, s, r, v0 = 0.1, 1.0, 3.0, 0.2
+    steps = round(duration / T)
+    K = max(1, round(math.sqrt(n)))
+    side = math.sqrt(n / 0.4)
+    start = rng.uniform(0.0, side, (n, 2))
+    i = np.arange(n)
+    sites = np.column_stack((i % K, i // K)).astype(float) * s
+    sites += side / 2 - sites.mean(axis=0)
+    arrive = rng.uniform(0.3, 0.6, n) * duration  # s: each robot on its site by then
+    staged = rng.uniform(0.1, 0.25, n) * duration  # s: each robot enters stage two
+    formed_at = float(arrive.max())
+    psi = 0.5
+    K0 = rng.integers(1, n + 1, n)
+    heading0 = rng.uniform(0.0, math.pi, n)
+    estimate = LogEstimate.of(n, steps, lattice_degree(n, s, s, r), timing=False)
+    policy = LogPolicy.within(200e6, estimate)
+    params = {"s1": s, "s2": s, "r": r, "T": T, "v0": v0, "vmax": 2.0}
+
+    def positions(t: float) -> np.ndarray:
+        f = np.clip(t / arrive, 0.0, 1.0)
+        f = f * f * (3.0 - 2.0 * f)  # smoothstep: at rest at both ends
+        drift = v0 * max(0.0, t - formed_at) * np.array([math.cos(psi), math.sin(psi)])
+        return start + (sites - start) * f[:, None] + drift
+
+    def shared(t: float) -> list[Broadcast]:
+        agree = min(1.0, t / (0.1 * duration))
+        Ks = np.where(rng.random(n) < agree, K, K0)
+        two = t >= staged
+        return [
+            Broadcast(
+                K=int(Ks[j]),
+                psi=float(psi + (heading0[j] - psi) * (1.0 - agree)),
+                phi=float(psi + (heading0[j] - psi) * (1.0 - agree)),
+                xi=int(j // K + 1) if two[j] else 1,
+                N=int(j + 1) if t >= 0.08 * duration else 0,
+                stage=2 if two[j] else 1,
+                calm=bool(t >= arrive[j]),
+            )
+            for j in range(n)
+        ]
+
+    out.mkdir(parents=True, exist_ok=True)
+    with LogWriter(out / LOG_NAME, policy) as log:
+        log.write({"kind": "run", "schema": 1, "n": n, "mode": "sim", "timing": "lockstep",
+                   "variant": "paper", "seed": seed, "name": f"synthetic-n{n}",
+                   "params": params, "log": policy.as_record()})  # fmt: skip
+        for k in range(steps):
+            t = k * T
+            if policy.keeps_state(k) or policy.keeps_decisions(k):
+                p = positions(t)
+                if policy.keeps_state(k):
+                    log.write(pose_record(k, t, p))
+                    log.write(agents_record(k, t, shared(t)))
+                if policy.keeps_decisions(k):
+                    links = neighbourhoods(p, r)
+                    outcome = [DELIVERED] * links.links
+                    log.write(deliveries_record(k, t, links.senders, links.receivers, outcome))
+            if k > 0 and k % 10 == 0:  # the metric: distance from the (moving) lattice
+                off = positions(t) - sites
+                error = float(np.hypot(*(off - off.mean(axis=0)).T).max())
+                agreed = K if t > 0.1 * duration else None
+                log.write({"kind": "metric", "t": t, "error": error, "K": agreed,
+                           "formed": t >= formed_at})  # fmt: skip
+        final = positions(steps * T)
+        log.write(pose_record(steps, steps * T, final), always=True)
+        log.write({"kind": "end", "steps": steps, "final_time": steps * T, "reason": "duration"})
+    rows = [K] * (n // K) + ([n % K] if n % K else [])
+    summary = {
+        "name": f"synthetic-n{n}", "n": n, "mode": "sim", "timing": "lockstep",
+        "variant": "paper", "seed": seed, "K": K, "formed": True, "formation_error": 0.0,
+        "formed_tolerance": 0.05, "time_to_form": formed_at, "steps": steps,
+        "final_time": steps * T, "stop_reason": "duration", "final_positions": final.tolist(),
+        "rows": rows, "robot_rows": (i // K + 1).tolist(), "ids": (i + 1).tolist(),
+        "stage_two_at": float(staged.min()), "psi": [psi] * n, "connected": True,
+        "messages": {"sent": n * steps, "delivered": 0, "dropped": 0, "rejected": {},
+                     "rejected_total": 0},
+        "params": params,
+    }  # fmt: skip
+    (out / "summary.json").write_text(json.dumps(summary))
+    return out
