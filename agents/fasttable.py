@@ -20,9 +20,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from agents.fastlaw import NS, PSI, unpack
+from agents.jit import njit
 from agents.neighbours import KEEP, MEANT_AGE, PAPER_WINDOW, Heard, Memory
 from agents.state import NeighbourMsg
 

@@ -38,7 +38,7 @@ from agents.state import STAGE_RECTANGLE
 from experiments.errors import ExperimentError
 from experiments.rundir import CONFIG_NAME, SUMMARY_NAME
 from world.formation import LatticeFit, fit_lattice
-from world.runlog import DELIVERED, DUPLICATE, LOG_NAME, read_log
+from world.runlog import DELIVERED, DUPLICATE, FULL_LOG, LOG_NAME, LogPolicy, read_log
 
 RESULTS_JSONL = "results.jsonl"
 RESULTS_CSV = "results.csv"
@@ -241,6 +241,9 @@ class Run:
         rejected: t, reason, count: cumulative count of rejected messages per reason.
         failsafe: t, agent, reason: a robot stopped moving (it lost its pose).
         lost: t, agent: a robot's liveliness token vanished (launch runs).
+        sampling: which periods' records the log kept (the run record's `log`; a log
+            without one kept every record): poses and variables every
+            `state_every`-th step, deliveries and timing every `decisions_every`-th.
     """
 
     path: Path
@@ -260,6 +263,7 @@ class Run:
     rejected: pd.DataFrame
     failsafe: pd.DataFrame
     lost: pd.DataFrame
+    sampling: LogPolicy = FULL_LOG
 
     @property
     def T(self) -> float | None:
@@ -343,7 +347,19 @@ def load_run(path: str | os.PathLike[str]) -> Run:
         rejected=_rejected(by_kind.get("rejected", [])),
         failsafe=_table(by_kind.get("failsafe", []), FAILSAFE_COLUMNS),
         lost=_table(by_kind.get("lost", []), LOST_COLUMNS),
+        sampling=_sampling(info),
     )
+
+
+def _sampling(info: Mapping[str, Any]) -> LogPolicy:
+    """The log's decimation, from its run record (a malformed entry: every record)."""
+    log = info.get("log")
+    if not isinstance(log, Mapping):
+        return FULL_LOG
+    state, decisions = _number(log.get("state_every")), _number(log.get("decisions_every"))
+    if state is None or decisions is None or state < 1 or decisions < 1:
+        return FULL_LOG
+    return LogPolicy(int(state), int(decisions))
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -460,13 +476,12 @@ def _deliveries(records: Sequence[Mapping[str, Any]]) -> tuple[pd.DataFrame, int
     parts: list[dict[str, np.ndarray]] = []
     bad = 0
     for record in records:
-        sender = _floats(record.get("sender"))
+        sender = _ids_of(record.get("sender"))
         if sender is None:
             bad += 1
             continue
         m = len(sender)
-        receiver = _floats(record.get("receiver"), m)
-        outcome = _floats(record.get("outcome"), m)
+        receiver, outcome = _ids_of(record.get("receiver"), m), _ids_of(record.get("outcome"), m)
         if receiver is None or outcome is None:
             bad += 1
             continue
@@ -484,13 +499,25 @@ def _deliveries(records: Sequence[Mapping[str, Any]]) -> tuple[pd.DataFrame, int
         )
     if not parts:
         return _empty(DELIVERY_COLUMNS), bad
-    frame = pd.DataFrame({c: np.concatenate([p[c] for p in parts]) for c in parts[0]})
-    for column in ("sender", "receiver", "outcome"):
-        frame[column] = frame[column].fillna(-1).astype(np.int64)
+    columns = {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
+    parts.clear()  # a large log's decisions: let the pieces go before the frame is built
     # an extra copy (a duplicate) is neither a decision about a message nor a loss
-    frame = frame[frame["outcome"] != DUPLICATE].reset_index(drop=True)
-    frame["delivered"] = frame["outcome"] == DELIVERED
-    return frame, bad
+    real = columns["outcome"] != DUPLICATE
+    if not real.all():
+        columns = {c: v[real] for c, v in columns.items()}
+    columns["delivered"] = columns["outcome"] == DELIVERED
+    return pd.DataFrame(columns, copy=False), bad
+
+
+def _ids_of(values: Any, length: int | None = None) -> np.ndarray | None:
+    """A list of ints as int64 (a missing one: -1); None if it is not a list of numbers."""
+    if isinstance(values, list) and (length is None or len(values) == length):
+        try:
+            return np.asarray(values, dtype=np.int64)
+        except (TypeError, ValueError, OverflowError):
+            pass
+    floats = _floats(values, length)
+    return None if floats is None else np.nan_to_num(floats, nan=-1.0).astype(np.int64)
 
 
 def _rejected(records: Sequence[Mapping[str, Any]]) -> pd.DataFrame:
@@ -627,7 +654,9 @@ def message_counts(run: Run, bin_width: float | None = None) -> pd.DataFrame:
 
     Returns:
         One row per bin; `rejected` counts the increase of the cumulative rejected
-        counts within the bin (0 when the log has no `rejected` records).
+        counts within the bin (0 when the log has no `rejected` records). A log that
+        kept the decisions of every m-th period only (`Run.sampling`) has bins of a
+        whole number of m periods and its counts scaled by m: estimates.
     """
     d = run.deliveries
     times = [d["t"].dropna()] if not d.empty else []
@@ -636,16 +665,17 @@ def message_counts(run: Run, bin_width: float | None = None) -> pd.DataFrame:
     if not times or all(s.empty for s in times):
         return pd.DataFrame(columns=["t", "width", "delivered", "dropped", "rejected"], dtype=float)
     lo = min(float(s.min()) for s in times if not s.empty)
-    end = max(float(s.max()) for s in times if not s.empty) + (run.T or 0.0)
-    width = bin_width or _bin_width(end - lo, run.T)
+    every = run.sampling.decisions_every
+    end = max(float(s.max()) for s in times if not s.empty) + (run.T or 0.0) * every
+    width = bin_width or _bin_width(end - lo, run.T * every if run.T else None)
     starts = lo + width * np.arange(max(1, math.ceil((end - lo) / width - BIN_EDGE_NUDGE)))
     out = pd.DataFrame({"t": starts, "width": np.minimum(starts + width, end) - starts})
     out.loc[out["width"] <= 0.0, "width"] = width  # a log of one instant (T unknown)
     if not d.empty:
         index = _bin_index(d["t"].to_numpy(), lo, width, len(out))
         ok = d["delivered"].to_numpy(dtype=bool)
-        out["delivered"] = np.bincount(index[ok], minlength=len(out))
-        out["dropped"] = np.bincount(index[~ok], minlength=len(out))
+        out["delivered"] = np.bincount(index[ok], minlength=len(out)) * every
+        out["dropped"] = np.bincount(index[~ok], minlength=len(out)) * every
     else:
         out["delivered"] = out["dropped"] = 0
     out["rejected"] = 0.0
@@ -703,9 +733,10 @@ def message_totals(run: Run) -> dict[str, Any]:
             out["rejected"] = float(sum(reasons.values()))
         else:
             out["rejected"] = _number(rejected)
-    if out["delivered"] is None and not run.deliveries.empty:
-        out["delivered"] = float(run.deliveries["delivered"].sum())
-        out["dropped"] = float((~run.deliveries["delivered"]).sum())
+    if out["delivered"] is None and not run.deliveries.empty:  # scaled if decimated
+        every = run.sampling.decisions_every
+        out["delivered"] = float(run.deliveries["delivered"].sum()) * every
+        out["dropped"] = float((~run.deliveries["delivered"]).sum()) * every
     if out["rejected"] is None and reasons:
         out["rejected"] = float(sum(reasons.values()))
     out["rejected_reasons"] = reasons
@@ -725,6 +756,14 @@ def overview(run: Run) -> list[tuple[str, str]]:
         ("robots", str(run.n)),
         ("log", run.log.describe()),
     ]
+    if not run.sampling.full:
+        rows.append(
+            (
+                "log sampling (run.log)",
+                f"poses and variables every {run.sampling.state_every} periods, delivery "
+                f"decisions and timing every {run.sampling.decisions_every}",
+            )
+        )
     if not s:
         rows.append(("summary.json", "absent: the run did not finish (values below from the log)"))
     K = consensus_K(run)

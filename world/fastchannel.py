@@ -19,10 +19,11 @@ from __future__ import annotations
 
 import llvmlite.binding as llvm
 import numpy as np
-from numba import njit, objmode, types
+from numba import objmode, types
 from numba.extending import get_cython_function_address
 from numba.typed import Dict
 
+from agents.jit import njit
 from world.channel import (
     _BURST_MOVE,
     _BURST_PASS,

@@ -23,7 +23,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from numba.typed import Dict
 
 from agents.fastlaw import NS, PSI, STAGE, law_step, pack, params_vector, py_hypot, unpack_all
@@ -42,6 +41,7 @@ from agents.fasttable import (
     table_clear,
     table_put,
 )
+from agents.jit import njit
 from agents.state import STAGE_RECTANGLE, AgentState
 from world.channel import FaultChannel, PerfectChannel
 from world.eventsim import TICK_LEAD, EventResult, EventSettings, Progress
