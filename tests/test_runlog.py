@@ -13,6 +13,7 @@ from experiments.simulate import initial_conditions, log_estimate, log_policy, r
 from world.runlog import DELIVERED, LOG_NAME, LogEstimate, LogPolicy, LogWriter, read_log
 
 FIG2 = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "paper_fig2.toml"
+FIG2_FIXED_K = FIG2.with_name("paper_fig2_fixedK.toml")  # its n can be overridden
 
 RECORDS = [
     {"kind": "run", "schema": 1, "n": 3, "name": "K̄ test", "params": {"s1": 1.0, "r": 3.0}},
@@ -213,7 +214,7 @@ def test_log_of_a_real_sim_run(tmp_path: Path) -> None:
         for key in ("K", "psi", "phi", "xi", "N", "stage", "anchor", "calm"):
             assert len(agent[key]) == n, (k, key)
         if k == 0:
-            assert agent["K"] == [6] * n  # K0 = [6, 6]
+            assert agent["K"] == list(load_config(FIG2).swarm.K_init or ())  # K_i(0)
 
         # The deliveries of step k are exactly the r-disk graph of the pose of step k.
         d = deliveries[k]
@@ -277,17 +278,20 @@ def test_within_keeps_everything_that_fits_and_splits_the_rest() -> None:
 def test_small_runs_log_in_full_large_ones_decimated() -> None:
     fig2 = load_config(FIG2)  # n = 14, 600 s
     assert log_policy(fig2, initial_conditions(fig2)).full
-    n30 = load_config(FIG2, ["swarm.n=30", "swarm.area=[8.0,8.0]", 'run.mode="async"'])
+    n30 = load_config(FIG2_FIXED_K, ["swarm.n=30", "swarm.area=[8.0,8.0]", 'run.mode="async"'])
     assert log_policy(n30, initial_conditions(n30)).full
     big = load_config(
-        FIG2, ["swarm.n=1000", "swarm.area=[50.0,50.0]", "run.duration=2000", 'run.mode="async"']
+        FIG2_FIXED_K,
+        ["swarm.n=1000", "swarm.area=[50.0,50.0]", "run.duration=2000", 'run.mode="async"'],
     )
     ic = initial_conditions(big)
     policy = log_policy(big, ic)
     assert policy.state_every > 1 and policy.decisions_every > 1
     assert log_estimate(big, ic).decimated(policy) <= 200e6
-    assert log_policy(load_config(FIG2, ['run.log="full"', *big_sets(big)]), ic).full
-    explicit = load_config(FIG2, ["run.log_every=4", "run.decisions_every=9", *big_sets(big)])
+    assert log_policy(load_config(FIG2_FIXED_K, ['run.log="full"', *big_sets(big)]), ic).full
+    explicit = load_config(
+        FIG2_FIXED_K, ["run.log_every=4", "run.decisions_every=9", *big_sets(big)]
+    )
     assert log_policy(explicit, ic) == LogPolicy(4, 9)
 
 
