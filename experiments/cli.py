@@ -101,6 +101,7 @@ def agent(args: argparse.Namespace) -> int:
 def sweep(args: argparse.Namespace) -> int:
     """Run a sweep file (a grid of configs over many seeds) and print its success table."""
     from experiments.sweep import (
+        SweepStopped,
         default_workers,
         load_summaries,
         output_paths,
@@ -108,16 +109,27 @@ def sweep(args: argparse.Namespace) -> int:
         run_sweep,
     )
 
+    if args.scheduler is not None and args.workers is not None:
+        raise ExperimentError(
+            "--workers: the cluster's workers do the runs of --scheduler; give one of the two"
+        )
     spec = read_sweep(args.sweep_file, args.overrides)
     out = args.out or Path("runs") / args.sweep_file.stem
     workers = args.workers if args.workers is not None else default_workers(spec.mode)
-    run_sweep(spec, out, workers, args.quiet)
+    stopped = None
+    try:
+        run_sweep(spec, out, workers, args.quiet, scheduler=args.scheduler)
+    except SweepStopped as exc:  # the outputs hold what was done
+        stopped = exc
     paths = output_paths(spec, out)
     print(f"table:   {paths.table_md} ({paths.table_csv.name}; runs: {paths.results_csv.name})")
     for plot in paths.plots:
         print(f"plot:    {plot}")
     print()
     print(paths.table_md.read_text(encoding="utf-8"), end="")
+    if stopped is not None:
+        print(f"zenform: {stopped}", file=sys.stderr)
+        return EXIT_RUN_FAILED
     errors = sum(cell.errors for cell in load_summaries(spec, out))
     if errors:
         print(f"{errors} runs raised an error: see the error column of {paths.results_csv}")
@@ -198,6 +210,11 @@ def _parser() -> argparse.ArgumentParser:
     p_sweep.add_argument("--out", type=Path, help="sweep directory (default: runs/<file stem>)")
     p_sweep.add_argument(
         "--workers", type=int, help="worker processes (default: cores in sim mode, 1 in launch)"
+    )
+    p_sweep.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help="run on the Dask cluster of this scheduler (sim mode; see README)",
     )
     p_sweep.add_argument(
         "--set",

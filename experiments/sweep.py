@@ -57,13 +57,20 @@ The sweep directory (``--out``) holds:
 
 Usage::
 
-    zenform sweep SWEEP.toml [--out DIR] [--workers N] [--set KEY=VALUE ...] [--quiet]
+    zenform sweep SWEEP.toml [--out DIR] [--workers N | --scheduler tcp://HOST:PORT]
+                             [--set KEY=VALUE ...] [--quiet]
 
 ``--out`` defaults to ``runs/<sweep file stem>``, ``--workers`` to every core in sim mode
-and 1 in launch mode. A live progress line (done/total, rate, ETA, formed so far) is drawn
-on stderr when it is a terminal, unless ``--quiet``. Ctrl-C stops the pool (pending runs
-are cancelled, running ones interrupted and not recorded) and exits 130; a rerun resumes.
-Exit 2 for a bad sweep file or config, 1 if some run raised, else 0.
+and 1 in launch mode. ``--scheduler`` sends the runs of a sim-mode sweep to a Dask
+distributed cluster instead (:mod:`experiments.cluster`): the same seeds give the same
+rows, and this process alone writes results.jsonl, so resuming is the same. A live
+progress line (done/total, rate, ETA, formed so far) is drawn on stderr when it is a
+terminal, unless ``--quiet``. Ctrl-C stops the pool (pending runs are cancelled, running
+ones interrupted and not recorded; a cluster's workers finish theirs, unrecorded) and
+exits 130; a rerun resumes. Exit 2 for a bad sweep file or config or a scheduler that
+cannot be reached (nothing is written), 1 if some run raised or the sweep stopped short
+(a worker process died, the scheduler went away: every finished run is recorded, a rerun
+does the rest), else 0.
 """
 
 from __future__ import annotations
@@ -84,12 +91,12 @@ import signal
 import statistics
 import time
 import tomllib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import Any, Final, Literal
+from typing import Any, Final, Literal, Protocol
 
 from experiments.config import OVERRIDE_FILE, Config, apply_overrides, config_from_dict
 from experiments.errors import MISSING, ConfigError, ExperimentError
@@ -106,9 +113,13 @@ __all__ = [
     "Cell",
     "CellSummary",
     "PlotLine",
+    "ProcessPoolRunner",
+    "RunFailure",
     "RunTask",
+    "Runner",
     "Sweep",
     "SweepOutputs",
+    "SweepStopped",
     "aggregate",
     "build_config",
     "default_workers",
@@ -117,6 +128,7 @@ __all__ = [
     "format_value",
     "load_summaries",
     "markdown_table",
+    "open_pool",
     "output_paths",
     "parse_sweep",
     "plot_keys",
@@ -138,6 +150,10 @@ __all__ = [
 SweepMode = Literal["sim", "launch"]
 
 MODES: Final[tuple[SweepMode, ...]] = ("sim", "launch")
+RUNNER_MODULES: Final[Mapping[SweepMode, str]] = {
+    "sim": "experiments.simulate",
+    "launch": "experiments.launch",
+}  # the module that does a run of each mode
 SWEEP_KEYS: Final = ("name", "base", "seeds", "mode", "set", "grid")
 SERIES_KEY: Final = "agent.variant"  # drawn as one line per value, never on the x axis
 BASE_CELL_ID: Final = "base"  # the id of the only cell of a sweep without a grid
@@ -696,7 +712,7 @@ def _init_worker(mode: SweepMode) -> None:
     and the runner's modules are imported now, so that no run's wall time includes them.
     """
     signal.signal(signal.SIGINT, _interrupt_if_running)
-    importlib.import_module("experiments.simulate" if mode == "sim" else "experiments.launch")
+    importlib.import_module(RUNNER_MODULES[mode])
 
 
 def _one_line(text: str) -> str:
@@ -716,6 +732,8 @@ def execute_run(task: RunTask) -> dict[str, Any]:
         The run's row (see :func:`result_row`).
     """
     global _RUNNING
+    # Loaded before the clock starts: a Dask worker has no initializer that does it.
+    importlib.import_module(RUNNER_MODULES[task.mode])
     start = time.perf_counter()
     error = None
     summary: dict[str, Any] = {}
@@ -857,107 +875,264 @@ def _append(stream: io.TextIOBase, row: Mapping[str, Any]) -> None:
     stream.flush()
 
 
-def _interrupt_workers(pool: cf.ProcessPoolExecutor) -> None:
-    """Pass Ctrl-C on to the workers (a terminal's Ctrl-C reaches them anyway).
+class SweepStopped(ExperimentError):
+    """The sweep stopped before its end; every run it finished is in results.jsonl.
 
-    The executor has no public handle on its processes; without one, the running runs
-    are waited for instead.
+    A worker process died, the Dask scheduler went away, or some runs ended without a
+    row: run the sweep again to do the rest (the command exits 1).
     """
-    processes = getattr(pool, "_processes", None) or {}
-    for process in list(processes.values()):
-        with contextlib.suppress(OSError, ValueError, AttributeError, TypeError):
-            os.kill(process.pid, signal.SIGINT)
 
 
-def _run_pool(
+@dataclass(frozen=True)
+class RunFailure:
+    """Why a run ended without a row.
+
+    Attributes:
+        reason: One line.
+        fatal: Every run left fails the same way (the pool or the cluster is gone): stop.
+    """
+
+    reason: str
+    fatal: bool
+
+
+class Runner(Protocol):
+    """Where a sweep's runs go: the local pool or a Dask cluster."""
+
+    def submit(self, task: RunTask) -> cf.Future[dict[str, Any]]:
+        """Start one run; its future is its row."""
+        ...
+
+    def failure(self, future: cf.Future[dict[str, Any]]) -> RunFailure:
+        """Why a done future that was cancelled or raised has no row."""
+        ...
+
+    def interrupt(self, futures: list[cf.Future[dict[str, Any]]]) -> None:
+        """Stop on Ctrl-C: drop the runs not started, stop or finish the running ones."""
+        ...
+
+
+class ProcessPoolRunner:
+    """Runs in a local pool of spawned worker processes (see :func:`open_pool`).
+
+    Args:
+        pool: The pool.
+    """
+
+    def __init__(self, pool: cf.ProcessPoolExecutor) -> None:
+        self._pool = pool
+
+    def submit(self, task: RunTask) -> cf.Future[dict[str, Any]]:
+        """Start one run in the pool.
+
+        Args:
+            task: The run.
+
+        Returns:
+            Its future: the run's row.
+        """
+        return self._pool.submit(execute_run, task)
+
+    def failure(self, future: cf.Future[dict[str, Any]]) -> RunFailure:
+        """Why a run has no row: a dead worker process breaks the pool, and stops the sweep.
+
+        Args:
+            future: A done future of :meth:`submit` that raised.
+
+        Returns:
+            The failure.
+        """
+        exc = future.exception()
+        if isinstance(exc, BrokenProcessPool):
+            return RunFailure(f"a worker process died ({exc})", fatal=True)
+        return RunFailure(_one_line(f"{type(exc).__name__}: {exc}"), fatal=False)
+
+    def interrupt(self, futures: list[cf.Future[dict[str, Any]]]) -> None:
+        """Pass Ctrl-C on to the workers (a terminal's Ctrl-C reaches them anyway), wait.
+
+        The executor has no public handle on its processes; without one, the running
+        runs are waited for instead.
+
+        Args:
+            futures: Every future of :meth:`submit`.
+        """
+        for future in futures:
+            future.cancel()
+        processes = getattr(self._pool, "_processes", None) or {}
+        for process in list(processes.values()):
+            with contextlib.suppress(OSError, ValueError, AttributeError, TypeError):
+                os.kill(process.pid, signal.SIGINT)
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+@contextlib.contextmanager
+def open_pool(workers: int, mode: SweepMode) -> Iterator[ProcessPoolRunner]:
+    """A pool of ``workers`` spawned processes, shut down on leaving.
+
+    Args:
+        workers: Worker processes (>= 1).
+        mode: The sweep's mode (what the workers import at start).
+
+    Yields:
+        Its runner.
+    """
+    pool = cf.ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(mode,),
+    )
+    try:
+        yield ProcessPoolRunner(pool)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _run_tasks(
     tasks: Sequence[RunTask],
     results: Path,
-    workers: int,
+    runner: Runner,
     tally: _Tally,
     progress: Progress | None,
-) -> list[dict[str, Any]]:
-    """Run the tasks in spawned workers, appending each row to ``results`` as it ends."""
+) -> tuple[list[dict[str, Any]], list[RunFailure]]:
+    """Do the tasks with ``runner``, appending each row to ``results`` as its run ends.
+
+    Only this process writes ``results``, one whole line per run; a run that completes
+    twice (a task that a cluster ran again) is written once.
+
+    Returns:
+        ``(rows, failures)``: the rows written and the runs that ended without one; the
+        loop stops at the first fatal failure (the last of ``failures``).
+    """
     rows: list[dict[str, Any]] = []
-    if not tasks:
-        return rows
-    futures: list[cf.Future[dict[str, Any]]] = []
-    recorded: set[cf.Future[dict[str, Any]]] = set()
+    failures: list[RunFailure] = []
+    futures: dict[cf.Future[dict[str, Any]], RunTask] = {}
+    recorded: set[tuple[str, int]] = set()
+
+    def finished(future: cf.Future[dict[str, Any]]) -> bool:
+        return future.done() and not future.cancelled() and future.exception() is None
 
     def record(future: cf.Future[dict[str, Any]], stream: io.TextIOBase) -> None:
+        task = futures[future]
+        if (task.cell.id, task.seed) in recorded:
+            return
         row = future.result()
         _append(stream, row)
-        recorded.add(future)
+        recorded.add((task.cell.id, task.seed))
         rows.append(row)
         tally.add(row)
         if progress is not None:
             progress.update(tally.line())
 
+    def record_the_rest(stream: io.TextIOBase) -> None:
+        for future in futures:  # runs that finished while the loop stopped
+            if finished(future):
+                record(future, stream)
+
     with open(results, "a", encoding="utf-8") as stream:
-        pool = cf.ProcessPoolExecutor(
-            max_workers=min(workers, len(tasks)),
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_init_worker,
-            initargs=(tasks[0].mode,),
-        )
         try:
             for task in tasks:
-                futures.append(pool.submit(execute_run, task))
+                futures[runner.submit(task)] = task
             for future in cf.as_completed(futures):
-                record(future, stream)
+                if finished(future):
+                    record(future, stream)
+                    continue
+                failures.append(runner.failure(future))
+                if failures[-1].fatal:
+                    break
+            record_the_rest(stream)
         except KeyboardInterrupt:
-            for future in futures:
-                future.cancel()
-            _interrupt_workers(pool)
-            pool.shutdown(wait=True, cancel_futures=True)
-            for future in futures:  # runs that finished while the pool stopped
-                if future.done() and not future.cancelled() and future not in recorded:
-                    if future.exception() is None:
-                        record(future, stream)
+            runner.interrupt(list(futures))
+            record_the_rest(stream)
             raise
-        except BrokenProcessPool as exc:
-            raise ExperimentError(
-                f"a worker process died ({exc}); {len(rows)} runs were recorded, "
-                "run the sweep again to do the rest"
-            ) from exc
         finally:
-            pool.shutdown(wait=True, cancel_futures=True)
             if progress is not None:
                 progress.update(tally.line(), force=True)
                 progress.close()
-    return rows
+    return rows, failures
 
 
-def run_sweep(sweep: Sweep, out: Path, workers: int, quiet: bool) -> list[dict[str, Any]]:
+def _stop_message(failures: Sequence[RunFailure], tally: _Tally, results: Path) -> str:
+    """The one line of a sweep that stopped short."""
+    left = f"{tally.done} of {tally.total} runs are in {results}: run the sweep again"
+    if failures[-1].fatal:
+        return f"{failures[-1].reason}; the sweep stopped, {left} to do the rest"
+    lost = f"{len(failures)} runs ended without a result ({failures[0].reason})"
+    return f"{lost}; {left} to retry them"
+
+
+def run_sweep(
+    sweep: Sweep, out: Path, workers: int, quiet: bool, scheduler: str | None = None
+) -> list[dict[str, Any]]:
     """Run a sweep's runs not yet in ``out`` and write its results, table and plots.
 
-    Every cell's config is validated before anything is written. Runs go to a pool of
-    spawned worker processes, seed by seed (so a partial sweep covers every cell); each
-    finished run is appended to ``out/results.jsonl`` at once. At the end (also when
-    nothing was left to do) results.csv, table.csv, table.md and the plots are written
-    from every row in results.jsonl.
+    Every cell's config is validated (and the scheduler reached) before anything is
+    written. Runs go to a pool of spawned worker processes, or to the Dask cluster of
+    ``scheduler``, seed by seed (so a partial sweep covers every cell); each finished
+    run is appended to ``out/results.jsonl`` at once, by this process only. At the end
+    (also when nothing was left to do, or when the sweep stopped short) results.csv,
+    table.csv, table.md and the plots are written from every row in results.jsonl.
 
     Args:
         sweep: The sweep.
         out: The sweep directory; made if absent. If it holds results of a different
             sweep definition, nothing is run.
-        workers: Worker processes (>= 1).
+        workers: Local worker processes (>= 1); unused with ``scheduler``.
         quiet: No live progress line on stderr.
+        scheduler: A Dask scheduler's address, ``tcp://HOST:PORT`` (sim mode only), or
+            ``None`` for the local pool.
 
     Returns:
         The rows of the runs done by this call (not those skipped as already done).
 
     Raises:
-        ExperimentError: An invalid cell, a bad ``workers``, a directory holding another
-            sweep, or a worker process that died.
-        KeyboardInterrupt: On Ctrl-C, once the pool is stopped; every finished run is in
-            results.jsonl.
+        SweepStopped: A worker process died, the scheduler went away, or some runs ended
+            without a row; the outputs hold every run that finished.
+        ExperimentError: An invalid cell, a bad ``workers``, a launch-mode sweep with a
+            scheduler, a scheduler that cannot be reached, or a directory holding
+            another sweep.
+        KeyboardInterrupt: On Ctrl-C, once the runs are stopped; every finished run is
+            in results.jsonl.
     """
-    if workers < 1:
+    if scheduler is None and workers < 1:
         raise ExperimentError(f"--workers {workers}: expected an int >= 1")
+    if scheduler is not None and sweep.mode != "sim":
+        raise ExperimentError(
+            f"--scheduler: {sweep.file}: mode {sweep.mode!r} runs write their run "
+            'directories on this machine; a cluster takes mode = "sim" sweeps only'
+        )
     cells = expand_cells(sweep)
     base_data = validate_sweep(sweep, cells)
-    previous = _prepare_out(out, sweep_definition(sweep, base_data), sweep)
+    new_rows: list[dict[str, Any]] = []
+    failures: list[RunFailure] = []
+    with contextlib.ExitStack() as stack:
+        cluster = None
+        if scheduler is not None:
+            from experiments.cluster import open_cluster  # distributed takes a second
 
+            cluster = stack.enter_context(open_cluster(scheduler))
+        previous = _prepare_out(out, sweep_definition(sweep, base_data), sweep)
+        tasks, kept, tally = _plan(sweep, out, cells, base_data, previous)
+        if tasks:
+            runner = cluster or stack.enter_context(open_pool(min(workers, len(tasks)), sweep.mode))
+            progress = None if quiet else Progress()
+            if progress is not None:
+                progress.update(tally.line(), force=True)
+            new_rows, failures = _run_tasks(tasks, out / RESULTS_NAME, runner, tally, progress)
+    write_outputs(sweep, out, cells, [*kept, *new_rows])
+    if failures:
+        raise SweepStopped(_stop_message(failures, tally, out / RESULTS_NAME))
+    return new_rows
+
+
+def _plan(
+    sweep: Sweep,
+    out: Path,
+    cells: Sequence[Cell],
+    base_data: Mapping[str, Any],
+    previous: Sequence[Mapping[str, Any]],
+) -> tuple[list[RunTask], list[dict[str, Any]], _Tally]:
+    """The runs left to do, the rows kept from before and the tally counting from them."""
     cell_ids = {cell.id for cell in cells}
     done = {
         (row["cell"], row["seed"])
@@ -995,12 +1170,7 @@ def run_sweep(sweep: Sweep, out: Path, workers: int, quiet: bool) -> list[dict[s
         errors=sum(r.get("error") is not None for r in kept),
         started=time.monotonic(),
     )
-    progress = None if quiet or not tasks else Progress()
-    if progress is not None:
-        progress.update(tally.line(), force=True)
-    new_rows = _run_pool(tasks, out / RESULTS_NAME, workers, tally, progress)
-    write_outputs(sweep, out, cells, [*kept, *new_rows])
-    return new_rows
+    return tasks, kept, tally
 
 
 def _unique_rows(
