@@ -2,12 +2,15 @@
 
 One ``distributed.LocalCluster`` (two worker processes of one thread, each under a
 nanny that restarts it) serves the module; the scheduler-disappears test starts its own
-cluster in a child process, to kill the whole of it. The runs are 4-robot simulator
-runs: a few simulated seconds when only the rows matter, under a second of wall time each when a
-worker or the scheduler must die while runs are going.
+cluster (of one worker) in a child process, to kill the whole of it. The runs are
+4-robot simulator runs: a few simulated seconds when only the rows matter, under a
+second of wall time each when a worker or the scheduler must die while runs are going.
+The workers import the simulator before the tests start, as a cluster's workers have
+after a first sweep.
 """
 
 import contextlib
+import importlib
 import io
 import json
 import os
@@ -43,10 +46,10 @@ ROOT = Path(__file__).resolve().parents[1]
 STEP = 0.02  # s between looks at something another process changes
 WAIT = 60.0  # s; a guard against a hung cluster, not a wait
 
-# 2 cells x 3 seeds of 0.6-0.9 s of wall time each on an idle core (they never stop early).
+# 2 cells of runs that never stop early: 0.6-0.9 s of wall time each on an idle core.
 SLOW_SWEEP = """\
 base = "base.toml"
-seeds = 3
+seeds = 2
 
 [set]
 "run.stop_when_formed" = false
@@ -54,15 +57,19 @@ seeds = 3
 [grid]
 "run.duration" = [150.0, 200.0]
 """
+# 2 x 4 runs of 0.25-0.35 s, one after the other on the one worker of a cluster to kill.
+STEADY_SWEEP = SLOW_SWEEP.replace("seeds = 2", "seeds = 4").replace("150.0, 200.0", "60.0, 80.0")
 
 # The cluster of the scheduler-disappears test, in a child process (its own session).
 CLUSTER_SCRIPT = """\
+import importlib
 import sys
-from distributed import LocalCluster
+from distributed import Client, LocalCluster
 
 if __name__ == "__main__":
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        client.run(importlib.import_module, "experiments.simulate")  # warm, as after a sweep
         print(cluster.scheduler_address, flush=True)
         sys.stdin.read()  # until the test closes it (or kills this process group)
 """
@@ -80,6 +87,8 @@ def cluster():
         local = LocalCluster(
             n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
         )
+        with Client(local) as client:  # the workers warm, as after a first sweep
+            client.run(importlib.import_module, "experiments.simulate")
     with local:
         yield local
 
@@ -184,7 +193,7 @@ def test_a_worker_killed_mid_run_has_its_run_done_elsewhere_once(cluster, client
 
     killed = run_of_key(key)
     ids = run_ids(out)
-    assert sorted(ids) == sorted(set(ids)) and len(ids) == 6  # every run, each once
+    assert sorted(ids) == sorted(set(ids)) and len(ids) == 4  # every run, each once
     assert killed in ids
     assert all(r["error"] is None for r in read_results(out / RESULTS_NAME))
     # The scheduler took the run back from the dead worker, sent it out again, got it once.
@@ -236,7 +245,7 @@ def test_bad_scheduler_input_is_one_line_exit_2_and_nothing_written(tmp_path, ca
 
 
 def test_a_scheduler_that_disappears_stops_the_sweep_resumably(cluster, tmp_path):
-    path = write_sweep(tmp_path, SLOW_SWEEP)
+    path = write_sweep(tmp_path, STEADY_SWEEP)
     out = tmp_path / "out"
     doomed = subprocess.Popen(
         [sys.executable, "-c", CLUSTER_SCRIPT], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
@@ -263,13 +272,13 @@ def test_a_scheduler_that_disappears_stops_the_sweep_resumably(cluster, tmp_path
     text = (out / RESULTS_NAME).read_text()
     assert text.endswith("\n")
     rows = [json.loads(line) for line in text.splitlines()]  # every line whole
-    assert 1 <= len(rows) < 6 and all(r["error"] is None for r in rows)
-    assert f" {len(rows)} of 6 runs are in " in line
+    assert 1 <= len(rows) < 8 and all(r["error"] is None for r in rows)
+    assert f" {len(rows)} of 8 runs are in " in line
 
     buffer = io.StringIO()
     with contextlib.redirect_stdout(buffer):
         args = ["sweep", str(path), "--out", str(out), "--quiet"]
         assert main([*args, "--scheduler", cluster.scheduler_address]) == 0
-    assert f"{len(rows)} of 6 runs already in" in buffer.getvalue()
+    assert f"{len(rows)} of 8 runs already in" in buffer.getvalue()
     ids = run_ids(out)
-    assert len(ids) == 6 == len(set(ids))
+    assert len(ids) == 8 == len(set(ids))
