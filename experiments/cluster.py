@@ -23,7 +23,7 @@ import uuid
 from collections.abc import Iterator
 from typing import Any, Final
 
-from distributed import Client
+from distributed import Client, KilledWorker
 from distributed.comm.addressing import get_address_host_port, parse_address
 
 from experiments.errors import ExperimentError
@@ -176,6 +176,9 @@ class ClusterRunner:
                 return RunFailure(f"lost the Dask scheduler {self.address}", fatal=True)
             return RunFailure(f"the Dask scheduler {self.address} cancelled the runs", fatal=True)
         exc = future.exception()
+        if isinstance(exc, KilledWorker):
+            times = "once" if exc.allowed_failures == 0 else f"{exc.allowed_failures + 1} times"
+            return RunFailure(f"its worker died {times} (KilledWorker)", fatal=False)
         text = " ".join(f"{type(exc).__name__}: {exc}".split())
         if isinstance(exc, ModuleNotFoundError):
             text += " (is zenform installed on every Dask worker?)"

@@ -1037,9 +1037,13 @@ def _run_tasks(
                 if finished(future):
                     record(future, stream)
                     continue
-                failures.append(runner.failure(future))
-                if failures[-1].fatal:
+                failure = runner.failure(future)
+                if failure.fatal:
+                    failures.append(failure)
                     break
+                task = futures[future]
+                where = f"cell {task.cell.id}, seed {task.seed}: "
+                failures.append(RunFailure(where + failure.reason, fatal=False))
             record_the_rest(stream)
         except KeyboardInterrupt:
             runner.interrupt(list(futures))

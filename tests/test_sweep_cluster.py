@@ -14,6 +14,7 @@ import importlib
 import io
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -169,22 +170,26 @@ def test_a_run_that_completes_twice_is_written_once(cluster, tmp_path):
     assert len(results.read_text().splitlines()) == len(cells) == tally.done
 
 
+def kill_a_worker_mid_run(client: Client) -> str:
+    """SIGKILL the process of a worker that is executing a sweep's run; return the run's key."""
+
+    def executing():  # (worker, key) of a run going on now
+        stacks = client.call_stack()
+        found = ((w, k) for w, keys in stacks.items() for k in keys if k.startswith("zenform/"))
+        return next(found, None)
+
+    worker, key = until(executing, "a run executing on a worker")
+    os.kill(client.run(os.getpid, workers=[worker])[worker], signal.SIGKILL)
+    until(lambda: worker not in client.scheduler_info()["workers"], "the worker's death seen")
+    return key
+
+
 def test_a_worker_killed_mid_run_has_its_run_done_elsewhere_once(cluster, client, tmp_path):
     path = write_sweep(tmp_path, SLOW_SWEEP)
     out = tmp_path / "out"
     process = sweep_process(path, out, cluster.scheduler_address)
     try:
-
-        def executing():  # (worker, key) of a run going on now
-            stacks = client.call_stack()
-            return next(
-                ((w, k) for w, keys in stacks.items() for k in keys if k.startswith("zenform/")),
-                None,
-            )
-
-        worker, key = until(executing, "a run executing on a worker")
-        os.kill(client.run(os.getpid, workers=[worker])[worker], signal.SIGKILL)
-        until(lambda: worker not in client.scheduler_info()["workers"], "the worker's death seen")
+        key = kill_a_worker_mid_run(client)
         _, stderr = process.communicate(timeout=WAIT)
     finally:
         process.kill()
@@ -193,7 +198,7 @@ def test_a_worker_killed_mid_run_has_its_run_done_elsewhere_once(cluster, client
 
     killed = run_of_key(key)
     ids = run_ids(out)
-    assert sorted(ids) == sorted(set(ids)) and len(ids) == 4  # every run, each once
+    assert len(ids) == len(set(ids)) == 4  # every run, each once
     assert killed in ids
     assert all(r["error"] is None for r in read_results(out / RESULTS_NAME))
     # The scheduler took the run back from the dead worker, sent it out again, got it once.
@@ -208,6 +213,42 @@ def test_a_worker_killed_mid_run_has_its_run_done_elsewhere_once(cluster, client
     here = execute_run(task_of(sweep, cell, killed[1]))
     row = next(r for r in read_results(out / RESULTS_NAME) if (r["cell"], r["seed"]) == killed)
     assert {**row, "wall": None} == {**here, "wall": None}
+
+
+def test_a_run_whose_worker_dies_too_often_is_left_out_and_a_rerun_does_it(
+    cluster, client, tmp_path, capsys
+):
+    path = write_sweep(tmp_path, SLOW_SWEEP)
+    out = tmp_path / "out"
+    allowed = cluster.scheduler.allowed_failures
+    cluster.scheduler.allowed_failures = 0  # one death of its worker and the run fails
+    try:
+        process = sweep_process(path, out, cluster.scheduler_address)
+        try:
+            killed = run_of_key(kill_a_worker_mid_run(client))
+            _, stderr = process.communicate(timeout=WAIT)
+        finally:
+            process.kill()
+    finally:
+        cluster.scheduler.allowed_failures = allowed
+    assert process.returncode == 1, stderr
+    [line] = stderr.splitlines()
+    # the dead worker may have held a second run, waiting to start: it is lost the same way
+    stopped = re.fullmatch(
+        r"zenform: ([12]) runs ended without a result \(cell .+, seed \d: its worker died "
+        r"once \(KilledWorker\)\); ([23]) of 4 runs are in .+: run the sweep again to retry them",
+        line,
+    )
+    assert stopped, line
+    lost, done = int(stopped[1]), int(stopped[2])
+    ids = run_ids(out)
+    assert lost + done == 4 and len(ids) == len(set(ids)) == done and killed not in ids
+
+    args = ["sweep", str(path), "--out", str(out), "--quiet"]
+    assert main([*args, "--scheduler", cluster.scheduler_address]) == 0
+    assert f"{done} of 4 runs already in" in capsys.readouterr().out
+    ids = run_ids(out)
+    assert len(ids) == len(set(ids)) == 4 and killed in ids[done:]
 
 
 def free_port() -> int:
