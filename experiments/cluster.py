@@ -5,12 +5,13 @@ each of the others (every one with the same zenform installed); the sweep's clie
 any machine that reaches the scheduler, submits one task per run and appends each row
 to results.jsonl itself, as :func:`experiments.sweep.run_sweep` does with its local pool.
 
-Dask's scheduler reschedules the tasks of a worker that dies (up to its
-``distributed.scheduler.allowed-failures``, 3 by default, after which the task fails
-with ``KilledWorker``); no ``retries=`` is asked for, because a run's own exception is
-already a row (:func:`experiments.sweep.execute_run` catches it) and running it again
-would raise it again. When the client loses the scheduler, Dask cancels every pending
-task: the sweep stops there with the rows it has.
+Dask's scheduler reschedules the tasks of a worker that dies: the run it was doing and
+any run waiting on it (up to ``distributed.scheduler.allowed-failures`` deaths per run,
+3 by default, after which the run fails with ``KilledWorker``: it is left out, named in
+the sweep's last line, and a rerun does it). No ``retries=`` is asked for, because a
+run's own exception is already a row (:func:`experiments.sweep.execute_run` catches it)
+and running it again would raise it again. When the client loses the scheduler, Dask
+cancels every task of the client: the sweep stops there with the rows it has.
 """
 
 from __future__ import annotations
@@ -31,8 +32,8 @@ from experiments.sweep import RunFailure, RunTask, execute_run
 
 __all__ = ["SCHEMES", "ClusterRunner", "check_address", "open_cluster"]
 
-SCHEMES: Final = ("tcp", "tls")
-"""The transports a ``--scheduler`` address may name."""
+SCHEMES: Final = ("tcp",)
+"""The transports a ``--scheduler`` address may name (the one tested)."""
 
 PACKAGE: Final = "zenform"  # the distribution every worker must have, in this version
 
@@ -116,14 +117,16 @@ def open_cluster(address: str) -> Iterator[ClusterRunner]:
 
 def _check_workers(client: Client, address: str) -> None:
     """Raise unless every connected worker has this machine's version of zenform."""
-    wanted = importlib.metadata.version(PACKAGE)
+    try:
+        wanted = importlib.metadata.version(PACKAGE)
+    except importlib.metadata.PackageNotFoundError:
+        return  # run from a source tree, not installed: no version to compare
     found = client.run(importlib.metadata.version, PACKAGE, on_error="return")
     for worker, version in sorted(found.items()):
+        if isinstance(version, importlib.metadata.PackageNotFoundError):
+            raise ExperimentError(f"--scheduler {address}: worker {worker} has no {PACKAGE}")
         if isinstance(version, BaseException):
-            raise ExperimentError(
-                f"--scheduler {address}: worker {worker} has no {PACKAGE} installed "
-                f"({type(version).__name__}: {version})"
-            )
+            continue  # a worker going away: the scheduler drops it, its runs go elsewhere
         if version != wanted:
             raise ExperimentError(
                 f"--scheduler {address}: worker {worker} has {PACKAGE} {version}, this "
