@@ -1,8 +1,8 @@
 """`zenform sweep --scheduler`: sweeps on a real Dask cluster of separate worker processes.
 
 One ``distributed.LocalCluster`` (two worker processes of one thread, each under a
-nanny that restarts it) serves the module; the scheduler-disappears test starts its own
-cluster (of one worker) in a child process, to kill the whole of it. The runs are
+nanny that restarts it) serves the module; the scheduler-disappears test starts the
+README's `dask scheduler` and `dask worker` (one worker) as processes. The runs are
 4-robot simulator runs: a few simulated seconds when only the rows matter, under a
 second of wall time each when a worker or the scheduler must die while runs are going.
 The workers import the simulator before the tests start, as a cluster's workers have
@@ -11,7 +11,6 @@ after a first sweep.
 
 import contextlib
 import importlib
-import io
 import json
 import os
 import re
@@ -61,19 +60,7 @@ seeds = 2
 # 2 x 4 runs of 0.25-0.35 s, one after the other on the one worker of a cluster to kill.
 STEADY_SWEEP = SLOW_SWEEP.replace("seeds = 2", "seeds = 4").replace("150.0, 200.0", "60.0, 80.0")
 
-# The cluster of the scheduler-disappears test, in a child process (its own session).
-CLUSTER_SCRIPT = """\
-import importlib
-import sys
-from distributed import Client, LocalCluster
-
-if __name__ == "__main__":
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cluster, Client(cluster) as client:
-        client.run(importlib.import_module, "experiments.simulate")  # warm, as after a sweep
-        print(cluster.scheduler_address, flush=True)
-        sys.stdin.read()  # until the test closes it (or kills this process group)
-"""
+DASK = str(Path(sys.executable).with_name("dask"))  # the command `distributed` installs
 
 
 @pytest.fixture(autouse=True)
@@ -84,7 +71,10 @@ def _deadline():
 
 @pytest.fixture(scope="module")
 def cluster():
-    with deadline():  # only the start: the module's tests have their own
+    # A worker is sent no more runs than it has threads (Dask's default sends one more,
+    # to wait there), so that a worker killed loses only the run it is doing.
+    saturation = {"distributed.scheduler.worker-saturation": 1.0}
+    with deadline(), dask.config.set(saturation):  # only the start: the tests have their own
         local = LocalCluster(
             n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
         )
@@ -170,49 +160,71 @@ def test_a_run_that_completes_twice_is_written_once(cluster, tmp_path):
     assert len(results.read_text().splitlines()) == len(cells) == tally.done
 
 
-def kill_a_worker_mid_run(client: Client) -> str:
-    """SIGKILL the process of a worker that is executing a sweep's run; return the run's key."""
+def cut_short(client: Client, keys: list[str]) -> list[tuple[str, int]]:
+    """The runs (of these task keys) that the scheduler took from a worker that died."""
+    story = client.story(*keys)  # (origin, key, from, to, recommendations, stimulus, time)
+    return sorted(
+        {
+            run_of_key(t[1])
+            for t in story
+            if t[0] == "scheduler"
+            and t[2] == "processing"
+            and t[5].startswith("handle-worker-cleanup")
+        }
+    )
+
+
+def kill_worker(client: Client, worker: str) -> None:
+    """SIGKILL a worker's process; return once the scheduler has seen it die."""
+    os.kill(client.run(os.getpid, workers=[worker])[worker], signal.SIGKILL)
+    until(lambda: worker not in client.scheduler_info()["workers"], "the worker's death seen")
+
+
+def kill_workers_mid_run(client: Client, sweep) -> list[tuple[str, int]]:
+    """SIGKILL a worker doing one of the sweep's runs; return the runs it cut short.
+
+    A run may end between the look at what a worker does and the kill: then another
+    worker is killed, until one is killed mid-run.
+    """
+    runs = [(cell.id, seed) for cell in expand_cells(sweep) for seed in sweep.seeds]
 
     def executing():  # (worker, key) of a run going on now
         stacks = client.call_stack()
         found = ((w, k) for w, keys in stacks.items() for k in keys if k.startswith("zenform/"))
         return next(found, None)
 
-    worker, key = until(executing, "a run executing on a worker")
-    os.kill(client.run(os.getpid, workers=[worker])[worker], signal.SIGKILL)
-    until(lambda: worker not in client.scheduler_info()["workers"], "the worker's death seen")
-    return key
+    end = time.monotonic() + WAIT
+    while True:
+        worker, key = until(executing, "a run executing on a worker")
+        token = key.rsplit("/", 1)[1]
+        kill_worker(client, worker)
+        cut = cut_short(client, [f"zenform/{cell}/seed-{seed}/{token}" for cell, seed in runs])
+        if cut:
+            return cut
+        assert time.monotonic() < end, "no worker killed mid-run"
 
 
 def test_a_worker_killed_mid_run_has_its_run_done_elsewhere_once(cluster, client, tmp_path):
     path = write_sweep(tmp_path, SLOW_SWEEP)
+    sweep = read_sweep(path)
     out = tmp_path / "out"
     process = sweep_process(path, out, cluster.scheduler_address)
     try:
-        key = kill_a_worker_mid_run(client)
+        cut = kill_workers_mid_run(client, sweep)
         _, stderr = process.communicate(timeout=WAIT)
     finally:
         process.kill()
     assert process.returncode == 0, stderr
     assert "Traceback" not in stderr
 
-    killed = run_of_key(key)
     ids = run_ids(out)
-    assert len(ids) == len(set(ids)) == 4  # every run, each once
-    assert killed in ids
+    assert len(ids) == len(set(ids)) == 4  # every run, each once, the cut ones too
     assert all(r["error"] is None for r in read_results(out / RESULTS_NAME))
-    # The scheduler took the run back from the dead worker, sent it out again, got it once.
-    story = [t for t in client.story(key) if t[0] == "scheduler"]  # (_, key, from, to, ...)
-    taken_back = [t for t in story if t[2:4] == ("processing", "released")]
-    assert taken_back and taken_back[0][5].startswith("handle-worker-cleanup"), story
-    assert [t[3] for t in story].count("processing") >= 2, story
-    assert [t[3] for t in story].count("memory") == 1, story
-    # and it ended as a run done here would
-    sweep = read_sweep(path)
-    cell = next(c for c in expand_cells(sweep) if c.id == killed[0])
-    here = execute_run(task_of(sweep, cell, killed[1]))
-    row = next(r for r in read_results(out / RESULTS_NAME) if (r["cell"], r["seed"]) == killed)
-    assert {**row, "wall": None} == {**here, "wall": None}
+    rows = {(r["cell"], r["seed"]): r for r in read_results(out / RESULTS_NAME)}
+    cells = {cell.id: cell for cell in expand_cells(sweep)}
+    for cell, seed in cut:  # each ended as a run done here does
+        here = execute_run(task_of(sweep, cells[cell], seed))
+        assert {**rows[cell, seed], "wall": None} == {**here, "wall": None}
 
 
 def test_a_run_whose_worker_dies_too_often_is_left_out_and_a_rerun_does_it(
@@ -225,7 +237,7 @@ def test_a_run_whose_worker_dies_too_often_is_left_out_and_a_rerun_does_it(
     try:
         process = sweep_process(path, out, cluster.scheduler_address)
         try:
-            killed = run_of_key(kill_a_worker_mid_run(client))
+            cut = kill_workers_mid_run(client, read_sweep(path))
             _, stderr = process.communicate(timeout=WAIT)
         finally:
             process.kill()
@@ -233,22 +245,23 @@ def test_a_run_whose_worker_dies_too_often_is_left_out_and_a_rerun_does_it(
         cluster.scheduler.allowed_failures = allowed
     assert process.returncode == 1, stderr
     [line] = stderr.splitlines()
-    # the dead worker may have held a second run, waiting to start: it is lost the same way
+    first = cut[0] if len(cut) == 1 else None
     stopped = re.fullmatch(
-        r"zenform: ([12]) runs ended without a result \(cell .+, seed \d: its worker died "
-        r"once \(KilledWorker\)\); ([23]) of 4 runs are in .+: run the sweep again to retry them",
+        r"zenform: (\d) runs ended without a result \(cell (.+), seed (\d): its worker died "
+        r"once \(KilledWorker\)\); (\d) of 4 runs are in .+: run the sweep again to retry them",
         line,
     )
     assert stopped, line
-    lost, done = int(stopped[1]), int(stopped[2])
+    assert int(stopped[1]) == len(cut) and int(stopped[4]) == 4 - len(cut)
+    assert first is None or (stopped[2], int(stopped[3])) == first
     ids = run_ids(out)
-    assert lost + done == 4 and len(ids) == len(set(ids)) == done and killed not in ids
+    assert len(ids) == len(set(ids)) == 4 - len(cut) and not set(cut) & set(ids)
 
     args = ["sweep", str(path), "--out", str(out), "--quiet"]
     assert main([*args, "--scheduler", cluster.scheduler_address]) == 0
-    assert f"{done} of 4 runs already in" in capsys.readouterr().out
+    assert f"{4 - len(cut)} of 4 runs already in" in capsys.readouterr().out
     ids = run_ids(out)
-    assert len(ids) == len(set(ids)) == 4 and killed in ids[done:]
+    assert len(ids) == len(set(ids)) == 4 and set(ids[4 - len(cut) :]) == set(cut)
 
 
 def free_port() -> int:
@@ -285,41 +298,51 @@ def test_bad_scheduler_input_is_one_line_exit_2_and_nothing_written(tmp_path, ca
     assert not out.exists()
 
 
-def test_a_scheduler_that_disappears_stops_the_sweep_resumably(cluster, tmp_path):
+def test_a_scheduler_that_disappears_stops_the_sweep_resumably(cluster, tmp_path, capsys):
+    """The README's recipe, `dask scheduler` and `dask worker`; then the scheduler dies."""
     path = write_sweep(tmp_path, STEADY_SWEEP)
     out = tmp_path / "out"
-    doomed = subprocess.Popen(
-        [sys.executable, "-c", CLUSTER_SCRIPT], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-        text=True, start_new_session=True,  # its workers are in its process group
-    )  # fmt: skip
+    address = f"tcp://127.0.0.1:{free_port()}"
+    port = address.rsplit(":", 1)[1]
+    commands = [
+        [DASK, "scheduler", "--port", port, "--no-dashboard"],
+        [DASK, "worker", address, "--nworkers", "1", "--nthreads", "1", "--no-dashboard",
+         "--preload", "experiments.simulate"],  # warm, as after a first sweep
+    ]  # fmt: skip
+    # each in its own process group: a worker is a nanny and its child
+    cluster_processes = [
+        subprocess.Popen(
+            command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+        )
+        for command in commands
+    ]
+    scheduler = cluster_processes[0]
     sweeping = None
     try:
-        address = doomed.stdout.readline().strip()
-        assert address.startswith("tcp://"), address
-        sweeping = sweep_process(path, out, address)
+        sweeping = sweep_process(path, out, address)  # it waits for the scheduler to listen
         until(lambda: (out / RESULTS_NAME).is_file() and jsonl_lines(out), "a first row")
-        os.killpg(doomed.pid, signal.SIGKILL)  # scheduler and workers, at once
+        os.kill(scheduler.pid, signal.SIGKILL)
         _, stderr = sweeping.communicate(timeout=WAIT)
     finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(doomed.pid, signal.SIGKILL)
-        doomed.wait(timeout=WAIT)
+        for process in cluster_processes:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=WAIT)
         if sweeping is not None:
             sweeping.kill()
     assert sweeping.returncode == 1, stderr
     [line] = stderr.splitlines()
     assert line.startswith(f"zenform: lost the Dask scheduler {address}; the sweep stopped, ")
-    assert "run the sweep again to do the rest" in line
+    assert line.endswith("run the sweep again to do the rest")
     text = (out / RESULTS_NAME).read_text()
     assert text.endswith("\n")
     rows = [json.loads(line) for line in text.splitlines()]  # every line whole
     assert 1 <= len(rows) < 8 and all(r["error"] is None for r in rows)
     assert f" {len(rows)} of 8 runs are in " in line
+    capsys.readouterr()
 
-    buffer = io.StringIO()
-    with contextlib.redirect_stdout(buffer):
-        args = ["sweep", str(path), "--out", str(out), "--quiet"]
-        assert main([*args, "--scheduler", cluster.scheduler_address]) == 0
-    assert f"{len(rows)} of 8 runs already in" in buffer.getvalue()
+    args = ["sweep", str(path), "--out", str(out), "--quiet"]
+    assert main([*args, "--scheduler", cluster.scheduler_address]) == 0
+    assert f"{len(rows)} of 8 runs already in" in capsys.readouterr().out
     ids = run_ids(out)
     assert len(ids) == 8 == len(set(ids))
