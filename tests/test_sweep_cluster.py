@@ -11,6 +11,7 @@ after a first sweep.
 
 import contextlib
 import importlib
+import io
 import json
 import os
 import re
@@ -29,6 +30,7 @@ from test_sweep import BASE, SWEEP, deadline, jsonl_lines, write_sweep
 
 from experiments.cli import main
 from experiments.cluster import open_cluster
+from experiments.progress import Progress
 from experiments.sweep import (
     RESULTS_NAME,
     RunTask,
@@ -147,17 +149,22 @@ def task_of(sweep, cell, seed: int) -> RunTask:
     return RunTask(cell, seed, build_config(sweep, tomllib.loads(BASE), cell, seed), "sim", None)
 
 
-def test_a_run_that_completes_twice_is_written_once(cluster, tmp_path):
+def test_a_run_that_completes_twice_is_written_once_and_counted_once(cluster, tmp_path):
     sweep = read_sweep(write_sweep(tmp_path, SWEEP))
     cells = expand_cells(sweep)
     tasks = [task_of(sweep, cell, 0) for cell in cells for _ in range(2)]  # twice: one key
     results = tmp_path / RESULTS_NAME
     tally = _Tally(name="x", total=len(cells), done=0, formed=0, errors=0, started=0.0)
+    drawn = io.StringIO()
     with open_cluster(cluster.scheduler_address) as runner:
-        rows, failures = _run_tasks(tasks, results, runner, tally, progress=None)
+        rows, failures = _run_tasks(
+            tasks, results, runner, tally, Progress(stream=drawn, enabled=True)
+        )
     assert failures == []
     assert sorted((r["cell"], r["seed"]) for r in rows) == [(c.id, 0) for c in cells]
     assert len(results.read_text().splitlines()) == len(cells) == tally.done
+    last = drawn.getvalue().rstrip().rsplit("\r", 1)[-1]  # the progress line, as it ends
+    assert last.startswith(f"x [{'#' * 24}] 2/2 ") and last.endswith(" formed 1/2"), last
 
 
 def cut_short(client: Client, keys: list[str]) -> list[tuple[str, int]]:
