@@ -20,6 +20,7 @@ import concurrent.futures as cf
 import contextlib
 import importlib.metadata
 import logging
+import socket
 import uuid
 from collections.abc import Iterator
 from typing import Any, Final
@@ -61,6 +62,16 @@ def check_address(address: str) -> str:
     return address
 
 
+def _resolve(address: str) -> None:
+    """Raise at once for a host name that does not resolve (Dask would retry it for 30 s)."""
+    host, port = get_address_host_port(address, strict=True)
+    try:
+        socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as exc:
+        message = f"--scheduler {address}: cannot resolve host {host!r} ({exc})"
+        raise ExperimentError(message) from exc
+
+
 class _DropBelowCritical(logging.Filter):
     """Drops Dask's own log records: the sweep says in one line what went wrong."""
 
@@ -96,11 +107,13 @@ def open_cluster(address: str) -> Iterator[ClusterRunner]:
         The runner of the sweep's runs on that cluster.
 
     Raises:
-        ExperimentError: ``address`` is malformed, the scheduler cannot be reached within
-            Dask's connect timeout (``distributed.comm.timeouts.connect``, 30 s by
-            default), or a worker has no zenform or another version of it.
+        ExperimentError: ``address`` is malformed, its host does not resolve, the
+            scheduler cannot be reached within Dask's connect timeout
+            (``distributed.comm.timeouts.connect``, 30 s by default), or a worker has no
+            zenform or another version of it.
     """
     check_address(address)
+    _resolve(address)
     with _quiet_dask_logs():
         try:
             client = Client(address, set_as_default=False)

@@ -294,6 +294,11 @@ def test_bad_scheduler_input_is_one_line_exit_2_and_nothing_written(tmp_path, ca
     for bad, message in [
         (["--scheduler", "127.0.0.1:8786"], "--scheduler: expected tcp://HOST:PORT"),
         (["--scheduler", "tcp://127.0.0.1"], "--scheduler: expected tcp://HOST:PORT"),
+        (["--scheduler", "tls://127.0.0.1:8786"], "--scheduler: expected tcp://HOST:PORT"),
+        (
+            ["--scheduler", "tcp://no-such-host.invalid:8786"],  # RFC 6761: never resolves
+            "--scheduler tcp://no-such-host.invalid:8786: cannot resolve host",
+        ),
         (["--scheduler", address, "--workers", "2"], "--workers: the cluster's workers"),
     ]:
         assert main(["sweep", str(path), "--out", str(out), *bad]) == 2
