@@ -16,6 +16,7 @@ cancels every task of the client: the sweep stops there with the rows it has.
 
 from __future__ import annotations
 
+import asyncio
 import concurrent.futures as cf
 import contextlib
 import importlib.metadata
@@ -25,7 +26,10 @@ import uuid
 from collections.abc import Iterator
 from typing import Any, Final
 
+import dask
+from dask.utils import parse_timedelta
 from distributed import Client, KilledWorker
+from distributed.comm import connect
 from distributed.comm.addressing import get_address_host_port, parse_address
 
 from experiments.errors import ExperimentError
@@ -72,6 +76,16 @@ def _resolve(address: str) -> None:
         raise ExperimentError(message) from exc
 
 
+async def _handshake(address: str, timeout_s: float) -> None:
+    """Open and close one Dask connection to ``address``, all within ``timeout_s``.
+
+    Dask's own timeout does not cover a server that accepts the connection and never
+    answers (an HTTP server, say): a client would wait for it forever.
+    """
+    comm = await asyncio.wait_for(connect(address, timeout=timeout_s), timeout_s)
+    await comm.close()
+
+
 class _DropBelowCritical(logging.Filter):
     """Drops Dask's own log records: the sweep says in one line what went wrong."""
 
@@ -115,11 +129,14 @@ def open_cluster(address: str) -> Iterator[ClusterRunner]:
     check_address(address)
     _resolve(address)
     with _quiet_dask_logs():
+        timeout_s = parse_timedelta(dask.config.get("distributed.comm.timeouts.connect"), "s")
         try:
+            asyncio.run(_handshake(address, timeout_s))
             client = Client(address, set_as_default=False)
-        except OSError as exc:  # Dask's connect timeout is an OSError too
+        except OSError as exc:  # a timeout is an OSError too
+            why = str(exc) or f"no Dask handshake within {timeout_s:g} s"
             raise ExperimentError(
-                f"--scheduler {address}: cannot reach the Dask scheduler ({exc})"
+                f"--scheduler {address}: cannot reach the Dask scheduler ({why})"
             ) from exc
         try:
             _check_workers(client, address)

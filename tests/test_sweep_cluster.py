@@ -291,6 +291,18 @@ def test_bad_scheduler_input_is_one_line_exit_2_and_nothing_written(tmp_path, ca
     ]
     assert not out.exists()
 
+    with socket.socket() as mute:  # it accepts connections (the kernel does) and never answers
+        mute.bind(("127.0.0.1", 0))
+        mute.listen()
+        silent = f"tcp://127.0.0.1:{mute.getsockname()[1]}"
+        with dask.config.set({"distributed.comm.timeouts.connect": "2s"}):
+            assert main(["sweep", str(path), "--out", str(out), "--scheduler", silent]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"zenform: --scheduler {silent}: cannot reach the Dask scheduler "
+        "(no Dask handshake within 2 s)"
+    ]
+    assert not out.exists()
+
     for bad, message in [
         (["--scheduler", "127.0.0.1:8786"], "--scheduler: expected tcp://HOST:PORT"),
         (["--scheduler", "tcp://127.0.0.1"], "--scheduler: expected tcp://HOST:PORT"),
