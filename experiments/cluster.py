@@ -40,6 +40,7 @@ __all__ = ["SCHEMES", "ClusterRunner", "check_address", "open_cluster"]
 SCHEMES: Final = ("tcp",)
 """The transports a ``--scheduler`` address may name (the one tested)."""
 
+HANDSHAKE_GRACE_S: Final = 1.0  # past Dask's connect timeout, so that its message comes first
 PACKAGE: Final = "zenform"  # the distribution every worker must have, in this version
 
 
@@ -82,7 +83,9 @@ async def _handshake(address: str, timeout_s: float) -> None:
     Dask's own timeout does not cover a server that accepts the connection and never
     answers (an HTTP server, say): a client would wait for it forever.
     """
-    comm = await asyncio.wait_for(connect(address, timeout=timeout_s), timeout_s)
+    comm = await asyncio.wait_for(
+        connect(address, timeout=timeout_s), timeout_s + HANDSHAKE_GRACE_S
+    )
     await comm.close()
 
 
@@ -134,7 +137,7 @@ def open_cluster(address: str) -> Iterator[ClusterRunner]:
             asyncio.run(_handshake(address, timeout_s))
             client = Client(address, set_as_default=False)
         except OSError as exc:  # a timeout is an OSError too
-            why = str(exc) or f"no Dask handshake within {timeout_s:g} s"
+            why = str(exc) or f"no Dask handshake within {timeout_s + HANDSHAKE_GRACE_S:g} s"
             raise ExperimentError(
                 f"--scheduler {address}: cannot reach the Dask scheduler ({why})"
             ) from exc

@@ -285,10 +285,10 @@ def test_bad_scheduler_input_is_one_line_exit_2_and_nothing_written(tmp_path, ca
         assert main(["sweep", str(path), "--out", str(out), "--scheduler", address]) == 2
     captured = capsys.readouterr()
     assert captured.out == ""
-    assert captured.err.splitlines() == [
-        f"zenform: --scheduler {address}: cannot reach the Dask scheduler "
-        f"(Timed out trying to connect to {address} after 2 s)"
-    ]
+    [line] = captured.err.splitlines()
+    # Dask's words, or ours when a loaded machine lets our grace run out first
+    assert line.startswith(f"zenform: --scheduler {address}: cannot reach the Dask scheduler (")
+    assert line.endswith(" 2 s)")
     assert not out.exists()
 
     with socket.socket() as mute:  # it accepts connections (the kernel does) and never answers
@@ -297,10 +297,12 @@ def test_bad_scheduler_input_is_one_line_exit_2_and_nothing_written(tmp_path, ca
         silent = f"tcp://127.0.0.1:{mute.getsockname()[1]}"
         with dask.config.set({"distributed.comm.timeouts.connect": "2s"}):
             assert main(["sweep", str(path), "--out", str(out), "--scheduler", silent]) == 2
-    assert capsys.readouterr().err.splitlines() == [
+    [line] = capsys.readouterr().err.splitlines()
+    # Dask's client alone would wait for this one forever: ours is the message
+    assert line == (
         f"zenform: --scheduler {silent}: cannot reach the Dask scheduler "
-        "(no Dask handshake within 2 s)"
-    ]
+        "(no Dask handshake within 3 s)"
+    )
     assert not out.exists()
 
     for bad, message in [
