@@ -128,7 +128,7 @@ def run_of_key(key: str) -> tuple[str, int]:
 def test_a_cluster_sweep_gives_the_rows_of_a_local_sweep_and_resumes(cluster, tmp_path, capsys):
     path = write_sweep(tmp_path, SWEEP)
     local, remote = tmp_path / "local", tmp_path / "remote"
-    run_sweep(read_sweep(path), local, workers=2, quiet=True)
+    run_sweep(read_sweep(path), local, workers=1, quiet=True)
     address = cluster.scheduler_address
     args = ["sweep", str(path), "--out", str(remote), "--scheduler", address, "--quiet"]
 
