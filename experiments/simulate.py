@@ -27,7 +27,7 @@ from world.errors import InitialConditionError
 from world.eventsim import EventSettings, EventSimulator
 from world.fastevents import FastEventSimulator
 from world.fastsim import FastSimulator
-from world.formation import FORMED_TOLERANCE, LatticeFit
+from world.formation import FORMED_TOLERANCE, LatticeFit, fit_lattice, is_formed_strict
 from world.initial import InitialConditions, draw_initial
 from world.runlog import FULL_LOG, LOG_NAME, LogEstimate, LogPolicy, LogWriter, pose_record
 from world.sim import Simulator, SwarmSnapshot
@@ -315,6 +315,22 @@ def _status(t: float, fit: LatticeFit, stages: list[int], formed: bool) -> str:
     )
 
 
+def formed_strict(
+    config: Config, positions: np.ndarray, shared: list[Broadcast], tracker: RunTracker
+) -> bool:
+    """Definition 2.1 read literally at the end: (2) as printed, phi-bar in [0, pi).
+
+    `formed` accepts mirror images of (2) and any phi-bar: the law stacks rows along
+    -l(phi-bar) as (17) and the text say, (2) along +l(phi-bar) (docs/algorithm.md).
+    """
+    agreed = consensus_K(shared)
+    if not tracker.formed or agreed is None:
+        return False
+    p = config.params
+    fit = fit_lattice(positions, p.s1, p.s2, agreed, strict=True)
+    return is_formed_strict(fit, p.s1, p.s2, agreed)
+
+
 def summarise(
     config: Config,
     mode: str,
@@ -341,6 +357,7 @@ def summarise(
         "seed": config.seed,
         "K": consensus_K(shared),
         "formed": tracker.formed,
+        "formed_strict": formed_strict(config, positions, shared, tracker),
         "formation_error": fit.error,
         "formed_tolerance": FORMED_TOLERANCE * min(config.params.s1, config.params.s2),
         "time_to_form": tracker.time_to_form,

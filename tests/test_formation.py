@@ -16,6 +16,7 @@ from world.formation import (
     fit_lattice,
     formation_error,
     is_formed,
+    is_formed_strict,
 )
 
 # Row shapes from DESIGN.md, first row first, partial row (if any) last.
@@ -519,3 +520,33 @@ def test_ten_thousand_robots_formed_and_scattered():
     assert fit.error < 0.05
     scattered = np.random.default_rng(8).uniform(0.0, 160.0, (n, 2))
     assert not is_formed(fit_lattice(scattered, 1.0, 1.5, K), 1.0, 1.5, K)
+
+
+def _lattice_of_2(n: int, K: int, phi_bar: float, mirror: bool = False) -> np.ndarray:
+    """The sites h_ij of (2) (rows along l(phi_bar - pi/2), stacked along +l(phi_bar))."""
+    i, j = np.divmod(np.arange(n), K)
+    along = np.array([math.cos(phi_bar - math.pi / 2), math.sin(phi_bar - math.pi / 2)])
+    across = np.array([math.cos(phi_bar), math.sin(phi_bar)]) * (-1.0 if mirror else 1.0)
+    return np.array([3.0, -2.0]) + 1.3 * i[:, None] * across + 0.9 * j[:, None] * along
+
+
+@pytest.mark.parametrize("phi_bar", [0.1, 1.0, 2.0, 3.0])
+def test_strict_reads_2_literally(phi_bar: float) -> None:
+    s1, s2 = 0.9, 1.3
+    exact = _lattice_of_2(14, 6, phi_bar)
+    strict = fit_lattice(exact, s1, s2, 6, strict=True)
+    assert is_formed_strict(strict, s1, s2, 6)
+    # its mirror image is a lattice of Definition 2.1's shape, not of (2) as printed
+    mirrored = _lattice_of_2(14, 6, phi_bar, mirror=True)
+    assert is_formed(fit_lattice(mirrored, s1, s2, 6), s1, s2, 6)
+    assert not is_formed_strict(fit_lattice(mirrored, s1, s2, 6, strict=True), s1, s2, 6)
+    # turned by a half, phi-bar leaves [0, pi): formed, not formed literally
+    turned = 2 * exact.mean(axis=0) - exact
+    assert is_formed(fit_lattice(turned, s1, s2, 6), s1, s2, 6)
+    assert not is_formed_strict(fit_lattice(turned, s1, s2, 6, strict=True), s1, s2, 6)
+
+
+def test_strict_accepts_full_rows_either_way_round() -> None:
+    full = _lattice_of_2(12, 6, 2.5)
+    for points in (full, 2 * full.mean(axis=0) - full, _lattice_of_2(12, 6, 2.5, mirror=True)):
+        assert is_formed_strict(fit_lattice(points, 0.9, 1.3, 6, strict=True), 0.9, 1.3, 6)

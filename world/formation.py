@@ -64,6 +64,7 @@ __all__ = [
     "fit_lattice",
     "formation_error",
     "is_formed",
+    "is_formed_strict",
 ]
 
 FORMED_TOLERANCE: float = 0.05
@@ -136,7 +137,9 @@ class LatticeFit:
     col_of: NDArray[np.intp] = field(compare=False, repr=False)
 
 
-def fit_lattice(points: ArrayLike, s1: float, s2: float, K: int | None = None) -> LatticeFit:
+def fit_lattice(
+    points: ArrayLike, s1: float, s2: float, K: int | None = None, strict: bool = False
+) -> LatticeFit:
     """Best lattice fit; K=None tries every K in 1..n and returns the smallest error.
 
     Args:
@@ -145,6 +148,11 @@ def fit_lattice(points: ArrayLike, s1: float, s2: float, K: int | None = None) -
         s2: Spacing between rows, ``> 0``.
         K: Row length of the lattice, in ``1..n``; ``None`` tries every row length and
             returns the fit with the smallest error (on an exact tie, the smaller ``K``).
+
+        strict: Only the lattices of (2) as printed: rows stacked along +l(phi-bar), that
+            is counter-clockwise of the rows' direction l(theta), the partial row at the
+            end the rows start from (no mirror images); `is_formed_strict` then also
+            asks that phi-bar = theta + pi/2 lie in [0, pi).
 
     Returns:
         The best lattice fit found.
@@ -158,13 +166,13 @@ def fit_lattice(points: ArrayLike, s1: float, s2: float, K: int | None = None) -
     s1f, s2f = _validate_spacings(s1, s2)
     n = pts.shape[0]
     if K is None:
-        best = _fit_fixed_k(pts, s1f, s2f, 1)
+        best = _fit_fixed_k(pts, s1f, s2f, 1, strict)
         for k in range(2, n + 1):
-            fit = _fit_fixed_k(pts, s1f, s2f, k)
+            fit = _fit_fixed_k(pts, s1f, s2f, k, strict)
             if fit.error < best.error:
                 best = fit
         return best
-    return _fit_fixed_k(pts, s1f, s2f, _validate_k(K, n))
+    return _fit_fixed_k(pts, s1f, s2f, _validate_k(K, n), strict)
 
 
 def formation_error(points: ArrayLike, s1: float, s2: float, K: int) -> float:
@@ -210,6 +218,30 @@ def is_formed(fit: LatticeFit, s1: float, s2: float, consensus_K: int | None) ->
     if consensus_K is None or consensus_K != fit.K:
         return False
     return bool(fit.error <= FORMED_TOLERANCE * min(s1f, s2f))
+
+
+def is_formed_strict(fit: LatticeFit, s1: float, s2: float, consensus_K: int | None) -> bool:
+    """Definition 2.1 read literally: (2) exactly as printed, phi-bar in [0, pi).
+
+    `is_formed` for a fit made with ``strict=True``, and phi-bar = theta + pi/2 in
+    [0, pi) unless every row is full (then theta and theta + pi describe the same sites,
+    and one of them is in range).
+
+    Args:
+        fit: A lattice fit from `fit_lattice(..., strict=True)`.
+        s1: Spacing of the sites along a row, ``> 0``.
+        s2: Spacing between rows, ``> 0``.
+        consensus_K: The row length the robots agree on, or ``None``.
+
+    Returns:
+        Whether the robots stand on a lattice of (2) exactly as printed.
+    """
+    if not is_formed(fit, s1, s2, consensus_K):
+        return False
+    if all(row == fit.K for row in fit.rows):
+        return True
+    phi_bar = (fit.theta + math.pi / 2) % _TWO_PI
+    return phi_bar < math.pi
 
 
 # --------------------------------------------------------------------------- validation
@@ -296,7 +328,9 @@ def _orientation_estimates(centered: NDArray[np.float64]) -> list[float]:
     return estimates
 
 
-def _fit_fixed_k(pts: NDArray[np.float64], s1: float, s2: float, k: int) -> LatticeFit:
+def _fit_fixed_k(
+    pts: NDArray[np.float64], s1: float, s2: float, k: int, strict: bool = False
+) -> LatticeFit:
     n = pts.shape[0]
     rows = _rows_for(n, k)
     row_idx, col_idx = _template(n, k)
@@ -308,6 +342,8 @@ def _fit_fixed_k(pts: NDArray[np.float64], s1: float, s2: float, k: int) -> Latt
 
     # Starting candidates: every distinct layout turned onto every orientation estimate.
     layouts = _layouts(n, k, s1, s2)
+    if strict:
+        layouts = tuple(layout for layout in layouts if layout.counter_clockwise)
     starts: list[tuple[_Layout, complex]] = []
     for theta0 in _orientation_estimates(centered):
         u0 = complex(math.cos(theta0), math.sin(theta0))
@@ -373,6 +409,7 @@ class _Layout:
     sites: NDArray[np.complex128]
     turn: complex
     sorted_projections: NDArray[np.float64]
+    counter_clockwise: bool  # rows stack counter-clockwise of their direction, as in (2)
 
 
 _PROJECTION_PHASES: NDArray[np.complex128] = np.exp(-1j * np.pi / 4.0 * np.arange(4))
@@ -406,7 +443,7 @@ def _layouts(n: int, k: int, s1: float, s2: float) -> tuple[_Layout, ...]:
             seen.add(key)
             proj = np.sort((w * _PROJECTION_PHASES[:, None]).real, axis=1)
             proj.flags.writeable = False
-            out.append(_Layout(sites=w, turn=turn, sorted_projections=proj))
+            out.append(_Layout(w, turn, proj, counter_clockwise=sign > 0))
     return tuple(out)
 
 
