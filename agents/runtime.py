@@ -44,7 +44,7 @@ from transport.bridge import Bridge, open_bridge
 from transport.codec import CommandMsg, PoseMsg, RejectCounter, Rejected, StateMsg
 from transport.errors import TransportError
 from transport.keys import Keys
-from transport.session import client
+from transport.session import INSECURE, Security, client
 
 FAILSAFE_PERIODS = 3  # periods without a pose before the robot stops
 WORLD_GRACE = 2.0  # wall s the robot waits, stopped, after the world vanished
@@ -72,6 +72,7 @@ class AgentOptions:
         log_dir: where to write its own log, or None.
         parent_pid: exit if this process (the launcher) goes away.
         setup_timeout: wall seconds to wait for the world.
+        security: its login and TLS identity (none: an insecure run).
     """
 
     robot: int
@@ -80,6 +81,7 @@ class AgentOptions:
     log_dir: Path | None = None
     parent_pid: int | None = None
     setup_timeout: float = 60.0
+    security: Security = INSECURE
 
 
 @dataclass(frozen=True)
@@ -460,13 +462,22 @@ async def run_agent(options: AgentOptions) -> int:
     log_path = None
     if options.log_dir is not None:
         log_path = options.log_dir / f"{LOG_PREFIX}{options.robot}.msgpack"
+        try:
+            options.log_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise AgentError(
+                f"--log-dir {options.log_dir}: cannot make it ({exc.strerror})"
+            ) from None
     log = AgentLog(log_path)
     log.write({"kind": "start", "agent": options.robot, "pid": os.getpid(), "wall": time.time()})
     keys = Keys(options.run)
     agent: Agent | None = None
     reason = "stopped"
     try:
-        async with open_bridge(client(*options.connect, timeout=options.setup_timeout)) as bridge:
+        endpoints = client(
+            *options.connect, timeout=options.setup_timeout, security=options.security
+        )
+        async with open_bridge(endpoints) as bridge:
             setup = await _fetch_setup(bridge, keys, options.robot, options.setup_timeout)
             agent = Agent(options, setup, bridge, log)
             loop = asyncio.get_running_loop()

@@ -7,6 +7,7 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from experiments.config import load_config
 from experiments.errors import ExperimentError
@@ -39,14 +40,14 @@ def sim(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> 
     return 0
 
 
-def launch(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> int:
+def launch(args: argparse.Namespace) -> int:
     """Run a config as processes over Zenoh (lockstep or async) and write the run directory."""
-    config = load_config(config_path, overrides)
+    config, out, quiet = load_config(args.config, args.overrides), args.out, args.quiet
     from experiments.launch import LaunchError
     from experiments.launch import launch as run_launch
 
     try:
-        summary = run_launch(config, out, quiet=quiet)
+        summary = run_launch(config, out, quiet=quiet, insecure=args.insecure)
     except LaunchError as exc:
         print(f"zenform: the run failed: {exc}", file=sys.stderr)
         print(f"summary: {out / SUMMARY_NAME}", file=sys.stderr)
@@ -61,6 +62,30 @@ def launch(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) 
     return 0
 
 
+def _access(args: argparse.Namespace, endpoints: Sequence[str]) -> Access:
+    """The --credentials / --tls / --insecure of `zenform world` and `zenform agent`."""
+    from experiments.fleet import INSECURE_WARNING, Access, check_insecure
+
+    if args.parent_pid is not None:  # a child of a launcher that already said it all
+        return Access(args.credentials, args.tls)
+    if args.insecure and args.credentials is not None:
+        raise ExperimentError("--insecure and --credentials: choose one")
+    if not args.insecure and args.credentials is None:
+        raise ExperimentError(
+            "--credentials FILE: expected a credentials file (zenform world makes it if "
+            "missing), or --insecure to run without authentication"
+        )
+    access = Access(args.credentials, args.tls)
+    check_insecure(access, endpoints, args.allow_insecure_network)
+    if access.insecure:
+        print(INSECURE_WARNING.format(where=", ".join(endpoints)), file=sys.stderr)
+    return access
+
+
+if TYPE_CHECKING:
+    from experiments.fleet import Access
+
+
 def world(args: argparse.Namespace) -> int:
     """Serve one run as the world (the Zenoh hub) until it ends."""
     config = load_config(args.config, args.overrides)
@@ -68,12 +93,21 @@ def world(args: argparse.Namespace) -> int:
 
     listen = args.listen or ["tcp/127.0.0.1:7447"]
     run = args.run or config.name
+    access = _access(args, listen)
+    if args.credentials is not None and not args.credentials.exists():
+        from transport.security import Credentials, write_credentials
+
+        write_credentials(args.credentials, Credentials.fresh(config.swarm.n))
+        print(f"zenform world: made {args.credentials} (0600): give each robot host a copy",
+              file=sys.stderr)  # fmt: skip
     signals = sorted({e.kind for e in config.faults.events if e.kind != "partition"})
     if signals and not args.quiet:
         # the launcher sends kills and pauses; a world on its own has no robot processes
         print(f"zenform world: [[faults.events]] of kind {', '.join(signals)} need "
               "`zenform launch`; this world applies partitions only", file=sys.stderr)  # fmt: skip
-    summary = run_world(config, args.out, listen, run, quiet=args.quiet)
+    summary = run_world(
+        config, args.out, listen, run, args.quiet, access, parent_pid=args.parent_pid
+    )
     if "error" in summary:
         print(f"zenform world: {summary['error']}", file=sys.stderr)
         return EXIT_RUN_FAILED
@@ -88,14 +122,21 @@ def agent(args: argparse.Namespace) -> int:
 
     if args.timeout <= 0:
         raise ExperimentError(f"--timeout {args.timeout}: expected > 0 seconds")
-    return run_agents(
-        parse_ids(args.ids),
-        args.run,
-        args.connect or ["tcp/127.0.0.1:7447"],
-        args.log_dir,
-        args.parent_pid,
-        args.timeout,
-    )
+    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    ids = parse_ids(args.ids)
+    access = _access(args, connect)
+    return run_agents(ids, args.run, connect, args.log_dir, args.parent_pid, args.timeout, access)
+
+
+def certs(args: argparse.Namespace) -> int:
+    """Make a certificate authority, the world's certificate and one per robot."""
+    from experiments.certs import make_certificates
+
+    made = make_certificates(args.dir, args.n, args.host or ["localhost", "127.0.0.1"])
+    print(f"{len(made)} files in {args.dir}: give each host ca.pem and its own pair "
+          "(world.pem, robot-<id>.pem, observer.pem and their -key.pem); keep ca-key.pem "
+          "off the network")  # fmt: skip
+    return 0
 
 
 def sweep(args: argparse.Namespace) -> int:
@@ -152,6 +193,23 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress line")
 
 
+def _add_access_args(p: argparse.ArgumentParser, credentials_help: str) -> None:
+    p.add_argument(
+        "--credentials", type=Path, metavar="FILE",
+        help=f"the run's credentials (JSON, mode 0600; {credentials_help})",
+    )  # fmt: skip
+    p.add_argument(
+        "--tls", type=Path, metavar="DIR",
+        help="certificates from `zenform certs DIR`, for tls/ endpoints (mutual TLS)",
+    )  # fmt: skip
+    p.add_argument("--insecure", action="store_true", help="no authentication (loopback only)")
+    p.add_argument(
+        "--allow-insecure-network", action="store_true",
+        help="allow --insecure on an endpoint other hosts can reach",
+    )  # fmt: skip
+    p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="zenform", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -161,6 +219,10 @@ def _parser() -> argparse.ArgumentParser:
         "launch", help="run a config as a world process and one process per robot over Zenoh"
     )
     _add_config_args(p_launch)
+    p_launch.add_argument(
+        "--insecure", action="store_true",
+        help="no authentication nor access control (loopback only; said on the terminal)",
+    )  # fmt: skip
     p_world = commands.add_parser("world", help="serve a run as the world (the Zenoh hub)")
     _add_config_args(p_world)
     p_world.add_argument(
@@ -170,6 +232,7 @@ def _parser() -> argparse.ArgumentParser:
         help="Zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)",
     )
     p_world.add_argument("--run", help="the run's name in its keys (default: the config's name)")
+    _add_access_args(p_world, "made with fresh passwords if missing")
     p_agent = commands.add_parser("agent", help="run robots that join a world over Zenoh")
     p_agent.add_argument(
         "--id",
@@ -187,7 +250,7 @@ def _parser() -> argparse.ArgumentParser:
         help="the world's endpoint (repeatable; default tcp/127.0.0.1:7447)",
     )
     p_agent.add_argument("--log-dir", type=Path, help="where each robot writes its own log")
-    p_agent.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
+    _add_access_args(p_agent, "the file of the world's host, or its robots' part")
     p_agent.add_argument(
         "--timeout", type=float, default=60.0, help="seconds to wait for the world (default 60)"
     )
@@ -208,6 +271,16 @@ def _parser() -> argparse.ArgumentParser:
         help="override a config key of every run (TOML value)",
     )
     p_sweep.add_argument("--quiet", action="store_true", help="no progress line")
+    p_certs = commands.add_parser(
+        "certs", help="make a CA and certificates for the world, each robot and the observer"
+    )
+    p_certs.add_argument("dir", type=Path, help="where to write them (made if missing)")
+    p_certs.add_argument("--n", type=int, required=True, help="number of robots")
+    p_certs.add_argument(
+        "--host", action="append",
+        help="a DNS name or IP address of the world's host (repeatable; default localhost, "
+        "127.0.0.1): robots check the world's certificate against it",
+    )  # fmt: skip
     p_report = commands.add_parser(
         "report", help="write a run's figures, an animation and report.md into its directory"
     )
@@ -227,13 +300,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "sim":
             return sim(args.config, args.out, args.overrides, args.quiet)
         if args.command == "launch":
-            return launch(args.config, args.out, args.overrides, args.quiet)
+            return launch(args)
         if args.command == "world":
             return world(args)
         if args.command == "agent":
             return agent(args)
         if args.command == "sweep":
             return sweep(args)
+        if args.command == "certs":
+            return certs(args)
         if args.command == "report":
             from experiments.report import report_command  # matplotlib: loaded only here
 

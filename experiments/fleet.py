@@ -24,9 +24,84 @@ import uvloop
 from agents.runtime import AgentError, AgentOptions, run_agent
 from experiments.errors import ExperimentError
 from transport.errors import TransportError
+from transport.security import read_credentials, robot_user
+from transport.session import Security, Tls, is_loopback
 
 STOP_DEADLINE = 5.0  # wall s from the stop request until every child is gone
 WORLD_GRACE = 3.0  # of which the world gets this long to write its log and summary
+
+
+# --------------------------------------------------------------------------- access
+
+INSECURE_WARNING = (
+    "zenform: --insecure: authentication and access control are OFF: any process that "
+    "reaches {where} can read this run, pose as the world or a robot, and stop it"
+)
+CA_NAME = "ca.pem"  # the certificate authority's certificate in a `zenform certs` directory
+CA_KEY_NAME = "ca-key.pem"
+
+
+def certificate_names(user: str) -> tuple[str, str]:
+    """The certificate and key file names of `user` in a `zenform certs` directory."""
+    return f"{user}.pem", f"{user}-key.pem"
+
+
+@dataclass(frozen=True)
+class Access:
+    """How a process of a run proves who it is.
+
+    Attributes:
+        credentials: the credentials file (transport.security), or None: insecure.
+        tls: a directory from `zenform certs` for ``tls/`` endpoints, or None.
+    """
+
+    credentials: Path | None = None
+    tls: Path | None = None
+
+    @property
+    def insecure(self) -> bool:
+        """Whether authentication and access control are off."""
+        return self.credentials is None
+
+    def argv(self) -> list[str]:
+        """The command-line options that hand this access to a child (paths, no secret)."""
+        argv = (
+            ["--insecure"] if self.credentials is None else ["--credentials", str(self.credentials)]
+        )
+        return argv + (["--tls", str(self.tls)] if self.tls is not None else [])
+
+    def tls_identity(self, user: str) -> Tls | None:
+        """`user`'s TLS files, or None without TLS (a one-line error for a missing file)."""
+        if self.tls is None:
+            return None
+        cert, key = certificate_names(user)
+        identity = Tls(self.tls / CA_NAME, self.tls / cert, self.tls / key)
+        for path in (identity.ca, identity.certificate, identity.key):
+            if not path.is_file():
+                raise ExperimentError(f"--tls {self.tls}: no {path.name} (made by zenform certs)")
+        return identity
+
+    def client(self, user: str) -> Security:
+        """The security of `user`'s client session."""
+        if self.credentials is None:
+            return Security(tls=self.tls_identity(user))
+        try:
+            login = read_credentials(self.credentials).login(user, self.credentials)
+        except TransportError as exc:
+            raise ExperimentError(str(exc)) from None
+        return Security(login=login, tls=self.tls_identity(user))
+
+
+def check_insecure(access: Access, endpoints: Sequence[str], allow_network: bool) -> None:
+    """Refuse to run without authentication on an endpoint other hosts can reach."""
+    if not access.insecure or allow_network:
+        return
+    exposed = [e for e in endpoints if not is_loopback(e)]
+    if exposed:
+        raise ExperimentError(
+            f"--insecure with {exposed[0]}: anyone on the network could read and rule the "
+            "run; use --credentials, or add --allow-insecure-network"
+        )
 
 
 # --------------------------------------------------------------------------- the agents
@@ -39,10 +114,20 @@ def run_agents(
     log_dir: Path | None,
     parent_pid: int | None,
     timeout: float,
+    access: Access | None = None,
 ) -> int:
     """Run robots `ids`: in this process for one id, else one child process per id."""
+    if log_dir is not None:
+        try:
+            log_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ExperimentError(f"--log-dir {log_dir}: cannot make it ({exc.strerror})") from None
+    access = access if access is not None else Access()
+    securities = [access.client(robot_user(i)) for i in ids]  # every id's files, checked now
     if len(ids) == 1:
-        options = AgentOptions(ids[0], run, tuple(connect), log_dir, parent_pid, timeout)
+        options = AgentOptions(
+            ids[0], run, tuple(connect), log_dir, parent_pid, timeout, securities[0]
+        )
         try:
             return uvloop.run(run_agent(options))
         except (AgentError, TransportError) as exc:
@@ -51,7 +136,7 @@ def run_agents(
     code = 0
     try:
         for i in ids:
-            argv = agent_argv(i, run, connect, log_dir, os.getpid(), timeout)
+            argv = agent_argv(i, run, connect, log_dir, os.getpid(), timeout, access)
             children.start(f"robot {i}", argv)
         while children.running():
             children.wait_any(1.0)
@@ -71,13 +156,15 @@ def agent_argv(
     log_dir: Path | None,
     parent_pid: int,
     timeout: float,
+    access: Access,
 ) -> list[str]:
-    """The command line of one agent process."""
+    """The command line of one agent process (paths to its credentials, never a secret)."""
     argv = [sys.executable, "-m", "experiments.cli", "agent", "--run", run, "--id", str(robot)]
     for endpoint in connect:
         argv += ["--connect", endpoint]
     if log_dir is not None:
         argv += ["--log-dir", str(log_dir)]
+    argv += [*access.argv(), "--allow-insecure-network"] if access.insecure else access.argv()
     return [*argv, "--parent-pid", str(parent_pid), "--timeout", str(timeout)]
 
 

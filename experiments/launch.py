@@ -11,6 +11,7 @@ summary.json, and the launcher adds the process ids to it.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import json
 import math
@@ -21,6 +22,7 @@ import secrets
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Sequence
@@ -31,11 +33,14 @@ from typing import Any
 import numpy as np
 import uvloop
 
+from agents.runtime import LOG_PREFIX
 from experiments import rundir
 from experiments.config import Config
 from experiments.errors import ExperimentError
 from experiments.fleet import (
+    INSECURE_WARNING,
     STOP_DEADLINE,
+    Access,
     Child,
     Children,
     agent_argv,
@@ -56,8 +61,18 @@ from experiments.simulate import (
 )
 from transport import codec
 from transport.bridge import open_bridge
+from transport.errors import TransportError
 from transport.keys import Keys, robot_of
-from transport.session import client, free_port, loopback
+from transport.security import (
+    OBSERVER_USER,
+    WORLD_USER,
+    Credentials,
+    access_control,
+    read_credentials,
+    write_credentials,
+    write_private,
+)
+from transport.session import Security, client, free_port, loopback
 from world.broker import Broker, BrokerSettings
 from world.runlog import LOG_NAME, read_log
 
@@ -66,6 +81,8 @@ POLL = 0.25  # wall s between looks at the children and the world's snapshot
 STDERR_NAME = "stderr.log"  # every child's stderr
 PORT_ATTEMPTS = 3  # free ports tried for the world
 LAUNCH_NAME = "launch.json"  # the run's name and endpoint, written at the start
+CREDENTIALS_NAME = "credentials.json"  # the run's passwords (0600), removed at the end
+USERS_NAME = "users"  # the hub's user:password dictionary, in a private temporary directory
 
 
 class LaunchError(ExperimentError):
@@ -76,7 +93,12 @@ class LaunchError(ExperimentError):
 
 
 def broker_settings(
-    config: Config, run: str, listen: Sequence[str], out: Path | None
+    config: Config,
+    run: str,
+    listen: Sequence[str],
+    out: Path | None,
+    security: Security | None = None,
+    parent_pid: int | None = None,
 ) -> BrokerSettings:
     """The broker's settings for `config` (a ConfigError for a start that cannot be had)."""
     law = law_params(config)
@@ -100,15 +122,60 @@ def broker_settings(
         stride=max(1, steps * n * 2 // MAX_TRAJECTORY_FLOATS),
         clocks=clocks_of(config),
         variant=variant_of(config),
+        security=security if security is not None else Security(),
+        count_refusals=security is not None and security.users_file is not None,
+        parent_pid=parent_pid,
     )
 
 
+def hub_security(access: Access, run: str, n: int, users_file: Path) -> Security:
+    """The hub's security: the run's users and their access control (None if insecure)."""
+    tls = access.tls_identity(WORLD_USER)
+    if access.credentials is None:
+        return Security(tls=tls)
+    try:
+        credentials = read_credentials(access.credentials)
+        world = credentials.login(WORLD_USER, access.credentials)
+    except TransportError as exc:
+        raise ExperimentError(str(exc)) from None
+    write_private(users_file, credentials.dictionary())
+    rules = access_control(Keys(run), n, tls=tls is not None)
+    return Security(login=world, users_file=users_file, access_control=json.dumps(rules), tls=tls)
+
+
+def security_summary(access: Access, refused: dict[str, Any] | None) -> dict[str, Any]:
+    """summary.json's ``security``: what protected the run and what the hub refused."""
+    return {
+        "auth": "none" if access.insecure else "usrpwd",
+        "access_control": not access.insecure,
+        "tls": access.tls is not None,
+        "insecure": access.insecure,
+        "refused": refused,
+    }
+
+
 def run_world(
-    config: Config, out: Path, listen: Sequence[str], run: str, quiet: bool = True
+    config: Config,
+    out: Path,
+    listen: Sequence[str],
+    run: str,
+    quiet: bool = True,
+    access: Access | None = None,
+    parent_pid: int | None = None,
 ) -> dict[str, Any]:
     """Serve one run as the world process; writes the log, summary.json and the plot."""
+    access = access if access is not None else Access()
     out = rundir.prepare(out, config)
-    settings = broker_settings(config, run, listen, out)
+    with tempfile.TemporaryDirectory(prefix="zenform-hub-") as private:  # 0700
+        security = hub_security(access, run, config.swarm.n, Path(private) / USERS_NAME)
+        settings = broker_settings(config, run, listen, out, security, parent_pid)
+        return _serve(config, out, settings, access, quiet)
+
+
+def _serve(
+    config: Config, out: Path, settings: BrokerSettings, access: Access, quiet: bool
+) -> dict[str, Any]:
+    run, listen = settings.run, settings.listen
     ic = settings.initial
     progress = None if quiet else Progress()
     log_head = {
@@ -150,9 +217,12 @@ def run_world(
         result.rejected,
     )
     summary["wall_seconds"] = result.wall_seconds
+    summary["security"] = security_summary(access, result.refused)
     if result.error is not None:
         summary["error"] = result.error
     rundir.write_summary(out, summary)
+    if result.reason == "orphaned":  # the launcher is gone: end quickly, log and summary done
+        return summary
     tracker.trajectory.append(result.positions.copy())
     _plot(
         config,
@@ -216,6 +286,7 @@ class _Launch:
     agents: list[Child]
     progress: Progress | None
     nemesis: Nemesis | None = None
+    observer: Security = field(default_factory=Security)  # the monitor's login
     stop: asyncio.Event = field(default_factory=asyncio.Event)
     failure: str | None = None
     clock: tuple[float, float] | None = None  # the world's (wall0, speed) once it started
@@ -257,7 +328,8 @@ async def _monitor(launch: _Launch) -> str:
         loop.add_signal_handler(sig, launch.stop.set)
     try:
         timeout = launch.config.run.start_timeout
-        async with open_bridge(client(launch.endpoint, timeout=timeout)) as bridge:
+        endpoints = client(launch.endpoint, timeout=timeout, security=launch.observer)
+        async with open_bridge(endpoints) as bridge:
             bridge.watch_liveliness(keys.all_agents_alive, on_token)
             bridge.subscribe(keys.control, on_control, codec.MAX_SMALL_BYTES)
             deadline = time.monotonic() + timeout
@@ -283,6 +355,7 @@ async def _monitor(launch: _Launch) -> str:
                         return "finished"
                     launch.failure = (
                         f"the world (pid {launch.world.process.pid}) exited with code {code}"
+                        + _world_error(launch.out)
                     )
                     return "error"
                 if (dead := _dead_child(launch)) is not None:
@@ -308,6 +381,29 @@ async def _monitor(launch: _Launch) -> str:
             loop.remove_signal_handler(sig)
 
 
+def _world_error(out: Path) -> str:
+    """': <the error in the world's summary>', and what the robots said, or ''."""
+    try:
+        error = json.loads((out / rundir.SUMMARY_NAME).read_text(encoding="utf-8")).get("error")
+    except (OSError, ValueError):
+        return ""
+    if not error:
+        return ""
+    said = _robot_stop_reasons(out)
+    return f": {error}" + (f" (the robots' logs say: {said})" if said else "")
+
+
+def _robot_stop_reasons(out: Path) -> str:
+    """Why the robots of a run stopped, from their own logs: ``"stop 'x' x14, ..."``."""
+    reasons: collections.Counter[str] = collections.Counter()
+    for path in sorted(out.glob(f"{LOG_PREFIX}*.msgpack")):
+        stops = [r for r in read_log(path).records if r.get("kind") in ("stop", "orphaned")]
+        if stops:
+            last = stops[-1]
+            reasons[f"{last['kind']} {last.get('reason', '')!r}".strip()] += 1
+    return ", ".join(f"{what} x{count}" for what, count in reasons.most_common())
+
+
 def _dead_child(launch: _Launch) -> str | None:
     """Name a child that died; an agent that exits 0 was told to stop by the world."""
     for child in [launch.world, *launch.agents]:
@@ -320,8 +416,14 @@ def _dead_child(launch: _Launch) -> str | None:
     return None
 
 
-def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
+def launch(
+    config: Config, out: Path, quiet: bool = False, insecure: bool = False
+) -> dict[str, Any]:
     """Run `config` as a world process and one process per robot; returns the summary.
+
+    Every run is authenticated unless `insecure`: fresh passwords for the world, each
+    robot and the observer (the monitor) go to ``DIR/credentials.json`` (0600), which
+    the children read and which is removed at the end.
 
     Raises:
         LaunchError: a process died or did not come up (the summary says so too).
@@ -329,6 +431,10 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
     """
     out = rundir.prepare(out, config)
     run = run_name(config)
+    credentials = out / CREDENTIALS_NAME
+    access = Access() if insecure else Access(credentials)
+    if not insecure:
+        write_credentials(credentials, Credentials.fresh(config.swarm.n))
     progress = None if quiet else Progress()
     with open(out / STDERR_NAME, "ab") as stderr:
         children = Children(stderr)
@@ -338,22 +444,31 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
         agents: list[Child] = []
         nemesis: Nemesis | None = None
         try:
-            world, endpoint = _start_world(children, out, run, config.run.start_timeout)
+            world, endpoint = _start_world(children, out, run, config.run.start_timeout, access)
             # Where the run can be reached while it goes (tools, the fuzz test, a shell).
             where = {"run": run, "endpoint": endpoint, "launcher": os.getpid()}
+            if not insecure:
+                where["credentials"] = str(credentials)  # the path only: the file is 0600
             rundir.write_atomic(out / LAUNCH_NAME, json.dumps(where, indent=2) + "\n")
+            if insecure:
+                print(INSECURE_WARNING.format(where=endpoint), file=sys.stderr)
             if not quiet:
                 print(f"run {run} on {endpoint}; run directory {out}", file=sys.stderr)
 
             def start_agent(i: int) -> Child:
-                argv = agent_argv(i, run, [endpoint], out, os.getpid(), config.run.start_timeout)
+                argv = agent_argv(
+                    i, run, [endpoint], out, os.getpid(), config.run.start_timeout, access
+                )
                 return children.start(f"robot {i}", argv)
 
             agents.extend(start_agent(i) for i in range(config.swarm.n))
             outages = outages_of(config)
             if outages:
                 nemesis = Nemesis(outages, agents, start_agent, out)
-            state = _Launch(config, out, run, endpoint, children, world, agents, progress, nemesis)
+            state = _Launch(
+                config, out, run, endpoint, children, world, agents, progress, nemesis,
+                observer=access.client(OBSERVER_USER),
+            )  # fmt: skip
             reason = uvloop.run(_monitor(state))
             failure = state.failure
         except LaunchError as exc:
@@ -368,7 +483,8 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
             if reason == "finished":
                 wait_until(agents, time.monotonic() + STOP_DEADLINE - 0.5)
             children.stop_all(STOP_DEADLINE, first=world)
-    summary = _final_summary(config, out, world, agents, failure)
+            credentials.unlink(missing_ok=True)  # per run: useless, and secret, afterwards
+    summary = _final_summary(config, out, world, agents, failure, access)
     if nemesis is not None:
         summary["nemesis"] = nemesis.done
         rundir.write_summary(out, summary)
@@ -379,7 +495,9 @@ def launch(config: Config, out: Path, quiet: bool = False) -> dict[str, Any]:
     return summary
 
 
-def _start_world(children: Children, out: Path, run: str, timeout: float) -> tuple[Child, str]:
+def _start_world(
+    children: Children, out: Path, run: str, timeout: float, access: Access
+) -> tuple[Child, str]:
     """Start the world on a free loopback port and wait until it listens.
 
     The port is free when chosen but could be taken before the world binds it: then the
@@ -389,6 +507,7 @@ def _start_world(children: Children, out: Path, run: str, timeout: float) -> tup
         endpoint = loopback(free_port())
         argv = [sys.executable, "-m", "experiments.cli", "world", str(out / rundir.CONFIG_NAME)]
         argv += ["--out", str(out), "--listen", endpoint, "--run", run, "--quiet"]
+        argv += [*access.argv(), "--parent-pid", str(os.getpid())]
         world = children.start("the world", argv, stdout=subprocess.PIPE)
         try:
             _await_ready(world, timeout)
@@ -424,7 +543,12 @@ def _await_ready(world: Child, timeout: float) -> None:
 
 
 def _final_summary(
-    config: Config, out: Path, world: Child | None, agents: list[Child], failure: str | None
+    config: Config,
+    out: Path,
+    world: Child | None,
+    agents: list[Child],
+    failure: str | None,
+    access: Access,
 ) -> dict[str, Any]:
     """The world's summary.json with the process ids (and any failure) added."""
     path = out / rundir.SUMMARY_NAME
@@ -440,6 +564,7 @@ def _final_summary(
         "world": world.process.returncode if world is not None else None,
         "agents": [a.process.returncode for a in agents],
     }
+    summary.setdefault("security", security_summary(access, None))
     if failure is not None:
         summary["error"] = failure
     rundir.write_summary(out, summary)

@@ -1,8 +1,10 @@
 """Publish bad payloads onto every key a run's world and agents subscribe to.
 
 Run as a process of its own (a real Zenoh client of the world):
-    python tests/fuzzer.py ENDPOINT RUN N
-It prints how many payloads it published. Used by tests/test_fuzz.py.
+    python tests/fuzzer.py ENDPOINT RUN N [CREDENTIALS USER]
+with CREDENTIALS a run's credentials file and USER the identity to log in as (e.g. an
+authenticated robot). It prints how many payloads it published. Used by
+tests/test_security.py.
 """
 
 from __future__ import annotations
@@ -11,13 +13,15 @@ import asyncio
 import math
 import random
 import sys
+from pathlib import Path
 
 import msgpack
 
 from transport import codec
 from transport.bridge import open_bridge
 from transport.keys import Keys
-from transport.session import client
+from transport.security import read_credentials
+from transport.session import Security, client
 
 BIG = 10 * 1024 * 1024  # bytes
 
@@ -39,11 +43,11 @@ def payloads(robot: int, rng: random.Random) -> list[bytes]:
     ]
 
 
-async def fuzz(endpoint: str, run: str, n: int) -> int:
+async def fuzz(endpoint: str, run: str, n: int, security: Security) -> int:
     keys = Keys(run)
     rng = random.Random(5)
     sent = 0
-    async with open_bridge(client(endpoint, timeout=10)) as bridge:
+    async with open_bridge(client(endpoint, timeout=10, security=security)) as bridge:
         targets = [keys.control]
         for robot in range(n):
             targets += [keys.broadcast(robot), keys.command(robot), keys.pose(robot),
@@ -69,4 +73,7 @@ async def fuzz(endpoint: str, run: str, n: int) -> int:
 
 if __name__ == "__main__":
     endpoint, run, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-    print(asyncio.run(fuzz(endpoint, run, n)))
+    login = None
+    if len(sys.argv) == 6:
+        login = read_credentials(Path(sys.argv[4])).login(sys.argv[5])
+    print(asyncio.run(fuzz(endpoint, run, n, Security(login=login))))

@@ -27,6 +27,7 @@ import collections
 import contextlib
 import dataclasses
 import math
+import os
 import signal
 import time
 from collections.abc import Callable
@@ -45,7 +46,8 @@ from transport import codec
 from transport.bridge import Bridge, Publisher, open_bridge
 from transport.codec import ControlMsg, PoseMsg, RejectCounter, StateMsg
 from transport.keys import Keys, robot_of
-from transport.session import hub
+from transport.refusals import RefusalTap
+from transport.session import INSECURE, Security, hub
 from world.channel import Channel, Decisions, PerfectChannel
 from world.errors import BrokerError
 from world.initial import InitialConditions
@@ -58,6 +60,8 @@ START_LEAD = 0.5  # wall s between the start announcement and simulated time 0
 TICK_LEAD = 0.25  # x T: a robot's tick (pose + deliveries) goes out this long before its sample
 STATUS_PERIOD = 1.0  # wall s between progress reports
 MAX_BATCH = 2000  # deliveries per message to one robot
+PARENT_CHECK = 0.5  # wall s between checks that the launcher is still there
+ROBOTS_GONE_GRACE = 3.0  # wall s every robot may be gone (a restart) before the run ends
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,10 @@ class BrokerSettings:
         stride: keep every stride-th sample for the trajectory plot.
         clocks: each robot's sampling clock (async); empty = all aligned at period T.
         variant: which robot the agents run (sent to each at setup).
+        security: the hub's authentication, access control and TLS.
+        count_refusals: count what the hub refused from Zenoh's log (`RefusalTap`).
+        parent_pid: end the run (reason ``orphaned``) once this process (the
+            launcher) is gone, or None.
     """
 
     run: str
@@ -101,6 +109,9 @@ class BrokerSettings:
     stride: int = 1
     clocks: tuple[SampleClock, ...] = ()
     variant: Variant = PAPER
+    security: Security = INSECURE
+    count_refusals: bool = False
+    parent_pid: int | None = None
 
     def clock(self, robot: int) -> SampleClock:
         """Robot `robot`'s sampling clock."""
@@ -121,6 +132,7 @@ class BrokerResult:
         rejected: messages rejected by every process, by reason.
         error: what went wrong, if reason is ``error``.
         wall_seconds: wall time of the run proper (after every robot came up), s.
+        refused: what the hub refused (`RefusalTap.counts`), or None if not counted.
     """
 
     steps: int
@@ -132,6 +144,7 @@ class BrokerResult:
     rejected: dict[str, int]
     error: str | None = None
     wall_seconds: float = 0.0
+    refused: dict[str, Any] | None = None
 
 
 @dataclass
@@ -229,8 +242,12 @@ class Broker:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self.stop)
         reason = "error"
+        tap = RefusalTap() if self.s.count_refusals else None
+        if tap is not None:
+            tap.start()
+        watch = asyncio.ensure_future(self._watch_parent())
         try:
-            async with open_bridge(hub(*self.s.listen)) as bridge:
+            async with open_bridge(hub(*self.s.listen, security=self.s.security)) as bridge:
                 self._bridge = bridge
                 self._declare(bridge)
                 if self.log is not None:
@@ -250,11 +267,15 @@ class Broker:
                     self.error = exc
                     reason = "error"
                 finally:
+                    self._stop.set()  # robots leaving now is the end, not a failure
                     control.put(codec.encode_control(ControlMsg("stop", reason=reason)))
         finally:
+            watch.cancel()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
             self._finish_log(reason)
+            if tap is not None:
+                tap.stop()
         return BrokerResult(
             steps=self.k,
             t=self.t,
@@ -265,7 +286,17 @@ class Broker:
             rejected=self.all_rejected(),
             error=str(self.error) if self.error is not None else None,
             wall_seconds=self.wall_seconds,
+            refused=tap.counts() if tap is not None else None,
         )
+
+    async def _watch_parent(self) -> None:
+        """End the run if the launcher that started this world is gone (kill -9)."""
+        parent = self.s.parent_pid
+        if parent is None:
+            return
+        while os.getppid() == parent:
+            await asyncio.sleep(PARENT_CHECK)
+        self.stop("orphaned")
 
     def all_rejected(self) -> dict[str, int]:
         """Messages rejected so far by the world and by every agent, by reason."""
@@ -369,6 +400,14 @@ class Broker:
         else:
             self._advance_to(self._now())
             self.velocities[robot] = 0.0  # a robot whose process died stops where it is
+            if not self.alive and self._everyone.is_set():
+                asyncio.get_running_loop().call_later(ROBOTS_GONE_GRACE, self._all_gone, self.t)
+
+    def _all_gone(self, t: float) -> None:
+        """Every robot left during the run and none came back: nothing is left to run."""
+        if self.alive or self._stop.is_set():
+            return
+        self._fail(BrokerError(f"every robot left the run by t = {t:.1f} s, before it ended"))
 
     def _fail(self, error: BrokerError) -> None:
         if self.error is None:
