@@ -65,7 +65,17 @@ def launch(args: argparse.Namespace) -> int:
 def _access(args: argparse.Namespace, endpoints: Sequence[str]) -> Access:
     """The --credentials / --tls / --insecure of `zenform world` and `zenform agent`."""
     from experiments.fleet import INSECURE_WARNING, Access, check_insecure
+    from transport.errors import TransportError
+    from transport.keys import Keys
+    from transport.session import check_endpoint
 
+    try:  # bad input first, in one line, before any warning
+        if args.run is not None:
+            Keys(args.run)
+        for endpoint in endpoints:
+            check_endpoint(endpoint)
+    except TransportError as exc:
+        raise ExperimentError(str(exc)) from None
     if args.parent_pid is not None:  # a child of a launcher that already said it all
         return Access(args.credentials, args.tls)
     if args.insecure and args.credentials is not None:
@@ -106,7 +116,7 @@ def world(args: argparse.Namespace) -> int:
         print(f"zenform world: [[faults.events]] of kind {', '.join(signals)} need "
               "`zenform launch`; this world applies partitions only", file=sys.stderr)  # fmt: skip
     summary = run_world(
-        config, args.out, listen, run, args.quiet, access, parent_pid=args.parent_pid
+        config, args.out, listen, run, args.quiet, access, args.parent_pid, not args.no_rate_limit
     )
     if "error" in summary:
         print(f"zenform world: {summary['error']}", file=sys.stderr)
@@ -233,6 +243,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     p_world.add_argument("--run", help="the run's name in its keys (default: the config's name)")
     _add_access_args(p_world, "made with fresh passwords if missing")
+    p_world.add_argument("--no-rate-limit", action="store_true", help=argparse.SUPPRESS)
     p_agent = commands.add_parser("agent", help="run robots that join a world over Zenoh")
     p_agent.add_argument(
         "--id",

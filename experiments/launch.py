@@ -99,6 +99,7 @@ def broker_settings(
     out: Path | None,
     security: Security | None = None,
     parent_pid: int | None = None,
+    rate_limit: bool = True,
 ) -> BrokerSettings:
     """The broker's settings for `config` (a ConfigError for a start that cannot be had)."""
     law = law_params(config)
@@ -125,6 +126,7 @@ def broker_settings(
         security=security if security is not None else Security(),
         count_refusals=security is not None and security.users_file is not None,
         parent_pid=parent_pid,
+        rate_limit=rate_limit,
     )
 
 
@@ -162,13 +164,14 @@ def run_world(
     quiet: bool = True,
     access: Access | None = None,
     parent_pid: int | None = None,
+    rate_limit: bool = True,
 ) -> dict[str, Any]:
     """Serve one run as the world process; writes the log, summary.json and the plot."""
     access = access if access is not None else Access()
     out = rundir.prepare(out, config)
     with tempfile.TemporaryDirectory(prefix="zenform-hub-") as private:  # 0700
         security = hub_security(access, run, config.swarm.n, Path(private) / USERS_NAME)
-        settings = broker_settings(config, run, listen, out, security, parent_pid)
+        settings = broker_settings(config, run, listen, out, security, parent_pid, rate_limit)
         return _serve(config, out, settings, access, quiet)
 
 

@@ -50,12 +50,11 @@ async def intrude(endpoint: str, run: str, target: int, security: Security) -> d
             bridge.subscribe(f"{keys.root}/**", on_any, codec.MAX_DELIVERY_BYTES)
             bridge.subscribe(f"{keys.root}/world/{target}/*", on_any, codec.MAX_DELIVERY_BYTES)
             setup = await bridge.query(keys.setup(target), 1.0)
-            publishers = {key: bridge.publisher(key, drop=False) for key in forged}
             sent = 0
             deadline = time.monotonic() + LISTEN
             while time.monotonic() < deadline:
                 for key, payload in forged.items():
-                    publishers[key].put(payload)
+                    bridge.put(key, payload)  # sent to the hub, wanted or not
                     sent += 1
                 await asyncio.sleep(PERIOD)
     except TransportError as exc:

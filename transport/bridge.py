@@ -198,6 +198,14 @@ class Bridge:
             self._session.declare_publisher(key, congestion_control=congestion, express=True)
         )
 
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish one payload on `key` without a publisher (from the loop).
+
+        Unlike a declared publisher, which sends only once Zenoh knows a subscriber that
+        matches, this always sends to the hub (tools, and tests of what the hub refuses).
+        """
+        self._session.put(key, payload)
+
     def declare_token(self, key: str) -> None:
         """Announce this process on `key` until the session closes."""
         # A token lives as long as its Python object: keep it until the session closes.

@@ -43,6 +43,7 @@ REASONS: Final = (
     "unknown_id",  # a key naming no robot of the run
     "stale",  # a well-formed message for a step that is not the current one
     "overflow",  # arrived faster than the receiver's queue could hold
+    "rate",  # a robot sent far more than one message a sample: the world drops the excess
 )
 
 

@@ -37,10 +37,11 @@ _THREAD = re.compile(r"ThreadId\((\d+)\)")
 _DECISION = re.compile(
     r"Username\(([^)]*)\).* is unauthorized to (.+?) \((ingress|egress)\) on (\S+)"
 )
+MESSAGE_KINDS = ("put", "delete", "query", "reply")  # the rest are declarations
 _SESSION_REASONS = (
     ("Invalid password", "invalid_password"),
     ("Expected extension", "no_credentials"),
-    ("Unknown user", "unknown_user"),
+    ("Invalid user.", "unknown_user"),
 )
 
 
@@ -49,8 +50,9 @@ class RefusalTap:
 
     def __init__(self) -> None:
         self.sessions: collections.Counter[str] = collections.Counter()
-        self.denied_by_user: collections.Counter[str] = collections.Counter()
+        self.denied_by_user: collections.Counter[str] = collections.Counter()  # messages
         self.denied_by_kind: collections.Counter[str] = collections.Counter()
+        self.declarations: collections.Counter[str] = collections.Counter()
         self._lock = threading.Lock()
         self._last: dict[str, str] = {}  # per Zenoh thread: its last unauthorized decision
         self._thread: threading.Thread | None = None
@@ -80,13 +82,21 @@ class RefusalTap:
         self._thread = None
 
     def counts(self) -> dict[str, Any]:
-        """The refusals so far: ``{"sessions": {...}, "denied": {...}, ...}``."""
+        """The refusals so far.
+
+        ``sessions``: refused handshakes by reason; ``denied``: messages (put, delete,
+        query, reply) dropped, in all, by user and by kind; ``declarations_denied``:
+        declarations (subscribers, queryables, tokens) not accepted or not passed on,
+        by kind. A client's declarations are passed to every other client, so a robot
+        is refused, harmlessly, the sight of another's subscriptions: counted there.
+        """
         with self._lock:
             return {
                 "sessions": dict(sorted(self.sessions.items())),
                 "denied": sum(self.denied_by_kind.values()),
                 "denied_by_user": dict(sorted(self.denied_by_user.items())),
                 "denied_by_kind": dict(sorted(self.denied_by_kind.items())),
+                "declarations_denied": dict(sorted(self.declarations.items())),
             }
 
     def _pump(self, fd: int) -> None:
@@ -118,8 +128,12 @@ class RefusalTap:
                 if decision is not None:
                     m = _DECISION.search(decision)
                     if m is not None:
-                        self.denied_by_user[m[1]] += 1
-                        self.denied_by_kind[f"{m[2].lower()} ({m[3]})"] += 1
+                        kind = f"{m[2].lower()} ({m[3]})"
+                        if kind.split()[0] in MESSAGE_KINDS:
+                            self.denied_by_user[m[1]] += 1
+                            self.denied_by_kind[kind] += 1
+                        else:
+                            self.declarations[kind] += 1
                 return
             if " is unauthorized to " in line:
                 self._last[tid] = line

@@ -94,14 +94,19 @@ class Endpoints:
 
     def __post_init__(self) -> None:
         for endpoint in (*self.listen, *self.connect):
-            if not _ENDPOINT.fullmatch(endpoint):
-                raise TransportError(f"endpoint {endpoint!r}: expected e.g. 'tcp/127.0.0.1:7447'")
+            check_endpoint(endpoint)
             if endpoint.startswith("tls/") and self.security.tls is None:
                 raise TransportError(f"endpoint {endpoint}: a tls/ endpoint needs certificates")
         if self.mode == "client" and not self.connect:
             raise TransportError("a client needs at least one endpoint to connect to")
         if self.mode == "router" and not self.listen:
             raise TransportError("the hub needs at least one endpoint to listen on")
+
+
+def check_endpoint(endpoint: str) -> None:
+    """Raise a TransportError unless `endpoint` reads like a Zenoh endpoint."""
+    if not _ENDPOINT.fullmatch(endpoint):
+        raise TransportError(f"endpoint {endpoint!r}: expected e.g. 'tcp/127.0.0.1:7447'")
 
 
 def hub(*listen: str, security: Security = INSECURE) -> Endpoints:

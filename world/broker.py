@@ -61,6 +61,8 @@ TICK_LEAD = 0.25  # x T: a robot's tick (pose + deliveries) goes out this long b
 STATUS_PERIOD = 1.0  # wall s between progress reports
 MAX_BATCH = 2000  # deliveries per message to one robot
 PARENT_CHECK = 0.5  # wall s between checks that the launcher is still there
+RATE_SLACK = 3.0  # x a robot's sample rate: the messages a second it may send
+RATE_BURST = 10.0  # messages a robot may send at once before the rate applies
 ROBOTS_GONE_GRACE = 3.0  # wall s every robot may be gone (a restart) before the run ends
 
 
@@ -90,6 +92,8 @@ class BrokerSettings:
         count_refusals: count what the hub refused from Zenoh's log (`RefusalTap`).
         parent_pid: end the run (reason ``orphaned``) once this process (the
             launcher) is gone, or None.
+        rate_limit: drop a robot's messages beyond `RATE_SLACK` x its sample rate
+            (async); off only to measure the relay's own throughput (bench/relay.py).
     """
 
     run: str
@@ -112,6 +116,7 @@ class BrokerSettings:
     security: Security = INSECURE
     count_refusals: bool = False
     parent_pid: int | None = None
+    rate_limit: bool = True
 
     def clock(self, robot: int) -> SampleClock:
         """Robot `robot`'s sampling clock."""
@@ -228,6 +233,8 @@ class Broker:
         self._last_step_t: dict[int, float] = {}
         self._latest: dict[int, codec.Shared] = {}
         self._logged_rejections: dict[str, int] = {}
+        self._tokens: dict[int, float] = {}  # each robot's message allowance (`_within_rate`)
+        self._filled: dict[int, float] = {}
 
     # ------------------------------------------------------------------ public
 
@@ -541,7 +548,7 @@ class Broker:
 
     def _decode_state(self, key: str, data: bytes) -> StateMsg | None:
         robot = self._robot(key)
-        if robot is None:
+        if robot is None or not self._within_rate(robot):
             return None
         msg = codec.decode_counted(codec.decode_state, self.rejected, data, robot, self.n)
         if msg is not None and msg.rejected is not None:
@@ -567,7 +574,7 @@ class Broker:
 
     def _on_command(self, key: str, data: bytes) -> None:
         robot = self._robot(key)
-        if robot is None:
+        if robot is None or not self._within_rate(robot):
             return
         msg = codec.decode_counted(codec.decode_command, self.rejected, data, robot, self.n)
         if msg is None:
@@ -581,6 +588,28 @@ class Broker:
             return
         self._advance_to(self._now())
         self.velocities[msg.id] = msg.vx, msg.vy
+
+    def _within_rate(self, robot: int) -> bool:
+        """Whether a message of `robot` is within its allowance (a token bucket, async).
+
+        A robot sends one broadcast a sample; one that sends far more (a flood, or
+        garbage) has the excess dropped before it is decoded, counted as ``rate``, so
+        that the world's time goes to the others.
+        """
+        if self.s.mode != "async" or not self.s.rate_limit:
+            return True  # lockstep: the phases already refuse what was not asked for
+        now = time.monotonic()
+        period = self.s.clock(robot).T * (1.0 + self.s.clock(robot).rate) / self.s.speed
+        tokens = self._tokens.get(robot, RATE_BURST) + (now - self._filled.get(robot, now)) * (
+            RATE_SLACK / period
+        )
+        self._filled[robot] = now
+        if tokens < 1.0:
+            self._tokens[robot] = tokens
+            self.rejected.add("rate")
+            return False
+        self._tokens[robot] = min(RATE_BURST, tokens) - 1.0
+        return True
 
     # ------------------------------------------------------------------ async
 

@@ -12,13 +12,21 @@ What it measures, in one run, on loopback, each party a process of its own:
   decodes each, checks the range, logs its delivery decision and forwards it in the
   receiver's delivery batch. Deliveries/s at the receiver.
 
+With `--security usrpwd` the broker run is authenticated as every launch is (the
+world's usrpwd dictionary and per-robot access control, the two robots logging in
+with their own credentials); with `--security tls` also over mutual TLS (certificates
+from `zenform certs`); `--compare` measures none, usrpwd and tls side by side, in
+turn, and prints each one's median and range. The world's per-robot rate limit is off
+here (`--no-rate-limit`): it would cap the relay at 3 messages a robot's period.
+
 Rates are counted between the receiver's first and last message. The senders use BLOCK
 congestion control; the broker forwards with DROP, as it does in every async run, so
 under overload some deliveries are dropped: the script prints how many, and the rate
 counts only what arrived. The
 ratio broker/raw is printed against the target >= 0.5.
 
-Run: `.venv/bin/python experiments/bench/relay.py [--messages N] [--repeats R]`.
+Run: `.venv/bin/python experiments/bench/relay.py [--messages N] [--repeats R]
+[--security none|usrpwd|tls | --compare]`.
 A benchmark, not a test: it prints its figures and exits 0 either way.
 """
 
@@ -35,11 +43,14 @@ import tempfile
 import time
 from pathlib import Path
 
+from experiments.certs import make_certificates
+from experiments.fleet import Access
 from transport import codec
 from transport.bridge import open_bridge
 from transport.codec import StateMsg
 from transport.keys import Keys
-from transport.session import client, free_port, hub, loopback
+from transport.security import Credentials, robot_user, write_credentials
+from transport.session import Security, client, free_port, hub, loopback
 
 ROOT = Path(__file__).resolve().parents[2]
 RAW_KEY = "bench/raw"
@@ -57,7 +68,20 @@ def broadcast(seq: int) -> bytes:
 # --------------------------------------------------------------------------- roles
 
 
-async def role_receive(endpoint: str, mode: str, expected: int) -> None:
+def access_of(workdir: str | None, security: str) -> Access:
+    """The bench's credentials and certificates in `workdir` (made by `measure`)."""
+    if security == "none" or workdir is None:
+        return Access()
+    tls = Path(workdir) / "certs" if security == "tls" else None
+    return Access(Path(workdir) / "credentials.json", tls)
+
+
+def scheme(endpoint: str, security: str) -> str:
+    """The endpoint with tls/ for the tls mode."""
+    return endpoint.replace("tcp/", "tls/", 1) if security == "tls" else endpoint
+
+
+async def role_receive(endpoint: str, mode: str, expected: int, security: Security) -> None:
     """Count what arrives (raw messages, or the deliveries in the broker's batches)."""
     keys = Keys(RUN)
     times: list[float] = []
@@ -86,7 +110,7 @@ async def role_receive(endpoint: str, mode: str, expected: int) -> None:
         if count >= expected:
             done.set()
 
-    endpoints = hub(endpoint) if mode == "raw" else client(endpoint)
+    endpoints = hub(endpoint) if mode == "raw" else client(endpoint, security=security)
     async with open_bridge(endpoints) as bridge:
         if mode == "raw":
             bridge.subscribe(RAW_KEY, on_raw, codec.MAX_STATE_BYTES)
@@ -107,11 +131,11 @@ async def role_receive(endpoint: str, mode: str, expected: int) -> None:
     print(json.dumps({"count": count, "seconds": elapsed}), flush=True)
 
 
-async def role_send(endpoint: str, mode: str, messages: int) -> None:
+async def role_send(endpoint: str, mode: str, messages: int, security: Security) -> None:
     """Publish `messages` broadcasts of robot 0 as fast as Zenoh takes them."""
     keys = Keys(RUN)
     payloads = [broadcast(seq) for seq in range(messages)]
-    async with open_bridge(client(endpoint)) as bridge:
+    async with open_bridge(client(endpoint, security=security)) as bridge:
         if mode == "raw":
             pub = bridge.publisher(RAW_KEY, drop=False)
         else:
@@ -147,11 +171,18 @@ def _await_line(p: subprocess.Popen[str], want: str) -> None:
         raise RuntimeError(f"expected {want!r} from a bench process, got {line!r}")
 
 
-def measure(mode: str, messages: int, workdir: Path) -> float:
+def measure(mode: str, messages: int, workdir: Path, security: str = "none") -> float:
     """Messages (raw) or deliveries (broker) per second at the receiver."""
     endpoint = loopback(free_port())
     server = None
+    protect: list[str] = []
     if mode == "broker":
+        endpoint = scheme(endpoint, security)
+        if security != "none" and not (workdir / "credentials.json").exists():
+            write_credentials(workdir / "credentials.json", Credentials.fresh(2))
+            make_certificates(workdir / "certs", 2, ["127.0.0.1"])
+        access = access_of(str(workdir), security)
+        protect = ["--workdir", str(workdir), "--security", security]
         config = workdir / "relay.toml"
         config.write_text(
             'name = "relay"\nseed = 1\n[swarm]\nn = 2\nK0 = [2, 2]\n'
@@ -161,15 +192,16 @@ def measure(mode: str, messages: int, workdir: Path) -> float:
         )
         server = subprocess.Popen(
             [sys.executable, "-m", "experiments.cli", "world", str(config), "--listen",
-             endpoint, "--run", RUN, "--out", str(workdir / "run"), "--quiet"],
+             endpoint, "--run", RUN, "--out", str(workdir / "run"), "--quiet",
+             "--no-rate-limit", *access.argv()],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True, cwd=ROOT,
         )  # fmt: skip
         _await_line(server, "zenform-world ready")
     receiver = _spawn("--role", "receive", "--endpoint", endpoint, "--mode", mode,
-                      "--messages", str(messages))  # fmt: skip
+                      "--messages", str(messages), *protect)  # fmt: skip
     _await_line(receiver, "ready")
     sender = _spawn("--role", "send", "--endpoint", endpoint, "--mode", mode,
-                    "--messages", str(messages))  # fmt: skip
+                    "--messages", str(messages), *protect)  # fmt: skip
     try:
         out, _ = receiver.communicate(timeout=TIMEOUT + 10)
         sender.communicate(timeout=TIMEOUT)
@@ -187,13 +219,13 @@ def measure(mode: str, messages: int, workdir: Path) -> float:
     return result["count"] / result["seconds"]
 
 
-def main(messages: int, repeats: int) -> None:
+def main(messages: int, repeats: int, security: str = "none") -> None:
     """Measure both paths `repeats` times, alternating, and print the medians and ratio."""
     raw, broker = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats):
             raw.append(measure("raw", messages, Path(tmp)))
-            broker.append(measure("broker", messages, Path(tmp)))
+            broker.append(measure("broker", messages, Path(tmp), security))
             print(
                 f"repeat {r + 1}: raw {raw[-1]:9.0f} msg/s   broker {broker[-1]:9.0f} deliveries/s"
             )
@@ -205,6 +237,22 @@ def main(messages: int, repeats: int) -> None:
     print(f"ratio broker / raw       : {ratio:.2f}  (target >= 0.5: {verdict})")
 
 
+def compare(messages: int, repeats: int) -> None:
+    """The broker path with no security, usrpwd + access control, and TLS, in turn."""
+    rates: dict[str, list[float]] = {"none": [], "usrpwd": [], "tls": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(repeats):
+            for security, got in rates.items():
+                got.append(measure("broker", messages, Path(tmp), security))
+            line = "   ".join(f"{k} {v[-1]:8.0f}" for k, v in rates.items())
+            print(f"repeat {r + 1} (deliveries/s): {line}", flush=True)
+    base = statistics.median(rates["none"])
+    for security, got in rates.items():
+        m = statistics.median(got)
+        print(f"broker, {security:6s}: median {m:8.0f} deliveries/s, range {min(got):.0f}-"
+              f"{max(got):.0f} ({repeats} runs), {m / base:.2f} x none")  # fmt: skip
+
+
 def _cli() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--role", choices=("receive", "send"))
@@ -212,13 +260,21 @@ def _cli() -> None:
     parser.add_argument("--mode", choices=("raw", "broker"))
     parser.add_argument("--messages", type=int, default=50_000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--security", choices=("none", "usrpwd", "tls"), default="none")
+    parser.add_argument("--compare", action="store_true", help="none, usrpwd, tls in turn")
+    parser.add_argument("--workdir", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    access = access_of(args.workdir, args.security)
     if args.role == "receive":
-        asyncio.run(role_receive(args.endpoint, args.mode, args.messages))
+        security = access.client(robot_user(1)) if args.mode == "broker" else Security()
+        asyncio.run(role_receive(args.endpoint, args.mode, args.messages, security))
     elif args.role == "send":
-        asyncio.run(role_send(args.endpoint, args.mode, args.messages))
+        security = access.client(robot_user(0)) if args.mode == "broker" else Security()
+        asyncio.run(role_send(args.endpoint, args.mode, args.messages, security))
+    elif args.compare:
+        compare(args.messages, args.repeats)
     else:
-        main(args.messages, args.repeats)
+        main(args.messages, args.repeats, args.security)
 
 
 if __name__ == "__main__":

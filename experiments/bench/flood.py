@@ -1,0 +1,169 @@
+"""A flooding robot: do the other robots keep their timing (issue 12, point 6)?
+
+Launches `experiments/configs/faults/base-n14.toml` (async, fault-free, authenticated as
+every launch is) for `--duration` simulated seconds, three ways, `--repeats` times each
+in turn:
+
+* none: no flood;
+* flood: a process logged in with robot 0's credentials publishes valid broadcasts of
+  robot 0 at 10 x its rate (100 a second), besides the real robot 0;
+* garbage: the same process publishes 64 random bytes on robot 0's broadcast key as
+  fast as Zenoh takes them.
+
+Per run, over simulated t >= `MEASURE_FROM` (the flood is on by then): robots 1..13's
+control-loop lateness (p50 and p99, as a fraction of T, from the world's timing
+records), their late arrivals (the share of deliveries that came after the sample that
+needed them, from their own logs), and the world's `rate` rejections. It prints each
+scenario's median and range over the runs, and the load average (the machine is shared).
+
+Run: `.venv/bin/python experiments/bench/flood.py [--repeats R] [--duration S]`.
+A benchmark, not a test: it prints its figures and exits 0 either way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import random
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from transport import codec
+from transport.bridge import open_bridge
+from transport.codec import StateMsg
+from transport.keys import Keys
+from transport.security import read_credentials, robot_user
+from transport.session import Security, client
+from world.runlog import read_log
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG = ROOT / "experiments" / "configs" / "faults" / "base-n14.toml"
+SHARED = (6, 0.3, 1.2, 1, 0, 1, False, False, False, 0, (1.5, 0.0, 2), None)
+T = 0.1  # s, the config's period
+FLOOD_FACTOR = 10  # x a robot's rate
+MEASURE_FROM = 5.0  # simulated s
+SCENARIOS = ("none", "flood", "garbage")
+START_TIMEOUT = 90.0  # wall s for the robots to step
+
+
+async def role_flood(endpoint: str, run: str, credentials: Path, kind: str) -> None:
+    """Publish robot 0's broadcasts at 10 x its rate, or garbage at full speed, forever."""
+    keys = Keys(run)
+    login = read_credentials(credentials).login(robot_user(0))
+    rng = random.Random(1)
+    async with open_bridge(client(endpoint, security=Security(login=login))) as bridge:
+        pub = bridge.publisher(keys.broadcast(0), drop=True)
+        print("flooding", flush=True)
+        seq = 10**6
+        while True:
+            if kind == "flood":
+                seq += 1
+                pub.put(codec.encode_state(StateMsg(0, seq, seq * 1e-3, 0.0, 0.0, 0.0, 0.0,
+                                                    SHARED)))  # fmt: skip
+                await asyncio.sleep(T / FLOOD_FACTOR)
+            else:
+                for _ in range(256):
+                    pub.put(rng.randbytes(64))
+                await asyncio.sleep(0)
+
+
+def one_run(kind: str, duration: float, out: Path) -> dict[str, float]:
+    """One launch under `kind`; its figures."""
+    args = [sys.executable, "-m", "experiments.cli", "launch", str(CONFIG), "--out", str(out),
+            "--quiet", "--set", f"run.duration={duration}", "--set",
+            "run.stop_when_formed=false"]  # fmt: skip
+    launcher = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL)
+    flooder = None
+    try:
+        deadline = time.monotonic() + START_TIMEOUT
+        while not _stepping(out):
+            if time.monotonic() > deadline or launcher.poll() is not None:
+                raise RuntimeError(f"the launch in {out} did not step")
+            time.sleep(0.2)
+        if kind != "none":
+            where = json.loads((out / "launch.json").read_text())
+            flooder = subprocess.Popen(
+                [sys.executable, __file__, "--role", kind, "--endpoint", where["endpoint"],
+                 "--run", where["run"], "--credentials", where["credentials"]],
+                cwd=ROOT, stdout=subprocess.PIPE, text=True,
+            )  # fmt: skip
+        launcher.wait(duration * 3 + 60)
+    finally:
+        for p in (flooder, launcher):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait(10)
+    return _figures(out)
+
+
+def _stepping(out: Path) -> bool:
+    log = out / "log.msgpack"
+    return log.exists() and any(True for _ in read_log(log).of_kind("timing"))
+
+
+def _figures(out: Path) -> dict[str, float]:
+    log = read_log(out / "log.msgpack")
+    late = np.array([r["lateness"] for r in log.of_kind("timing")
+                     if r["agent"] != 0 and r["t"] >= MEASURE_FROM]) / T  # fmt: skip
+    arrivals = too_late = 0
+    for robot in range(1, 14):
+        for record in read_log(out / f"agent-{robot}.msgpack").records:
+            if record.get("kind") == "end":
+                arrivals += record.get("arrivals", 0)
+                too_late += record.get("late_arrivals", 0)
+    summary = json.loads((out / "summary.json").read_text())
+    return {
+        "p50": float(np.percentile(late, 50)),
+        "p99": float(np.percentile(late, 99)),
+        "late_share": too_late / max(1, arrivals),
+        "rate_dropped": float(summary["messages"]["rejected"].get("rate", 0)),
+        "malformed": float(summary["messages"]["rejected"].get("malformed", 0)),
+    }
+
+
+def main(repeats: int, duration: float) -> None:
+    """Every scenario `repeats` times, in turn; medians and ranges."""
+    results: dict[str, list[dict[str, float]]] = {k: [] for k in SCENARIOS}
+    print(f"{os.cpu_count()} cores; load average at start {os.getloadavg()}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(repeats):
+            for kind in SCENARIOS:
+                got = one_run(kind, duration, Path(tmp) / f"{kind}-{r}")
+                results[kind].append(got)
+                print(f"repeat {r + 1} {kind:8s}: " + ", ".join(
+                    f"{k} {v:.4g}" for k, v in got.items()), flush=True)  # fmt: skip
+    print(f"load average at the end {os.getloadavg()}")
+    for kind, runs in results.items():
+        cells = []
+        for name in ("p50", "p99", "late_share", "rate_dropped"):
+            values = [run[name] for run in runs]
+            cells.append(f"{name} {statistics.median(values):.4g} "
+                         f"[{min(values):.4g}, {max(values):.4g}]")  # fmt: skip
+        print(f"{kind:8s} (robots 1-13, lateness in T): " + "; ".join(cells))
+
+
+def _cli() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--role", choices=("flood", "garbage"))
+    parser.add_argument("--endpoint")
+    parser.add_argument("--run")
+    parser.add_argument("--credentials", type=Path)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--duration", type=float, default=25.0)
+    args = parser.parse_args()
+    if args.role is not None:
+        asyncio.run(role_flood(args.endpoint, args.run, args.credentials, args.role))
+    else:
+        main(args.repeats, args.duration)
+
+
+if __name__ == "__main__":
+    _cli()
