@@ -24,6 +24,7 @@ from transport.security import read_credentials
 from transport.session import Security, client
 
 BIG = 10 * 1024 * 1024  # bytes
+ROBOT_PACE = 0.035  # s between puts on robot keys: the hub lets 3 a period T/speed through
 
 
 def payloads(robot: int, rng: random.Random) -> list[bytes]:
@@ -54,20 +55,23 @@ async def fuzz(endpoint: str, run: str, n: int, security: Security) -> int:
                         keys.deliveries(robot)]  # fmt: skip
         targets += [keys.broadcast(99), keys.command(99)]  # a robot the run does not have
         publishers = {key: bridge.publisher(key, drop=False) for key in targets}
+        # 10 MB payloads on some keys first: the hub's rate limit lets a robot's first through.
+        for key in (keys.broadcast(0), keys.control, keys.command(1), keys.pose(2),
+                    keys.deliveries(3)):  # fmt: skip
+            publishers[key].put(b"\x00" * BIG)
+            sent += 1
+            await asyncio.sleep(ROBOT_PACE)  # let the session breathe between big payloads
         for key, pub in publishers.items():
             robot = int(key.split("/")[3]) if "/agent/" in key or "/world/" in key else 0
             for payload in payloads(robot, rng):
                 pub.put(payload)
                 sent += 1
-        # A delivery batch whose inner payloads are bad, and 10 MB payloads on some keys.
+                if "/agent/" in key:  # within a robot's rate: the hub drops a faster sender's
+                    await asyncio.sleep(ROBOT_PACE)
+        # A delivery batch whose inner payloads are bad.
         bad_inner = codec.encode_delivery(2, 0, 0.0, [(3, b"\xc1"), (4, b"")])
         publishers[keys.deliveries(2)].put(bad_inner)
         sent += 1
-        for key in (keys.control, keys.broadcast(0), keys.command(1), keys.pose(2),
-                    keys.deliveries(3)):  # fmt: skip
-            publishers[key].put(b"\x00" * BIG)
-            sent += 1
-            await asyncio.sleep(0)  # let the session breathe between big payloads
     return sent
 
 

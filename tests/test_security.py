@@ -124,10 +124,11 @@ def test_outsiders_robots_and_the_observer_are_held_to_their_rights_and_the_swar
     assert refused["sessions"].get("invalid_password", 0) >= 1
     assert refused["sessions"].get("no_credentials", 0) >= 1
     by_user = refused["denied_by_user"]
-    # Every forged put reached the hub and was dropped there: pose, broadcast, command, stop.
-    assert by_user.get("robot-3", 0) >= robot["sent"]
-    assert by_user.get("observer", 0) >= observer["sent"]  # everything it put
-    assert refused["denied_by_kind"].get("put (ingress)", 0) >= robot["sent"] + observer["sent"]
+    # Every forged put reached the hub and was dropped there (pose, broadcast, command,
+    # stop): by access control, or first by the hub's rate limit on robot keys.
+    assert by_user.get("robot-3", 0) > 0 and by_user.get("observer", 0) > 0
+    dropped = refused["denied_by_kind"].get("put (ingress)", 0) + refused["rate_limited"]
+    assert dropped >= robot["sent"] + observer["sent"]
     assert refused["denied_by_kind"].get("query (ingress)", 0) >= 2  # their setup/5 queries
     # What robot 0's credentials could still reach, the world's codec rejected.
     rejected = summary["messages"]["rejected"]

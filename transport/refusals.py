@@ -53,6 +53,7 @@ class RefusalTap:
         self.denied_by_user: collections.Counter[str] = collections.Counter()  # messages
         self.denied_by_kind: collections.Counter[str] = collections.Counter()
         self.declarations: collections.Counter[str] = collections.Counter()
+        self.rate_limited = 0  # puts the hub's downsampling dropped
         self._lock = threading.Lock()
         self._last: dict[str, str] = {}  # per Zenoh thread: its last unauthorized decision
         self._thread: threading.Thread | None = None
@@ -97,6 +98,7 @@ class RefusalTap:
                 "denied_by_user": dict(sorted(self.denied_by_user.items())),
                 "denied_by_kind": dict(sorted(self.denied_by_kind.items())),
                 "declarations_denied": dict(sorted(self.declarations.items())),
+                "rate_limited": self.rate_limited,
             }
 
     def _pump(self, fd: int) -> None:
@@ -125,7 +127,9 @@ class RefusalTap:
                 return
             if INTERCEPTED in line:
                 decision = self._last.pop(tid, None)
-                if decision is not None:
+                if decision is None:  # no access-control refusal: the downsampler's drop
+                    self.rate_limited += 1
+                else:
                     m = _DECISION.search(decision)
                     if m is not None:
                         kind = f"{m[2].lower()} ({m[3]})"

@@ -191,3 +191,20 @@ def access_control(keys: Keys, n: int, tls: bool = False) -> dict[str, Any]:
         "subjects": subjects,
         "policies": policies,
     }
+
+
+def rate_limits(keys: Keys, max_hz: float) -> list[dict[str, Any]]:
+    """The hub's ``downsampling``: at most `max_hz` puts a second from each client.
+
+    Zenoh keeps one downsampler per client session (transport) and rule, and drops, in
+    the hub before any of the world's code runs, a put on a robot's keys that comes less
+    than 1 / `max_hz` seconds after the last one it let through.
+    """
+    return [
+        {
+            "id": "robot-rate",
+            "flows": ["ingress"],
+            "messages": ["put"],
+            "rules": [{"key_expr": f"{keys.root}/agent/*/*", "freq": max_hz}],
+        }
+    ]

@@ -63,12 +63,15 @@ class Security:
         users_file: the hub's ``user:password`` dictionary; set on the hub only.
         access_control: the hub's Zenoh ``access_control`` section as JSON text.
         tls: this session's TLS identity, for ``tls/`` endpoints (mutual on the hub).
+        downsampling: the hub's Zenoh ``downsampling`` section as JSON text: the most
+            messages a second each client may put on its keys (`transport.security`).
     """
 
     login: Login | None = None
     users_file: Path | None = None
     access_control: str | None = None
     tls: Tls | None = None
+    downsampling: str | None = None
 
 
 INSECURE = Security()
@@ -168,6 +171,8 @@ def _secure(config: zenoh.Config, endpoints: Endpoints) -> None:
         config.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
     if security.access_control is not None:
         config.insert_json5("access_control", security.access_control)
+    if security.downsampling is not None:
+        config.insert_json5("downsampling", security.downsampling)
     if security.tls is not None:
         tls = security.tls
         side = "listen" if endpoints.mode == "router" else "connect"

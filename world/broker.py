@@ -26,6 +26,7 @@ import asyncio
 import collections
 import contextlib
 import dataclasses
+import json
 import math
 import os
 import signal
@@ -47,6 +48,7 @@ from transport.bridge import Bridge, Publisher, open_bridge
 from transport.codec import ControlMsg, PoseMsg, RejectCounter, StateMsg
 from transport.keys import Keys, robot_of
 from transport.refusals import RefusalTap
+from transport.security import rate_limits
 from transport.session import INSECURE, Security, hub
 from world.channel import Channel, Decisions, PerfectChannel
 from world.errors import BrokerError
@@ -254,7 +256,7 @@ class Broker:
             tap.start()
         watch = asyncio.ensure_future(self._watch_parent())
         try:
-            async with open_bridge(hub(*self.s.listen, security=self.s.security)) as bridge:
+            async with open_bridge(hub(*self.s.listen, security=self._security())) as bridge:
                 self._bridge = bridge
                 self._declare(bridge)
                 if self.log is not None:
@@ -294,6 +296,16 @@ class Broker:
             error=str(self.error) if self.error is not None else None,
             wall_seconds=self.wall_seconds,
             refused=tap.counts() if tap is not None else None,
+        )
+
+    def _security(self) -> Security:
+        """The hub's security, with Zenoh's per-robot rate limit when it is on (async)."""
+        if self.s.mode != "async" or not self.s.rate_limit:
+            return self.s.security
+        shortest = min(self.s.clock(i).T * (1.0 + self.s.clock(i).rate) for i in range(self.n))
+        max_hz = RATE_SLACK * self.s.speed / shortest
+        return dataclasses.replace(
+            self.s.security, downsampling=json.dumps(rate_limits(self.keys, max_hz))
         )
 
     async def _watch_parent(self) -> None:
