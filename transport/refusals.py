@@ -33,7 +33,10 @@ INTERCEPTOR_TARGET = "zenoh::net::routing::interceptor"  # logs "Msg intercepted
 JOIN_TIMEOUT = 2.0  # s to wait for the counting thread to read the last lines
 INTERCEPTED = "Msg intercepted!"
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")
-_THREAD = re.compile(r"ThreadId\((\d+)\)")
+_INTERCEPTOR = INTERCEPTOR_TARGET.encode()
+_ACCEPT = ACCEPT_TARGET.encode()
+CHUNK_BYTES = 1 << 16
+LEVEL_WITHIN = 64  # bytes: a log line's level comes after its timestamp, within these
 _DECISION = re.compile(
     r"Username\(([^)]*)\).* is unauthorized to (.+?) \((ingress|egress)\) on (\S+)"
 )
@@ -55,7 +58,7 @@ class RefusalTap:
         self.declarations: collections.Counter[str] = collections.Counter()
         self.rate_limited = 0  # puts the hub's downsampling dropped
         self._lock = threading.Lock()
-        self._last: dict[str, str] = {}  # per Zenoh thread: its last unauthorized decision
+        self._last: dict[bytes, str] = {}  # per Zenoh thread: its last unauthorized decision
         self._thread: threading.Thread | None = None
         self._saved_stdout = -1
 
@@ -103,19 +106,32 @@ class RefusalTap:
 
     def _pump(self, fd: int) -> None:
         out = self._saved_stdout
-        with os.fdopen(fd, "rb") as lines:
-            for raw in lines:
-                line = _ANSI.sub(b"", raw).decode(errors="replace")
-                if ACL_TARGET in line or ACCEPT_TARGET in line or INTERCEPTED in line:
-                    self._count(line)
-                    if " WARN " not in line and " ERROR " not in line:
-                        continue  # our own raised levels: not for the terminal
+        rest = b""
+        while chunk := os.read(fd, CHUNK_BYTES):  # whole chunks: a flood logs many lines
+            *lines, rest = (rest + chunk).split(b"\n")
+            passed = [raw for raw in lines if not self._swallowed(raw)]
+            if passed:
                 with contextlib.suppress(OSError):  # the terminal went away
-                    os.write(out, raw)
+                    os.write(out, b"\n".join(passed) + b"\n")
+        if rest and not self._swallowed(rest):
+            with contextlib.suppress(OSError):
+                os.write(out, rest)
+        os.close(fd)
+
+    def _swallowed(self, raw: bytes) -> bool:
+        """Count `raw` if it is one of ours; whether it stays off the terminal."""
+        if _INTERCEPTOR not in raw and _ACCEPT not in raw:
+            return False
+        head = raw[:LEVEL_WITHIN]
+        loud = b"WARN" in head or b"ERROR" in head
+        if b" is authorized to " in raw:  # by far the most frequent: keep it cheap
+            self._last.pop(_thread(raw), None)
+        else:
+            self._count(_ANSI.sub(b"", raw).decode(errors="replace"))
+        return not loud  # our own raised levels are not for the terminal
 
     def _count(self, line: str) -> None:
-        thread = _THREAD.search(line)
-        tid = thread[1] if thread else ""
+        tid = _thread(line.encode())
         with self._lock:
             if ACCEPT_TARGET in line:
                 for text, reason in _SESSION_REASONS:
@@ -129,17 +145,21 @@ class RefusalTap:
                 decision = self._last.pop(tid, None)
                 if decision is None:  # no access-control refusal: the downsampler's drop
                     self.rate_limited += 1
-                else:
-                    m = _DECISION.search(decision)
-                    if m is not None:
-                        kind = f"{m[2].lower()} ({m[3]})"
-                        if kind.split()[0] in MESSAGE_KINDS:
-                            self.denied_by_user[m[1]] += 1
-                            self.denied_by_kind[kind] += 1
-                        else:
-                            self.declarations[kind] += 1
+                    return
+                m = _DECISION.search(decision)
+                if m is not None:
+                    kind = f"{m[2].lower()} ({m[3]})"
+                    if kind.split()[0] in MESSAGE_KINDS:
+                        self.denied_by_user[m[1]] += 1
+                        self.denied_by_kind[kind] += 1
+                    else:
+                        self.declarations[kind] += 1
                 return
             if " is unauthorized to " in line:
                 self._last[tid] = line
-            elif " is authorized to " in line:
-                self._last.pop(tid, None)
+
+
+def _thread(raw: bytes) -> bytes:
+    """The Zenoh thread id in a log line (decisions and drops pair up per thread)."""
+    at = raw.find(b"ThreadId(")
+    return raw[at : raw.find(b")", at)] if at >= 0 else b""
