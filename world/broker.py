@@ -26,7 +26,9 @@ import asyncio
 import collections
 import contextlib
 import dataclasses
+import json
 import math
+import os
 import signal
 import time
 from collections.abc import Callable
@@ -45,7 +47,9 @@ from transport import codec
 from transport.bridge import Bridge, Publisher, open_bridge
 from transport.codec import ControlMsg, PoseMsg, RejectCounter, StateMsg
 from transport.keys import Keys, robot_of
-from transport.session import hub
+from transport.refusals import RefusalTap
+from transport.security import rate_limits
+from transport.session import INSECURE, Security, hub
 from world.channel import Channel, Decisions, PerfectChannel
 from world.errors import BrokerError
 from world.initial import InitialConditions
@@ -58,6 +62,10 @@ START_LEAD = 0.5  # wall s between the start announcement and simulated time 0
 TICK_LEAD = 0.25  # x T: a robot's tick (pose + deliveries) goes out this long before its sample
 STATUS_PERIOD = 1.0  # wall s between progress reports
 MAX_BATCH = 2000  # deliveries per message to one robot
+PARENT_CHECK = 0.5  # wall s between checks that the launcher is still there
+RATE_SLACK = 3.0  # x a robot's sample rate: the messages a second it may send
+RATE_BURST = 10.0  # messages a robot may send at once before the rate applies
+ROBOTS_GONE_GRACE = 3.0  # wall s every robot may be gone (a restart) before the run ends
 
 
 @dataclass(frozen=True)
@@ -83,6 +91,12 @@ class BrokerSettings:
         stride: keep every stride-th sample for the trajectory plot.
         clocks: each robot's sampling clock (async); empty = all aligned at period T.
         variant: which robot the agents run (sent to each at setup).
+        security: the hub's authentication, access control and TLS.
+        count_refusals: count what the hub refused from Zenoh's log (`RefusalTap`).
+        parent_pid: end the run (reason ``orphaned``) once this process (the
+            launcher) is gone, or None.
+        rate_limit: drop a robot's messages beyond `RATE_SLACK` x its sample rate
+            (async); off only to measure the relay's own throughput (bench/relay.py).
     """
 
     run: str
@@ -103,6 +117,10 @@ class BrokerSettings:
     stride: int = 1
     clocks: tuple[SampleClock, ...] = ()
     variant: Variant = PAPER
+    security: Security = INSECURE
+    count_refusals: bool = False
+    parent_pid: int | None = None
+    rate_limit: bool = True
 
     def clock(self, robot: int) -> SampleClock:
         """Robot `robot`'s sampling clock."""
@@ -123,6 +141,7 @@ class BrokerResult:
         rejected: messages rejected by every process, by reason.
         error: what went wrong, if reason is ``error``.
         wall_seconds: wall time of the run proper (after every robot came up), s.
+        refused: what the hub refused (`RefusalTap.counts`), or None if not counted.
     """
 
     steps: int
@@ -134,6 +153,7 @@ class BrokerResult:
     rejected: dict[str, int]
     error: str | None = None
     wall_seconds: float = 0.0
+    refused: dict[str, Any] | None = None
 
 
 @dataclass
@@ -221,6 +241,8 @@ class Broker:
         self._last_step_t: dict[int, float] = {}
         self._latest: dict[int, codec.Shared] = {}
         self._logged_rejections: dict[str, int] = {}
+        self._tokens: dict[int, float] = {}  # each robot's message allowance (`_within_rate`)
+        self._filled: dict[int, float] = {}
 
     # ------------------------------------------------------------------ public
 
@@ -235,8 +257,12 @@ class Broker:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self.stop)
         reason = "error"
+        tap = RefusalTap() if self.s.count_refusals else None
+        if tap is not None:
+            tap.start()
+        watch = asyncio.ensure_future(self._watch_parent())
         try:
-            async with open_bridge(hub(*self.s.listen)) as bridge:
+            async with open_bridge(hub(*self.s.listen, security=self._security())) as bridge:
                 self._bridge = bridge
                 self._declare(bridge)
                 if self.log is not None:
@@ -256,11 +282,15 @@ class Broker:
                     self.error = exc
                     reason = "error"
                 finally:
+                    self._stop.set()  # robots leaving now is the end, not a failure
                     control.put(codec.encode_control(ControlMsg("stop", reason=reason)))
         finally:
+            watch.cancel()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
             self._finish_log(reason)
+            if tap is not None:
+                tap.stop()
         return BrokerResult(
             steps=self.k,
             t=self.t,
@@ -271,7 +301,27 @@ class Broker:
             rejected=self.all_rejected(),
             error=str(self.error) if self.error is not None else None,
             wall_seconds=self.wall_seconds,
+            refused=tap.counts() if tap is not None else None,
         )
+
+    def _security(self) -> Security:
+        """The hub's security, with Zenoh's per-robot rate limit when it is on (async)."""
+        if self.s.mode != "async" or not self.s.rate_limit:
+            return self.s.security
+        shortest = min(self.s.clock(i).T * (1.0 + self.s.clock(i).rate) for i in range(self.n))
+        max_hz = RATE_SLACK * self.s.speed / shortest
+        return dataclasses.replace(
+            self.s.security, downsampling=json.dumps(rate_limits(self.keys, max_hz))
+        )
+
+    async def _watch_parent(self) -> None:
+        """End the run if the launcher that started this world is gone (kill -9)."""
+        parent = self.s.parent_pid
+        if parent is None:
+            return
+        while os.getppid() == parent:
+            await asyncio.sleep(PARENT_CHECK)
+        self.stop("orphaned")
 
     def all_rejected(self) -> dict[str, int]:
         """Messages rejected so far by the world and by every agent, by reason."""
@@ -375,6 +425,14 @@ class Broker:
         else:
             self._advance_to(self._now())
             self.velocities[robot] = 0.0  # a robot whose process died stops where it is
+            if not self.alive and self._everyone.is_set():
+                asyncio.get_running_loop().call_later(ROBOTS_GONE_GRACE, self._all_gone, self.t)
+
+    def _all_gone(self, t: float) -> None:
+        """Every robot left during the run and none came back: nothing is left to run."""
+        if self.alive or self._stop.is_set():
+            return
+        self._fail(BrokerError(f"every robot left the run by t = {t:.1f} s, before it ended"))
 
     def _fail(self, error: BrokerError) -> None:
         if self.error is None:
@@ -508,7 +566,7 @@ class Broker:
 
     def _decode_state(self, key: str, data: bytes) -> StateMsg | None:
         robot = self._robot(key)
-        if robot is None:
+        if robot is None or not self._within_rate(robot):
             return None
         msg = codec.decode_counted(codec.decode_state, self.rejected, data, robot, self.n)
         if msg is not None and msg.rejected is not None:
@@ -534,7 +592,7 @@ class Broker:
 
     def _on_command(self, key: str, data: bytes) -> None:
         robot = self._robot(key)
-        if robot is None:
+        if robot is None or not self._within_rate(robot):
             return
         msg = codec.decode_counted(codec.decode_command, self.rejected, data, robot, self.n)
         if msg is None:
@@ -548,6 +606,28 @@ class Broker:
             return
         self._advance_to(self._now())
         self.velocities[msg.id] = msg.vx, msg.vy
+
+    def _within_rate(self, robot: int) -> bool:
+        """Whether a message of `robot` is within its allowance (a token bucket, async).
+
+        A robot sends one broadcast a sample; one that sends far more (a flood, or
+        garbage) has the excess dropped before it is decoded, counted as ``rate``, so
+        that the world's time goes to the others.
+        """
+        if self.s.mode != "async" or not self.s.rate_limit:
+            return True  # lockstep: the phases already refuse what was not asked for
+        now = time.monotonic()
+        period = self.s.clock(robot).T * (1.0 + self.s.clock(robot).rate) / self.s.speed
+        tokens = self._tokens.get(robot, RATE_BURST) + (now - self._filled.get(robot, now)) * (
+            RATE_SLACK / period
+        )
+        self._filled[robot] = now
+        if tokens < 1.0:
+            self._tokens[robot] = tokens
+            self.rejected.add("rate")
+            return False
+        self._tokens[robot] = min(RATE_BURST, tokens) - 1.0
+        return True
 
     # ------------------------------------------------------------------ async
 

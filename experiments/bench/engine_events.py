@@ -127,8 +127,10 @@ def _in_child(
     cmd = [sys.executable, __file__, "--case", engine, variant, str(n), str(loss), str(seconds)]
     if not metric:
         cmd.append("--no-metric")
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-    return json.loads(out.strip().splitlines()[-1])
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"case {cmd[3:]} failed:\n{done.stderr[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def main(

@@ -67,17 +67,18 @@ async def connect_observer(
     Args:
         endpoint: the world's endpoint, e.g. ``tcp/127.0.0.1:7447``.
         timeout: seconds to keep trying to reach it.
-        credentials: the run's read-only observer credentials. Runs carry none yet; this
-            is where they will be used once the launcher issues them.
+        credentials: the run's credentials file (its read-only observer's login is
+            used), or None for a run launched `--insecure`.
 
     Raises:
-        ExperimentError: credentials were given (not supported yet), or the world
-            cannot be reached.
+        ExperimentError: the credentials cannot be read, or the world cannot be reached.
     """
-    if credentials is not None:
-        raise ExperimentError(f"{credentials}: observer credentials are not supported yet")
+    from experiments.fleet import Access
+    from transport.security import OBSERVER_USER
+
+    security = Access(credentials).client(OBSERVER_USER)
     try:
-        async with open_bridge(client(endpoint, timeout=timeout)) as bridge:
+        async with open_bridge(client(endpoint, timeout=timeout, security=security)) as bridge:
             yield bridge
     except TransportError as exc:
         raise ExperimentError(f"cannot watch the run at {endpoint}: {exc}") from exc
@@ -126,6 +127,8 @@ class LiveRun:
         try:
             where = json.loads((run_dir / LAUNCH_NAME).read_text(encoding="utf-8"))
             self.run, self.endpoint = str(where["run"]), str(where["endpoint"])
+            secret = where.get("credentials")  # a path; absent for an --insecure run
+            self.credentials = None if secret is None else Path(str(secret))
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise ExperimentError(
                 f"{run_dir}: no readable {LAUNCH_NAME}: not a launched run ({exc})"
@@ -184,7 +187,7 @@ class LiveRun:
     async def watch(self, stop: asyncio.Event) -> None:
         """Follow the run until it ends or `stop` is set; never raises (says why instead)."""
         try:
-            async with connect_observer(self.endpoint) as bridge:
+            async with connect_observer(self.endpoint, credentials=self.credentials) as bridge:
                 self._declare(bridge)
                 self.state, self.message = "live", None
                 self.version += 1
