@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import dataclasses
+import json
 import math
 import multiprocessing
 import os
@@ -184,9 +186,22 @@ def report(results: Sequence[CaseResult]) -> dict[str, Any]:
     }
 
 
-def main(cases: int, first: int, jobs: int, sweep_seed: int, overrides: Sequence[str] = ()) -> int:
-    """Run cases first..first+cases-1; exit 1 if the rate over connected cases is < 99%."""
+def main(
+    cases: int,
+    first: int,
+    jobs: int,
+    sweep_seed: int,
+    overrides: Sequence[str] = (),
+    json_path: Path | None = None,
+) -> int:
+    """Run cases first..first+cases-1; exit 1 if the rate over connected cases is < 99%.
+
+    With `json_path`, every case's result is written there too (a list of objects).
+    """
     results = sweep(range(first, first + cases), jobs, sweep_seed, overrides)
+    if json_path is not None:
+        rows = [dataclasses.asdict(r) | {"cause": r.cause} for r in results]
+        json_path.write_text(json.dumps({"overrides": list(overrides), "cases": rows}) + "\n")
     figures = report(results)
     return 0 if figures["rate"] >= 0.99 else 1
 
@@ -203,6 +218,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
         help="a config override for every case, e.g. agent.anchor=first",
     )  # fmt: skip
+    parser.add_argument("--json", type=Path, help="write every case's result here too")
     return parser.parse_args(argv)
 
 
@@ -212,4 +228,4 @@ if __name__ == "__main__":
         res = run_case(args.case, args.seed, args.out, args.overrides)
         print(res.params, "->", "formed" if res.formed else res.cause)
         sys.exit(0 if res.formed else 1)
-    sys.exit(main(args.cases, args.first, args.jobs, args.seed, args.overrides))
+    sys.exit(main(args.cases, args.first, args.jobs, args.seed, args.overrides, args.json))
