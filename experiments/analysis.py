@@ -773,7 +773,17 @@ def overview(run: Run) -> list[tuple[str, str]]:
         formed = bool(run.metrics["formed"].iloc[-1])
     formed_at = f", first at t = {times.formed:.1f} s" if times.formed is not None else ""
     if formed is not None:
-        rows.append(("formed", ("yes" if formed else "no") + formed_at))
+        rows.append(
+            (
+                "formed (Definition 2.1, mirror images and any φ̄ accepted)",
+                ("yes" if formed else "no") + formed_at,
+            )
+        )
+    strict = s.get("formed_strict")
+    if strict is not None:
+        rows.append(
+            ("formed_strict ((2) as printed, φ̄ in [0, π))", "yes" if strict else "no, at the end")
+        )
     own_rows = final_rows(run)
     if own_rows:
         rows.append(("rows (robots' own ξ at the end)", ", ".join(str(r) for r in own_rows)))

@@ -78,6 +78,9 @@ def test_derived_quantities_of_the_fig2_run(fig2: Path) -> None:
     rows = dict(analysis.overview(run))
     assert rows["rows (robots' own ξ at the end)"] == "6, 6, 2"
     assert rows["consensus K̄"] == "6"
+    # the partial third row sits where (2) as printed would not put it: both verdicts shown
+    assert rows["formed (Definition 2.1, mirror images and any φ̄ accepted)"].startswith("yes")
+    assert rows["formed_strict ((2) as printed, φ̄ in [0, π))"].startswith("no")
     assert "the log is complete" in rows["log"]
 
 
