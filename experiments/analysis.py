@@ -38,7 +38,15 @@ from agents.state import STAGE_RECTANGLE
 from experiments.errors import ExperimentError
 from experiments.rundir import CONFIG_NAME, SUMMARY_NAME
 from world.formation import LatticeFit, fit_lattice
-from world.runlog import DELIVERED, DUPLICATE, FULL_LOG, LOG_NAME, LogPolicy, read_log
+from world.runlog import (
+    DELIVERED,
+    DUPLICATE,
+    FULL_LOG,
+    LOG_NAME,
+    LogPolicy,
+    gc_paused,
+    read_log,
+)
 
 RESULTS_JSONL = "results.jsonl"
 RESULTS_CSV = "results.csv"
@@ -307,6 +315,11 @@ def load_run(path: str | os.PathLike[str]) -> Run:
     log_path = run_dir / LOG_NAME
     if not log_path.is_file():
         raise ExperimentError(f"{run_dir}: no {LOG_NAME} in it (not a run directory?)")
+    with gc_paused():  # tens of millions of objects in a large log, no cycles
+        return _load(run_dir, log_path)
+
+
+def _load(run_dir: Path, log_path: Path) -> Run:
     try:
         contents = read_log(log_path)
     except OSError as exc:

@@ -120,14 +120,17 @@ def tear(run_dir: Path, fraction: float = 0.6) -> tuple[int, int]:
     return cut, len(data)
 
 
-def large_run(out: Path, n: int, duration: float, seed: int = 0) -> Path:
+def large_run(
+    out: Path, n: int, duration: float, seed: int = 0, budget_bytes: float = 200e6
+) -> Path:
     """A synthetic lockstep run of n robots for `duration` s, logged as the default does.
 
     Robots start uniform at 0.4 robots/m², agree on K̄ = round(sqrt(n)), enter stage two
     over the first quarter, move smoothly onto a lattice of that row length (formed by
     60 % of the run) and then travel at v0. Its log is written with the real LogWriter,
-    record functions and the LogPolicy a real run of that size gets (200 MB budget), so
-    that the loader, the figures and the report meet a log of the right size and shape.
+    record functions and the LogPolicy a real run of that size gets (`budget_bytes`:
+    the default 200 MB), so that the loader, the figures and the report meet a log of
+    the right size and shape.
     """
     rng = np.random.default_rng(seed)
     T, s, r, v0 = 0.1, 1.0, 3.0, 0.2
@@ -145,7 +148,7 @@ def large_run(out: Path, n: int, duration: float, seed: int = 0) -> Path:
     K0 = rng.integers(1, n + 1, n)
     heading0 = rng.uniform(0.0, math.pi, n)
     estimate = LogEstimate.of(n, steps, lattice_degree(n, s, s, r), timing=False)
-    policy = LogPolicy.within(200e6, estimate)
+    policy = LogPolicy.within(budget_bytes, estimate)
     params = {"s1": s, "s2": s, "r": r, "T": T, "v0": v0, "vmax": 2.0}
 
     def positions(t: float) -> np.ndarray:
@@ -173,9 +176,18 @@ def large_run(out: Path, n: int, duration: float, seed: int = 0) -> Path:
 
     out.mkdir(parents=True, exist_ok=True)
     with LogWriter(out / LOG_NAME, policy) as log:
-        log.write({"kind": "run", "schema": 1, "n": n, "mode": "sim", "timing": "lockstep",
-                   "variant": "paper", "seed": seed, "name": f"synthetic-n{n}",
-                   "params": params, "log": policy.as_record()})  # fmt: skip
+        head = {
+            "kind": "run",
+            "schema": 1,
+            "n": n,
+            "mode": "sim",
+            "timing": "lockstep",
+            "variant": "paper",
+            "seed": seed,
+            "name": f"synthetic-n{n}",
+            "params": params,
+        }
+        log.write(head if policy.full else {**head, "log": policy.as_record()})  # fmt: skip
         for k in range(steps):
             t = k * T
             if policy.keeps_state(k) or policy.keeps_decisions(k):

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from fakeruns import faulty_async_copy, tear
+from fakeruns import faulty_async_copy, large_run, tear
 from PIL import Image
 
 from experiments.cli import main
@@ -87,6 +87,21 @@ def test_report_on_a_faulty_async_run(fig2: Path, tmp_path: Path) -> None:
     assert main(["report", str(run_dir), "--animation", "none"]) == 0
     report = (run_dir / REPORT_NAME).read_text()
     assert "(async)" in report and "bad id" in report and "failsafe" in report
+
+
+def test_report_on_a_large_decimated_run(tmp_path: Path) -> None:
+    # 150 robots: past every per-robot limit; a small budget, so that the log is decimated
+    run_dir = large_run(tmp_path / "large", n=150, duration=150.0, budget_bytes=5e6)
+    assert main(["report", str(run_dir), "--animation", "gif"]) == 0
+    report = (run_dir / REPORT_NAME).read_text()
+    assert "| robots | 150 |" in report
+    assert "log sampling" in report
+    pngs = sorted(run_dir.glob("report_*.png"))
+    assert len(pngs) >= MIN_FIGURES
+    for png in pngs:
+        with Image.open(png) as image:
+            assert image.size[0] > 0 and image.size[1] > 0
+    assert (run_dir / "formation.gif").stat().st_size > 0
 
 
 def test_report_on_a_sweep_directory(tmp_path: Path) -> None:

@@ -33,6 +33,8 @@ log's records are what they always were.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
 import os
 from collections.abc import Iterator
@@ -296,6 +298,23 @@ class LogContents:
         return (r for r in self.records if r.get("kind") == kind)
 
 
+@contextlib.contextmanager
+def gc_paused() -> Iterator[None]:
+    """Pause the cyclic garbage collector (the previous state is restored on exit).
+
+    Reading a large log creates tens of millions of objects, none in a cycle: each
+    collection the allocations trigger would walk every list already read (4x the time
+    of a 160 MB log).
+    """
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
 def read_log(path: str | os.PathLike[str]) -> LogContents:
     """Read every complete record of a log; a torn or corrupt tail is skipped.
 
@@ -304,7 +323,7 @@ def read_log(path: str | os.PathLike[str]) -> LogContents:
     """
     records: list[dict[str, Any]] = []
     good = 0
-    with open(path, "rb") as f:
+    with open(path, "rb") as f, gc_paused():
         total = os.fstat(f.fileno()).st_size
         unpacker = msgpack.Unpacker(f, raw=False, strict_map_key=False)
         try:
