@@ -486,7 +486,9 @@ def _agents(records: Sequence[Mapping[str, Any]], n: int) -> tuple[AgentSeries, 
 
 
 def _deliveries(records: Sequence[Mapping[str, Any]]) -> tuple[pd.DataFrame, int]:
-    parts: list[dict[str, np.ndarray]] = []
+    kept: list[Mapping[str, Any]] = []
+    ids: dict[str, list[np.ndarray]] = {"sender": [], "receiver": [], "outcome": []}
+    extra: dict[str, list[np.ndarray | None]] = {"seq": [], "delay": []}
     bad = 0
     for record in records:
         sender = _ids_of(record.get("sender"))
@@ -498,22 +500,29 @@ def _deliveries(records: Sequence[Mapping[str, Any]]) -> tuple[pd.DataFrame, int
         if receiver is None or outcome is None:
             bad += 1
             continue
-        delay, seq = _floats(record.get("delay"), m), _floats(record.get("seq"), m)
-        parts.append(
-            {
-                "t": np.full(m, _time(record)),
-                "k": np.full(m, _step(record)),
-                "sender": sender,
-                "receiver": receiver,
-                "outcome": outcome,
-                "seq": seq if seq is not None else np.full(m, math.nan),
-                "delay": delay if delay is not None else np.full(m, math.nan),
-            }
-        )
-    if not parts:
+        kept.append(record)
+        for name, values in (("sender", sender), ("receiver", receiver), ("outcome", outcome)):
+            ids[name].append(values)
+        for name in extra:
+            extra[name].append(_floats(record.get(name), m))
+    if not kept:
         return _empty(DELIVERY_COLUMNS), bad
-    columns = {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
-    parts.clear()  # a large log's decisions: let the pieces go before the frame is built
+    lengths = [len(v) for v in ids["sender"]]
+    columns: dict[str, np.ndarray] = {
+        "t": np.repeat(np.array([_time(r) for r in kept]), lengths),
+        "k": np.repeat(np.array([_step(r) for r in kept]), lengths),
+    }
+    for name, parts in ids.items():
+        columns[name] = np.concatenate(parts)
+        parts.clear()  # a large log's decisions: let the pieces go as the columns grow
+    for name, maybe in extra.items():
+        if all(v is None for v in maybe):  # not logged (lockstep): one column of NaN
+            columns[name] = np.full(len(columns["sender"]), math.nan)
+        else:
+            columns[name] = np.concatenate(
+                [v if v is not None else np.full(m, math.nan) for v, m in zip(maybe, lengths,
+                                                                             strict=True)]
+            )  # fmt: skip
     # an extra copy (a duplicate) is neither a decision about a message nor a loss
     real = columns["outcome"] != DUPLICATE
     if not real.all():
