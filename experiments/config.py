@@ -157,8 +157,9 @@ class RunConfig:
         log: How much of the periodic records (poses, variables, delivery decisions,
             timing) the run log keeps: ``"budget"`` (default) keeps every one if the
             run's estimated log fits ``log_budget``, else every m-th period of each
-            stream, m as small as fits (in practice: every record up to n = 30 for
-            600 s, decimated beyond); ``"full"`` keeps every record.
+            stream, m as small as fits (every record for n <= 30 and 600 s; at
+            n = 1000 for 2,000 s poses every 11 periods, decisions every 37, or 118 in
+            async mode); ``"full"`` keeps every record.
         log_budget: Target size of the log of a run of ``duration`` seconds under
             ``log = "budget"``, in MB (10**6 bytes; > 0; default 200.0). An estimate
             from n, duration and the neighbours in range, not a hard cap.
