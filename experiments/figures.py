@@ -64,6 +64,7 @@ MARKER_ROBOTS = 40  # up to this many robots markers keep their full size
 PATH_POINTS = 400  # pose samples per robot path at most (the paths are subsampled)
 MAX_ROW_LABELS = 12  # rows up to which each row gets a tick and its robot count
 TIMING_BINS = 200  # time bins of the timing bands of many agents
+MAX_METRIC_DOTS = 300  # metric evaluations drawn as dots up to this many, as a line beyond
 ERROR_SAMPLES = 200  # pose samples the error-from-poses curve is evaluated at, at most
 SPREAD_FLOOR = 1e-16  # rad: a disagreement of 0 is drawn at this height on the log scale
 ROW_OFFSET = 0.3  # spread (in rows) of the robots' xi lines so that coincident rows show
@@ -461,7 +462,13 @@ def error(run: Run) -> Figure:
         )
     if not m.empty:
         ax.semilogy(
-            m["t"], np.maximum(m["error"], floor), "o", ms=3, color="k", label="logged metric"
+            m["t"],
+            np.maximum(m["error"], floor),
+            "o" if len(m) <= MAX_METRIC_DOTS else "-",  # beyond: dots would merge into a bar
+            ms=3,
+            lw=1.0,
+            color="k",
+            label="logged metric",
         )
     s1, s2 = run.params.get("s1"), run.params.get("s2")
     if s1 is not None and s2 is not None:
