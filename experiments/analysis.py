@@ -38,7 +38,15 @@ from agents.state import STAGE_RECTANGLE
 from experiments.errors import ExperimentError
 from experiments.rundir import CONFIG_NAME, SUMMARY_NAME
 from world.formation import LatticeFit, fit_lattice
-from world.runlog import DELIVERED, DUPLICATE, FULL_LOG, LOG_NAME, LogPolicy, read_log
+from world.runlog import (
+    DELIVERED,
+    DUPLICATE,
+    FULL_LOG,
+    LOG_NAME,
+    LogPolicy,
+    gc_paused,
+    read_log,
+)
 
 RESULTS_JSONL = "results.jsonl"
 RESULTS_CSV = "results.csv"
@@ -307,6 +315,11 @@ def load_run(path: str | os.PathLike[str]) -> Run:
     log_path = run_dir / LOG_NAME
     if not log_path.is_file():
         raise ExperimentError(f"{run_dir}: no {LOG_NAME} in it (not a run directory?)")
+    with gc_paused():  # tens of millions of objects in a large log, no cycles
+        return _load(run_dir, log_path)
+
+
+def _load(run_dir: Path, log_path: Path) -> Run:
     try:
         contents = read_log(log_path)
     except OSError as exc:
@@ -473,7 +486,9 @@ def _agents(records: Sequence[Mapping[str, Any]], n: int) -> tuple[AgentSeries, 
 
 
 def _deliveries(records: Sequence[Mapping[str, Any]]) -> tuple[pd.DataFrame, int]:
-    parts: list[dict[str, np.ndarray]] = []
+    kept: list[Mapping[str, Any]] = []
+    ids: dict[str, list[np.ndarray]] = {"sender": [], "receiver": [], "outcome": []}
+    extra: dict[str, list[np.ndarray | None]] = {"seq": [], "delay": []}
     bad = 0
     for record in records:
         sender = _ids_of(record.get("sender"))
@@ -485,22 +500,29 @@ def _deliveries(records: Sequence[Mapping[str, Any]]) -> tuple[pd.DataFrame, int
         if receiver is None or outcome is None:
             bad += 1
             continue
-        delay, seq = _floats(record.get("delay"), m), _floats(record.get("seq"), m)
-        parts.append(
-            {
-                "t": np.full(m, _time(record)),
-                "k": np.full(m, _step(record)),
-                "sender": sender,
-                "receiver": receiver,
-                "outcome": outcome,
-                "seq": seq if seq is not None else np.full(m, math.nan),
-                "delay": delay if delay is not None else np.full(m, math.nan),
-            }
-        )
-    if not parts:
+        kept.append(record)
+        for name, values in (("sender", sender), ("receiver", receiver), ("outcome", outcome)):
+            ids[name].append(values)
+        for name in extra:
+            extra[name].append(_floats(record.get(name), m))
+    if not kept:
         return _empty(DELIVERY_COLUMNS), bad
-    columns = {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
-    parts.clear()  # a large log's decisions: let the pieces go before the frame is built
+    lengths = [len(v) for v in ids["sender"]]
+    columns: dict[str, np.ndarray] = {
+        "t": np.repeat(np.array([_time(r) for r in kept]), lengths),
+        "k": np.repeat(np.array([_step(r) for r in kept]), lengths),
+    }
+    for name, parts in ids.items():
+        columns[name] = np.concatenate(parts)
+        parts.clear()  # a large log's decisions: let the pieces go as the columns grow
+    for name, maybe in extra.items():
+        if all(v is None for v in maybe):  # not logged (lockstep): one column of NaN
+            columns[name] = np.full(len(columns["sender"]), math.nan)
+        else:
+            columns[name] = np.concatenate(
+                [v if v is not None else np.full(m, math.nan) for v, m in zip(maybe, lengths,
+                                                                             strict=True)]
+            )  # fmt: skip
     # an extra copy (a duplicate) is neither a decision about a message nor a loss
     real = columns["outcome"] != DUPLICATE
     if not real.all():
