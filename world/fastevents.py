@@ -46,6 +46,7 @@ from agents.state import STAGE_RECTANGLE, AgentState
 from world.channel import FaultChannel, PerfectChannel
 from world.eventsim import TICK_LEAD, EventResult, EventSettings, Progress
 from world.fastchannel import FastChannel, pose_noise, send, uniform3
+from world.fastsim import agents_record_rows
 from world.runlog import DELIVERED, DUPLICATE, LOST, LogWriter
 from world.spatial import neighbourhoods
 from world.tracking import RunTracker
@@ -505,32 +506,6 @@ def _pool_size(settings: EventSettings, ttl: float) -> int:
     return total + len(settings.clocks) + 16
 
 
-def _agents_record(k: int, t: float, rows: np.ndarray) -> dict[str, object]:
-    """world.runlog.agents_record of the shared rows (the same keys, types and order)."""
-    from agents.fastlaw import ANCHOR, CALM, DESC, PHI, PSI, XI, K, N
-
-    def ints(c: int) -> list[int]:
-        return rows[:, c].astype(np.int64).tolist()
-
-    def flags(c: int) -> list[bool]:
-        return (rows[:, c] != 0.0).tolist()
-
-    return {
-        "kind": "agents",
-        "k": k,
-        "t": t,
-        "K": ints(K),
-        "psi": rows[:, PSI].tolist(),
-        "phi": rows[:, PHI].tolist(),
-        "xi": ints(XI),
-        "N": ints(N),
-        "stage": ints(STAGE),
-        "anchor": flags(ANCHOR),
-        "descending": flags(DESC),
-        "calm": flags(CALM),
-    }
-
-
 def _grown(a: np.ndarray, size: int) -> np.ndarray:
     out = np.zeros((size, *a.shape[1:]), dtype=a.dtype)
     out[: a.shape[0]] = a
@@ -775,12 +750,16 @@ class FastEventSimulator:
         stage_two = tracker.stage_two_at is None and bool(
             np.any(self.shared[:, STAGE] == STAGE_RECTANGLE)
         )
-        tracker.observe_swarm(k, t, self.pos, stage_two, lambda: _agents_record(k, t, self.shared))
+        rows = self.shared
+        tracker.observe_swarm(k, t, self.pos, stage_two, lambda: agents_record_rows(k, t, rows))
         if tracker.disconnected_at is None and not self._connected():
             tracker.disconnected_at = t
         if self.log is None:
             return
-        self.log.write(self._deliveries(k, t))
+        if self.log.policy.keeps_decisions(k):
+            self.log.write(self._deliveries(k, t))
+        else:  # decimated away: not even built
+            self.ctr[N_DECISIONS] = 0
         self.log.flush()
 
     def _connected(self) -> bool:
