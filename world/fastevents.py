@@ -47,6 +47,7 @@ from world.channel import FaultChannel, PerfectChannel
 from world.eventsim import TICK_LEAD, EventResult, EventSettings, Progress
 from world.fastchannel import FastChannel, pose_noise, send, uniform3
 from world.fastsim import agents_record_rows
+from world.interrupts import signals_held
 from world.runlog import DELIVERED, DUPLICATE, LOST, LogWriter
 from world.spatial import neighbourhoods
 from world.tracking import RunTracker
@@ -700,18 +701,18 @@ class FastEventSimulator:
         tab = t.arrays()
         c = self.channel
         chan = (c.key, c.fp, c.ip, c.cut_start, c.cut_end, c.cut_member)
-        return int(
-            _run(
-                self.sc, self.ctr, self.rf, self.ri, self.shared, self.initial, self.clocks,
-                self.clock_keys, self.P, self.heap, self.rec, self.rec_t, self.rec_free,
-                self.batch_n, self.batch,
-                tab, t.memory.dedup, t.mode, self.lefts, t.pool, t.pool_serial,
-                chan, c.chains, c.noise_key, c.sigma, self.outages,
-                self.grid_f, self.cell_of, self.cell_start, self.cell_items, self.pos,
-                self.scratch, self.nb_id, self.nb_x, self.nb_y, self.nb_sh, self.out_row,
-                self.dec, self.dec_delay, self.logs, self.log_f,
-            )
-        )
+        args = (
+            self.sc, self.ctr, self.rf, self.ri, self.shared, self.initial, self.clocks,
+            self.clock_keys, self.P, self.heap, self.rec, self.rec_t, self.rec_free,
+            self.batch_n, self.batch,
+            tab, t.memory.dedup, t.mode, self.lefts, t.pool, t.pool_serial,
+            chan, c.chains, c.noise_key, c.sigma, self.outages,
+            self.grid_f, self.cell_of, self.cell_start, self.cell_items, self.pos,
+            self.scratch, self.nb_id, self.nb_x, self.nb_y, self.nb_sh, self.out_row,
+            self.dec, self.dec_delay, self.logs, self.log_f,
+        )  # fmt: skip
+        with signals_held():  # Ctrl-C lands between kernel calls, as a KeyboardInterrupt
+            return int(_run(*args))
 
     def _grow(self) -> None:
         """Grow whatever the next event might not fit in."""
