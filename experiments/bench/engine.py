@@ -43,6 +43,7 @@ from world.formation import fit_lattice
 BASE = Path(__file__).resolve().parents[1] / "configs" / "faults" / "base-n30.toml"
 DENSITY = 0.4  # robots per m²
 ROBOT_STEPS = {"fast": 2_000_000, "reference": 100_000}  # work per timed run, about
+CASES = (("lockstep", 0.0), ("events", 0.0), ("events", 0.2))  # timing, loss
 
 
 @dataclass(frozen=True)
@@ -70,27 +71,44 @@ class Case:
         ]
 
 
-def timed_run(case: Case, engine: str) -> tuple[float, int]:
-    """One run: (wall seconds of the engine, robot-steps)."""
+def timed_run(case: Case, engine: str) -> tuple[float, float, int]:
+    """One run: (wall seconds, CPU seconds of this process, robot-steps), metric left out."""
     T = 0.1
     seconds = max(2, round(ROBOT_STEPS[engine] / case.n)) * T
     config = load_config(BASE, case.overrides(engine, seconds))
-    started = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.process_time()
     summary = run_sim(config, None)
-    wall = time.perf_counter() - started
-    metric = time.perf_counter()
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    metric_wall, metric_cpu = time.perf_counter(), time.process_time()
     fit_lattice(summary["final_positions"], 1.0, 1.0, 10)
-    wall -= time.perf_counter() - metric  # the one metric evaluation, left out
-    return wall, round(case.n * summary["final_time"] / T)
+    wall -= time.perf_counter() - metric_wall  # the one metric evaluation, left out
+    cpu -= time.process_time() - metric_cpu
+    return wall, cpu, round(case.n * summary["final_time"] / T)
 
 
-def rate(case: Case, engine: str, repeats: int) -> tuple[float, float, float]:
-    """Robot-steps per second: median, lowest, highest of `repeats` runs."""
-    rates = []
+@dataclass(frozen=True)
+class Rate:
+    """Robot-steps per second of `repeats` runs: per wall second and per CPU second."""
+
+    wall: tuple[float, float, float]  # median, lowest, highest
+    cpu: tuple[float, float, float]
+
+
+def rate(case: Case, engine: str, repeats: int) -> Rate:
+    """The rates of `repeats` runs of `case` on `engine`."""
+    walls, cpus = [], []
     for _ in range(repeats):
-        wall, steps = timed_run(case, engine)
-        rates.append(steps / wall)
-    return statistics.median(rates), min(rates), max(rates)
+        wall, cpu, steps = timed_run(case, engine)
+        walls.append(steps / wall)
+        cpus.append(steps / cpu)
+    return Rate(
+        (statistics.median(walls), min(walls), max(walls)),
+        (statistics.median(cpus), min(cpus), max(cpus)),
+    )
+
+
+def _cell(r: tuple[float, float, float]) -> str:
+    return f"{r[0]:>11,.0f} ({r[1]:,.0f}-{r[2]:,.0f})"
 
 
 WARM_UP = """
@@ -113,32 +131,58 @@ def warm_up(mode: str, cache: str | None) -> float:
     return float(out.stdout.decode().split()[-1])
 
 
+def peak_rss(case: Case, seconds: float) -> tuple[float, float, int]:
+    """A `zenform sim` of `case` with the default log, in its own process.
+
+    Returns its peak RSS (MB), its wall seconds and the size of its log (bytes).
+    """
+    with tempfile.TemporaryDirectory() as out:
+        sets = [a for o in case.overrides("fast", seconds) for a in ("--set", o)]
+        argv = [sys.executable, "-m", "experiments.cli", "sim", str(BASE), "--quiet"]
+        started = time.perf_counter()
+        proc = subprocess.Popen([*argv, "--out", out, *sets], stdout=subprocess.DEVNULL)
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        wall = time.perf_counter() - started
+        log = Path(out) / "log.msgpack"
+        size = log.stat().st_size if log.exists() else 0
+    return usage.ru_maxrss / 1024, wall, size
+
+
 def main(sizes: list[int], repeats: int) -> None:
     """Print the table: both engines, each case, and the ratio."""
-    print(f"engines, one core, median of {repeats} (range); load average {os.getloadavg()}")
+    print(f"engines, one process, median of {repeats} (range); load {os.getloadavg()}")
     for mode in ("lockstep", "async"):
         with tempfile.TemporaryDirectory() as empty:
             compiled = warm_up(mode, empty)
         loaded = warm_up(mode, None)
         print(f"{mode}: first process on a machine (compiles) {compiled:.1f} s, "
               f"later processes (load the cache) {loaded:.1f} s")  # fmt: skip
-    header = f"{'case':<24}{'fast robot-steps/s':>30}{'reference':>28}{'ratio':>8}"
-    print(header)
+    print("robot-steps per wall second (and per CPU second of this process), median (range)")
+    print(f"{'case':<24}{'fast':>29}{'reference':>29}{'ratio':>8}   per CPU s: fast, reference")
     per_robot: dict[tuple[str, float], dict[int, float]] = {}
-    for mode, loss in (("lockstep", 0.0), ("events", 0.0), ("events", 0.2)):
+    for mode, loss in CASES:
         for n in sizes:
             case = Case(mode, n, loss)
             fast = rate(case, "fast", repeats)
             ref = rate(case, "reference", repeats if n <= 1000 else 1)
-            per_robot.setdefault((mode, loss), {})[n] = 1.0 / fast[0]
+            per_robot.setdefault((mode, loss), {})[n] = 1.0 / fast.cpu[0]
             name = f"{mode} n={n} loss={loss:.0%}"
             print(
-                f"{name:<24}{fast[0]:>12,.0f} ({fast[1]:,.0f}-{fast[2]:,.0f})"
-                f"{ref[0]:>12,.0f} ({ref[1]:,.0f}-{ref[2]:,.0f}){fast[0] / ref[0]:>7.1f}x"
+                f"{name:<24}{_cell(fast.wall):>29}{_cell(ref.wall):>29}"
+                f"{fast.wall[0] / ref.wall[0]:>7.1f}x   {_cell(fast.cpu)}, {_cell(ref.cpu)}",
+                flush=True,
+            )
+    if 10_000 in sizes:
+        for mode, loss in CASES:
+            rss, wall, size = peak_rss(Case(mode, 10_000, loss), 20.0)
+            print(
+                f"{mode} n=10,000 loss={loss:.0%}, 20 s simulated with the default log: "
+                f"peak RSS {rss:,.0f} MB, log {size / 1e6:,.1f} MB, {wall:.0f} s wall"
             )
     for (mode, loss), costs in per_robot.items():
         if 1000 in costs and 10_000 in costs:
-            print(f"{mode} loss={loss:.0%}: cost per robot-step at n = 10,000 is "
+            print(f"{mode} loss={loss:.0%}: CPU cost per robot-step at n = 10,000 is "
                   f"{costs[10_000] / costs[1000]:.2f}x that at n = 1000")  # fmt: skip
 
 
@@ -148,3 +192,4 @@ if __name__ == "__main__":
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     main(args.sizes, args.repeats)
+    print(f"load average at the end {os.getloadavg()}")
