@@ -177,27 +177,24 @@ def _nearest(
 
 @njit(cache=True, inline="always")
 def _side(
-    is_side: bool, col: int, q_i: float, F: float, sin_phi: float, cos_phi: float,
-    nb: np.ndarray, m: int, ids: np.ndarray, xs: np.ndarray, ys: np.ndarray, sh: np.ndarray,
-    n: int, out: np.ndarray,
+    is_side: bool, col: int, best: int, best_hops: float, q_i: float, F: float,
+    sin_phi: float, cos_phi: float, nb: np.ndarray, xs: np.ndarray, ys: np.ndarray,
+    sh: np.ndarray, n: int, out: np.ndarray,
 ) -> tuple[bool, float, float]:  # fmt: skip
-    """agents.law._side_relay: writes the relay into out[col:col+3], returns the position."""
+    """agents.law._side_relay from its chosen source (neighbour `best`, fewest hops).
+
+    Writes the relay into out[col:col+3] and returns where the side robot is.
+    """
     if is_side:
         out[col], out[col + 1], out[col + 2] = 0.0, 0.0, 0.0
         return True, q_i, F
-    best, best_hops = -1, 0.0
-    for j in range(m):
-        hops = sh[nb[j], col]
-        if hops >= 0 and (
-            best < 0 or hops < best_hops or (hops == best_hops and ids[nb[j]] < ids[nb[best]])
-        ):
-            best, best_hops = j, hops
     if best < 0 or best_hops + 1 > n:
         out[col], out[col + 1], out[col + 2] = NO_RELAY, 0.0, 0.0
         return False, 0.0, 0.0
-    x, y = xs[nb[best]], ys[nb[best]]
-    wq = (sin_phi * x - cos_phi * y) + sh[nb[best], col + 1]
-    wc = (cos_phi * x + sin_phi * y) + sh[nb[best], col + 2]
+    p = nb[best]
+    x, y = xs[p], ys[p]
+    wq = (sin_phi * x - cos_phi * y) + sh[p, col + 1]
+    wc = (cos_phi * x + sin_phi * y) + sh[p, col + 2]
     out[col], out[col + 1], out[col + 2] = best_hops + 1, wq - q_i, wc - F
     return True, wq, wc
 
@@ -252,42 +249,56 @@ def law_step_at(
     F = cos_phi * x + sin_phi * y
     row = me[XI]
 
-    # (4)-(6)
+    # One pass over the neighbours, in id order: (4)-(6) over all of them, (7)-(11) over
+    # the same row, the relays' sources, and what the line detector asks of them.
     k_sum, psi_sum = 0, 0.0
-    for j in range(m):
-        k_sum += int(sh[nb[j], K])
-        psi_sum += sh[nb[j], PSI]
-    everyone = 1 + m
-    out[K] = (int(me[K]) + k_sum) // everyone
-    out[PSI] = (me[PSI] + psi_sum) / everyone
-
-    # (7)-(11) over same-row neighbours
     phi_sum, n_same, c_sum, n_on = 0.0, 0, 0.0, 0
     alpha, alpha_q, beta, beta_q = -1, 0.0, -1, 0.0
+    b1, b1_hops, b2, b2_hops = -1, 0.0, -1, 0.0  # fewest hops from z_1, z_K̄ (ties: low id)
+    quiet, any_rect = True, False
     for j in range(m):
-        if sh[nb[j], XI] != row:
+        p = nb[j]
+        k_sum += int(sh[p, K])
+        psi_sum += sh[p, PSI]
+        h = sh[p, W1H]
+        if h >= 0 and (b1 < 0 or h < b1_hops or (h == b1_hops and ids[p] < ids[nb[b1]])):
+            b1, b1_hops = j, h
+        h = sh[p, W2H]
+        if h >= 0 and (b2 < 0 or h < b2_hops or (h == b2_hops and ids[p] < ids[nb[b2]])):
+            b2, b2_hops = j, h
+        stage = sh[p, STAGE]
+        any_rect = any_rect or stage == _RECT
+        if sh[p, XI] != row:
             continue
+        if stage == _LINE and not (
+            sh[p, CALM] != 0.0 and sh[p, K] == me[K] and abs(sh[p, PHI] - me[PHI]) < P[P_PHI_TOL]
+        ):
+            quiet = False
         n_same += 1
-        phi_sum += sh[nb[j], PHI]
-        qj = sin_phi * xs[nb[j]] - cos_phi * ys[nb[j]]
-        if sh[nb[j], DESC] == 0.0:
-            c_sum += cos_phi * xs[nb[j]] + sin_phi * ys[nb[j]]
+        phi_sum += sh[p, PHI]
+        qj = sin_phi * xs[p] - cos_phi * ys[p]
+        if sh[p, DESC] == 0.0:
+            c_sum += cos_phi * xs[p] + sin_phi * ys[p]
             n_on += 1
         if qj < q_i and (alpha < 0 or qj > alpha_q):
             alpha, alpha_q = j, qj
         elif qj > q_i and (beta < 0 or qj < beta_q):
             beta, beta_q = j, qj
+    everyone = 1 + m
+    out[K] = (int(me[K]) + k_sum) // everyone
+    out[PSI] = (me[PSI] + psi_sum) / everyone
     out[PHI] = (me[PHI] + phi_sum) / (1 + n_same)
     M = (F + c_sum) / (1 + n_on)
     Q = _line_target(q_i, alpha >= 0, alpha_q, beta >= 0, beta_q, s1)
 
     my_N = me[N]
     has_w1, w1q, _ = _side(
-        my_N == 1 and row == 1, W1H, q_i, F, sin_phi, cos_phi, nb, m, ids, xs, ys, sh, n, out
-    )
+        my_N == 1 and row == 1, W1H, b1, b1_hops, q_i, F, sin_phi, cos_phi, nb, xs, ys, sh,
+        n, out,
+    )  # fmt: skip
     has_w2, w2q, w2c = _side(
-        my_N == me[K] and my_N > 0 and row == 1, W2H, q_i, F, sin_phi, cos_phi,
-        nb, m, ids, xs, ys, sh, n, out,
+        my_N == me[K] and my_N > 0 and row == 1, W2H, b2, b2_hops, q_i, F, sin_phi, cos_phi,
+        nb, xs, ys, sh, n, out,
     )  # fmt: skip
 
     if me[STAGE] == _RECT and row >= 2:
@@ -304,7 +315,7 @@ def law_step_at(
         calm_next = calm_steps
         if me[STAGE] == _LINE:
             calm_next = _count_and_start(
-                me, calm_steps, calm, alpha, beta, nb, m, sh, n, P, out
+                me, calm_steps, calm and quiet, alpha, beta, any_rect, nb, sh, n, P, out
             )
 
     gain = P[P_GAIN]
@@ -322,22 +333,15 @@ def law_step_at(
 
 @njit(cache=True)
 def _count_and_start(
-    me: np.ndarray, calm_steps: int, calm: bool, alpha: int, beta: int, nb: np.ndarray,
-    m: int, sh: np.ndarray, n: int, P: np.ndarray, out: np.ndarray,
+    me: np.ndarray, calm_steps: int, calm_and_quiet: bool, alpha: int, beta: int,
+    any_rect: bool, nb: np.ndarray, sh: np.ndarray, n: int, P: np.ndarray, out: np.ndarray,
 ) -> int:  # fmt: skip
-    """agents.law._count_and_start: the line detector, the count, the start of stage two."""
-    quiet = True
-    for j in range(m):
-        if sh[nb[j], XI] != me[XI] or sh[nb[j], STAGE] != _LINE:
-            continue
-        if not (
-            sh[nb[j], CALM] != 0.0
-            and sh[nb[j], K] == me[K]
-            and abs(sh[nb[j], PHI] - me[PHI]) < P[P_PHI_TOL]
-        ):
-            quiet = False
-            break
-    calm_next = calm_steps + 1 if calm and quiet else 0
+    """agents.law._count_and_start: the line detector, the count, the start of stage two.
+
+    `calm_and_quiet`: the robot and every line neighbour of its row were calm and agreed
+    on K and phi; `any_rect`: a neighbour is in stage two.
+    """
+    calm_next = calm_steps + 1 if calm_and_quiet else 0
     my_N = me[N] if P[P_KEEP_COUNT] != 0.0 else 0.0
     if calm_next >= P[P_SETTLE_STEPS]:
         if alpha < 0:
@@ -345,12 +349,7 @@ def _count_and_start(
         elif sh[nb[alpha], N] > 0:
             my_N = sh[nb[alpha], N] + 1
     starts = my_N == n and beta < 0
-    joins = False
-    if me[N] > 0:
-        for j in range(m):
-            if sh[nb[j], STAGE] == _RECT:
-                joins = True
-                break
+    joins = me[N] > 0 and any_rect
     if joins:
         my_N = me[N]
     out[N] = my_N
