@@ -271,19 +271,7 @@ def _run_events(
     progress: Progress | None,
 ) -> _Outcome:
     """The robots' own clocks, the channel and the nemesis schedule, in virtual time."""
-    settings = EventSettings(
-        law=params,
-        r=config.params.r,
-        initial=ic,
-        clocks=clocks_of(config),
-        duration=config.run.duration,
-        metric_period=config.run.metric_period,
-        stop_when_formed=config.run.stop_when_formed,
-        final_tolerance=FINAL_TOLERANCE * min(params.s1, params.s2),
-        variant=variant_of(config),
-        outages=outages_of(config),
-        stride=stride,
-    )
+    settings = event_settings(config, ic, params, stride)
     engine = FastEventSimulator if config.run.engine == "fast" else EventSimulator
     simulator = engine(settings, channel_of(config), log)
 
@@ -299,6 +287,25 @@ def _run_events(
             progress.update(_status(result.t, fit, stages, result.tracker.formed), force=True)
         progress.close()
     return result.steps, result.t, result.positions, result.shared, result.tracker, result.reason
+
+
+def event_settings(
+    config: Config, ic: InitialConditions, params: LawParams, stride: int
+) -> EventSettings:
+    """What the event simulator runs for `config` (either engine)."""
+    return EventSettings(
+        law=params,
+        r=config.params.r,
+        initial=ic,
+        clocks=clocks_of(config),
+        duration=config.run.duration,
+        metric_period=config.run.metric_period,
+        stop_when_formed=config.run.stop_when_formed,
+        final_tolerance=FINAL_TOLERANCE * min(params.s1, params.s2),
+        variant=variant_of(config),
+        outages=outages_of(config),
+        stride=stride,
+    )
 
 
 def params_dict(config: Config) -> dict[str, float]:

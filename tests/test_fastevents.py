@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from experiments.config import Config, load_config
-from experiments.scenario import channel_of, clocks_of, outages_of, variant_of
-from experiments.simulate import FINAL_TOLERANCE, initial_conditions, law_params
+from experiments.scenario import channel_of
+from experiments.simulate import event_settings, initial_conditions, law_params
 from world.eventsim import EventResult, EventSettings, EventSimulator
 from world.fastevents import FastEventSimulator
 from world.runlog import DUPLICATE, LOST, LogWriter, read_log
@@ -28,20 +28,7 @@ BASE = CONFIGS / "faults" / "base-n30.toml"
 
 
 def _settings(config: Config) -> EventSettings:
-    params = law_params(config)
-    return EventSettings(
-        law=params,
-        r=config.params.r,
-        initial=initial_conditions(config),
-        clocks=clocks_of(config),
-        duration=config.run.duration,
-        metric_period=config.run.metric_period,
-        stop_when_formed=config.run.stop_when_formed,
-        final_tolerance=FINAL_TOLERANCE * min(params.s1, params.s2),
-        variant=variant_of(config),
-        outages=outages_of(config),
-        stride=3,
-    )
+    return event_settings(config, initial_conditions(config), law_params(config), stride=3)
 
 
 def _run(engine: type, config: Config, log_path: Path) -> EventResult:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from waiting import alive, wait_for
 
 from experiments.fleet import child_processes
 from transport.session import free_port, loopback
@@ -26,24 +27,6 @@ def zenform(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str
     return subprocess.run(
         [*ZENFORM, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT
     )
-
-
-def alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return state[state.rindex(")") + 2] != "Z"
-
-
-def wait_for(predicate, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def count_kind(path: Path, kind: str) -> int:

@@ -7,8 +7,9 @@ import shlex
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+from waiting import alive, wait_for
 
 from experiments.fleet import child_processes
 from transport.session import free_port
@@ -19,24 +20,6 @@ BASE = ROOT / "experiments" / "configs" / "faults" / "base-n14.toml"
 ZENFORM = [sys.executable, "-m", "experiments.cli"]
 STOP_DEADLINE = 5.0  # s: every child gone once the launcher is
 FAST = ["--set", "run.speed=2.0"]
-
-
-def alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return state[state.rindex(")") + 2] != "Z"
-
-
-def wait_for(predicate, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def timing_records(path: Path) -> int:
