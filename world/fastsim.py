@@ -37,16 +37,17 @@ def _scan(
     i: int, pos: np.ndarray, r2: float, cx: np.ndarray, cy: np.ndarray, rows: int,
     order: np.ndarray, cell_start: np.ndarray, out: np.ndarray, at: int,
 ) -> int:  # fmt: skip
-    """Robot i's neighbours in the 3 x 3 cells around its own, written at out[at:].
+    """Robot i's neighbours of lower id in the 3 x 3 cells around its own, at out[at:].
 
-    Returns the index past the last one written.
+    Returns the index past the last one written. (Each pair is tested once, by its
+    higher id: the squared distance is the same either way round.)
     """
     xi, yi = pos[i, 0], pos[i, 1]
     for dx in range(-1, 2):
         key = (cx[i] + dx) * rows + cy[i]  # a column of three cells: consecutive keys
         for a in range(cell_start[key - 1], cell_start[key + 2]):
             j = order[a]
-            if j == i:
+            if j >= i:
                 continue
             ex, ey = xi - pos[j, 0], yi - pos[j, 1]
             if ex * ex + ey * ey <= r2:
@@ -100,23 +101,31 @@ def neighbour_lists(pos: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, 
             c += cell_start[key + 2] - cell_start[key - 1]
         cap[i + 1] = cap[i] + c
     found = np.empty(cap[n], dtype=np.int64)
-    count = np.empty(n, dtype=np.int64)
+    lower = np.empty(n, dtype=np.int64)  # neighbours of lower id
+    higher = np.zeros(n, dtype=np.int64)  # neighbours of higher id
     r2 = r * r
     for i in order:
-        count[i] = _scan(i, pos, r2, cx, cy, rows, order, cell_start, found, cap[i]) - cap[i]
+        lower[i] = _scan(i, pos, r2, cx, cy, rows, order, cell_start, found, cap[i]) - cap[i]
+        for a in range(cap[i], cap[i] + lower[i]):
+            higher[found[a]] += 1
     for i in range(n):
-        start[i + 1] = start[i] + count[i]
+        start[i + 1] = start[i] + lower[i] + higher[i]
     senders = np.empty(start[n], dtype=np.int64)
+    placed = np.zeros(n, dtype=np.int64)  # higher neighbours placed so far
     for i in range(n):
-        s0 = start[i]
-        for a in range(start[i + 1] - s0):
+        s0, s1 = start[i], start[i] + lower[i]
+        for a in range(lower[i]):
             senders[s0 + a] = found[cap[i] + a]
-        for a in range(s0 + 1, start[i + 1]):  # insertion sort: ascending ids
+        for a in range(s0 + 1, s1):  # insertion sort of the lower ones: ascending ids
             v, b = senders[a], a - 1
             while b >= s0 and senders[b] > v:
                 senders[b + 1] = senders[b]
                 b -= 1
             senders[b + 1] = v
+        for a in range(cap[i], cap[i] + lower[i]):  # i is a higher neighbour of each,
+            j = found[a]  # and comes after every lower i' placed before: ascending
+            senders[start[j] + lower[j] + placed[j]] = i
+            placed[j] += 1
     return start, senders, order
 
 
