@@ -149,10 +149,10 @@ def peak_rss(case: Case, seconds: float) -> tuple[float, float, int]:
     return usage.ru_maxrss / 1024, wall, size
 
 
-def main(sizes: list[int], repeats: int) -> None:
+def main(sizes: list[int], repeats: int, modes: tuple[str, ...] = ("lockstep", "events")) -> None:
     """Print the table: both engines, each case, and the ratio."""
     print(f"engines, one process, median of {repeats} (range); load {os.getloadavg()}")
-    for mode in ("lockstep", "async"):
+    for mode in ("lockstep" if m == "lockstep" else "async" for m in modes):
         with tempfile.TemporaryDirectory() as empty:
             compiled = warm_up(mode, empty)
         loaded = warm_up(mode, None)
@@ -161,7 +161,7 @@ def main(sizes: list[int], repeats: int) -> None:
     print("robot-steps per wall second (and per CPU second of this process), median (range)")
     print(f"{'case':<24}{'fast':>29}{'reference':>29}{'ratio':>8}   per CPU s: fast, reference")
     per_robot: dict[tuple[str, float], dict[int, float]] = {}
-    for mode, loss in CASES:
+    for mode, loss in (c for c in CASES if c[0] in modes):
         for n in sizes:
             case = Case(mode, n, loss)
             fast = rate(case, "fast", repeats)
@@ -174,7 +174,7 @@ def main(sizes: list[int], repeats: int) -> None:
                 flush=True,
             )
     if 10_000 in sizes:
-        for mode, loss in CASES:
+        for mode, loss in (c for c in CASES if c[0] in modes):
             rss, wall, size = peak_rss(Case(mode, 10_000, loss), 20.0)
             print(
                 f"{mode} n=10,000 loss={loss:.0%}, 20 s simulated with the default log: "
@@ -190,6 +190,8 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 10_000])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--modes", nargs="+", choices=["lockstep", "events"],
+                        default=["lockstep", "events"])  # fmt: skip
     args = parser.parse_args()
-    main(args.sizes, args.repeats)
+    main(args.sizes, args.repeats, tuple(args.modes))
     print(f"load average at the end {os.getloadavg()}")
