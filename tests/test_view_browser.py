@@ -17,14 +17,11 @@ import pytest
 from matplotlib import image
 from playwright.sync_api import Page, sync_playwright
 
+from experiments.bench.view import CHROMIUM_ARGS  # one set of flags for Chromium here
 from tests.viewhelp import ROOT, URL, ZENFORM, Served, synthetic_log
 from world.runlog import LOG_NAME
 
 CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-]  # fmt: skip
 FIG2 = ROOT / "experiments" / "configs" / "paper_fig2.toml"
 BASE14 = ROOT / "experiments" / "configs" / "faults" / "base-n14.toml"
 DEADLINE_MS = 30_000
