@@ -18,6 +18,12 @@ announces itself with a liveliness token and then runs:
 
 Failsafe: no pose for `FAILSAFE_PERIODS` periods, or the world's token gone, and the
 robot commands zero velocity and says so in its own log (``agent-<id>.msgpack``).
+
+One process may host several robots (`run_robots`): each is still its own `Agent` with
+its own Zenoh session (so its own login, access control and rate limit at the hub),
+token, clock, sequence numbers and log; they share only the event loop. A signal stops
+them all, and one that fails takes the others down with it: the process is the unit
+that lives and dies.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import contextlib
 import os
 import signal
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -461,8 +468,73 @@ async def _fetch_setup(bridge: Bridge, keys: Keys, robot: int, timeout: float) -
                 raise AgentError(f"robot {robot}: unusable setup from the world ({exc})") from None
 
 
-async def run_agent(options: AgentOptions) -> int:
-    """Run one robot until the world stops it; returns the process exit code."""
+class Host:
+    """The robots of one process: a signal stops every one, wherever it is.
+
+    A robot still waiting for its setup has no `Agent` yet: its task is cancelled.
+    """
+
+    def __init__(self) -> None:
+        self.agents: list[Agent] = []
+        self.waiting: dict[int, asyncio.Task[int]] = {}  # robot -> its task, before setup
+        self.signalled: str | None = None
+
+    def adopt(self, agent: Agent) -> None:
+        """Take charge of a robot that is set up (stopped at once after a signal)."""
+        self.waiting.pop(agent.id, None)
+        self.agents.append(agent)
+        if self.signalled is not None:
+            agent.stop(self.signalled)
+
+    def stop(self, reason: str) -> None:
+        """Stop every robot (a signal, or one of them failed)."""
+        self.signalled = self.signalled or reason
+        for agent in self.agents:
+            if not agent.stopped.is_set():
+                agent.stop(reason)
+        for task in self.waiting.values():
+            task.cancel()
+
+
+async def run_robots(options: Sequence[AgentOptions]) -> int:
+    """Run several robots in this process until the world stops them; the exit code.
+
+    The first robot that ends with an error or a non-zero code stops the others.
+
+    Raises:
+        AgentError: a robot could not start (the first one's message).
+        TransportError: a robot's session failed.
+    """
+    host = Host()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, host.stop, f"signal {sig.name}")
+    tasks = {o.robot: asyncio.ensure_future(run_agent(o, host)) for o in options}
+    host.waiting.update(tasks)
+    failure: BaseException | None = None
+    code = EXIT_OK
+    try:
+        pending = set(tasks.values())
+        while pending:
+            done, pending = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
+            for task in done:
+                if task.cancelled():
+                    continue
+                error = task.exception()
+                if error is not None or task.result() != EXIT_OK:
+                    failure = failure or error
+                    code = code or (task.result() if error is None else EXIT_OK)
+                    host.stop("a robot of this process failed")
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+    if failure is not None:
+        raise failure
+    return code
+
+
+async def run_agent(options: AgentOptions, host: Host) -> int:
+    """Run one robot of `host`'s process until the world stops it; returns its exit code."""
     log_path = None
     if options.log_dir is not None:
         log_path = options.log_dir / f"{LOG_PREFIX}{options.robot}.msgpack"
@@ -484,9 +556,7 @@ async def run_agent(options: AgentOptions) -> int:
         async with open_bridge(endpoints) as bridge:
             setup = await _fetch_setup(bridge, keys, options.robot, options.setup_timeout)
             agent = Agent(options, setup, bridge, log)
-            loop = asyncio.get_running_loop()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                loop.add_signal_handler(sig, agent.stop, f"signal {sig.name}")
+            host.adopt(agent)
             agent.wire()
             bridge.declare_token(keys.agent_alive(options.robot))
             tasks = [asyncio.ensure_future(agent.watch_parent())]
@@ -503,6 +573,9 @@ async def run_agent(options: AgentOptions) -> int:
     except (AgentError, TransportError) as exc:
         reason = str(exc)
         log.write({"kind": "error", "message": str(exc)})
+        raise
+    except asyncio.CancelledError:  # its host stopped it before it was set up
+        reason = host.signalled or "cancelled"
         raise
     finally:
         end: dict[str, Any] = {"kind": "end", "agent": options.robot, "reason": reason}

@@ -134,8 +134,13 @@ def agent(args: argparse.Namespace) -> int:
         raise ExperimentError(f"--timeout {args.timeout}: expected > 0 seconds")
     connect = args.connect or ["tcp/127.0.0.1:7447"]
     ids = parse_ids(args.ids)
+    if args.per_process < 1:
+        raise ExperimentError(f"--per-process {args.per_process}: expected an int >= 1")
     access = _access(args, connect)
-    return run_agents(ids, args.run, connect, args.log_dir, args.parent_pid, args.timeout, access)
+    return run_agents(
+        ids, args.run, connect, args.log_dir, args.parent_pid, args.timeout, access,
+        args.per_process,
+    )  # fmt: skip
 
 
 def certs(args: argparse.Namespace) -> int:
@@ -266,8 +271,13 @@ def _parser() -> argparse.ArgumentParser:
         action="append",
         required=True,
         metavar="IDS",
-        help="robot ids: 3, 0-6 or 1,4,5 (repeatable); one process per robot",
+        help="robot ids: 3, 0-6 or 1,4,5 (repeatable)",
     )
+    p_agent.add_argument(
+        "--per-process", type=int, default=1, metavar="K",
+        help="robots hosted by each process, each its own agent and session "
+        "(default 1: one process per robot)",
+    )  # fmt: skip
     p_agent.add_argument("--run", required=True, help="the run's name (as given to the world)")
     p_agent.add_argument(
         "--connect",

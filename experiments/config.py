@@ -16,7 +16,8 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
     [params]              # s1, s2, r, T, v0, vmax (metres, seconds, m/s)
     [run]                 # mode, duration, stop_when_formed, speed, metric_period,
                           # step_timeout, start_timeout, engine,
-                          # log, log_budget, log_every, decisions_every
+                          # log, log_budget, log_every, decisions_every,
+                          # agents_per_process
     [agent]               # settle_steps, settle_tol, phi_tol, cross_tol,
                           # variant, ttl, extrapolate, dedup, gain, keep_count,
                           # pose_weight, anchor, gamma, row_change
@@ -175,6 +176,13 @@ class RunConfig:
         decisions_every: Periods T between the kept ``deliveries`` records and robot
             samples between the kept ``timing`` records (int >= 0; default 0 = as ``log``
             decides); a value >= 1 overrides ``log``.
+        agents_per_process: Robots hosted by each agent process of ``zenform launch``
+            (int in [1, swarm.n]; default 1: one OS process per robot). With k > 1 the
+            launcher starts ceil(n / k) processes, robots 0..k-1 in the first; each
+            robot is still its own agent with its own Zenoh session, login, token,
+            clock and log, and a process that dies (or that the nemesis kills or
+            pauses) takes all its robots: kill and pause events that strike one
+            process must then not overlap in time unless they are the same outage.
     """
 
     mode: Mode = "lockstep"
@@ -189,6 +197,7 @@ class RunConfig:
     log_budget: float = 200.0
     log_every: int = 0
     decisions_every: int = 0
+    agents_per_process: int = 1
 
 
 @dataclass(frozen=True)
@@ -640,8 +649,8 @@ def _params(t: _Table) -> ParamsConfig:
     return params
 
 
-def _run(t: _Table) -> RunConfig:
-    """Validate the ``[run]`` table."""
+def _run(t: _Table, n: int) -> RunConfig:
+    """Validate the ``[run]`` table of a swarm of ``n`` robots."""
     d = RunConfig()
     return RunConfig(
         mode=t.choice("mode", d.mode, _MODES),
@@ -656,6 +665,11 @@ def _run(t: _Table) -> RunConfig:
         log_budget=t.get_float("log_budget", d.log_budget, _GT0),
         log_every=t.get_int("log_every", d.log_every, _GE0),
         decisions_every=t.get_int("decisions_every", d.decisions_every, _GE0),
+        agents_per_process=t.get_int(
+            "agents_per_process",
+            d.agents_per_process,
+            (f"in [1, swarm.n = {n}]", lambda k: 1 <= k <= n),
+        ),
     )
 
 
@@ -840,6 +854,38 @@ def _check_lockstep(run: RunConfig, sections: Mapping[str, tuple[_Table, Any]]) 
             )
 
 
+def _check_shared_processes(k: int, n: int, t: _Table, events: Sequence[FaultEvent]) -> None:
+    """Raise if two kill/pause events strike one process of ``k`` of ``n`` robots at once.
+
+    A process goes down and comes back as a whole, so two different outages of it
+    that overlap in time cannot both be carried out (``t`` is the ``[faults]`` table).
+    """
+    if k == 1:
+        return
+    seen: list[tuple[int, frozenset[int], tuple[str, float, float]]] = []
+    for j, event in enumerate(events):
+        if event.kind == "partition":
+            continue
+        span = event.restart_after if event.kind == "kill" else event.duration
+        outage = (event.kind, event.at, event.at + span if span is not None else math.inf)
+        processes = frozenset(robot // k for robot in event.robots)
+        for i, others, other in seen:
+            shared = processes & others
+            overlap = outage[1] < other[2] and other[1] < outage[2]
+            if shared and overlap and outage != other:
+                p = min(shared)
+                robots = f"{p * k}-{min(p * k + k, n) - 1}"
+                raise ConfigError(
+                    t.file,
+                    f"{t.key('events')}[{j}].robots",
+                    f"robots whose process is not down then (run.agents_per_process = {k} "
+                    f"puts robots {robots} in one process, struck by {t.key('events')}[{i}])",
+                    list(event.robots),
+                    reason="overlapping outages of one process",
+                )
+        seen.append((j, processes, outage))
+
+
 def _describe(default: Any) -> str:
     """Return a default value in words for an error message."""
     if default is None:
@@ -883,13 +929,15 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Confi
 
     swarm = _swarm(_section_table(source, data, "swarm"))
     params = _params(_section_table(source, data, "params"))
-    run = _run(_section_table(source, data, "run"))
+    run_table = _section_table(source, data, "run")
+    run = _run(run_table, swarm.n)
     agent = _agent(_section_table(source, data, "agent"))
     faults_table = _section_table(source, data, "faults")
     faults = _faults(faults_table, swarm.n, run.duration)
     clocks_table = _section_table(source, data, "clocks")
     clocks = _clocks(clocks_table)
     _check_lockstep(run, {"faults": (faults_table, faults), "clocks": (clocks_table, clocks)})
+    _check_shared_processes(run.agents_per_process, swarm.n, faults_table, faults.events)
     return Config(
         name=name,
         seed=seed,

@@ -2,6 +2,7 @@
 
 Kept apart from the launcher so that an agent process imports only what a robot needs
 (no matplotlib, no SciPy): a hundred of them share one machine in `bench/scale.py`.
+A process may host several robots (``--per-process``, ``run.agents_per_process``).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from typing import IO
 
 import uvloop
 
-from agents.runtime import AgentError, AgentOptions, run_agent
+from agents.runtime import AgentError, AgentOptions, run_robots
 from experiments.errors import ExperimentError
 from transport.errors import TransportError
 from transport.security import read_credentials, robot_user
@@ -115,8 +116,13 @@ def run_agents(
     parent_pid: int | None,
     timeout: float,
     access: Access | None = None,
+    per_process: int = 1,
 ) -> int:
-    """Run robots `ids`: in this process for one id, else one child process per id."""
+    """Run robots `ids`, `per_process` to a process: here if they fit in one, else children.
+
+    Each robot is its own agent with its own session and login whichever process holds
+    it (`agents.runtime.run_robots`).
+    """
     if log_dir is not None:
         try:
             log_dir.mkdir(parents=True, exist_ok=True)
@@ -124,20 +130,22 @@ def run_agents(
             raise ExperimentError(f"--log-dir {log_dir}: cannot make it ({exc.strerror})") from None
     access = access if access is not None else Access()
     securities = [access.client(robot_user(i)) for i in ids]  # every id's files, checked now
-    if len(ids) == 1:
-        options = AgentOptions(
-            ids[0], run, tuple(connect), log_dir, parent_pid, timeout, securities[0]
-        )
+    groups = process_groups(ids, per_process)
+    if len(groups) == 1:
+        options = [
+            AgentOptions(i, run, tuple(connect), log_dir, parent_pid, timeout, security)
+            for i, security in zip(ids, securities, strict=True)
+        ]
         try:
-            return uvloop.run(run_agent(options))
+            return uvloop.run(run_robots(options))
         except (AgentError, TransportError) as exc:
             raise ExperimentError(str(exc)) from exc
     children = Children(None)
     code = 0
     try:
-        for i in ids:
-            argv = agent_argv(i, run, connect, log_dir, os.getpid(), timeout, access)
-            children.start(f"robot {i}", argv)
+        for group in groups:
+            argv = agent_argv(group, run, connect, log_dir, os.getpid(), timeout, access)
+            children.start(robots_label(group), argv)
         while children.running():
             children.wait_any(1.0)
         for child in children.all:
@@ -149,8 +157,26 @@ def run_agents(
     return code
 
 
+def process_groups(ids: Sequence[int], per_process: int) -> list[tuple[int, ...]]:
+    """`ids` in order, `per_process` to a process (the last process may hold fewer)."""
+    return [tuple(ids[at : at + per_process]) for at in range(0, len(ids), per_process)]
+
+
+def ids_text(robots: Sequence[int]) -> str:
+    """Robot ids as ``--id`` takes them: ``3``, ``0-6`` or ``1,4,5``."""
+    lo, hi = robots[0], robots[-1]
+    if len(robots) > 1 and list(robots) == list(range(lo, hi + 1)):
+        return f"{lo}-{hi}"
+    return ",".join(map(str, robots))
+
+
+def robots_label(robots: Sequence[int]) -> str:
+    """What a process of `robots` is called in messages: ``robot 3`` or ``robots 0-6``."""
+    return f"robot{'s' if len(robots) > 1 else ''} {ids_text(robots)}"
+
+
 def agent_argv(
-    robot: int,
+    robots: Sequence[int],
     run: str,
     connect: Sequence[str],
     log_dir: Path | None,
@@ -158,8 +184,11 @@ def agent_argv(
     timeout: float,
     access: Access,
 ) -> list[str]:
-    """The command line of one agent process (paths to its credentials, never a secret)."""
-    argv = [sys.executable, "-m", "experiments.cli", "agent", "--run", run, "--id", str(robot)]
+    """The command line of one process of `robots` (paths to credentials, never a secret)."""
+    argv = [sys.executable, "-m", "experiments.cli", "agent", "--run", run]
+    argv += ["--id", ids_text(robots)]
+    if len(robots) > 1:
+        argv += ["--per-process", str(len(robots))]
     for endpoint in connect:
         argv += ["--connect", endpoint]
     if log_dir is not None:

@@ -1,7 +1,8 @@
 """`zenform launch`, `zenform world`, `zenform agent`: the distributed run as processes.
 
 The launcher picks a free loopback port, starts the world (the Zenoh hub) and waits for
-its ready line, starts one agent process per robot, waits for every liveliness token,
+its ready line, starts the agent processes (one per robot, or `run.agents_per_process`
+robots each), waits for every liveliness token,
 shows progress from the world's snapshot queryable, and ends everything: at the end of
 the run, on Ctrl-C / SIGTERM, or when a child dies unexpectedly (named, with its exit
 code). Every child is gone within `STOP_DEADLINE` seconds; the world writes the log and
@@ -44,7 +45,9 @@ from experiments.fleet import (
     Child,
     Children,
     agent_argv,
+    process_groups,
     read_lines,
+    robots_label,
     wait_until,
 )
 from experiments.nemesis import Nemesis
@@ -60,6 +63,7 @@ from experiments.simulate import (
     params_dict,
     summarise,
 )
+from experiments.timing import run_timing
 from transport import codec
 from transport.bridge import open_bridge
 from transport.errors import TransportError
@@ -427,7 +431,7 @@ def _dead_child(launch: _Launch) -> str | None:
 def launch(
     config: Config, out: Path, quiet: bool = False, insecure: bool = False, view: bool = False
 ) -> dict[str, Any]:
-    """Run `config` as a world process and one process per robot; returns the summary.
+    """Run `config` as a world process and its agent processes; returns the summary.
 
     Every run is authenticated unless `insecure`: fresh passwords for the world, each
     robot and the observer (the monitor) go to ``DIR/credentials.json`` (0600), which
@@ -446,6 +450,7 @@ def launch(
     if not insecure:
         write_credentials(credentials, Credentials.fresh(config.swarm.n))
     progress = None if quiet else Progress()
+    groups = process_groups(range(config.swarm.n), config.run.agents_per_process)
     with open(out / STDERR_NAME, "ab") as stderr:
         children = Children(stderr)
         reason = "error"
@@ -467,16 +472,17 @@ def launch(
             if view:
                 _start_view(children, out)
 
-            def start_agent(i: int) -> Child:
+            def start_agent(process: int) -> Child:
+                robots = groups[process]
                 argv = agent_argv(
-                    i, run, [endpoint], out, os.getpid(), config.run.start_timeout, access
+                    robots, run, [endpoint], out, os.getpid(), config.run.start_timeout, access
                 )
-                return children.start(f"robot {i}", argv)
+                return children.start(robots_label(robots), argv)
 
-            agents.extend(start_agent(i) for i in range(config.swarm.n))
+            agents.extend(start_agent(p) for p in range(len(groups)))
             outages = outages_of(config)
             if outages:
-                nemesis = Nemesis(outages, agents, start_agent, out)
+                nemesis = Nemesis(outages, agents, groups, start_agent, out)
             state = _Launch(
                 config, out, run, endpoint, children, world, agents, progress, nemesis,
                 observer=access.client(OBSERVER_USER),
@@ -496,7 +502,7 @@ def launch(
                 wait_until(agents, time.monotonic() + STOP_DEADLINE - 0.5)
             children.stop_all(STOP_DEADLINE, first=world)
             credentials.unlink(missing_ok=True)  # per run: useless, and secret, afterwards
-    summary = _final_summary(config, out, world, agents, failure, access)
+    summary = _final_summary(config, out, world, agents, groups, failure, access)
     if nemesis is not None:
         summary["nemesis"] = nemesis.done
         rundir.write_summary(out, summary)
@@ -572,23 +578,34 @@ def _final_summary(
     out: Path,
     world: Child | None,
     agents: list[Child],
+    groups: list[tuple[int, ...]],
     failure: str | None,
     access: Access,
 ) -> dict[str, Any]:
-    """The world's summary.json with the process ids (and any failure) added."""
+    """The world's summary.json with the processes, the timing and any failure added.
+
+    ``processes.agents`` and ``exit_codes.agents`` are by robot id (robots that share a
+    process share its pid and code); ``processes.hosts`` says which robots each agent
+    process held (the last one, after a restart). Async runs get the robots' timing
+    (`experiments.timing`).
+    """
     path = out / rundir.SUMMARY_NAME
     try:
         summary = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         summary = _summary_from_log(config, out)
+    held = list(zip(agents, groups, strict=False))  # fewer if the launch failed early
     summary["processes"] = {
         "world": world.process.pid if world is not None else None,
-        "agents": [a.process.pid for a in agents],
+        "agents": [a.process.pid for a, robots in held for _ in robots],
+        "hosts": [{"pid": a.process.pid, "robots": list(robots)} for a, robots in held],
     }
     summary["exit_codes"] = {
         "world": world.process.returncode if world is not None else None,
-        "agents": [a.process.returncode for a in agents],
+        "agents": [a.process.returncode for a, robots in held for _ in robots],
     }
+    if config.run.mode == "async":
+        summary.update(run_timing(out, config.params.T, config.swarm.n).summary())
     summary.setdefault("security", security_summary(access, None))
     if failure is not None:
         summary["error"] = failure

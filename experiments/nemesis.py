@@ -1,5 +1,8 @@
 """The launcher's nemesis: it kills, restarts, pauses and resumes robot processes on time.
 
+It acts on processes: with `run.agents_per_process` > 1 a robot's outage takes every
+robot of its process, and each record names them (``robots``).
+
 The schedule is the config's `[[faults.events]]` (partitions are the world's channel's,
 not the launcher's). Times are simulated seconds: the launcher reads the world's start
 announcement and acts when the run's clock passes each one. Every action is appended to
@@ -26,22 +29,36 @@ Act = Literal["kill", "restart", "pause", "resume"]
 
 @dataclass(frozen=True, order=True)
 class Action:
-    """One thing the nemesis does to one robot's process at simulated time t (s)."""
+    """One thing the nemesis does to one agent process at simulated time t (s).
+
+    Attributes:
+        t: when, s of simulated time.
+        process: the process's index in the launcher's list.
+        act: what it does.
+        robot: the lowest id of the robots the schedule named for it.
+    """
 
     t: float
-    robot: int
+    process: int
     act: Act
+    robot: int
 
 
-def actions_of(outages: tuple[Outage, ...]) -> list[Action]:
-    """The schedule's actions in time order."""
-    actions = []
+def actions_of(outages: tuple[Outage, ...], process_of: Callable[[int], int]) -> list[Action]:
+    """The schedule's actions on processes in time order, one per process and moment.
+
+    A process goes down and up as a whole: robots of one process struck by the same
+    outage give one action (the config refuses different outages that overlap).
+    """
+    actions: dict[tuple[float, int, Act], int] = {}
     for o in outages:
         down, up = ("kill", "restart") if o.kind == "kill" else ("pause", "resume")
-        actions.append(Action(o.start, o.robot, down))
-        if o.end is not None:
-            actions.append(Action(o.end, o.robot, up))
-    return sorted(actions)
+        process = process_of(o.robot)
+        for t, act in ((o.start, down), (o.end, up)):
+            if t is not None:
+                key = (t, process, act)
+                actions[key] = min(actions.get(key, o.robot), o.robot)
+    return sorted(Action(t, process, act, robot) for (t, process, act), robot in actions.items())
 
 
 class Nemesis:
@@ -49,8 +66,9 @@ class Nemesis:
 
     Args:
         outages: the schedule.
-        agents: the robots' processes, by id; a restart replaces its entry.
-        start_agent: starts robot i's process again.
+        agents: the agent processes; a restart replaces its entry.
+        groups: the robots each process holds (the same order).
+        start_agent: starts process p again (with the same robots).
         out: the run directory (its `nemesis.jsonl`).
     """
 
@@ -58,14 +76,17 @@ class Nemesis:
         self,
         outages: tuple[Outage, ...],
         agents: list[Child],
+        groups: list[tuple[int, ...]],
         start_agent: Callable[[int], Child],
         out: Path,
     ) -> None:
-        self.pending = actions_of(outages)
+        holder = {robot: p for p, robots in enumerate(groups) for robot in robots}
+        self.pending = actions_of(outages, holder.__getitem__)
         self.agents = agents
+        self.groups = groups
         self.start_agent = start_agent
         self.done: list[dict[str, object]] = []
-        self._paused: set[int] = set()
+        self._paused: set[int] = set()  # processes
         self._log: IO[str] = open(out / NEMESIS_NAME, "a", encoding="utf-8")
 
     def next_at(self) -> float | None:
@@ -76,28 +97,31 @@ class Nemesis:
         """Do every action due at simulated time t (s)."""
         while self.pending and self.pending[0].t <= t:
             action = self.pending.pop(0)
-            child = self.agents[action.robot]
+            p = action.process
+            child = self.agents[p]
             if action.act == "kill":
                 child.expected_exit = True
                 child.process.kill()
             elif action.act == "restart":
-                child = self.agents[action.robot] = self.start_agent(action.robot)
+                child = self.agents[p] = self.start_agent(p)
             elif action.act == "pause":
                 child.process.send_signal(signal.SIGSTOP)
-                self._paused.add(action.robot)
+                self._paused.add(p)
             else:
                 child.process.send_signal(signal.SIGCONT)
-                self._paused.discard(action.robot)
+                self._paused.discard(p)
+            # `robot` is the one the schedule named; `robots` all that went with it
             record = {"t": t, "at": action.t, "wall": time.time(), "robot": action.robot,
-                      "action": action.act, "pid": child.process.pid}  # fmt: skip
+                      "robots": list(self.groups[p]), "action": action.act,
+                      "pid": child.process.pid}  # fmt: skip
             self.done.append(record)
             self._log.write(json.dumps(record) + "\n")
             self._log.flush()
 
     def close(self) -> None:
-        """Resume any robot still paused (so that it can be stopped) and close the log."""
-        for robot in sorted(self._paused):
-            if self.agents[robot].process.poll() is None:
-                self.agents[robot].process.send_signal(signal.SIGCONT)
+        """Resume any process still paused (so that it can be stopped) and close the log."""
+        for p in sorted(self._paused):
+            if self.agents[p].process.poll() is None:
+                self.agents[p].process.send_signal(signal.SIGCONT)
         self._paused.clear()
         self._log.close()

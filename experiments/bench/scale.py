@@ -16,13 +16,16 @@ Fig. 2 (14 robots in 6 m x 6 m, r = 3 m), and prints:
 * too late: the share of deliveries that arrived after the sample they were meant for
   (the first sample at least T/2 after they were sent): the figure that matters to the
   law;
-* RSS per agent: the median and the largest VmRSS of the agent processes, MB;
+* RSS per agent: the median and the largest VmRSS of the agent processes, MB, over
+  the robots each holds (`--per-process K`: K robots a process, each its own agent);
 * agents: the CPU all agent processes used together, in cores (after start-up).
 
 Target: N = 100 with p99 lateness < 0.1 T. The machine's core count is printed: all N
 agents, the broker and the launcher share it.
 
-Run: `.venv/bin/python experiments/bench/scale.py [--sizes 25 50 100] [--duration S]`.
+Run: `.venv/bin/python experiments/bench/scale.py [--sizes 25 50 100] [--duration S]
+[--per-process K]`. The lateness, too-late and delivery figures are `experiments.timing`'s,
+the same as `summary.json`'s.
 A benchmark, not a test: it prints a table and exits 0 either way.
 """
 
@@ -43,7 +46,7 @@ import numpy as np
 from experiments.config import config_from_dict
 from experiments.fleet import child_processes
 from experiments.launch import launch
-from world.runlog import read_log
+from experiments.timing import run_timing
 
 DENSITY = 14 / 36.0  # robots per m², as in paper_fig2
 SAMPLE = 0.5  # s between /proc samples
@@ -113,7 +116,7 @@ def _cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
 
 
-def config_for(n: int, duration: float, seed: int, phase: str):
+def config_for(n: int, duration: float, seed: int, phase: str, per_process: int = 1):
     """An async run of n robots at Fig. 2's density that runs its full duration."""
     side = math.sqrt(n / DENSITY)
     return config_from_dict(
@@ -127,6 +130,7 @@ def config_for(n: int, duration: float, seed: int, phase: str):
                 "duration": duration,
                 "stop_when_formed": False,
                 "start_timeout": 300.0,
+                "agents_per_process": per_process,
             },
             "clocks": {"phase": phase},
         },
@@ -134,9 +138,11 @@ def config_for(n: int, duration: float, seed: int, phase: str):
     )
 
 
-def measure(n: int, duration: float, seed: int, phase: str, workdir: Path) -> dict[str, Any]:
-    """Launch one run of n agents and return its figures."""
-    config = config_for(n, duration, seed, phase)
+def measure(
+    n: int, duration: float, seed: int, phase: str, workdir: Path, per_process: int = 1
+) -> dict[str, Any]:
+    """Launch one run of n agents, `per_process` to a process, and return its figures."""
+    config = config_for(n, duration, seed, phase, per_process)
     out = workdir / f"n{n}-{phase}"
     sampler = ProcSampler(os.getpid(), out / "log.msgpack")
     thread = threading.Thread(target=sampler.run, daemon=True)
@@ -146,23 +152,15 @@ def measure(n: int, duration: float, seed: int, phase: str, workdir: Path) -> di
     finally:
         sampler.stop.set()
         thread.join()
-    T = config.params.T
-    log = read_log(out / "log.msgpack")
-    lateness = np.array([r["lateness"] for r in log.of_kind("timing")])
-    latency: list[float] = []
-    arrivals = late = 0
-    for robot in range(n):
-        for record in read_log(out / f"agent-{robot}.msgpack").of_kind("end"):
-            latency.extend(record.get("latency", []))
-            arrivals += record.get("arrivals", 0)
-            late += record.get("late_arrivals", 0)
-    lat = np.array(latency)
+    timing = run_timing(out, config.params.T, n)
+    nan = float("nan")
     cpu_share = float("nan")
     if sampler.world_cpu and sampler.world_wall and sampler.world_wall[1] > sampler.world_wall[0]:
         cpu_share = (sampler.world_cpu[1] - sampler.world_cpu[0]) / (
             sampler.world_wall[1] - sampler.world_wall[0]
         )
-    rss = np.array(list(sampler.rss.values())) / 1024.0
+    # per robot: a process's RSS over the K robots it holds (the last may hold fewer)
+    rss = np.array(list(sampler.rss.values())) / 1024.0 / per_process
     # CPU the agents used in the run proper (their start-up imports are left out)
     spans = [
         (sampler.agent_cpu_last[p][1] - c0) / (sampler.agent_cpu_last[p][0] - t0)
@@ -173,23 +171,28 @@ def measure(n: int, duration: float, seed: int, phase: str, workdir: Path) -> di
     return {
         "n": n,
         "phase": phase,
-        "steps": float(len(lateness)),
-        "late_p50": float(np.percentile(lateness, 50)) / T if len(lateness) else float("nan"),
-        "late_p99": float(np.percentile(lateness, 99)) / T if len(lateness) else float("nan"),
+        "per_process": per_process,
+        "steps": float(timing.steps),
+        "late_p50": nan if timing.lateness_p50 is None else timing.lateness_p50,
+        "late_p99": nan if timing.lateness_p99 is None else timing.lateness_p99,
         "cpu": cpu_share,
-        "lat_p50": float(np.percentile(lat, 50)) * 1e3 if len(lat) else float("nan"),
-        "lat_p99": float(np.percentile(lat, 99)) * 1e3 if len(lat) else float("nan"),
+        "lat_p50": nan if timing.delivery_p50 is None else timing.delivery_p50 * 1e3,
+        "lat_p99": nan if timing.delivery_p99 is None else timing.delivery_p99 * 1e3,
         "rss_med": float(np.median(rss)) if len(rss) else float("nan"),
         "rss_max": float(rss.max()) if len(rss) else float("nan"),
         "wall": summary.get("wall_seconds", float("nan")),
         "agents_cpu": agents_cpu,
-        "late": late / arrivals if arrivals else float("nan"),
+        "late": nan if timing.too_late is None else timing.too_late,
     }
 
 
-def main(sizes: list[int], duration: float, seed: int, phases: list[str]) -> None:
+def main(
+    sizes: list[int], duration: float, seed: int, phases: list[str], per_process: int = 1
+) -> None:
     """Measure every size and print the table and the verdict on the target."""
-    print(f"{os.cpu_count()} cores; T = 0.1 s; {duration:g} s of simulated time per run")
+    print(f"{os.cpu_count()} cores; T = 0.1 s; {duration:g} s of simulated time per run; "
+          f"{per_process} robot(s) per agent process; load average "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")  # fmt: skip
     header = (
         f"{'N':>5} {'phase':>8} {'steps':>7} {'late p50':>9} {'late p99':>9} {'broker':>7} "
         f"{'deliv p50':>10} {'deliv p99':>10} {'too late':>9} {'RSS/agent':>14} {'agents':>7}"
@@ -203,7 +206,7 @@ def main(sizes: list[int], duration: float, seed: int, phases: list[str]) -> Non
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
             for phase in phases:
-                row = measure(n, duration, seed, phase, Path(tmp))
+                row = measure(n, duration, seed, phase, Path(tmp), min(per_process, n))
                 rows.append(row)
                 _print_row(row)
     for row in (r for r in rows if r["n"] == 100):
@@ -231,5 +234,9 @@ if __name__ == "__main__":
     parser.add_argument(
         "--phases", nargs="+", default=["aligned", "random"], choices=["aligned", "random"]
     )
+    parser.add_argument(
+        "--per-process", type=int, default=1, metavar="K",
+        help="robots per agent process (run.agents_per_process; default 1)",
+    )  # fmt: skip
     args = parser.parse_args()
-    main(args.sizes, args.duration, args.seed, args.phases)
+    main(args.sizes, args.duration, args.seed, args.phases, args.per_process)
