@@ -338,6 +338,7 @@ def test_config_to_dict_is_complete_without_none(tmp_path):
     assert set(data["run"]) == {
         "mode", "duration", "stop_when_formed", "speed", "metric_period", "step_timeout",
         "start_timeout", "engine", "log", "log_budget", "log_every", "decisions_every",
+        "agents_per_process",
     }  # fmt: skip
     assert set(data["agent"]) == {
         "settle_steps", "settle_tol", "phi_tol", "cross_tol", "variant", "ttl", "extrapolate",
