@@ -605,7 +605,8 @@ def _final_summary(
         "agents": [a.process.returncode for a, robots in held for _ in robots],
     }
     if config.run.mode == "async":
-        summary.update(run_timing(out, config.params.T, config.swarm.n).summary())
+        timing = run_timing(out, config.params.T, config.swarm.n, latencies=False)
+        summary.update(timing.summary())
     summary.setdefault("security", security_summary(access, None))
     if failure is not None:
         summary["error"] = failure

@@ -12,23 +12,27 @@ Two views, from two logs:
 
 A robot whose process was killed writes no `end` record: its deliveries are not
 counted. `summary.json` of every async launch and `bench/scale.py` use `run_timing`.
+The logs are streamed, keeping only these figures: a run log of hundreds of MB is read
+in bounded memory.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from agents.runtime import LOG_PREFIX
-from world.runlog import LOG_NAME, read_log
+from world.runlog import LOG_NAME, gc_paused
 
 
 @dataclass(frozen=True)
 class RunTiming:
-    """The timing of one async run (None where nothing was recorded).
+    """The timing of one async run (None where nothing was recorded or gathered).
 
     Attributes:
         lateness_p50: median lateness of a control step, x T.
@@ -64,22 +68,36 @@ def _percentiles(values: list[float], scale: float) -> tuple[float | None, float
     return float(p50), float(p99)
 
 
-def run_timing(out: Path, T: float, n: int) -> RunTiming:
-    """The timing of the async run in directory `out` of `n` robots at period `T` (s)."""
-    world_log = out / LOG_NAME
-    lateness = (
-        [float(r["lateness"]) for r in read_log(world_log).of_kind("timing")]
-        if world_log.exists()
-        else []
-    )
+def _records(path: Path, kind: str) -> Iterator[dict[str, Any]]:
+    """The records of `kind` in a log, streamed; a torn or corrupt tail ends them."""
+    if not path.exists():
+        return
+    with open(path, "rb") as f, gc_paused():
+        unpacker = msgpack.Unpacker(f, raw=False, strict_map_key=False)
+        try:
+            for record in unpacker:
+                if not isinstance(record, dict):
+                    return
+                if record.get("kind") == kind:
+                    yield record
+        except (msgpack.UnpackException, ValueError):
+            return
+
+
+def run_timing(out: Path, T: float, n: int, latencies: bool = True) -> RunTiming:
+    """The timing of the async run in directory `out` of `n` robots at period `T` (s).
+
+    Without `latencies` the delivery latencies (up to 50,000 a robot) are not gathered
+    and the delivery percentiles are None.
+    """
+    lateness = [float(r["lateness"]) for r in _records(out / LOG_NAME, "timing")]
     latency: list[float] = []
     arrivals = late = 0
     for robot in range(n):
-        path = out / f"{LOG_PREFIX}{robot}.msgpack"
-        if not path.exists():
-            continue
-        for record in read_log(path).of_kind("end"):  # one per process that ran the robot
-            latency.extend(record.get("latency", []))
+        # one `end` record per process that ran the robot (a restart adds one)
+        for record in _records(out / f"{LOG_PREFIX}{robot}.msgpack", "end"):
+            if latencies:
+                latency.extend(record.get("latency", []))
             arrivals += int(record.get("arrivals", 0))
             late += int(record.get("late_arrivals", 0))
     late_p50, late_p99 = _percentiles(lateness, 1.0 / T)
