@@ -18,7 +18,9 @@ from waiting import alive, wait_for
 from experiments.config import config_from_dict
 from experiments.errors import ConfigError
 from experiments.fleet import child_processes
+from experiments.nemesis import actions_of
 from transport.session import free_port, loopback
+from world.nemesis import Outage
 from world.runlog import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -188,3 +190,19 @@ def test_per_process_below_one_exits_2_with_one_line():
     )
     assert result.returncode == 2
     assert result.stderr.strip() == "zenform: --per-process 0: expected an int >= 1"
+
+
+def test_the_nemesis_acts_once_per_process_and_moment():
+    """One event striking robots 2 and 5 (one process) is one kill and one restart."""
+    outages = (
+        Outage(5, "kill", 4.0, 9.0),
+        Outage(2, "kill", 4.0, 9.0),
+        Outage(9, "pause", 4.0, 6.0),
+    )
+    actions = actions_of(outages, lambda robot: robot // 7)
+    assert [(a.t, a.process, a.act, a.robot) for a in actions] == [
+        (4.0, 0, "kill", 2),
+        (4.0, 1, "pause", 9),
+        (6.0, 1, "resume", 9),
+        (9.0, 0, "restart", 2),
+    ]
