@@ -19,10 +19,12 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import fcntl
 import os
 import re
 import sys
 import threading
+import time
 from typing import Any
 
 import zenoh
@@ -30,12 +32,19 @@ import zenoh
 ACCEPT_TARGET = "zenoh_transport::unicast::establishment::accept"
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 INTERCEPTOR_TARGET = "zenoh::net::routing::interceptor"  # logs "Msg intercepted!" on a drop
+# The downsampler also logs each drop, with the message formatted: twice the lines and
+# the costlier one. "Msg intercepted!" alone counts the drop, so that target stays quiet.
+DOWNSAMPLING_TARGET = "zenoh::net::routing::interceptor::downsampling"
 JOIN_TIMEOUT = 2.0  # s to wait for the counting thread to read the last lines
 INTERCEPTED = "Msg intercepted!"
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")
 _INTERCEPTOR = INTERCEPTOR_TARGET.encode()
 _ACCEPT = ACCEPT_TARGET.encode()
-CHUNK_BYTES = 1 << 16
+_INTERCEPTED = INTERCEPTED.encode()
+_UNAUTHORIZED = b" is unauthorized to "
+CHUNK_BYTES = 1 << 20
+PIPE_BYTES = 1 << 20  # the pipe's buffer (Linux's default cap): room for a flood's lines
+PUMP_PAUSE = 0.02  # s between reads: a flood's lines are then read in a few large chunks
 LEVEL_WITHIN = 64  # bytes: a log line's level comes after its timestamp, within these
 _DECISION = re.compile(
     r"Username\(([^)]*)\).* is unauthorized to (.+?) \((ingress|egress)\) on (\S+)"
@@ -65,13 +74,22 @@ class RefusalTap:
     def start(self) -> None:
         """Route stdout through the counter and turn on the two log targets."""
         base = os.environ.get("RUST_LOG", "error")
-        os.environ["RUST_LOG"] = f"{base},{ACCEPT_TARGET}=debug,{INTERCEPTOR_TARGET}=trace"
+        os.environ["RUST_LOG"] = (
+            f"{base},{ACCEPT_TARGET}=debug,{INTERCEPTOR_TARGET}=trace,{DOWNSAMPLING_TARGET}=info"
+        )
         sys.stdout.flush()
         self._saved_stdout = os.dup(1)
         read, write = os.pipe()
+        pause = 0.0
+        with contextlib.suppress(OSError):  # not Linux, or over the system's cap
+            fcntl.fcntl(write, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+            # Zenoh's threads write one line a message; read back at once, a line a
+            # read, they cost the world more than the messages did. A 1 MB pipe holds
+            # far more than a pause's worth, so a writer never waits on it.
+            pause = PUMP_PAUSE
         os.dup2(write, 1)
         os.close(write)
-        self._thread = threading.Thread(target=self._pump, args=(read,), daemon=True)
+        self._thread = threading.Thread(target=self._pump, args=(read, pause), daemon=True)
         self._thread.start()
         zenoh.init_log_from_env_or("error")
 
@@ -104,11 +122,18 @@ class RefusalTap:
                 "rate_limited": self.rate_limited,
             }
 
-    def _pump(self, fd: int) -> None:
+    def _pump(self, fd: int, pause: float) -> None:
         out = self._saved_stdout
         rest = b""
         while chunk := os.read(fd, CHUNK_BYTES):  # whole chunks: a flood logs many lines
-            *lines, rest = (rest + chunk).split(b"\n")
+            if pause and len(chunk) < CHUNK_BYTES:
+                time.sleep(pause)  # let the next lines gather (see `start`)
+            data = rest + chunk
+            cut = data.rfind(b"\n") + 1
+            body, rest = data[:cut], data[cut:]
+            if self._only_drops(body):
+                continue
+            lines = body.split(b"\n")[:-1]
             passed = [raw for raw in lines if not self._swallowed(raw)]
             if passed:
                 with contextlib.suppress(OSError):  # the terminal went away
@@ -117,6 +142,26 @@ class RefusalTap:
             with contextlib.suppress(OSError):
                 os.write(out, rest)
         os.close(fd)
+
+    def _only_drops(self, body: bytes) -> bool:
+        """Count `body` at once if it is only access-control lines and rate-limit drops.
+
+        Under a flood nearly every line is the downsampler's "Msg intercepted!" (or an
+        allowed decision): counted without splitting the chunk into lines, the world's
+        time goes to the run. Anything else (a refusal, a handshake, a warning, a line
+        not ours) takes the line-by-line way.
+        """
+        if (
+            self._last
+            or _UNAUTHORIZED in body
+            or _ACCEPT in body
+            or body.count(_INTERCEPTOR) != body.count(b"\n")
+            or b"WARN" in body
+            or b"ERROR" in body
+        ):
+            return False
+        self.rate_limited += body.count(_INTERCEPTED)
+        return True
 
     def _swallowed(self, raw: bytes) -> bool:
         """Count `raw` if it is one of ours; whether it stays off the terminal."""

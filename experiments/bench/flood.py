@@ -8,15 +8,21 @@ in turn:
 * flood: a process logged in with robot 0's credentials publishes valid broadcasts of
   robot 0 at 10 x its rate (100 a second), besides the real robot 0;
 * garbage: the same process publishes 64 random bytes on robot 0's broadcast key as
-  fast as Zenoh takes them.
+  fast as Zenoh takes them;
+* garbage-nice: the same garbage from a flooder under ``nice -n 19``: it gets only the
+  CPU the run's own processes leave, so what is left of the others' lateness is the
+  hub's cost of what it still sends, apart from the flooder's own use of the cores.
 
 Per run, over simulated t >= `MEASURE_FROM` (the flood is on by then): robots 1..13's
 control-loop lateness (p50 and p99, as a fraction of T, from the world's timing
 records), their late arrivals (the share of deliveries that came after the sample that
-needed them, from their own logs), and the world's `rate` rejections. It prints each
-scenario's median and range over the runs, and the load average (the machine is shared).
+needed them, from their own logs), the world's `rate` rejections, the puts the hub's
+downsampling dropped a second, and the CPU (in cores, from /proc) of the world process
+and of the flooder while it ran. It prints each scenario's median and range over the
+runs, and the load average (the machine is shared).
 
-Run: `.venv/bin/python experiments/bench/flood.py [--repeats R] [--duration S]`.
+Run: `.venv/bin/python experiments/bench/flood.py [--repeats R] [--duration S]
+[--scenarios none flood garbage garbage-nice]`.
 A benchmark, not a test: it prints its figures and exits 0 either way.
 """
 
@@ -36,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.fleet import child_processes
 from transport import codec
 from transport.bridge import open_bridge
 from transport.codec import StateMsg
@@ -50,8 +57,10 @@ SHARED = (6, 0.3, 1.2, 1, 0, 1, False, False, False, 0, (1.5, 0.0, 2), None)
 T = 0.1  # s, the config's period
 FLOOD_FACTOR = 10  # x a robot's rate
 MEASURE_FROM = 5.0  # simulated s
-SCENARIOS = ("none", "flood", "garbage")
+SCENARIOS = ("none", "flood", "garbage", "garbage-nice")
 START_TIMEOUT = 90.0  # wall s for the robots to step
+NICE = 19  # the garbage-nice flooder's niceness: the lowest priority
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
 
 async def role_flood(endpoint: str, run: str, credentials: Path, kind: str) -> None:
@@ -82,26 +91,68 @@ def one_run(kind: str, duration: float, out: Path) -> dict[str, float]:
             "run.stop_when_formed=false"]  # fmt: skip
     launcher = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL)
     flooder = None
+    cpu: dict[str, float] = {}
     try:
         deadline = time.monotonic() + START_TIMEOUT
         while not _stepping(out):
             if time.monotonic() > deadline or launcher.poll() is not None:
                 raise RuntimeError(f"the launch in {out} did not step")
             time.sleep(0.2)
+        world = next(pid for pid, cmd in child_processes(launcher.pid).items() if " world " in cmd)
+        started = (time.monotonic(), _cpu_seconds(world))
         if kind != "none":
             where = json.loads((out / "launch.json").read_text())
+            nice = ["nice", "-n", str(NICE)] if kind.endswith("-nice") else []
             flooder = subprocess.Popen(
-                [sys.executable, __file__, "--role", kind, "--endpoint", where["endpoint"],
-                 "--run", where["run"], "--credentials", where["credentials"]],
+                [*nice, sys.executable, __file__, "--role", kind.removesuffix("-nice"),
+                 "--endpoint", where["endpoint"], "--run", where["run"],
+                 "--credentials", where["credentials"]],
                 cwd=ROOT, stdout=subprocess.PIPE, text=True,
             )  # fmt: skip
-        launcher.wait(duration * 3 + 60)
+        cpu = _cpu_while(launcher, world, flooder, started, duration * 3 + 60)
     finally:
         for p in (flooder, launcher):
             if p is not None and p.poll() is None:
                 p.kill()
                 p.wait(10)
-    return _figures(out)
+    return _figures(out) | cpu
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of `pid` so far (0 once it is gone)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return 0.0
+    fields = stat[stat.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
+
+
+def _cpu_while(
+    launcher: subprocess.Popen[bytes],
+    world: int,
+    flooder: subprocess.Popen[str] | None,
+    started: tuple[float, float],
+    timeout: float,
+) -> dict[str, float]:
+    """Wait for the launch; the world's and the flooder's CPU (cores) until the run's end.
+
+    Sampled every half second, the last sample before the world exits counts: /proc
+    forgets a process's CPU once it is gone.
+    """
+    t0, world0 = started
+    last = (t0, world0, 0.0)
+    deadline = t0 + timeout
+    while launcher.poll() is None and time.monotonic() < deadline:
+        sample = (time.monotonic(), _cpu_seconds(world), 0.0)
+        if flooder is not None:
+            sample = (*sample[:2], _cpu_seconds(flooder.pid))
+        if sample[1] > 0.0:
+            last = sample
+        time.sleep(0.5)
+    wall = max(1e-9, last[0] - t0)
+    return {"world_cpu": (last[1] - world0) / wall, "flooder_cpu": last[2] / wall,
+            "flood_wall": wall}  # fmt: skip
 
 
 def _stepping(out: Path) -> bool:
@@ -120,30 +171,34 @@ def _figures(out: Path) -> dict[str, float]:
                 arrivals += record.get("arrivals", 0)
                 too_late += record.get("late_arrivals", 0)
     summary = json.loads((out / "summary.json").read_text())
+    refused = (summary.get("security") or {}).get("refused") or {}
     return {
         "p50": float(np.percentile(late, 50)),
         "p99": float(np.percentile(late, 99)),
         "late_share": too_late / max(1, arrivals),
         "rate_dropped": float(summary["messages"]["rejected"].get("rate", 0)),
         "malformed": float(summary["messages"]["rejected"].get("malformed", 0)),
+        "hub_dropped": float(refused.get("rate_limited", 0)),
     }
 
 
-def main(repeats: int, duration: float) -> None:
+def main(repeats: int, duration: float, scenarios: list[str]) -> None:
     """Every scenario `repeats` times, in turn; medians and ranges."""
-    results: dict[str, list[dict[str, float]]] = {k: [] for k in SCENARIOS}
+    results: dict[str, list[dict[str, float]]] = {k: [] for k in scenarios}
     print(f"{os.cpu_count()} cores; load average at start {os.getloadavg()}")
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats):
-            for kind in SCENARIOS:
+            for kind in scenarios:
                 got = one_run(kind, duration, Path(tmp) / f"{kind}-{r}")
+                got["hub_drops_per_s"] = got.pop("hub_dropped") / got.pop("flood_wall")
                 results[kind].append(got)
                 print(f"repeat {r + 1} {kind:8s}: " + ", ".join(
                     f"{k} {v:.4g}" for k, v in got.items()), flush=True)  # fmt: skip
     print(f"load average at the end {os.getloadavg()}")
     for kind, runs in results.items():
         cells = []
-        for name in ("p50", "p99", "late_share", "rate_dropped"):
+        for name in ("p50", "p99", "late_share", "rate_dropped", "hub_drops_per_s",
+                     "world_cpu", "flooder_cpu"):  # fmt: skip
             values = [run[name] for run in runs]
             cells.append(f"{name} {statistics.median(values):.4g} "
                          f"[{min(values):.4g}, {max(values):.4g}]")  # fmt: skip
@@ -158,11 +213,12 @@ def _cli() -> None:
     parser.add_argument("--credentials", type=Path)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--duration", type=float, default=25.0)
+    parser.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
     args = parser.parse_args()
     if args.role is not None:
         asyncio.run(role_flood(args.endpoint, args.run, args.credentials, args.role))
     else:
-        main(args.repeats, args.duration)
+        main(args.repeats, args.duration, args.scenarios)
 
 
 if __name__ == "__main__":
