@@ -425,13 +425,20 @@ def _dead_child(launch: _Launch) -> str | None:
 
 
 def launch(
-    config: Config, out: Path, quiet: bool = False, insecure: bool = False, view: bool = False
+    config: Config,
+    out: Path,
+    quiet: bool = False,
+    insecure: bool = False,
+    view: bool = False,
+    tls: Path | None = None,
 ) -> dict[str, Any]:
     """Run `config` as a world process and one process per robot; returns the summary.
 
     Every run is authenticated unless `insecure`: fresh passwords for the world, each
     robot and the observer (the monitor) go to ``DIR/credentials.json`` (0600), which
-    the children read and which is removed at the end. With `view`, a `zenform view
+    the children read and which is removed at the end. With `tls` (a directory from
+    `zenform certs`), the world listens on a ``tls/`` loopback endpoint and every session
+    uses mutual TLS too. With `view`, a `zenform view
     --live` process serves the run's page beside it (its address printed), stopped with
     the rest at the end.
 
@@ -442,7 +449,7 @@ def launch(
     out = rundir.prepare(out, config)
     run = run_name(config)
     credentials = out / CREDENTIALS_NAME
-    access = Access() if insecure else Access(credentials)
+    access = Access(tls=tls) if insecure else Access(credentials, tls)
     if not insecure:
         write_credentials(credentials, Credentials.fresh(config.swarm.n))
     progress = None if quiet else Progress()
@@ -530,6 +537,8 @@ def _start_world(
     """
     for attempt in range(PORT_ATTEMPTS):
         endpoint = loopback(free_port())
+        if access.tls is not None:
+            endpoint = endpoint.replace("tcp/", "tls/", 1)
         argv = [sys.executable, "-m", "experiments.cli", "world", str(out / rundir.CONFIG_NAME)]
         argv += ["--out", str(out), "--listen", endpoint, "--run", run, "--quiet"]
         argv += [*access.argv(), "--parent-pid", str(os.getpid())]

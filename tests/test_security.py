@@ -13,13 +13,17 @@ from waiting import alive, wait_for
 
 from experiments.fleet import child_processes
 from transport.session import free_port
+from world.broker import RATE_SLACK
 from world.runlog import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE = ROOT / "experiments" / "configs" / "faults" / "base-n14.toml"
 ZENFORM = [sys.executable, "-m", "experiments.cli"]
 STOP_DEADLINE = 5.0  # s: every child gone once the launcher is
-FAST = ["--set", "run.speed=2.0"]
+SPEED = 2.0  # simulated s per wall s
+FAST = ["--set", f"run.speed={SPEED}"]
+T = 0.1  # s, base-n14's period
+FLOOD_SECONDS = 2.0
 
 
 def timing_records(path: Path) -> int:
@@ -59,8 +63,16 @@ def test_outsiders_robots_and_the_observer_are_held_to_their_rights_and_the_swar
 ):
     out = tmp_path / "run"
     launcher = start_launch(out, "--set", "run.duration=150.0")
+    flooder = None
     try:
         where = wait_stepping(out, launcher)
+        # Robot 0's credentials: garbage on its broadcast key as fast as the hub takes it,
+        # while the intruders below try their worst.
+        flooder = subprocess.Popen(
+            [sys.executable, str(ROOT / "tests" / "flooder.py"), where["endpoint"], where["run"],
+             where["credentials"], "robot-0", "0", str(FLOOD_SECONDS)],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
         assert "password" not in (out / "launch.json").read_text()
         credentials = out / "credentials.json"
         assert where["credentials"] == str(credentials)
@@ -90,11 +102,16 @@ def test_outsiders_robots_and_the_observer_are_held_to_their_rights_and_the_swar
         )  # fmt: skip
         assert fuzzer.returncode == 0, fuzzer.stderr
         assert int(fuzzer.stdout) > 500
+        flooded, flood_errors = flooder.communicate(timeout=60)
+        assert flooder.returncode == 0, flood_errors
+        flood = json.loads(flooded.strip().splitlines()[-1])
+        assert flood["sent"] > 1000
         _, stderr = launcher.communicate(timeout=240)
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait(10)
+        for process in (flooder, launcher):
+            if process is not None and process.poll() is None:
+                process.kill()
+                process.wait(10)
     assert launcher.returncode == 0, stderr + (out / "stderr.log").read_text()
     assert not credentials.exists()  # per run: removed at the end
     summary = json.loads((out / "summary.json").read_text())
@@ -108,10 +125,12 @@ def test_outsiders_robots_and_the_observer_are_held_to_their_rights_and_the_swar
     assert refused["sessions"].get("no_credentials", 0) >= 1
     by_user = refused["denied_by_user"]
     # Every forged put reached the hub and was dropped there (pose, broadcast, command,
-    # stop): by access control, or first by the hub's rate limit on robot keys.
+    # stop): by access control, or first by the hub's rate limit on robot keys; and so was
+    # every put of the flood but the few a second the hub lets a robot's session send.
     assert by_user.get("robot-3", 0) > 0 and by_user.get("observer", 0) > 0
     dropped = refused["denied_by_kind"].get("put (ingress)", 0) + refused["rate_limited"]
-    assert dropped >= robot["sent"] + observer["sent"]
+    flood_let_through = RATE_SLACK * SPEED / T * flood["seconds"] + 1
+    assert dropped >= robot["sent"] + observer["sent"] + flood["sent"] - flood_let_through
     assert refused["denied_by_kind"].get("query (ingress)", 0) >= 2  # their setup/5 queries
     # What robot 0's credentials could still reach, the world's codec rejected.
     rejected = summary["messages"]["rejected"]

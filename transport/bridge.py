@@ -41,6 +41,11 @@ class Publisher:
         """Publish one payload (from the loop, never from a Zenoh callback)."""
         self._publisher.put(payload)
 
+    @property
+    def matched(self) -> bool:
+        """Whether Zenoh knows a subscriber for this key: only then does a put go out."""
+        return bool(self._publisher.matching_status)
+
 
 class Bridge:
     """An open Zenoh session bridged into the running asyncio loop.

@@ -22,7 +22,13 @@ Fig. 2 (14 robots in 6 m x 6 m, r = 3 m), and prints:
 Target: N = 100 with p99 lateness < 0.1 T. The machine's core count is printed: all N
 agents, the broker and the launcher share it.
 
-Run: `.venv/bin/python experiments/bench/scale.py [--sizes 25 50 100] [--duration S]`.
+With `--compare`, each size runs with no security (``--insecure``), with usrpwd and
+access control (the default of every launch) and over mutual TLS (certificates from
+`zenform certs`), in turn, `--repeats` times, and a table of each one's median and
+range follows: the cost of authentication and TLS.
+
+Run: `.venv/bin/python experiments/bench/scale.py [--sizes 25 50 100] [--duration S]
+[--compare [--repeats R]]`.
 A benchmark, not a test: it prints a table and exits 0 either way.
 """
 
@@ -40,9 +46,11 @@ from typing import Any
 
 import numpy as np
 
+from experiments.certs import make_certificates
 from experiments.config import config_from_dict
 from experiments.fleet import child_processes
 from experiments.launch import launch
+from transport.session import LOOPBACK
 from world.runlog import read_log
 
 DENSITY = 14 / 36.0  # robots per m², as in paper_fig2
@@ -134,15 +142,33 @@ def config_for(n: int, duration: float, seed: int, phase: str):
     )
 
 
-def measure(n: int, duration: float, seed: int, phase: str, workdir: Path) -> dict[str, Any]:
-    """Launch one run of n agents and return its figures."""
+def measure(
+    n: int,
+    duration: float,
+    seed: int,
+    phase: str,
+    workdir: Path,
+    security: str = "usrpwd",
+    tls: Path | None = None,
+) -> dict[str, Any]:
+    """Launch one run of n agents and return its figures.
+
+    `security` is ``"none"`` (insecure), ``"usrpwd"`` (every launch's default) or
+    ``"tls"`` (usrpwd over mutual TLS with the certificates in `tls`).
+    """
     config = config_for(n, duration, seed, phase)
-    out = workdir / f"n{n}-{phase}"
+    out = workdir / f"n{n}-{phase}-{security}"
     sampler = ProcSampler(os.getpid(), out / "log.msgpack")
     thread = threading.Thread(target=sampler.run, daemon=True)
     thread.start()
     try:
-        summary = launch(config, out, quiet=True)
+        summary = launch(
+            config,
+            out,
+            quiet=True,
+            insecure=security == "none",
+            tls=tls if security == "tls" else None,
+        )
     finally:
         sampler.stop.set()
         thread.join()
@@ -212,6 +238,42 @@ def main(sizes: list[int], duration: float, seed: int, phases: list[str]) -> Non
               f"{'met' if ok else 'NOT met'} ({row['late_p99']:.3f} T)")  # fmt: skip
 
 
+SECURITIES = ("none", "usrpwd", "tls")
+COMPARED = (  # (figure, heading, format)
+    ("late_p99", "late p99 (xT)", ".3f"),
+    ("late", "too late", ".2%"),
+    ("lat_p50", "deliv p50 (ms)", ".1f"),
+    ("lat_p99", "deliv p99 (ms)", ".1f"),
+    ("cpu", "broker (cores)", ".2f"),
+    ("agents_cpu", "agents (cores)", ".2f"),
+)
+
+
+def compare(sizes: list[int], duration: float, seed: int, phase: str, repeats: int) -> None:
+    """Every size with no security, usrpwd + access control and mutual TLS, in turn."""
+    print(f"{os.cpu_count()} cores; load average at start {os.getloadavg()}")
+    with tempfile.TemporaryDirectory() as tmp:
+        certs = Path(tmp) / "certs"
+        make_certificates(certs, max(sizes), [LOOPBACK])
+        for n in sizes:
+            rows: dict[str, list[dict[str, Any]]] = {k: [] for k in SECURITIES}
+            for r in range(repeats):
+                for security in SECURITIES:
+                    row = measure(n, duration, seed, phase, Path(tmp) / f"r{r}", security, certs)
+                    rows[security].append(row)
+                    print(f"N = {n} repeat {r + 1} {security:6s}: " + ", ".join(
+                        f"{k} {row[k]:{f}}" for k, _, f in COMPARED), flush=True)  # fmt: skip
+            print(f"N = {n}, {phase} phases, median [range] of {repeats} runs each:")
+            print(f"{'security':>8} " + " ".join(f"{h:>24}" for _, h, _ in COMPARED))
+            for security, got in rows.items():
+                cells = []
+                for k, _, f in COMPARED:
+                    v = [g[k] for g in got]
+                    cells.append(f"{np.median(v):{f}} [{min(v):{f}}, {max(v):{f}}]")
+                print(f"{security:>8} " + " ".join(f"{c:>24}" for c in cells), flush=True)
+    print(f"load average at the end {os.getloadavg()}")
+
+
 def _print_row(row: dict[str, Any]) -> None:
     print(
         f"{row['n']:>5} {row['phase']:>8} {int(row['steps']):>7} "
@@ -231,5 +293,10 @@ if __name__ == "__main__":
     parser.add_argument(
         "--phases", nargs="+", default=["aligned", "random"], choices=["aligned", "random"]
     )
+    parser.add_argument("--compare", action="store_true", help="none, usrpwd, tls in turn")
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each (--compare)")
     args = parser.parse_args()
-    main(args.sizes, args.duration, args.seed, args.phases)
+    if args.compare:
+        compare(args.sizes, args.duration, args.seed, args.phases[0], args.repeats)
+    else:
+        main(args.sizes, args.duration, args.seed, args.phases)
