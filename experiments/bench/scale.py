@@ -210,7 +210,16 @@ def measure(
         "wall": summary.get("wall_seconds", float("nan")),
         "agents_cpu": agents_cpu,
         "late": late / arrivals if arrivals else float("nan"),
+        "security": _security_of(summary),
     }
+
+
+def _security_of(summary: dict[str, Any]) -> str:
+    """What the run's summary says protected it: ``none``, ``usrpwd`` or ``tls``."""
+    security = summary.get("security") or {}
+    if security.get("insecure", True):
+        return "none"
+    return "tls" if security.get("tls") else "usrpwd"
 
 
 def main(sizes: list[int], duration: float, seed: int, phases: list[str]) -> None:
@@ -261,7 +270,7 @@ def compare(sizes: list[int], duration: float, seed: int, phase: str, repeats: i
                 for security in SECURITIES:
                     row = measure(n, duration, seed, phase, Path(tmp) / f"r{r}", security, certs)
                     rows[security].append(row)
-                    print(f"N = {n} repeat {r + 1} {security:6s}: " + ", ".join(
+                    print(f"N = {n} repeat {r + 1} {row['security']:6s}: " + ", ".join(
                         f"{k} {row[k]:{f}}" for k, _, f in COMPARED), flush=True)  # fmt: skip
             print(f"N = {n}, {phase} phases, median [range] of {repeats} runs each:")
             print(f"{'security':>8} " + " ".join(f"{h:>24}" for _, h, _ in COMPARED))
