@@ -149,10 +149,11 @@ class RefusalTap:
         Under a flood nearly every line is the downsampler's "Msg intercepted!" (or an
         allowed decision): counted without splitting the chunk into lines, the world's
         time goes to the run. Anything else (a refusal, a handshake, a warning, a line
-        not ours) takes the line-by-line way.
+        not ours, a line of a thread whose last refusal has not met its drop yet) takes
+        the line-by-line way.
         """
         if (
-            self._last
+            any(tid in body for tid in self._last)  # a decision waits for its drop there
             or _UNAUTHORIZED in body
             or _ACCEPT in body
             or body.count(_INTERCEPTOR) != body.count(b"\n")

@@ -11,7 +11,9 @@ in turn:
   fast as Zenoh takes them;
 * garbage-nice: the same garbage from a flooder under ``nice -n 19``: it gets only the
   CPU the run's own processes leave, so what is left of the others' lateness is the
-  hub's cost of what it still sends, apart from the flooder's own use of the cores.
+  hub's cost of what it still sends, apart from the flooder's own use of the cores;
+* garbage-capped: the same garbage from a flooder held to `CAP_CORES` of CPU by a cgroup
+  (``cpu.cfs_quota_us``; needs a writable cgroup, i.e. root: skipped otherwise).
 
 Per run, over simulated t >= `MEASURE_FROM` (the flood is on by then): robots 1..13's
 control-loop lateness (p50 and p99, as a fraction of T, from the world's timing
@@ -22,7 +24,7 @@ and of the flooder while it ran. It prints each scenario's median and range over
 runs, and the load average (the machine is shared).
 
 Run: `.venv/bin/python experiments/bench/flood.py [--repeats R] [--duration S]
-[--scenarios none flood garbage garbage-nice]`.
+[--scenarios none flood garbage garbage-nice garbage-capped]`.
 A benchmark, not a test: it prints its figures and exits 0 either way.
 """
 
@@ -57,10 +59,13 @@ SHARED = (6, 0.3, 1.2, 1, 0, 1, False, False, False, 0, (1.5, 0.0, 2), None)
 T = 0.1  # s, the config's period
 FLOOD_FACTOR = 10  # x a robot's rate
 MEASURE_FROM = 5.0  # simulated s
-SCENARIOS = ("none", "flood", "garbage", "garbage-nice")
+SCENARIOS = ("none", "flood", "garbage", "garbage-nice", "garbage-capped")
 START_TIMEOUT = 90.0  # wall s for the robots to step
 NICE = 19  # the garbage-nice flooder's niceness: the lowest priority
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+CAP_CORES = 0.1  # the garbage-capped flooder's CPU
+CGROUP_V1 = Path("/sys/fs/cgroup/cpu")  # where a cpu cgroup can be made (cgroup v1)
+CGROUP_PERIOD_US = 100_000
 
 
 async def role_flood(endpoint: str, run: str, credentials: Path, kind: str) -> None:
@@ -91,6 +96,7 @@ def one_run(kind: str, duration: float, out: Path) -> dict[str, float]:
             "run.stop_when_formed=false"]  # fmt: skip
     launcher = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL)
     flooder = None
+    cgroup: Path | None = None
     cpu: dict[str, float] = {}
     try:
         deadline = time.monotonic() + START_TIMEOUT
@@ -103,19 +109,39 @@ def one_run(kind: str, duration: float, out: Path) -> dict[str, float]:
         if kind != "none":
             where = json.loads((out / "launch.json").read_text())
             nice = ["nice", "-n", str(NICE)] if kind.endswith("-nice") else []
+            role = kind.removesuffix("-nice").removesuffix("-capped")
             flooder = subprocess.Popen(
-                [*nice, sys.executable, __file__, "--role", kind.removesuffix("-nice"),
+                [*nice, sys.executable, __file__, "--role", role,
                  "--endpoint", where["endpoint"], "--run", where["run"],
                  "--credentials", where["credentials"]],
                 cwd=ROOT, stdout=subprocess.PIPE, text=True,
             )  # fmt: skip
+            if kind.endswith("-capped"):
+                cgroup = _cap(flooder.pid, out.name)
         cpu = _cpu_while(launcher, world, flooder, started, duration * 3 + 60)
     finally:
         for p in (flooder, launcher):
             if p is not None and p.poll() is None:
                 p.kill()
                 p.wait(10)
+        if cgroup is not None:
+            cgroup.rmdir()
     return _figures(out) | cpu
+
+
+def can_cap() -> bool:
+    """Whether this process may make a cpu cgroup (cgroup v1, root)."""
+    return (CGROUP_V1 / "cpu.cfs_quota_us").exists() and os.access(CGROUP_V1, os.W_OK)
+
+
+def _cap(pid: int, name: str) -> Path:
+    """Hold process `pid` (and the threads it starts) to `CAP_CORES` of CPU; the cgroup."""
+    cgroup = CGROUP_V1 / f"zenform-flood-{os.getpid()}-{name}"
+    cgroup.mkdir()
+    (cgroup / "cpu.cfs_period_us").write_text(str(CGROUP_PERIOD_US))
+    (cgroup / "cpu.cfs_quota_us").write_text(str(int(CAP_CORES * CGROUP_PERIOD_US)))
+    (cgroup / "cgroup.procs").write_text(str(pid))
+    return cgroup
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -184,6 +210,9 @@ def _figures(out: Path) -> dict[str, float]:
 
 def main(repeats: int, duration: float, scenarios: list[str]) -> None:
     """Every scenario `repeats` times, in turn; medians and ranges."""
+    if "garbage-capped" in scenarios and not can_cap():
+        print(f"garbage-capped: skipped, {CGROUP_V1} is not writable (needs root, cgroup v1)")
+        scenarios = [k for k in scenarios if k != "garbage-capped"]
     results: dict[str, list[dict[str, float]]] = {k: [] for k in scenarios}
     print(f"{os.cpu_count()} cores; load average at start {os.getloadavg()}")
     with tempfile.TemporaryDirectory() as tmp:
