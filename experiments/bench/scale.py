@@ -26,6 +26,11 @@ agents, the broker and the launcher share it.
 Run: `.venv/bin/python experiments/bench/scale.py [--sizes 25 50 100] [--duration S]
 [--per-process K]`. The lateness, too-late and delivery figures are `experiments.timing`'s,
 the same as `summary.json`'s.
+
+With `--compare`, each size runs with no security (``--insecure``), with usrpwd and
+access control (the default of every launch) and over mutual TLS (certificates from
+`zenform certs`), in turn, `--repeats` times, and a table of each one's median and
+range follows: the cost of authentication and TLS (`[--compare [--repeats R]]`).
 A benchmark, not a test: it prints a table and exits 0 either way.
 """
 
@@ -43,10 +48,12 @@ from typing import Any
 
 import numpy as np
 
+from experiments.certs import make_certificates
 from experiments.config import config_from_dict
 from experiments.fleet import child_processes
 from experiments.launch import launch
 from experiments.timing import run_timing
+from transport.session import LOOPBACK
 
 DENSITY = 14 / 36.0  # robots per m², as in paper_fig2
 SAMPLE = 0.5  # s between /proc samples
@@ -139,16 +146,33 @@ def config_for(n: int, duration: float, seed: int, phase: str, per_process: int 
 
 
 def measure(
-    n: int, duration: float, seed: int, phase: str, workdir: Path, per_process: int = 1
+    n: int,
+    duration: float,
+    seed: int,
+    phase: str,
+    workdir: Path,
+    per_process: int = 1,
+    security: str = "usrpwd",
+    tls: Path | None = None,
 ) -> dict[str, Any]:
-    """Launch one run of n agents, `per_process` to a process, and return its figures."""
+    """Launch one run of n agents, `per_process` to a process, and return its figures.
+
+    `security` is ``"none"`` (insecure), ``"usrpwd"`` (every launch's default) or
+    ``"tls"`` (usrpwd over mutual TLS with the certificates in `tls`).
+    """
     config = config_for(n, duration, seed, phase, per_process)
-    out = workdir / f"n{n}-{phase}"
+    out = workdir / f"n{n}-{phase}-{security}"
     sampler = ProcSampler(os.getpid(), out / "log.msgpack")
     thread = threading.Thread(target=sampler.run, daemon=True)
     thread.start()
     try:
-        summary = launch(config, out, quiet=True)
+        summary = launch(
+            config,
+            out,
+            quiet=True,
+            insecure=security == "none",
+            tls=tls if security == "tls" else None,
+        )
     finally:
         sampler.stop.set()
         thread.join()
@@ -183,7 +207,16 @@ def measure(
         "wall": summary.get("wall_seconds", float("nan")),
         "agents_cpu": agents_cpu,
         "late": nan if timing.too_late is None else timing.too_late,
+        "security": _security_of(summary),
     }
+
+
+def _security_of(summary: dict[str, Any]) -> str:
+    """What the run's summary says protected it: ``none``, ``usrpwd`` or ``tls``."""
+    security = summary.get("security") or {}
+    if security.get("insecure", True):
+        return "none"
+    return "tls" if security.get("tls") else "usrpwd"
 
 
 def main(
@@ -215,6 +248,42 @@ def main(
               f"{'met' if ok else 'NOT met'} ({row['late_p99']:.3f} T)")  # fmt: skip
 
 
+SECURITIES = ("none", "usrpwd", "tls")
+COMPARED = (  # (figure, heading, format)
+    ("late_p99", "late p99 (xT)", ".3f"),
+    ("late", "too late", ".2%"),
+    ("lat_p50", "deliv p50 (ms)", ".1f"),
+    ("lat_p99", "deliv p99 (ms)", ".1f"),
+    ("cpu", "broker (cores)", ".2f"),
+    ("agents_cpu", "agents (cores)", ".2f"),
+)
+
+
+def compare(sizes: list[int], duration: float, seed: int, phase: str, repeats: int) -> None:
+    """Every size with no security, usrpwd + access control and mutual TLS, in turn."""
+    print(f"{os.cpu_count()} cores; load average at start {os.getloadavg()}")
+    with tempfile.TemporaryDirectory() as tmp:
+        certs = Path(tmp) / "certs"
+        make_certificates(certs, max(sizes), [LOOPBACK])
+        for n in sizes:
+            rows: dict[str, list[dict[str, Any]]] = {k: [] for k in SECURITIES}
+            for r in range(repeats):
+                for security in SECURITIES:
+                    row = measure(n, duration, seed, phase, Path(tmp) / f"r{r}", 1, security, certs)
+                    rows[security].append(row)
+                    print(f"N = {n} repeat {r + 1} {row['security']:6s}: " + ", ".join(
+                        f"{k} {row[k]:{f}}" for k, _, f in COMPARED), flush=True)  # fmt: skip
+            print(f"N = {n}, {phase} phases, median [range] of {repeats} runs each:")
+            print(f"{'security':>8} " + " ".join(f"{h:>24}" for _, h, _ in COMPARED))
+            for security, got in rows.items():
+                cells = []
+                for k, _, f in COMPARED:
+                    v = [g[k] for g in got]
+                    cells.append(f"{np.median(v):{f}} [{min(v):{f}}, {max(v):{f}}]")
+                print(f"{security:>8} " + " ".join(f"{c:>24}" for c in cells), flush=True)
+    print(f"load average at the end {os.getloadavg()}")
+
+
 def _print_row(row: dict[str, Any]) -> None:
     print(
         f"{row['n']:>5} {row['phase']:>8} {int(row['steps']):>7} "
@@ -238,5 +307,10 @@ if __name__ == "__main__":
         "--per-process", type=int, default=1, metavar="K",
         help="robots per agent process (run.agents_per_process; default 1)",
     )  # fmt: skip
+    parser.add_argument("--compare", action="store_true", help="none, usrpwd, tls in turn")
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each (--compare)")
     args = parser.parse_args()
-    main(args.sizes, args.duration, args.seed, args.phases, args.per_process)
+    if args.compare:
+        compare(args.sizes, args.duration, args.seed, args.phases[0], args.repeats)
+    else:
+        main(args.sizes, args.duration, args.seed, args.phases, args.per_process)
