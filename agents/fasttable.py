@@ -86,19 +86,21 @@ def _refresh(ent: np.ndarray, slot_e: np.ndarray, receiver: int, s: int) -> None
     ent[receiver, s, E_LAST_SERIAL] = slot_e[slot, last, 1]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def table_put(
-    tab: tuple, dedup: bool, receiver: int, sender: int, seq: int, t: float, serial: int
-) -> bool:
+    ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
+    counts: np.ndarray, dedup: bool, receiver: int, sender: int, seq: int, t: float,
+    serial: int,
+) -> bool:  # fmt: skip
     """NeighbourTable.put of message `serial` (sender, seq, sent at t) at `receiver`.
 
-    `tab` is `FastTables.arrays()`; the caller makes sure there is room for one more
-    sender (`FastTables.needs_room`).
+    The first five arguments are `FastTables.arrays()`, one by one (arrays passed as
+    arguments cost no reference counting; taken out of a tuple they do, at every call);
+    the caller makes sure there is room for one more sender (`FastTables.needs_room`).
 
     Returns:
         Whether the message was kept.
     """
-    ent_n, ent, slot_e, free_slots, counts = tab
     keep = slot_e.shape[1]
     count = ent_n[receiver]
     s = _find(ent, receiver, count, sender)
@@ -162,9 +164,13 @@ def _pooled(pool_serial: np.ndarray, serial: float) -> int:
     return row
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def table_at(
-    tab: tuple,
+    ent_n: np.ndarray,
+    ent: np.ndarray,
+    slot_e: np.ndarray,
+    free_slots: np.ndarray,
+    counts: np.ndarray,
     pool: np.ndarray,
     pool_serial: np.ndarray,
     receiver: int,
@@ -184,9 +190,8 @@ def table_at(
 
     Expired messages are forgotten, and senders left with none leave the table (their
     newest seq stays, with dedup). `lefts[m]` is (1 - gain) ** m (`carry`'s decay), as
-    far as it is tabulated.
+    far as it is tabulated. The first five arguments are `FastTables.arrays()`.
     """
-    ent_n, ent, slot_e, free_slots, counts = tab
     keep = slot_e.shape[1]
     lo = t - ttl * T
     hi = t - MEANT_AGE * T
@@ -288,9 +293,10 @@ def decay_powers(gain: float, count: int) -> np.ndarray:
 
 
 @njit(cache=True)
-def table_clear(tab: tuple, receiver: int) -> None:
+def table_clear(
+    ent_n: np.ndarray, ent: np.ndarray, free_slots: np.ndarray, counts: np.ndarray, receiver: int
+) -> None:
     """Forget everything `receiver` holds, newest seqs included (its process died)."""
-    ent_n, ent, _, free_slots, counts = tab
     for s in range(ent_n[receiver]):
         if ent[receiver, s, E_SLOT] >= 0:
             free_slots[counts[0]] = int(ent[receiver, s, E_SLOT])
@@ -370,8 +376,9 @@ class FastTables:
     def put(self, receiver: int, msg: Heard, serial: int) -> bool:
         """NeighbourTable.put of pooled broadcast `serial` (= msg) at `receiver`."""
         self.reserve(receiver, 1)
-        tab = self.arrays()
-        return bool(table_put(tab, self.memory.dedup, receiver, msg.id, msg.seq, msg.t, serial))
+        return bool(
+            table_put(*self.arrays(), self.memory.dedup, receiver, msg.id, msg.seq, msg.t, serial)
+        )
 
     def at(self, receiver: int, t: float, T: float, v0: float, gain: float) -> list[NeighbourMsg]:
         """NeighbourTable.at(t) at `receiver`, as the reference's NeighbourMsg list."""
@@ -381,7 +388,7 @@ class FastTables:
         nb_sh = np.zeros((width, NS))
         lefts = decay_powers(gain, int(self.memory.ttl) + 4)
         m = table_at(
-            self.arrays(), self.pool, self.pool_serial, receiver, t, self.memory.ttl,
+            *self.arrays(), self.pool, self.pool_serial, receiver, t, self.memory.ttl,
             self.mode, T, v0, gain, lefts, nb_id, nb_x, nb_y, nb_sh,
         )  # fmt: skip
         return [
@@ -391,7 +398,7 @@ class FastTables:
 
     def clear(self, receiver: int) -> None:
         """A fresh table at `receiver` (a restarted process)."""
-        table_clear(self.arrays(), receiver)
+        table_clear(self.ent_n, self.ent, self.free_slots, self.counts, receiver)
 
 
 @njit(cache=True)

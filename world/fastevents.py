@@ -25,7 +25,7 @@ import math
 import numpy as np
 from numba.typed import Dict
 
-from agents.fastlaw import NS, PSI, STAGE, law_step, pack, params_vector, py_hypot, unpack_all
+from agents.fastlaw import NS, PSI, STAGE, law_step_at, pack, params_vector, py_hypot, unpack_all
 from agents.fasttable import (
     MSG_COS,
     MSG_SHARED,
@@ -100,7 +100,7 @@ def _before(ta: float, ka: int, tb: float, kb: int) -> bool:
     return ta < tb or (ta == tb and ka < kb)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _push(
     heap_t: Arr, heap_k: Arr, heap_r: Arr, rec: Arr, rec_t: Arr, rec_free: Arr, ctr: Arr,
     t: float, kind: int, robot: int, k: int, a: int, b: int, mt: float,
@@ -124,7 +124,7 @@ def _push(
     heap_t[pos], heap_k[pos], heap_r[pos] = t, key, r
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _pop(heap_t: Arr, heap_k: Arr, heap_r: Arr, ctr: Arr) -> tuple[float, int, int]:
     """Remove the earliest event; its (time, key, record)."""
     t, key, r = heap_t[0], heap_k[0], heap_r[0]
@@ -153,7 +153,7 @@ def _pop(heap_t: Arr, heap_k: Arr, heap_r: Arr, ctr: Arr) -> tuple[float, int, i
 # ---------------------------------------------------------------------------- clocks
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _clock_time(clocks: Arr, clock_keys: Arr, robot: int, k: int) -> float:
     """SampleClock.time(k) of `robot`, the same operations."""
     t = clocks[robot, C_PHASE] + k * clocks[robot, C_T] * (1.0 + clocks[robot, C_RATE])
@@ -260,7 +260,7 @@ def _connected(
 # ---------------------------------------------------------------------------- the loop
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _hold(rf: Arr, i: int, t: float, vx: float, vy: float, vmax: float) -> None:
     """Robot i applies (vx, vy), clipped to vmax, from time t (s)."""
     dt = t - rf[i, R_HS]
@@ -296,26 +296,26 @@ def _batch_append(
 def _run(
     sc: Arr, ctr: Arr, rf: Arr, ri: Arr, shared: Arr, initial: Arr, clocks: Arr,
     clock_keys: Arr, P: Arr,
-    heap: tuple[Arr, ...], rec: Arr, rec_t: Arr, rec_free: Arr,
+    heap_t: Arr, heap_k: Arr, heap_r: Arr, rec: Arr, rec_t: Arr, rec_free: Arr,
     batch_n: Arr, batch: Arr,
-    tab: tuple[Arr, ...], dedup: bool, mode: int, lefts: Arr,
-    pool: Arr, pool_serial: Arr,
-    chan: tuple, chains: Dict, noise_key: np.uint64, sigma: float,
+    ent_n: Arr, ent: Arr, slot_e: Arr, free_slots: Arr, counts: Arr,
+    dedup: bool, mode: int, lefts: Arr, pool: Arr, pool_serial: Arr,
+    key: np.uint64, fp: Arr, ip: Arr, cut_start: Arr, cut_end: Arr, cut_member: Arr,
+    chains: Dict, noise_key: np.uint64, sigma: float,
     outages: Arr,
     grid_f: Arr, cell_of: Arr, cell_start: Arr, cell_items: Arr, pos: Arr,
-    scratch: tuple[Arr, ...], nb_id: Arr, nb_x: Arr, nb_y: Arr, nb_sh: Arr, out_row: Arr,
+    in_range: Arr, out_recv: Arr, out_delay: Arr, out_lost: Arr,
+    nb_idx: Arr, nb_id: Arr, nb_x: Arr, nb_y: Arr, nb_sh: Arr, out_row: Arr,
     dec: Arr, dec_delay: Arr, logs: Arr, log_f: Arr,
 ) -> int:  # fmt: skip
     """Run events until the next period's (handled, its successor pushed), or the end.
 
     Returns `_AT_PERIOD` with the period's k and time in ctr/sc, `_AT_END` when the next
     event is past the duration, or `_NEEDS_ROOM` (before an event) when some structure
-    might not fit the next event: the caller grows it and calls again.
+    might not fit the next event: the caller grows it and calls again. Every array is
+    an argument of its own: arrays taken out of tuples cost reference counting (atomic
+    operations) wherever they are used in the loop, a third of the time.
     """
-    heap_t, heap_k, heap_r = heap
-    ent_n, ent, counts = tab[0], tab[1], tab[4]
-    key, fp, ip, cut_start, cut_end, cut_member = chan
-    in_range, out_recv, out_delay, out_lost = scratch
     n = rf.shape[0]
     T, r, vmax, weight = sc[S_T], sc[S_R], sc[S_VMAX], sc[S_WEIGHT]
     ttl, v0, gain = sc[S_TTL], sc[S_V0], sc[S_GAIN]
@@ -370,8 +370,9 @@ def _run(
             rf[i, R_PVX], rf[i, R_PVY] = vx, vy
             ri[i, I_POSE] = 1
             for q in range(batch_n[i]):
-                table_put(tab, dedup, i, int(batch[i, q, B_SENDER]), int(batch[i, q, B_SEQ]),
-                          batch[i, q, B_T], int(batch[i, q, B_SERIAL]))  # fmt: skip
+                table_put(ent_n, ent, slot_e, free_slots, counts, dedup, i,
+                          int(batch[i, q, B_SENDER]), int(batch[i, q, B_SEQ]), batch[i, q, B_T],
+                          int(batch[i, q, B_SERIAL]))  # fmt: skip
             batch_n[i] = 0
         elif kind == _SAMPLE:
             i = robot
@@ -390,10 +391,10 @@ def _run(
                 x, y = px + weight * (x - px), py + weight * (y - py)
             if ent_n[i] > nb_id.shape[0]:
                 raise RuntimeError("fast event simulator: neighbour scratch smaller than a table")
-            m = table_at(tab, pool, pool_serial, i, t, ttl, mode, T, v0, gain, lefts,
-                         nb_id, nb_x, nb_y, nb_sh)  # fmt: skip
-            vx, vy, calm = law_step(i, shared[i], ri[i, I_CALM], x, y, nb_id, nb_x, nb_y,
-                                    nb_sh, m, P, out_row)  # fmt: skip
+            m = table_at(ent_n, ent, slot_e, free_slots, counts, pool, pool_serial, i, t, ttl,
+                         mode, T, v0, gain, lefts, nb_id, nb_x, nb_y, nb_sh)  # fmt: skip
+            vx, vy, calm = law_step_at(i, shared[i], ri[i, I_CALM], x, y, nb_idx, m, nb_id,
+                                       nb_x, nb_y, nb_sh, P, out_row)  # fmt: skip
             for c in range(NS):
                 shared[i, c] = out_row[c]
             ri[i, I_CALM] = calm
@@ -482,7 +483,7 @@ def _run(
                 _hold(rf, i, t, 0.0, 0.0, vmax)
             else:  # restarted: a fresh process, its setup from the world again
                 ri[i, I_ALIVE], ri[i, I_LAST], ri[i, I_CALM] = 1, 0, 0
-                table_clear(tab, i)
+                table_clear(ent_n, ent, free_slots, counts, i)
                 for c in range(NS):
                     shared[i, c] = initial[i, c]
             if logging:
@@ -612,6 +613,7 @@ class FastEventSimulator:
         self._initial_events()
 
     def _neighbour_room(self, width: int) -> None:
+        self.nb_idx = np.arange(width, dtype=np.int64)  # law_step_at's indices: all of them
         self.nb_id = np.zeros(width, dtype=np.int64)
         self.nb_x, self.nb_y = np.zeros(width), np.zeros(width)
         self.nb_sh = np.zeros((width, NS))
@@ -698,18 +700,17 @@ class FastEventSimulator:
 
     def _kernel(self) -> int:
         t = self.tables
-        tab = t.arrays()
         c = self.channel
-        chan = (c.key, c.fp, c.ip, c.cut_start, c.cut_end, c.cut_member)
         args = (
             self.sc, self.ctr, self.rf, self.ri, self.shared, self.initial, self.clocks,
-            self.clock_keys, self.P, self.heap, self.rec, self.rec_t, self.rec_free,
+            self.clock_keys, self.P, *self.heap, self.rec, self.rec_t, self.rec_free,
             self.batch_n, self.batch,
-            tab, t.memory.dedup, t.mode, self.lefts, t.pool, t.pool_serial,
-            chan, c.chains, c.noise_key, c.sigma, self.outages,
+            *t.arrays(), t.memory.dedup, t.mode, self.lefts, t.pool, t.pool_serial,
+            c.key, c.fp, c.ip, c.cut_start, c.cut_end, c.cut_member, c.chains, c.noise_key,
+            c.sigma, self.outages,
             self.grid_f, self.cell_of, self.cell_start, self.cell_items, self.pos,
-            self.scratch, self.nb_id, self.nb_x, self.nb_y, self.nb_sh, self.out_row,
-            self.dec, self.dec_delay, self.logs, self.log_f,
+            *self.scratch, self.nb_idx, self.nb_id, self.nb_x, self.nb_y, self.nb_sh,
+            self.out_row, self.dec, self.dec_delay, self.logs, self.log_f,
         )  # fmt: skip
         with signals_held():  # Ctrl-C lands between kernel calls, as a KeyboardInterrupt
             return int(_run(*args))
