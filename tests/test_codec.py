@@ -2,7 +2,7 @@ import math
 
 import msgpack
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.state import Broadcast, Relay
@@ -132,3 +132,114 @@ def test_decode_counted_counts_and_returns_none():
     ok = codec.decode_counted(codec.decode_state, counter, codec.encode_state(state()), 3, N)
     assert ok is not None
     assert counter.as_dict() == {"malformed": 2} and counter.total == 2
+
+
+# The fast path (compiled schema) against the reference decoder (msgpack + Python checks):
+# on any map, both accept the same message or both reject it for the same reason.
+
+_EDGES = [0, 1, 2, 3, 5, N - 1, N, N + 1, N + 2, -1, 1 << 62, (1 << 62) + 1, True, False,
+          1e3, 1e3 + 1, 1e4, 1e4 + 1, 1e7, -1e7 - 1, 1e12, 1e13, math.nan, -math.inf, None,
+          "1", b"1", msgpack.ExtType(1, b"x"), [], {}]  # fmt: skip
+_ANY = st.one_of(
+    st.sampled_from(_EDGES),
+    st.sampled_from(_EDGES),  # twice: the edges are what tells two checks apart
+    st.integers(min_value=-(2**63), max_value=2**64 - 1),
+    st.floats(),
+    st.text(max_size=3),
+    st.binary(max_size=3),
+    st.lists(st.sampled_from(_EDGES), max_size=4),
+    st.dictionaries(st.sampled_from(["malformed", "rate", "bogus"]), st.sampled_from(_EDGES)),
+)
+
+
+def _verdict(decode, data, *args):
+    try:
+        return ("accepted", decode(data, *args))
+    except Rejected as exc:
+        return ("rejected", exc.reason)
+
+
+def _mutated(base: dict, data) -> bytes:
+    obj = dict(base)
+    for _ in range(data.draw(st.integers(1, 3))):
+        key = data.draw(st.sampled_from([*base, "v", "id", "zz"]))
+        if data.draw(st.booleans()) and key in obj:
+            del obj[key]
+        elif key == "s" and data.draw(st.booleans()):
+            shared = list(obj.get("s") or base["s"])
+            shared[data.draw(st.integers(0, len(shared) - 1))] = data.draw(_ANY)
+            obj["s"] = shared
+        elif key == "m" and data.draw(st.booleans()):
+            obj["m"] = [[data.draw(_ANY), data.draw(_ANY)]]
+        else:
+            obj[key] = data.draw(_ANY)
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+_BASES = {
+    "state": (codec.decode_state, codec._reference_state,
+              msgpack.unpackb(codec.encode_state(state(rejected={"stale": 1}, failsafe=True)))),
+    "delivery": (codec.decode_delivery, codec._reference_delivery,
+                 msgpack.unpackb(codec.encode_delivery(3, 9, 0.9, [(4, b"x")], pose=(1.0, 2.0),
+                                                       velocity=(0.5, 0.0)))),
+    "pose": (codec.decode_pose, codec._reference_pose,
+             msgpack.unpackb(codec.encode_pose(PoseMsg(3, 5, 0.5, 1.0, -1.0, 0.2, 0.1)))),
+    "command": (codec.decode_command, codec._reference_command,
+                msgpack.unpackb(codec.encode_command(CommandMsg(3, 9, 0.25, -0.5)))),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", list(_BASES))
+@settings(max_examples=200, deadline=None)
+@given(data=st.data(), key_id=st.sampled_from([3, 3, 3, 4, N]))
+def test_fast_path_and_reference_decoder_agree(kind, data, key_id):
+    fast, reference, base = _BASES[kind]
+    payload = _mutated(base, data)
+    assert _verdict(fast, payload, key_id, N) == _verdict(reference, payload, key_id, N)
+
+
+@pytest.mark.parametrize("kind", list(_BASES))
+def test_the_fast_path_takes_every_message_the_encoders_write(kind):
+    fast, _, base = _BASES[kind]
+    raw = msgpack.packb(base, use_bin_type=True)
+    wire = {"state": codec._state_decoder, "delivery": codec._delivery_decoder,
+            "pose": codec._pose_decoder, "command": codec._command_decoder}[kind]  # fmt: skip
+    wire.decode(raw)  # raises if the compiled schema would send good messages the slow way
+    assert _verdict(fast, raw, 3, N)[0] == "accepted"
+
+
+def _single_changes(base: dict):
+    """Every message one change away from `base`: a field dropped, or set to an edge."""
+    for key in [*base, "zz"]:
+        yield {k: v for k, v in base.items() if k != key}
+        for edge in _EDGES:
+            yield {**base, key: edge}
+    for key in ("s", "m"):
+        for i, _ in enumerate(base.get(key, [])):
+            for edge in _EDGES:
+                inner = list(base[key])
+                inner[i] = edge
+                yield {**base, key: inner}
+    for i, relay in enumerate(base.get("s", [])):
+        for j in range(len(relay) if isinstance(relay, list) else 0):
+            for edge in _EDGES:
+                shared, changed = list(base["s"]), list(relay)
+                changed[j] = edge
+                shared[i] = changed
+                yield {**base, "s": shared}
+    for entry in base.get("m", []):
+        for j in range(2):
+            for edge in _EDGES:
+                changed = list(entry)
+                changed[j] = edge
+                yield {**base, "m": [changed]}
+
+
+@pytest.mark.parametrize("kind", list(_BASES))
+def test_fast_path_and_reference_agree_on_every_single_change(kind):
+    fast, reference, base = _BASES[kind]
+    for obj in _single_changes(base):
+        payload = msgpack.packb(obj, use_bin_type=True)
+        for key_id in (3, 4, N):
+            got, want = _verdict(fast, payload, key_id, N), _verdict(reference, payload, key_id, N)
+            assert got == want, obj

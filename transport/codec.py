@@ -11,6 +11,16 @@ reach their loop.
 The shared coordination variables travel as a fixed-order list (`SHARED_FIELDS`); the
 agents package turns it into its own dataclass, so this package knows their types and
 ranges but nothing of the law.
+
+Two decoders, one verdict. The messages of every period (broadcast, delivery, pose,
+command) are decoded first by a compiled schema (msgspec Structs, strict: no bool for
+an int, no string for a number, every range that does not depend on the run's size),
+which takes ~1-2 µs a broadcast; the checks that depend on the run (ids, counts up to
+n) follow in Python. Anything that schema refuses goes to the reference decoder
+(msgpack plus the checks above, in that order, ~10x slower), which names the reason,
+or accepts it: what it accepts is what is accepted, so the fast path only ever makes
+good messages cheaper (tests/test_codec.py checks the two agree on random maps). The
+encoders write the same msgpack maps with msgspec.
 """
 
 from __future__ import annotations
@@ -18,10 +28,11 @@ from __future__ import annotations
 import collections
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any, Final, TypeVar
+from typing import Annotated, Any, Final, Literal, TypeVar
 
 import msgpack
+import msgspec
+from msgspec import UNSET, Meta, UnsetType
 
 SCHEMA: Final = 1
 MAX_STATE_BYTES: Final = 4096  # one broadcast; a real one is ~150 bytes
@@ -96,8 +107,7 @@ SHARED_FIELDS: Final = (
 )  # fmt: skip
 
 
-@dataclass(frozen=True, slots=True)
-class StateMsg:
+class StateMsg(msgspec.Struct, frozen=True):
     """A robot's broadcast: what its neighbours receive.
 
     Attributes:
@@ -127,8 +137,7 @@ class StateMsg:
     failsafe: bool = False
 
 
-@dataclass(frozen=True, slots=True)
-class CommandMsg:
+class CommandMsg(msgspec.Struct, frozen=True):
     """A robot's velocity command for step `k` (m/s)."""
 
     id: int
@@ -137,8 +146,7 @@ class CommandMsg:
     vy: float
 
 
-@dataclass(frozen=True, slots=True)
-class PoseMsg:
+class PoseMsg(msgspec.Struct, frozen=True):
     """A robot's own pose at simulated time `t`, and the velocity the world applies."""
 
     id: int
@@ -150,8 +158,7 @@ class PoseMsg:
     vy: float = 0.0
 
 
-@dataclass(frozen=True, slots=True)
-class DeliveryMsg:
+class DeliveryMsg(msgspec.Struct, frozen=True):
     """The broadcasts that reached robot `id`: (sender, encoded StateMsg) pairs.
 
     It may also carry the robot's own position at t (`pose`) and the velocity the world
@@ -166,8 +173,7 @@ class DeliveryMsg:
     velocity: tuple[float, float] = (0.0, 0.0)
 
 
-@dataclass(frozen=True, slots=True)
-class ControlMsg:
+class ControlMsg(msgspec.Struct, frozen=True):
     """The world's announcement to every robot.
 
     Attributes:
@@ -186,47 +192,120 @@ class ControlMsg:
 CONTROL_COMMANDS: Final = ("start", "stop")
 
 
-# --------------------------------------------------------------------------- encoding
+# --------------------------------------------------------------------------- wire schema
 
-_packer_opts: Final = {"use_bin_type": True}
+MAX_SEQ: Final = 1 << 62
+MAX_TIME: Final = 1e12  # s
+MAX_ANGLE: Final = 1e3  # rad: psi and phi
+
+_Seq = Annotated[int, Meta(ge=0, le=MAX_SEQ)]
+_Time = Annotated[float, Meta(ge=-MAX_TIME, le=MAX_TIME)]
+_Coord = Annotated[float, Meta(ge=-MAX_COORD, le=MAX_COORD)]
+_Speed = Annotated[float, Meta(ge=-MAX_SPEED, le=MAX_SPEED)]
+_Angle = Annotated[float, Meta(ge=-MAX_ANGLE, le=MAX_ANGLE)]
+_Count = Annotated[int, Meta(ge=0)]  # at most n: checked once n is known
+_Positive = Annotated[int, Meta(ge=1)]  # at most n: checked once n is known
+_RelayWire = tuple[_Coord, _Coord, _Count]
+_SharedWire = tuple[
+    _Positive, _Angle, _Angle, _Positive, _Count, Annotated[int, Meta(ge=1, le=2)],
+    bool, bool, bool, _Seq, _RelayWire | None, _RelayWire | None,
+]  # fmt: skip
+_Reason = Literal[REASONS]  # type: ignore[valid-type]
+
+
+class _StateWire(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unknown_fields=True):
+    v: Literal[1]
+    seq: _Seq
+    t: _Time
+    x: _Coord
+    y: _Coord
+    vx: _Speed
+    vy: _Speed
+    s: _SharedWire
+    id: int | UnsetType = UNSET
+    late: _Time = 0.0
+    rej: dict[_Reason, _Seq] | None = None
+    fs: bool = False
+
+
+class _DeliveryWire(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unknown_fields=True):
+    v: Literal[1]
+    k: _Seq
+    t: _Time
+    m: list[tuple[_Count, bytes]]
+    id: int | UnsetType = UNSET
+    x: _Coord | UnsetType = UNSET
+    y: _Coord | UnsetType = UNSET
+    vx: _Speed = 0.0
+    vy: _Speed = 0.0
+
+
+class _PoseWire(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unknown_fields=True):
+    v: Literal[1]
+    k: _Seq
+    t: _Time
+    x: _Coord
+    y: _Coord
+    id: int | UnsetType = UNSET
+    vx: _Speed = 0.0
+    vy: _Speed = 0.0
+
+
+class _CommandWire(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unknown_fields=True):
+    v: Literal[1]
+    k: _Seq
+    vx: _Speed
+    vy: _Speed
+    id: int | UnsetType = UNSET
+
+
+_state_decoder: Final = msgspec.msgpack.Decoder(_StateWire)
+_delivery_decoder: Final = msgspec.msgpack.Decoder(_DeliveryWire)
+_pose_decoder: Final = msgspec.msgpack.Decoder(_PoseWire)
+_command_decoder: Final = msgspec.msgpack.Decoder(_CommandWire)
+_encoder: Final = msgspec.msgpack.Encoder()
+
+
+# --------------------------------------------------------------------------- encoding
 
 
 def _pack(obj: Mapping[str, Any]) -> bytes:
-    return msgpack.packb({"v": SCHEMA, **obj}, **_packer_opts)
+    """Rare messages and free-form maps: plain msgpack, numpy scalars refused as before."""
+    return msgpack.packb({"v": SCHEMA, **obj}, use_bin_type=True)
 
 
-def _relay_out(relay: Relay | None) -> list[Any] | None:
-    return None if relay is None else [float(relay[0]), float(relay[1]), int(relay[2])]
+def _relay_out(relay: Relay | None) -> tuple[float, float, int] | None:
+    return None if relay is None else (float(relay[0]), float(relay[1]), int(relay[2]))
 
 
 def encode_state(msg: StateMsg) -> bytes:
     """The wire form of a broadcast."""
     s = msg.shared
-    body: dict[str, Any] = {
-        "id": msg.id,
-        "seq": msg.seq,
-        "t": msg.t,
-        "x": msg.x,
-        "y": msg.y,
-        "vx": msg.vx,
-        "vy": msg.vy,
-        "s": [*s[:10], _relay_out(s[10]), _relay_out(s[11])],
-        "late": msg.late,
-    }
-    if msg.rejected:
-        body["rej"] = dict(msg.rejected)
-    if msg.failsafe:
-        body["fs"] = True
-    return _pack(body)
+    return _encoder.encode(
+        _StateWire(
+            SCHEMA,
+            msg.seq,
+            msg.t,
+            msg.x,
+            msg.y,
+            msg.vx,
+            msg.vy,
+            (*s[:10], _relay_out(s[10]), _relay_out(s[11])),
+            id=msg.id,
+            late=msg.late,
+            rej=dict(msg.rejected) if msg.rejected else None,
+            fs=msg.failsafe,
+        )
+    )
 
 
 def encode_command(msg: CommandMsg) -> bytes:
     """The wire form of a velocity command."""
-    return _pack({"id": msg.id, "k": msg.k, "vx": msg.vx, "vy": msg.vy})
+    return _encoder.encode(_CommandWire(SCHEMA, msg.k, msg.vx, msg.vy, id=msg.id))
 
 
 def encode_pose(msg: PoseMsg) -> bytes:
-    """The wire form of a pose."""
+    """The wire form of a pose (its velocity always written: a pose is one message)."""
     return _pack(
         {"id": msg.id, "k": msg.k, "t": msg.t, "x": msg.x, "y": msg.y, "vx": msg.vx, "vy": msg.vy}
     )
@@ -245,12 +324,12 @@ def encode_delivery(
     `pose`, the robot's own (x, y) at t, rides along (one message a step), and in async
     runs `velocity`, the (vx, vy) the world applies to it.
     """
-    body: dict[str, Any] = {"id": robot, "k": k, "t": t, "m": [[s, p] for s, p in messages]}
+    body: dict[str, Any] = {"v": SCHEMA, "id": robot, "k": k, "t": t, "m": messages}
     if pose is not None:
         body["x"], body["y"] = float(pose[0]), float(pose[1])
     if velocity is not None:
         body["vx"], body["vy"] = float(velocity[0]), float(velocity[1])
-    return _pack(body)
+    return _encoder.encode(body)
 
 
 def encode_control(msg: ControlMsg) -> bytes:
@@ -379,8 +458,8 @@ def _rejections(value: Any) -> dict[str, int] | None:
     return out
 
 
-def decode_state(data: bytes, key_id: int, n: int) -> StateMsg:
-    """A broadcast that arrived on robot `key_id`'s key in a run of `n` robots."""
+def _reference_state(data: bytes, key_id: int, n: int) -> StateMsg:
+    """`decode_state` by msgpack and Python checks: the reasons, in their order."""
     obj = _unpack(data, MAX_STATE_BYTES)
     return StateMsg(
         id=_id(obj, key_id, n),
@@ -397,8 +476,8 @@ def decode_state(data: bytes, key_id: int, n: int) -> StateMsg:
     )
 
 
-def decode_command(data: bytes, key_id: int, n: int) -> CommandMsg:
-    """A velocity command that arrived on robot `key_id`'s key."""
+def _reference_command(data: bytes, key_id: int, n: int) -> CommandMsg:
+    """`decode_command` by msgpack and Python checks."""
     obj = _unpack(data, MAX_SMALL_BYTES)
     return CommandMsg(
         id=_id(obj, key_id, n),
@@ -408,8 +487,8 @@ def decode_command(data: bytes, key_id: int, n: int) -> CommandMsg:
     )
 
 
-def decode_pose(data: bytes, key_id: int, n: int) -> PoseMsg:
-    """A pose that arrived on robot `key_id`'s pose key."""
+def _reference_pose(data: bytes, key_id: int, n: int) -> PoseMsg:
+    """`decode_pose` by msgpack and Python checks."""
     obj = _unpack(data, MAX_SMALL_BYTES)
     return PoseMsg(
         id=_id(obj, key_id, n),
@@ -422,8 +501,8 @@ def decode_pose(data: bytes, key_id: int, n: int) -> PoseMsg:
     )
 
 
-def decode_delivery(data: bytes, key_id: int, n: int) -> DeliveryMsg:
-    """A batch of deliveries to robot `key_id`; the inner payloads are checked later."""
+def _reference_delivery(data: bytes, key_id: int, n: int) -> DeliveryMsg:
+    """`decode_delivery` by msgpack and Python checks."""
     obj = _unpack(data, MAX_DELIVERY_BYTES)
     raw = _field(obj, "m")
     if type(raw) is not list:
@@ -451,6 +530,80 @@ def decode_delivery(data: bytes, key_id: int, n: int) -> DeliveryMsg:
         pose=pose,
         velocity=velocity,
     )
+
+
+# --------------------------------------------------------------------------- the fast path
+# Each decoder: the size, the compiled schema, then the checks that need the run's n. On
+# any failure the reference decoder gives the verdict (and the reason).
+
+
+def _key_and_id(payload_id: int | UnsetType, key_id: int, n: int) -> None:
+    if not 0 <= key_id < n:
+        raise Rejected("unknown_id", f"key names robot {key_id}, the run has {n}")
+    if payload_id is not UNSET and payload_id != key_id:
+        raise Rejected("id_mismatch", f"payload id {payload_id!r} on robot {key_id}'s key")
+
+
+def _relay_fits(relay: tuple[float, float, int] | None, n: int) -> bool:
+    return relay is None or relay[2] <= n + 1
+
+
+def decode_state(data: bytes, key_id: int, n: int) -> StateMsg:
+    """A broadcast that arrived on robot `key_id`'s key in a run of `n` robots."""
+    if len(data) > MAX_STATE_BYTES:
+        raise Rejected("oversize", f"{len(data)} bytes > {MAX_STATE_BYTES}")
+    try:
+        w = _state_decoder.decode(data)
+    except msgspec.DecodeError:
+        return _reference_state(data, key_id, n)
+    s = w.s
+    if s[0] > n or s[3] > n or s[4] > n or not (_relay_fits(s[10], n) and _relay_fits(s[11], n)):
+        return _reference_state(data, key_id, n)
+    _key_and_id(w.id, key_id, n)
+    return StateMsg(key_id, w.seq, w.t, w.x, w.y, w.vx, w.vy, s, w.late, w.rej, w.fs)
+
+
+def decode_command(data: bytes, key_id: int, n: int) -> CommandMsg:
+    """A velocity command that arrived on robot `key_id`'s key."""
+    if len(data) > MAX_SMALL_BYTES:
+        raise Rejected("oversize", f"{len(data)} bytes > {MAX_SMALL_BYTES}")
+    try:
+        w = _command_decoder.decode(data)
+    except msgspec.DecodeError:
+        return _reference_command(data, key_id, n)
+    _key_and_id(w.id, key_id, n)
+    return CommandMsg(key_id, w.k, w.vx, w.vy)
+
+
+def decode_pose(data: bytes, key_id: int, n: int) -> PoseMsg:
+    """A pose that arrived on robot `key_id`'s pose key."""
+    if len(data) > MAX_SMALL_BYTES:
+        raise Rejected("oversize", f"{len(data)} bytes > {MAX_SMALL_BYTES}")
+    try:
+        w = _pose_decoder.decode(data)
+    except msgspec.DecodeError:
+        return _reference_pose(data, key_id, n)
+    _key_and_id(w.id, key_id, n)
+    return PoseMsg(key_id, w.k, w.t, w.x, w.y, w.vx, w.vy)
+
+
+def decode_delivery(data: bytes, key_id: int, n: int) -> DeliveryMsg:
+    """A batch of deliveries to robot `key_id`; the inner payloads are checked later."""
+    if len(data) > MAX_DELIVERY_BYTES:
+        raise Rejected("oversize", f"{len(data)} bytes > {MAX_DELIVERY_BYTES}")
+    try:
+        w = _delivery_decoder.decode(data)
+    except msgspec.DecodeError:
+        return _reference_delivery(data, key_id, n)
+    pose = None
+    if w.x is not UNSET and w.y is not UNSET:
+        pose = (w.x, w.y)
+    elif w.x is not UNSET or w.y is not UNSET:
+        return _reference_delivery(data, key_id, n)
+    if any(sender >= n for sender, _ in w.m):
+        return _reference_delivery(data, key_id, n)
+    _key_and_id(w.id, key_id, n)
+    return DeliveryMsg(key_id, w.k, w.t, tuple(w.m), pose, (w.vx, w.vy))
 
 
 def decode_control(data: bytes) -> ControlMsg:

@@ -151,6 +151,9 @@ def zenoh_config(endpoints: Endpoints) -> zenoh.Config:
     config.insert_json5("connect/endpoints", json.dumps(list(endpoints.connect)))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
+    # Every payload goes over the network link anyway; Zenoh's shared-memory transport
+    # costs an idle session ~1.4 ms of CPU a second (its watchdog threads), x N agents.
+    config.insert_json5("transport/shared_memory/enabled", "false")
     if endpoints.mode == "client":
         # Keep retrying the hub until the timeout instead of failing at once: an agent
         # may be started a moment before the world listens.
