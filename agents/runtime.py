@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import os
 import signal
 import time
@@ -170,6 +171,14 @@ def _phase(obj: dict[str, Any], T: float) -> float:
     return phase
 
 
+def last_sample_before(clock: SampleClock, t: float) -> float:
+    """The time of the clock's latest sample before t (-inf if none), s."""
+    k = clock.first_after(t)
+    while k > 0 and clock.time(k - 1) >= t:
+        k -= 1
+    return clock.time(k - 1) if k > 0 else -math.inf
+
+
 class AgentLog:
     """The robot's own append-only msgpack log (flushed per record: it is small)."""
 
@@ -243,6 +252,8 @@ class Agent:
 
     def all_rejected(self) -> dict[str, int]:
         """What this robot has rejected, by reason (the bridge's drops included)."""
+        if not self.rejected.counts and not self.bridge.rejected.counts:
+            return {}  # the usual case, every period: no counters to merge
         total = RejectCounter()
         for counts in (self.rejected.counts, self.bridge.rejected.counts):
             for reason, count in counts.items():
@@ -267,6 +278,7 @@ class Agent:
         if batch is None:
             return
         received = self._sim_now()
+        last_sample = last_sample_before(self.clock, received)
         if batch.pose is not None and self.setup.mode == "async":
             x, y = batch.pose
             vx, vy = batch.velocity
@@ -281,17 +293,21 @@ class Agent:
                 continue
             self.controller.hear(heard(msg))
             if self.setup.mode == "async":
-                self._count_arrival(msg.t, received)
+                self._count_arrival(msg.t, received, last_sample)
         if self.setup.mode == "lockstep":
             self._lockstep_step(batch.k, batch.pose)
 
-    def _count_arrival(self, sent: float, received: float) -> None:
-        """Latency of one delivery, and whether it came after the sample that needed it."""
+    def _count_arrival(self, sent: float, received: float, last_sample: float) -> None:
+        """Latency of one delivery, and whether it came after the sample that needed it.
+
+        It was needed at the first sample at least T/2 after it was sent
+        (agents.neighbours): it came after that sample exactly when the robot's latest
+        sample before `received` is at least T/2 after `sent`.
+        """
         if len(self.latencies) < MAX_LATENCY_SAMPLES:
             self.latencies.append((received - sent) / self.speed)
-        needed = self.clock.time(self.clock.first_after(sent + self.law.T / 2))  # agents.neighbours
         self.arrivals += 1
-        if received > needed:
+        if last_sample >= sent + self.law.T / 2:
             self.late_arrivals += 1
 
     def _on_control(self, _key: str, data: bytes) -> None:

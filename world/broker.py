@@ -53,7 +53,7 @@ from transport.session import INSECURE, Security, hub
 from world.channel import Channel, Decisions, PerfectChannel
 from world.errors import BrokerError
 from world.initial import InitialConditions
-from world.kinematics import clip_velocities, integrate
+from world.kinematics import integrate
 from world.runlog import FULL_LOG, LogPolicy, LogWriter, pose_record
 from world.spatial import neighbourhoods
 from world.tracking import RunTracker
@@ -201,7 +201,7 @@ class Broker:
         ic = settings.initial
         self.n = ic.n
         self.positions = ic.positions.astype(float).copy()
-        self.velocities = np.zeros_like(self.positions)
+        self.velocities = np.zeros_like(self.positions)  # held (async), clipped to vmax
         self.shared: list[Broadcast] = [
             AgentState.initial(i, int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i])).shared
             for i in range(self.n)
@@ -605,7 +605,7 @@ class Broker:
                 self._commands[msg.id] = msg.vx, msg.vy
             return
         self._advance_to(self._now())
-        self.velocities[msg.id] = msg.vx, msg.vy
+        self._hold(msg.id, msg.vx, msg.vy)
 
     def _within_rate(self, robot: int) -> bool:
         """Whether a message of `robot` is within its allowance (a token bucket, async).
@@ -641,8 +641,15 @@ class Broker:
         """Integrate every robot's held command up to simulated time t."""
         dt = t - self._t_integrated
         if dt > 0:
-            self.positions = integrate(self.positions, self.velocities, dt, self.s.law.vmax)
+            self.positions = self.positions + self.velocities * dt  # held, so clipped already
             self._t_integrated = t
+
+    def _hold(self, robot: int, vx: float, vy: float) -> None:
+        """Hold robot's velocity command from now on, clipped to vmax once (eq. (1))."""
+        speed = math.hypot(vx, vy)
+        vmax = self.s.law.vmax
+        scale = vmax / speed if speed > vmax else 1.0
+        self.velocities[robot] = vx * scale, vy * scale
 
     def _relay(self, msg: StateMsg, data: bytes) -> None:
         """Deliver one broadcast to every robot in range of its sender now."""
@@ -652,7 +659,7 @@ class Broker:
         if msg.failsafe:
             self.velocities[i] = 0.0
         else:
-            self.velocities[i] = msg.vx, msg.vy  # the broadcast carries its command
+            self._hold(i, msg.vx, msg.vy)  # the broadcast carries its command
         self._latest[i] = msg.shared  # turned into a Broadcast when a sample needs it
         self._timing(msg, t)
         self.tracker.sent += 1
@@ -752,7 +759,7 @@ class Broker:
             return
         t = self._now()
         self._advance_to(t)
-        v = clip_velocities(self.velocities[robot : robot + 1], self.s.law.vmax)[0].tolist()
+        v = self.velocities[robot].tolist()
         batch = self._batches.pop(robot, [])
         x, y = self.positions[robot].tolist()
         dx, dy = self.channel.pose_noise(robot, k)
