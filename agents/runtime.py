@@ -9,10 +9,11 @@ announces itself with a liveliness token and then runs:
   (1) gives it at (k + 1)T);
 - async: its own loop at period T from the world's start time. The world sends it one
   message a period, shortly before its sample: its pose, the velocity the world applies
-  and the broadcasts that reached it. Each step reads that pose (carried forward to the
-  sample with that velocity), takes the
-  neighbour table (agents.neighbours: each neighbour's message meant for this sample,
-  its position carried forward to now), runs the law, and publishes its broadcast: the
+  and the broadcasts that reached it, held in Zenoh until the robot takes it at its
+  sample (so the process wakes once a period). Each step reads that pose (carried
+  forward to the sample with that velocity), takes the neighbour table
+  (agents.neighbours: each neighbour's message meant for this sample, its position
+  carried forward to now), runs the law, and publishes its broadcast: the
   position it sampled, the velocity it commands (the world applies it from there), its
   new variables.
 
@@ -48,13 +49,14 @@ from agents.motion import predict
 from agents.state import AgentState
 from agents.wire import LAW_FIELDS, LAW_READINGS, heard, shared_to_wire
 from transport import codec
-from transport.bridge import Bridge, open_bridge
+from transport.bridge import Bridge, Inbox, open_bridge
 from transport.codec import CommandMsg, PoseMsg, RejectCounter, Rejected, StateMsg
 from transport.errors import TransportError
 from transport.keys import Keys
 from transport.session import INSECURE, Security, client
 
 FAILSAFE_PERIODS = 3  # periods without a pose before the robot stops
+INBOX_PERIODS = 64  # deliveries (one a period) held for a robot between its samples
 WORLD_GRACE = 2.0  # wall s the robot waits, stopped, after the world vanished
 PARENT_CHECK = 0.5  # wall s between checks that the launcher is still there
 MAX_LATENCY_SAMPLES = 50_000
@@ -246,6 +248,7 @@ class Agent:
         self.stopped = asyncio.Event()
         self.exit_code = EXIT_OK
         drop = setup.mode == "async"
+        self._inbox: Inbox | None = None  # its deliveries, async (`wire`)
         self._broadcast = bridge.publisher(self.keys.broadcast(self.id), drop=drop)
         self._command = bridge.publisher(self.keys.command(self.id), drop=drop)
 
@@ -253,7 +256,12 @@ class Agent:
         """Subscribe to its own keys only."""
         b, k = self.bridge, self.keys
         b.subscribe(k.pose(self.id), self._on_pose, codec.MAX_SMALL_BYTES)
-        b.subscribe(k.deliveries(self.id), self._on_deliveries, codec.MAX_DELIVERY_BYTES)
+        if self.setup.mode == "async":
+            # Taken at each sample (`run_async`), not as they come: one wake-up a period,
+            # and Zenoh's receiving thread never waits for the interpreter.
+            self._inbox = b.inbox(k.deliveries(self.id), codec.MAX_DELIVERY_BYTES, INBOX_PERIODS)
+        else:
+            b.subscribe(k.deliveries(self.id), self._on_deliveries, codec.MAX_DELIVERY_BYTES)
         b.subscribe(k.control, self._on_control, codec.MAX_SMALL_BYTES)
         b.watch_liveliness(k.world_alive, self._on_world)
 
@@ -280,12 +288,17 @@ class Agent:
                 return
             self._publish_state(0, msg.t, msg.x, msg.y, 0.0, self.controller.state)
 
-    def _on_deliveries(self, _key: str, data: bytes) -> None:
+    def _on_deliveries(self, _key: str, data: bytes, used_at: float | None = None) -> None:
+        """Take in one batch: the pose it carries, then each neighbour's broadcast.
+
+        `used_at` is the sample it is taken at (async), s: what came after the sample
+        that needed it is counted late. Without it, it is taken as it arrives.
+        """
         batch = codec.decode_counted(codec.decode_delivery, self.rejected, data, self.id, self.n)
         if batch is None:
             return
         received = self._sim_now()
-        last_sample = last_sample_before(self.clock, received)
+        last_sample = last_sample_before(self.clock, received if used_at is None else used_at)
         if batch.pose is not None and self.setup.mode == "async":
             x, y = batch.pose
             vx, vy = batch.velocity
@@ -414,6 +427,9 @@ class Agent:
             now = time.time()
             late = (now - scheduled) * self.speed
             t = (now - self.wall0) * self.speed
+            if self._inbox is not None:
+                for data in self._inbox.take():  # what the world sent since the last sample
+                    self._on_deliveries("", data, used_at=clock.time(k))
             self._async_step(k, t, now, late, period)
             k += 1
             if time.time() > self.wall0 + clock.time(k) / self.speed + period:

@@ -5,6 +5,11 @@ when the queue was empty, wakes the loop with ``call_soon_threadsafe``. Decoding
 and publishing all run on the loop. A payload over its subscription's size cap is not
 even copied, and a full queue drops the newest item: both are counted, so a flood can
 neither stall Zenoh's threads nor grow memory without bound.
+
+An `Inbox` is the other way in, for a key the loop reads at times of its own choosing
+(a robot's deliveries, read at its sample): Zenoh keeps the samples in a ring of its
+own, without running Python or taking the interpreter's lock on its receiving thread,
+and the loop takes them all at once; nothing wakes the loop.
 """
 
 from __future__ import annotations
@@ -40,6 +45,30 @@ class Publisher:
     def put(self, payload: bytes) -> None:
         """Publish one payload (from the loop, never from a Zenoh callback)."""
         self._publisher.put(payload)
+
+
+class Inbox:
+    """The payloads that arrived on one key, held in Zenoh until `take` (`Bridge.inbox`).
+
+    The ring holds `capacity` samples; beyond that the oldest go, uncounted (for a
+    robot's deliveries, one a period, that is a stall of `capacity` periods).
+    """
+
+    def __init__(self, subscriber: zenoh.Subscriber, max_bytes: int, rejected: RejectCounter):
+        self._subscriber = subscriber
+        self._max_bytes = max_bytes
+        self._rejected = rejected
+
+    def take(self) -> list[bytes]:
+        """Every payload that arrived since the last take, oldest first (on the loop)."""
+        taken = []
+        while (sample := self._subscriber.try_recv()) is not None:
+            payload = sample.payload
+            if len(payload) > self._max_bytes:
+                self._rejected.add("oversize")
+                continue
+            taken.append(payload.to_bytes())
+        return taken
 
 
 class Bridge:
@@ -129,6 +158,17 @@ class Bridge:
             self._hand_over(functools.partial(handler, str(sample.key_expr), payload.to_bytes()))
 
         self._session.declare_subscriber(key, on_sample)
+
+    def inbox(self, key: str, max_bytes: int, capacity: int) -> Inbox:
+        """Hold the samples on `key` in Zenoh until the loop takes them (`Inbox.take`).
+
+        Args:
+            key: a key expression.
+            max_bytes: larger payloads are dropped when taken, counted as ``oversize``.
+            capacity: samples held at most; the oldest go first.
+        """
+        ring = zenoh.handlers.RingChannel(capacity)
+        return Inbox(self._session.declare_subscriber(key, ring), max_bytes, self.rejected)
 
     def watch_liveliness(self, key: str, handler: OnLiveliness) -> None:
         """Call ``handler(token_key, alive)`` on the loop as tokens under `key` come and go.
