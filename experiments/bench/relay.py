@@ -6,6 +6,10 @@ What it measures, in one run, on loopback, each party a process of its own:
   fast as Zenoh takes them to a receiver that is itself the hub (a router session, as
   the world is) and counts them through the same asyncio bridge the agents use.
   Messages/s at the receiver.
+* hop: three processes. The same sender and receiver, both clients, of a hub that
+  does the least a relay in Python can: decode each broadcast (`codec.decode_state`)
+  and put it on to the receiver at once (DROP, as the world forwards). Messages/s at
+  the receiver: what one Python process in the middle costs, without the world.
 * broker: three processes. The same sender and receiver, both clients, as robots 0
   and 1 of an async run (1 m apart, r = 3 m) of the real world broker (`zenform
   world`, log on). The sender publishes N valid broadcasts on its key; the broker
@@ -23,7 +27,17 @@ Rates are counted between the receiver's first and last message. The senders use
 congestion control; the broker forwards with DROP, as it does in every async run, so
 under overload some deliveries are dropped: the script prints how many, and the rate
 counts only what arrived. The
-ratio broker/raw is printed against the target >= 0.5.
+ratios broker/raw (against the target >= 0.5) and broker/hop are printed.
+
+Why the ratio is not the 0.71 noted when this bench was written: that figure does not
+come back. The bench as it was then (commit 4caa32e, run from `git archive` with
+today's venv) gave broker/raw 0.34 on this machine on 15 Dec 2026 (raw 41k msg/s,
+broker 6.4k-13.9k deliveries/s, load average 35-52), and repeats of either path
+differ by 2x and more when the machine is shared: one reading of 0.71 says little.
+What limits the broker path is the world's own Python work per broadcast (decode, the
+range check, the channel's decision, the decision and timing records, the batch to
+the receiver), ~50-100 µs, against Zenoh's ~20 µs a message; the hop figure shows how
+much of that gap a bare Python hop already makes.
 
 Run: `.venv/bin/python experiments/bench/relay.py [--messages N] [--repeats R]
 [--security none|usrpwd|tls | --compare]`.
@@ -36,6 +50,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -54,6 +69,7 @@ from transport.session import Security, client, free_port, hub, loopback
 
 ROOT = Path(__file__).resolve().parents[2]
 RAW_KEY = "bench/raw"
+HOP_KEY = "bench/hop"  # where the hop puts what it relays
 RUN = "relay-bench"
 SHARED = (2, 0.3, 1.2, 1, 0, 1, False, False, False, 0, (1.5, 0.0, 2), None)
 TIMEOUT = 120.0  # s for any one party
@@ -114,6 +130,8 @@ async def role_receive(endpoint: str, mode: str, expected: int, security: Securi
     async with open_bridge(endpoints) as bridge:
         if mode == "raw":
             bridge.subscribe(RAW_KEY, on_raw, codec.MAX_STATE_BYTES)
+        elif mode == "hop":
+            bridge.subscribe(HOP_KEY, on_raw, codec.MAX_STATE_BYTES)
         else:
             bridge.subscribe(keys.deliveries(1), on_delivery, codec.MAX_DELIVERY_BYTES)
             bridge.subscribe(keys.pose(1), lambda _k, _d: None, codec.MAX_SMALL_BYTES)
@@ -136,7 +154,7 @@ async def role_send(endpoint: str, mode: str, messages: int, security: Security)
     keys = Keys(RUN)
     payloads = [broadcast(seq) for seq in range(messages)]
     async with open_bridge(client(endpoint, security=security)) as bridge:
-        if mode == "raw":
+        if mode in ("raw", "hop"):
             pub = bridge.publisher(RAW_KEY, drop=False)
         else:
             started = asyncio.Event()
@@ -150,6 +168,20 @@ async def role_send(endpoint: str, mode: str, messages: int, security: Security)
             if i % 256 == 0:
                 await asyncio.sleep(0)  # let the bridge run, as an agent's loop would
         print("sent", flush=True)
+
+
+async def role_hop(endpoint: str) -> None:
+    """The bare relay: a hub that decodes each broadcast and puts it on, until stdin ends."""
+    async with open_bridge(hub(endpoint)) as bridge:
+        out = bridge.publisher(HOP_KEY, drop=True)
+
+        def relay(_key: str, data: bytes) -> None:
+            codec.decode_state(data, 0, 2)
+            out.put(data)
+
+        bridge.subscribe(RAW_KEY, relay, codec.MAX_STATE_BYTES)
+        print("ready", flush=True)
+        await asyncio.to_thread(sys.stdin.read)  # the driver closes it when it is done
 
 
 # --------------------------------------------------------------------------- driver
@@ -172,10 +204,13 @@ def _await_line(p: subprocess.Popen[str], want: str) -> None:
 
 
 def measure(mode: str, messages: int, workdir: Path, security: str = "none") -> float:
-    """Messages (raw) or deliveries (broker) per second at the receiver."""
+    """Messages (raw, hop) or deliveries (broker) per second at the receiver."""
     endpoint = loopback(free_port())
     server = None
     protect: list[str] = []
+    if mode == "hop":
+        server = _spawn("--role", "hop", "--endpoint", endpoint)
+        _await_line(server, "ready")
     if mode == "broker":
         endpoint = scheme(endpoint, security)
         if security != "none" and not (workdir / "credentials.json").exists():
@@ -209,7 +244,9 @@ def measure(mode: str, messages: int, workdir: Path, security: str = "none") -> 
         for p in (sender, receiver):
             if p.poll() is None:
                 p.kill()
-        if server is not None:
+        if server is not None and mode == "hop":
+            server.communicate(timeout=10)  # closes its stdin: it closes its session
+        elif server is not None:
             server.terminate()
             server.communicate(timeout=10)
     result = json.loads(out.strip().splitlines()[-1])
@@ -220,21 +257,25 @@ def measure(mode: str, messages: int, workdir: Path, security: str = "none") -> 
 
 
 def main(messages: int, repeats: int, security: str = "none") -> None:
-    """Measure both paths `repeats` times, alternating, and print the medians and ratio."""
-    raw, broker = [], []
+    """Measure the three paths `repeats` times, in turn, and print medians and ratios."""
+    rates: dict[str, list[float]] = {"raw": [], "hop": [], "broker": []}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats):
-            raw.append(measure("raw", messages, Path(tmp)))
-            broker.append(measure("broker", messages, Path(tmp), security))
-            print(
-                f"repeat {r + 1}: raw {raw[-1]:9.0f} msg/s   broker {broker[-1]:9.0f} deliveries/s"
-            )
-    raw_m, broker_m = statistics.median(raw), statistics.median(broker)
-    ratio = broker_m / raw_m
-    print(f"raw Zenoh pub -> sub     : {raw_m:9.0f} messages/s (median of {repeats})")
-    print(f"through the world broker : {broker_m:9.0f} deliveries/s (median of {repeats})")
+            for mode, got in rates.items():
+                got.append(measure(mode, messages, Path(tmp), security))
+            line = "   ".join(f"{k} {v[-1]:8.0f}" for k, v in rates.items())
+            print(f"repeat {r + 1} (messages or deliveries/s): {line}", flush=True)
+    m = {mode: statistics.median(got) for mode, got in rates.items()}
+    for mode, what in (("raw", "raw Zenoh pub -> sub"), ("hop", "through a bare Python hop"),
+                       ("broker", "through the world broker")):  # fmt: skip
+        got = rates[mode]
+        print(f"{what:26s}: {m[mode]:8.0f} /s (median of {repeats}, range "
+              f"{min(got):.0f}-{max(got):.0f})")  # fmt: skip
+    ratio = m["broker"] / m["raw"]
     verdict = "met" if ratio >= 0.5 else "NOT met"
-    print(f"ratio broker / raw       : {ratio:.2f}  (target >= 0.5: {verdict})")
+    print(f"ratio broker / raw        : {ratio:.2f}  (target >= 0.5: {verdict})")
+    print(f"ratio broker / hop        : {m['broker'] / m['hop']:.2f}")
+    print(f"load average              : {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
 def compare(messages: int, repeats: int) -> None:
@@ -255,9 +296,9 @@ def compare(messages: int, repeats: int) -> None:
 
 def _cli() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--role", choices=("receive", "send"))
+    parser.add_argument("--role", choices=("receive", "send", "hop"))
     parser.add_argument("--endpoint")
-    parser.add_argument("--mode", choices=("raw", "broker"))
+    parser.add_argument("--mode", choices=("raw", "hop", "broker"))
     parser.add_argument("--messages", type=int, default=50_000)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--security", choices=("none", "usrpwd", "tls"), default="none")
@@ -268,6 +309,8 @@ def _cli() -> None:
     if args.role == "receive":
         security = access.client(robot_user(1)) if args.mode == "broker" else Security()
         asyncio.run(role_receive(args.endpoint, args.mode, args.messages, security))
+    elif args.role == "hop":
+        asyncio.run(role_hop(args.endpoint))
     elif args.role == "send":
         security = access.client(robot_user(0)) if args.mode == "broker" else Security()
         asyncio.run(role_send(args.endpoint, args.mode, args.messages, security))
