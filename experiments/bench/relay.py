@@ -26,8 +26,12 @@ here (`--no-rate-limit`): it would cap the relay at 3 messages a robot's period.
 Rates are counted between the receiver's first and last message. The senders use BLOCK
 congestion control; the broker forwards with DROP, as it does in every async run, so
 under overload some deliveries are dropped: the script prints how many, and the rate
-counts only what arrived. The
-ratios broker/raw (against the target >= 0.5) and broker/hop are printed.
+counts only what arrived. The receiver stops once the sender has finished and nothing
+came for 2 s (before, a 2 s pause alone stopped it: on a busy machine a starved sender
+pauses that long, and raw runs with BLOCK showed up to half their messages "dropped").
+The ratios broker/raw (against the target >= 0.5) and broker/hop are printed, and the
+CPU time the process in the middle (the hop, the world) used per message: the figure
+that moves least when the machine is shared.
 
 Why the ratio is not the 0.71 noted when this bench was written: that figure does not
 come back. The bench as it was then (commit 4caa32e, run from `git archive` with
@@ -73,7 +77,8 @@ HOP_KEY = "bench/hop"  # where the hop puts what it relays
 RUN = "relay-bench"
 SHARED = (2, 0.3, 1.2, 1, 0, 1, False, False, False, 0, (1.5, 0.0, 2), None)
 TIMEOUT = 120.0  # s for any one party
-IDLE = 2.0  # s without a message after which the receiver stops counting
+IDLE = 2.0  # s without a message, once the sender is done, after which the receiver stops
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
 
 def broadcast(seq: int) -> bytes:
@@ -104,6 +109,9 @@ async def role_receive(endpoint: str, mode: str, expected: int, security: Securi
     last = [0.0]  # time of the latest message
     count = 0
     done = asyncio.Event()
+    # The driver says on stdin when the sender has finished: only then does a pause mean
+    # the rest was dropped (a sender starved on a busy machine also pauses).
+    sent = asyncio.ensure_future(asyncio.to_thread(sys.stdin.readline))
 
     def on_raw(_key: str, _data: bytes) -> None:
         nonlocal count
@@ -140,13 +148,14 @@ async def role_receive(endpoint: str, mode: str, expected: int, security: Securi
         deadline = time.monotonic() + TIMEOUT
         seen = -1
         while not done.is_set() and time.monotonic() < deadline:
-            if count and count == seen:  # nothing new for IDLE seconds: the rest was dropped
+            if sent.done() and count == seen:  # sender done, nothing for IDLE s: dropped
                 break
             seen = count
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(done.wait(), IDLE)
     elapsed = last[0] - times[0] if times else float("nan")
     print(json.dumps({"count": count, "seconds": elapsed}), flush=True)
+    await sent
 
 
 async def role_send(endpoint: str, mode: str, messages: int, security: Security) -> None:
@@ -203,8 +212,18 @@ def _await_line(p: subprocess.Popen[str], want: str) -> None:
         raise RuntimeError(f"expected {want!r} from a bench process, got {line!r}")
 
 
-def measure(mode: str, messages: int, workdir: Path, security: str = "none") -> float:
-    """Messages (raw, hop) or deliveries (broker) per second at the receiver."""
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time a live process has used so far (/proc), s."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
+
+
+def measure(mode: str, messages: int, workdir: Path, security: str = "none") -> tuple[float, float]:
+    """Messages (raw, hop) or deliveries (broker) a second, and CPU a message in the middle.
+
+    The second figure is the CPU the process in the middle (hop, world) used per
+    message that arrived, µs (nan for raw, which has none).
+    """
     endpoint = loopback(free_port())
     server = None
     protect: list[str] = []
@@ -235,11 +254,13 @@ def measure(mode: str, messages: int, workdir: Path, security: str = "none") -> 
     receiver = _spawn("--role", "receive", "--endpoint", endpoint, "--mode", mode,
                       "--messages", str(messages), *protect)  # fmt: skip
     _await_line(receiver, "ready")
+    cpu0 = cpu_seconds(server.pid) if server is not None else 0.0
     sender = _spawn("--role", "send", "--endpoint", endpoint, "--mode", mode,
                     "--messages", str(messages), *protect)  # fmt: skip
     try:
-        out, _ = receiver.communicate(timeout=TIMEOUT + 10)
         sender.communicate(timeout=TIMEOUT)
+        out, _ = receiver.communicate("sent\n", timeout=TIMEOUT + 10)
+        cpu = cpu_seconds(server.pid) - cpu0 if server is not None else float("nan")
     finally:
         for p in (sender, receiver):
             if p.poll() is None:
@@ -253,16 +274,20 @@ def measure(mode: str, messages: int, workdir: Path, security: str = "none") -> 
     if result["count"] < messages:
         lost = 1 - result["count"] / messages
         print(f"  {mode}: {result['count']} of {messages} arrived ({lost:.1%} dropped under load)")
-    return result["count"] / result["seconds"]
+    return result["count"] / result["seconds"], cpu / max(1, result["count"]) * 1e6
 
 
 def main(messages: int, repeats: int, security: str = "none") -> None:
     """Measure the three paths `repeats` times, in turn, and print medians and ratios."""
     rates: dict[str, list[float]] = {"raw": [], "hop": [], "broker": []}
+    cpus: dict[str, list[float]] = {"hop": [], "broker": []}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats):
             for mode, got in rates.items():
-                got.append(measure(mode, messages, Path(tmp), security))
+                rate, cpu = measure(mode, messages, Path(tmp), security)
+                got.append(rate)
+                if mode in cpus:
+                    cpus[mode].append(cpu)
             line = "   ".join(f"{k} {v[-1]:8.0f}" for k, v in rates.items())
             print(f"repeat {r + 1} (messages or deliveries/s): {line}", flush=True)
     m = {mode: statistics.median(got) for mode, got in rates.items()}
@@ -271,6 +296,10 @@ def main(messages: int, repeats: int, security: str = "none") -> None:
         got = rates[mode]
         print(f"{what:26s}: {m[mode]:8.0f} /s (median of {repeats}, range "
               f"{min(got):.0f}-{max(got):.0f})")  # fmt: skip
+    for mode, what in (("hop", "the hop"), ("broker", "the world")):
+        got = cpus[mode]
+        print(f"CPU of {what:9s} a message: {statistics.median(got):6.1f} µs (median, range "
+              f"{min(got):.1f}-{max(got):.1f})")  # fmt: skip
     ratio = m["broker"] / m["raw"]
     verdict = "met" if ratio >= 0.5 else "NOT met"
     print(f"ratio broker / raw        : {ratio:.2f}  (target >= 0.5: {verdict})")
@@ -284,7 +313,7 @@ def compare(messages: int, repeats: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats):
             for security, got in rates.items():
-                got.append(measure("broker", messages, Path(tmp), security))
+                got.append(measure("broker", messages, Path(tmp), security)[0])
             line = "   ".join(f"{k} {v[-1]:8.0f}" for k, v in rates.items())
             print(f"repeat {r + 1} (deliveries/s): {line}", flush=True)
     base = statistics.median(rates["none"])
