@@ -428,8 +428,8 @@ class Agent:
             late = (now - scheduled) * self.speed
             t = (now - self.wall0) * self.speed
             if self._inbox is not None:
-                for data in self._inbox.take():  # what the world sent since the last sample
-                    self._on_deliveries("", data, used_at=clock.time(k))
+                for key, data in self._inbox.take():  # what the world sent since the last sample
+                    self._on_deliveries(key, data, used_at=clock.time(k))
             self._async_step(k, t, now, late, period)
             k += 1
             if time.time() > self.wall0 + clock.time(k) / self.speed + period:

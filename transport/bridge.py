@@ -59,15 +59,15 @@ class Inbox:
         self._max_bytes = max_bytes
         self._rejected = rejected
 
-    def take(self) -> list[bytes]:
-        """Every payload that arrived since the last take, oldest first (on the loop)."""
+    def take(self) -> list[tuple[str, bytes]]:
+        """Every (key, payload) that arrived since the last take, oldest first (on the loop)."""
         taken = []
         while (sample := self._subscriber.try_recv()) is not None:
             payload = sample.payload
             if len(payload) > self._max_bytes:
                 self._rejected.add("oversize")
                 continue
-            taken.append(payload.to_bytes())
+            taken.append((str(sample.key_expr), payload.to_bytes()))
         return taken
 
 

@@ -44,7 +44,7 @@ from agents.law import LawParams
 from agents.state import STAGE_RECTANGLE, AgentState, Broadcast
 from agents.wire import law_to_wire, shared_from_wire
 from transport import codec
-from transport.bridge import Bridge, Publisher, open_bridge
+from transport.bridge import Bridge, Inbox, Publisher, open_bridge
 from transport.codec import ControlMsg, PoseMsg, RejectCounter, StateMsg
 from transport.keys import Keys, robot_of
 from transport.refusals import RefusalTap
@@ -66,6 +66,8 @@ PARENT_CHECK = 0.5  # wall s between checks that the launcher is still there
 RATE_SLACK = 3.0  # x a robot's sample rate: the messages a second it may send
 RATE_BURST = 10.0  # messages a robot may send at once before the rate applies
 ROBOTS_GONE_GRACE = 3.0  # wall s every robot may be gone (a restart) before the run ends
+TAKE_PERIOD = 0.02  # x T: how often the world takes the broadcasts that arrived (async)
+BROADCAST_INBOX = 1 << 16  # broadcasts held for the world between two takes (async)
 
 
 @dataclass(frozen=True)
@@ -237,6 +239,7 @@ class Broker:
         self._t_integrated = 0.0
         self._batches: dict[int, list[tuple[int, bytes]]] = collections.defaultdict(list)
         self._ticking = True
+        self._broadcasts: Inbox | None = None  # async: taken by `_take_broadcasts`
         self._decisions = Decisions()
         self._last_step_t: dict[int, float] = {}
         self._latest: dict[int, codec.Shared] = {}
@@ -364,7 +367,14 @@ class Broker:
         self._deliveries = [
             bridge.publisher(keys.deliveries(i), drop=self._droppable) for i in range(self.n)
         ]
-        bridge.subscribe(keys.all_broadcasts, self._on_broadcast, codec.MAX_STATE_BYTES)
+        if self.s.mode == "async":
+            # Held in Zenoh, taken every TAKE_PERIOD T and before each tick: no Python on
+            # Zenoh's receiving threads, one wake-up a take rather than one a message.
+            self._broadcasts = bridge.inbox(
+                keys.all_broadcasts, codec.MAX_STATE_BYTES, BROADCAST_INBOX
+            )
+        else:
+            bridge.subscribe(keys.all_broadcasts, self._on_broadcast, codec.MAX_STATE_BYTES)
         bridge.subscribe(keys.all_commands, self._on_command, codec.MAX_SMALL_BYTES)
         bridge.watch_liveliness(keys.all_agents_alive, self._on_liveliness)
         bridge.answer(keys.all_setups, self._on_setup)
@@ -706,6 +716,18 @@ class Broker:
         if msg.failsafe and self.log is not None:
             self.log.write({"kind": "failsafe", "t": msg.t, "agent": msg.id, "reason": "no pose"})
 
+    def _take_broadcasts(self) -> None:
+        """Relay every broadcast that arrived since the last take (async)."""
+        if self._broadcasts is not None:
+            for key, data in self._broadcasts.take():
+                self._on_broadcast(key, data)
+
+    async def _take_often(self) -> None:
+        period = TAKE_PERIOD * self.s.law.T / self.s.speed
+        while True:
+            self._take_broadcasts()
+            await asyncio.sleep(period)
+
     async def _async(self, control: Publisher) -> str:
         s, law = self.s, self.s.law
         self._wall0 = time.time() + START_LEAD
@@ -713,6 +735,7 @@ class Broker:
         loop = asyncio.get_running_loop()
         for robot in range(self.n):
             self._schedule_tick(loop, robot, 0)
+        taking = asyncio.ensure_future(self._take_often())
         metric_every = max(1, round(s.metric_period / law.T))
         next_sample = 0  # index of the next period T to log
         last_status = time.monotonic()
@@ -741,6 +764,8 @@ class Broker:
                     await asyncio.wait_for(self._stop.wait(), max(0.0, (wake - now) / s.speed))
         finally:
             self._ticking = False
+            taking.cancel()
+            self._take_broadcasts()  # the last ones: their rejection counts go in the summary
 
     def _schedule_tick(self, loop: asyncio.AbstractEventLoop, robot: int, k: int) -> None:
         """Call `_tick(robot, k)` TICK_LEAD before the robot's sample k."""
@@ -754,6 +779,7 @@ class Broker:
         if not self._ticking:
             return
         self._schedule_tick(loop, robot, k + 1)
+        self._take_broadcasts()  # so that what came since the last take is in the batch
         if robot not in self.alive:
             self._batches.pop(robot, None)
             return
