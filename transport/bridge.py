@@ -59,10 +59,16 @@ class Inbox:
         self._max_bytes = max_bytes
         self._rejected = rejected
 
-    def take(self) -> list[tuple[str, bytes]]:
-        """Every (key, payload) that arrived since the last take, oldest first (on the loop)."""
-        taken = []
-        while (sample := self._subscriber.try_recv()) is not None:
+    def take(self, limit: int | None = None) -> list[tuple[str, bytes]]:
+        """What arrived since the last take: (key, payload)s, oldest first (on the loop).
+
+        Args:
+            limit: take at most this many; the rest wait for the next take.
+        """
+        taken: list[tuple[str, bytes]] = []
+        while (limit is None or len(taken) < limit) and (
+            sample := self._subscriber.try_recv()
+        ) is not None:
             payload = sample.payload
             if len(payload) > self._max_bytes:
                 self._rejected.add("oversize")

@@ -68,6 +68,7 @@ RATE_BURST = 10.0  # messages a robot may send at once before the rate applies
 ROBOTS_GONE_GRACE = 3.0  # wall s every robot may be gone (a restart) before the run ends
 TAKE_PERIOD = 0.02  # x T: how often the world takes the broadcasts that arrived (async)
 BROADCAST_INBOX = 1 << 16  # broadcasts held for the world between two takes (async)
+TAKE_MAX = 256  # broadcasts relayed per take: under a flood the ticks still go out
 
 
 @dataclass(frozen=True)
@@ -716,17 +717,20 @@ class Broker:
         if msg.failsafe and self.log is not None:
             self.log.write({"kind": "failsafe", "t": msg.t, "agent": msg.id, "reason": "no pose"})
 
-    def _take_broadcasts(self) -> None:
-        """Relay every broadcast that arrived since the last take (async)."""
-        if self._broadcasts is not None:
-            for key, data in self._broadcasts.take():
-                self._on_broadcast(key, data)
+    def _take_broadcasts(self) -> int:
+        """Relay up to TAKE_MAX broadcasts that arrived since the last take (async)."""
+        if self._broadcasts is None:
+            return 0
+        taken = self._broadcasts.take(TAKE_MAX)
+        for key, data in taken:
+            self._on_broadcast(key, data)
+        return len(taken)
 
     async def _take_often(self) -> None:
         period = TAKE_PERIOD * self.s.law.T / self.s.speed
         while True:
-            self._take_broadcasts()
-            await asyncio.sleep(period)
+            more = self._take_broadcasts() == TAKE_MAX
+            await asyncio.sleep(0.0 if more else period)  # behind: go on, letting ticks run
 
     async def _async(self, control: Publisher) -> str:
         s, law = self.s, self.s.law
@@ -765,7 +769,8 @@ class Broker:
         finally:
             self._ticking = False
             taking.cancel()
-            self._take_broadcasts()  # the last ones: their rejection counts go in the summary
+            while self._take_broadcasts() == TAKE_MAX:  # the last ones: their rejection
+                pass  # counts go in the summary
 
     def _schedule_tick(self, loop: asyncio.AbstractEventLoop, robot: int, k: int) -> None:
         """Call `_tick(robot, k)` TICK_LEAD before the robot's sample k."""
