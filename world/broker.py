@@ -44,7 +44,7 @@ from agents.law import LawParams
 from agents.state import STAGE_RECTANGLE, AgentState, Broadcast
 from agents.wire import law_to_wire, shared_from_wire
 from transport import codec
-from transport.bridge import Bridge, Publisher, open_bridge
+from transport.bridge import Bridge, Inbox, Publisher, open_bridge
 from transport.codec import ControlMsg, PoseMsg, RejectCounter, StateMsg
 from transport.keys import Keys, robot_of
 from transport.refusals import RefusalTap
@@ -53,7 +53,7 @@ from transport.session import INSECURE, Security, hub
 from world.channel import Channel, Decisions, PerfectChannel
 from world.errors import BrokerError
 from world.initial import InitialConditions
-from world.kinematics import clip_velocities, integrate
+from world.kinematics import integrate
 from world.runlog import FULL_LOG, LogPolicy, LogWriter, pose_record
 from world.spatial import neighbourhoods
 from world.tracking import RunTracker
@@ -66,6 +66,9 @@ PARENT_CHECK = 0.5  # wall s between checks that the launcher is still there
 RATE_SLACK = 3.0  # x a robot's sample rate: the messages a second it may send
 RATE_BURST = 10.0  # messages a robot may send at once before the rate applies
 ROBOTS_GONE_GRACE = 3.0  # wall s every robot may be gone (a restart) before the run ends
+TAKE_PERIOD = 0.02  # x T: how often the world takes the broadcasts that arrived (async)
+BROADCAST_INBOX = 1 << 16  # broadcasts held for the world between two takes (async)
+TAKE_MAX = 256  # broadcasts relayed per take: under a flood the ticks still go out
 
 
 @dataclass(frozen=True)
@@ -201,7 +204,7 @@ class Broker:
         ic = settings.initial
         self.n = ic.n
         self.positions = ic.positions.astype(float).copy()
-        self.velocities = np.zeros_like(self.positions)
+        self.velocities = np.zeros_like(self.positions)  # held (async), clipped to vmax
         self.shared: list[Broadcast] = [
             AgentState.initial(i, int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i])).shared
             for i in range(self.n)
@@ -237,6 +240,7 @@ class Broker:
         self._t_integrated = 0.0
         self._batches: dict[int, list[tuple[int, bytes]]] = collections.defaultdict(list)
         self._ticking = True
+        self._broadcasts: Inbox | None = None  # async: taken by `_take_broadcasts`
         self._decisions = Decisions()
         self._last_step_t: dict[int, float] = {}
         self._latest: dict[int, codec.Shared] = {}
@@ -364,7 +368,14 @@ class Broker:
         self._deliveries = [
             bridge.publisher(keys.deliveries(i), drop=self._droppable) for i in range(self.n)
         ]
-        bridge.subscribe(keys.all_broadcasts, self._on_broadcast, codec.MAX_STATE_BYTES)
+        if self.s.mode == "async":
+            # Held in Zenoh, taken every TAKE_PERIOD T and before each tick: no Python on
+            # Zenoh's receiving threads, one wake-up a take rather than one a message.
+            self._broadcasts = bridge.inbox(
+                keys.all_broadcasts, codec.MAX_STATE_BYTES, BROADCAST_INBOX
+            )
+        else:
+            bridge.subscribe(keys.all_broadcasts, self._on_broadcast, codec.MAX_STATE_BYTES)
         bridge.subscribe(keys.all_commands, self._on_command, codec.MAX_SMALL_BYTES)
         bridge.watch_liveliness(keys.all_agents_alive, self._on_liveliness)
         bridge.answer(keys.all_setups, self._on_setup)
@@ -605,7 +616,7 @@ class Broker:
                 self._commands[msg.id] = msg.vx, msg.vy
             return
         self._advance_to(self._now())
-        self.velocities[msg.id] = msg.vx, msg.vy
+        self._hold(msg.id, msg.vx, msg.vy)
 
     def _within_rate(self, robot: int) -> bool:
         """Whether a message of `robot` is within its allowance (a token bucket, async).
@@ -641,8 +652,15 @@ class Broker:
         """Integrate every robot's held command up to simulated time t."""
         dt = t - self._t_integrated
         if dt > 0:
-            self.positions = integrate(self.positions, self.velocities, dt, self.s.law.vmax)
+            self.positions = self.positions + self.velocities * dt  # held, so clipped already
             self._t_integrated = t
+
+    def _hold(self, robot: int, vx: float, vy: float) -> None:
+        """Hold robot's velocity command from now on, clipped to vmax once (eq. (1))."""
+        speed = math.hypot(vx, vy)
+        vmax = self.s.law.vmax
+        scale = vmax / speed if speed > vmax else 1.0
+        self.velocities[robot] = vx * scale, vy * scale
 
     def _relay(self, msg: StateMsg, data: bytes) -> None:
         """Deliver one broadcast to every robot in range of its sender now."""
@@ -652,7 +670,7 @@ class Broker:
         if msg.failsafe:
             self.velocities[i] = 0.0
         else:
-            self.velocities[i] = msg.vx, msg.vy  # the broadcast carries its command
+            self._hold(i, msg.vx, msg.vy)  # the broadcast carries its command
         self._latest[i] = msg.shared  # turned into a Broadcast when a sample needs it
         self._timing(msg, t)
         self.tracker.sent += 1
@@ -699,6 +717,21 @@ class Broker:
         if msg.failsafe and self.log is not None:
             self.log.write({"kind": "failsafe", "t": msg.t, "agent": msg.id, "reason": "no pose"})
 
+    def _take_broadcasts(self) -> int:
+        """Relay up to TAKE_MAX broadcasts that arrived since the last take (async)."""
+        if self._broadcasts is None:
+            return 0
+        taken = self._broadcasts.take(TAKE_MAX)
+        for key, data in taken:
+            self._on_broadcast(key, data)
+        return len(taken)
+
+    async def _take_often(self) -> None:
+        period = TAKE_PERIOD * self.s.law.T / self.s.speed
+        while True:
+            more = self._take_broadcasts() == TAKE_MAX
+            await asyncio.sleep(0.0 if more else period)  # behind: go on, letting ticks run
+
     async def _async(self, control: Publisher) -> str:
         s, law = self.s, self.s.law
         self._wall0 = time.time() + START_LEAD
@@ -706,6 +739,7 @@ class Broker:
         loop = asyncio.get_running_loop()
         for robot in range(self.n):
             self._schedule_tick(loop, robot, 0)
+        taking = asyncio.ensure_future(self._take_often())
         metric_every = max(1, round(s.metric_period / law.T))
         next_sample = 0  # index of the next period T to log
         last_status = time.monotonic()
@@ -734,6 +768,9 @@ class Broker:
                     await asyncio.wait_for(self._stop.wait(), max(0.0, (wake - now) / s.speed))
         finally:
             self._ticking = False
+            taking.cancel()
+            while self._take_broadcasts() == TAKE_MAX:  # the last ones: their rejection
+                pass  # counts go in the summary
 
     def _schedule_tick(self, loop: asyncio.AbstractEventLoop, robot: int, k: int) -> None:
         """Call `_tick(robot, k)` TICK_LEAD before the robot's sample k."""
@@ -747,12 +784,13 @@ class Broker:
         if not self._ticking:
             return
         self._schedule_tick(loop, robot, k + 1)
+        self._take_broadcasts()  # so that what came since the last take is in the batch
         if robot not in self.alive:
             self._batches.pop(robot, None)
             return
         t = self._now()
         self._advance_to(t)
-        v = clip_velocities(self.velocities[robot : robot + 1], self.s.law.vmax)[0].tolist()
+        v = self.velocities[robot].tolist()
         batch = self._batches.pop(robot, [])
         x, y = self.positions[robot].tolist()
         dx, dy = self.channel.pose_noise(robot, k)
