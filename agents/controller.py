@@ -41,6 +41,12 @@ class Variant:
             Under loss, stage two spreads slowly; a line robot whose calm broke for a
             step lost its N, could not join stage two, counted again and took an ID
             another robot held.
+        keep_connected: limit each step so that no link of the Gabriel graph of the
+            neighbours stretches past r (robust; docs/algorithm.md, "Keeping the swarm
+            connected").
+        link_margin: with keep_connected, how far inside r/2 of a link's midpoint the
+            robot stays, in periods of travel at vmax (vmax T each): room for stale
+            neighbour positions (at most `link_room`).
     """
 
     name: VariantName = "paper"
@@ -50,6 +56,8 @@ class Variant:
     gain: float = 1.0
     keep_count: bool = True
     pose_weight: float = 0.3
+    keep_connected: bool = True
+    link_margin: float = 1.0
 
     @property
     def memory(self) -> Memory:
@@ -61,11 +69,22 @@ class Variant:
     def law(self, law: LawParams) -> LawParams:
         """The law's parameters this variant runs with (the paper's gain is 1)."""
         if self.name != "robust":
-            return replace(law, gain=1.0, keep_count=False)
-        return replace(law, gain=self.gain, keep_count=self.keep_count)
+            return replace(law, gain=1.0, keep_count=False, keep_connected=False)
+        return replace(
+            law,
+            gain=self.gain,
+            keep_count=self.keep_count,
+            keep_connected=self.keep_connected,
+            link_margin=min(self.link_margin * law.vmax * law.T, link_room(law)),
+        )
 
 
 PAPER = Variant()
+
+
+def link_room(law: LawParams) -> float:
+    """The largest link margin used, m: a quarter of what r leaves beyond the lattice's links."""
+    return max(0.0, law.r - max(law.s1, law.s2)) / 4
 
 
 class Controller:

@@ -18,7 +18,7 @@ import math
 import numpy as np
 
 from agents.jit import njit
-from agents.law import LawParams
+from agents.law import ROUNDING_ROOM, LawParams
 from agents.state import STAGE_LINE, STAGE_RECTANGLE, Broadcast, Relay
 
 # Columns of a shared-state row (Broadcast); W1H/W2H hold the relay's hops, or NO_RELAY.
@@ -30,7 +30,8 @@ NO_RELAY = -1.0
 P_N, P_S1, P_S2, P_T, P_V0, P_VMAX, P_SETTLE_STEPS, P_SETTLE_TOL = range(8)
 P_PHI_TOL, P_CROSS_TOL, P_GAIN, P_KEEP_COUNT, P_LANDED_TOL = range(8, 13)
 P_ANCHOR_FIRST, P_GAMMA_ACROSS, P_ROW_CHANGE_BOTH = range(13, 16)  # the readings, as 0 / 1
-NP = 16
+P_KEEP_CONNECTED, P_R, P_LINK_MARGIN = range(16, 19)
+NP = 19
 
 _LINE = float(STAGE_LINE)
 _RECT = float(STAGE_RECTANGLE)
@@ -48,6 +49,7 @@ def params_vector(p: LawParams) -> np.ndarray:
     v[P_ANCHOR_FIRST] = p.anchor == "first"
     v[P_GAMMA_ACROSS] = p.gamma == "across"
     v[P_ROW_CHANGE_BOTH] = p.row_change == "both"
+    v[P_KEEP_CONNECTED], v[P_R], v[P_LINK_MARGIN] = float(p.keep_connected), p.r, p.link_margin
     return v
 
 
@@ -328,7 +330,43 @@ def law_step_at(
     speed = py_hypot(vx, vy)
     if speed > vmax:
         vx, vy = vx * vmax / speed, vy * vmax / speed
+    if P[P_KEEP_CONNECTED] != 0.0:
+        radius = P[P_R] / 2 * (1.0 - ROUNDING_ROOM) - P[P_LINK_MARGIN]
+        share = _link_share(x, y, vx * T, vy * T, nb, m, xs, ys, radius)
+        vx, vy = share * vx, share * vy
     return vx, vy, calm_next
+
+
+@njit(cache=True)
+def _link_share(
+    x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, xs: np.ndarray,
+    ys: np.ndarray, radius: float,
+) -> float:  # fmt: skip
+    """agents.law.link_share over the Gabriel links (agents.law.gabriel_links)."""
+    share = 1.0
+    a = dx * dx + dy * dy
+    if a == 0.0:
+        return share
+    for j in range(m):
+        jx, jy = xs[nb[j]], ys[nb[j]]
+        witnessed = False
+        for k in range(m):
+            kx, ky = xs[nb[k]], ys[nb[k]]
+            if k != j and (x - kx) * (jx - kx) + (y - ky) * (jy - ky) < 0.0:
+                witnessed = True
+                break
+        if witnessed:
+            continue
+        wx, wy = x - (x + jx) / 2, y - (y + jy) / 2
+        w2 = wx * wx + wy * wy
+        rho2 = max(radius * radius, w2)
+        ex, ey = wx + dx, wy + dy
+        if ex * ex + ey * ey <= rho2:
+            continue
+        b = wx * dx + wy * dy
+        root = (-b + math.sqrt(max(0.0, b * b - a * (w2 - rho2)))) / a
+        share = min(share, max(0.0, root))
+    return share
 
 
 @njit(cache=True)

@@ -22,6 +22,9 @@ RowChange = Literal["downstream", "both"]
 ANCHORS: tuple[Anchor, ...] = ("newest", "first")
 GAMMAS: tuple[Gamma, ...] = ("along", "across")
 ROW_CHANGES: tuple[RowChange, ...] = ("downstream", "both")
+# keep_connected keeps a robot this share of r/2 inside a link's disk, so that the
+# rounding of the world's integration cannot carry a link past r
+ROUNDING_ROOM = 1e-9
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,6 +56,12 @@ class LawParams:
         row_change: when a robot of row xi >= 2 moves down a row, (20)-(22): when its
             target passes the row's "downstream" side line only, or "both" side lines
             ((22) as printed).
+        keep_connected: limit the step so that no kept link (the Gabriel graph of the
+            neighbours) can stretch past r (the robust variant; docs/algorithm.md,
+            "Keeping the swarm connected"). The paper's robot assumes connectivity.
+        r: the communication radius, m (used by keep_connected only).
+        link_margin: how far inside r/2 of a kept link's midpoint the robot stays, m:
+            room for its neighbours' positions being stale (0 in lockstep).
     """
 
     n: int
@@ -70,6 +79,9 @@ class LawParams:
     anchor: Anchor = "newest"
     gamma: Gamma = "along"
     row_change: RowChange = "downstream"
+    keep_connected: bool = False
+    r: float = 0.0
+    link_margin: float = 0.0
 
     @property
     def landed_tol(self) -> float:
@@ -219,7 +231,59 @@ def step(
     vx = v_bar * sin_phi + v_hat * cos_phi + p.v0 * math.cos(me.psi)
     vy = -v_bar * cos_phi + v_hat * sin_phi + p.v0 * math.sin(me.psi)
     vx, vy = clip_speed(vx, vy, p.vmax)
+    if p.keep_connected:
+        radius = p.r / 2 * (1.0 - ROUNDING_ROOM) - p.link_margin
+        share = link_share(x, y, vx * p.T, vy * p.T, neighbours, radius)
+        vx, vy = share * vx, share * vy
     return StepResult(vx, vy, AgentState(state.id, shared, calm_steps))
+
+
+def gabriel_links(x: float, y: float, neighbours: Sequence[NeighbourMsg]) -> list[NeighbourMsg]:
+    """The neighbours j whose link to the robot at (x, y) is a Gabriel edge.
+
+    No other neighbour k lies strictly inside the circle on the link as diameter, i.e.
+    no k sees i and j at an obtuse angle. A witness k is closer than |p_i - p_j| to both
+    ends, so in range of both: both ends decide alike from what they know, and the
+    expression is symmetric in i and j, so in lockstep they decide bit for bit alike.
+    """
+    links = []
+    for j in neighbours:
+        witnessed = False
+        for k in neighbours:
+            if k is not j and (x - k.x) * (j.x - k.x) + (y - k.y) * (j.y - k.y) < 0.0:
+                witnessed = True
+                break
+        if not witnessed:
+            links.append(j)
+    return links
+
+
+def link_share(
+    x: float, y: float, dx: float, dy: float, neighbours: Sequence[NeighbourMsg], radius: float
+) -> float:
+    """The largest share in [0, 1] of the step (dx, dy) that keeps every kept link.
+
+    For each Gabriel link the robot must end the step in the disk of `radius` around the
+    link's midpoint (or, if it already stands outside that disk, no farther from the
+    midpoint than it is): the disk is convex and holds the robot's start, so the whole
+    straight step stays in it, and the allowed shares of the step form an interval [0, s].
+    """
+    share = 1.0
+    a = dx * dx + dy * dy
+    if a == 0.0:
+        return share
+    for j in gabriel_links(x, y, neighbours):
+        wx, wy = x - (x + j.x) / 2, y - (y + j.y) / 2  # from the midpoint to the robot
+        w2 = wx * wx + wy * wy
+        rho2 = max(radius * radius, w2)
+        ex, ey = wx + dx, wy + dy
+        if ex * ex + ey * ey <= rho2:
+            continue
+        b = wx * dx + wy * dy
+        # |w + s d|^2 = rho^2 at s = (-b + sqrt(b^2 - a (|w|^2 - rho^2))) / a
+        root = (-b + math.sqrt(max(0.0, b * b - a * (w2 - rho2)))) / a
+        share = min(share, max(0.0, root))
+    return share
 
 
 def _by_id(m: NeighbourMsg) -> int:

@@ -151,7 +151,9 @@ def _variant(obj: Any) -> Variant:
     name = obj.get("name")
     if name not in VARIANTS:
         raise Rejected("range", f"variant {name!r}")
-    flags = {key: obj.get(key, True) for key in ("extrapolate", "dedup", "keep_count")}
+    flags = {
+        key: obj.get(key, True) for key in ("extrapolate", "dedup", "keep_count", "keep_connected")
+    }
     if not all(isinstance(v, bool) for v in flags.values()):
         raise Rejected("type", "variant flags")
     return Variant(
@@ -159,6 +161,7 @@ def _variant(obj: Any) -> Variant:
         ttl=codec.integer(obj, "ttl", 1, 10_000),
         gain=codec.number(obj, "gain", 1.0),
         pose_weight=codec.number(obj, "pose_weight", 1.0) if "pose_weight" in obj else 1.0,
+        link_margin=codec.number(obj, "link_margin", 1e3) if "link_margin" in obj else 0.0,
         **flags,
     )
 

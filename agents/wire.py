@@ -39,8 +39,8 @@ def heard(msg: StateMsg) -> Heard:
 
 LAW_FIELDS = (
     "n", "s1", "s2", "T", "v0", "vmax", "settle_steps", "settle_tol", "phi_tol", "cross_tol",
-    "gain",
-)  # keep_count travels with the variant  # fmt: skip
+    "gain", "r",
+)  # keep_count and keep_connected travel with the variant  # fmt: skip
 LAW_READINGS = {"anchor": ANCHORS, "gamma": GAMMAS, "row_change": ROW_CHANGES}  # name: choices
 
 

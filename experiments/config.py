@@ -19,7 +19,8 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
                           # log, log_budget, log_every, decisions_every
     [agent]               # settle_steps, settle_tol, phi_tol, cross_tol,
                           # variant, ttl, extrapolate, dedup, gain, keep_count,
-                          # pose_weight, anchor, gamma, row_change
+                          # pose_weight, anchor, gamma, row_change,
+                          # keep_connected, link_margin
     [faults]              # loss, delay, jitter, delay_dist, duplicate, reorder, pose_noise
     [faults.burst]        # p, r, h, k: Gilbert-Elliott burst loss (optional sub-table)
     [[faults.events]]     # kind, at, robots, restart_after, duration (one table per event)
@@ -229,6 +230,13 @@ class AgentConfig:
         row_change: A robot moves down a row when its target passes the
             ``"downstream"`` side line, or ``"both"`` ((22) as printed; default
             ``"downstream"``).
+        keep_connected: Robust variant: limit each step so that no link of the Gabriel
+            graph of the neighbours can stretch past ``params.r`` (default ``True``;
+            docs/algorithm.md, "Keeping the swarm connected").
+        link_margin: Robust variant, with keep_connected: how far inside r/2 of a kept
+            link's midpoint a robot stays, in units of vmax T (the travel of one period;
+            >= 0; default 1.0). At most a quarter of r - max(s1, s2) is used, so that the
+            lattice's own links always fit.
     """
 
     settle_steps: int = 10
@@ -245,6 +253,8 @@ class AgentConfig:
     anchor: Anchor = "newest"
     gamma: Gamma = "along"
     row_change: RowChange = "downstream"
+    keep_connected: bool = True
+    link_margin: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -679,6 +689,8 @@ def _agent(t: _Table) -> AgentConfig:
         anchor=t.choice("anchor", "first" if paper else d.anchor, ANCHORS),
         gamma=t.choice("gamma", "across" if paper else d.gamma, GAMMAS),
         row_change=t.choice("row_change", d.row_change, ROW_CHANGES),
+        keep_connected=t.get_bool("keep_connected", d.keep_connected),
+        link_margin=t.get_float("link_margin", d.link_margin, _GE0),
     )
 
 

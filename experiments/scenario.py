@@ -26,6 +26,8 @@ def variant_of(config: Config) -> Variant:
         gain=a.gain,
         keep_count=a.keep_count,
         pose_weight=a.pose_weight,
+        keep_connected=a.keep_connected,
+        link_margin=a.link_margin,
     )
 
 

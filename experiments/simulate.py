@@ -62,6 +62,7 @@ def law_params(config: Config) -> LawParams:
         anchor=a.anchor,
         gamma=a.gamma,
         row_change=a.row_change,
+        r=p.r,
     )
     return variant_of(config).law(law)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -99,6 +100,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     out = np.zeros(fastlaw.NS)
     me_row = np.zeros(fastlaw.NS)
     branches: set[tuple[int, int, bool]] = set()
+    limits: set[str] = set()  # whether keep_connected cut a step short
     for _ in range(20_000):
         n = int(rng.integers(2, 30))
         p = LawParams(
@@ -107,7 +109,8 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             settle_tol=float(rng.choice([0.002, 5.0])), phi_tol=1e-4,
             cross_tol=0.1, gain=float(rng.choice([1.0, 0.8])), keep_count=bool(rng.random() < 0.5),
             anchor=str(rng.choice(ANCHORS)), gamma=str(rng.choice(GAMMAS)),
-            row_change=str(rng.choice(ROW_CHANGES)),
+            row_change=str(rng.choice(ROW_CHANGES)), keep_connected=bool(rng.random() < 0.5),
+            r=float(rng.choice([1.0, 3.0, 6.0])), link_margin=float(rng.choice([0.0, 0.2])),
         )  # fmt: skip
         me = _broadcast(rng, n, None)
         state = AgentState(int(rng.integers(0, n)), me, int(rng.integers(0, 4)))
@@ -120,6 +123,9 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             for j in ids
         ]  # fmt: skip
         ref = step(state, x, y, nbs, p)
+        if p.keep_connected:
+            free = step(state, x, y, nbs, replace(p, keep_connected=False))
+            limits.add("held" if (ref.vx, ref.vy) != (free.vx, free.vy) else "free")
         nbs.sort(key=lambda m: m.id)
         m = len(nbs)
         nb_sh = np.zeros((max(m, 1), fastlaw.NS))
@@ -136,6 +142,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
         assert fastlaw.unpack(out) == ref.state.shared
         branches.add((me.stage, min(me.xi, 2), me.anchor))
     assert len(branches) == 6  # stage one, stage two in row 1, anchors and members below
+    assert limits == {"held", "free"}
 
 
 def _compare(
