@@ -1,0 +1,108 @@
+"""agent.keep_connected: the robust robot's step limit keeps the r-disk graph connected."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.law import LawParams, gabriel_links, link_share, step
+from agents.state import AgentState, Broadcast, NeighbourMsg
+from experiments.config import load_config
+from experiments.simulate import run_sim
+from world.kinematics import integrate
+from world.spatial import neighbourhoods
+
+ROOT = Path(__file__).resolve().parents[1]
+BASE_N30 = ROOT / "experiments" / "configs" / "faults" / "base-n30.toml"
+R = 3.0
+
+
+def _msg(i: int, x: float, y: float) -> NeighbourMsg:
+    return NeighbourMsg(i, x, y, Broadcast(K=1, psi=0.0, phi=0.0))
+
+
+def test_a_neighbour_inside_the_links_circle_takes_the_link_out() -> None:
+    far, witness = _msg(1, 2.0, 0.0), _msg(2, 1.0, 0.3)
+    assert gabriel_links(0.0, 0.0, [far, witness]) == [witness]
+    aside = _msg(2, 1.0, 1.2)  # outside the circle on (0,0)-(2,0): both links stay
+    assert gabriel_links(0.0, 0.0, [far, aside]) == [far, aside]
+
+
+def test_a_step_that_would_stretch_a_link_past_r_is_cut_at_the_midpoints_disk() -> None:
+    j = _msg(1, 2.8, 0.0)
+    share = link_share(0.0, 0.0, -0.5, 0.0, [j], R / 2)
+    assert share == pytest.approx(0.2, abs=1e-12)  # the robot may go to 1.5 m from the midpoint (1.4, 0): 0.1 of 0.5
+    assert link_share(0.0, 0.0, 0.5, 0.0, [j], R / 2) == 1.0  # towards it: free
+    outside = _msg(1, 3.4, 0.0)  # a stale neighbour already past r: no farther from the middle
+    assert link_share(0.0, 0.0, -0.5, 0.0, [outside], R / 2) == 0.0
+    assert link_share(0.0, 0.0, 0.2, 0.0, [outside], R / 2) == 1.0
+
+
+def _connected_start(rng: np.random.Generator, n: int) -> np.ndarray:
+    while True:
+        pos = rng.uniform(0.0, 9.0, size=(n, 2))  # base-n30's area
+        if neighbourhoods(pos, R).connected():
+            return pos
+
+
+def test_synchronous_steps_keep_every_gabriel_link_within_r() -> None:
+    # the lockstep argument of docs/algorithm.md, step by step: sparse random starts,
+    # every robot steps on exact positions, the world integrates; with and without the
+    # limit from the same positions and variables
+    rng = np.random.default_rng(4)
+    n, steps = 30, 10
+    law = LawParams(n=n, s1=1.0, s2=1.0, T=0.1, v0=0.2, vmax=2.0, keep_connected=True, r=R)
+    held = broke_without = 0  # steps where the limit acted; where a kept link broke without it
+    for _ in range(12):
+        pos = _connected_start(rng, n)
+        states = [
+            AgentState.initial(i, int(rng.integers(1, n)), float(rng.uniform(0, math.pi)),
+                               float(rng.uniform(0, math.pi)))
+            for i in range(n)
+        ]  # fmt: skip
+        for _ in range(steps):
+            hood = neighbourhoods(pos, R)
+            seen = [[_msg(int(j), *pos[j]) for j in hood.of(i)] for i in range(n)]
+            links = {(i, m.id) for i in range(n) for m in gabriel_links(*pos[i], seen[i])}
+            assert all((j, i) in links for i, j in links)  # both ends chose alike
+            moved = {}
+            for keep in (True, False):
+                p = law if keep else replace(law, keep_connected=False)
+                results = [step(states[i], *pos[i], seen[i], p) for i in range(n)]
+                vel = np.array([[res.vx, res.vy] for res in results])
+                after = integrate(pos, vel, law.T, law.vmax)
+                longest = max(float(np.hypot(*(after[i] - after[j]))) for i, j in links)
+                moved[keep] = (vel, after, [res.state for res in results])
+                if keep:
+                    assert longest <= R
+                    assert neighbourhoods(after, R).connected()
+                else:
+                    broke_without += longest > R
+            held += bool(np.any(moved[True][0] != moved[False][0]))
+            _, pos, states = moved[True]
+    assert held >= 20  # the limit acted in a fifth of the steps at least
+    assert broke_without >= 5  # and without it kept links broke
+
+
+def _disconnected_at(seed: int, sets: list[str]) -> float | None:
+    config = load_config(BASE_N30, [f"seed={seed}", "run.duration=6.0", *sets])
+    return run_sim(config, None)["disconnected_at"]
+
+
+def test_starts_the_papers_law_disconnects_stay_connected_in_lockstep() -> None:
+    lockstep = ['run.mode="lockstep"']
+    for seed in (6, 47):  # base-n30 starts whose graph the paper's law breaks at 0.4 s
+        assert _disconnected_at(seed, [*lockstep, 'agent.variant="paper"']) is not None
+        assert _disconnected_at(seed, [*lockstep, "agent.keep_connected=false"]) is not None
+        assert _disconnected_at(seed, lockstep) is None
+
+
+def test_a_start_that_disconnects_under_loss_stays_connected_in_event_mode() -> None:
+    loss = ["faults.loss=0.2"]
+    assert _disconnected_at(6, [*loss, "agent.keep_connected=false"]) is not None
+    assert _disconnected_at(6, loss) is None
+    assert _disconnected_at(6, [*loss, 'run.engine="reference"']) is None
