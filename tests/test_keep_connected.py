@@ -35,7 +35,8 @@ def test_a_neighbour_inside_the_links_circle_takes_the_link_out() -> None:
 def test_a_step_that_would_stretch_a_link_past_r_is_cut_at_the_midpoints_disk() -> None:
     j = _msg(1, 2.8, 0.0)
     share = link_share(0.0, 0.0, -0.5, 0.0, [j], R / 2)
-    assert share == pytest.approx(0.2, abs=1e-12)  # the robot may go to 1.5 m from the midpoint (1.4, 0): 0.1 of 0.5
+    # the robot may end 1.5 m from the midpoint (1.4, 0): 0.1 m of its 0.5 m step
+    assert share == pytest.approx(0.2, abs=1e-12)
     assert link_share(0.0, 0.0, 0.5, 0.0, [j], R / 2) == 1.0  # towards it: free
     outside = _msg(1, 3.4, 0.0)  # a stale neighbour already past r: no farther from the middle
     assert link_share(0.0, 0.0, -0.5, 0.0, [outside], R / 2) == 0.0
