@@ -30,8 +30,8 @@ NO_RELAY = -1.0
 P_N, P_S1, P_S2, P_T, P_V0, P_VMAX, P_SETTLE_STEPS, P_SETTLE_TOL = range(8)
 P_PHI_TOL, P_CROSS_TOL, P_GAIN, P_KEEP_COUNT, P_LANDED_TOL = range(8, 13)
 P_ANCHOR_FIRST, P_GAMMA_ACROSS, P_ROW_CHANGE_BOTH = range(13, 16)  # the readings, as 0 / 1
-P_KEEP_CONNECTED, P_R, P_LINK_MARGIN = range(16, 19)
-NP = 19
+P_KEEP_CONNECTED, P_R, P_LINK_MARGIN, P_STAGE_ONE_CHAIN = range(16, 20)
+NP = 20
 
 _LINE = float(STAGE_LINE)
 _RECT = float(STAGE_RECTANGLE)
@@ -50,6 +50,7 @@ def params_vector(p: LawParams) -> np.ndarray:
     v[P_GAMMA_ACROSS] = p.gamma == "across"
     v[P_ROW_CHANGE_BOTH] = p.row_change == "both"
     v[P_KEEP_CONNECTED], v[P_R], v[P_LINK_MARGIN] = float(p.keep_connected), p.r, p.link_margin
+    v[P_STAGE_ONE_CHAIN] = p.stage_one == "chain"
     return v
 
 
@@ -255,6 +256,7 @@ def law_step_at(
     # the same row, the relays' sources, and what the line detector asks of them.
     k_sum, psi_sum = 0, 0.0
     phi_sum, n_same, c_sum, n_on = 0.0, 0, 0.0, 0
+    phi_min = me[PHI]
     alpha, alpha_q, beta, beta_q = -1, 0.0, -1, 0.0
     b1, b1_hops, b2, b2_hops = -1, 0.0, -1, 0.0  # fewest hops from z_1, z_K̄ (ties: low id)
     quiet, any_rect = True, False
@@ -278,6 +280,8 @@ def law_step_at(
             quiet = False
         n_same += 1
         phi_sum += sh[p, PHI]
+        if sh[p, PHI] < phi_min:
+            phi_min = sh[p, PHI]
         qj = sin_phi * xs[p] - cos_phi * ys[p]
         if sh[p, DESC] == 0.0:
             c_sum += cos_phi * xs[p] + sin_phi * ys[p]
@@ -292,6 +296,10 @@ def law_step_at(
     out[PHI] = (me[PHI] + phi_sum) / (1 + n_same)
     M = (F + c_sum) / (1 + n_on)
     Q = _line_target(q_i, alpha >= 0, alpha_q, beta >= 0, beta_q, s1)
+    if P[P_STAGE_ONE_CHAIN] != 0.0:
+        out[PHI] = phi_min
+        if me[STAGE] == _LINE and alpha >= 0:
+            Q = alpha_q + s1
 
     my_N = me[N]
     has_w1, w1q, _ = _side(

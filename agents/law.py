@@ -19,9 +19,11 @@ from agents.state import STAGE_LINE, STAGE_RECTANGLE, AgentState, Broadcast, Nei
 Anchor = Literal["newest", "first"]
 Gamma = Literal["along", "across"]
 RowChange = Literal["downstream", "both"]
+StageOne = Literal["average", "chain"]
 ANCHORS: tuple[Anchor, ...] = ("newest", "first")
 GAMMAS: tuple[Gamma, ...] = ("along", "across")
 ROW_CHANGES: tuple[RowChange, ...] = ("downstream", "both")
+STAGE_ONES: tuple[StageOne, ...] = ("average", "chain")
 # keep_connected keeps a robot this share of r/2 inside a link's disk, so that the
 # rounding of the world's integration cannot carry a link past r
 ROUNDING_ROOM = 1e-9
@@ -62,6 +64,10 @@ class LawParams:
         r: the communication radius, m (used by keep_connected only).
         link_margin: how far inside r/2 of a kept link's midpoint the robot stays, m:
             room for its neighbours' positions being stale (0 in lockstep).
+        stage_one: how stage one agrees: "average" (the paper: phi, M and the spacing
+            averaged over same-row neighbours, (7)-(14)) or "chain" (phi by
+            min-consensus; each line robot s1 past its left neighbour alpha, on alpha's
+            line; docs/algorithm.md, "A faster stage one").
     """
 
     n: int
@@ -82,6 +88,7 @@ class LawParams:
     keep_connected: bool = False
     r: float = 0.0
     link_margin: float = 0.0
+    stage_one: StageOne = "average"
 
     @property
     def landed_tol(self) -> float:
@@ -202,6 +209,12 @@ def step(
     M = (F + sum(on_line)) / (1 + len(on_line))
     alpha, beta = _nearest_left_right(q_i, same)  # (11)
     Q = line_target(q_i, _q(alpha), _q(beta), p.s1)
+    if p.stage_one == "chain":
+        # the extreme phi travels one hop a step (averaging it along a path is diffusion),
+        # and a line robot takes its place s1 past its left neighbour
+        phi_next = min([me.phi, *(s.msg.shared.phi for s in same)])
+        if me.stage == STAGE_LINE and alpha is not None:
+            Q = alpha.q + p.s1
 
     w1_pos, w1 = _side_relay(me.N == 1 and me.xi == 1, q_i, F, neighbours, frame, True, p.n)
     w2_pos, w2 = _side_relay(
