@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Literal
 
-from agents.law import LawParams, StageOne, StepResult, step
+from agents.law import Agreement, LawParams, StepResult, step
 from agents.neighbours import PAPER_MEMORY, Heard, Memory, NeighbourTable
 from agents.state import AgentState
 
@@ -47,8 +47,8 @@ class Variant:
         link_margin: with keep_connected, how far inside r/2 of a link's midpoint the
             robot stays, in periods of travel at vmax (vmax T each): room for stale
             neighbour positions (at most `link_room`).
-        stage_one: how stage one agrees (robust): "average" (the paper's (7)-(14)) or
-            "chain" (phi by min-consensus, each line robot s1 past its left neighbour).
+        agreement: how a row agrees (robust): "average" (the paper's averages) or
+            "chain" (phi by min-consensus, each robot s1 from its upstream neighbour).
     """
 
     name: VariantName = "paper"
@@ -60,7 +60,7 @@ class Variant:
     pose_weight: float = 0.3
     keep_connected: bool = True
     link_margin: float = 1.0
-    stage_one: StageOne = "chain"
+    agreement: Agreement = "chain"
 
     @property
     def memory(self) -> Memory:
@@ -73,7 +73,7 @@ class Variant:
         """The law's parameters this variant runs with (the paper's gain is 1)."""
         if self.name != "robust":
             return replace(
-                law, gain=1.0, keep_count=False, keep_connected=False, stage_one="average"
+                law, gain=1.0, keep_count=False, keep_connected=False, agreement="average"
             )
         return replace(
             law,
@@ -81,7 +81,7 @@ class Variant:
             keep_count=self.keep_count,
             keep_connected=self.keep_connected,
             link_margin=min(self.link_margin * law.vmax * law.T, link_room(law)),
-            stage_one=self.stage_one,
+            agreement=self.agreement,
         )
 
 

@@ -30,7 +30,7 @@ NO_RELAY = -1.0
 P_N, P_S1, P_S2, P_T, P_V0, P_VMAX, P_SETTLE_STEPS, P_SETTLE_TOL = range(8)
 P_PHI_TOL, P_CROSS_TOL, P_GAIN, P_KEEP_COUNT, P_LANDED_TOL = range(8, 13)
 P_ANCHOR_FIRST, P_GAMMA_ACROSS, P_ROW_CHANGE_BOTH = range(13, 16)  # the readings, as 0 / 1
-P_KEEP_CONNECTED, P_R, P_LINK_MARGIN, P_STAGE_ONE_CHAIN = range(16, 20)
+P_KEEP_CONNECTED, P_R, P_LINK_MARGIN, P_CHAIN = range(16, 20)
 NP = 20
 
 _LINE = float(STAGE_LINE)
@@ -50,7 +50,7 @@ def params_vector(p: LawParams) -> np.ndarray:
     v[P_GAMMA_ACROSS] = p.gamma == "across"
     v[P_ROW_CHANGE_BOTH] = p.row_change == "both"
     v[P_KEEP_CONNECTED], v[P_R], v[P_LINK_MARGIN] = float(p.keep_connected), p.r, p.link_margin
-    v[P_STAGE_ONE_CHAIN] = p.stage_one == "chain"
+    v[P_CHAIN] = p.agreement == "chain"
     return v
 
 
@@ -296,7 +296,7 @@ def law_step_at(
     out[PHI] = (me[PHI] + phi_sum) / (1 + n_same)
     M = (F + c_sum) / (1 + n_on)
     Q = _line_target(q_i, alpha >= 0, alpha_q, beta >= 0, beta_q, s1)
-    if P[P_STAGE_ONE_CHAIN] != 0.0:
+    if P[P_CHAIN] != 0.0:
         out[PHI] = phi_min
         if me[STAGE] == _LINE and alpha >= 0:
             Q = alpha_q + s1
@@ -489,6 +489,8 @@ def _lower_row(
         Q = _line_target(q_i, ahead >= 0, ahead_q, has_behind, q_behind, P[P_S1])
     else:
         Q = _line_target(q_i, has_behind, q_behind, ahead >= 0, ahead_q, P[P_S1])
+    if P[P_CHAIN] != 0.0 and has_behind:
+        Q = q_behind + down * P[P_S1]
     passes_down = has_down and down * (Q - down_q) > P[P_CROSS_TOL]
     passes_up = P[P_ROW_CHANGE_BOTH] != 0.0 and has_up and down * (up_q - Q) > P[P_CROSS_TOL]
     if passes_down or passes_up:

@@ -19,11 +19,11 @@ from agents.state import STAGE_LINE, STAGE_RECTANGLE, AgentState, Broadcast, Nei
 Anchor = Literal["newest", "first"]
 Gamma = Literal["along", "across"]
 RowChange = Literal["downstream", "both"]
-StageOne = Literal["average", "chain"]
+Agreement = Literal["average", "chain"]
 ANCHORS: tuple[Anchor, ...] = ("newest", "first")
 GAMMAS: tuple[Gamma, ...] = ("along", "across")
 ROW_CHANGES: tuple[RowChange, ...] = ("downstream", "both")
-STAGE_ONES: tuple[StageOne, ...] = ("average", "chain")
+AGREEMENTS: tuple[Agreement, ...] = ("average", "chain")
 # keep_connected keeps a robot this share of r/2 inside a link's disk, so that the
 # rounding of the world's integration cannot carry a link past r
 ROUNDING_ROOM = 1e-9
@@ -64,10 +64,11 @@ class LawParams:
         r: the communication radius, m (used by keep_connected only).
         link_margin: how far inside r/2 of a kept link's midpoint the robot stays, m:
             room for its neighbours' positions being stale (0 in lockstep).
-        stage_one: how stage one agrees: "average" (the paper: phi, M and the spacing
-            averaged over same-row neighbours, (7)-(14)) or "chain" (phi by
-            min-consensus; each line robot s1 past its left neighbour alpha, on alpha's
-            line; docs/algorithm.md, "A faster stage one").
+        agreement: how a row agrees: "average" (the paper: phi and the spacing averaged
+            over same-row neighbours, (7)-(8), (12)-(14)) or "chain" (phi by
+            min-consensus; a line robot s1 past its left neighbour alpha, a row member
+            of stage two s1 downstream of the robot behind it; docs/algorithm.md,
+            "Faster agreement along a row").
     """
 
     n: int
@@ -88,7 +89,7 @@ class LawParams:
     keep_connected: bool = False
     r: float = 0.0
     link_margin: float = 0.0
-    stage_one: StageOne = "average"
+    agreement: Agreement = "average"
 
     @property
     def landed_tol(self) -> float:
@@ -209,7 +210,7 @@ def step(
     M = (F + sum(on_line)) / (1 + len(on_line))
     alpha, beta = _nearest_left_right(q_i, same)  # (11)
     Q = line_target(q_i, _q(alpha), _q(beta), p.s1)
-    if p.stage_one == "chain":
+    if p.agreement == "chain":
         # the extreme phi travels one hop a step (averaging it along a path is diffusion),
         # and a line robot takes its place s1 past its left neighbour
         phi_next = min([me.phi, *(s.msg.shared.phi for s in same)])
@@ -484,6 +485,8 @@ def _lower_row(
             q_behind = upstream[0]
     q_left, q_right = (_q(ahead), q_behind) if even else (q_behind, _q(ahead))
     Q = line_target(q_i, q_left, q_right, p.s1)
+    if p.agreement == "chain" and q_behind is not None:  # follow the robot behind
+        Q = q_behind + down_dir * p.s1
     passes_down = downstream is not None and down_dir * (Q - downstream[0]) > p.cross_tol
     passes_up = (  # (22) as printed: the upstream side line too
         p.row_change == "both"

@@ -35,7 +35,7 @@ import msgpack
 
 from agents.clock import SampleClock
 from agents.controller import PAPER, VARIANTS, Controller, Variant
-from agents.law import STAGE_ONES, LawParams, StageOne, step
+from agents.law import AGREEMENTS, Agreement, LawParams, step
 from agents.motion import predict
 from agents.state import AgentState
 from agents.wire import LAW_FIELDS, LAW_READINGS, heard, shared_to_wire
@@ -162,14 +162,14 @@ def _variant(obj: Any) -> Variant:
         gain=codec.number(obj, "gain", 1.0),
         pose_weight=codec.number(obj, "pose_weight", 1.0) if "pose_weight" in obj else 1.0,
         link_margin=codec.number(obj, "link_margin", 1e3) if "link_margin" in obj else 0.0,
-        stage_one=_stage_one(obj.get("stage_one", "average")),
+        agreement=_agreement(obj.get("agreement", "average")),
         **flags,
     )
 
 
-def _stage_one(value: Any) -> StageOne:
-    if value not in STAGE_ONES:
-        raise Rejected("range", f"variant stage_one {value!r}")
+def _agreement(value: Any) -> Agreement:
+    if value not in AGREEMENTS:
+        raise Rejected("range", f"variant agreement {value!r}")
     return value
 
 

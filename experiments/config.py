@@ -20,7 +20,7 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
     [agent]               # settle_steps, settle_tol, phi_tol, cross_tol,
                           # variant, ttl, extrapolate, dedup, gain, keep_count,
                           # pose_weight, anchor, gamma, row_change,
-                          # keep_connected, link_margin, stage_one
+                          # keep_connected, link_margin, agreement
     [faults]              # loss, delay, jitter, delay_dist, duplicate, reorder, pose_noise
     [faults.burst]        # p, r, h, k: Gilbert-Elliott burst loss (optional sub-table)
     [[faults.events]]     # kind, at, robots, restart_after, duration (one table per event)
@@ -47,7 +47,16 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Final, Literal
 
-from agents.law import ANCHORS, GAMMAS, ROW_CHANGES, STAGE_ONES, Anchor, Gamma, RowChange, StageOne
+from agents.law import (
+    AGREEMENTS,
+    ANCHORS,
+    GAMMAS,
+    ROW_CHANGES,
+    Agreement,
+    Anchor,
+    Gamma,
+    RowChange,
+)
 from experiments.errors import MISSING, ConfigError
 
 __all__ = [
@@ -237,9 +246,10 @@ class AgentConfig:
             link's midpoint a robot stays, in units of vmax T (the travel of one period;
             >= 0; default 1.0). At most a quarter of r - max(s1, s2) is used, so that the
             lattice's own links always fit.
-        stage_one: Robust variant: how stage one agrees: ``"average"`` (the paper's
-            (7)-(14)) or ``"chain"`` (phi by min-consensus, each line robot s1 past its
-            left neighbour; default ``"chain"``; docs/algorithm.md, "A faster stage one").
+        agreement: Robust variant: how a row agrees: ``"average"`` (the paper's
+            averages, (7)-(8) and (12)-(14)) or ``"chain"`` (phi by min-consensus, each
+            robot s1 from its upstream neighbour; default ``"chain"``; docs/algorithm.md,
+            "Faster agreement along a row").
     """
 
     settle_steps: int = 10
@@ -258,7 +268,7 @@ class AgentConfig:
     row_change: RowChange = "downstream"
     keep_connected: bool = True
     link_margin: float = 1.0
-    stage_one: StageOne = "chain"
+    agreement: Agreement = "chain"
 
 
 @dataclass(frozen=True)
@@ -695,7 +705,7 @@ def _agent(t: _Table) -> AgentConfig:
         row_change=t.choice("row_change", d.row_change, ROW_CHANGES),
         keep_connected=t.get_bool("keep_connected", d.keep_connected),
         link_margin=t.get_float("link_margin", d.link_margin, _GE0),
-        stage_one=t.choice("stage_one", d.stage_one, STAGE_ONES),
+        agreement=t.choice("agreement", d.agreement, AGREEMENTS),
     )
 
 

@@ -28,7 +28,7 @@ def variant_of(config: Config) -> Variant:
         pose_weight=a.pose_weight,
         keep_connected=a.keep_connected,
         link_margin=a.link_margin,
-        stage_one=a.stage_one,
+        agreement=a.agreement,
     )
 
 

@@ -177,7 +177,7 @@ def test_defaults_of_the_agent_variant_and_fault_keys(tmp_path):
     assert (agent.variant, agent.ttl, agent.extrapolate, agent.dedup) == ("robust", 20, True, True)
     assert agent.gain == 1.0 and type(agent.gain) is float
     assert agent.keep_count is True and agent.pose_weight == 0.3
-    assert (agent.keep_connected, agent.link_margin, agent.stage_one) == (True, 1.0, "chain")
+    assert (agent.keep_connected, agent.link_margin, agent.agreement) == (True, 1.0, "chain")
     assert faults.delay_dist == "uniform"
     assert faults.pose_noise == 0.0
     assert faults.burst is None
@@ -343,7 +343,7 @@ def test_config_to_dict_is_complete_without_none(tmp_path):
     assert set(data["agent"]) == {
         "settle_steps", "settle_tol", "phi_tol", "cross_tol", "variant", "ttl", "extrapolate",
         "dedup", "gain", "keep_count", "pose_weight", "anchor", "gamma", "row_change",
-        "keep_connected", "link_margin", "stage_one",
+        "keep_connected", "link_margin", "agreement",
     }  # fmt: skip
     assert set(data["faults"]) == {
         "loss", "delay", "jitter", "delay_dist", "duplicate", "reorder", "pose_noise", "events",
@@ -550,7 +550,7 @@ def config_dicts(draw):
             "pose_weight": draw(st.floats(min_value=0.0, max_value=1.0, exclude_min=True)),
             "keep_connected": draw(st.booleans()),
             "link_margin": draw(st.floats(min_value=0.0, max_value=10.0)),
-            "stage_one": draw(st.sampled_from(["average", "chain"])),
+            "agreement": draw(st.sampled_from(["average", "chain"])),
         },
         "faults": faults,
         "clocks": clocks,
@@ -701,7 +701,7 @@ EVENT = ASYNC + "[[faults.events]]\n"
         ("[swarm]\nn = 3\n[agent]\ndedup = 0\n", "agent.dedup"),
         ("[swarm]\nn = 3\n[agent]\nkeep_connected = 1\n", "agent.keep_connected"),
         ("[swarm]\nn = 3\n[agent]\nlink_margin = -0.5\n", "agent.link_margin"),
-        ('[swarm]\nn = 3\n[agent]\nstage_one = "fast"\n', "agent.stage_one"),
+        ('[swarm]\nn = 3\n[agent]\nstage_one = "fast"\n', "agent.agreement"),
         # [faults] scalars, in an async run
         (ASYNC + "[faults]\nloss = 1.01\n", "faults.loss"),
         (ASYNC + "[faults]\ndelay = -0.01\n", "faults.delay"),

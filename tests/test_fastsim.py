@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from agents import fastlaw
-from agents.law import ANCHORS, GAMMAS, ROW_CHANGES, STAGE_ONES, LawParams, step
+from agents.law import AGREEMENTS, ANCHORS, GAMMAS, ROW_CHANGES, LawParams, step
 from agents.state import AgentState, Broadcast, NeighbourMsg, Relay
 from experiments.config import load_config
 from experiments.simulate import run_sim
@@ -111,7 +111,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             anchor=str(rng.choice(ANCHORS)), gamma=str(rng.choice(GAMMAS)),
             row_change=str(rng.choice(ROW_CHANGES)), keep_connected=bool(rng.random() < 0.5),
             r=float(rng.choice([1.0, 3.0, 6.0])), link_margin=float(rng.choice([0.0, 0.2])),
-            stage_one=str(rng.choice(STAGE_ONES)),
+            agreement=str(rng.choice(AGREEMENTS)),
         )  # fmt: skip
         me = _broadcast(rng, n, None)
         state = AgentState(int(rng.integers(0, n)), me, int(rng.integers(0, 4)))
