@@ -60,7 +60,7 @@ class Variant:
     pose_weight: float = 0.3
     keep_connected: bool = True
     link_margin: float = 1.0
-    agreement: Agreement = "chain"
+    agreement: Agreement = "average"
 
     @property
     def memory(self) -> Memory:

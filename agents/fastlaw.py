@@ -489,10 +489,10 @@ def _lower_row(
         Q = _line_target(q_i, ahead >= 0, ahead_q, has_behind, q_behind, P[P_S1])
     else:
         Q = _line_target(q_i, has_behind, q_behind, ahead >= 0, ahead_q, P[P_S1])
-    if P[P_CHAIN] != 0.0 and has_behind:
-        Q = q_behind + down * P[P_S1]
     passes_down = has_down and down * (Q - down_q) > P[P_CROSS_TOL]
     passes_up = P[P_ROW_CHANGE_BOTH] != 0.0 and has_up and down * (up_q - Q) > P[P_CROSS_TOL]
+    if P[P_CHAIN] != 0.0 and has_behind:
+        Q = q_behind + down * P[P_S1]
     if passes_down or passes_up:
         below = 0.0
         for j in range(m):

@@ -485,14 +485,16 @@ def _lower_row(
             q_behind = upstream[0]
     q_left, q_right = (_q(ahead), q_behind) if even else (q_behind, _q(ahead))
     Q = line_target(q_i, q_left, q_right, p.s1)
-    if p.agreement == "chain" and q_behind is not None:  # follow the robot behind
-        Q = q_behind + down_dir * p.s1
     passes_down = downstream is not None and down_dir * (Q - downstream[0]) > p.cross_tol
     passes_up = (  # (22) as printed: the upstream side line too
         p.row_change == "both"
         and upstream is not None
         and down_dir * (upstream[0] - Q) > p.cross_tol
     )
+    if p.agreement == "chain" and q_behind is not None:
+        # move s1 downstream of the robot behind; the row change stays (22)'s, on the
+        # averaged target (a stale neighbour moves that target half as far)
+        Q = q_behind + down_dir * p.s1
     if passes_down or passes_up:
         # (20)-(22): the target passes the downstream side: move down s2, join the next row.
         below = [m.shared.arrival for m in neighbours if m.shared.xi == me.xi + 1]

@@ -248,7 +248,7 @@ class AgentConfig:
             lattice's own links always fit.
         agreement: Robust variant: how a row agrees: ``"average"`` (the paper's
             averages, (7)-(8) and (12)-(14)) or ``"chain"`` (phi by min-consensus, each
-            robot s1 from its upstream neighbour; default ``"chain"``; docs/algorithm.md,
+            robot s1 from its upstream neighbour; default ``"average"``; docs/algorithm.md,
             "Faster agreement along a row").
     """
 
@@ -268,7 +268,7 @@ class AgentConfig:
     row_change: RowChange = "downstream"
     keep_connected: bool = True
     link_margin: float = 1.0
-    agreement: Agreement = "chain"
+    agreement: Agreement = "average"
 
 
 @dataclass(frozen=True)

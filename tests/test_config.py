@@ -177,7 +177,7 @@ def test_defaults_of_the_agent_variant_and_fault_keys(tmp_path):
     assert (agent.variant, agent.ttl, agent.extrapolate, agent.dedup) == ("robust", 20, True, True)
     assert agent.gain == 1.0 and type(agent.gain) is float
     assert agent.keep_count is True and agent.pose_weight == 0.3
-    assert (agent.keep_connected, agent.link_margin, agent.agreement) == (True, 1.0, "chain")
+    assert (agent.keep_connected, agent.link_margin, agent.agreement) == (True, 1.0, "average")
     assert faults.delay_dist == "uniform"
     assert faults.pose_noise == 0.0
     assert faults.burst is None
@@ -701,7 +701,7 @@ EVENT = ASYNC + "[[faults.events]]\n"
         ("[swarm]\nn = 3\n[agent]\ndedup = 0\n", "agent.dedup"),
         ("[swarm]\nn = 3\n[agent]\nkeep_connected = 1\n", "agent.keep_connected"),
         ("[swarm]\nn = 3\n[agent]\nlink_margin = -0.5\n", "agent.link_margin"),
-        ('[swarm]\nn = 3\n[agent]\nstage_one = "fast"\n', "agent.agreement"),
+        ('[swarm]\nn = 3\n[agent]\nagreement = "fast"\n', "agent.agreement"),
         # [faults] scalars, in an async run
         (ASYNC + "[faults]\nloss = 1.01\n", "faults.loss"),
         (ASYNC + "[faults]\ndelay = -0.01\n", "faults.delay"),
