@@ -187,6 +187,7 @@ def test_fifty_random_cases_are_the_same_runs() -> None:
             f"params.s2={float(rng.choice([1.0, 1.5])):.1f}",
             f'agent.variant="{"robust" if case % 2 else "paper"}"',
             f"agent.gain={1.0 if case % 4 < 2 else 0.8}",
+            f"agent.keep_connected={'true' if case % 3 else 'false'}",
             f"run.duration={45.0 if n <= 30 else 8.0}",
         ]
         gap, was_formed = _compare(CONFIGS / "paper_fig2_fixedK.toml", overrides)

@@ -90,7 +90,8 @@ def test_synchronous_steps_keep_every_gabriel_link_within_r() -> None:
 
 
 def _disconnected_at(seed: int, sets: list[str]) -> float | None:
-    config = load_config(BASE_N30, [f"seed={seed}", "run.duration=6.0", *sets])
+    on = "agent.keep_connected=true"  # an option: later sets may turn it off again
+    config = load_config(BASE_N30, [f"seed={seed}", "run.duration=6.0", on, *sets])
     return run_sim(config, None)["disconnected_at"]
 
 
