@@ -10,6 +10,7 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
     K0 = [1, 5]           # inclusive range of the random initial K_i (default [1, n])
     # K_init = [...]      # explicit initial K_i, n ints in 1..n (overrides K0)
     area = [10.0, 10.0]   # [width, height] of the box of random initial positions (metres)
+    # density = 0.37      # robots/m^2: a square box of n / density m^2 (instead of area)
     # positions = [...]   # explicit initial positions, n [x, y] pairs (overrides area)
     # headings = [...]    # explicit initial headings, n floats in [0, pi) (default random)
 
@@ -103,6 +104,10 @@ class SwarmConfig:
             ``None`` when absent.
         area: ``(width, height)`` in metres of the box the random initial positions are
             drawn from (floats > 0; default ``(10.0, 10.0)``).
+        density: Robots per square metre of the start (float > 0), instead of ``area``:
+            the box is then the square of side √(n / density), so that a ``--set
+            swarm.n=...`` keeps the density. ``None`` when absent; giving it with
+            ``area`` is an error.
         positions: Explicit initial positions, exactly ``n`` ``(x, y)`` pairs of finite
             floats in metres; overrides ``area``. ``None`` when absent. Their r-disk
             connectivity is checked by the world, not here.
@@ -116,6 +121,7 @@ class SwarmConfig:
     area: tuple[float, float] = (10.0, 10.0)
     positions: tuple[tuple[float, float], ...] | None = None
     headings: tuple[float, ...] | None = None
+    density: float | None = None
 
 
 @dataclass(frozen=True)
@@ -593,12 +599,22 @@ def _swarm(t: _Table) -> SwarmConfig:
     )
 
     area = t.raw("area")
+    density = None
     if area is MISSING:
         area_box = SwarmConfig.area
     else:
         area_box = _pair(_GT0)(area)
         if area_box is None:
             raise t.error("area", "[width, height], two finite floats > 0", area)
+    if t.raw("density") is not MISSING:
+        if area is not MISSING:
+            raise t.error(
+                "density", "absent when swarm.area is given", t.raw("density"),
+                reason="swarm.area and swarm.density both set the start's box",
+            )  # fmt: skip
+        density = t.get_float("density", None, _GT0)
+        side = math.sqrt(n / density)
+        area_box = (side, side)
 
     positions = t.items(
         "positions",
@@ -615,7 +631,13 @@ def _swarm(t: _Table) -> SwarmConfig:
         "headings", n, f"a list of swarm.n = {n} finite floats {_HEADING[0]}", heading
     )
     return SwarmConfig(
-        n=n, K0=k0_range, K_init=k_init, area=area_box, positions=positions, headings=headings
+        n=n,
+        K0=k0_range,
+        K_init=k_init,
+        area=area_box,
+        positions=positions,
+        headings=headings,
+        density=density,
     )
 
 
@@ -1120,6 +1142,8 @@ def config_to_dict(config: Config) -> dict[str, Any]:
     result: dict[str, Any] = {"name": config.name, "seed": config.seed}
     for section in _SECTION_TYPES:
         result[section] = _plain(getattr(config, section))
+    if config.swarm.density is not None:  # the area follows from it
+        del result["swarm"]["area"]
     return result
 
 

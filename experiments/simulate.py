@@ -29,6 +29,7 @@ from world.fastevents import FastEventSimulator
 from world.fastsim import FastSimulator
 from world.formation import FORMED_TOLERANCE, LatticeFit, fit_lattice, is_formed_strict
 from world.initial import InitialConditions, draw_initial
+from world.phases import phase_durations
 from world.runlog import FULL_LOG, LOG_NAME, LogEstimate, LogPolicy, LogWriter, pose_record
 from world.sim import Simulator, SwarmSnapshot
 from world.spatial import neighbourhoods
@@ -354,6 +355,12 @@ def summarise(
     if fit is None:
         raise ValueError("summarise needs at least one measurement")
     velocity = tracker.velocity()
+    clock = tracker.phases
+    milestones = {
+        "agreed_at": clock.agreed_at,
+        "aligned_at": clock.aligned_at,
+        "counted_at": clock.counted_at,
+    }
     return {
         "name": config.name,
         "n": config.swarm.n,
@@ -376,6 +383,10 @@ def summarise(
         "robot_rows": [s.xi for s in shared],
         "ids": [s.N for s in shared],
         "stage_two_at": tracker.stage_two_at,
+        **milestones,
+        "phases": phase_durations(
+            {**milestones, "stage_two_at": tracker.stage_two_at}, tracker.time_to_form
+        ),
         "formation_velocity": velocity,
         "formation_speed": float(np.hypot(*velocity)),
         "psi": [s.psi for s in shared],

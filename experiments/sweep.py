@@ -9,6 +9,10 @@ A sweep file is TOML::
     mode = "sim"                          # "sim" (default): the in-process simulator;
                                           # "launch": real processes, one run at a time
                                           # unless --workers says otherwise
+    order = "seeds"                       # "seeds" (default): seed 0 of every cell, then
+                                          # seed 1...; "cells": every seed of the first
+                                          # cell, then the next (a sweep cut short leaves
+                                          # whole cells: put the cheap ones first)
 
     [set]                                 # fixed overrides of every run
     "run.duration" = 300.0
@@ -38,7 +42,9 @@ The sweep directory (``--out``) holds:
 - ``results.jsonl``: one JSON object per finished run, appended as runs finish: ``cell``
   (its id, e.g. ``faults.loss=0.1,agent.variant=robust``), ``values`` (the cell's grid
   values), ``seed``, ``formed``, ``time_to_form``, ``formation_error``, ``final_time``,
-  ``connected``, ``stop_reason``, ``wall`` (wall-clock seconds of the run) and ``error``
+  ``connected``, ``stop_reason``, ``disconnected_at``, the milestones ``agreed_at``,
+  ``aligned_at``, ``counted_at`` and ``stage_two_at`` (docs/scaling.md), ``wall``
+  (wall-clock seconds of the run) and ``error``
   (``null``, or the message of what the run raised; the outcome fields are then
   ``null``). A rerun of the same sweep skips the (cell, seed) pairs already in it (error
   rows included: delete their lines to retry them); a torn last line is dropped.
@@ -154,7 +160,9 @@ RUNNER_MODULES: Final[Mapping[SweepMode, str]] = {
     "sim": "experiments.simulate",
     "launch": "experiments.launch",
 }  # the module that does a run of each mode
-SWEEP_KEYS: Final = ("name", "base", "seeds", "mode", "set", "grid")
+SWEEP_KEYS: Final = ("name", "base", "seeds", "mode", "order", "set", "grid")
+SweepOrder = Literal["seeds", "cells"]
+ORDERS: Final[tuple[SweepOrder, ...]] = ("seeds", "cells")
 SERIES_KEY: Final = "agent.variant"  # drawn as one line per value, never on the x axis
 BASE_CELL_ID: Final = "base"  # the id of the only cell of a sweep without a grid
 WILSON_Z: Final = 1.959963984540054  # standard normal quantile of a two-sided 95 % interval
@@ -173,6 +181,11 @@ OUTCOME_FIELDS: Final = (
     "final_time",
     "connected",
     "stop_reason",
+    "disconnected_at",
+    "agreed_at",  # the milestones of world.phases (docs/scaling.md)
+    "aligned_at",
+    "counted_at",
+    "stage_two_at",
 )
 DODGE: Final = 0.015  # fraction of the x range between neighbouring lines of a plot
 MAX_TICKS: Final = 12  # numeric x values up to this many are each a tick
@@ -202,6 +215,8 @@ class Sweep:
         fixed: The ``[set]`` overrides, ``(dotted key, value)`` in file order.
         grid: The ``[grid]``, ``(dotted key, values)`` in file order.
         overrides: The command line's ``--set KEY=VALUE`` texts, applied after ``fixed``.
+        order: In which order the runs go: ``"seeds"`` (seed-major) or ``"cells"``
+            (cell-major). It changes no result, and is not part of the definition.
     """
 
     name: str
@@ -213,6 +228,7 @@ class Sweep:
     fixed: tuple[tuple[str, Any], ...] = ()
     grid: tuple[tuple[str, tuple[Any, ...]], ...] = ()
     overrides: tuple[str, ...] = ()
+    order: SweepOrder = "seeds"
 
     @property
     def seeds(self) -> range:
@@ -428,6 +444,9 @@ def parse_sweep(data: Mapping[str, Any], file: str | Path, overrides: Sequence[s
     mode = data.get("mode", "sim")
     if mode not in MODES:
         raise ConfigError(source, "mode", " or ".join(f'"{m}"' for m in MODES), mode)
+    order = data.get("order", "seeds")
+    if order not in ORDERS:
+        raise ConfigError(source, "order", " or ".join(f'"{o}"' for o in ORDERS), order)
 
     fixed_table = data.get("set", {})
     if not isinstance(fixed_table, Mapping):
@@ -472,6 +491,7 @@ def parse_sweep(data: Mapping[str, Any], file: str | Path, overrides: Sequence[s
         fixed=tuple(fixed),
         grid=tuple(grid),
         overrides=tuple(overrides),
+        order=order,
     )
 
 
@@ -1129,6 +1149,13 @@ def run_sweep(
     return new_rows
 
 
+def _run_order(sweep: Sweep, cells: Sequence[Cell]) -> list[tuple[int, Cell]]:
+    """Every (seed, cell) of the sweep, in the order its runs go (``sweep.order``)."""
+    if sweep.order == "cells":
+        return [(seed, cell) for cell in cells for seed in sweep.seeds]
+    return [(seed, cell) for seed in sweep.seeds for cell in cells]
+
+
 def _plan(
     sweep: Sweep,
     out: Path,
@@ -1155,8 +1182,7 @@ def _plan(
                 else None
             ),
         )
-        for seed in sweep.seeds
-        for cell in cells
+        for seed, cell in _run_order(sweep, cells)
         if (cell.id, seed) not in done
     ]
     total = len(cells) * sweep.seed_count

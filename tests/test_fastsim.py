@@ -150,7 +150,8 @@ def _compare(
     (ref, ref_out), (fast, fast_out) = runs
     assert fast["engine"] == "fast" and ref["engine"] == "reference"
     for key in ("ids", "rows", "robot_rows", "K", "stage_two_at", "formed", "time_to_form",
-                "steps", "stop_reason", "connected", "disconnected_at", "messages"):  # fmt: skip
+                "steps", "stop_reason", "connected", "disconnected_at", "messages",
+                "agreed_at", "aligned_at", "counted_at", "phases"):  # fmt: skip
         assert fast[key] == ref[key], key
     gap = float(np.abs(np.array(fast["final_positions"]) - np.array(ref["final_positions"])).max())
     assert gap <= 1e-9

@@ -46,7 +46,7 @@ from agents.state import STAGE_RECTANGLE, AgentState
 from world.channel import FaultChannel, PerfectChannel
 from world.eventsim import TICK_LEAD, EventResult, EventSettings, Progress
 from world.fastchannel import FastChannel, pose_noise, send, uniform3
-from world.fastsim import agents_record_rows
+from world.fastsim import agents_record_rows, stage_one_view_rows
 from world.interrupts import signals_held
 from world.runlog import DELIVERED, DUPLICATE, LOST, LogWriter
 from world.spatial import neighbourhoods
@@ -752,7 +752,10 @@ class FastEventSimulator:
             np.any(self.shared[:, STAGE] == STAGE_RECTANGLE)
         )
         rows = self.shared
-        tracker.observe_swarm(k, t, self.pos, stage_two, lambda: agents_record_rows(k, t, rows))
+        tracker.observe_swarm(
+            k, t, self.pos, stage_two, lambda: agents_record_rows(k, t, rows),
+            view=lambda: stage_one_view_rows(rows),
+        )  # fmt: skip
         if tracker.disconnected_at is None and not self._connected():
             tracker.disconnected_at = t
         if self.log is None:

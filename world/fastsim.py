@@ -24,6 +24,7 @@ from agents.law import LawParams
 from agents.state import STAGE_RECTANGLE, Broadcast
 from world.initial import InitialConditions
 from world.interrupts import signals_held
+from world.phases import StageOneView
 from world.spatial import Neighbourhoods
 from world.tracking import RunTracker
 
@@ -198,6 +199,17 @@ def links_of(start: np.ndarray, senders: np.ndarray) -> CompiledLinks:
     return CompiledLinks(n, receivers, senders.astype(np.intp), start.astype(np.intp))
 
 
+def stage_one_view_rows(rows: np.ndarray) -> StageOneView:
+    """world.tracking.stage_one_view from the rows of every robot."""
+    return StageOneView(
+        K=rows[:, fastlaw.K],
+        psi=rows[:, fastlaw.PSI],
+        phi=rows[:, fastlaw.PHI],
+        calm=rows[:, fastlaw.CALM] != 0.0,
+        N=rows[:, fastlaw.N],
+    )
+
+
 def agents_record_rows(k: int, t: float, rows: np.ndarray) -> dict[str, Any]:
     """world.runlog.agents_record from the rows of every robot: the same record."""
     ints = rows[:, [fastlaw.K, fastlaw.XI, fastlaw.N, fastlaw.STAGE]].astype(np.int64).T
@@ -267,6 +279,7 @@ class FastSimulator:
                 bool((rows[:, fastlaw.STAGE] == STAGE_RECTANGLE).any()),
                 lambda: agents_record_rows(k, t, rows),
                 links_of(self.start, self.senders),
+                lambda: stage_one_view_rows(rows),
             )
         with signals_held():
             step_all(self.positions, self.rows, self.calm, self.start, self.senders, self.order,

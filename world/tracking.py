@@ -15,6 +15,7 @@ import numpy as np
 
 from agents.state import STAGE_RECTANGLE, Broadcast
 from world.formation import LatticeFit, fit_lattice, is_formed
+from world.phases import PhaseClock, StageOneView
 from world.runlog import LogWriter, agents_record, deliveries_record, pose_record
 from world.spatial import Neighbourhoods
 
@@ -26,6 +27,17 @@ FORMED_HOLD = 10.0  # s of simulated time
 def consensus_K(shared: list[Broadcast]) -> int | None:
     """K̄ if every robot holds the same K, else None."""
     return agreed_K([s.K for s in shared])
+
+
+def stage_one_view(shared: Sequence[Broadcast]) -> StageOneView:
+    """The stage-one variables of every robot, from their broadcasts."""
+    return StageOneView(
+        K=np.array([s.K for s in shared]),
+        psi=np.array([s.psi for s in shared]),
+        phi=np.array([s.phi for s in shared]),
+        calm=np.array([s.calm for s in shared]),
+        N=np.array([s.N for s in shared]),
+    )
 
 
 def agreed_K(Ks: Sequence[int]) -> int | None:
@@ -61,6 +73,7 @@ class RunTracker:
     measured_at: int = -1  # sample index of the last measurement
     formed_since: float | None = None  # start of the current formed stretch, s
     centroids: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, centroid)
+    phases: PhaseClock = field(default_factory=PhaseClock)  # the stage-one milestones
 
     def observe(
         self,
@@ -78,6 +91,7 @@ class RunTracker:
             any(s.stage == STAGE_RECTANGLE for s in shared),
             lambda: agents_record(k, t, shared),
             links,
+            lambda: stage_one_view(shared),
         )
 
     def observe_swarm(
@@ -88,10 +102,17 @@ class RunTracker:
         stage_two: bool,
         agents: Callable[[], dict[str, Any]],
         links: Neighbourhoods | None = None,
+        view: Callable[[], StageOneView] | None = None,
     ) -> None:
-        """`observe` for any engine: whether a robot is in stage two, the `agents` record."""
+        """`observe` for any engine: whether a robot is in stage two, the `agents` record.
+
+        `view` gives the robots' stage-one variables; it is called only in stage one,
+        while a milestone of `world.phases` is still to come.
+        """
         if self.stage_two_at is None and stage_two:
             self.stage_two_at = t
+        if view is not None and self.stage_two_at is None and self.phases.pending():
+            self.phases.observe(t, view())
         if k % self.stride == 0:
             self.trajectory.append(positions.copy())
         if self.log is not None and self.log.policy.keeps_state(k):  # built only if kept
