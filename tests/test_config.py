@@ -647,6 +647,8 @@ def test_toml_round_trip_property(tmp_path, data):
         ("[swarm]\nn = 2\npositions = [[0, 0], [nan, 1]]\n", "swarm.positions"),
         ("[swarm]\nn = 2\npositions = [[0, 0], [1, -inf]]\n", "swarm.positions"),
         ("[swarm]\nn = 2\nheadings = [0.0, nan]\n", "swarm.headings"),
+        ("[swarm]\nn = 3\ndensity = 0.0\n", "swarm.density"),
+        ("[swarm]\nn = 3\narea = [2.0, 2.0]\ndensity = 0.5\n", "swarm.density"),
         # v0 must be below vmax
         ("[swarm]\nn = 3\n[params]\nv0 = 2.0\nvmax = 2.0\n", "params.vmax"),
         ("[swarm]\nn = 3\n[params]\nv0 = 3.0\n", "params.vmax"),
@@ -1246,3 +1248,14 @@ def test_each_variant_has_its_readings_and_a_key_given_wins(tmp_path, agent, exp
     a = config.agent
     assert (a.anchor, a.gamma, a.row_change) == expected
     assert config_from_dict(config_to_dict(config)) == config
+
+
+def test_density_makes_the_square_of_n_robots_and_follows_swarm_n(tmp_path):
+    path = tmp_path / "dense.toml"
+    path.write_text("[swarm]\nn = 30\ndensity = 0.5\n")
+    assert load_config(path).swarm.area == pytest.approx((math.sqrt(60.0),) * 2)
+    config = load_config(path, ["swarm.n=1000"])
+    assert config.swarm.area == pytest.approx((math.sqrt(2000.0),) * 2)
+    again = tmp_path / "again.toml"
+    again.write_text(config_to_toml(config))  # written with its density, not the area
+    assert load_config(again) == config

@@ -29,6 +29,7 @@ from experiments.sweep import (
     RESULTS_NAME,
     TABLE_CSV_NAME,
     TABLE_MD_NAME,
+    _run_order,
     aggregate,
     build_config,
     expand_cells,
@@ -39,6 +40,7 @@ from experiments.sweep import (
     read_results,
     read_sweep,
     run_sweep,
+    sweep_definition,
     toml_value,
     wilson_interval,
 )
@@ -181,6 +183,7 @@ def test_no_grid_is_one_cell(tmp_path):
         ('base = "base.toml"\nseeds = [-1, 3]\n', "seeds"),
         ('base = "base.toml"\nseeds = true\n', "seeds"),
         ('base = "base.toml"\nseeds = 2\nmode = "async"\n', "mode"),
+        ('base = "base.toml"\nseeds = 2\norder = "random"\n', "order"),
         ('base = "base.toml"\nseeds = 2\n[grid]\n"params.v0" = []\n', "[grid] params.v0"),
         ('base = "base.toml"\nseeds = 2\n[grid]\n"params.v0" = 0.2\n', "[grid] params.v0"),
         ('base = "base.toml"\nseeds = 2\n[grid]\n"params.v0" = [1, 1]\n', "[grid] params.v0"),
@@ -238,6 +241,21 @@ def test_linked_keys_are_swept_together(tmp_path):
     )
     with pytest.raises(ConfigError, match="lists of 2"):
         read_sweep(write_sweep(tmp_path, bad, name="bad.toml"))
+
+
+def test_order_cells_runs_every_seed_of_a_cell_before_the_next(tmp_path):
+    seeds_first = read_sweep(write_sweep(tmp_path, SWEEP))
+    cells_first = read_sweep(write_sweep(tmp_path, 'order = "cells"\n' + SWEEP, "cells.toml"))
+    cells = expand_cells(seeds_first)
+    ids = [cell.id for cell in cells]
+    assert [(s, c.id) for s, c in _run_order(seeds_first, cells)] == [
+        (0, ids[0]), (0, ids[1]), (1, ids[0]), (1, ids[1])
+    ]  # fmt: skip
+    assert [(s, c.id) for s, c in _run_order(cells_first, cells)] == [
+        (0, ids[0]), (1, ids[0]), (0, ids[1]), (1, ids[1])
+    ]  # fmt: skip
+    base = tomllib.loads(BASE)  # the order is no part of what the results mean
+    assert sweep_definition(seeds_first, base) == sweep_definition(cells_first, base)
 
 
 def test_toml_values_read_back_with_their_type():
