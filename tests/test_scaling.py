@@ -1,0 +1,62 @@
+"""experiments.scaling on sweep directories written here: tables, fits, figures."""
+
+import json
+import math
+from pathlib import Path
+
+from experiments.scaling import analyse, cell_table, main
+from experiments.sweep import DEFINITION_NAME, RESULTS_NAME
+
+GRID_KEY = "swarm.n+run.duration+run.metric_period"
+
+
+def write_sweep_dir(out: Path, rows_by_n: dict[int, list[dict]]) -> Path:
+    """A scale sweep's directory: its definition and one results row per run given."""
+    out.mkdir(parents=True)
+    definition = {
+        "base_config": {"swarm": {"n": 30}, "agent": {"variant": "paper"}},
+        "set": [["agent.variant", "paper"]],
+        "grid": [[GRID_KEY, [[n, 1e6, 1.0] for n in rows_by_n]]],
+    }
+    (out / DEFINITION_NAME).write_text(json.dumps({"name": "s", "definition": definition}))
+    with open(out / RESULTS_NAME, "w") as stream:
+        for n, rows in rows_by_n.items():
+            for seed, row in enumerate(rows):
+                full = {"cell": f"{GRID_KEY}=[{n}]", "values": {GRID_KEY: [n, 1e6, 1.0]},
+                        "seed": seed, "connected": True, "error": None, **row}  # fmt: skip
+                stream.write(json.dumps(full) + "\n")
+    return out
+
+
+def formed(t: float) -> dict:
+    """A formed run whose phases are the fifths of its time to form."""
+    marks = {"agreed_at": t / 5, "aligned_at": 2 * t / 5, "counted_at": 3 * t / 5,
+             "stage_two_at": 4 * t / 5}  # fmt: skip
+    return {"formed": True, "time_to_form": t, "stop_reason": "formed", **marks}
+
+
+CAPPED = {"formed": False, "time_to_form": None, "stop_reason": "duration", "agreed_at": 1.0,
+          "aligned_at": None, "counted_at": None, "stage_two_at": None}  # fmt: skip
+
+
+def test_an_exact_square_law_fits_exponent_two_and_a_mostly_capped_cell_is_left_out(tmp_path):
+    rows = {n: [formed(0.5 * n**2 * (1 + 0.01 * s)) for s in range(5)] for n in (10, 20, 40)}
+    rows[80] = [formed(0.5 * 80**2), CAPPED, CAPPED]  # median: not formed
+    curves, fits = analyse([write_sweep_dir(tmp_path / "s", rows)], resamples=200)
+    fit = fits[("paper", 0.0)]["time to form"]
+    assert fit.ns == (10, 20, 40)
+    assert math.isclose(fit.exponent, 2.0, abs_tol=1e-9)
+    assert 1.9 < fit.lo <= fit.exponent <= fit.hi < 2.1
+    assert math.isclose(fits[("paper", 0.0)]["line"].exponent, 2.0, abs_tol=1e-9)
+    table = cell_table(curves)
+    assert "| paper, fault-free (lockstep) | 80 | 3 | 1/3 [0.06, 0.79] | 0 (0) | 2 |" in table
+
+
+def test_the_command_writes_tables_and_both_figures(tmp_path):
+    rows = {n: [formed(float(n)), formed(float(n) + 1)] for n in (14, 30)}
+    directory = write_sweep_dir(tmp_path / "s", rows)
+    md, figures = tmp_path / "t.md", tmp_path / "fig"
+    assert main([str(directory), "--md", str(md), "--figures", str(figures), "--boot", "50"]) == 0
+    assert "Fitted exponents" in md.read_text()
+    for name in ("scaling-time.png", "scaling-phases.png"):
+        assert (figures / name).read_bytes().startswith(b"\x89PNG")
