@@ -1,13 +1,16 @@
 """The law at swarm scale: tables and figures of the `scale-*` sweeps (docs/scaling.md).
 
 Reads the results of sweeps of `experiments/sweeps/scale-*.toml` (any that ran, each
-its own `--out` directory), groups their runs by curve (variant, loss) and n, and
+its own `--out` directory), groups their runs by curve and n, and
 writes per cell: the formed rate with its Wilson 95% interval, the runs that lost
 connectivity, the runs capped at `run.duration`, the time to form (median and
 quartiles over the formed runs) and the median time in each phase of `world.phases`
 over the formed runs; per curve, the exponent b of time to form ≈ a·n^b, and of each
 phase, fitted by least squares on log-log cell medians, with a 95% percentile interval
 from a bootstrap over seeds (each resample draws every cell's runs with replacement).
+
+A curve is named by its sweep directory, less a ``-n1000`` suffix: ``scale-paper`` and
+``scale-paper-n1000`` are one curve.
 
 A run that did not form counts as infinitely long in the median the fit uses (it is
 censored at the cap: it may have formed later, or never); a cell where half or more
@@ -45,6 +48,7 @@ BOOTSTRAP_SEED: Final = 2026
 BOOTSTRAP_RESAMPLES: Final = 2000
 FIT_MIN_CELLS: Final = 2  # cells with a finite median needed for a fit
 LINK: Final = "+"
+N1000_SUFFIX: Final = "-n1000"  # a sweep of the n = 1000 cell of another curve
 
 
 @dataclass(frozen=True)
@@ -52,7 +56,9 @@ class Run:
     """One run of a scale sweep, as the analysis needs it.
 
     Attributes:
-        curve: ``(variant, loss)``.
+        curve: the curve's name (its sweep directory's, less ``-n1000``).
+        variant: the robot's variant.
+        loss: the loss rate (0: the fault-free, synchronous runs).
         n: robots.
         seed: the run's seed.
         formed: whether it formed within the cap.
@@ -62,7 +68,9 @@ class Run:
         phases: the time in each phase of `world.phases.PHASES`, s (None: not reached).
     """
 
-    curve: tuple[str, float]
+    curve: str
+    variant: str
+    loss: float
     n: int
     seed: int
     formed: bool
@@ -98,7 +106,9 @@ def read_runs(directory: Path) -> list[Run]:
         milestones = {m: row.get(m) for m in MILESTONES}
         runs.append(
             Run(
-                curve=(variant, loss),
+                curve=directory.name.removesuffix(N1000_SUFFIX),
+                variant=variant,
+                loss=loss,
                 n=int(_setting(definition, values, "swarm.n")),
                 seed=int(row["seed"]),
                 formed=bool(row["formed"]),
@@ -184,13 +194,18 @@ def _seconds(value: float) -> str:
     return f"{value:,.0f}" if value >= 100 else f"{value:.1f}"
 
 
-def curve_name(curve: tuple[str, float]) -> str:
-    """A curve's label: its variant and its loss."""
-    variant, loss = curve
-    return f"{variant}, {'fault-free (lockstep)' if loss == 0 else f'{loss:.0%} loss (events)'}"
+def curve_name(curve: str, runs: Sequence[Run]) -> str:
+    """A curve's label: its name, variant and loss."""
+    variant, loss = runs[0].variant, runs[0].loss
+    condition = "fault-free, lockstep" if loss == 0 else f"{loss:.0%} loss, events"
+    return f"{curve} ({variant}, {condition})"
 
 
-def cell_table(curves: Mapping[tuple[str, float], Mapping[int, Sequence[Run]]]) -> str:
+def _first(cells: Mapping[int, Sequence[Run]]) -> Sequence[Run]:
+    return next(iter(cells.values()))
+
+
+def cell_table(curves: Mapping[str, Mapping[int, Sequence[Run]]]) -> str:
     """The markdown table of every cell."""
     lines = [
         "| curve | n | runs | formed [Wilson 95%] | lost connectivity (formed anyway) "
@@ -214,14 +229,16 @@ def cell_table(curves: Mapping[tuple[str, float], Mapping[int, Sequence[Run]]]) 
                 spread = "—"
             phases = " | ".join(_seconds(phase_median(runs, p)) for p in PHASES)
             lines.append(
-                f"| {curve_name(curve)} | {n} | {len(runs)} | {len(formed)}/{len(runs)} "
+                f"| {curve_name(curve, runs)} | {n} | {len(runs)} | {len(formed)}/{len(runs)} "
                 f"[{lo:.2f}, {hi:.2f}] | {len(lost)} ({sum(r.formed for r in lost)}) "
                 f"| {sum(r.capped for r in runs)} | {spread} | {phases} |"
             )
     return "\n".join(lines)
 
 
-def fits_table(fits: Mapping[tuple[str, float], Mapping[str, Fit]]) -> str:
+def fits_table(
+    curves: Mapping[str, Mapping[int, Sequence[Run]]], fits: Mapping[str, Mapping[str, Fit]]
+) -> str:
     """The markdown table of the fitted exponents."""
     lines = [
         "| curve | quantity | exponent b (95% bootstrap) | cells fitted (n) |",
@@ -234,21 +251,22 @@ def fits_table(fits: Mapping[tuple[str, float], Mapping[str, Fit]]) -> str:
                 f"{fit.exponent:.2f} [{fit.lo:.2f}, {fit.hi:.2f}]"
             )  # fmt: skip
             ns = ", ".join(str(n) for n in fit.ns) or "none"
-            lines.append(f"| {curve_name(curve)} | {quantity} | {value} | {ns} |")
+            name = curve_name(curve, _first(curves[curve]))
+            lines.append(f"| {name} | {quantity} | {value} | {ns} |")
     return "\n".join(lines)
 
 
-def group(runs: Sequence[Run]) -> dict[tuple[str, float], dict[int, list[Run]]]:
-    """Runs by curve, then n (curves in order paper before robust, fault-free first)."""
-    curves: dict[tuple[str, float], dict[int, list[Run]]] = {}
-    for run in sorted(runs, key=lambda r: (r.curve[1], r.curve[0], r.n, r.seed)):
+def group(runs: Sequence[Run]) -> dict[str, dict[int, list[Run]]]:
+    """Runs by curve (fault-free first, then by name), then n."""
+    curves: dict[str, dict[int, list[Run]]] = {}
+    for run in sorted(runs, key=lambda r: (r.loss, r.curve, r.n, r.seed)):
         curves.setdefault(run.curve, {}).setdefault(run.n, []).append(run)
     return curves
 
 
 def plot_time_to_form(
-    curves: Mapping[tuple[str, float], Mapping[int, Sequence[Run]]],
-    fits: Mapping[tuple[str, float], Mapping[str, Fit]],
+    curves: Mapping[str, Mapping[int, Sequence[Run]]],
+    fits: Mapping[str, Mapping[str, Fit]],
     path: Path,
 ) -> None:
     """Log-log time to form against n: cell medians, quartile bars, the fitted lines."""
@@ -268,7 +286,7 @@ def plot_time_to_form(
         if not ns:
             continue
         fit = fits[curve]["time to form"]
-        label = curve_name(curve)
+        label = curve_name(curve, _first(cells))
         if not math.isnan(fit.exponent):
             label += f": b = {fit.exponent:.2f} [{fit.lo:.2f}, {fit.hi:.2f}]"
         line = ax.errorbar(ns, meds, yerr=[lows, highs], marker="o", capsize=3, label=label)
@@ -280,7 +298,7 @@ def plot_time_to_form(
                     color=line[0].get_color(), alpha=0.6)  # fmt: skip
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("robots n (constant density 0.37 /m², K̄ = 10)")
+    ax.set_xlabel("robots n (constant density 0.37 /m²)")
     ax.set_ylabel("time to form, s (median; bars: quartiles of formed runs)")
     ax.set_title("Time to form against n (fitted exponent, 95% bootstrap interval)")
     ax.grid(True, which="both", alpha=0.3)
@@ -291,7 +309,7 @@ def plot_time_to_form(
 
 
 def plot_phases(
-    curves: Mapping[tuple[str, float], Mapping[int, Sequence[Run]]], path: Path
+    curves: Mapping[str, Mapping[int, Sequence[Run]]], path: Path
 ) -> None:
     """Log-log median time in each phase against n, one panel per curve."""
     fig, axes = plt.subplots(1, len(curves), figsize=(5 * len(curves), 4.5), squeeze=False)
@@ -304,7 +322,7 @@ def plot_phases(
                 ax.plot(*zip(*points, strict=True), marker="o", label=phase)
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_title(curve_name(curve), fontsize=9)
+        ax.set_title(curve_name(curve, _first(cells)), fontsize=9)
         ax.set_xlabel("robots n")
         ax.set_ylabel("median time in phase, s (formed runs)")
         ax.grid(True, which="both", alpha=0.3)
@@ -316,12 +334,12 @@ def plot_phases(
 
 def analyse(
     directories: Sequence[Path], resamples: int
-) -> tuple[dict[tuple[str, float], dict[int, list[Run]]], dict[tuple[str, float], dict[str, Fit]]]:
+) -> tuple[dict[str, dict[int, list[Run]]], dict[str, dict[str, Fit]]]:
     """Every run of `directories` by curve and n, and the fits of each curve."""
     runs = [run for d in directories for run in read_runs(d)]
     curves = group(runs)
     rng = np.random.default_rng(BOOTSTRAP_SEED)
-    fits: dict[tuple[str, float], dict[str, Fit]] = {}
+    fits: dict[str, dict[str, Fit]] = {}
     for curve, cells in curves.items():
         total = fit_curve(cells, censored_median, resamples, rng)
         fits[curve] = {"time to form": total}
@@ -343,10 +361,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     directories = [d for d in args.dirs if (d / DEFINITION_NAME).exists()]
     curves, fits = analyse(directories, args.boot)
-    text = (
-        "### Cells\n\n" + cell_table(curves) + "\n\n### Fitted exponents\n\n" + fits_table(fits)
-        + "\n"
-    )  # fmt: skip
+    tables = [cell_table(curves), fits_table(curves, fits)]
+    text = f"### Cells\n\n{tables[0]}\n\n### Fitted exponents\n\n{tables[1]}\n"
     print(text)
     if args.md is not None:
         args.md.write_text(text)

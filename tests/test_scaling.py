@@ -43,13 +43,13 @@ def test_an_exact_square_law_fits_exponent_two_and_a_mostly_capped_cell_is_left_
     rows = {n: [formed(0.5 * n**2 * (1 + 0.01 * s)) for s in range(5)] for n in (10, 20, 40)}
     rows[80] = [formed(0.5 * 80**2), CAPPED, CAPPED]  # median: not formed
     curves, fits = analyse([write_sweep_dir(tmp_path / "s", rows)], resamples=200)
-    fit = fits[("paper", 0.0)]["time to form"]
+    fit = fits["s"]["time to form"]
     assert fit.ns == (10, 20, 40)
     assert math.isclose(fit.exponent, 2.0, abs_tol=1e-9)
     assert 1.9 < fit.lo <= fit.exponent <= fit.hi < 2.1
-    assert math.isclose(fits[("paper", 0.0)]["line"].exponent, 2.0, abs_tol=1e-9)
+    assert math.isclose(fits["s"]["line"].exponent, 2.0, abs_tol=1e-9)
     table = cell_table(curves)
-    assert "| paper, fault-free (lockstep) | 80 | 3 | 1/3 [0.06, 0.79] | 0 (0) | 2 |" in table
+    assert "| s (paper, fault-free, lockstep) | 80 | 3 | 1/3 [0.06, 0.79] | 0 (0) | 2 |" in table
 
 
 def test_the_command_writes_tables_and_both_figures(tmp_path):
