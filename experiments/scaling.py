@@ -209,9 +209,7 @@ def cell_table(curves: Mapping[str, Mapping[int, Sequence[Run]]]) -> str:
     """The markdown table of every cell."""
     lines = [
         "| curve | n | runs | formed [Wilson 95%] | lost connectivity (formed anyway) "
-        "| capped | time to form: median (quartiles, max) | "
-        + " | ".join(PHASES)
-        + " |",
+        "| capped | time to form: median (quartiles, max) | " + " | ".join(PHASES) + " |",
         "|---|---|---|---|---|---|---|" + "---|" * len(PHASES),
     ]
     for curve, cells in curves.items():
@@ -308,9 +306,7 @@ def plot_time_to_form(
     plt.close(fig)
 
 
-def plot_phases(
-    curves: Mapping[str, Mapping[int, Sequence[Run]]], path: Path
-) -> None:
+def plot_phases(curves: Mapping[str, Mapping[int, Sequence[Run]]], path: Path) -> None:
     """Log-log median time in each phase against n, one panel per curve."""
     fig, axes = plt.subplots(1, len(curves), figsize=(5 * len(curves), 4.5), squeeze=False)
     for ax, (curve, cells) in zip(axes[0], curves.items(), strict=True):
