@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint sweep sweeps bench notebook view clean
+.PHONY: demo test lint sweep sweeps scale bench notebook view clean
 
 $(STAMP): pyproject.toml
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
@@ -41,7 +41,13 @@ sweep: $(STAMP)
 	$(BIN)/python -m experiments.formation_sweep --cases 200
 
 sweeps: $(STAMP)
-	for f in experiments/sweeps/*.toml; do $(BIN)/zenform sweep $$f --out runs/sweeps/$$(basename $$f .toml) || exit 1; done
+	for f in $(filter-out experiments/sweeps/scale-%,$(wildcard experiments/sweeps/*.toml)); do $(BIN)/zenform sweep $$f --out runs/sweeps/$$(basename $$f .toml) || exit 1; done
+
+# The law at swarm scale (docs/scaling.md): days of CPU at n = 1000; resumable, cheap cells first
+SCALE_SWEEPS := paper square-paper robust loss-robust loss-paper paper-n1000 robust-n1000 loss-robust-n1000 loss-paper-n1000
+scale: $(STAMP)
+	for s in $(SCALE_SWEEPS); do nice -n 19 $(BIN)/zenform sweep experiments/sweeps/scale-$$s.toml --out runs/scale/scale-$$s || exit 1; done
+	$(BIN)/python -m experiments.scaling runs/scale/scale-* --md runs/scale/tables.md --figures docs/figures
 
 bench: $(STAMP)
 	$(BIN)/python experiments/bench/engine.py
