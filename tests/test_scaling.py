@@ -4,9 +4,19 @@ import json
 import math
 from pathlib import Path
 
-from experiments.scaling import analyse, cell_table, main
-from experiments.sweep import DEFINITION_NAME, RESULTS_NAME
+import pytest
 
+from experiments.scaling import analyse, cell_table, main
+from experiments.sweep import (
+    DEFINITION_NAME,
+    RESULTS_NAME,
+    build_config,
+    expand_cells,
+    read_sweep,
+    validate_sweep,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
 GRID_KEY = "swarm.n+run.duration+run.metric_period"
 
 
@@ -60,3 +70,19 @@ def test_the_command_writes_tables_and_both_figures(tmp_path):
     assert "Fitted exponents" in md.read_text()
     for name in ("scaling-time.png", "scaling-phases.png"):
         assert (figures / name).read_bytes().startswith(b"\x89PNG")
+
+
+def test_the_scale_sweeps_keep_the_density_of_base_n30_at_every_n():
+    files = sorted((ROOT / "experiments" / "sweeps").glob("scale-*.toml"))
+    ns = set()
+    for path in files:
+        sweep = read_sweep(path)
+        base = validate_sweep(sweep, expand_cells(sweep))
+        for cell in expand_cells(sweep):
+            config = build_config(sweep, base, cell, sweep.first_seed)
+            width, height = config.swarm.area
+            assert width == height
+            assert config.swarm.n / (width * height) == pytest.approx(30 / 81)
+            assert config.run.duration > 10 * config.swarm.n  # the cap grows with n
+            ns.add(config.swarm.n)
+    assert ns == {14, 30, 50, 100, 200, 500, 1000}
