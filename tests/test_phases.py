@@ -27,12 +27,17 @@ def test_a_milestone_never_seen_takes_the_next_one_and_early_ones_wait():
         {"agreed_at": 5.0, "aligned_at": None, "counted_at": 30.0, "stage_two_at": 33.0}, 40.0
     )
     assert (phases["line"], phases["detection"]) == (25.0, 0.0)
-    # agreed after the line was calm: the line phase is empty, not negative
+    # counted before every robot was calm: the detection phase is empty, not negative
     phases = phase_durations(
-        {"agreed_at": 50.0, "aligned_at": 20.0, "counted_at": 51.0, "stage_two_at": 52.0}, 60.0
+        {"agreed_at": 5.0, "aligned_at": 20.0, "counted_at": 18.0, "stage_two_at": 22.0}, 30.0
     )
-    assert (phases["consensus"], phases["line"]) == (50.0, 0.0)
-    assert sum(phases.values()) == 60.0
+    assert (phases["line"], phases["detection"], phases["count"]) == (15.0, 0.0, 2.0)
+    assert sum(phases.values()) == 30.0
+    # calm everywhere before the agreement is no line: as if never seen
+    phases = phase_durations(
+        {"agreed_at": 50.0, "aligned_at": 0.1, "counted_at": 51.0, "stage_two_at": 52.0}, 60.0
+    )
+    assert (phases["consensus"], phases["line"], phases["detection"]) == (50.0, 1.0, 0.0)
 
 
 def test_a_run_that_did_not_form_has_no_stage_two_time():

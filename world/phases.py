@@ -4,8 +4,9 @@ A run passes four milestones before it forms (docs/scaling.md defines each and w
 
 - **agreed**: every robot holds the same K, and the spread (max − min) of ψ and of φ
   over the swarm is at most `AGREEMENT_TOL` rad: the consensus of (4)–(8);
-- **aligned**: every robot is calm (`Broadcast.calm`): on its line L_i and at its
-  target Q_i along it, both within the law's settle tolerance;
+- **aligned**: after agreed, every robot is calm (`Broadcast.calm`): on its line L_i
+  and at its target Q_i along it, both within the law's settle tolerance (before the
+  agreement a robot that has heard no neighbour yet is calm too: that is no line);
 - **counted**: some robot holds an ID (N ≥ 1): the line was detected somewhere;
 - **stage two**: some robot is in stage two (the count reached n).
 
@@ -85,7 +86,7 @@ class PhaseClock:
         """Check the milestones not yet seen at sample time t (s)."""
         if self.agreed_at is None and agreed(view):
             self.agreed_at = t
-        if self.aligned_at is None and aligned(view):
+        if self.aligned_at is None and self.agreed_at is not None and aligned(view):
             self.aligned_at = t
         if self.counted_at is None and counted(view):
             self.counted_at = t
@@ -101,7 +102,8 @@ def phase_durations(
     calm that never held everywhere at once, say) takes the time of the next one seen,
     and a milestone seen before an earlier one ends no sooner than it: the ends are the
     running maximum. So the phases never overlap, and those of a formed run add up to
-    its time to form. A phase whose end was never reached is None.
+    its time to form. A phase whose end was never reached is None. An aligned_at before
+    agreed_at is no line (`PhaseClock` never records one) and is taken as not seen.
 
     Args:
         milestones: the times of `MILESTONES` (None: not reached).
@@ -111,6 +113,8 @@ def phase_durations(
         {phase: seconds or None}, in the order of `PHASES`.
     """
     ends: list[float | None] = [milestones.get(m) for m in MILESTONES] + [time_to_form]
+    if ends[1] is not None and (ends[0] is None or ends[1] < ends[0]):
+        ends[1] = None
     for i in range(len(ends) - 2, -1, -1):  # never seen: the next one seen
         if ends[i] is None:
             ends[i] = ends[i + 1]
