@@ -26,6 +26,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import statistics
@@ -234,6 +235,16 @@ def cell_table(curves: Mapping[str, Mapping[int, Sequence[Run]]]) -> str:
     return "\n".join(lines)
 
 
+def local_slopes(cells: Mapping[int, Sequence[Run]]) -> str:
+    """The slopes of log median time to form between consecutive cells with a finite one."""
+    points = [(n, censored_median(cells[n])) for n in sorted(cells)]
+    points = [(n, m) for n, m in points if math.isfinite(m) and m > 0]
+    return ", ".join(
+        f"{a}→{b}: {math.log(tb / ta) / math.log(b / a):.2f}"
+        for (a, ta), (b, tb) in itertools.pairwise(points)
+    )
+
+
 def fits_table(
     curves: Mapping[str, Mapping[int, Sequence[Run]]], fits: Mapping[str, Mapping[str, Fit]]
 ) -> str:
@@ -243,6 +254,10 @@ def fits_table(
         "|---|---|---|---|",
     ]
     for curve, by_quantity in fits.items():
+        slopes = local_slopes(curves[curve])
+        if slopes:
+            name = curve_name(curve, _first(curves[curve]))
+            lines.append(f"| {name} | time to form, local slopes | {slopes} | |")
         for quantity, fit in by_quantity.items():
             value = (
                 "—" if math.isnan(fit.exponent) else
@@ -309,18 +324,19 @@ def plot_time_to_form(
 def plot_phases(curves: Mapping[str, Mapping[int, Sequence[Run]]], path: Path) -> None:
     """Log-log median time in each phase against n, one panel per curve."""
     fig, axes = plt.subplots(1, len(curves), figsize=(5 * len(curves), 4.5), squeeze=False)
+    colours = dict(zip(PHASES, plt.get_cmap("tab10").colors, strict=False))
     for ax, (curve, cells) in zip(axes[0], curves.items(), strict=True):
-        ns = sorted(cells)
+        ns = [n for n in sorted(cells) if math.isfinite(censored_median(cells[n]))]
         for phase in PHASES:
             meds = [phase_median(cells[n], phase) for n in ns]
             points = [(n, m) for n, m in zip(ns, meds, strict=True) if math.isfinite(m) and m > 0]
             if points:
-                ax.plot(*zip(*points, strict=True), marker="o", label=phase)
+                ax.plot(*zip(*points, strict=True), marker="o", label=phase, color=colours[phase])
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_title(curve_name(curve, _first(cells)), fontsize=9)
         ax.set_xlabel("robots n")
-        ax.set_ylabel("median time in phase, s (formed runs)")
+        ax.set_ylabel("median time in phase, s (formed runs; cells mostly formed)")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
