@@ -49,6 +49,7 @@ BOOTSTRAP_SEED: Final = 2026
 BOOTSTRAP_RESAMPLES: Final = 2000
 FIT_MIN_CELLS: Final = 2  # cells with a finite median needed for a fit
 LINK: Final = "+"
+TIME_TO_FORM: Final = "time to form"
 N1000_SUFFIX: Final = "-n1000"  # a sweep of the n = 1000 cell of another curve
 
 
@@ -235,9 +236,9 @@ def cell_table(curves: Mapping[str, Mapping[int, Sequence[Run]]]) -> str:
     return "\n".join(lines)
 
 
-def local_slopes(cells: Mapping[int, Sequence[Run]]) -> str:
-    """The slopes of log median time to form between consecutive cells with a finite one."""
-    points = [(n, censored_median(cells[n])) for n in sorted(cells)]
+def local_slopes(cells: Mapping[int, Sequence[Run]], statistic: Any, ns: Sequence[int]) -> str:
+    """The log-log slopes of `statistic(runs)` between consecutive cells of `ns`."""
+    points = [(n, statistic(cells[n])) for n in ns]
     points = [(n, m) for n, m in points if math.isfinite(m) and m > 0]
     return ", ".join(
         f"{a}→{b}: {math.log(tb / ta) / math.log(b / a):.2f}"
@@ -250,14 +251,11 @@ def fits_table(
 ) -> str:
     """The markdown table of the fitted exponents."""
     lines = [
-        "| curve | quantity | exponent b (95% bootstrap) | cells fitted (n) |",
-        "|---|---|---|---|",
+        "| curve | quantity | exponent b (95% bootstrap) | cells fitted (n) "
+        "| local slopes between them |",
+        "|---|---|---|---|---|",
     ]
     for curve, by_quantity in fits.items():
-        slopes = local_slopes(curves[curve])
-        if slopes:
-            name = curve_name(curve, _first(curves[curve]))
-            lines.append(f"| {name} | time to form, local slopes | {slopes} | |")
         for quantity, fit in by_quantity.items():
             value = (
                 "—" if math.isnan(fit.exponent) else
@@ -265,7 +263,12 @@ def fits_table(
             )  # fmt: skip
             ns = ", ".join(str(n) for n in fit.ns) or "none"
             name = curve_name(curve, _first(curves[curve]))
-            lines.append(f"| {name} | {quantity} | {value} | {ns} |")
+            statistic = (
+                censored_median if quantity == TIME_TO_FORM
+                else lambda rs, p=quantity: phase_median(rs, p)
+            )  # fmt: skip
+            slopes = local_slopes(curves[curve], statistic, fit.ns)
+            lines.append(f"| {name} | {quantity} | {value} | {ns} | {slopes} |")
     return "\n".join(lines)
 
 
@@ -298,7 +301,7 @@ def plot_time_to_form(
             highs.append(max(q3 - m, 0.0))
         if not ns:
             continue
-        fit = fits[curve]["time to form"]
+        fit = fits[curve][TIME_TO_FORM]
         label = curve_name(curve, _first(cells))
         if not math.isnan(fit.exponent):
             label += f": b = {fit.exponent:.2f} [{fit.lo:.2f}, {fit.hi:.2f}]"
@@ -354,7 +357,7 @@ def analyse(
     fits: dict[str, dict[str, Fit]] = {}
     for curve, cells in curves.items():
         total = fit_curve(cells, censored_median, resamples, rng)
-        fits[curve] = {"time to form": total}
+        fits[curve] = {TIME_TO_FORM: total}
         mostly_formed = {n: cells[n] for n in total.ns}  # the phases of the same cells
         for phase in PHASES:
             fits[curve][phase] = fit_curve(
