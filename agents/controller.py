@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Literal
 
-from agents.law import LawParams, StepResult, step
+from agents.law import LawParams, StageOne, StepResult, step
 from agents.neighbours import PAPER_MEMORY, Heard, Memory, NeighbourTable
 from agents.state import AgentState
 
@@ -41,6 +41,14 @@ class Variant:
             Under loss, stage two spreads slowly; a line robot whose calm broke for a
             step lost its N, could not join stage two, counted again and took an ID
             another robot held.
+        keep_connected: limit each step so that no link of the Gabriel graph of the
+            neighbours stretches past r (robust; docs/algorithm.md, "Keeping the swarm
+            connected").
+        link_margin: with keep_connected, how far inside r/2 of a link's midpoint the
+            robot stays, in periods of travel at vmax (vmax T each): room for stale
+            neighbour positions (at most `link_room`).
+        stage_one: how stage one agrees (robust): "average" (the paper's (7)-(14)) or
+            "chain" (phi by min-consensus, each line robot s1 past its left neighbour).
     """
 
     name: VariantName = "paper"
@@ -50,6 +58,9 @@ class Variant:
     gain: float = 1.0
     keep_count: bool = True
     pose_weight: float = 0.3
+    keep_connected: bool = True
+    link_margin: float = 1.0
+    stage_one: StageOne = "chain"
 
     @property
     def memory(self) -> Memory:
@@ -61,11 +72,25 @@ class Variant:
     def law(self, law: LawParams) -> LawParams:
         """The law's parameters this variant runs with (the paper's gain is 1)."""
         if self.name != "robust":
-            return replace(law, gain=1.0, keep_count=False)
-        return replace(law, gain=self.gain, keep_count=self.keep_count)
+            return replace(
+                law, gain=1.0, keep_count=False, keep_connected=False, stage_one="average"
+            )
+        return replace(
+            law,
+            gain=self.gain,
+            keep_count=self.keep_count,
+            keep_connected=self.keep_connected,
+            link_margin=min(self.link_margin * law.vmax * law.T, link_room(law)),
+            stage_one=self.stage_one,
+        )
 
 
 PAPER = Variant()
+
+
+def link_room(law: LawParams) -> float:
+    """The largest link margin used, m: a quarter of what r leaves beyond the lattice's links."""
+    return max(0.0, law.r - max(law.s1, law.s2)) / 4
 
 
 class Controller:
