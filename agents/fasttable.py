@@ -86,7 +86,7 @@ def _refresh(ent: np.ndarray, slot_e: np.ndarray, receiver: int, s: int) -> None
     ent[receiver, s, E_LAST_SERIAL] = slot_e[slot, last, 1]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def table_put(
     ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
     counts: np.ndarray, dedup: bool, receiver: int, sender: int, seq: int, t: float,
@@ -164,7 +164,7 @@ def _pooled(pool_serial: np.ndarray, serial: float) -> int:
     return row
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def table_at(
     ent_n: np.ndarray,
     ent: np.ndarray,

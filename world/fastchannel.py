@@ -179,7 +179,7 @@ def _burst_bad(
     return bad
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def send(
     key: np.uint64,
     fp: np.ndarray,

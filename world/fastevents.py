@@ -100,7 +100,7 @@ def _before(ta: float, ka: int, tb: float, kb: int) -> bool:
     return ta < tb or (ta == tb and ka < kb)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _push(
     heap_t: Arr, heap_k: Arr, heap_r: Arr, rec: Arr, rec_t: Arr, rec_free: Arr, ctr: Arr,
     t: float, kind: int, robot: int, k: int, a: int, b: int, mt: float,
@@ -124,7 +124,7 @@ def _push(
     heap_t[pos], heap_k[pos], heap_r[pos] = t, key, r
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _pop(heap_t: Arr, heap_k: Arr, heap_r: Arr, ctr: Arr) -> tuple[float, int, int]:
     """Remove the earliest event; its (time, key, record)."""
     t, key, r = heap_t[0], heap_k[0], heap_r[0]
@@ -153,7 +153,7 @@ def _pop(heap_t: Arr, heap_k: Arr, heap_r: Arr, ctr: Arr) -> tuple[float, int, i
 # ---------------------------------------------------------------------------- clocks
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _clock_time(clocks: Arr, clock_keys: Arr, robot: int, k: int) -> float:
     """SampleClock.time(k) of `robot`, the same operations."""
     t = clocks[robot, C_PHASE] + k * clocks[robot, C_T] * (1.0 + clocks[robot, C_RATE])
@@ -260,7 +260,7 @@ def _connected(
 # ---------------------------------------------------------------------------- the loop
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _hold(rf: Arr, i: int, t: float, vx: float, vy: float, vmax: float) -> None:
     """Robot i applies (vx, vy), clipped to vmax, from time t (s)."""
     dt = t - rf[i, R_HS]
