@@ -24,6 +24,7 @@ import numpy as np
 from agents.fastlaw import NS, PSI, unpack
 from agents.jit import njit
 from agents.neighbours import KEEP, MEANT_AGE, PAPER_WINDOW, Heard, Memory
+from agents.prefetch import prefetch
 from agents.state import NeighbourMsg
 
 # Columns of a pooled broadcast (cos and sin of its psi, which `carry` needs, computed
@@ -165,6 +166,36 @@ def _pooled(pool_serial: np.ndarray, serial: float) -> int:
 
 
 @njit(cache=True)
+def _prefetch_senders(
+    ent: np.ndarray, slot_e: np.ndarray, pool: np.ndarray, pool_serial: np.ndarray,
+    receiver: int, count: int,
+) -> None:  # fmt: skip
+    """Ask for the lines `table_at` will read, all at once.
+
+    Each sender's entry, its ring's ends and its newest pooled message: read one sender
+    after another, each would be a wait on memory.
+    """
+    keep = slot_e.shape[1]
+    mask = pool_serial.shape[0] - 1
+    last_column = pool.shape[1] - 1
+    for s in range(count):
+        prefetch(ent, (receiver, s, 0))
+    for s in range(count):
+        slot = int(ent[receiver, s, E_SLOT])
+        if slot < 0:
+            continue
+        head, length = int(ent[receiver, s, E_HEAD]), int(ent[receiver, s, E_LEN])
+        prefetch(slot_e, (slot, head, 0))
+        if length > 1:
+            prefetch(slot_e, (slot, _wrap(head + length - 2, keep), 0))
+        row = int(ent[receiver, s, E_LAST_SERIAL]) & mask
+        prefetch(pool_serial, row)
+        for c in range(0, last_column + 1, 8):  # a row spans up to four lines
+            prefetch(pool, (row, c))
+        prefetch(pool, (row, last_column))
+
+
+@njit(cache=True)
 def table_at(
     ent_n: np.ndarray,
     ent: np.ndarray,
@@ -196,6 +227,7 @@ def table_at(
     lo = t - ttl * T
     hi = t - MEANT_AGE * T
     count = ent_n[receiver]
+    _prefetch_senders(ent, slot_e, pool, pool_serial, receiver, count)
     kept = 0
     m = 0
     for s in range(count):

@@ -19,6 +19,7 @@ _ROOT = Path(__file__).resolve().parents[1]
 KERNEL_SOURCES = (
     "agents/fastlaw.py",
     "agents/fasttable.py",
+    "agents/prefetch.py",
     "world/fastsim.py",
     "world/fastchannel.py",
     "world/fastevents.py",

@@ -42,6 +42,7 @@ from agents.fasttable import (
     table_put,
 )
 from agents.jit import njit
+from agents.prefetch import prefetch
 from agents.state import STAGE_RECTANGLE, AgentState
 from world.channel import FaultChannel, PerfectChannel
 from world.eventsim import TICK_LEAD, EventResult, EventSettings, Progress
@@ -369,6 +370,8 @@ def _run(
             rf[i, R_PT], rf[i, R_PX], rf[i, R_PY] = t, x + dx, y + dy
             rf[i, R_PVX], rf[i, R_PVY] = vx, vy
             ri[i, I_POSE] = 1
+            for s in range(ent_n[i]):  # the puts search i's entries: ask for them first
+                prefetch(ent, (i, s, 0))
             for q in range(batch_n[i]):
                 table_put(ent_n, ent, slot_e, free_slots, counts, dedup, i,
                           int(batch[i, q, B_SENDER]), int(batch[i, q, B_SEQ]), batch[i, q, B_T],
@@ -424,6 +427,11 @@ def _run(
             cols, rows = int(grid_f[3]), int(grid_f[4])
             cell = cell_of[i]
             cx, cy = cell % cols, cell // cols
+            for gy in range(max(cy - 1, 0), min(cy + 2, rows)):  # ask for the candidates
+                for gx in range(max(cx - 1, 0), min(cx + 2, cols)):
+                    g = gy * cols + gx
+                    for q in range(cell_start[g], cell_start[g + 1]):
+                        prefetch(rf, (cell_items[q], 0))
             found = 0
             for gy in range(max(cy - 1, 0), min(cy + 2, rows)):
                 for gx in range(max(cx - 1, 0), min(cx + 2, cols)):
