@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from agents.jit import njit
+from agents.jit import njit, njit_borrowing
 from agents.law import ROUNDING_ROOM, LawParams
 from agents.state import STAGE_LINE, STAGE_RECTANGLE, Broadcast, Relay
 
@@ -232,7 +232,7 @@ def law_step(
     )
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def law_step_at(
     my_id: int, me: np.ndarray, calm_steps: int, x: float, y: float, nb: np.ndarray, m: int,
     ids: np.ndarray, xs: np.ndarray, ys: np.ndarray, sh: np.ndarray, P: np.ndarray,
@@ -345,7 +345,7 @@ def law_step_at(
     return vx, vy, calm_next
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def _link_share(
     x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, xs: np.ndarray,
     ys: np.ndarray, radius: float,
@@ -377,7 +377,7 @@ def _link_share(
     return share
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def _count_and_start(
     me: np.ndarray, calm_steps: int, calm_and_quiet: bool, alpha: int, beta: int,
     any_rect: bool, nb: np.ndarray, sh: np.ndarray, n: int, P: np.ndarray, out: np.ndarray,
@@ -415,7 +415,7 @@ def _before(arrival_a: float, id_a: int, arrival_b: float, id_b: int) -> bool:
     return arrival_a < arrival_b or (arrival_a == arrival_b and id_a < id_b)
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def _lower_row(
     my_id: int, me: np.ndarray, q_i: float, F: float, M: float, sin_phi: float,
     cos_phi: float, nb: np.ndarray, m: int, ids: np.ndarray, xs: np.ndarray, ys: np.ndarray,

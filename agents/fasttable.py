@@ -22,7 +22,7 @@ import math
 import numpy as np
 
 from agents.fastlaw import NS, PSI, unpack
-from agents.jit import njit
+from agents.jit import njit, njit_borrowing
 from agents.neighbours import KEEP, MEANT_AGE, PAPER_WINDOW, Heard, Memory
 from agents.prefetch import prefetch
 from agents.state import NeighbourMsg
@@ -87,7 +87,7 @@ def _refresh(ent: np.ndarray, slot_e: np.ndarray, receiver: int, s: int) -> None
     ent[receiver, s, E_LAST_SERIAL] = slot_e[slot, last, 1]
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def table_put(
     ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
     counts: np.ndarray, dedup: bool, receiver: int, sender: int, seq: int, t: float,
@@ -165,10 +165,10 @@ def _pooled(pool_serial: np.ndarray, serial: float) -> int:
     return row
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def _prefetch_senders(
     ent: np.ndarray, slot_e: np.ndarray, pool: np.ndarray, pool_serial: np.ndarray,
-    receiver: int, count: int,
+    receiver: int, count: int, hi: float,
 ) -> None:  # fmt: skip
     """Ask for the lines `table_at` will read, all at once.
 
@@ -193,9 +193,19 @@ def _prefetch_senders(
         for c in range(0, last_column + 1, 8):  # a row spans up to four lines
             prefetch(pool, (row, c))
         prefetch(pool, (row, last_column))
+    for s in range(count):  # then the message before the newest, where that one is meant
+        slot, length = int(ent[receiver, s, E_SLOT]), int(ent[receiver, s, E_LEN])
+        if slot < 0 or length < 2 or ent[receiver, s, E_LAST_T] <= hi:
+            continue
+        at = _wrap(int(ent[receiver, s, E_HEAD]) + length - 2, keep)
+        row = int(slot_e[slot, at, 1]) & mask
+        prefetch(pool_serial, row)
+        for c in range(MSG_SHARED, last_column + 1, 8):
+            prefetch(pool, (row, c))
+        prefetch(pool, (row, last_column))
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def table_at(
     ent_n: np.ndarray,
     ent: np.ndarray,
@@ -227,7 +237,7 @@ def table_at(
     lo = t - ttl * T
     hi = t - MEANT_AGE * T
     count = ent_n[receiver]
-    _prefetch_senders(ent, slot_e, pool, pool_serial, receiver, count)
+    _prefetch_senders(ent, slot_e, pool, pool_serial, receiver, count, hi)
     kept = 0
     m = 0
     for s in range(count):
@@ -324,7 +334,7 @@ def decay_powers(gain: float, count: int) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def table_clear(
     ent_n: np.ndarray, ent: np.ndarray, free_slots: np.ndarray, counts: np.ndarray, receiver: int
 ) -> None:

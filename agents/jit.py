@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import numba
+
+F = TypeVar("F", bound=Callable[..., object])
 
 _ROOT = Path(__file__).resolve().parents[1]
 KERNEL_SOURCES = (
@@ -43,3 +47,17 @@ def _cache_dir() -> Path:
 
 numba.config.CACHE_DIR = str(_cache_dir())
 njit = numba.njit
+
+
+def njit_borrowing(**options: object) -> Callable[[F], F]:
+    """`njit` without numba's reference counting, for a helper that allocates nothing.
+
+    numba counts references to the arrays a compiled function is passed; where it cannot
+    prove the counts balance (a helper with several exits) it leaves an atomic increment
+    and decrement per array and call. An atomic operation is a full memory barrier on
+    x86: each waits for every store still in flight, and at a thousand robots the
+    kernels' stores miss the cache. A helper called from a kernel that holds its arrays
+    needs no counts of its own: it only borrows them. It may not allocate (no new
+    arrays, no typed containers): numba refuses to compile one that does.
+    """
+    return numba.njit(_nrt=False, **options)  # type: ignore[no-any-return]

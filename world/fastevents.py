@@ -27,6 +27,10 @@ from numba.typed import Dict
 
 from agents.fastlaw import NS, PSI, STAGE, law_step_at, pack, params_vector, py_hypot, unpack_all
 from agents.fasttable import (
+    E_HEAD,
+    E_LEN,
+    E_SENDER,
+    E_SLOT,
     MSG_COS,
     MSG_SHARED,
     MSG_SIN,
@@ -41,7 +45,7 @@ from agents.fasttable import (
     table_clear,
     table_put,
 )
-from agents.jit import njit
+from agents.jit import njit, njit_borrowing
 from agents.prefetch import prefetch
 from agents.state import STAGE_RECTANGLE, AgentState
 from world.channel import FaultChannel, PerfectChannel
@@ -101,7 +105,7 @@ def _before(ta: float, ka: int, tb: float, kb: int) -> bool:
     return ta < tb or (ta == tb and ka < kb)
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def _push(
     heap_t: Arr, heap_k: Arr, heap_r: Arr, rec: Arr, rec_t: Arr, rec_free: Arr, ctr: Arr,
     t: float, kind: int, robot: int, k: int, a: int, b: int, mt: float,
@@ -125,7 +129,7 @@ def _push(
     heap_t[pos], heap_k[pos], heap_r[pos] = t, key, r
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def _pop(heap_t: Arr, heap_k: Arr, heap_r: Arr, ctr: Arr) -> tuple[float, int, int]:
     """Remove the earliest event; its (time, key, record)."""
     t, key, r = heap_t[0], heap_k[0], heap_r[0]
@@ -154,7 +158,7 @@ def _pop(heap_t: Arr, heap_k: Arr, heap_r: Arr, ctr: Arr) -> tuple[float, int, i
 # ---------------------------------------------------------------------------- clocks
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def _clock_time(clocks: Arr, clock_keys: Arr, robot: int, k: int) -> float:
     """SampleClock.time(k) of `robot`, the same operations."""
     t = clocks[robot, C_PHASE] + k * clocks[robot, C_T] * (1.0 + clocks[robot, C_RATE])
@@ -207,7 +211,7 @@ def _build_grid(
         fill[c] += 1
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def _positions_at(rf: Arr, n: int, t: float, pos: Arr) -> None:
     """`_advance_to(t)`: every robot's true position at t, into pos."""
     for i in range(n):
@@ -216,7 +220,7 @@ def _positions_at(rf: Arr, n: int, t: float, pos: Arr) -> None:
         pos[i, 1] = rf[i, R_HY] + rf[i, R_VY] * dt
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def _connected(
     pos: Arr, n: int, r: float, grid_f: Arr, cell_of: Arr, cell_start: Arr, cell_items: Arr,
     parent: Arr,
@@ -261,7 +265,7 @@ def _connected(
 # ---------------------------------------------------------------------------- the loop
 
 
-@njit(cache=True)
+@njit_borrowing(cache=True)
 def _hold(rf: Arr, i: int, t: float, vx: float, vy: float, vmax: float) -> None:
     """Robot i applies (vx, vy), clipped to vmax, from time t (s)."""
     dt = t - rf[i, R_HS]
@@ -271,6 +275,33 @@ def _hold(rf: Arr, i: int, t: float, vx: float, vy: float, vmax: float) -> None:
     if speed > vmax:
         vx, vy = vx * vmax / speed, vy * vmax / speed
     rf[i, R_VX], rf[i, R_VY] = vx, vy
+
+
+@njit_borrowing(cache=True)
+def _prefetch_puts(
+    ent_n: Arr, ent: Arr, slot_e: Arr, batch_n: Arr, batch: Arr, i: int
+) -> None:  # fmt: skip
+    """Ask for the lines robot i's tick will touch, before its puts.
+
+    Its entries, then each batched message's ring end, found on the entries as they
+    are before the puts (a put that moves them only makes a prefetch miss its line).
+    """
+    count = ent_n[i]
+    for s in range(count):
+        prefetch(ent, (i, s, 0))
+    keep = slot_e.shape[1]
+    for q in range(batch_n[i]):
+        sender = batch[i, q, B_SENDER]
+        lo, hi = 0, count
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if ent[i, mid, E_SENDER] < sender:
+                lo = mid + 1
+            else:
+                hi = mid
+        if lo < count and ent[i, lo, E_SENDER] == sender and ent[i, lo, E_SLOT] >= 0:
+            at = int(ent[i, lo, E_HEAD] + ent[i, lo, E_LEN])
+            prefetch(slot_e, (int(ent[i, lo, E_SLOT]), at - keep if at >= keep else at, 0))
 
 
 @njit(cache=True, inline="always")
@@ -370,8 +401,7 @@ def _run(
             rf[i, R_PT], rf[i, R_PX], rf[i, R_PY] = t, x + dx, y + dy
             rf[i, R_PVX], rf[i, R_PVY] = vx, vy
             ri[i, I_POSE] = 1
-            for s in range(ent_n[i]):  # the puts search i's entries: ask for them first
-                prefetch(ent, (i, s, 0))
+            _prefetch_puts(ent_n, ent, slot_e, batch_n, batch, i)
             for q in range(batch_n[i]):
                 table_put(ent_n, ent, slot_e, free_slots, counts, dedup, i,
                           int(batch[i, q, B_SENDER]), int(batch[i, q, B_SEQ]), batch[i, q, B_T],
