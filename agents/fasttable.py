@@ -28,9 +28,11 @@ from agents.prefetch import prefetch
 from agents.state import NeighbourMsg
 
 # Columns of a pooled broadcast (cos and sin of its psi, which `carry` needs, computed
-# once); its shared row follows from MSG_SHARED.
-MSG_X, MSG_Y, MSG_VX, MSG_VY, MSG_T, MSG_COS, MSG_SIN, MSG_SHARED = range(8)
+# once; its serial, -1 in a row never written); its shared row follows from MSG_SHARED.
+# 24 floats: a row is three whole cache lines, the first all a neighbour's position needs.
+MSG_X, MSG_Y, MSG_VX, MSG_VY, MSG_T, MSG_COS, MSG_SIN, MSG_SERIAL, MSG_SHARED = range(9)
 NM = MSG_SHARED + NS
+CACHE_LINE = 64  # bytes
 
 # Columns of a receiver's entry per sender (floats, exact for ints): its id, its slot
 # (-1: none), its newest seq (dedup; -1 without), its ring's head and length, and copies
@@ -158,51 +160,45 @@ def table_put(
 
 
 @njit(cache=True, inline="always")
-def _pooled(pool_serial: np.ndarray, serial: float) -> int:
-    row = int(serial) & (pool_serial.shape[0] - 1)
-    if pool_serial[row] != int(serial):
+def _pooled(pool: np.ndarray, serial: float) -> int:
+    row = int(serial) & (pool.shape[0] - 1)
+    if pool[row, MSG_SERIAL] != serial:
         raise RuntimeError("fast neighbour table: a counted message left the pool")
     return row
 
 
 @njit_borrowing(cache=True)
 def _prefetch_senders(
-    ent: np.ndarray, slot_e: np.ndarray, pool: np.ndarray, pool_serial: np.ndarray,
-    receiver: int, count: int, hi: float,
+    ent: np.ndarray, slot_e: np.ndarray, pool: np.ndarray, receiver: int, count: int,
+    lo: float, hi: float,
 ) -> None:  # fmt: skip
     """Ask for the lines `table_at` will read, all at once.
 
-    Each sender's entry, its ring's ends and its newest pooled message: read one sender
-    after another, each would be a wait on memory.
+    Each sender's entry, its ring's oldest message where it expires, and its newest
+    pooled message; where that one is meant for the next sample, the one before it.
+    Read one sender after another, each would be a wait on memory.
     """
     keep = slot_e.shape[1]
-    mask = pool_serial.shape[0] - 1
-    last_column = pool.shape[1] - 1
+    mask = pool.shape[0] - 1
     for s in range(count):
         prefetch(ent, (receiver, s, 0))
     for s in range(count):
         slot = int(ent[receiver, s, E_SLOT])
         if slot < 0:
             continue
-        head, length = int(ent[receiver, s, E_HEAD]), int(ent[receiver, s, E_LEN])
-        prefetch(slot_e, (slot, head, 0))
-        if length > 1:
-            prefetch(slot_e, (slot, _wrap(head + length - 2, keep), 0))
+        if ent[receiver, s, E_FIRST_T] <= lo:
+            prefetch(slot_e, (slot, int(ent[receiver, s, E_HEAD]), 0))
         row = int(ent[receiver, s, E_LAST_SERIAL]) & mask
-        prefetch(pool_serial, row)
-        for c in range(0, last_column + 1, 8):  # a row spans up to four lines
+        for c in range(0, NM, CACHE_LINE // 8):
             prefetch(pool, (row, c))
-        prefetch(pool, (row, last_column))
-    for s in range(count):  # then the message before the newest, where that one is meant
+    for s in range(count):
         slot, length = int(ent[receiver, s, E_SLOT]), int(ent[receiver, s, E_LEN])
         if slot < 0 or length < 2 or ent[receiver, s, E_LAST_T] <= hi:
             continue
         at = _wrap(int(ent[receiver, s, E_HEAD]) + length - 2, keep)
         row = int(slot_e[slot, at, 1]) & mask
-        prefetch(pool_serial, row)
-        for c in range(MSG_SHARED, last_column + 1, 8):
+        for c in range(0, NM, CACHE_LINE // 8):
             prefetch(pool, (row, c))
-        prefetch(pool, (row, last_column))
 
 
 @njit_borrowing(cache=True)
@@ -213,7 +209,6 @@ def table_at(
     free_slots: np.ndarray,
     counts: np.ndarray,
     pool: np.ndarray,
-    pool_serial: np.ndarray,
     receiver: int,
     t: float,
     ttl: float,
@@ -237,7 +232,7 @@ def table_at(
     lo = t - ttl * T
     hi = t - MEANT_AGE * T
     count = ent_n[receiver]
-    _prefetch_senders(ent, slot_e, pool, pool_serial, receiver, count, hi)
+    _prefetch_senders(ent, slot_e, pool, receiver, count, lo, hi)
     kept = 0
     m = 0
     for s in range(count):
@@ -265,7 +260,7 @@ def table_at(
         kept += 1
         if not live:
             continue
-        a = _pooled(pool_serial, ent[receiver, s, E_LAST_SERIAL])
+        a = _pooled(pool, ent[receiver, s, E_LAST_SERIAL])
         b = a
         if ent[receiver, s, E_LAST_T] > hi:  # the newest is meant for the next sample
             slot = int(ent[receiver, s, E_SLOT])
@@ -273,7 +268,7 @@ def table_at(
             for q in range(length - 2, -1, -1):
                 pos = _wrap(head + q, keep)
                 if slot_e[slot, pos, 0] <= hi:
-                    b = _pooled(pool_serial, slot_e[slot, pos, 1])
+                    b = _pooled(pool, slot_e[slot, pos, 1])
                     break
         x, y = pool[a, MSG_X], pool[a, MSG_Y]
         if mode == PREDICTED:
@@ -365,14 +360,14 @@ class FastTables:
         self.keep = keep_of(memory)
         self.mode = position_mode(memory)
         self.ent_n = np.zeros(n, dtype=np.int64)
-        self.ent = np.zeros((n, senders, NE))
+        self.ent = aligned_zeros((n, senders, NE))
         slots = max(16, n * senders // 2)
-        self.slot_e = np.zeros((slots, self.keep, 2))
+        self.slot_e = aligned_zeros((slots, self.keep, 2))
         self.free_slots = np.arange(slots, dtype=np.int64)[::-1].copy()
         self.counts = np.array([slots, 0], dtype=np.int64)  # free slots, dropped by dedup
         size = 1 << max(4, (pool_size - 1).bit_length())
-        self.pool = np.zeros((size, NM))
-        self.pool_serial = np.full(size, -1, dtype=np.int64)
+        self.pool = aligned_zeros((size, NM))
+        self.pool[:, MSG_SERIAL] = -1.0
 
     def arrays(self) -> tuple[np.ndarray, ...]:
         """The tables' arrays, as the kernels take them (`tab`)."""
@@ -391,7 +386,7 @@ class FastTables:
         """Make room for `more` new senders at `receiver`."""
         if self.ent_n[receiver] + more > self.ent.shape[1]:
             width = max(2 * self.ent.shape[1], int(self.ent_n[receiver]) + more)
-            ent = np.zeros((self.n, width, NE))
+            ent = aligned_zeros((self.n, width, NE))
             ent[:, : self.ent.shape[1]] = self.ent
             self.ent = ent
         free = int(self.counts[0])
@@ -409,11 +404,12 @@ class FastTables:
 
     def pool_message(self, serial: int, msg: Heard, shared_row: np.ndarray) -> None:
         """Write broadcast `serial` into the pool."""
-        row = serial & (len(self.pool_serial) - 1)
+        row = serial & (self.pool.shape[0] - 1)
         psi = float(shared_row[PSI])
-        self.pool[row, :MSG_SHARED] = msg.x, msg.y, msg.vx, msg.vy, msg.t, _cos(psi), _sin(psi)
+        self.pool[row, :MSG_SHARED] = (
+            msg.x, msg.y, msg.vx, msg.vy, msg.t, _cos(psi), _sin(psi), serial
+        )  # fmt: skip
         self.pool[row, MSG_SHARED:] = shared_row
-        self.pool_serial[row] = serial
 
     def put(self, receiver: int, msg: Heard, serial: int) -> bool:
         """NeighbourTable.put of pooled broadcast `serial` (= msg) at `receiver`."""
@@ -430,7 +426,7 @@ class FastTables:
         nb_sh = np.zeros((width, NS))
         lefts = decay_powers(gain, int(self.memory.ttl) + 4)
         m = table_at(
-            *self.arrays(), self.pool, self.pool_serial, receiver, t, self.memory.ttl,
+            *self.arrays(), self.pool, receiver, t, self.memory.ttl,
             self.mode, T, v0, gain, lefts, nb_id, nb_x, nb_y, nb_sh,
         )  # fmt: skip
         return [
@@ -454,6 +450,18 @@ def _sin(x: float) -> float:
 
 
 def _lengthen(a: np.ndarray, size: int) -> np.ndarray:
-    out = np.zeros((size, *a.shape[1:]), dtype=a.dtype)
+    out = aligned_zeros((size, *a.shape[1:]))
     out[: a.shape[0]] = a
     return out
+
+
+def aligned_zeros(shape: tuple[int, ...]) -> np.ndarray:
+    """A float64 array of zeros whose data starts on a cache line.
+
+    A table entry (NE floats) or a pooled row (NM) is then whole lines, never split
+    across one more line than its size needs.
+    """
+    count = math.prod(shape)
+    raw = np.zeros(count + CACHE_LINE // 8)
+    start = (-raw.ctypes.data % CACHE_LINE) // 8
+    return raw[start : start + count].reshape(shape)

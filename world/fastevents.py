@@ -32,6 +32,7 @@ from agents.fasttable import (
     E_SENDER,
     E_SLOT,
     MSG_COS,
+    MSG_SERIAL,
     MSG_SHARED,
     MSG_SIN,
     MSG_T,
@@ -40,6 +41,7 @@ from agents.fasttable import (
     MSG_X,
     MSG_Y,
     FastTables,
+    aligned_zeros,
     decay_powers,
     table_at,
     table_clear,
@@ -331,7 +333,7 @@ def _run(
     heap_t: Arr, heap_k: Arr, heap_r: Arr, rec: Arr, rec_t: Arr, rec_free: Arr,
     batch_n: Arr, batch: Arr,
     ent_n: Arr, ent: Arr, slot_e: Arr, free_slots: Arr, counts: Arr,
-    dedup: bool, mode: int, lefts: Arr, pool: Arr, pool_serial: Arr,
+    dedup: bool, mode: int, lefts: Arr, pool: Arr,
     key: np.uint64, fp: Arr, ip: Arr, cut_start: Arr, cut_end: Arr, cut_member: Arr,
     chains: Dict, noise_key: np.uint64, sigma: float,
     outages: Arr,
@@ -424,7 +426,7 @@ def _run(
                 x, y = px + weight * (x - px), py + weight * (y - py)
             if ent_n[i] > nb_id.shape[0]:
                 raise RuntimeError("fast event simulator: neighbour scratch smaller than a table")
-            m = table_at(ent_n, ent, slot_e, free_slots, counts, pool, pool_serial, i, t, ttl,
+            m = table_at(ent_n, ent, slot_e, free_slots, counts, pool, i, t, ttl,
                          mode, T, v0, gain, lefts, nb_id, nb_x, nb_y, nb_sh)  # fmt: skip
             vx, vy, calm = law_step_at(i, shared[i], ri[i, I_CALM], x, y, nb_idx, m, nb_id,
                                        nb_x, nb_y, nb_sh, P, out_row)  # fmt: skip
@@ -444,13 +446,13 @@ def _run(
             # _relay: the broadcast into the pool, then to everyone in range now
             serial = ctr[N_SERIAL]
             ctr[N_SERIAL] = serial + 1
-            row = serial & (pool_serial.shape[0] - 1)
+            row = serial & (pool.shape[0] - 1)
             pool[row, MSG_X], pool[row, MSG_Y], pool[row, MSG_VX], pool[row, MSG_VY] = x, y, vx, vy
             pool[row, MSG_T] = t
             pool[row, MSG_COS], pool[row, MSG_SIN] = math.cos(out_row[PSI]), math.sin(out_row[PSI])
             for c in range(NS):
                 pool[row, MSG_SHARED + c] = out_row[c]
-            pool_serial[row] = serial
+            pool[row, MSG_SERIAL] = serial
             ctr[N_SENT] += 1
             dt_i = t - rf[i, R_HS]
             xi, yi = rf[i, R_HX] + rf[i, R_VX] * dt_i, rf[i, R_HY] + rf[i, R_VY] * dt_i
@@ -589,7 +591,7 @@ class FastEventSimulator:
         self.tracker = RunTracker(settings.law.s1, settings.law.s2, log, settings.stride)
         law, variant = settings.law, settings.variant
         self.t = 0.0
-        self.rf = np.zeros((n, NRF))
+        self.rf = aligned_zeros((n, NRF))  # a row: two whole lines, the range test's in one
         self.rf[:, R_HX], self.rf[:, R_HY] = ic.positions[:, 0], ic.positions[:, 1]
         self.positions = ic.positions.astype(float).copy()
         self.ri = np.zeros((n, NRI), dtype=np.int64)
@@ -743,7 +745,7 @@ class FastEventSimulator:
             self.sc, self.ctr, self.rf, self.ri, self.shared, self.initial, self.clocks,
             self.clock_keys, self.P, *self.heap, self.rec, self.rec_t, self.rec_free,
             self.batch_n, self.batch,
-            *t.arrays(), t.memory.dedup, t.mode, self.lefts, t.pool, t.pool_serial,
+            *t.arrays(), t.memory.dedup, t.mode, self.lefts, t.pool,
             c.key, c.fp, c.ip, c.cut_start, c.cut_end, c.cut_member, c.chains, c.noise_key,
             c.sigma, self.outages,
             self.grid_f, self.cell_of, self.cell_start, self.cell_items, self.pos,
