@@ -41,6 +41,9 @@ CACHE_LINE = 64  # bytes
 E_SENDER, E_SLOT, E_SEQ, E_HEAD, E_LEN, E_FIRST_T, E_LAST_T, E_LAST_SERIAL = range(8)
 NE = 8
 
+# Columns of a message waiting for its receiver's tick (`table_put_waiting`).
+W_SERIAL, W_SENDER, W_SEQ, W_T = range(4)
+
 # How a table carries a neighbour's position to the sample (Memory -> mode).
 AS_SENT, PREDICTED, CARRIED = 0, 1, 2
 
@@ -97,13 +100,53 @@ def table_put(
 ) -> bool:  # fmt: skip
     """NeighbourTable.put of message `serial` (sender, seq, sent at t) at `receiver`.
 
-    The first five arguments are `FastTables.arrays()`, one by one (arrays passed as
-    arguments cost no reference counting; taken out of a tuple they do, at every call);
-    the caller makes sure there is room for one more sender (`FastTables.needs_room`).
+    The first five arguments are `FastTables.arrays()`, one by one (taken out of a tuple
+    they would cost reference counting at every call); the caller makes sure there is
+    room for one more sender (`FastTables.needs_room`).
 
     Returns:
         Whether the message was kept.
     """
+    return _put(ent_n, ent, slot_e, free_slots, counts, dedup, receiver, sender, seq, t, serial)
+
+
+@njit_borrowing(cache=True)
+def table_put_waiting(
+    ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
+    counts: np.ndarray, dedup: bool, receiver: int, waiting: np.ndarray, count: int,
+) -> None:  # fmt: skip
+    """`table_put` of the messages waiting[receiver, :count] (W_* columns), in order.
+
+    A robot's tick: one call for all it received since the last. The lines the puts
+    will touch are asked for first: the receiver's entries, then each message's ring
+    end, found on the entries as they are before the puts (a put that moves them only
+    makes a prefetch miss its line). The caller makes sure there is room for `count`
+    more senders.
+    """
+    known = ent_n[receiver]
+    for s in range(known):
+        prefetch(ent, (receiver, s, 0))
+    keep = slot_e.shape[1]
+    for q in range(count):
+        sender = waiting[receiver, q, W_SENDER]
+        s = _find(ent, receiver, known, sender)
+        if s < known and ent[receiver, s, E_SENDER] == sender and ent[receiver, s, E_SLOT] >= 0:
+            at = _wrap(int(ent[receiver, s, E_HEAD] + ent[receiver, s, E_LEN]), keep)
+            prefetch(slot_e, (int(ent[receiver, s, E_SLOT]), at, 0))
+    for q in range(count):
+        _put(
+            ent_n, ent, slot_e, free_slots, counts, dedup, receiver,
+            int(waiting[receiver, q, W_SENDER]), int(waiting[receiver, q, W_SEQ]),
+            waiting[receiver, q, W_T], int(waiting[receiver, q, W_SERIAL]),
+        )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _put(
+    ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
+    counts: np.ndarray, dedup: bool, receiver: int, sender: int, seq: int, t: float,
+    serial: int,
+) -> bool:  # fmt: skip
     keep = slot_e.shape[1]
     count = ent_n[receiver]
     s = _find(ent, receiver, count, sender)

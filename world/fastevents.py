@@ -27,10 +27,6 @@ from numba.typed import Dict
 
 from agents.fastlaw import NS, PSI, STAGE, law_step_at, pack, params_vector, py_hypot, unpack_all
 from agents.fasttable import (
-    E_HEAD,
-    E_LEN,
-    E_SENDER,
-    E_SLOT,
     MSG_COS,
     MSG_SERIAL,
     MSG_SHARED,
@@ -40,12 +36,16 @@ from agents.fasttable import (
     MSG_VY,
     MSG_X,
     MSG_Y,
+    W_SENDER,
+    W_SEQ,
+    W_SERIAL,
+    W_T,
     FastTables,
     aligned_zeros,
     decay_powers,
     table_at,
     table_clear,
-    table_put,
+    table_put_waiting,
 )
 from agents.jit import njit, njit_borrowing
 from agents.prefetch import prefetch
@@ -74,8 +74,6 @@ NRF = 16
 # Columns of the robots' int state.
 I_ALIVE, I_PAUSED, I_POSE, I_SAMPLED, I_LAST, I_CALM = range(6)
 NRI = 6
-# Columns of a message waiting in a robot's batch for its tick.
-B_SERIAL, B_SENDER, B_SEQ, B_T = range(4)
 # Columns of the clocks: phase, rate, jitter, T.
 C_PHASE, C_RATE, C_JITTER, C_T = range(4)
 
@@ -279,33 +277,6 @@ def _hold(rf: Arr, i: int, t: float, vx: float, vy: float, vmax: float) -> None:
     rf[i, R_VX], rf[i, R_VY] = vx, vy
 
 
-@njit_borrowing(cache=True)
-def _prefetch_puts(
-    ent_n: Arr, ent: Arr, slot_e: Arr, batch_n: Arr, batch: Arr, i: int
-) -> None:  # fmt: skip
-    """Ask for the lines robot i's tick will touch, before its puts.
-
-    Its entries, then each batched message's ring end, found on the entries as they
-    are before the puts (a put that moves them only makes a prefetch miss its line).
-    """
-    count = ent_n[i]
-    for s in range(count):
-        prefetch(ent, (i, s, 0))
-    keep = slot_e.shape[1]
-    for q in range(batch_n[i]):
-        sender = batch[i, q, B_SENDER]
-        lo, hi = 0, count
-        while lo < hi:
-            mid = (lo + hi) >> 1
-            if ent[i, mid, E_SENDER] < sender:
-                lo = mid + 1
-            else:
-                hi = mid
-        if lo < count and ent[i, lo, E_SENDER] == sender and ent[i, lo, E_SLOT] >= 0:
-            at = int(ent[i, lo, E_HEAD] + ent[i, lo, E_LEN])
-            prefetch(slot_e, (int(ent[i, lo, E_SLOT]), at - keep if at >= keep else at, 0))
-
-
 @njit(cache=True, inline="always")
 def _batch_append(
     batch_n: Arr,
@@ -319,8 +290,8 @@ def _batch_append(
 ) -> None:
     """A message reaches robot j: it waits in j's batch (in order) until j's tick."""
     q = batch_n[j]
-    batch[j, q, B_SERIAL], batch[j, q, B_SENDER], batch[j, q, B_SEQ] = serial, sender, seq
-    batch[j, q, B_T] = mt
+    batch[j, q, W_SERIAL], batch[j, q, W_SENDER], batch[j, q, W_SEQ] = serial, sender, seq
+    batch[j, q, W_T] = mt
     batch_n[j] = q + 1
     if q + 1 > ctr[N_BATCH_MAX]:
         ctr[N_BATCH_MAX] = q + 1
@@ -403,11 +374,8 @@ def _run(
             rf[i, R_PT], rf[i, R_PX], rf[i, R_PY] = t, x + dx, y + dy
             rf[i, R_PVX], rf[i, R_PVY] = vx, vy
             ri[i, I_POSE] = 1
-            _prefetch_puts(ent_n, ent, slot_e, batch_n, batch, i)
-            for q in range(batch_n[i]):
-                table_put(ent_n, ent, slot_e, free_slots, counts, dedup, i,
-                          int(batch[i, q, B_SENDER]), int(batch[i, q, B_SEQ]), batch[i, q, B_T],
-                          int(batch[i, q, B_SERIAL]))  # fmt: skip
+            table_put_waiting(ent_n, ent, slot_e, free_slots, counts, dedup, i, batch,
+                              batch_n[i])  # fmt: skip
             batch_n[i] = 0
         elif kind == _SAMPLE:
             i = robot
