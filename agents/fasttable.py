@@ -229,8 +229,10 @@ def _prefetch_senders(
         slot = int(ent[receiver, s, E_SLOT])
         if slot < 0:
             continue
-        if ent[receiver, s, E_FIRST_T] <= lo:
-            prefetch(slot_e, (slot, int(ent[receiver, s, E_HEAD]), 0))
+        if ent[receiver, s, E_FIRST_T] <= lo:  # the oldest goes: it, and the one after it
+            head = int(ent[receiver, s, E_HEAD])
+            prefetch(slot_e, (slot, head, 0))
+            prefetch(slot_e, (slot, _wrap(head + 1, keep), 0))
         row = int(ent[receiver, s, E_LAST_SERIAL]) & mask
         for c in range(0, NM, CACHE_LINE // 8):
             prefetch(pool, (row, c))

@@ -346,6 +346,8 @@ def _run(
         if t > sc[S_DURATION]:
             return _AT_END
         _pop(heap_t, heap_k, heap_r, ctr)
+        if ctr[N_HEAP] > 0:  # the next event's record, most likely, while this one runs
+            prefetch(rec, (heap_r[0], 0))
         k, a, b, mt = rec[h, 1], rec[h, 2], rec[h, 3], rec_t[h]
         rec_free[ctr[N_REC_FREE]] = h
         ctr[N_REC_FREE] += 1
@@ -379,6 +381,8 @@ def _run(
             batch_n[i] = 0
         elif kind == _SAMPLE:
             i = robot
+            for c in range(0, NS, 8):  # the law's own row, read after the table's
+                prefetch(shared, (i, c))
             nxt = _clock_time(clocks, clock_keys, i, k + 1)
             _push(heap_t, heap_k, heap_r, rec, rec_t, rec_free, ctr, nxt if nxt > t else t,
                   _SAMPLE, i, k + 1, 0, 0, 0.0)  # fmt: skip
@@ -453,6 +457,7 @@ def _run(
                             at -= 1
                         in_range[at] = j
                         found += 1
+                        prefetch(batch, (j, batch_n[j], 0))  # where j's copy will wait
             copies, first, lost = send(key, fp, ip, cut_start, cut_end, cut_member, chains,
                                        i, in_range, found, k, t, out_recv, out_delay,
                                        out_lost)  # fmt: skip
