@@ -16,6 +16,12 @@ one in the next cell until the next period; the test itself is the reference's
 they are clear of r by far more than rounding. Every structure grows on demand (the
 kernel stops before an event that might not fit, Python grows it, the kernel goes on),
 and none is n x n: memory grows with n times the neighbours.
+
+At a thousand robots the tables, rings and pool no longer fit in a core's cache, and
+what a robot's tick and sample read is scattered over them: the kernel asks for those
+lines ahead (`agents.prefetch`) and its helpers count no references
+(`agents.jit.njit_borrowing`), whose atomic operations would wait on every store in
+flight. Neither changes a value: the runs stay bit for bit the reference's.
 """
 
 from __future__ import annotations
