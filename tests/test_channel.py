@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from agents.draws import uniform
-from world.channel import Burst, FaultChannel, Faults, Partition, PerfectChannel
+from world.channel import Burst, Decisions, FaultChannel, Faults, Partition, PerfectChannel
 
 N = 20
 OTHERS = np.arange(1, N)
@@ -136,3 +136,42 @@ def test_the_perfect_channel_delivers_everything_at_once():
     f = PerfectChannel(N).send(0, OTHERS, 5, 0.5)
     assert f.receivers.tolist() == OTHERS.tolist()
     assert f.delays.tolist() == [0.0] * len(OTHERS) and f.lost.tolist() == []
+
+
+EVERY_FAULT = (
+    Faults(),
+    Faults(loss=0.3, delay=0.05, jitter=0.03, duplicate=0.2, reorder=0.2),
+    Faults(delay=0.02, jitter=0.05, delay_dist="normal", duplicate=0.3),
+    Faults(delay=0.1, jitter=0.04, delay_dist="pareto", loss=0.1),
+    Faults(burst=Burst(0.2, 0.3, h=0.1, k=0.9), duplicate=0.1),
+    Faults(partitions=(Partition(frozenset({0, 1, 2, 3}), 1.0, 3.0),), loss=0.1),
+)
+
+
+@pytest.mark.parametrize("faults", EVERY_FAULT)
+def test_send_many_decides_as_send_does_broadcast_by_broadcast(faults):
+    rng = np.random.default_rng(5)
+    senders = rng.integers(0, N, 60)
+    seqs = np.array([int(np.sum(senders[:b] == s)) for b, s in enumerate(senders)]) + 7
+    times = np.linspace(0.0, 4.0, len(senders))
+    links = [np.flatnonzero(rng.random(N) < 0.5) for _ in senders]
+    links = [to[to != s] for to, s in zip(links, senders.tolist(), strict=True)]
+    start = np.concatenate([[0], np.cumsum([len(to) for to in links])])
+    one, many = FaultChannel(faults, N, key=3), FaultChannel(faults, N, key=3)
+    by_one = Decisions()
+    expected = []
+    for s, q, t, to in zip(senders.tolist(), seqs.tolist(), times.tolist(), links, strict=True):
+        fate = one.send(s, to, q, t)
+        by_one.add(s, q, fate)
+        expected.append(fate)
+    got = many.send_many(senders, seqs, times, start, np.concatenate(links))
+    for b, fate in enumerate(expected):
+        copies, lost = got.broadcast == b, got.lost_broadcast == b
+        assert got.receivers[copies].tolist() == fate.receivers.tolist()
+        assert got.delays[copies].tolist() == fate.delays.tolist()
+        assert got.duplicate[copies].tolist() == fate.duplicate.tolist()
+        assert got.lost[lost].tolist() == fate.lost.tolist()
+    assert got.broadcast.tolist() == sorted(got.broadcast.tolist())  # grouped, in order
+    by_many = Decisions()
+    by_many.add_many(senders, seqs, got)
+    assert by_many.record(0, 0.0) == by_one.record(0, 0.0)

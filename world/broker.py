@@ -16,6 +16,12 @@ each broadcast only to the robots within r of the sender (through a `Channel`).
   the broadcasts that reached it since the last one. A neighbour's message is used at
   the first sample at least T/2 after it was sent (agents.neighbours), so holding it
   until then changes nothing the law sees and saves the robot a message per neighbour.
+  The world's work is done for many robots at once: the broadcasts are taken from Zenoh
+  every TAKE_PERIOD T and relayed together (one time for all; who is in range from the
+  pairs within r + 2 vmax T found at most a period ago, tested exactly, since no robot
+  is faster than vmax; every link's fate at once, `Channel.send_many`; a copy the
+  channel delays waits in one heap until due), and the robots' ticks wait in one heap
+  and go out in slots of TAKE_PERIOD T, one wake-up a slot.
 
 Everything it sees goes to the same log as `sim`, plus every delivery decision.
 """
@@ -26,6 +32,7 @@ import asyncio
 import collections
 import contextlib
 import dataclasses
+import heapq
 import json
 import math
 import os
@@ -55,7 +62,7 @@ from world.errors import BrokerError
 from world.initial import InitialConditions
 from world.kinematics import integrate
 from world.runlog import FULL_LOG, LogPolicy, LogWriter, pose_record
-from world.spatial import neighbourhoods
+from world.spatial import Neighbourhoods, neighbourhoods
 from world.tracking import RunTracker
 
 START_LEAD = 0.5  # wall s between the start announcement and simulated time 0
@@ -69,6 +76,7 @@ ROBOTS_GONE_GRACE = 3.0  # wall s every robot may be gone (a restart) before the
 TAKE_PERIOD = 0.02  # x T: how often the world takes the broadcasts that arrived (async)
 BROADCAST_INBOX = 1 << 16  # broadcasts held for the world between two takes (async)
 TAKE_MAX = 256  # broadcasts relayed per take: under a flood the ticks still go out
+NEAR_SLACK = 1e-6  # relative slack on r + 2 vmax T, the reach of `_in_range`'s candidates
 
 
 @dataclass(frozen=True)
@@ -238,15 +246,23 @@ class Broker:
         # async
         self._wall0 = 0.0
         self._t_integrated = 0.0
-        self._batches: dict[int, list[tuple[int, bytes]]] = collections.defaultdict(list)
-        self._ticking = True
+        self._clocks = [settings.clock(i) for i in range(self.n)]
+        self._batches: list[list[tuple[int, bytes]]] = [[] for _ in range(self.n)]
+        self._delayed: list[tuple[float, int, int, tuple[int, bytes]]] = []  # `_release`
+        self._delayed_order = 0  # ties of `_delayed` go in the order they were decided
+        self._near: Neighbourhoods | None = None  # `_in_range`: candidates, and since when
+        self._near_t = 0.0
+        self._key_robot: dict[str, int] = {}  # every robot's broadcast key, once seen
         self._broadcasts: Inbox | None = None  # async: taken by `_take_broadcasts`
         self._decisions = Decisions()
-        self._last_step_t: dict[int, float] = {}
+        self._last_step_t: list[float | None] = [None] * self.n
         self._latest: dict[int, codec.Shared] = {}
         self._logged_rejections: dict[str, int] = {}
-        self._tokens: dict[int, float] = {}  # each robot's message allowance (`_within_rate`)
-        self._filled: dict[int, float] = {}
+        self._tokens = [RATE_BURST] * self.n  # each robot's message allowance (`_within_rate`)
+        self._filled: list[float | None] = [None] * self.n
+        self._refill = [  # tokens a wall second: RATE_SLACK x the robot's sample rate
+            RATE_SLACK * settings.speed / (c.T * (1.0 + c.rate)) for c in self._clocks
+        ]
 
     # ------------------------------------------------------------------ public
 
@@ -575,9 +591,15 @@ class Broker:
 
     # ------------------------------------------------------------------ inbound
 
-    def _decode_state(self, key: str, data: bytes) -> StateMsg | None:
-        robot = self._robot(key)
-        if robot is None or not self._within_rate(robot):
+    def _decode_state(self, key: str, data: bytes, now: float) -> StateMsg | None:
+        """The broadcast `data` on `key`, received at `now` (monotonic s), or None."""
+        robot = self._key_robot.get(key)
+        if robot is None:
+            robot = self._robot(key)
+            if robot is None:
+                return None
+            self._key_robot[key] = robot
+        if not self._within_rate(robot, now):
             return None
         msg = codec.decode_counted(codec.decode_state, self.rejected, data, robot, self.n)
         if msg is not None and msg.rejected is not None:
@@ -585,25 +607,23 @@ class Broker:
         return msg
 
     def _on_broadcast(self, key: str, data: bytes) -> None:
-        msg = self._decode_state(key, data)
+        """A broadcast in a lockstep phase (async ones are taken: `_take_broadcasts`)."""
+        msg = self._decode_state(key, data, time.monotonic())
         if msg is None:
             return
-        if self.s.mode == "lockstep":
-            # step 0's broadcast in the first phase; step k + 1's with command(k)
-            expected = self.k if self._phase == "broadcast" else self.k + 1
-            if self._phase == "" or msg.seq != expected:
-                self.rejected.add("stale")
-                return
-            if self._pending.answer(msg.id, "broadcast"):
-                self._raw[msg.id] = data
-                self._said[msg.id] = (msg.x, msg.y)
-                self.shared[msg.id] = shared_from_wire(msg.shared)
+        # step 0's broadcast in the first phase; step k + 1's with command(k)
+        expected = self.k if self._phase == "broadcast" else self.k + 1
+        if self._phase == "" or msg.seq != expected:
+            self.rejected.add("stale")
             return
-        self._relay(msg, data)
+        if self._pending.answer(msg.id, "broadcast"):
+            self._raw[msg.id] = data
+            self._said[msg.id] = (msg.x, msg.y)
+            self.shared[msg.id] = shared_from_wire(msg.shared)
 
     def _on_command(self, key: str, data: bytes) -> None:
         robot = self._robot(key)
-        if robot is None or not self._within_rate(robot):
+        if robot is None or not self._within_rate(robot, time.monotonic()):
             return
         msg = codec.decode_counted(codec.decode_command, self.rejected, data, robot, self.n)
         if msg is None:
@@ -618,20 +638,19 @@ class Broker:
         self._advance_to(self._now())
         self._hold(msg.id, msg.vx, msg.vy)
 
-    def _within_rate(self, robot: int) -> bool:
-        """Whether a message of `robot` is within its allowance (a token bucket, async).
+    def _within_rate(self, robot: int, now: float) -> bool:
+        """Whether a message of `robot` at `now` (monotonic s) is within its allowance.
 
-        A robot sends one broadcast a sample; one that sends far more (a flood, or
-        garbage) has the excess dropped before it is decoded, counted as ``rate``, so
-        that the world's time goes to the others.
+        A token bucket (async): a robot sends one broadcast a sample; one that sends far
+        more (a flood, or garbage) has the excess dropped before it is decoded, counted
+        as ``rate``, so that the world's time goes to the others.
         """
         if self.s.mode != "async" or not self.s.rate_limit:
             return True  # lockstep: the phases already refuse what was not asked for
-        now = time.monotonic()
-        period = self.s.clock(robot).T * (1.0 + self.s.clock(robot).rate) / self.s.speed
-        tokens = self._tokens.get(robot, RATE_BURST) + (now - self._filled.get(robot, now)) * (
-            RATE_SLACK / period
-        )
+        filled = self._filled[robot]
+        tokens = self._tokens[robot]
+        if filled is not None:
+            tokens += (now - filled) * self._refill[robot]
         self._filled[robot] = now
         if tokens < 1.0:
             self._tokens[robot] = tokens
@@ -662,41 +681,89 @@ class Broker:
         scale = vmax / speed if speed > vmax else 1.0
         self.velocities[robot] = vx * scale, vy * scale
 
-    def _relay(self, msg: StateMsg, data: bytes) -> None:
-        """Deliver one broadcast to every robot in range of its sender now."""
+    def _relay(self, msgs: list[StateMsg], datas: list[bytes]) -> None:
+        """Deliver broadcasts, taken together, to every robot in range of each sender now.
+
+        One time for all of them (they were taken at once); their senders' commands are
+        held from then, in order. Who is in range, each link's fate and the batches they
+        go to are found for all the broadcasts at once.
+        """
         t = self._now()
         self._advance_to(t)
-        i = msg.id
-        if msg.failsafe:
-            self.velocities[i] = 0.0
-        else:
-            self._hold(i, msg.vx, msg.vy)  # the broadcast carries its command
-        self._latest[i] = msg.shared  # turned into a Broadcast when a sample needs it
-        self._timing(msg, t)
-        self.tracker.sent += 1
-        d = self.positions - self.positions[i]
-        in_range = np.flatnonzero(np.hypot(d[:, 0], d[:, 1]) <= self.s.r)
-        fate = self.channel.send(i, in_range[in_range != i], msg.seq, msg.t)
-        self.tracker.delivered += int(np.count_nonzero(~fate.duplicate))
-        self.tracker.dropped += len(fate.lost)
-        loop = asyncio.get_running_loop()
-        for j, delay in zip(fate.receivers.tolist(), fate.delays.tolist(), strict=True):
-            # the delay counts from the sample: the hop to the world took some of it
-            wait = msg.t + delay - t
-            if wait <= 0.0:
-                self._queue_delivery(j, i, data)
+        self._release(t)  # what was due before these go first, as it came first
+        items = []
+        for msg, data in zip(msgs, datas, strict=True):
+            i = msg.id
+            if msg.failsafe:
+                self.velocities[i] = 0.0
             else:
-                loop.call_later(wait / self.s.speed, self._queue_delivery, j, i, data)
+                self._hold(i, msg.vx, msg.vy)  # the broadcast carries its command
+            self._latest[i] = msg.shared  # turned into a Broadcast when a sample needs it
+            self._timing(msg, t)
+            items.append((i, data))
+        senders = np.fromiter((msg.id for msg in msgs), dtype=np.intp, count=len(msgs))
+        seqs = np.fromiter((msg.seq for msg in msgs), dtype=np.int64, count=len(msgs))
+        sent = np.fromiter((msg.t for msg in msgs), dtype=float, count=len(msgs))
+        start, receivers = self._in_range(senders, t)
+        fates = self.channel.send_many(senders, seqs, sent, start, receivers)
+        self.tracker.sent += len(msgs)
+        self.tracker.delivered += int(np.count_nonzero(~fates.duplicate))
+        self.tracker.dropped += len(fates.lost)
+        # the delay counts from the sample: the hop to the world took some of it
+        due = sent[fates.broadcast] + fates.delays
+        now = due <= t
+        batches = self._batches
+        for j, b in zip(fates.receivers[now].tolist(), fates.broadcast[now].tolist(), strict=True):
+            batches[j].append(items[b])
+        if not now.all():
+            later = ~now
+            for when, j, b in zip(
+                due[later].tolist(),
+                fates.receivers[later].tolist(),
+                fates.broadcast[later].tolist(),
+                strict=True,
+            ):
+                self._delayed_order += 1
+                heapq.heappush(self._delayed, (when, self._delayed_order, j, items[b]))
         if self.log is not None:
-            self._decisions.add(i, msg.seq, fate)
+            self._decisions.add_many(senders, seqs, fates)
 
-    def _queue_delivery(self, receiver: int, sender: int, data: bytes) -> None:
-        # Held until the receiver's next tick: one message per robot per period, and
-        # everything sent at least T/2 before a sample is there by that sample.
-        self._batches[receiver].append((sender, data))
+    def _in_range(self, senders: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Every robot within r of each sender at t: (start, receivers), by sender.
+
+        Sender b's receivers are receivers[start[b]:start[b + 1]], ascending. The
+        candidates are the pairs within r + 2 vmax T when they were found, at most a
+        period ago: no robot moves faster than vmax (its command is clipped when held),
+        so every pair within r now is among them; the test itself is exact, at t.
+        """
+        law = self.s.law
+        if self._near is None or t - self._near_t > law.T:
+            reach = (self.s.r + 2.0 * law.vmax * law.T) * (1.0 + NEAR_SLACK)
+            self._near, self._near_t = neighbourhoods(self.positions, reach), t
+        near = self._near
+        first, counts = near.start[senders], near.start[senders + 1] - near.start[senders]
+        total = int(counts.sum())
+        ends = np.cumsum(counts)
+        at = np.arange(total) + np.repeat(first - (ends - counts), counts)
+        candidates = near.senders[at]  # the near pairs of each sender, ascending
+        of = np.repeat(np.arange(len(senders)), counts)
+        d = self.positions[candidates] - self.positions[senders[of]]
+        inside = np.hypot(d[:, 0], d[:, 1]) <= self.s.r
+        start = np.zeros(len(senders) + 1, dtype=np.intp)
+        np.cumsum(np.bincount(of[inside], minlength=len(senders)), out=start[1:])
+        return start, candidates[inside]
+
+    def _release(self, t: float) -> None:
+        """Put every delayed delivery due by t in its receiver's batch, in order."""
+        delayed = self._delayed
+        while delayed and delayed[0][0] <= t:
+            _, _, receiver, item = heapq.heappop(delayed)
+            # Held until the receiver's next tick: one message per robot per period,
+            # and everything sent at least T/2 before a sample is there by that sample.
+            self._batches[receiver].append(item)
 
     def _timing(self, msg: StateMsg, t: float) -> None:
-        previous = self._last_step_t.get(msg.id)
+        previous = self._last_step_t[msg.id]
         self._last_step_t[msg.id] = msg.t
         if (
             self.log is not None
@@ -722,24 +789,56 @@ class Broker:
         if self._broadcasts is None:
             return 0
         taken = self._broadcasts.take(TAKE_MAX)
+        now = time.monotonic()
+        msgs, datas = [], []
         for key, data in taken:
-            self._on_broadcast(key, data)
+            msg = self._decode_state(key, data, now)
+            if msg is not None:
+                msgs.append(msg)
+                datas.append(data)
+        if msgs:
+            self._relay(msgs, datas)
         return len(taken)
 
-    async def _take_often(self) -> None:
-        period = TAKE_PERIOD * self.s.law.T / self.s.speed
+    async def _serve(self) -> None:
+        """Take the broadcasts every TAKE_PERIOD T and send each robot's tick when due.
+
+        One loop for every robot: the ticks wait in a heap by time, not in a timer each,
+        and go out in slots of TAKE_PERIOD T: a robot's tick k goes out TICK_LEAD before
+        its sample k, or at most TAKE_PERIOD T later (what it carries is then newer).
+        """
+        s = self.s
+        take_every = TAKE_PERIOD * s.law.T  # simulated s
+        ticks = [(self._tick_time(robot, 0), robot, 0) for robot in range(self.n)]
+        heapq.heapify(ticks)
         while True:
             more = self._take_broadcasts() == TAKE_MAX
-            await asyncio.sleep(0.0 if more else period)  # behind: go on, letting ticks run
+            now = (time.time() - self._wall0) * s.speed  # before the start too: negative
+            due: list[tuple[int, int]] = []
+            while ticks[0][0] <= now:
+                _, robot, k = ticks[0]
+                heapq.heapreplace(ticks, (self._tick_time(robot, k + 1), robot, k + 1))
+                due.append((robot, k))
+            if due:
+                self._tick(due)
+            if more:  # behind: go on at once, the ticks going out between takes
+                await asyncio.sleep(0.0)
+                continue
+            # the next slot's end that holds a tick, or the next take: ticks go out in
+            # slots of TAKE_PERIOD T, each at most that late, one wake-up for all of a slot
+            slot = math.ceil(ticks[0][0] / take_every) * take_every
+            wake = min(slot, now + take_every)
+            await asyncio.sleep(max(0.0, self._wall0 + wake / s.speed - time.time()))
+
+    def _tick_time(self, robot: int, k: int) -> float:
+        """When robot's tick k goes out: TICK_LEAD before its sample k (simulated s)."""
+        return max(0.0, self._clocks[robot].time(k) - TICK_LEAD * self.s.law.T)
 
     async def _async(self, control: Publisher) -> str:
         s, law = self.s, self.s.law
         self._wall0 = time.time() + START_LEAD
         control.put(codec.encode_control(ControlMsg("start", wall0=self._wall0, speed=s.speed)))
-        loop = asyncio.get_running_loop()
-        for robot in range(self.n):
-            self._schedule_tick(loop, robot, 0)
-        taking = asyncio.ensure_future(self._take_often())
+        serving = asyncio.ensure_future(self._serve())
         metric_every = max(1, round(s.metric_period / law.T))
         next_sample = 0  # index of the next period T to log
         last_status = time.monotonic()
@@ -767,38 +866,30 @@ class Broker:
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self._stop.wait(), max(0.0, (wake - now) / s.speed))
         finally:
-            self._ticking = False
-            taking.cancel()
+            serving.cancel()
             while self._take_broadcasts() == TAKE_MAX:  # the last ones: their rejection
                 pass  # counts go in the summary
 
-    def _schedule_tick(self, loop: asyncio.AbstractEventLoop, robot: int, k: int) -> None:
-        """Call `_tick(robot, k)` TICK_LEAD before the robot's sample k."""
-        s = self.s
-        at = max(0.0, s.clock(robot).time(k) - TICK_LEAD * s.law.T)
-        sample = self._wall0 + at / s.speed
-        loop.call_at(loop.time() + sample - time.time(), self._tick, loop, robot, k)
-
-    def _tick(self, loop: asyncio.AbstractEventLoop, robot: int, k: int) -> None:
-        """Send a robot, shortly before its sample, its pose and what reached it since."""
-        if not self._ticking:
-            return
-        self._schedule_tick(loop, robot, k + 1)
-        self._take_broadcasts()  # so that what came since the last take is in the batch
-        if robot not in self.alive:
-            self._batches.pop(robot, None)
-            return
+    def _tick(self, due: list[tuple[int, int]]) -> None:
+        """Send each robot of `due` (robot, k) its pose and what reached it since its last."""
         t = self._now()
         self._advance_to(t)
-        v = self.velocities[robot].tolist()
-        batch = self._batches.pop(robot, [])
-        x, y = self.positions[robot].tolist()
-        dx, dy = self.channel.pose_noise(robot, k)
-        pose = [x + dx, y + dy]
-        publisher = self._deliveries[robot]
-        publisher.put(codec.encode_delivery(robot, k, t, batch[:MAX_BATCH], pose=pose, velocity=v))
-        for at in range(MAX_BATCH, len(batch), MAX_BATCH):
-            publisher.put(codec.encode_delivery(robot, k, t, batch[at : at + MAX_BATCH]))
+        self._release(t)
+        robots = [robot for robot, _ in due]
+        poses = self.positions[robots].tolist()
+        velocities = self.velocities[robots].tolist()
+        for (robot, k), (x, y), v in zip(due, poses, velocities, strict=True):
+            batch, self._batches[robot] = self._batches[robot], []
+            if robot not in self.alive:
+                continue
+            dx, dy = self.channel.pose_noise(robot, k)
+            pose = [x + dx, y + dy]
+            publisher = self._deliveries[robot]
+            publisher.put(
+                codec.encode_delivery(robot, k, t, batch[:MAX_BATCH], pose=pose, velocity=v)
+            )
+            for at in range(MAX_BATCH, len(batch), MAX_BATCH):
+                publisher.put(codec.encode_delivery(robot, k, t, batch[at : at + MAX_BATCH]))
 
     def _take_latest(self) -> None:
         """Bring every robot's variables up to its latest broadcast."""

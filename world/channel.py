@@ -109,6 +109,31 @@ class Fate:
     lost: np.ndarray
 
 
+@dataclass(frozen=True)
+class Fates:
+    """What becomes of several broadcasts at once (`FaultChannel.send_many`).
+
+    Each copy and each lost link names its broadcast by its index in the call; they are
+    grouped by broadcast, in the call's order, and within one broadcast ordered as
+    `FaultChannel.send` orders its `Fate`.
+
+    Attributes:
+        broadcast: the broadcast of each copy delivered.
+        receivers: the receiver of each copy (a duplicated one appears twice).
+        delays: each copy's delay, s.
+        duplicate: whether each copy is an extra one.
+        lost_broadcast: the broadcast of each link lost.
+        lost: the receiver of each link lost.
+    """
+
+    broadcast: np.ndarray
+    receivers: np.ndarray
+    delays: np.ndarray
+    duplicate: np.ndarray
+    lost_broadcast: np.ndarray
+    lost: np.ndarray
+
+
 class Decisions:
     """The channel's decisions of one period, gathered for the log's `deliveries` record."""
 
@@ -133,6 +158,26 @@ class Decisions:
         self.outcome += [LOST] * len(lost)
         self.delay += fate.delays.tolist() + [None] * len(lost)
 
+    def add_many(self, senders: np.ndarray, seqs: np.ndarray, fates: Fates) -> None:
+        """Note the fates of several broadcasts (`send_many`), as `add` of each in turn."""
+        copies, lost = len(fates.receivers), len(fates.lost)
+        # each broadcast's copies, then its lost links: a stable sort by broadcast
+        order = np.argsort(np.concatenate([fates.broadcast, fates.lost_broadcast]), kind="stable")
+        which = np.concatenate([fates.broadcast, fates.lost_broadcast])[order]
+        self.sender += senders[which].tolist()
+        self.receiver += np.concatenate([fates.receivers, fates.lost])[order].tolist()
+        self.seq += seqs[which].tolist()
+        outcome = np.concatenate(
+            [np.where(fates.duplicate, DUPLICATE, DELIVERED), np.full(lost, LOST)]
+        )[order]
+        self.outcome += outcome.tolist()
+        if lost == 0:
+            self.delay += fates.delays.tolist()
+            return
+        delays = np.concatenate([fates.delays, np.zeros(lost)])[order].tolist()
+        where = order.tolist()  # below `copies`: a copy's delay; from it on: lost, None
+        self.delay += [d if i < copies else None for d, i in zip(delays, where, strict=True)]
+
     def record(self, k: int, t: float) -> dict[str, Any]:
         """The `deliveries` record of period k (at t, s), and start the next period."""
         record = deliveries_record(
@@ -149,6 +194,17 @@ class Channel(Protocol):
 
     def send(self, sender: int, receivers: np.ndarray, seq: int, t: float) -> Fate:
         """The fate of broadcast `seq` of `sender`, sent at time t (s), to `receivers`."""
+        ...
+
+    def send_many(
+        self,
+        senders: np.ndarray,
+        seqs: np.ndarray,
+        times: np.ndarray,
+        start: np.ndarray,
+        receivers: np.ndarray,
+    ) -> Fates:
+        """`send` of several broadcasts in turn: broadcast b to receivers[start[b]:start[b+1]]."""
         ...
 
     def pose_noise(self, robot: int, k: int) -> tuple[float, float]:
@@ -203,6 +259,54 @@ class FaultChannel:
                 copies = np.concatenate([copies, np.ones(len(twice), dtype=bool)])
         return Fate(kept, delays, copies, receivers[lost])
 
+    def send_many(
+        self,
+        senders: np.ndarray,
+        seqs: np.ndarray,
+        times: np.ndarray,
+        start: np.ndarray,
+        receivers: np.ndarray,
+    ) -> Fates:
+        """`send` of several broadcasts in turn, decided at once over all their links.
+
+        Broadcast b is seq `seqs[b]` of `senders[b]`, sent at `times[b]` (s), to
+        receivers[start[b]:start[b + 1]]. Every draw is named as `send` names it, and
+        the Gilbert-Elliott chains move broadcast by broadcast in the given order, so
+        the fates are those of `send` called for each broadcast in turn.
+        """
+        f = self.faults
+        receivers = np.asarray(receivers, dtype=np.int64)
+        which = np.repeat(np.arange(len(senders)), np.diff(start))  # each link's broadcast
+        sender, seq = senders[which], seqs[which]
+        lost = np.zeros(len(receivers), dtype=bool)
+        if f.loss > 0.0:
+            lost |= self._draw(sender, receivers, seq, _LOSS) < f.loss
+        if f.burst is not None:
+            for b, (i, q) in enumerate(zip(senders.tolist(), seqs.tolist(), strict=True)):
+                links = slice(start[b], start[b + 1])
+                lost[links] |= ~self._burst_passes(i, receivers[links], q)
+        for cut in f.partitions:
+            sent = times[which]
+            active = (cut.start <= sent) & (sent < cut.end)
+            robots = list(cut.robots)
+            lost |= active & (np.isin(receivers, robots) != np.isin(sender, robots))
+        kept = ~lost
+        to, of, sender, seq = receivers[kept], which[kept], sender[kept], seq[kept]
+        delays = self._delays(sender, to, seq, _DELAY)
+        if f.reorder > 0.0:
+            delays[self._draw(sender, to, seq, _REORDER) < f.reorder] = 0.0
+        copies = np.zeros(len(to), dtype=bool)
+        if f.duplicate > 0.0:
+            twice = self._draw(sender, to, seq, _DUPLICATE) < f.duplicate
+            if twice.any():
+                again = self._delays(sender[twice], to[twice], seq[twice], _DUPLICATE_DELAY)
+                order = np.argsort(np.concatenate([of, of[twice]]), kind="stable")
+                to = np.concatenate([to, to[twice]])[order]
+                of = np.concatenate([of, of[twice]])[order]
+                delays = np.concatenate([delays, again])[order]
+                copies = np.concatenate([copies, np.ones(int(twice.sum()), dtype=bool)])[order]
+        return Fates(of, to, delays, copies, which[lost], receivers[lost])
+
     def pose_noise(self, robot: int, k: int) -> tuple[float, float]:
         """Gaussian sensing error (m) of `robot`'s pose before its sample k."""
         sigma = self.faults.pose_noise
@@ -212,11 +316,16 @@ class FaultChannel:
         z = special.ndtri(np.clip(u, 1e-300, None))
         return float(sigma * z[0]), float(sigma * z[1])
 
-    def _draw(self, sender: int, receivers: np.ndarray, seq: int, purpose: int) -> np.ndarray:
-        # scalars first: they mix as Python ints, and only the receivers as an array
+    def _draw(
+        self, sender: int | np.ndarray, receivers: np.ndarray, seq: int | np.ndarray, purpose: int
+    ) -> np.ndarray:
+        # scalars first: they mix as Python ints, and only the receivers as an array (one
+        # sender and seq per link, as arrays, give the same numbers: see agents.draws)
         return uniform(self.key, sender, seq * _PURPOSES + purpose, receivers)
 
-    def _delays(self, sender: int, receivers: np.ndarray, seq: int, purpose: int) -> np.ndarray:
+    def _delays(
+        self, sender: int | np.ndarray, receivers: np.ndarray, seq: int | np.ndarray, purpose: int
+    ) -> np.ndarray:
         f = self.faults
         if f.jitter <= 0.0 or len(receivers) == 0:
             return np.full(len(receivers), f.delay)
