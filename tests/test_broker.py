@@ -42,9 +42,10 @@ def test_in_range_is_every_robot_within_r_while_the_robots_move_at_vmax():
             b._hold(i, 5.0 * np.cos(angle[i]), 5.0 * np.sin(angle[i]))  # clipped to vmax
         t += b.s.law.T / 10
         b._advance_to(t)
-        start, receivers = b._in_range(senders, t)
+        which, receivers = b._in_range(senders, t)
         for i in senders.tolist():
-            assert receivers[start[i] : start[i + 1]].tolist() == within(b, i)
+            assert receivers[which == i].tolist() == within(b, i)
+        assert which.tolist() == sorted(which.tolist())
 
 
 def test_a_pair_closing_at_vmax_for_a_whole_period_is_found():

@@ -156,7 +156,7 @@ def test_send_many_decides_as_send_does_broadcast_by_broadcast(faults):
     times = np.linspace(0.0, 4.0, len(senders))
     links = [np.flatnonzero(rng.random(N) < 0.5) for _ in senders]
     links = [to[to != s] for to, s in zip(links, senders.tolist(), strict=True)]
-    start = np.concatenate([[0], np.cumsum([len(to) for to in links])])
+    which = np.repeat(np.arange(len(links)), [len(to) for to in links])
     one, many = FaultChannel(faults, N, key=3), FaultChannel(faults, N, key=3)
     by_one = Decisions()
     expected = []
@@ -164,7 +164,7 @@ def test_send_many_decides_as_send_does_broadcast_by_broadcast(faults):
         fate = one.send(s, to, q, t)
         by_one.add(s, q, fate)
         expected.append(fate)
-    got = many.send_many(senders, seqs, times, start, np.concatenate(links))
+    got = many.send_many(senders, seqs, times, which, np.concatenate(links))
     for b, fate in enumerate(expected):
         copies, lost = got.broadcast == b, got.lost_broadcast == b
         assert got.receivers[copies].tolist() == fate.receivers.tolist()

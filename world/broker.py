@@ -704,8 +704,8 @@ class Broker:
         senders = np.fromiter((msg.id for msg in msgs), dtype=np.intp, count=len(msgs))
         seqs = np.fromiter((msg.seq for msg in msgs), dtype=np.int64, count=len(msgs))
         sent = np.fromiter((msg.t for msg in msgs), dtype=float, count=len(msgs))
-        start, receivers = self._in_range(senders, t)
-        fates = self.channel.send_many(senders, seqs, sent, start, receivers)
+        which, receivers = self._in_range(senders, t)
+        fates = self.channel.send_many(senders, seqs, sent, which, receivers)
         self.tracker.sent += len(msgs)
         self.tracker.delivered += int(np.count_nonzero(~fates.duplicate))
         self.tracker.dropped += len(fates.lost)
@@ -729,12 +729,13 @@ class Broker:
             self._decisions.add_many(senders, seqs, fates)
 
     def _in_range(self, senders: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Every robot within r of each sender at t: (start, receivers), by sender.
+        """Every robot within r of each sender at t: (which, receivers), by sender.
 
-        Sender b's receivers are receivers[start[b]:start[b + 1]], ascending. The
-        candidates are the pairs within r + 2 vmax T when they were found, at most a
-        period ago: no robot moves faster than vmax (its command is clipped when held),
-        so every pair within r now is among them; the test itself is exact, at t.
+        Link l goes from senders[which[l]] to receivers[l]; which ascends, and each
+        sender's receivers ascend. The candidates are the pairs within r + 2 vmax T
+        when they were found, at most a period ago: no robot moves faster than vmax (its
+        command is clipped when held), so every pair within r now is among them; the
+        test itself is exact, at t.
         """
         law = self.s.law
         if self._near is None or t - self._near_t > law.T:
@@ -742,16 +743,13 @@ class Broker:
             self._near, self._near_t = neighbourhoods(self.positions, reach), t
         near = self._near
         first, counts = near.start[senders], near.start[senders + 1] - near.start[senders]
-        total = int(counts.sum())
-        ends = np.cumsum(counts)
-        at = np.arange(total) + np.repeat(first - (ends - counts), counts)
-        candidates = near.senders[at]  # the near pairs of each sender, ascending
-        of = np.repeat(np.arange(len(senders)), counts)
+        of = np.repeat(np.arange(len(senders)), counts)  # each candidate's sender
+        # candidate c of sender b is near.senders[first[b] + c - (where b's begin)]
+        at = np.arange(len(of)) + (first - (np.cumsum(counts) - counts))[of]
+        candidates = near.senders[at]
         d = self.positions[candidates] - self.positions[senders[of]]
         inside = np.hypot(d[:, 0], d[:, 1]) <= self.s.r
-        start = np.zeros(len(senders) + 1, dtype=np.intp)
-        np.cumsum(np.bincount(of[inside], minlength=len(senders)), out=start[1:])
-        return start, candidates[inside]
+        return of[inside], candidates[inside]
 
     def _release(self, t: float) -> None:
         """Put every delayed delivery due by t in its receiver's batch, in order."""

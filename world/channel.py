@@ -161,6 +161,13 @@ class Decisions:
     def add_many(self, senders: np.ndarray, seqs: np.ndarray, fates: Fates) -> None:
         """Note the fates of several broadcasts (`send_many`), as `add` of each in turn."""
         copies, lost = len(fates.receivers), len(fates.lost)
+        if lost == 0:  # the copies are grouped by broadcast already
+            self.sender += senders[fates.broadcast].tolist()
+            self.receiver += fates.receivers.tolist()
+            self.seq += seqs[fates.broadcast].tolist()
+            self.outcome += np.where(fates.duplicate, DUPLICATE, DELIVERED).tolist()
+            self.delay += fates.delays.tolist()
+            return
         # each broadcast's copies, then its lost links: a stable sort by broadcast
         order = np.argsort(np.concatenate([fates.broadcast, fates.lost_broadcast]), kind="stable")
         which = np.concatenate([fates.broadcast, fates.lost_broadcast])[order]
@@ -171,9 +178,6 @@ class Decisions:
             [np.where(fates.duplicate, DUPLICATE, DELIVERED), np.full(lost, LOST)]
         )[order]
         self.outcome += outcome.tolist()
-        if lost == 0:
-            self.delay += fates.delays.tolist()
-            return
         delays = np.concatenate([fates.delays, np.zeros(lost)])[order].tolist()
         where = order.tolist()  # below `copies`: a copy's delay; from it on: lost, None
         self.delay += [d if i < copies else None for d, i in zip(delays, where, strict=True)]
@@ -201,10 +205,10 @@ class Channel(Protocol):
         senders: np.ndarray,
         seqs: np.ndarray,
         times: np.ndarray,
-        start: np.ndarray,
+        which: np.ndarray,
         receivers: np.ndarray,
     ) -> Fates:
-        """`send` of several broadcasts in turn: broadcast b to receivers[start[b]:start[b+1]]."""
+        """`send` of several broadcasts in turn: link l of broadcast which[l] to receivers[l]."""
         ...
 
     def pose_noise(self, robot: int, k: int) -> tuple[float, float]:
@@ -264,24 +268,29 @@ class FaultChannel:
         senders: np.ndarray,
         seqs: np.ndarray,
         times: np.ndarray,
-        start: np.ndarray,
+        which: np.ndarray,
         receivers: np.ndarray,
     ) -> Fates:
         """`send` of several broadcasts in turn, decided at once over all their links.
 
-        Broadcast b is seq `seqs[b]` of `senders[b]`, sent at `times[b]` (s), to
-        receivers[start[b]:start[b + 1]]. Every draw is named as `send` names it, and
-        the Gilbert-Elliott chains move broadcast by broadcast in the given order, so
-        the fates are those of `send` called for each broadcast in turn.
+        Broadcast b is seq `seqs[b]` of `senders[b]`, sent at `times[b]` (s); link l
+        goes from broadcast which[l] (ascending: each broadcast's links together) to
+        receivers[l]. Every draw is named as `send` names it, and the Gilbert-Elliott
+        chains move broadcast by broadcast in the given order, so the fates are those of
+        `send` called for each broadcast in turn.
         """
         f = self.faults
         receivers = np.asarray(receivers, dtype=np.int64)
-        which = np.repeat(np.arange(len(senders)), np.diff(start))  # each link's broadcast
+        if not (f.loss or f.burst or f.partitions or f.jitter or f.reorder or f.duplicate):
+            links = len(receivers)  # nothing to draw: every link delivered after `delay`
+            delays, once, none = np.full(links, f.delay), np.zeros(links, bool), np.zeros(0, int)
+            return Fates(which, receivers, delays, once, none, none)
         sender, seq = senders[which], seqs[which]
         lost = np.zeros(len(receivers), dtype=bool)
         if f.loss > 0.0:
             lost |= self._draw(sender, receivers, seq, _LOSS) < f.loss
         if f.burst is not None:
+            start = np.searchsorted(which, np.arange(len(senders) + 1))
             for b, (i, q) in enumerate(zip(senders.tolist(), seqs.tolist(), strict=True)):
                 links = slice(start[b], start[b + 1])
                 lost[links] |= ~self._burst_passes(i, receivers[links], q)
