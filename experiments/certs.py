@@ -21,6 +21,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from experiments.errors import ExperimentError
 from experiments.fleet import CA_KEY_NAME, CA_NAME, certificate_names
 from transport.security import OBSERVER_USER, WORLD_USER, robot_user, write_private
+from transport.session import LOOPBACK
 
 VALID_DAYS = 365
 CA_NAME_TEXT = "zenform run CA"
@@ -118,3 +119,36 @@ def make_certificates(out: Path, n: int, hosts: Sequence[str]) -> list[Path]:
         write_private(out / key_name, _pem_key(key))
         written += [out / cert_name, out / key_name]
     return written
+
+
+def check_launch_certificates(directory: Path, n: int) -> None:
+    """Refuse, in one line, a `zenform certs` directory a launch of `n` robots can't use.
+
+    A launch's world listens on ``tls/127.0.0.1:<port>`` and every client checks the
+    world's certificate against that address, so the certificate must name it (the
+    default hosts of `zenform certs` do); each robot and the observer need their pair.
+
+    Raises:
+        ExperimentError: naming the missing file or the address the certificate lacks.
+    """
+    if not directory.is_dir():
+        raise ExperimentError(f"--tls {directory}: no such directory (make it with zenform certs)")
+    users = [WORLD_USER, *(robot_user(i) for i in range(n)), OBSERVER_USER]
+    needed = [CA_NAME, *(name for user in users for name in certificate_names(user))]
+    for name in needed:
+        if not (directory / name).is_file():
+            raise ExperimentError(
+                f"--tls {directory}: no {name} (zenform certs {directory} --n {n} makes it)"
+            )
+    world_pem = directory / certificate_names(WORLD_USER)[0]
+    try:
+        cert = x509.load_pem_x509_certificate(world_pem.read_bytes())
+        names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except (ValueError, x509.ExtensionNotFound):
+        raise ExperimentError(f"--tls {directory}: {world_pem.name} is not a world's certificate "
+                              "from zenform certs") from None  # fmt: skip
+    if ipaddress.ip_address(LOOPBACK) not in names.get_values_for_type(x509.IPAddress):
+        raise ExperimentError(
+            f"--tls {directory}: {world_pem.name} does not name {LOOPBACK}, where a launch's "
+            f"world listens (zenform certs {directory} --n {n} names it by default)"
+        )

@@ -43,11 +43,17 @@ def sim(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> 
 def launch(args: argparse.Namespace) -> int:
     """Run a config as processes over Zenoh (lockstep or async) and write the run directory."""
     config, out, quiet = load_config(args.config, args.overrides), args.out, args.quiet
+    if args.tls is not None:
+        from experiments.certs import check_launch_certificates
+
+        check_launch_certificates(args.tls, config.swarm.n)
     from experiments.launch import LaunchError
     from experiments.launch import launch as run_launch
 
     try:
-        summary = run_launch(config, out, quiet=quiet, insecure=args.insecure, view=args.view)
+        summary = run_launch(
+            config, out, quiet=quiet, insecure=args.insecure, view=args.view, tls=args.tls
+        )
     except LaunchError as exc:
         print(f"zenform: the run failed: {exc}", file=sys.stderr)
         print(f"summary: {out / SUMMARY_NAME}", file=sys.stderr)
@@ -252,6 +258,11 @@ def _parser() -> argparse.ArgumentParser:
     p_launch.add_argument(
         "--insecure", action="store_true",
         help="no authentication nor access control (loopback only; said on the terminal)",
+    )  # fmt: skip
+    p_launch.add_argument(
+        "--tls", type=Path, metavar="DIR",
+        help="mutual TLS on the run's loopback endpoint, with the certificates of "
+        "`zenform certs DIR --n N` (its default hosts: the world's must name 127.0.0.1)",
     )  # fmt: skip
     p_world = commands.add_parser("world", help="serve a run as the world (the Zenoh hub)")
     _add_config_args(p_world)

@@ -18,6 +18,7 @@ from world.runlog import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE = ROOT / "experiments" / "configs" / "faults" / "base-n14.toml"
+FIG2 = ROOT / "experiments" / "configs" / "paper_fig2.toml"
 ZENFORM = [sys.executable, "-m", "experiments.cli"]
 STOP_DEADLINE = 5.0  # s: every child gone once the launcher is
 SPEED = 2.0  # simulated s per wall s
@@ -256,3 +257,43 @@ def test_the_readme_two_host_recipe_with_tls_runs_on_loopback(tmp_path):
     logs = sorted((tmp_path / "runs" / "fig2-robots").glob("agent-*.msgpack"))
     assert len(logs) == 7  # the log directory that did not exist was made
     assert re.search(r"tls/", commands[1]) and re.search(r"tls/", commands[2])
+
+
+def test_launch_with_tls_runs_a_short_run_over_mutual_tls_on_loopback(tmp_path):
+    certs = tmp_path / "certs"
+    made = subprocess.run([*ZENFORM, "certs", str(certs), "--n", "14"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    out = tmp_path / "run"
+    result = subprocess.run(
+        [*ZENFORM, "launch", str(FIG2), "--tls", str(certs), "--out", str(out), "--quiet"],
+        cwd=ROOT, capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["formed"] and summary["rows"] == [6, 6, 2]
+    assert summary["security"]["tls"] and summary["security"]["auth"] == "usrpwd"
+    assert json.loads((out / "launch.json").read_text())["endpoint"].startswith("tls/127.0.0.1:")
+    assert not (out / "credentials.json").exists()
+
+
+def test_launch_refuses_certificates_it_cannot_use_in_one_line_before_starting(tmp_path):
+    few = tmp_path / "few"  # robots 0..4 only: the launch needs 0..13
+    elsewhere = tmp_path / "elsewhere"  # the world's certificate names another host only
+    for directory, extra in ((few, ["--n", "5"]), (elsewhere, ["--n", "14", "--host", "w1"])):
+        made = subprocess.run([*ZENFORM, "certs", str(directory), *extra], cwd=ROOT,
+                              capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert made.returncode == 0, made.stderr
+    for directory, message in (
+        (tmp_path / "none", "no such directory"),
+        (few, "no robot-5.pem"),
+        (elsewhere, "does not name 127.0.0.1"),
+    ):
+        out = tmp_path / f"run-{directory.name}"
+        result = subprocess.run(
+            [*ZENFORM, "launch", str(FIG2), "--tls", str(directory), "--out", str(out)],
+            cwd=ROOT, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert result.returncode == 2, result.stderr
+        assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1
+        assert not out.exists()
