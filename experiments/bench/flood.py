@@ -13,7 +13,13 @@ in turn:
   CPU the run's own processes leave, so what is left of the others' lateness is the
   hub's cost of what it still sends, apart from the flooder's own use of the cores;
 * garbage-capped: the same garbage from a flooder held to `CAP_CORES` of CPU by a cgroup
-  (``cpu.cfs_quota_us``; needs a writable cgroup, i.e. root: skipped otherwise).
+  (``cpu.cfs_quota_us``; needs a writable cgroup, i.e. root: skipped otherwise);
+* none-pinned and garbage-pinned: the threat as it is across hosts, where a flooder on
+  another machine does not share the robots' CPU. The launcher, the world and every
+  robot are pinned to core `RUN_CORE` (``os.sched_setaffinity``, inherited by every
+  child and thread), and in garbage-pinned the flooder to core `FLOOD_CORE`: the only
+  difference between the two is the hub's cost of what the flooder sends (needs 2
+  cores: skipped otherwise).
 
 Per run, over simulated t >= `MEASURE_FROM` (the flood is on by then): robots 1..13's
 control-loop lateness (p50 and p99, as a fraction of T, from the world's timing
@@ -24,7 +30,7 @@ and of the flooder while it ran. It prints each scenario's median and range over
 runs, and the load average (the machine is shared).
 
 Run: `.venv/bin/python experiments/bench/flood.py [--repeats R] [--duration S]
-[--scenarios none flood garbage garbage-nice garbage-capped]`.
+[--scenarios none flood garbage garbage-nice garbage-capped none-pinned garbage-pinned]`.
 A benchmark, not a test: it prints its figures and exits 0 either way.
 """
 
@@ -40,6 +46,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -59,7 +66,10 @@ SHARED = (6, 0.3, 1.2, 1, 0, 1, False, False, False, 0, (1.5, 0.0, 2), None)
 T = 0.1  # s, the config's period
 FLOOD_FACTOR = 10  # x a robot's rate
 MEASURE_FROM = 5.0  # simulated s
-SCENARIOS = ("none", "flood", "garbage", "garbage-nice", "garbage-capped")
+SCENARIOS = ("none", "flood", "garbage", "garbage-nice", "garbage-capped", "none-pinned",
+             "garbage-pinned")  # fmt: skip
+RUN_CORE = 0  # the pinned scenarios' core for the launcher, the world and the robots
+FLOOD_CORE = 1  # and for the flooder
 START_TIMEOUT = 90.0  # wall s for the robots to step
 NICE = 19  # the garbage-nice flooder's niceness: the lowest priority
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
@@ -94,7 +104,9 @@ def one_run(kind: str, duration: float, out: Path) -> dict[str, float]:
     args = [sys.executable, "-m", "experiments.cli", "launch", str(CONFIG), "--out", str(out),
             "--quiet", "--set", f"run.duration={duration}", "--set",
             "run.stop_when_formed=false"]  # fmt: skip
-    launcher = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL)
+    pinned = kind.endswith("-pinned")
+    launcher = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL,
+                                preexec_fn=_pin(RUN_CORE) if pinned else None)  # fmt: skip
     flooder = None
     cgroup: Path | None = None
     cpu: dict[str, float] = {}
@@ -106,18 +118,21 @@ def one_run(kind: str, duration: float, out: Path) -> dict[str, float]:
             time.sleep(0.2)
         world = next(pid for pid, cmd in child_processes(launcher.pid).items() if " world " in cmd)
         started = (time.monotonic(), _cpu_seconds(world))
-        if kind != "none":
+        if not kind.startswith("none"):
             where = json.loads((out / "launch.json").read_text())
             nice = ["nice", "-n", str(NICE)] if kind.endswith("-nice") else []
-            role = kind.removesuffix("-nice").removesuffix("-capped")
+            role = kind.split("-")[0]
             flooder = subprocess.Popen(
                 [*nice, sys.executable, __file__, "--role", role,
                  "--endpoint", where["endpoint"], "--run", where["run"],
                  "--credentials", where["credentials"]],
                 cwd=ROOT, stdout=subprocess.PIPE, text=True,
+                preexec_fn=_pin(FLOOD_CORE) if pinned else None,
             )  # fmt: skip
             if kind.endswith("-capped"):
                 cgroup = _cap(flooder.pid, out.name)
+        if pinned:
+            _check_pinned(launcher.pid, flooder)
         cpu = _cpu_while(launcher, world, flooder, started, duration * 3 + 60)
     finally:
         for p in (flooder, launcher):
@@ -127,6 +142,32 @@ def one_run(kind: str, duration: float, out: Path) -> dict[str, float]:
         if cgroup is not None:
             cgroup.rmdir()
     return _figures(out) | cpu
+
+
+def _pin(core: int) -> Callable[[], None]:
+    """A `preexec_fn` that pins the child (and all it starts) to `core`."""
+    return lambda: os.sched_setaffinity(0, {core})
+
+
+def _check_pinned(launcher: int, flooder: subprocess.Popen[str] | None) -> None:
+    """Fail unless every thread of the run and of the flooder runs where it was pinned."""
+    where = {pid: (cmd, RUN_CORE) for pid, cmd in child_processes(launcher).items()}
+    where[launcher] = ("the launcher", RUN_CORE)
+    if flooder is not None:
+        where[flooder.pid] = ("the flooder", FLOOD_CORE)
+    for pid, (name, core) in where.items():
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            try:
+                got = os.sched_getaffinity(int(task.name))
+            except ProcessLookupError:  # the thread ended meanwhile
+                continue
+            if got != {core}:
+                raise RuntimeError(f"{name}: thread {task.name} may run on cores {got}")
+
+
+def can_pin() -> bool:
+    """Whether this machine has the two cores the pinned scenarios need."""
+    return {RUN_CORE, FLOOD_CORE} <= os.sched_getaffinity(0)
 
 
 def can_cap() -> bool:
@@ -213,6 +254,10 @@ def main(repeats: int, duration: float, scenarios: list[str]) -> None:
     if "garbage-capped" in scenarios and not can_cap():
         print(f"garbage-capped: skipped, {CGROUP_V1} is not writable (needs root, cgroup v1)")
         scenarios = [k for k in scenarios if k != "garbage-capped"]
+    if any(k.endswith("-pinned") for k in scenarios) and not can_pin():
+        print(f"none-pinned, garbage-pinned: skipped, cores {RUN_CORE} and {FLOOD_CORE} "
+              "are not both available")  # fmt: skip
+        scenarios = [k for k in scenarios if not k.endswith("-pinned")]
     results: dict[str, list[dict[str, float]]] = {k: [] for k in scenarios}
     print(f"{os.cpu_count()} cores; load average at start {os.getloadavg()}")
     with tempfile.TemporaryDirectory() as tmp:
