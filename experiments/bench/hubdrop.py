@@ -2,13 +2,20 @@
 
 Two processes on loopback: a hub (a router session with the world's `downsampling` on
 robot keys, as in every async launch) and a flooder (a client putting 64 random bytes on
-a robot key as fast as Zenoh takes them). For `--seconds` the hub's threads' CPU is read
-from /proc, with the refusal counter (`transport.refusals.RefusalTap`, as the world of
-every authenticated launch runs it) and without, in turn, `--repeats` times. It prints
-the hub's CPU by thread (the Python thread that counts is ``python``, Zenoh's are
-``rx-*``, ``acc-*``, ...), the drops a second the counter saw, and the load average.
+a robot key as fast as Zenoh takes them: express puts, each its own batch, as a robot's
+are, blocking when the link is full so that every one reaches the hub; it reports how
+many it sent). For `--seconds` the hub's threads' CPU is read from /proc, `--repeats`
+times, each mode in turn: ``counter on`` (the refusal counter,
+`transport.refusals.RefusalTap`, as the world of every authenticated launch runs it),
+``counter off``, and Zenoh settings of the hub tried against the cost (``one rx
+thread``: ``ZENOH_RUNTIME``; ``small rx buffer``: ``transport/link/rx/buffer_size``;
+``small so_rcvbuf``: the listening endpoint's TCP receive buffer). It prints the hub's
+CPU by thread (the Python thread that counts is ``python``, Zenoh's are ``rx-*``,
+``acc-*``, ...), the puts a second the flooder sent, the hub's CPU per put, the drops a
+second the counter saw, and the load average.
 
-Run: `.venv/bin/python experiments/bench/hubdrop.py [--seconds S] [--repeats R]`.
+Run: `.venv/bin/python experiments/bench/hubdrop.py [--seconds S] [--repeats R]
+[--modes MODE ...]`.
 A benchmark, not a test: it prints its figures and exits 0 either way.
 """
 
