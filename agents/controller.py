@@ -49,6 +49,9 @@ class Variant:
             neighbour positions (at most `link_room`).
         agreement: how a row agrees (robust): "average" (the paper's averages) or
             "chain" (phi by min-consensus, each robot s1 from its upstream neighbour).
+        relay_ahead: relay the side robots' offsets from where the relayer's own step
+            takes it, less the drift (robust): a relay chain through robots moving along
+            their rows was off by their steps, up to tenths of a metre deep in the rows.
     """
 
     name: VariantName = "paper"
@@ -61,6 +64,7 @@ class Variant:
     keep_connected: bool = False
     link_margin: float = 1.0
     agreement: Agreement = "average"
+    relay_ahead: bool = True
 
     @property
     def memory(self) -> Memory:
@@ -73,7 +77,12 @@ class Variant:
         """The law's parameters this variant runs with (the paper's gain is 1)."""
         if self.name != "robust":
             return replace(
-                law, gain=1.0, keep_count=False, keep_connected=False, agreement="average"
+                law,
+                gain=1.0,
+                keep_count=False,
+                keep_connected=False,
+                agreement="average",
+                relay_ahead=False,
             )
         return replace(
             law,
@@ -82,6 +91,7 @@ class Variant:
             keep_connected=self.keep_connected,
             link_margin=min(self.link_margin * law.vmax * law.T, link_room(law)),
             agreement=self.agreement,
+            relay_ahead=self.relay_ahead,
         )
 
 

@@ -30,8 +30,8 @@ NO_RELAY = -1.0
 P_N, P_S1, P_S2, P_T, P_V0, P_VMAX, P_SETTLE_STEPS, P_SETTLE_TOL = range(8)
 P_PHI_TOL, P_CROSS_TOL, P_GAIN, P_KEEP_COUNT, P_LANDED_TOL = range(8, 13)
 P_ANCHOR_FIRST, P_GAMMA_ACROSS, P_ROW_CHANGE_BOTH = range(13, 16)  # the readings, as 0 / 1
-P_KEEP_CONNECTED, P_R, P_LINK_MARGIN, P_CHAIN = range(16, 20)
-NP = 20
+P_KEEP_CONNECTED, P_R, P_LINK_MARGIN, P_CHAIN, P_RELAY_AHEAD = range(16, 21)
+NP = 21
 
 _LINE = float(STAGE_LINE)
 _RECT = float(STAGE_RECTANGLE)
@@ -51,6 +51,7 @@ def params_vector(p: LawParams) -> np.ndarray:
     v[P_ROW_CHANGE_BOTH] = p.row_change == "both"
     v[P_KEEP_CONNECTED], v[P_R], v[P_LINK_MARGIN] = float(p.keep_connected), p.r, p.link_margin
     v[P_CHAIN] = p.agreement == "chain"
+    v[P_RELAY_AHEAD] = float(p.relay_ahead)
     return v
 
 
@@ -342,6 +343,12 @@ def law_step_at(
         radius = P[P_R] / 2 * (1.0 - ROUNDING_ROOM) - P[P_LINK_MARGIN]
         share = _link_share(x, y, vx * T, vy * T, nb, m, xs, ys, radius)
         vx, vy = share * vx, share * vy
+    if P[P_RELAY_AHEAD] != 0.0:
+        dx, dy = (vx - v0 * math.cos(psi)) * T, (vy - v0 * math.sin(psi)) * T
+        for h in (W1H, W2H):
+            if out[h] > 0.0:  # agents.law.relay_from: a source's own offset stays 0
+                out[h + 1] = out[h + 1] - (sin_phi * dx - cos_phi * dy)
+                out[h + 2] = out[h + 2] - (cos_phi * dx + sin_phi * dy)
     return vx, vy, calm_next
 
 

@@ -69,6 +69,11 @@ class LawParams:
             min-consensus; a line robot s1 past its left neighbour alpha, a row member
             of stage two s1 downstream of the robot behind it; docs/algorithm.md,
             "Faster agreement along a row").
+        relay_ahead: a relayer passes on the side robot's offset from where its own
+            step takes it, less the formation's drift v0 l(psi) T, instead of from where
+            it stood (the robust variant; docs/algorithm.md, "How a robot far from z_1
+            or z_K̄ knows W1, W2"): a relay then stays true while the relayers move
+            within the formation, not only while they all drift alike.
     """
 
     n: int
@@ -90,6 +95,7 @@ class LawParams:
     r: float = 0.0
     link_margin: float = 0.0
     agreement: Agreement = "average"
+    relay_ahead: bool = False
 
     @property
     def landed_tol(self) -> float:
@@ -249,7 +255,21 @@ def step(
         radius = p.r / 2 * (1.0 - ROUNDING_ROOM) - p.link_margin
         share = link_share(x, y, vx * p.T, vy * p.T, neighbours, radius)
         vx, vy = share * vx, share * vy
+    if p.relay_ahead:
+        dx, dy = (vx - p.v0 * math.cos(me.psi)) * p.T, (vy - p.v0 * math.sin(me.psi)) * p.T
+        shared = replace(shared, w1=relay_from(shared.w1, frame, dx, dy),
+                         w2=relay_from(shared.w2, frame, dx, dy))  # fmt: skip
     return StepResult(vx, vy, AgentState(state.id, shared, calm_steps))
+
+
+def relay_from(relay: Relay | None, frame: _Frame, dx: float, dy: float) -> Relay | None:
+    """A relay's offset from where the relayer will stand after its own step (dx, dy), m.
+
+    The side robot is its own source (0 hops, offset 0 wherever it goes): left alone.
+    """
+    if relay is None or relay.hops == 0:
+        return relay
+    return Relay(relay.dq - frame.q(dx, dy), relay.dc - frame.c(dx, dy), relay.hops)
 
 
 def gabriel_links(x: float, y: float, neighbours: Sequence[NeighbourMsg]) -> list[NeighbourMsg]:

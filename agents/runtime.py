@@ -163,7 +163,7 @@ def _variant(obj: Any) -> Variant:
         raise Rejected("range", f"variant {name!r}")
     flags = {
         key: obj.get(key, key != "keep_connected")
-        for key in ("extrapolate", "dedup", "keep_count", "keep_connected")
+        for key in ("extrapolate", "dedup", "keep_count", "keep_connected", "relay_ahead")
     }
     if not all(isinstance(v, bool) for v in flags.values()):
         raise Rejected("type", "variant flags")

@@ -22,7 +22,7 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
     [agent]               # settle_steps, settle_tol, phi_tol, cross_tol,
                           # variant, ttl, extrapolate, dedup, gain, keep_count,
                           # pose_weight, anchor, gamma, row_change,
-                          # keep_connected, link_margin, agreement
+                          # keep_connected, link_margin, agreement, relay_ahead
     [faults]              # loss, delay, jitter, delay_dist, duplicate, reorder, pose_noise
     [faults.burst]        # p, r, h, k: Gilbert-Elliott burst loss (optional sub-table)
     [[faults.events]]     # kind, at, robots, restart_after, duration (one table per event)
@@ -266,6 +266,10 @@ class AgentConfig:
             averages, (7)-(8) and (12)-(14)) or ``"chain"`` (phi by min-consensus, each
             robot s1 from its upstream neighbour; default ``"average"``; docs/algorithm.md,
             "Faster agreement along a row").
+        relay_ahead: Robust variant: a robot relaying the side robots' positions passes
+            on their offset from where its own step takes it, less the formation's drift,
+            instead of from where it stood (default ``True``; docs/algorithm.md, "How a
+            robot far from z_1 or z_K̄ knows W1, W2").
     """
 
     settle_steps: int = 10
@@ -285,6 +289,7 @@ class AgentConfig:
     keep_connected: bool = False
     link_margin: float = 1.0
     agreement: Agreement = "average"
+    relay_ahead: bool = True
 
 
 @dataclass(frozen=True)
@@ -743,6 +748,7 @@ def _agent(t: _Table) -> AgentConfig:
         keep_connected=t.get_bool("keep_connected", d.keep_connected),
         link_margin=t.get_float("link_margin", d.link_margin, _GE0),
         agreement=t.choice("agreement", d.agreement, AGREEMENTS),
+        relay_ahead=t.get_bool("relay_ahead", d.relay_ahead),
     )
 
 

@@ -29,6 +29,7 @@ def variant_of(config: Config) -> Variant:
         keep_connected=a.keep_connected,
         link_margin=a.link_margin,
         agreement=a.agreement,
+        relay_ahead=a.relay_ahead,
     )
 
 

@@ -101,6 +101,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     me_row = np.zeros(fastlaw.NS)
     branches: set[tuple[int, int, bool]] = set()
     limits: set[str] = set()  # whether keep_connected cut a step short
+    ahead: set[str] = set()  # whether relay_ahead moved a relay
     for _ in range(20_000):
         n = int(rng.integers(2, 30))
         p = LawParams(
@@ -111,7 +112,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             anchor=str(rng.choice(ANCHORS)), gamma=str(rng.choice(GAMMAS)),
             row_change=str(rng.choice(ROW_CHANGES)), keep_connected=bool(rng.random() < 0.5),
             r=float(rng.choice([1.0, 3.0, 6.0])), link_margin=float(rng.choice([0.0, 0.2])),
-            agreement=str(rng.choice(AGREEMENTS)),
+            agreement=str(rng.choice(AGREEMENTS)), relay_ahead=bool(rng.random() < 0.5),
         )  # fmt: skip
         me = _broadcast(rng, n, None)
         state = AgentState(int(rng.integers(0, n)), me, int(rng.integers(0, 4)))
@@ -127,6 +128,9 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
         if p.keep_connected:
             free = step(state, x, y, nbs, replace(p, keep_connected=False))
             limits.add("held" if (ref.vx, ref.vy) != (free.vx, free.vy) else "free")
+        if p.relay_ahead:
+            plain = step(state, x, y, nbs, replace(p, relay_ahead=False)).state.shared
+            ahead.add("moved" if plain != ref.state.shared else "same")
         nbs.sort(key=lambda m: m.id)
         m = len(nbs)
         nb_sh = np.zeros((max(m, 1), fastlaw.NS))
@@ -144,6 +148,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
         branches.add((me.stage, min(me.xi, 2), me.anchor))
     assert len(branches) == 6  # stage one, stage two in row 1, anchors and members below
     assert limits == {"held", "free"}
+    assert ahead == {"moved", "same"}
 
 
 def _compare(
@@ -189,6 +194,7 @@ def test_fifty_random_cases_are_the_same_runs() -> None:
             f'agent.variant="{"robust" if case % 2 else "paper"}"',
             f"agent.gain={1.0 if case % 4 < 2 else 0.8}",
             f"agent.keep_connected={'true' if case % 3 else 'false'}",
+            f"agent.relay_ahead={'true' if case % 5 else 'false'}",
             f"run.duration={45.0 if n <= 30 else 8.0}",
         ]
         gap, was_formed = _compare(CONFIGS / "paper_fig2_fixedK.toml", overrides)

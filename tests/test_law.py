@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -6,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.law import LawParams, clip_speed, line_target, step
-from agents.state import STAGE_RECTANGLE, AgentState, Broadcast, NeighbourMsg
+from agents.state import STAGE_RECTANGLE, AgentState, Broadcast, NeighbourMsg, Relay
 from world.formation import fit_lattice, is_formed
 from world.initial import InitialConditions, draw_initial
 from world.sim import Simulator
@@ -246,3 +247,24 @@ def test_an_anchor_that_does_not_know_its_side_line_holds_its_place_along_the_ro
     res = step(me, 0.0, 0.0, ahead, p)
     assert res.vy == pytest.approx(0.0)  # no chase without a known side line
     assert res.state.shared.anchor
+
+
+@pytest.mark.parametrize("v0", [0.0, 0.2])
+def test_a_relay_ahead_stays_true_while_the_relayer_moves(v0):
+    # phi = 0: q = -y, c = x. z_1 stands at the origin, the relayer 2 m along the line
+    # and 0.3 m off it: its step (0.5 m along, 0.15 m across, plus the drift) moves it.
+    p = params(9, v0=v0, vmax=100.0)
+    z1 = Broadcast(K=2, psi=0.0, phi=0.0, N=1, w1=Relay(0.0, 0.0, 0))
+    me = AgentState(1, Broadcast(K=2, psi=0.0, phi=0.0))
+    seen = {}
+    for ahead in (False, True):
+        res = step(me, 0.3, -2.0, [NeighbourMsg(0, 0.0, 0.0, z1)], replace(p, relay_ahead=ahead))
+        x, y = 0.3 + res.vx * p.T, -2.0 + res.vy * p.T  # where its step takes it
+        w1 = res.state.shared.w1
+        seen[ahead] = (x + w1.dc, -y + w1.dq)  # where a neighbour will take z_1 to be: (c, q)
+    drifted = (v0 * p.T, 0.0)  # z_1 drifts with the formation, v0 along psi = 0 (+x)
+    assert seen[True] == pytest.approx(drifted, abs=1e-12)
+    assert seen[False][0] == pytest.approx(drifted[0] - 0.15, abs=1e-12)  # off by its step
+    assert seen[False][1] == pytest.approx(drifted[1] - 0.5, abs=1e-12)
+    source = step(AgentState(0, z1), 0.0, 0.0, [], replace(p, relay_ahead=True))
+    assert source.state.shared.w1 == Relay(0.0, 0.0, 0)  # the source's own offset stays 0
