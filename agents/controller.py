@@ -7,6 +7,7 @@ robot it is decides how it remembers its neighbours and what gain its law uses.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -99,8 +100,16 @@ PAPER = Variant()
 
 
 def link_room(law: LawParams) -> float:
-    """The largest link margin used, m: a quarter of what r leaves beyond the lattice's links."""
-    return max(0.0, law.r - max(law.s1, law.s2)) / 4
+    """The largest link margin used, m: a quarter of what r leaves beyond the lattice's links.
+
+    The lattice's links are its diagonals √(s1² + s2²) when those are within r (a
+    square's diagonal is a Gabriel link: the other corners lie on its circle, not
+    inside), else its sides. With room for the sides only, robots of neighbouring rows
+    held each other for good where r is below about 1.8 s1 (docs/algorithm.md).
+    """
+    diagonal = math.hypot(law.s1, law.s2)
+    longest = diagonal if diagonal < law.r else max(law.s1, law.s2)
+    return max(0.0, law.r - longest) / 4
 
 
 class Controller:
