@@ -62,7 +62,7 @@ class Variant:
     gain: float = 1.0
     keep_count: bool = True
     pose_weight: float = 0.3
-    keep_connected: bool = False
+    keep_connected: bool = True
     link_margin: float = 1.0
     agreement: Agreement = "average"
     relay_ahead: bool = True

@@ -162,7 +162,7 @@ def _variant(obj: Any) -> Variant:
     if name not in VARIANTS:
         raise Rejected("range", f"variant {name!r}")
     flags = {
-        key: obj.get(key, key != "keep_connected")
+        key: obj.get(key, True)
         for key in ("extrapolate", "dedup", "keep_count", "keep_connected", "relay_ahead")
     }
     if not all(isinstance(v, bool) for v in flags.values()):

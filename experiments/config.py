@@ -255,12 +255,12 @@ class AgentConfig:
             ``"downstream"`` side line, or ``"both"`` ((22) as printed; default
             ``"downstream"``).
         keep_connected: Robust variant: limit each step so that no link of the Gabriel
-            graph of the neighbours can stretch past ``params.r`` (default ``False``:
-            it deadlocked one of the 40 CI cases of the formation sweep; docs/algorithm.md,
-            "Keeping the swarm connected").
+            graph of the neighbours can stretch past ``params.r`` (default ``True``;
+            docs/algorithm.md, "Keeping the swarm connected").
         link_margin: Robust variant, with keep_connected: how far inside r/2 of a kept
             link's midpoint a robot stays, in units of vmax T (the travel of one period;
-            >= 0; default 1.0). At most a quarter of r - max(s1, s2) is used, so that the
+            >= 0; default 1.0). At most a quarter of what r leaves beyond the lattice's
+            longest link within r (its diagonal, else its sides) is used, so that the
             lattice's own links always fit.
         agreement: Robust variant: how a row agrees: ``"average"`` (the paper's
             averages, (7)-(8) and (12)-(14)) or ``"chain"`` (phi by min-consensus, each
@@ -286,7 +286,7 @@ class AgentConfig:
     anchor: Anchor = "newest"
     gamma: Gamma = "along"
     row_change: RowChange = "downstream"
-    keep_connected: bool = False
+    keep_connected: bool = True
     link_margin: float = 1.0
     agreement: Agreement = "average"
     relay_ahead: bool = True

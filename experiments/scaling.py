@@ -9,7 +9,8 @@ over the formed runs; per curve, the exponent b of time to form ≈ a·n^b, and 
 phase, fitted by least squares on log-log cell medians, with a 95% percentile interval
 from a bootstrap over seeds (each resample draws every cell's runs with replacement).
 
-A curve is named by its sweep directory, less a ``-n1000`` suffix: ``scale-paper`` and
+A curve is named by its sweep directory, less a ``-n<N>`` suffix (a sweep of one cell of
+another curve, e.g. with fewer seeds): ``scale-paper``, ``scale-paper-n200`` and
 ``scale-paper-n1000`` are one curve.
 
 A run that did not form counts as infinitely long in the median the fit uses (it is
@@ -29,6 +30,7 @@ import argparse
 import itertools
 import json
 import math
+import re
 import statistics
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -50,7 +52,7 @@ BOOTSTRAP_RESAMPLES: Final = 2000
 FIT_MIN_CELLS: Final = 2  # cells with a finite median needed for a fit
 LINK: Final = "+"
 TIME_TO_FORM: Final = "time to form"
-N1000_SUFFIX: Final = "-n1000"  # a sweep of the n = 1000 cell of another curve
+CELL_SUFFIX: Final = re.compile(r"-n[0-9]+$")  # a sweep of one cell of another curve
 
 
 @dataclass(frozen=True)
@@ -58,7 +60,7 @@ class Run:
     """One run of a scale sweep, as the analysis needs it.
 
     Attributes:
-        curve: the curve's name (its sweep directory's, less ``-n1000``).
+        curve: the curve's name (its sweep directory's, less ``-n<N>``).
         variant: the robot's variant.
         loss: the loss rate (0: the fault-free, synchronous runs).
         n: robots.
@@ -108,7 +110,7 @@ def read_runs(directory: Path) -> list[Run]:
         milestones = {m: row.get(m) for m in MILESTONES}
         runs.append(
             Run(
-                curve=directory.name.removesuffix(N1000_SUFFIX),
+                curve=CELL_SUFFIX.sub("", directory.name),
                 variant=variant,
                 loss=loss,
                 n=int(_setting(definition, values, "swarm.n")),

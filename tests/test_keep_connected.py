@@ -9,9 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agents.controller import Variant, link_room
 from agents.law import LawParams, gabriel_links, link_share, step
 from agents.state import AgentState, Broadcast, NeighbourMsg
 from experiments.config import load_config
+from experiments.formation_sweep import run_case
 from experiments.simulate import run_sim
 from world.kinematics import integrate
 from world.spatial import neighbourhoods
@@ -108,3 +110,24 @@ def test_a_start_that_disconnects_under_loss_stays_connected_in_event_mode() -> 
     assert _disconnected_at(6, [*loss, "agent.keep_connected=false"]) is not None
     assert _disconnected_at(6, loss) is None
     assert _disconnected_at(6, [*loss, 'run.engine="reference"']) is None
+
+
+def test_the_margin_leaves_room_for_the_lattices_diagonal() -> None:
+    # a square's diagonal is a Gabriel link (the other corners lie on its circle)
+    law = LawParams(n=9, s1=1.0, s2=1.0, T=0.1, v0=0.2, vmax=2.0, r=1.9)
+    margin = Variant("robust", keep_connected=True).law(law).link_margin
+    assert margin == pytest.approx((1.9 - math.sqrt(2.0)) / 4)
+    assert 1.9 - 2 * margin > math.sqrt(2.0)  # 2 rho: the diagonal fits, with room
+    wide = replace(law, r=3.0)  # the margin of one period at vmax is below the room there
+    assert Variant("robust", keep_connected=True).law(wide).link_margin == pytest.approx(0.2)
+    narrow = replace(law, r=1.2)  # the diagonal is out of range: the sides must fit
+    assert link_room(narrow) == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize("case", [12, 58])
+def test_formation_sweep_cases_that_stalled_with_the_rule_form(case: int) -> None:
+    # 12 (n = 38, 19 rows): a relay 0.26 m off sent a robot down a row (fixed by the
+    # relay ahead); 58 (r = 1.7 s1): rows held each other while the margin left room for
+    # the lattice's sides only
+    result = run_case(case, overrides=("agent.keep_connected=true",))
+    assert result.connected and result.formed, result.cause

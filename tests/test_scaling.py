@@ -62,6 +62,17 @@ def test_an_exact_square_law_fits_exponent_two_and_a_mostly_capped_cell_is_left_
     assert "| s (paper, fault-free, lockstep) | 80 | 3 | 1/3 [0.06, 0.79] | 0 (0) | 2 |" in table
 
 
+def test_a_sweep_of_one_cell_joins_its_curve(tmp_path):
+    small = {n: [formed(0.5 * n**2)] for n in (10, 20)}
+    _, fits = analyse(
+        [write_sweep_dir(tmp_path / "s", small),
+         write_sweep_dir(tmp_path / "s-n40", {40: [formed(0.5 * 40**2)]})],
+        resamples=20,
+    )  # fmt: skip
+    assert set(fits) == {"s"}
+    assert fits["s"]["time to form"].ns == (10, 20, 40)
+
+
 def test_the_command_writes_tables_and_both_figures(tmp_path):
     rows = {n: [formed(float(n)), formed(float(n) + 1)] for n in (14, 30)}
     directory = write_sweep_dir(tmp_path / "s", rows)
