@@ -177,7 +177,8 @@ def test_defaults_of_the_agent_variant_and_fault_keys(tmp_path):
     assert (agent.variant, agent.ttl, agent.extrapolate, agent.dedup) == ("robust", 20, True, True)
     assert agent.gain == 1.0 and type(agent.gain) is float
     assert agent.keep_count is True and agent.pose_weight == 0.3
-    assert (agent.keep_connected, agent.link_margin, agent.agreement) == (False, 1.0, "average")
+    assert (agent.keep_connected, agent.link_margin, agent.agreement) == (True, 1.0, "average")
+    assert agent.relay_ahead is True
     assert faults.delay_dist == "uniform"
     assert faults.pose_noise == 0.0
     assert faults.burst is None
@@ -344,7 +345,7 @@ def test_config_to_dict_is_complete_without_none(tmp_path):
     assert set(data["agent"]) == {
         "settle_steps", "settle_tol", "phi_tol", "cross_tol", "variant", "ttl", "extrapolate",
         "dedup", "gain", "keep_count", "pose_weight", "anchor", "gamma", "row_change",
-        "keep_connected", "link_margin", "agreement",
+        "keep_connected", "link_margin", "agreement", "relay_ahead",
     }  # fmt: skip
     assert set(data["faults"]) == {
         "loss", "delay", "jitter", "delay_dist", "duplicate", "reorder", "pose_noise", "events",
