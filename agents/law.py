@@ -63,7 +63,8 @@ class LawParams:
             "Keeping the swarm connected"). The paper's robot assumes connectivity.
         r: the communication radius, m (used by keep_connected only).
         link_margin: how far inside r/2 of a kept link's midpoint the robot stays, m:
-            room for its neighbours' positions being stale (0 in lockstep).
+            room for its neighbours' positions being stale (exact in lockstep, where it
+            only costs mobility).
         agreement: how a row agrees: "average" (the paper: phi and the spacing averaged
             over same-row neighbours, (7)-(8), (12)-(14)) or "chain" (phi by
             min-consensus; a line robot s1 past its left neighbour alpha, a row member
