@@ -7,6 +7,7 @@ robot it is decides how it remembers its neighbours and what gain its law uses.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -49,6 +50,9 @@ class Variant:
             neighbour positions (at most `link_room`).
         agreement: how a row agrees (robust): "average" (the paper's averages) or
             "chain" (phi by min-consensus, each robot s1 from its upstream neighbour).
+        relay_ahead: relay the side robots' offsets from where the relayer's own step
+            takes it, less the drift (robust): a relay chain through robots moving along
+            their rows was off by their steps, up to tenths of a metre deep in the rows.
     """
 
     name: VariantName = "paper"
@@ -58,9 +62,10 @@ class Variant:
     gain: float = 1.0
     keep_count: bool = True
     pose_weight: float = 0.3
-    keep_connected: bool = False
+    keep_connected: bool = True
     link_margin: float = 1.0
     agreement: Agreement = "average"
+    relay_ahead: bool = True
 
     @property
     def memory(self) -> Memory:
@@ -73,7 +78,12 @@ class Variant:
         """The law's parameters this variant runs with (the paper's gain is 1)."""
         if self.name != "robust":
             return replace(
-                law, gain=1.0, keep_count=False, keep_connected=False, agreement="average"
+                law,
+                gain=1.0,
+                keep_count=False,
+                keep_connected=False,
+                agreement="average",
+                relay_ahead=False,
             )
         return replace(
             law,
@@ -82,6 +92,7 @@ class Variant:
             keep_connected=self.keep_connected,
             link_margin=min(self.link_margin * law.vmax * law.T, link_room(law)),
             agreement=self.agreement,
+            relay_ahead=self.relay_ahead,
         )
 
 
@@ -89,8 +100,16 @@ PAPER = Variant()
 
 
 def link_room(law: LawParams) -> float:
-    """The largest link margin used, m: a quarter of what r leaves beyond the lattice's links."""
-    return max(0.0, law.r - max(law.s1, law.s2)) / 4
+    """The largest link margin used, m: a quarter of what r leaves beyond the lattice's links.
+
+    The lattice's links are its diagonals √(s1² + s2²) when those are within r (a
+    square's diagonal is a Gabriel link: the other corners lie on its circle, not
+    inside), else its sides. With room for the sides only, robots of neighbouring rows
+    held each other for good where r is below about 1.8 s1 (docs/algorithm.md).
+    """
+    diagonal = math.hypot(law.s1, law.s2)
+    longest = diagonal if diagonal < law.r else max(law.s1, law.s2)
+    return max(0.0, law.r - longest) / 4
 
 
 class Controller:
