@@ -301,23 +301,13 @@ def test_ctrl_c_keeps_what_was_done(tmp_path: Path) -> None:
     import time
 
     out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [
-            *ZENFORM,
-            "sim",
-            str(FIG2),
-            "--out",
-            str(out),
-            "--quiet",
-            "--set",
-            "run.stop_when_formed=false",
-            "--set",
-            "run.duration=100000.0",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    # a shell that ran this suite in the background left SIGINT ignored, and an ignored
+    # signal stays ignored across exec: the sim must start with Ctrl-C as a terminal has it
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        proc = _start_sim(out)
+    finally:
+        signal.signal(signal.SIGINT, inherited)
     log = out / "log.msgpack"
     deadline = time.monotonic() + TIMEOUT
     while not (log.exists() and len(read_log(log).records) > 300):
@@ -335,3 +325,24 @@ def test_ctrl_c_keeps_what_was_done(tmp_path: Path) -> None:
     end = [r for r in contents.records if r["kind"] == "end"]
     assert end and end[0]["steps"] == summary["steps"] > 0
     assert (out / "trajectories.png").read_bytes().startswith(PNG_MAGIC)
+
+
+def _start_sim(out: Path) -> subprocess.Popen[str]:
+    """A long Fig. 2 sim writing its run directory to `out`."""
+    return subprocess.Popen(
+        [
+            *ZENFORM,
+            "sim",
+            str(FIG2),
+            "--out",
+            str(out),
+            "--quiet",
+            "--set",
+            "run.stop_when_formed=false",
+            "--set",
+            "run.duration=100000.0",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
