@@ -357,21 +357,18 @@ def _link_share(
     x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, xs: np.ndarray,
     ys: np.ndarray, radius: float,
 ) -> float:  # fmt: skip
-    """agents.law.link_share over the Gabriel links (agents.law.gabriel_links)."""
+    """agents.law.link_share over the Gabriel links (agents.law.gabriel_links).
+
+    A link's bound is computed first and the link tested for a witness only if that
+    bound would lower the share: the share is a minimum, so skipping links that cannot
+    lower it gives the same value, and the O(m) witness test runs for a few links, not m.
+    """
     share = 1.0
     a = dx * dx + dy * dy
     if a == 0.0:
         return share
     for j in range(m):
         jx, jy = xs[nb[j]], ys[nb[j]]
-        witnessed = False
-        for k in range(m):
-            kx, ky = xs[nb[k]], ys[nb[k]]
-            if k != j and (x - kx) * (jx - kx) + (y - ky) * (jy - ky) < 0.0:
-                witnessed = True
-                break
-        if witnessed:
-            continue
         wx, wy = x - (x + jx) / 2, y - (y + jy) / 2
         w2 = wx * wx + wy * wy
         rho2 = max(radius * radius, w2)
@@ -379,8 +376,17 @@ def _link_share(
         if ex * ex + ey * ey <= rho2:
             continue
         b = wx * dx + wy * dy
-        root = (-b + math.sqrt(max(0.0, b * b - a * (w2 - rho2)))) / a
-        share = min(share, max(0.0, root))
+        bound = max(0.0, (-b + math.sqrt(max(0.0, b * b - a * (w2 - rho2)))) / a)
+        if bound >= share:
+            continue
+        witnessed = False
+        for k in range(m):
+            kx, ky = xs[nb[k]], ys[nb[k]]
+            if k != j and (x - kx) * (jx - kx) + (y - ky) * (jy - ky) < 0.0:
+                witnessed = True
+                break
+        if not witnessed:
+            share = bound
     return share
 
 
