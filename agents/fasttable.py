@@ -13,6 +13,14 @@ while it counts (sent after t - ttl T), so the pool needs room for the broadcast
 one ttl only; every read checks the serial, and a pool too small is an error, never a
 silent wrong answer. With dedup a sender's entry keeps its newest seq after its slot
 is gone, as the reference's `_newest_seq` outlives its deque.
+
+Expiry is lazy. The reference pops a sender's expired messages at every sample; here a
+ring keeps them until it is full or its newest has expired too (then the slot goes,
+as the reference's deque does). Both hold the same messages sent after the last
+sample's t - ttl T, so they choose alike: the newest, which has not expired while the
+sender counts, and the newest sent by t - T/2, taken only if it has not expired. The
+entry keeps the newest two messages of its ring, so a sample reads no ring at all
+unless the two newest were both sent within the last T/2.
 """
 
 from __future__ import annotations
@@ -35,11 +43,13 @@ NM = MSG_SHARED + NS
 CACHE_LINE = 64  # bytes
 
 # Columns of a receiver's entry per sender (floats, exact for ints): its id, its slot
-# (-1: none), its newest seq (dedup; -1 without), its ring's head and length, and copies
-# of the ring's first send time, last send time and last serial (most puts and choices
-# then touch the entry only, which stays in cache while the receiver works).
-E_SENDER, E_SLOT, E_SEQ, E_HEAD, E_LEN, E_FIRST_T, E_LAST_T, E_LAST_SERIAL = range(8)
+# (-1: none), its newest seq (dedup; -1 without), its ring's head and length in one
+# (head * RING_SHIFT + length), and copies of the ring's newest two messages, send time
+# and serial (serial -1: the ring holds one). Most puts and every common choice then
+# touch the entry only, one cache line, which stays in cache while the receiver works.
+E_SENDER, E_SLOT, E_SEQ, E_RING, E_PREV_T, E_PREV_SERIAL, E_LAST_T, E_LAST_SERIAL = range(8)
 NE = 8
+RING_SHIFT = 1 << 20  # a ring holds fewer messages than this
 
 # Columns of a message waiting for its receiver's tick (`table_put_waiting`).
 W_SERIAL, W_SENDER, W_SEQ, W_T = range(4)
@@ -58,6 +68,18 @@ def position_mode(memory: Memory) -> int:
 def keep_of(memory: Memory) -> int:
     """Messages kept per sender (the reference deque's maxlen)."""
     return KEEP + int(memory.ttl)
+
+
+@njit(cache=True, inline="always")
+def _ring(ent: np.ndarray, receiver: int, s: int) -> tuple[int, int]:
+    """The head and the length of the entry's ring."""
+    packed = int(ent[receiver, s, E_RING])
+    return packed // RING_SHIFT, packed % RING_SHIFT
+
+
+@njit(cache=True, inline="always")
+def _set_ring(ent: np.ndarray, receiver: int, s: int, head: int, length: int) -> None:
+    ent[receiver, s, E_RING] = head * RING_SHIFT + length
 
 
 @njit(cache=True, inline="always")
@@ -80,16 +102,17 @@ def _wrap(at: int, keep: int) -> int:
 
 @njit(cache=True, inline="always")
 def _refresh(ent: np.ndarray, slot_e: np.ndarray, receiver: int, s: int) -> None:
-    """Re-read the entry's copies of its ring's first and last messages."""
-    slot, head, length = int(ent[receiver, s, E_SLOT]), int(ent[receiver, s, E_HEAD]), int(
-        ent[receiver, s, E_LEN]
-    )
-    if length == 0:
-        return
+    """Re-read the entry's copies of its ring's newest two messages."""
+    slot = int(ent[receiver, s, E_SLOT])
+    head, length = _ring(ent, receiver, s)
     last = _wrap(head + length - 1, slot_e.shape[1])
-    ent[receiver, s, E_FIRST_T] = slot_e[slot, head, 0]
     ent[receiver, s, E_LAST_T] = slot_e[slot, last, 0]
     ent[receiver, s, E_LAST_SERIAL] = slot_e[slot, last, 1]
+    ent[receiver, s, E_PREV_SERIAL] = -1.0
+    if length >= 2:
+        prev = _wrap(head + length - 2, slot_e.shape[1])
+        ent[receiver, s, E_PREV_T] = slot_e[slot, prev, 0]
+        ent[receiver, s, E_PREV_SERIAL] = slot_e[slot, prev, 1]
 
 
 @njit_borrowing(cache=True)
@@ -131,8 +154,8 @@ def table_put_waiting(
         sender = waiting[receiver, q, W_SENDER]
         s = _find(ent, receiver, known, sender)
         if s < known and ent[receiver, s, E_SENDER] == sender and ent[receiver, s, E_SLOT] >= 0:
-            at = _wrap(int(ent[receiver, s, E_HEAD] + ent[receiver, s, E_LEN]), keep)
-            prefetch(slot_e, (int(ent[receiver, s, E_SLOT]), at, 0))
+            head, length = _ring(ent, receiver, s)
+            prefetch(slot_e, (int(ent[receiver, s, E_SLOT]), _wrap(head + length, keep), 0))
     for q in range(count):
         _put(
             ent_n, ent, slot_e, free_slots, counts, dedup, receiver,
@@ -159,7 +182,7 @@ def _put(
         if ent[receiver, s, E_SLOT] < 0:  # heard before, but nothing of it counts any more
             counts[0] -= 1
             ent[receiver, s, E_SLOT] = free_slots[counts[0]]
-            ent[receiver, s, E_HEAD], ent[receiver, s, E_LEN] = 0.0, 0.0
+            ent[receiver, s, E_RING] = 0.0
     else:
         for q in range(count, s, -1):
             for c in range(NE):
@@ -167,22 +190,22 @@ def _put(
         counts[0] -= 1
         ent[receiver, s, E_SENDER], ent[receiver, s, E_SLOT] = sender, free_slots[counts[0]]
         ent[receiver, s, E_SEQ] = seq if dedup else -1
-        ent[receiver, s, E_HEAD], ent[receiver, s, E_LEN] = 0.0, 0.0
+        ent[receiver, s, E_RING] = 0.0
         ent_n[receiver] = count + 1
     slot = int(ent[receiver, s, E_SLOT])
-    head, length = int(ent[receiver, s, E_HEAD]), int(ent[receiver, s, E_LEN])
+    head, length = _ring(ent, receiver, s)
     if length == 0 or ent[receiver, s, E_LAST_T] <= t:
-        full = length == keep
-        if full:  # a full deque drops its oldest
-            head = _wrap(head + 1, keep)
-            length -= 1
+        if length == 0:
+            ent[receiver, s, E_PREV_SERIAL] = -1.0
+        else:  # the newest becomes the one before (a full ring drops its oldest)
+            ent[receiver, s, E_PREV_T] = ent[receiver, s, E_LAST_T]
+            ent[receiver, s, E_PREV_SERIAL] = ent[receiver, s, E_LAST_SERIAL]
+            if length == keep:
+                head = _wrap(head + 1, keep)
+                length -= 1
         pos = _wrap(head + length, keep)
         slot_e[slot, pos, 0], slot_e[slot, pos, 1] = t, serial
-        ent[receiver, s, E_HEAD], ent[receiver, s, E_LEN] = head, length + 1
-        if length == 0:
-            ent[receiver, s, E_FIRST_T] = t
-        elif full:
-            ent[receiver, s, E_FIRST_T] = slot_e[slot, head, 0]
+        _set_ring(ent, receiver, s, head, length + 1)
         ent[receiver, s, E_LAST_T], ent[receiver, s, E_LAST_SERIAL] = t, serial
         return True
     # overtaken by a later message (delays reorder them): keep the ring in send order
@@ -197,7 +220,7 @@ def _put(
         slot_e[slot, dst, 0], slot_e[slot, dst, 1] = slot_e[slot, src, 0], slot_e[slot, src, 1]
     dst = _wrap(head + pos, keep)
     slot_e[slot, dst, 0], slot_e[slot, dst, 1] = t, serial
-    ent[receiver, s, E_HEAD], ent[receiver, s, E_LEN] = head, length + 1
+    _set_ring(ent, receiver, s, head, length + 1)
     _refresh(ent, slot_e, receiver, s)
     return True
 
@@ -212,38 +235,27 @@ def _pooled(pool: np.ndarray, serial: float) -> int:
 
 @njit_borrowing(cache=True)
 def _prefetch_senders(
-    ent: np.ndarray, slot_e: np.ndarray, pool: np.ndarray, receiver: int, count: int,
-    lo: float, hi: float,
+    ent: np.ndarray, pool: np.ndarray, receiver: int, count: int, lo: float, hi: float
 ) -> None:  # fmt: skip
     """Ask for the lines `table_at` will read, all at once.
 
-    Each sender's entry, its ring's oldest message where it expires, and its newest
-    pooled message; where that one is meant for the next sample, the one before it.
-    Read one sender after another, each would be a wait on memory.
+    Each sender's entry and its newest pooled message; where that one is meant for the
+    next sample, the one before it. Read one sender after another, each would be a
+    wait on memory.
     """
-    keep = slot_e.shape[1]
     mask = pool.shape[0] - 1
     for s in range(count):
         prefetch(ent, (receiver, s, 0))
     for s in range(count):
-        slot = int(ent[receiver, s, E_SLOT])
-        if slot < 0:
+        if ent[receiver, s, E_SLOT] < 0 or ent[receiver, s, E_LAST_T] <= lo:
             continue
-        if ent[receiver, s, E_FIRST_T] <= lo:  # the oldest goes: it, and the one after it
-            head = int(ent[receiver, s, E_HEAD])
-            prefetch(slot_e, (slot, head, 0))
-            prefetch(slot_e, (slot, _wrap(head + 1, keep), 0))
         row = int(ent[receiver, s, E_LAST_SERIAL]) & mask
         for c in range(0, NM, CACHE_LINE // 8):
             prefetch(pool, (row, c))
-    for s in range(count):
-        slot, length = int(ent[receiver, s, E_SLOT]), int(ent[receiver, s, E_LEN])
-        if slot < 0 or length < 2 or ent[receiver, s, E_LAST_T] <= hi:
-            continue
-        at = _wrap(int(ent[receiver, s, E_HEAD]) + length - 2, keep)
-        row = int(slot_e[slot, at, 1]) & mask
-        for c in range(0, NM, CACHE_LINE // 8):
-            prefetch(pool, (row, c))
+        if ent[receiver, s, E_LAST_T] > hi and ent[receiver, s, E_PREV_SERIAL] >= 0:
+            row = int(ent[receiver, s, E_PREV_SERIAL]) & mask
+            for c in range(0, NM, CACHE_LINE // 8):
+                prefetch(pool, (row, c))
 
 
 @njit_borrowing(cache=True)
@@ -277,27 +289,18 @@ def table_at(
     lo = t - ttl * T
     hi = t - MEANT_AGE * T
     count = ent_n[receiver]
-    _prefetch_senders(ent, slot_e, pool, receiver, count, lo, hi)
+    _prefetch_senders(ent, pool, receiver, count, lo, hi)
     kept = 0
     m = 0
     for s in range(count):
         live = ent[receiver, s, E_SLOT] >= 0
-        if live and ent[receiver, s, E_FIRST_T] <= lo:  # kept in order of send time
-            slot = int(ent[receiver, s, E_SLOT])
-            head, length = int(ent[receiver, s, E_HEAD]), int(ent[receiver, s, E_LEN])
-            while length > 0 and slot_e[slot, head, 0] <= lo:
-                head = _wrap(head + 1, keep)
-                length -= 1
-            ent[receiver, s, E_HEAD], ent[receiver, s, E_LEN] = head, length
-            if length > 0:
-                ent[receiver, s, E_FIRST_T] = slot_e[slot, head, 0]
-            else:
-                free_slots[counts[0]] = slot
-                counts[0] += 1
-                ent[receiver, s, E_SLOT] = -1.0
-                live = False
-                if ent[receiver, s, E_SEQ] < 0:  # no newest seq to keep: the sender leaves
-                    continue
+        if live and ent[receiver, s, E_LAST_T] <= lo:  # all it holds has expired
+            free_slots[counts[0]] = int(ent[receiver, s, E_SLOT])
+            counts[0] += 1
+            ent[receiver, s, E_SLOT] = -1.0
+            live = False
+            if ent[receiver, s, E_SEQ] < 0:  # no newest seq to keep: the sender leaves
+                continue
         if kept != s:
             for c in range(NE):
                 ent[receiver, kept, c] = ent[receiver, s, c]
@@ -307,14 +310,20 @@ def table_at(
             continue
         a = _pooled(pool, ent[receiver, s, E_LAST_SERIAL])
         b = a
-        if ent[receiver, s, E_LAST_T] > hi:  # the newest is meant for the next sample
-            slot = int(ent[receiver, s, E_SLOT])
-            head, length = int(ent[receiver, s, E_HEAD]), int(ent[receiver, s, E_LEN])
-            for q in range(length - 2, -1, -1):
-                pos = _wrap(head + q, keep)
-                if slot_e[slot, pos, 0] <= hi:
-                    b = _pooled(pool, slot_e[slot, pos, 1])
-                    break
+        if ent[receiver, s, E_LAST_T] > hi and ent[receiver, s, E_PREV_SERIAL] >= 0:
+            # the newest is meant for the next sample: the newest sent by hi, if it counts
+            if ent[receiver, s, E_PREV_T] <= hi:
+                if ent[receiver, s, E_PREV_T] > lo:
+                    b = _pooled(pool, ent[receiver, s, E_PREV_SERIAL])
+            else:
+                slot = int(ent[receiver, s, E_SLOT])
+                head, length = _ring(ent, receiver, s)
+                for q in range(length - 3, -1, -1):
+                    pos = _wrap(head + q, keep)
+                    if slot_e[slot, pos, 0] <= hi:
+                        if slot_e[slot, pos, 0] > lo:
+                            b = _pooled(pool, slot_e[slot, pos, 1])
+                        break
         x, y = pool[a, MSG_X], pool[a, MSG_Y]
         if mode == PREDICTED:
             dx, dy = _carry_cached(
@@ -403,6 +412,8 @@ class FastTables:
         self.n = n
         self.memory = memory
         self.keep = keep_of(memory)
+        if self.keep >= RING_SHIFT:
+            raise ValueError(f"fast neighbour table: a ttl of {memory.ttl} keeps too many messages")
         self.mode = position_mode(memory)
         self.ent_n = np.zeros(n, dtype=np.int64)
         self.ent = aligned_zeros((n, senders, NE))
