@@ -6,7 +6,11 @@ What it measures, for n = 100, 1000 and 10,000 robots at a constant density of
 - lockstep, fault-free: the synchronous simulator, `zenform sim` with `run.mode =
   "lockstep"`, the paper's robot;
 - events, fault-free and with 20 % loss: the event simulator (`run.mode = "async"`),
-  the robust robot.
+  the robust robot without `keep_connected`. That option (the robust default since
+  issue 14) draws a 1000-robot swarm together: within 60 s of the start a robot has
+  ~100 neighbours instead of ~20, so its steps measure a density 5x the one the figure
+  is defined at (a robot-step costs about its neighbours). The mean number of
+  neighbours within r at the end of each run is printed beside its figure.
 
 Each engine runs the same start for the same simulated time, in this process (one core),
 with stop_when_formed off and the formation metric evaluated once, at the end; that one
@@ -36,6 +40,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+from scipy.spatial import cKDTree
+
 from experiments.config import load_config
 from experiments.simulate import run_sim
 from world.formation import fit_lattice
@@ -64,6 +71,7 @@ class Case:
             f'run.mode="{"lockstep" if self.mode == "lockstep" else "async"}"',
             f'run.engine="{engine}"',
             f'agent.variant="{variant}"',
+            *(["agent.keep_connected=false"] if variant == "robust" else []),
             "run.stop_when_formed=false",
             f"run.duration={seconds}",
             f"run.metric_period={seconds}",
@@ -71,8 +79,18 @@ class Case:
         ]
 
 
-def timed_run(case: Case, engine: str) -> tuple[float, float, int]:
-    """One run: (wall seconds, CPU seconds of this process, robot-steps), metric left out."""
+def mean_neighbours(positions: list[list[float]], r: float) -> float:
+    """Robots within r of a robot, on average over the robots."""
+    points = np.asarray(positions, dtype=float)
+    pairs = cKDTree(points).query_pairs(r, output_type="ndarray")
+    return 2.0 * len(pairs) / len(points)
+
+
+def timed_run(case: Case, engine: str) -> tuple[float, float, int, float]:
+    """One run: (wall s, CPU s of this process, robot-steps, neighbours at the end).
+
+    The one metric evaluation at the end is timed apart and left out.
+    """
     T = 0.1
     seconds = max(2, round(ROBOT_STEPS[engine] / case.n)) * T
     config = load_config(BASE, case.overrides(engine, seconds))
@@ -83,7 +101,8 @@ def timed_run(case: Case, engine: str) -> tuple[float, float, int]:
     fit_lattice(summary["final_positions"], 1.0, 1.0, 10)
     wall -= time.perf_counter() - metric_wall  # the one metric evaluation, left out
     cpu -= time.process_time() - metric_cpu
-    return wall, cpu, round(case.n * summary["final_time"] / T)
+    steps = round(case.n * summary["final_time"] / T)
+    return wall, cpu, steps, mean_neighbours(summary["final_positions"], config.params.r)
 
 
 @dataclass(frozen=True)
@@ -92,18 +111,21 @@ class Rate:
 
     wall: tuple[float, float, float]  # median, lowest, highest
     cpu: tuple[float, float, float]
+    neighbours: float  # within r at the end of a run, the median of the runs
 
 
 def rate(case: Case, engine: str, repeats: int) -> Rate:
     """The rates of `repeats` runs of `case` on `engine`."""
-    walls, cpus = [], []
+    walls, cpus, degrees = [], [], []
     for _ in range(repeats):
-        wall, cpu, steps = timed_run(case, engine)
+        wall, cpu, steps, degree = timed_run(case, engine)
         walls.append(steps / wall)
         cpus.append(steps / cpu)
+        degrees.append(degree)
     return Rate(
         (statistics.median(walls), min(walls), max(walls)),
         (statistics.median(cpus), min(cpus), max(cpus)),
+        statistics.median(degrees),
     )
 
 
@@ -113,6 +135,9 @@ def _cell(r: tuple[float, float, float]) -> str:
 
 WARM_UP = """
 import time; t = time.perf_counter()
+import numpy as np
+from scipy.spatial import cKDTree
+
 from experiments.config import load_config
 from experiments.simulate import run_sim
 config = load_config({base!r}, ["swarm.n=30", "run.duration=0.2", 'run.mode="{mode}"'])
@@ -159,7 +184,8 @@ def main(sizes: list[int], repeats: int, modes: tuple[str, ...] = ("lockstep", "
         print(f"{mode}: first process on a machine (compiles) {compiled:.1f} s, "
               f"later processes (load the cache) {loaded:.1f} s")  # fmt: skip
     print("robot-steps per wall second (and per CPU second of this process), median (range)")
-    print(f"{'case':<24}{'fast':>29}{'reference':>29}{'ratio':>8}   per CPU s: fast, reference")
+    print(f"{'case':<24}{'fast':>29}{'reference':>29}{'ratio':>8}   neighbours at the end "
+          "(fast, reference, which runs fewer steps); per CPU s: fast, reference")  # fmt: skip
     per_robot: dict[tuple[str, float], dict[int, float]] = {}
     for mode, loss in (c for c in CASES if c[0] in modes):
         for n in sizes:
@@ -170,7 +196,8 @@ def main(sizes: list[int], repeats: int, modes: tuple[str, ...] = ("lockstep", "
             name = f"{mode} n={n} loss={loss:.0%}"
             print(
                 f"{name:<24}{_cell(fast.wall):>29}{_cell(ref.wall):>29}"
-                f"{fast.wall[0] / ref.wall[0]:>7.1f}x   {_cell(fast.cpu)}, {_cell(ref.cpu)}",
+                f"{fast.wall[0] / ref.wall[0]:>7.1f}x   "
+                f"{fast.neighbours:.1f}, {ref.neighbours:.1f}; {_cell(fast.cpu)}, {_cell(ref.cpu)}",
                 flush=True,
             )
     if 10_000 in sizes:
