@@ -106,8 +106,11 @@ def overrides(n: int, duration: float, phase: str) -> list[str]:
 # --------------------------------------------------------------------------- the stand-ins
 
 
-async def role_swarm(endpoint: str, overrides_: list[str], workdir: Path) -> None:
-    """Play every robot of the run: broadcast at each sample, take deliveries there."""
+async def role_swarm(endpoint: str, overrides_: list[str], workdir: Path, first: int = 0) -> None:
+    """Play robots first..n-1 of the run: broadcast at each sample, take deliveries there.
+
+    Prints ``started WALL0`` (the run's wall time of simulated 0) once the world starts.
+    """
     config = load_config(BASE, overrides_)
     n, T = config.swarm.n, config.params.T
     clocks = clocks_of(config)
@@ -127,27 +130,28 @@ async def role_swarm(endpoint: str, overrides_: list[str], workdir: Path) -> Non
             started.set()
 
     async with contextlib.AsyncExitStack() as stack:
-        pubs, inboxes = [], []
-        for i in range(n):
+        pubs: dict[int, Any] = {}
+        inboxes: dict[int, Any] = {}
+        for i in range(first, n):
             login = credentials.login(robot_user(i))
             bridge = await stack.enter_async_context(
                 open_bridge(client(endpoint, security=Security(login=login)))
             )
-            pubs.append(bridge.publisher(keys.broadcast(i), drop=True))
-            inboxes.append(bridge.inbox(keys.deliveries(i), codec.MAX_DELIVERY_BYTES, 64))
-            if i == 0:
+            pubs[i] = bridge.publisher(keys.broadcast(i), drop=True)
+            inboxes[i] = bridge.inbox(keys.deliveries(i), codec.MAX_DELIVERY_BYTES, 64)
+            if i == first:
                 bridge.subscribe(keys.control, on_control, codec.MAX_SMALL_BYTES)
             bridge.declare_token(keys.agent_alive(i))
         await asyncio.wait_for(started.wait(), 300.0)
-        print("started", flush=True)
         start = control["start"]
         wall0, speed = start.wall0, start.speed
+        print(f"started {wall0!r}", flush=True)
 
         def sample_time(i: int, k: int) -> float:
             c = clock[i]
             return c.time(k) if c is not None else k * T
 
-        due = [(sample_time(i, 0), i, 0) for i in range(n)]
+        due = [(sample_time(i, 0), i, 0) for i in range(first, n)]
         heapq.heapify(due)
         on_time = late_ticks = deliveries = sent = 0
         lateness: list[float] = []
