@@ -3,17 +3,25 @@
 The async runtime and the event simulator drive the same object: `hear` each broadcast
 that reaches the robot, `sample` at each of its sampling times. Which variant of the
 robot it is decides how it remembers its neighbours and what gain its law uses.
+
+A controller runs the reference law (`agents.law.step`) unless it is `compiled`: then
+each step is `agents.fastlaw.law_step`, the law's compiled mirror, bit for bit the same
+command and state (tests/test_fastsim.py, tests/test_controller.py) at a tenth of the
+CPU; numba is imported only by a controller that asks for it.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
 
 from agents.law import Agreement, LawParams, StepResult, step
 from agents.neighbours import PAPER_MEMORY, Heard, Memory, NeighbourTable
-from agents.state import AgentState
+from agents.state import AgentState, Broadcast, NeighbourMsg, Relay
+
+StepFn = Callable[[AgentState, float, float, Sequence[NeighbourMsg], LawParams], StepResult]
 
 VariantName = Literal["paper", "robust"]
 VARIANTS: tuple[VariantName, ...] = ("paper", "robust")
@@ -112,6 +120,78 @@ def link_room(law: LawParams) -> float:
     return max(0.0, law.r - longest) / 4
 
 
+def _row(b: Broadcast) -> list[float]:
+    """`b` as a row of `agents.fastlaw` (its `pack`, into a list: one array for all rows)."""
+    w1, w2 = b.w1, b.w2
+    return [
+        b.K, b.psi, b.phi, b.xi, b.N, b.stage, b.calm, b.anchor, b.descending, b.arrival,
+        -1.0 if w1 is None else w1.hops, 0.0 if w1 is None else w1.dq,
+        0.0 if w1 is None else w1.dc, -1.0 if w2 is None else w2.hops,
+        0.0 if w2 is None else w2.dq, 0.0 if w2 is None else w2.dc,
+    ]  # fmt: skip
+
+
+def _broadcast(v: list[float]) -> Broadcast:
+    """The Broadcast a row (as a list) holds: `agents.fastlaw.unpack`."""
+    return Broadcast(
+        int(v[0]), v[1], v[2], int(v[3]), int(v[4]), int(v[5]), bool(v[6]), bool(v[7]),
+        bool(v[8]), int(v[9]),
+        None if v[10] < 0 else Relay(v[11], v[12], int(v[10])),
+        None if v[13] < 0 else Relay(v[14], v[15], int(v[13])),
+    )  # fmt: skip
+
+
+class CompiledStep:
+    """`agents.law.step` run by its compiled mirror `agents.fastlaw.law_step`, bit for bit.
+
+    Args:
+        law: the law's parameters (every call must pass these).
+    """
+
+    def __init__(self, law: LawParams) -> None:
+        import numpy as np
+
+        from agents import fastlaw  # numba: only a robot that runs compiled pays for it
+
+        self._np = np
+        self._law_step = fastlaw.law_step
+        self._law = law
+        self._params = fastlaw.params_vector(law)
+        self._width = fastlaw.NS
+        self._out = np.zeros(fastlaw.NS)
+        self._none = (np.zeros(1, dtype=np.int64), np.zeros(1), np.zeros((1, fastlaw.NS)))
+
+    def __call__(
+        self, state: AgentState, x: float, y: float, neighbours: Sequence[NeighbourMsg],
+        law: LawParams,
+    ) -> StepResult:  # fmt: skip
+        """One step of the law: the same arguments and result as `agents.law.step`."""
+        if law is not self._law and law != self._law:
+            raise ValueError("CompiledStep: called with other parameters than it was made for")
+        np = self._np
+        # the law's sums run in id order (agents.law.step sorts them the same way)
+        nbs = sorted(neighbours, key=_neighbour_id)
+        m = len(nbs)
+        if m:
+            ids = np.array([n.id for n in nbs], dtype=np.int64)
+            xs = np.array([n.x for n in nbs])
+            ys = np.array([n.y for n in nbs])
+            rows = np.array([_row(n.shared) for n in nbs])
+        else:
+            ids, xs, ys, rows = self._none
+        me = np.array(_row(state.shared))
+        out = self._out
+        vx, vy, calm = self._law_step(
+            state.id, me, state.calm_steps, x, y, ids, xs, ys, rows, m, self._params, out
+        )
+        shared = _broadcast(out.tolist())
+        return StepResult(vx, vy, AgentState(state.id, shared, int(calm)))
+
+
+def _neighbour_id(m: NeighbourMsg) -> int:
+    return m.id
+
+
 class Controller:
     """The robot's side of an asynchronous run, free of clocks and I/O.
 
@@ -119,12 +199,16 @@ class Controller:
         state: its initial state (its id included).
         law: the law's parameters.
         variant: which robot it is.
+        compiled: run the law compiled (`CompiledStep`, bit for bit the reference).
     """
 
-    def __init__(self, state: AgentState, law: LawParams, variant: Variant = PAPER) -> None:
+    def __init__(
+        self, state: AgentState, law: LawParams, variant: Variant = PAPER, compiled: bool = False
+    ) -> None:
         self.state = state
         self.variant = variant
         self.law = variant.law(law)
+        self._step: StepFn = CompiledStep(self.law) if compiled else step
         self.table = NeighbourTable(law.T, variant.memory, self.law.v0, self.law.gain)
         self.position: tuple[float, float] | None = None  # where it took itself to be
         self._last: tuple[float, float, float, float, float] | None = None  # t, x, y, vx, vy
@@ -144,7 +228,7 @@ class Controller:
             t0, x0, y0, vx, vy = self._last
             px, py = x0 + vx * (t - t0), y0 + vy * (t - t0)  # dead reckoning
             x, y = px + weight * (x - px), py + weight * (y - py)
-        result = step(self.state, x, y, self.table.at(t), self.law)
+        result = self._step(self.state, x, y, self.table.at(t), self.law)
         self.state = result.state
         self.position = (x, y)
         self._last = (t, x, y, result.vx, result.vy)

@@ -61,6 +61,7 @@ WORLD_GRACE = 2.0  # wall s the robot waits, stopped, after the world vanished
 PARENT_CHECK = 0.5  # wall s between checks that the launcher is still there
 MAX_LATENCY_SAMPLES = 50_000
 LOG_PREFIX = "agent-"
+ENGINES = ("reference", "fast")  # what runs the law: agents.law.step, or agents.fastlaw
 
 EXIT_OK = 0
 EXIT_WORLD_LOST = 3
@@ -110,6 +111,7 @@ class Setup:
     variant: Variant = PAPER
     wall0: float = 0.0  # wall time of simulated 0 if the run has started (a restart)
     speed: float = 1.0  # simulated seconds per wall second
+    engine: str = "reference"  # "fast": the law compiled (agents.fastlaw), bit for bit
 
 
 def parse_setup(data: bytes, robot: int) -> Setup:
@@ -137,6 +139,9 @@ def parse_setup(data: bytes, robot: int) -> Setup:
     clock = obj.get("clock", {})
     if not isinstance(clock, dict):
         raise Rejected("type", "clock is not a map")
+    engine = obj.get("engine", "reference")
+    if engine not in ENGINES:
+        raise Rejected("range", f"engine {engine!r}")
     return Setup(
         mode=mode,
         law=LawParams(**values),
@@ -150,6 +155,7 @@ def parse_setup(data: bytes, robot: int) -> Setup:
         variant=_variant(obj.get("variant")),
         wall0=codec.number(obj, "wall0", 1e12) if "wall0" in obj else 0.0,
         speed=codec.number(obj, "speed", 1e6) if "speed" in obj else 1.0,
+        engine=engine,
     )
 
 
@@ -238,7 +244,9 @@ class Agent:
         self.log = log
         self.keys = Keys(options.run)
         initial = AgentState.initial(self.id, setup.K, setup.heading, setup.phi)
-        self.controller = Controller(initial, setup.law, setup.variant)
+        self.controller = Controller(
+            initial, setup.law, setup.variant, compiled=setup.engine == "fast"
+        )
         self.clock = SampleClock(
             self.id, setup.law.T, setup.phase, setup.rate, setup.jitter, setup.clock_key
         )
@@ -315,31 +323,38 @@ class Agent:
             vx, vy = batch.velocity
             self.pose = PoseMsg(self.id, batch.k, batch.t, x, y, vx, vy)
             self.pose_wall = time.time()
+        timed = self.setup.mode == "async"
+        hear, rejected, n, me = self.controller.hear, self.rejected, self.n, self.id
+        sent: list[float] = []
         for sender, payload in batch.messages:
-            msg = codec.decode_counted(codec.decode_state, self.rejected, payload, sender, self.n)
+            msg = codec.decode_counted(codec.decode_state, rejected, payload, sender, n)
             if msg is None:
                 continue
-            if msg.id == self.id:
-                self.rejected.add("id_mismatch")
+            if msg.id == me:
+                rejected.add("id_mismatch")
                 continue
-            self.controller.hear(heard(msg))
-            if self.setup.mode == "async":
-                self._count_arrival(msg.t, received, last_sample)
+            hear(heard(msg))
+            if timed:
+                sent.append(msg.t)
+        if sent:
+            self._count_arrivals(sent, received, last_sample)
         if self.setup.mode == "lockstep":
             self._lockstep_step(batch.k, batch.pose)
 
-    def _count_arrival(self, sent: float, received: float, last_sample: float) -> None:
-        """Latency of one delivery, and whether it came after the sample that needed it.
+    def _count_arrivals(self, sent: list[float], received: float, last_sample: float) -> None:
+        """Latency of deliveries sent at `sent` (s), and whether each came too late.
 
-        It was needed at the first sample at least T/2 after it was sent
+        One was needed at the first sample at least T/2 after it was sent
         (agents.neighbours): it came after that sample exactly when the robot's latest
-        sample before `received` is at least T/2 after `sent`.
+        sample before `received` is at least T/2 after it was sent.
         """
-        if len(self.latencies) < MAX_LATENCY_SAMPLES:
-            self.latencies.append((received - sent) / self.speed)
-        self.arrivals += 1
-        if last_sample >= sent + self.law.T / 2:
-            self.late_arrivals += 1
+        room = MAX_LATENCY_SAMPLES - len(self.latencies)
+        if room > 0:
+            speed = self.speed
+            self.latencies.extend([(received - t) / speed for t in sent[:room]])
+        half = self.law.T / 2
+        self.arrivals += len(sent)
+        self.late_arrivals += sum(1 for t in sent if last_sample >= t + half)
 
     def _on_control(self, _key: str, data: bytes) -> None:
         msg = codec.decode_counted(codec.decode_control, self.rejected, data)

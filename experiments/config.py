@@ -176,8 +176,11 @@ class RunConfig:
             (> 0; default 60.0).
         engine: What runs ``zenform sim``: ``"fast"`` (compiled with numba, the same
             run bit for bit) or ``"reference"`` (``agents.law.step``, the readable
-            specification); default ``"fast"``. ``zenform launch`` always runs the
-            reference law in every robot's process.
+            specification); default ``"fast"``. In ``zenform launch`` (async) it is
+            what each robot's process runs the law with: ``"fast"`` its compiled
+            mirror (agents.fastlaw.law_step, the same commands and states bit for bit,
+            ~1/10 of the CPU; numba is imported in every agent process), or
+            ``"reference"`` agents.law.step.
         log: How much of the periodic records (poses, variables, delivery decisions,
             timing) the run log keeps: ``"budget"`` (default) keeps every one if the
             run's estimated log fits ``log_budget``, else every m-th period of each

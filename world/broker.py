@@ -102,6 +102,8 @@ class BrokerSettings:
         stride: keep every stride-th sample for the trajectory plot.
         clocks: each robot's sampling clock (async); empty = all aligned at period T.
         variant: which robot the agents run (sent to each at setup).
+        engine: what runs the law in the agents (sent at setup): ``"fast"``, its
+            compiled mirror (agents.fastlaw, bit for bit), or ``"reference"``.
         security: the hub's authentication, access control and TLS.
         count_refusals: count what the hub refused from Zenoh's log (`RefusalTap`).
         parent_pid: end the run (reason ``orphaned``) once this process (the
@@ -128,6 +130,7 @@ class BrokerSettings:
     stride: int = 1
     clocks: tuple[SampleClock, ...] = ()
     variant: Variant = PAPER
+    engine: str = "reference"
     security: Security = INSECURE
     count_refusals: bool = False
     parent_pid: int | None = None
@@ -428,6 +431,7 @@ class Broker:
                 "phase": clock.phase,
                 "clock": {"rate": clock.rate, "jitter": clock.jitter, "key": clock.key},
                 "variant": dataclasses.asdict(variant),
+                "engine": self.s.engine,
                 # a robot restarted during the run joins at once, at its next sample
                 "wall0": self._wall0,
             }
