@@ -159,7 +159,9 @@ class CompiledStep:
         self._params = fastlaw.params_vector(law)
         self._width = fastlaw.NS
         self._out = np.zeros(fastlaw.NS)
-        self._none = (np.zeros(1, dtype=np.int64), np.zeros(1), np.zeros((1, fastlaw.NS)))
+        self._none = (  # no neighbours: the kernel still wants arrays of one row
+            np.zeros(1, dtype=np.int64), np.zeros(1), np.zeros(1), np.zeros((1, fastlaw.NS))
+        )
 
     def __call__(
         self, state: AgentState, x: float, y: float, neighbours: Sequence[NeighbourMsg],
@@ -208,7 +210,7 @@ class Controller:
         self.state = state
         self.variant = variant
         self.law = variant.law(law)
-        self._step: StepFn = CompiledStep(self.law) if compiled else step
+        self.law_step: StepFn = CompiledStep(self.law) if compiled else step  # the law
         self.table = NeighbourTable(law.T, variant.memory, self.law.v0, self.law.gain)
         self.position: tuple[float, float] | None = None  # where it took itself to be
         self._last: tuple[float, float, float, float, float] | None = None  # t, x, y, vx, vy
@@ -228,7 +230,7 @@ class Controller:
             t0, x0, y0, vx, vy = self._last
             px, py = x0 + vx * (t - t0), y0 + vy * (t - t0)  # dead reckoning
             x, y = px + weight * (x - px), py + weight * (y - py)
-        result = self._step(self.state, x, y, self.table.at(t), self.law)
+        result = self.law_step(self.state, x, y, self.table.at(t), self.law)
         self.state = result.state
         self.position = (x, y)
         self._last = (t, x, y, result.vx, result.vy)

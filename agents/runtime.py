@@ -44,7 +44,7 @@ import msgpack
 
 from agents.clock import SampleClock
 from agents.controller import PAPER, VARIANTS, Controller, Variant
-from agents.law import AGREEMENTS, Agreement, LawParams, step
+from agents.law import AGREEMENTS, Agreement, LawParams
 from agents.motion import predict
 from agents.state import AgentState
 from agents.wire import LAW_FIELDS, LAW_READINGS, heard, shared_to_wire
@@ -394,7 +394,7 @@ class Agent:
             return
         self.stepped = k
         x, y = pose
-        result = step(c.state, x, y, c.table.take(), c.law)
+        result = c.law_step(c.state, x, y, c.table.take(), c.law)
         c.state = result.state
         self.command = (result.vx, result.vy)
         self._command.put(codec.encode_command(CommandMsg(self.id, k, result.vx, result.vy)))

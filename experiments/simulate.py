@@ -368,7 +368,7 @@ def summarise(
         "mode": mode,
         "timing": config.run.mode,
         "variant": config.agent.variant,
-        "engine": config.run.engine if mode == "sim" else "reference",
+        "engine": config.run.engine,  # sim: which engine; launch: which law each robot ran
         "seed": config.seed,
         "K": consensus_K(shared),
         "formed": tracker.formed,
