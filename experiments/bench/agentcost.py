@@ -30,7 +30,7 @@ so time the process spent preempted is not charged), written to DIR; the profile
 inflates call-heavy code 2-3x: read it for where the time goes, not for the cost.
 
 Run: `nice -n 19 .venv/bin/python experiments/bench/agentcost.py [--per-process 1 25 50]
-[--n 100] [--repeats 3] [--duration 20] [--baseline REF] [--profile DIR]`.
+[--n 100] [--repeats 3] [--duration 20] [--baseline REF] [--profile DIR] [--set KEY=VALUE]`.
 A benchmark, not a test: it prints its figures and exits 0 either way.
 """
 
@@ -262,7 +262,7 @@ def _cli() -> None:
     parser.add_argument("--workdir", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--first", type=int, default=0, help=argparse.SUPPRESS)
     parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        help=argparse.SUPPRESS)  # fmt: skip
+                        metavar="KEY=VALUE", help="a config override for every run")  # fmt: skip
     parser.add_argument("--per-process", type=int, nargs="+", default=[1, 25, 50], metavar="K")
     parser.add_argument("--n", type=int, default=100, help="robots in the run (>= every K)")
     parser.add_argument("--repeats", type=int, default=3)
@@ -277,6 +277,7 @@ def _cli() -> None:
         parser.error(f"--per-process: every K must be in 1..{args.n}")
     if args.duration <= WARMUP + TAIL + 2:
         parser.error(f"--duration: more than {WARMUP + TAIL + 2:g} s")
+    EXTRA.extend(args.overrides)  # e.g. --set 'run.engine="reference"'
     main(args)
 
 
