@@ -64,6 +64,8 @@ EXTRA: list[str] = []
 WARMUP = 4.0  # s after the world's start before the window opens (imports, first steps)
 TAIL = 2.0  # s before the run's end when the window closes
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+QUIET = Path("/work/meas/QUIET")  # while it exists, another benchmark wants the machine
+QUIET_POLL = 20.0  # s between looks at it
 
 
 # --------------------------------------------------------------------------- /proc
@@ -217,6 +219,13 @@ FIGURES = (  # (key, heading, format)
 )
 
 
+def wait_for_quiet() -> None:
+    """Start no run while `QUIET` exists (a shared machine's timing benchmark)."""
+    while QUIET.exists():
+        print(f"{QUIET} exists: waiting", flush=True)
+        time.sleep(QUIET_POLL)
+
+
 def main(args: argparse.Namespace) -> None:
     """Every k, every repeat, each tree in turn; then medians, ranges and ratios."""
     print(f"{os.cpu_count()} cores; load average at start "
@@ -231,6 +240,7 @@ def main(args: argparse.Namespace) -> None:
             rows: dict[str, list[dict[str, Any]]] = {t.name: [] for t in trees}
             for r in range(args.repeats):
                 for tree in trees:
+                    wait_for_quiet()
                     row = measure(tree, args.n, k, args.duration, work, args.profile)
                     rows[tree.name].append(row)
                     load = os.getloadavg()[0]
