@@ -162,6 +162,10 @@ class CompiledStep:
         self._none = (  # no neighbours: the kernel still wants arrays of one row
             np.zeros(1, dtype=np.int64), np.zeros(1), np.zeros(1), np.zeros((1, fastlaw.NS))
         )
+        # numba loads the kernel from its cache at the first call (~0.3 s): here, not at
+        # the robot's first sample
+        alone = np.array(_row(Broadcast(K=1, psi=0.0, phi=0.0)))
+        self._law_step(0, alone, 0, 0.0, 0.0, *self._none, 0, self._params, self._out)
 
     def __call__(
         self, state: AgentState, x: float, y: float, neighbours: Sequence[NeighbourMsg],
