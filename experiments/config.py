@@ -22,7 +22,8 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
     [agent]               # settle_steps, settle_tol, phi_tol, cross_tol,
                           # variant, ttl, extrapolate, dedup, gain, keep_count,
                           # pose_weight, anchor, gamma, row_change,
-                          # keep_connected, link_margin, agreement, relay_ahead
+                          # keep_connected, link_margin, agreement, relay_ahead,
+                          # engine
     [faults]              # loss, delay, jitter, delay_dist, duplicate, reorder, pose_noise
     [faults.burst]        # p, r, h, k: Gilbert-Elliott burst loss (optional sub-table)
     [[faults.events]]     # kind, at, robots, restart_after, duration (one table per event)
@@ -176,11 +177,8 @@ class RunConfig:
             (> 0; default 60.0).
         engine: What runs ``zenform sim``: ``"fast"`` (compiled with numba, the same
             run bit for bit) or ``"reference"`` (``agents.law.step``, the readable
-            specification); default ``"fast"``. In ``zenform launch`` (async) it is
-            what each robot's process runs the law with: ``"fast"`` its compiled
-            mirror (agents.fastlaw.law_step, the same commands and states bit for bit,
-            ~1/10 of the CPU; numba is imported in every agent process), or
-            ``"reference"`` agents.law.step.
+            specification); default ``"fast"``. ``zenform launch``'s robots run
+            ``agent.engine``'s.
         log: How much of the periodic records (poses, variables, delivery decisions,
             timing) the run log keeps: ``"budget"`` (default) keeps every one if the
             run's estimated log fits ``log_budget``, else every m-th period of each
@@ -273,6 +271,13 @@ class AgentConfig:
             on their offset from where its own step takes it, less the formation's drift,
             instead of from where it stood (default ``True``; docs/algorithm.md, "How a
             robot far from z_1 or z_K̄ knows W1, W2").
+        engine: What runs the law in each robot's process of ``zenform launch``:
+            ``"reference"`` (``agents.law.step``; default) or ``"fast"`` (its compiled
+            mirror ``agents.fastlaw.law_step``: the same commands and states bit for
+            bit, tests/test_controller.py). ``"fast"`` imports numba into every agent
+            process (≈ 175 MB of RSS and 1.5 s of CPU each) and saves ≈ 40 µs a
+            robot-step of the ≈ 0.5 ms an agent spends (docs/scaling-runtime.md).
+            ``zenform sim`` is ``run.engine``'s.
     """
 
     settle_steps: int = 10
@@ -293,6 +298,7 @@ class AgentConfig:
     link_margin: float = 1.0
     agreement: Agreement = "average"
     relay_ahead: bool = True
+    engine: Engine = "reference"
 
 
 @dataclass(frozen=True)
@@ -752,6 +758,7 @@ def _agent(t: _Table) -> AgentConfig:
         link_margin=t.get_float("link_margin", d.link_margin, _GE0),
         agreement=t.choice("agreement", d.agreement, AGREEMENTS),
         relay_ahead=t.get_bool("relay_ahead", d.relay_ahead),
+        engine=t.choice("engine", d.engine, _ENGINES),
     )
 
 

@@ -130,7 +130,7 @@ def broker_settings(
         stride=max(1, steps * n * 2 // MAX_TRAJECTORY_FLOATS),
         clocks=clocks_of(config),
         variant=variant_of(config),
-        engine=config.run.engine,
+        engine=config.agent.engine,
         security=security if security is not None else Security(),
         count_refusals=security is not None and security.users_file is not None,
         parent_pid=parent_pid,

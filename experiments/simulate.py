@@ -368,7 +368,7 @@ def summarise(
         "mode": mode,
         "timing": config.run.mode,
         "variant": config.agent.variant,
-        "engine": config.run.engine,  # sim: which engine; launch: which law each robot ran
+        "engine": config.run.engine if mode == "sim" else config.agent.engine,
         "seed": config.seed,
         "K": consensus_K(shared),
         "formed": tracker.formed,
