@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, replace
 from typing import Literal
 
-from agents.law import Agreement, LawParams, StepResult, step
+from agents.law import Agreement, Fold, LawParams, StepResult, step
 from agents.neighbours import PAPER_MEMORY, Heard, Memory, NeighbourTable
 from agents.state import AgentState
 
@@ -53,6 +53,8 @@ class Variant:
         relay_ahead: relay the side robots' offsets from where the relayer's own step
             takes it, less the drift (robust): a relay chain through robots moving along
             their rows was off by their steps, up to tenths of a metre deep in the rows.
+        fold: how stage two folds the line (robust): "paper" (the conveyor) or "direct"
+            (each robot straight to its slot of (2) from z_1's relayed position).
     """
 
     name: VariantName = "paper"
@@ -66,6 +68,7 @@ class Variant:
     link_margin: float = 1.0
     agreement: Agreement = "average"
     relay_ahead: bool = True
+    fold: Fold = "paper"
 
     @property
     def memory(self) -> Memory:
@@ -84,6 +87,7 @@ class Variant:
                 keep_connected=False,
                 agreement="average",
                 relay_ahead=False,
+                fold="paper",
             )
         return replace(
             law,
@@ -93,6 +97,7 @@ class Variant:
             link_margin=min(self.link_margin * law.vmax * law.T, link_room(law)),
             agreement=self.agreement,
             relay_ahead=self.relay_ahead,
+            fold=self.fold,
         )
 
 

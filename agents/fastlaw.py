@@ -30,8 +30,8 @@ NO_RELAY = -1.0
 P_N, P_S1, P_S2, P_T, P_V0, P_VMAX, P_SETTLE_STEPS, P_SETTLE_TOL = range(8)
 P_PHI_TOL, P_CROSS_TOL, P_GAIN, P_KEEP_COUNT, P_LANDED_TOL = range(8, 13)
 P_ANCHOR_FIRST, P_GAMMA_ACROSS, P_ROW_CHANGE_BOTH = range(13, 16)  # the readings, as 0 / 1
-P_KEEP_CONNECTED, P_R, P_LINK_MARGIN, P_CHAIN, P_RELAY_AHEAD = range(16, 21)
-NP = 21
+P_KEEP_CONNECTED, P_R, P_LINK_MARGIN, P_CHAIN, P_RELAY_AHEAD, P_FOLD_DIRECT = range(16, 22)
+NP = 22
 
 _LINE = float(STAGE_LINE)
 _RECT = float(STAGE_RECTANGLE)
@@ -52,6 +52,7 @@ def params_vector(p: LawParams) -> np.ndarray:
     v[P_KEEP_CONNECTED], v[P_R], v[P_LINK_MARGIN] = float(p.keep_connected), p.r, p.link_margin
     v[P_CHAIN] = p.agreement == "chain"
     v[P_RELAY_AHEAD] = float(p.relay_ahead)
+    v[P_FOLD_DIRECT] = p.fold == "direct"
     return v
 
 
@@ -303,7 +304,7 @@ def law_step_at(
             Q = alpha_q + s1
 
     my_N = me[N]
-    has_w1, w1q, _ = _side(
+    has_w1, w1q, w1c = _side(
         my_N == 1 and row == 1, W1H, b1, b1_hops, q_i, F, sin_phi, cos_phi, nb, xs, ys, sh,
         n, out,
     )  # fmt: skip
@@ -312,7 +313,13 @@ def law_step_at(
         nb, xs, ys, sh, n, out,
     )  # fmt: skip
 
-    if me[STAGE] == _RECT and row >= 2:
+    if me[STAGE] == _RECT and row >= 2 and P[P_FOLD_DIRECT] != 0.0:
+        Q_hat, M_hat = q_i, F  # agents.law.slot_target
+        if has_w1:
+            column, rows_before = (int(my_N) - 1) % int(me[K]), (int(my_N) - 1) // int(me[K])
+            Q_hat, M_hat = w1q + column * s1, w1c + rows_before * P[P_S2]
+        calm_next = calm_steps
+    elif me[STAGE] == _RECT and row >= 2:
         Q_hat, M_hat = _lower_row(
             my_id, me, q_i, F, M, sin_phi, cos_phi, nb, m, ids, xs, ys, sh,
             has_w1, w1q, has_w2, w2q, w2c, P, out,
@@ -412,7 +419,10 @@ def _count_and_start(
     if joins:
         my_N = me[N]
     out[N] = my_N
-    if my_N > 0 and (starts or joins):
+    if my_N > 0 and (starts or joins) and P[P_FOLD_DIRECT] != 0.0:
+        out[STAGE] = _RECT
+        out[XI] = float((int(my_N) - 1) // int(me[K]) + 1)  # agents.law.slot_row
+    elif my_N > 0 and (starts or joins):
         lower = my_N > me[K]
         out[STAGE] = _RECT
         out[XI] = 2.0 if lower else 1.0

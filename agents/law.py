@@ -20,10 +20,12 @@ Anchor = Literal["newest", "first"]
 Gamma = Literal["along", "across"]
 RowChange = Literal["downstream", "both"]
 Agreement = Literal["average", "chain"]
+Fold = Literal["paper", "direct"]
 ANCHORS: tuple[Anchor, ...] = ("newest", "first")
 GAMMAS: tuple[Gamma, ...] = ("along", "across")
 ROW_CHANGES: tuple[RowChange, ...] = ("downstream", "both")
 AGREEMENTS: tuple[Agreement, ...] = ("average", "chain")
+FOLDS: tuple[Fold, ...] = ("paper", "direct")
 # keep_connected keeps a robot this share of r/2 inside a link's disk, so that the
 # rounding of the world's integration cannot carry a link past r
 ROUNDING_ROOM = 1e-9
@@ -75,6 +77,10 @@ class LawParams:
             it stood (the robust variant; docs/algorithm.md, "How a robot far from z_1
             or z_K̄ knows W1, W2"): a relay then stays true while the relayers move
             within the formation, not only while they all drift alike.
+        fold: how stage two folds the line into rows: "paper" (the conveyor of
+            (17)-(23)) or "direct" (a robot of ID N > K̄ goes straight to its slot of
+            (2), row floor((N - 1)/K̄), column (N - 1) mod K̄, from z_1's relayed
+            position; docs/algorithm.md, "A direct fold").
     """
 
     n: int
@@ -97,6 +103,7 @@ class LawParams:
     link_margin: float = 0.0
     agreement: Agreement = "average"
     relay_ahead: bool = False
+    fold: Fold = "paper"
 
     @property
     def landed_tol(self) -> float:
@@ -230,7 +237,10 @@ def step(
     )
     shared = replace(me, K=K_next, psi=psi_next, phi=phi_next, w1=w1, w2=w2)
 
-    if me.stage == STAGE_RECTANGLE and me.xi >= 2:
+    if me.stage == STAGE_RECTANGLE and me.xi >= 2 and p.fold == "direct":
+        Q_hat, M_hat = slot_target(me.N, me.K, q_i, F, w1_pos, p)
+        calm_steps = state.calm_steps
+    elif me.stage == STAGE_RECTANGLE and me.xi >= 2:
         Q_hat, M_hat, shared = _lower_row(
             state.id, me, shared, frame, q_i, F, M, same, neighbours, w1_pos, w2_pos, p
         )
@@ -261,6 +271,38 @@ def step(
         shared = replace(shared, w1=relay_from(shared.w1, frame, dx, dy),
                          w2=relay_from(shared.w2, frame, dx, dy))  # fmt: skip
     return StepResult(vx, vy, AgentState(state.id, shared, calm_steps))
+
+
+def slot_row(N: int, K: int) -> int:
+    """The row (1 = the first) of ID N in a lattice of rows of K, (2): i = floor((N-1)/K) + 1."""
+    return (N - 1) // K + 1
+
+
+def slot_target(
+    N: int, K: int, q: float, F: float, w1_pos: tuple[float, float] | None, p: LawParams
+) -> tuple[float, float]:
+    """Q̂, M̂ of the direct fold: the slot h_ij of (2) of ID N, with z_1 at h_11.
+
+    Column j - 1 = (N - 1) mod K is (j - 1) s1 along l(phi - pi/2) from z_1 (IDs count
+    up along q), row i - 1 = floor((N - 1)/K) is (i - 1) s2 along l(phi): (2) as
+    printed, its partial last row at z_1's end. Without z_1's relayed position the
+    robot holds its place (it drifts at v0).
+
+    Args:
+        N: the robot's ID.
+        K: its K̄.
+        q: its own projection q_i^i, m.
+        F: its own offset F_i, m.
+        w1_pos: z_1's position (q, c) in the robot's frame, relayed, or None.
+        p: the law's parameters.
+
+    Returns:
+        The targets (Q̂, M̂) of (23).
+    """
+    if w1_pos is None:
+        return q, F
+    column, rows_before = (N - 1) % K, (N - 1) // K
+    return w1_pos[0] + column * p.s1, w1_pos[1] + rows_before * p.s2
 
 
 def relay_from(relay: Relay | None, frame: _Frame, dx: float, dy: float) -> Relay | None:
@@ -383,7 +425,10 @@ def _count_and_start(
     joins = me.N > 0 and any(m.shared.stage == STAGE_RECTANGLE for m in neighbours)
     if joins:
         N = me.N
-    if N > 0 and (starts or joins):
+    if N > 0 and (starts or joins) and p.fold == "direct":
+        # every robot takes its own row at once: row 1 then leaves the others out of S_i
+        shared = replace(shared, N=N, stage=STAGE_RECTANGLE, xi=slot_row(N, me.K))
+    elif N > 0 and (starts or joins):
         lower = N > me.K
         shared = replace(
             shared,

@@ -44,7 +44,7 @@ import msgpack
 
 from agents.clock import SampleClock
 from agents.controller import PAPER, VARIANTS, Controller, Variant
-from agents.law import AGREEMENTS, Agreement, LawParams, step
+from agents.law import AGREEMENTS, FOLDS, Agreement, Fold, LawParams, step
 from agents.motion import predict
 from agents.state import AgentState
 from agents.wire import LAW_FIELDS, LAW_READINGS, heard, shared_to_wire
@@ -174,6 +174,7 @@ def _variant(obj: Any) -> Variant:
         pose_weight=codec.number(obj, "pose_weight", 1.0) if "pose_weight" in obj else 1.0,
         link_margin=codec.number(obj, "link_margin", 1e3) if "link_margin" in obj else 0.0,
         agreement=_agreement(obj.get("agreement", "average")),
+        fold=_fold(obj.get("fold", "paper")),
         **flags,
     )
 
@@ -181,6 +182,12 @@ def _variant(obj: Any) -> Variant:
 def _agreement(value: Any) -> Agreement:
     if value not in AGREEMENTS:
         raise Rejected("range", f"variant agreement {value!r}")
+    return value
+
+
+def _fold(value: Any) -> Fold:
+    if value not in FOLDS:
+        raise Rejected("range", f"variant fold {value!r}")
     return value
 
 

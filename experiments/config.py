@@ -22,7 +22,7 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
     [agent]               # settle_steps, settle_tol, phi_tol, cross_tol,
                           # variant, ttl, extrapolate, dedup, gain, keep_count,
                           # pose_weight, anchor, gamma, row_change,
-                          # keep_connected, link_margin, agreement, relay_ahead
+                          # keep_connected, link_margin, agreement, relay_ahead, fold
     [faults]              # loss, delay, jitter, delay_dist, duplicate, reorder, pose_noise
     [faults.burst]        # p, r, h, k: Gilbert-Elliott burst loss (optional sub-table)
     [[faults.events]]     # kind, at, robots, restart_after, duration (one table per event)
@@ -52,10 +52,12 @@ from typing import Any, Final, Literal
 from agents.law import (
     AGREEMENTS,
     ANCHORS,
+    FOLDS,
     GAMMAS,
     ROW_CHANGES,
     Agreement,
     Anchor,
+    Fold,
     Gamma,
     RowChange,
 )
@@ -270,6 +272,10 @@ class AgentConfig:
             on their offset from where its own step takes it, less the formation's drift,
             instead of from where it stood (default ``True``; docs/algorithm.md, "How a
             robot far from z_1 or z_K̄ knows W1, W2").
+        fold: Robust variant: how stage two folds the line into rows: ``"paper"`` (the
+            conveyor of (17)-(23)) or ``"direct"`` (each robot of ID N goes straight to
+            its slot of (2) from z_1's relayed position; default ``"paper"``;
+            docs/algorithm.md, "A direct fold").
     """
 
     settle_steps: int = 10
@@ -290,6 +296,7 @@ class AgentConfig:
     link_margin: float = 1.0
     agreement: Agreement = "average"
     relay_ahead: bool = True
+    fold: Fold = "paper"
 
 
 @dataclass(frozen=True)
@@ -749,6 +756,7 @@ def _agent(t: _Table) -> AgentConfig:
         link_margin=t.get_float("link_margin", d.link_margin, _GE0),
         agreement=t.choice("agreement", d.agreement, AGREEMENTS),
         relay_ahead=t.get_bool("relay_ahead", d.relay_ahead),
+        fold=t.choice("fold", d.fold, FOLDS),
     )
 
 

@@ -30,6 +30,7 @@ def variant_of(config: Config) -> Variant:
         link_margin=a.link_margin,
         agreement=a.agreement,
         relay_ahead=a.relay_ahead,
+        fold=a.fold,
     )
 
 

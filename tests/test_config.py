@@ -345,7 +345,7 @@ def test_config_to_dict_is_complete_without_none(tmp_path):
     assert set(data["agent"]) == {
         "settle_steps", "settle_tol", "phi_tol", "cross_tol", "variant", "ttl", "extrapolate",
         "dedup", "gain", "keep_count", "pose_weight", "anchor", "gamma", "row_change",
-        "keep_connected", "link_margin", "agreement", "relay_ahead",
+        "keep_connected", "link_margin", "agreement", "relay_ahead", "fold",
     }  # fmt: skip
     assert set(data["faults"]) == {
         "loss", "delay", "jitter", "delay_dist", "duplicate", "reorder", "pose_noise", "events",
@@ -553,6 +553,7 @@ def config_dicts(draw):
             "keep_connected": draw(st.booleans()),
             "link_margin": draw(st.floats(min_value=0.0, max_value=10.0)),
             "agreement": draw(st.sampled_from(["average", "chain"])),
+            "fold": draw(st.sampled_from(["paper", "direct"])),
         },
         "faults": faults,
         "clocks": clocks,
@@ -706,6 +707,7 @@ EVENT = ASYNC + "[[faults.events]]\n"
         ("[swarm]\nn = 3\n[agent]\nkeep_connected = 1\n", "agent.keep_connected"),
         ("[swarm]\nn = 3\n[agent]\nlink_margin = -0.5\n", "agent.link_margin"),
         ('[swarm]\nn = 3\n[agent]\nagreement = "fast"\n', "agent.agreement"),
+        ('[swarm]\nn = 3\n[agent]\nfold = "straight"\n', "agent.fold"),
         # [faults] scalars, in an async run
         (ASYNC + "[faults]\nloss = 1.01\n", "faults.loss"),
         (ASYNC + "[faults]\ndelay = -0.01\n", "faults.delay"),

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from agents import fastlaw
-from agents.law import AGREEMENTS, ANCHORS, GAMMAS, ROW_CHANGES, LawParams, step
+from agents.law import AGREEMENTS, ANCHORS, FOLDS, GAMMAS, ROW_CHANGES, LawParams, step
 from agents.state import AgentState, Broadcast, NeighbourMsg, Relay
 from experiments.config import load_config
 from experiments.simulate import run_sim
@@ -113,6 +113,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             row_change=str(rng.choice(ROW_CHANGES)), keep_connected=bool(rng.random() < 0.5),
             r=float(rng.choice([1.0, 3.0, 6.0])), link_margin=float(rng.choice([0.0, 0.2])),
             agreement=str(rng.choice(AGREEMENTS)), relay_ahead=bool(rng.random() < 0.5),
+            fold=str(rng.choice(FOLDS)),
         )  # fmt: skip
         me = _broadcast(rng, n, None)
         state = AgentState(int(rng.integers(0, n)), me, int(rng.integers(0, 4)))
