@@ -77,6 +77,15 @@ def test_the_paper_figures_run_the_same_on_both_engines(name, sets, tmp_path):
     assert ref.tracker.formed and ref.reason == "formed"  # the whole run, to its formation
 
 
+@pytest.mark.parametrize("agreement", ["average", "chain"])
+def test_the_direct_fold_forms_at_20_percent_loss_the_same_on_both_engines(agreement, tmp_path):
+    sets = ['agent.variant="robust"', 'agent.fold="direct"', f'agent.agreement="{agreement}"',
+            "faults.loss=0.2", "run.duration=150.0"]  # fmt: skip
+    ref, _ = assert_same_run(load_config(BASE, sets), tmp_path)
+    assert ref.tracker.formed
+    assert ref.tracker.disconnected_at is None
+
+
 def test_a_faulty_run_logs_every_kind_of_decision_the_same(tmp_path):
     sets = ["faults.loss=0.2", "faults.delay=0.03", "faults.jitter=0.02",
             "faults.duplicate=0.05", "faults.reorder=0.1", "run.duration=8.0"]  # fmt: skip

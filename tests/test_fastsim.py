@@ -102,6 +102,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     branches: set[tuple[int, int, bool]] = set()
     limits: set[str] = set()  # whether keep_connected cut a step short
     ahead: set[str] = set()  # whether relay_ahead moved a relay
+    slots: set[str] = set()  # whether a robot of the direct fold knew z_1 (its slot)
     for _ in range(20_000):
         n = int(rng.integers(2, 30))
         p = LawParams(
@@ -126,6 +127,9 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             for j in ids
         ]  # fmt: skip
         ref = step(state, x, y, nbs, p)
+        if p.fold == "direct" and me.stage == 2 and me.xi >= 2:
+            known = any(m.shared.w1 is not None and m.shared.w1.hops < n for m in nbs)
+            slots.add("known" if known else "unknown")
         if p.keep_connected:
             free = step(state, x, y, nbs, replace(p, keep_connected=False))
             limits.add("held" if (ref.vx, ref.vy) != (free.vx, free.vy) else "free")
@@ -150,6 +154,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     assert len(branches) == 6  # stage one, stage two in row 1, anchors and members below
     assert limits == {"held", "free"}
     assert ahead == {"moved", "same"}
+    assert slots == {"known", "unknown"}
 
 
 def _compare(
@@ -179,6 +184,13 @@ def test_paper_figures_are_the_same_runs_and_the_same_logs(name: str, tmp_path: 
     assert _compare(CONFIGS / f"{name}.toml", [], tmp_path) == (0.0, True)
 
 
+@pytest.mark.parametrize(("n", "agreement"), [(14, "average"), (30, "average"), (30, "chain")])
+def test_the_direct_fold_forms_the_same_run_on_both_engines(n: int, agreement: str) -> None:
+    overrides = [f"swarm.n={n}", 'agent.variant="robust"', 'agent.fold="direct"',
+                 f'agent.agreement="{agreement}"', "run.duration=200.0"]  # fmt: skip
+    assert _compare(CONFIGS / "scale.toml", overrides) == (0.0, True)
+
+
 def test_fifty_random_cases_are_the_same_runs() -> None:
     rng = np.random.default_rng(2026)
     gaps, formed = [], 0
@@ -196,6 +208,7 @@ def test_fifty_random_cases_are_the_same_runs() -> None:
             f"agent.gain={1.0 if case % 4 < 2 else 0.8}",
             f"agent.keep_connected={'true' if case % 3 else 'false'}",
             f"agent.relay_ahead={'true' if case % 5 else 'false'}",
+            f'agent.fold="{"direct" if case % 7 in (1, 3) else "paper"}"',
             f"run.duration={45.0 if n <= 30 else 8.0}",
         ]
         gap, was_formed = _compare(CONFIGS / "paper_fig2_fixedK.toml", overrides)

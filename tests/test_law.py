@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.law import LawParams, clip_speed, line_target, step
+from agents.law import LawParams, clip_speed, line_target, slot_row, slot_target, step
 from agents.state import STAGE_RECTANGLE, AgentState, Broadcast, NeighbourMsg, Relay
 from world.formation import fit_lattice, is_formed
 from world.initial import InitialConditions, draw_initial
@@ -185,12 +185,14 @@ SHAPES = [
 ]
 
 
+@pytest.mark.parametrize("fold", ["paper", "direct"])
 @pytest.mark.parametrize(("n", "K", "s1", "s2", "rows"), SHAPES)
-def test_edge_shapes_form(n, K, s1, s2, rows):
+def test_edge_shapes_form(n, K, s1, s2, rows, fold):
     r = 3.0 * max(s1, s2)
     side = max(1.0, 1.5 * math.sqrt(n) * max(s1, s2))
     ic = draw_initial(n, r, 3, K_range=(K, K), area=(side, side))
-    sim = Simulator(params(n, s1=s1, s2=s2, vmax=2.0 * max(s1, s2)), r, ic)
+    p = replace(params(n, s1=s1, s2=s2, vmax=2.0 * max(s1, s2)), fold=fold)
+    sim = Simulator(p, r, ic)
 
     def formed(s):
         if s.k % 10:
@@ -268,3 +270,45 @@ def test_a_relay_ahead_stays_true_while_the_relayer_moves(v0):
     assert seen[False][1] == pytest.approx(drifted[1] - 0.5, abs=1e-12)
     source = step(AgentState(0, z1), 0.0, 0.0, [], replace(p, relay_ahead=True))
     assert source.state.shared.w1 == Relay(0.0, 0.0, 0)  # the source's own offset stays 0
+
+
+def test_the_direct_folds_slot_is_the_lattice_site_of_eq_2():
+    p = params(23, s1=0.8, s2=1.5)
+    z1 = (2.0, -1.0)  # z_1 at (q, c) in the robot's frame: h_11
+    assert slot_target(1, 5, 9.0, 9.0, z1, p) == (2.0, -1.0)
+    assert slot_target(5, 5, 9.0, 9.0, z1, p) == pytest.approx((2.0 + 4 * 0.8, -1.0))
+    assert slot_target(7, 5, 9.0, 9.0, z1, p) == pytest.approx((2.0 + 0.8, -1.0 + 1.5))
+    assert slot_target(23, 5, 9.0, 9.0, z1, p) == pytest.approx((2.0 + 2 * 0.8, -1.0 + 6.0))
+    assert slot_target(7, 5, 9.0, 4.0, None, p) == (9.0, 4.0)  # z_1 unknown: hold
+    assert [slot_row(N, 5) for N in (1, 5, 6, 10, 11, 23)] == [1, 1, 2, 2, 3, 5]
+
+
+def test_with_the_direct_fold_stage_two_gives_every_robot_its_own_row_at_once():
+    # phi = 0: q = -y. z_n (N = 9 = n, no beta) counts itself once settled after its alpha.
+    p = replace(params(9), settle_steps=1, fold="direct")
+    alpha = Broadcast(K=2, psi=0.0, phi=0.0, N=8, calm=True)
+    me = AgentState(4, Broadcast(K=2, psi=0.0, phi=0.0, calm=True))
+    res = step(me, 0.0, -5.0, [NeighbourMsg(3, 0.0, -4.0, alpha)], p)
+    b = res.state.shared
+    assert (b.N, b.stage, b.xi, b.anchor, b.arrival) == (9, STAGE_RECTANGLE, 5, False, 0)
+    paper = step(me, 0.0, -5.0, [NeighbourMsg(3, 0.0, -4.0, alpha)], replace(p, fold="paper"))
+    assert (paper.state.shared.xi, paper.state.shared.anchor) == (2, True)  # (17)'s z_n
+    # a robot that joins: N = 4 of rows of 2 is row 2
+    rect = Broadcast(K=2, psi=0.0, phi=0.0, N=5, stage=STAGE_RECTANGLE, xi=3)
+    joiner = AgentState(2, Broadcast(K=2, psi=0.0, phi=0.0, N=4))
+    assert step(joiner, 0.0, 0.0, [NeighbourMsg(5, 0.0, -1.0, rect)], p).state.shared.xi == 2
+
+
+def test_a_robot_of_the_direct_fold_heads_straight_for_its_slot():
+    # phi = 0: q = -y, c = x. z_1 stands at the origin (a neighbour, 0 hops); robot N = 8
+    # of rows of 3 belongs in row 3, column 2: (q, c) = (s1, 2 s2) = (1, 2), i.e. (2, -1).
+    p = replace(params(9, v0=0.0, vmax=2.0), fold="direct")
+    z1 = Broadcast(K=3, psi=0.0, phi=0.0, N=1, stage=STAGE_RECTANGLE, w1=Relay(0.0, 0.0, 0))
+    b = Broadcast(K=3, psi=0.0, phi=0.0, N=8, stage=STAGE_RECTANGLE, xi=3)
+    res = step(AgentState(6, b), 0.0, -6.0, [NeighbourMsg(0, 0.0, 0.0, z1)], p)
+    assert math.hypot(res.vx, res.vy) == pytest.approx(2.0)  # at vmax
+    assert res.vx * (-1.0 + 6.0) == pytest.approx(res.vy * (2.0 - 0.0))  # along the way there
+    near = step(AgentState(6, b), 1.95, -1.02, [NeighbourMsg(0, 0.0, 0.0, z1)], p)
+    assert (near.vx * p.T, near.vy * p.T) == pytest.approx((0.05, 0.02))  # deadbeat: lands
+    alone = step(AgentState(6, b), 0.0, -6.0, [], p)
+    assert (alone.vx, alone.vy) == (0.0, 0.0)  # z_1 not known: holds (v0 = 0)
