@@ -44,7 +44,7 @@ sweeps: $(STAMP)
 	for f in $(filter-out experiments/sweeps/scale-%,$(wildcard experiments/sweeps/*.toml)); do $(BIN)/zenform sweep $$f --out runs/sweeps/$$(basename $$f .toml) || exit 1; done
 
 # The law at swarm scale (docs/scaling.md): days of CPU at n = 1000; resumable, cheap cells first
-SCALE_SWEEPS := paper square-paper robust loss-robust loss-paper paper-n1000 robust-n1000 loss-robust-n1000 loss-paper-n1000
+SCALE_SWEEPS := paper square-paper robust loss-robust loss-paper fold fold-average loss-fold paper-n1000 robust-n1000 loss-robust-n1000 loss-paper-n1000 fold-n1000
 scale: $(STAMP)
 	for s in $(SCALE_SWEEPS); do nice -n 19 $(BIN)/zenform sweep experiments/sweeps/scale-$$s.toml --out runs/scale/scale-$$s || exit 1; done
 	$(BIN)/python -m experiments.scaling runs/scale/scale-* --md runs/scale/tables.md --figures docs/figures

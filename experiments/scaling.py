@@ -350,10 +350,10 @@ def plot_phases(curves: Mapping[str, Mapping[int, Sequence[Run]]], path: Path) -
 
 
 def analyse(
-    directories: Sequence[Path], resamples: int
+    directories: Sequence[Path], resamples: int, min_n: int = 0
 ) -> tuple[dict[str, dict[int, list[Run]]], dict[str, dict[str, Fit]]]:
-    """Every run of `directories` by curve and n, and the fits of each curve."""
-    runs = [run for d in directories for run in read_runs(d)]
+    """Every run of `directories` with n >= `min_n` by curve and n, and each curve's fits."""
+    runs = [run for d in directories for run in read_runs(d) if run.n >= min_n]
     curves = group(runs)
     rng = np.random.default_rng(BOOTSTRAP_SEED)
     fits: dict[str, dict[str, Fit]] = {}
@@ -375,9 +375,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--md", type=Path, help="write the tables here too")
     parser.add_argument("--figures", type=Path, help="draw scaling-*.png into this directory")
     parser.add_argument("--boot", type=int, default=BOOTSTRAP_RESAMPLES, help="resamples")
+    parser.add_argument("--min-n", type=int, default=0, help="leave out the cells below this n")
     args = parser.parse_args(argv)
     directories = [d for d in args.dirs if (d / DEFINITION_NAME).exists()]
-    curves, fits = analyse(directories, args.boot)
+    curves, fits = analyse(directories, args.boot, args.min_n)
     tables = [cell_table(curves), fits_table(curves, fits)]
     text = f"### Cells\n\n{tables[0]}\n\n### Fitted exponents\n\n{tables[1]}\n"
     print(text)

@@ -62,6 +62,13 @@ def test_an_exact_square_law_fits_exponent_two_and_a_mostly_capped_cell_is_left_
     assert "| s (paper, fault-free, lockstep) | 80 | 3 | 1/3 [0.06, 0.79] | 0 (0) | 2 |" in table
 
 
+def test_min_n_fits_from_that_n_on(tmp_path):
+    rows = {10: [formed(1000.0)], **{n: [formed(0.5 * n**2)] for n in (20, 40, 80)}}
+    curves, fits = analyse([write_sweep_dir(tmp_path / "s", rows)], resamples=20, min_n=20)
+    assert sorted(curves["s"]) == [20, 40, 80]
+    assert math.isclose(fits["s"]["time to form"].exponent, 2.0, abs_tol=1e-9)
+
+
 def test_a_sweep_of_one_cell_joins_its_curve(tmp_path):
     small = {n: [formed(0.5 * n**2)] for n in (10, 20)}
     _, fits = analyse(
