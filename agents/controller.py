@@ -68,7 +68,7 @@ class Variant:
     link_margin: float = 1.0
     agreement: Agreement = "average"
     relay_ahead: bool = True
-    fold: Fold = "paper"
+    fold: Fold = "direct"
 
     @property
     def memory(self) -> Memory:

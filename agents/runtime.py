@@ -174,7 +174,7 @@ def _variant(obj: Any) -> Variant:
         pose_weight=codec.number(obj, "pose_weight", 1.0) if "pose_weight" in obj else 1.0,
         link_margin=codec.number(obj, "link_margin", 1e3) if "link_margin" in obj else 0.0,
         agreement=_agreement(obj.get("agreement", "average")),
-        fold=_fold(obj.get("fold", "paper")),
+        fold=_fold(obj.get("fold", "direct")),
         **flags,
     )
 

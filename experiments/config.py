@@ -274,7 +274,7 @@ class AgentConfig:
             robot far from z_1 or z_K̄ knows W1, W2").
         fold: Robust variant: how stage two folds the line into rows: ``"paper"`` (the
             conveyor of (17)-(23)) or ``"direct"`` (each robot of ID N goes straight to
-            its slot of (2) from z_1's relayed position; default ``"paper"``;
+            its slot of (2) from z_1's relayed position; default ``"direct"``;
             docs/algorithm.md, "A direct fold").
     """
 
@@ -296,7 +296,7 @@ class AgentConfig:
     link_margin: float = 1.0
     agreement: Agreement = "average"
     relay_ahead: bool = True
-    fold: Fold = "paper"
+    fold: Fold = "direct"
 
 
 @dataclass(frozen=True)

@@ -178,6 +178,7 @@ def test_defaults_of_the_agent_variant_and_fault_keys(tmp_path):
     assert agent.gain == 1.0 and type(agent.gain) is float
     assert agent.keep_count is True and agent.pose_weight == 0.3
     assert (agent.keep_connected, agent.link_margin, agent.agreement) == (True, 1.0, "average")
+    assert agent.fold == "direct"
     assert agent.relay_ahead is True
     assert faults.delay_dist == "uniform"
     assert faults.pose_noise == 0.0
