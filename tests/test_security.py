@@ -63,7 +63,10 @@ def test_outsiders_robots_and_the_observer_are_held_to_their_rights_and_the_swar
     tmp_path,
 ):
     out = tmp_path / "run"
-    launcher = start_launch(out, "--set", "run.duration=150.0")
+    # The run must outlast the attacks below (about 20 s of wall time): the conveyor's
+    # fold (formed at about 39 s, 19.5 s of wall time at SPEED), not the direct fold's
+    # 25 s, after which the launch stops and the fuzzer finds no hub.
+    launcher = start_launch(out, "--set", "run.duration=150.0", "--set", 'agent.fold="paper"')
     flooder = None
     try:
         where = wait_stepping(out, launcher)
