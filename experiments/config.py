@@ -23,7 +23,7 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
                           # variant, ttl, extrapolate, dedup, gain, keep_count,
                           # pose_weight, anchor, gamma, row_change,
                           # keep_connected, link_margin, agreement, relay_ahead,
-                          # engine
+                          # fold, engine
     [faults]              # loss, delay, jitter, delay_dist, duplicate, reorder, pose_noise
     [faults.burst]        # p, r, h, k: Gilbert-Elliott burst loss (optional sub-table)
     [[faults.events]]     # kind, at, robots, restart_after, duration (one table per event)
@@ -53,10 +53,12 @@ from typing import Any, Final, Literal
 from agents.law import (
     AGREEMENTS,
     ANCHORS,
+    FOLDS,
     GAMMAS,
     ROW_CHANGES,
     Agreement,
     Anchor,
+    Fold,
     Gamma,
     RowChange,
 )
@@ -278,6 +280,10 @@ class AgentConfig:
             process (≈ 175 MB of RSS and 1.5 s of CPU each) and saves ≈ 40 µs a
             robot-step of the ≈ 0.5 ms an agent spends (docs/scaling-runtime.md).
             ``zenform sim`` is ``run.engine``'s.
+        fold: Robust variant: how stage two folds the line into rows: ``"paper"`` (the
+            conveyor of (17)-(23)) or ``"direct"`` (each robot of ID N goes straight to
+            its slot of (2) from z_1's relayed position; default ``"direct"``;
+            docs/algorithm.md, "A direct fold").
     """
 
     settle_steps: int = 10
@@ -299,6 +305,7 @@ class AgentConfig:
     agreement: Agreement = "average"
     relay_ahead: bool = True
     engine: Engine = "reference"
+    fold: Fold = "direct"
 
 
 @dataclass(frozen=True)
@@ -759,6 +766,7 @@ def _agent(t: _Table) -> AgentConfig:
         agreement=t.choice("agreement", d.agreement, AGREEMENTS),
         relay_ahead=t.get_bool("relay_ahead", d.relay_ahead),
         engine=t.choice("engine", d.engine, _ENGINES),
+        fold=t.choice("fold", d.fold, FOLDS),
     )
 
 

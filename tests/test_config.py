@@ -178,6 +178,7 @@ def test_defaults_of_the_agent_variant_and_fault_keys(tmp_path):
     assert agent.gain == 1.0 and type(agent.gain) is float
     assert agent.keep_count is True and agent.pose_weight == 0.3
     assert (agent.keep_connected, agent.link_margin, agent.agreement) == (True, 1.0, "average")
+    assert agent.fold == "direct"
     assert agent.relay_ahead is True
     assert faults.delay_dist == "uniform"
     assert faults.pose_noise == 0.0
@@ -345,7 +346,7 @@ def test_config_to_dict_is_complete_without_none(tmp_path):
     assert set(data["agent"]) == {
         "settle_steps", "settle_tol", "phi_tol", "cross_tol", "variant", "ttl", "extrapolate",
         "dedup", "gain", "keep_count", "pose_weight", "anchor", "gamma", "row_change",
-        "keep_connected", "link_margin", "agreement", "relay_ahead", "engine",
+        "keep_connected", "link_margin", "agreement", "relay_ahead", "fold", "engine",
     }  # fmt: skip
     assert set(data["faults"]) == {
         "loss", "delay", "jitter", "delay_dist", "duplicate", "reorder", "pose_noise", "events",
@@ -553,6 +554,7 @@ def config_dicts(draw):
             "keep_connected": draw(st.booleans()),
             "link_margin": draw(st.floats(min_value=0.0, max_value=10.0)),
             "agreement": draw(st.sampled_from(["average", "chain"])),
+            "fold": draw(st.sampled_from(["paper", "direct"])),
         },
         "faults": faults,
         "clocks": clocks,
@@ -706,6 +708,7 @@ EVENT = ASYNC + "[[faults.events]]\n"
         ("[swarm]\nn = 3\n[agent]\nkeep_connected = 1\n", "agent.keep_connected"),
         ("[swarm]\nn = 3\n[agent]\nlink_margin = -0.5\n", "agent.link_margin"),
         ('[swarm]\nn = 3\n[agent]\nagreement = "fast"\n', "agent.agreement"),
+        ('[swarm]\nn = 3\n[agent]\nfold = "straight"\n', "agent.fold"),
         # [faults] scalars, in an async run
         (ASYNC + "[faults]\nloss = 1.01\n", "faults.loss"),
         (ASYNC + "[faults]\ndelay = -0.01\n", "faults.delay"),
