@@ -41,7 +41,6 @@ import asyncio
 import collections
 import os
 import re
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -52,7 +51,16 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from experiments.bench.worldcost import BASE, PROFILED, RUN, _line, extract, overrides, role_swarm
+from experiments.bench.worldcost import (
+    BASE,
+    PROFILED,
+    RUN,
+    _line,
+    extract,
+    overrides,
+    print_medians,
+    role_swarm,
+)
 from experiments.config import load_config
 from experiments.fleet import Access
 from transport.security import Credentials, write_credentials
@@ -251,14 +259,7 @@ def main(args: argparse.Namespace) -> None:
                         f"{g} {v:.0f}" for g, v in row["threads"].items()), flush=True)  # fmt: skip
             print(f"k = {k} of N = {args.n}, {args.duration:g} s, median [range] "
                   f"of {args.repeats}:")  # fmt: skip
-            medians = {}
-            for name, got in rows.items():
-                cells = []
-                for key, h, f in FIGURES:
-                    v = [g[key] for g in got]
-                    cells.append(f"{h} {statistics.median(v):{f}} [{min(v):{f}}, {max(v):{f}}]")
-                medians[name] = statistics.median(g["cpu_us"] for g in got)
-                print(f"  {name}: " + "; ".join(cells), flush=True)
+            medians = print_medians(rows, FIGURES)
             if len(trees) == 2:
                 a, b = (t.name for t in trees)
                 print(f"  agent CPU per robot-step, {b} / {a}: {medians[b] / medians[a]:.2f}")

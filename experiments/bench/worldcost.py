@@ -291,6 +291,21 @@ def measure(
     }
 
 
+def print_medians(
+    rows: dict[str, list[dict[str, Any]]], figures: tuple[tuple[str, str, str], ...]
+) -> dict[str, float]:
+    """Print each tree's figures as median [range] of its runs; its median CPU per step."""
+    medians = {}
+    for name, got in rows.items():
+        cells = []
+        for key, heading, f in figures:
+            v = [g[key] for g in got]
+            cells.append(f"{heading} {statistics.median(v):{f}} [{min(v):{f}}, {max(v):{f}}]")
+        medians[name] = statistics.median(g["cpu_us"] for g in got)
+        print(f"  {name}: " + "; ".join(cells), flush=True)
+    return medians
+
+
 FIGURES = (  # (key, heading, format)
     ("cpu_us", "world µs/robot-period", ".1f"),
     ("python_us", "its Python thread", ".1f"),
@@ -324,14 +339,7 @@ def main(args: argparse.Namespace) -> None:
                         flush=True)  # fmt: skip
             print(f"N = {n}, {args.phases} phases, {args.duration:g} s, median [range] "
                   f"of {args.repeats}:")  # fmt: skip
-            medians = {}
-            for name, got in rows.items():
-                cells = []
-                for k, h, f in FIGURES:
-                    v = [g[k] for g in got]
-                    cells.append(f"{h} {statistics.median(v):{f}} [{min(v):{f}}, {max(v):{f}}]")
-                medians[name] = statistics.median(g["cpu_us"] for g in got)
-                print(f"  {name}: " + "; ".join(cells))
+            medians = print_medians(rows, FIGURES)
             if len(trees) == 2:
                 a, b = (t.name for t in trees)
                 print(f"  world CPU per robot-period, {b} / {a}: {medians[b] / medians[a]:.2f}")
