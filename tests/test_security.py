@@ -163,8 +163,12 @@ def test_kill_9_of_the_launcher_ends_every_child_within_5_s_with_the_log_complet
     summary = json.loads((out / "summary.json").read_text())
     assert summary["stop_reason"] == "orphaned"
     for robot in range(14):
-        kinds = [r["kind"] for r in read_log(out / f"agent-{robot}.msgpack").records]
-        assert kinds[-1] == "end" and ("orphaned" in kinds or "failsafe" in kinds), kinds
+        records = read_log(out / f"agent-{robot}.msgpack").records
+        kinds = [r["kind"] for r in records]
+        # Whichever saw the launcher go first: the robot itself, or the world, whose stop
+        # says why; or the robot lost the world (failsafe).
+        told = any(r["kind"] == "stop" and r.get("reason") == "orphaned" for r in records)
+        assert kinds[-1] == "end" and ("orphaned" in kinds or "failsafe" in kinds or told), records
 
 
 def test_insecure_says_so_and_an_outsiders_stop_makes_the_launcher_fail_naming_why(tmp_path):
