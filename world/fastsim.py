@@ -34,27 +34,40 @@ CELL_MARGIN = 1.000001
 
 
 @njit(cache=True)
-def _scan(
-    i: int, pos: np.ndarray, r2: float, cx: np.ndarray, cy: np.ndarray, rows: int,
-    order: np.ndarray, cell_start: np.ndarray, out: np.ndarray, at: int,
-) -> int:  # fmt: skip
-    """Robot i's neighbours of lower id in the 3 x 3 cells around its own, at out[at:].
+def _cells(
+    pos: np.ndarray, r: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:  # fmt: skip
+    """The robots sorted into a grid of cells about r wide (a counting sort, stable).
 
-    Returns the index past the last one written. (Each pair is tested once, by its
-    higher id: the squared distance is the same either way round.)
+    Returns each robot's cell key (column * rows + row, a border of empty cells around,
+    so that the keys of a column of three cells are consecutive), the robots in order of
+    their keys, where each key's robots start in that order, and the number of rows.
     """
-    xi, yi = pos[i, 0], pos[i, 1]
-    for dx in range(-1, 2):
-        key = (cx[i] + dx) * rows + cy[i]  # a column of three cells: consecutive keys
-        for a in range(cell_start[key - 1], cell_start[key + 2]):
-            j = order[a]
-            if j >= i:
-                continue
-            ex, ey = xi - pos[j, 0], yi - pos[j, 1]
-            if ex * ex + ey * ey <= r2:
-                out[at] = j
-                at += 1
-    return at
+    n = pos.shape[0]
+    x0, y0 = pos[:, 0].min(), pos[:, 1].min()
+    # coarser cells when the swarm is spread so thin that r-cells would outnumber the
+    # robots by far (same pairs, more candidates)
+    width = r * CELL_MARGIN
+    while ((pos[:, 0].max() - x0) / width + 3) * ((pos[:, 1].max() - y0) / width + 3) > 4 * n + 64:
+        width *= 2.0
+    cx = np.empty(n, dtype=np.int64)
+    cy = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        cx[i] = math.floor((pos[i, 0] - x0) / width) + 1
+        cy[i] = math.floor((pos[i, 1] - y0) / width) + 1
+    rows = cy.max() + 2
+    keys = cx * rows + cy
+    cell_start = np.zeros((cx.max() + 2) * rows + 1, dtype=np.int64)
+    for i in range(n):
+        cell_start[keys[i] + 1] += 1
+    for c in range(cell_start.shape[0] - 1):
+        cell_start[c + 1] += cell_start[c]
+    order = np.empty(n, dtype=np.int64)
+    fill = cell_start[:-1].copy()
+    for i in range(n):
+        order[fill[keys[i]]] = i
+        fill[keys[i]] += 1
+    return keys, order, cell_start, rows
 
 
 @njit(cache=True)
@@ -69,64 +82,64 @@ def neighbour_lists(pos: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, 
     start = np.zeros(n + 1, dtype=np.int64)
     if n == 0:
         return start, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    x0, y0 = pos[:, 0].min(), pos[:, 1].min()
-    # cells about r wide, a border of empty cells around; coarser cells when the swarm
-    # is spread so thin that r-cells would outnumber the robots by far (same pairs, more
-    # candidates)
-    width = r * CELL_MARGIN
-    while ((pos[:, 0].max() - x0) / width + 3) * ((pos[:, 1].max() - y0) / width + 3) > 4 * n + 64:
-        width *= 2.0
-    cx = np.empty(n, dtype=np.int64)
-    cy = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        cx[i] = math.floor((pos[i, 0] - x0) / width) + 1
-        cy[i] = math.floor((pos[i, 1] - y0) / width) + 1
-    rows = cy.max() + 2
-    cells = (cx.max() + 2) * rows
-    keys = cx * rows + cy
-    cell_start = np.zeros(cells + 1, dtype=np.int64)
-    for i in range(n):
-        cell_start[keys[i] + 1] += 1
-    for c in range(cells):
-        cell_start[c + 1] += cell_start[c]
-    order = np.empty(n, dtype=np.int64)  # robots by cell (a counting sort, stable)
-    fill = cell_start[:-1].copy()
-    for i in range(n):
-        order[fill[keys[i]]] = i
-        fill[keys[i]] += 1
-    cap = np.zeros(n + 1, dtype=np.int64)  # candidates per robot: room enough
-    for i in range(n):
-        c = 0
-        for dx in range(-1, 2):
-            key = (cx[i] + dx) * rows + cy[i]
-            c += cell_start[key + 2] - cell_start[key - 1]
-        cap[i + 1] = cap[i] + c
-    found = np.empty(cap[n], dtype=np.int64)
-    lower = np.empty(n, dtype=np.int64)  # neighbours of lower id
-    higher = np.zeros(n, dtype=np.int64)  # neighbours of higher id
+    keys, order, cell_start, rows = _cells(pos, r)
+    sx = np.empty(n)  # the positions in cell order: the scan reads them in sequence
+    sy = np.empty(n)
+    for a in range(n):
+        sx[a], sy[a] = pos[order[a], 0], pos[order[a], 1]
+    # Each pair once, from the robot earlier in cell order: the rest of its own cell and
+    # the cell above (consecutive keys), and the column of three cells to its right.
+    room = 0
+    for a in range(n):
+        key = keys[order[a]]
+        room += cell_start[key + 2] - a - 1
+        room += cell_start[key + rows + 2] - cell_start[key + rows - 1]
+    other = np.empty(room, dtype=np.int32)  # the pairs' second robots, by first
+    until = np.empty(n, dtype=np.int64)  # a's pairs end at other[until[a]]
     r2 = r * r
-    for i in order:
-        lower[i] = _scan(i, pos, r2, cx, cy, rows, order, cell_start, found, cap[i]) - cap[i]
-        for a in range(cap[i], cap[i] + lower[i]):
-            higher[found[a]] += 1
+    pairs = 0
+    for a in range(n):
+        key = keys[order[a]]
+        xa, ya = sx[a], sy[a]
+        for b in range(a + 1, cell_start[key + 2]):
+            ex, ey = xa - sx[b], ya - sy[b]
+            other[pairs] = b
+            pairs += ex * ex + ey * ey <= r2  # written always, kept when near: no branch
+        for b in range(cell_start[key + rows - 1], cell_start[key + rows + 2]):
+            ex, ey = xa - sx[b], ya - sy[b]
+            other[pairs] = b
+            pairs += ex * ex + ey * ey <= r2
+        until[a] = pairs
+    degree = start[1:]
+    p0 = 0
+    for a in range(n):
+        degree[order[a]] += until[a] - p0
+        for p in range(p0, until[a]):
+            degree[order[other[p]]] += 1
+        p0 = until[a]
     for i in range(n):
-        start[i + 1] = start[i] + lower[i] + higher[i]
+        start[i + 1] += start[i]
+    # The lists in no order, then transposed: robot i, taken in ascending order, is
+    # written into the list of each of its neighbours, so every list comes out ascending.
+    unsorted = np.empty(start[n], dtype=np.int64)
+    fill = start[:-1].copy()
+    p0 = 0
+    for a in range(n):
+        i = order[a]
+        for p in range(p0, until[a]):
+            j = order[other[p]]
+            unsorted[fill[i]] = j
+            fill[i] += 1
+            unsorted[fill[j]] = i
+            fill[j] += 1
+        p0 = until[a]
     senders = np.empty(start[n], dtype=np.int64)
-    placed = np.zeros(n, dtype=np.int64)  # higher neighbours placed so far
+    fill[:] = start[:-1]
     for i in range(n):
-        s0, s1 = start[i], start[i] + lower[i]
-        for a in range(lower[i]):
-            senders[s0 + a] = found[cap[i] + a]
-        for a in range(s0 + 1, s1):  # insertion sort of the lower ones: ascending ids
-            v, b = senders[a], a - 1
-            while b >= s0 and senders[b] > v:
-                senders[b + 1] = senders[b]
-                b -= 1
-            senders[b + 1] = v
-        for a in range(cap[i], cap[i] + lower[i]):  # i is a higher neighbour of each,
-            j = found[a]  # and comes after every lower i' placed before: ascending
-            senders[start[j] + lower[j] + placed[j]] = i
-            placed[j] += 1
+        for a in range(start[i], start[i + 1]):
+            j = unsorted[a]
+            senders[fill[j]] = i
+            fill[j] += 1
     return start, senders, order
 
 
@@ -196,7 +209,8 @@ def links_of(start: np.ndarray, senders: np.ndarray) -> CompiledLinks:
     """The CSR lists as world.spatial.Neighbourhoods (receivers sorted, senders ascending)."""
     n = len(start) - 1
     receivers = np.repeat(np.arange(n, dtype=np.intp), np.diff(start))
-    return CompiledLinks(n, receivers, senders.astype(np.intp), start.astype(np.intp))
+    return CompiledLinks(n, receivers, senders.astype(np.intp, copy=False),
+                         start.astype(np.intp, copy=False))  # fmt: skip
 
 
 def stage_one_view_rows(rows: np.ndarray) -> StageOneView:
