@@ -19,6 +19,13 @@ the neighbourhoods, the channel, the clocks and the bookkeeping of the run. Each
 is the median of `--repeats` runs, with the range. The reference is run for fewer steps
 where it would take minutes (its steps are the same work from the same start).
 
+Per-robot cost at n = 10,000 against n = 1000 (fast engine, per CPU second): printed
+twice, from the runs of the table (n = 1000 simulates 10x longer than n = 10,000 for the
+same work, so it ends in a later, less dense phase of the swarm's motion), and over the
+same simulated time from the start (the 10,000-robot runs' 20 s, 3x the repeats at
+n = 1000), with the mean neighbours at the end of each, since a robot-step costs about
+its neighbours.
+
 Warm-up: the fast engine compiles its kernels once per machine (numba caches them on
 disk) and loads them once per process; both are printed apart, measured in fresh
 processes (compile: with an empty NUMBA_CACHE_DIR).
@@ -51,6 +58,7 @@ BASE = Path(__file__).resolve().parents[1] / "configs" / "faults" / "base-n30.to
 DENSITY = 0.4  # robots per m²
 ROBOT_STEPS = {"fast": 2_000_000, "reference": 100_000}  # work per timed run, about
 CASES = (("lockstep", 0.0), ("events", 0.0), ("events", 0.2))  # timing, loss
+T = 0.1  # s, the base config's period
 
 
 @dataclass(frozen=True)
@@ -86,13 +94,21 @@ def mean_neighbours(positions: list[list[float]], r: float) -> float:
     return 2.0 * len(pairs) / len(points)
 
 
-def timed_run(case: Case, engine: str) -> tuple[float, float, int, float]:
+def simulated_seconds(case: Case, engine: str) -> float:
+    """The simulated time of a timed run: about ROBOT_STEPS[engine] robot-steps."""
+    return max(2, round(ROBOT_STEPS[engine] / case.n)) * T
+
+
+def timed_run(
+    case: Case, engine: str, seconds: float | None = None
+) -> tuple[float, float, int, float]:  # fmt: skip
     """One run: (wall s, CPU s of this process, robot-steps, neighbours at the end).
 
-    The one metric evaluation at the end is timed apart and left out.
+    `seconds` simulated, by default `simulated_seconds`. The one metric evaluation at
+    the end is timed apart and left out.
     """
-    T = 0.1
-    seconds = max(2, round(ROBOT_STEPS[engine] / case.n)) * T
+    if seconds is None:
+        seconds = simulated_seconds(case, engine)
     config = load_config(BASE, case.overrides(engine, seconds))
     wall, cpu = time.perf_counter(), time.process_time()
     summary = run_sim(config, None)
@@ -114,11 +130,11 @@ class Rate:
     neighbours: float  # within r at the end of a run, the median of the runs
 
 
-def rate(case: Case, engine: str, repeats: int) -> Rate:
-    """The rates of `repeats` runs of `case` on `engine`."""
+def rate(case: Case, engine: str, repeats: int, seconds: float | None = None) -> Rate:
+    """The rates of `repeats` runs of `case` on `engine` (`seconds` simulated each)."""
     walls, cpus, degrees = [], [], []
     for _ in range(repeats):
-        wall, cpu, steps, degree = timed_run(case, engine)
+        wall, cpu, steps, degree = timed_run(case, engine, seconds)
         walls.append(steps / wall)
         cpus.append(steps / cpu)
         degrees.append(degree)
@@ -186,13 +202,13 @@ def main(sizes: list[int], repeats: int, modes: tuple[str, ...] = ("lockstep", "
     print("robot-steps per wall second (and per CPU second of this process), median (range)")
     print(f"{'case':<24}{'fast':>29}{'reference':>29}{'ratio':>8}   neighbours at the end "
           "(fast, reference, which runs fewer steps); per CPU s: fast, reference")  # fmt: skip
-    per_robot: dict[tuple[str, float], dict[int, float]] = {}
+    per_robot: dict[tuple[str, float], dict[int, Rate]] = {}
     for mode, loss in (c for c in CASES if c[0] in modes):
         for n in sizes:
             case = Case(mode, n, loss)
             fast = rate(case, "fast", repeats)
             ref = rate(case, "reference", repeats if n <= 1000 else 1)
-            per_robot.setdefault((mode, loss), {})[n] = 1.0 / fast.cpu[0]
+            per_robot.setdefault((mode, loss), {})[n] = fast
             name = f"{mode} n={n} loss={loss:.0%}"
             print(
                 f"{name:<24}{_cell(fast.wall):>29}{_cell(ref.wall):>29}"
@@ -207,10 +223,24 @@ def main(sizes: list[int], repeats: int, modes: tuple[str, ...] = ("lockstep", "
                 f"{mode} n=10,000 loss={loss:.0%}, 20 s simulated with the default log: "
                 f"peak RSS {rss:,.0f} MB, log {size / 1e6:,.1f} MB, {wall:.0f} s wall"
             )
-    for (mode, loss), costs in per_robot.items():
-        if 1000 in costs and 10_000 in costs:
+    # The runs above simulate 10x longer at n = 1000 than at 10,000 (the same work), and
+    # the swarm is not as dense late as early (the neighbours at the end differ): a
+    # robot-step costs about its neighbours. So the cost per robot-step is also compared
+    # over the same simulated time from the start, the 10,000-robot runs' window.
+    for (mode, loss), rates in per_robot.items():
+        if 1000 in rates and 10_000 in rates:
+            big = rates[10_000]
             print(f"{mode} loss={loss:.0%}: CPU cost per robot-step at n = 10,000 is "
-                  f"{costs[10_000] / costs[1000]:.2f}x that at n = 1000")  # fmt: skip
+                  f"{rates[1000].cpu[0] / big.cpu[0]:.2f}x that at n = 1000 "
+                  f"(their runs above; neighbours at the end {big.neighbours:.1f} and "
+                  f"{rates[1000].neighbours:.1f})")  # fmt: skip
+            seconds = simulated_seconds(Case(mode, 10_000, loss), "fast")
+            small = rate(Case(mode, 1000, loss), "fast", 3 * repeats, seconds)
+            print(f"{mode} loss={loss:.0%}: over the same {seconds:g} s simulated, "
+                  f"{small.cpu[0] / big.cpu[0]:.2f}x (neighbours at the end "
+                  f"{big.neighbours:.1f} and {small.neighbours:.1f}; n = 1000: "
+                  f"{_cell(small.cpu).strip()} robot-steps per CPU s, "
+                  f"{3 * repeats} runs)")  # fmt: skip
 
 
 if __name__ == "__main__":
