@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import math
 import os
 import signal
@@ -448,6 +449,10 @@ class Agent:
         await _first(self.started, self.stopped)
         if self.stopped.is_set():
             return
+        # What the imports and the set-up made (≈ 30k objects, numpy and Zenoh's among
+        # them) lives as long as the process: out of the collector's sight, a full
+        # collection walks only what the run makes (≈ 1 ms, not ≈ 5-9 ms, a sample late).
+        gc.freeze()
         period = self.law.T / self.speed
         clock = self.clock
         k = clock.first_after(self._sim_now())  # 0, or the next sample of a restart

@@ -220,9 +220,17 @@ def _security_of(summary: dict[str, Any]) -> str:
 
 
 def main(
-    sizes: list[int], duration: float, seed: int, phases: list[str], per_process: int = 1
+    sizes: list[int],
+    duration: float,
+    seed: int,
+    phases: list[str],
+    per_process: int = 1,
+    keep: Path | None = None,
 ) -> None:
-    """Measure every size and print the table and the verdict on the target."""
+    """Measure every size and print the table and the verdict on the target.
+
+    With `keep`, the runs' directories are left there (for `lateness.py`), not deleted.
+    """
     print(f"{os.cpu_count()} cores; T = 0.1 s; {duration:g} s of simulated time per run; "
           f"{per_process} robot(s) per agent process; load average "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")  # fmt: skip
@@ -239,7 +247,8 @@ def main(
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
             for phase in phases:
-                row = measure(n, duration, seed, phase, Path(tmp), min(per_process, n))
+                where = keep if keep is not None else Path(tmp)
+                row = measure(n, duration, seed, phase, where, min(per_process, n))
                 rows.append(row)
                 _print_row(row)
     for row in (r for r in rows if r["n"] == 100):
@@ -307,10 +316,11 @@ if __name__ == "__main__":
         "--per-process", type=int, default=1, metavar="K",
         help="robots per agent process (run.agents_per_process; default 1)",
     )  # fmt: skip
+    parser.add_argument("--keep", type=Path, metavar="DIR", help="leave the runs in DIR")
     parser.add_argument("--compare", action="store_true", help="none, usrpwd, tls in turn")
     parser.add_argument("--repeats", type=int, default=3, help="runs of each (--compare)")
     args = parser.parse_args()
     if args.compare:
         compare(args.sizes, args.duration, args.seed, args.phases[0], args.repeats)
     else:
-        main(args.sizes, args.duration, args.seed, args.phases, args.per_process)
+        main(args.sizes, args.duration, args.seed, args.phases, args.per_process, args.keep)
