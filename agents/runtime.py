@@ -47,6 +47,7 @@ from agents.clock import SampleClock
 from agents.controller import PAPER, VARIANTS, Controller, Variant
 from agents.law import AGREEMENTS, FOLDS, Agreement, Fold, LawParams
 from agents.motion import predict
+from agents.slice import request_short_slice
 from agents.state import AgentState
 from agents.wire import LAW_FIELDS, LAW_READINGS, heard, shared_to_wire
 from transport import codec
@@ -544,7 +545,8 @@ class Host:
     A robot still waiting for its setup has no `Agent` yet: its task is cancelled.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, short_slice: bool = False) -> None:
+        self.short_slice = short_slice  # whether Linux gave the loop's thread a short slice
         self.agents: list[Agent] = []
         self.waiting: dict[int, asyncio.Task[int]] = {}  # robot -> its task, before setup
         self.signalled: str | None = None
@@ -575,7 +577,9 @@ async def run_robots(options: Sequence[AgentOptions]) -> int:
         AgentError: a robot could not start (the first one's message).
         TransportError: a robot's session failed.
     """
-    host = Host()
+    # The loop's thread wakes at each sample for well under a millisecond: with a short
+    # slice it runs at once, before threads that ask for the default (agents.slice).
+    host = Host(short_slice=request_short_slice())
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, host.stop, f"signal {sig.name}")
@@ -615,7 +619,8 @@ async def run_agent(options: AgentOptions, host: Host) -> int:
                 f"--log-dir {options.log_dir}: cannot make it ({exc.strerror})"
             ) from None
     log = AgentLog(log_path)
-    log.write({"kind": "start", "agent": options.robot, "pid": os.getpid(), "wall": time.time()})
+    log.write({"kind": "start", "agent": options.robot, "pid": os.getpid(), "wall": time.time(),
+               "short_slice": host.short_slice})  # fmt: skip
     keys = Keys(options.run)
     agent: Agent | None = None
     reason = "stopped"
