@@ -5,15 +5,37 @@ from __future__ import annotations
 from agents.law import ANCHORS, GAMMAS, ROW_CHANGES, LawParams
 from agents.neighbours import Heard
 from agents.state import Broadcast, Relay
-from transport.codec import Shared, StateMsg
+from transport.codec import SHARED_FIELDS, Shared, StateMsg
 
 
 def _relay_out(relay: Relay | None) -> tuple[float, float, int] | None:
     return None if relay is None else (relay.dq, relay.dc, relay.hops)
 
 
+# A frozen dataclass's __init__ sets every field through object.__setattr__, by name:
+# ≈ 0.3 µs a field, 4 µs a Broadcast, and a robot decodes ≈ 9 a period. Its slots'
+# own descriptors set the same fields at a fraction of that; the object is the same
+# (tests/test_wire.py). Only for what came off the wire, already checked by the codec.
+_new = object.__new__
+_set_dq, _set_dc, _set_hops = (Relay.__dict__[f].__set__ for f in ("dq", "dc", "hops"))
+(
+    _set_K, _set_psi, _set_phi, _set_xi, _set_N, _set_stage, _set_calm, _set_anchor,
+    _set_descending, _set_arrival, _set_w1, _set_w2,
+) = (Broadcast.__dict__[f].__set__ for f in SHARED_FIELDS)  # fmt: skip
+_HEARD_FIELDS = ("id", "seq", "t", "x", "y", "vx", "vy", "shared")
+_set_id, _set_seq, _set_t, _set_x, _set_y, _set_vx, _set_vy, _set_shared = (
+    Heard.__dict__[f].__set__ for f in _HEARD_FIELDS
+)
+
+
 def _relay_in(value: tuple[float, float, int] | None) -> Relay | None:
-    return None if value is None else Relay(*value)
+    if value is None:
+        return None
+    relay = _new(Relay)
+    _set_dq(relay, value[0])
+    _set_dc(relay, value[1])
+    _set_hops(relay, value[2])
+    return relay
 
 
 def shared_to_wire(b: Broadcast) -> Shared:
@@ -27,14 +49,34 @@ def shared_to_wire(b: Broadcast) -> Shared:
 def shared_from_wire(s: Shared) -> Broadcast:
     """The codec's fixed-order tuple as a Broadcast."""
     K, psi, phi, xi, N, stage, calm, anchor, descending, arrival, w1, w2 = s
-    return Broadcast(
-        K, psi, phi, xi, N, stage, calm, anchor, descending, arrival, _relay_in(w1), _relay_in(w2)
-    )
+    b = _new(Broadcast)
+    _set_K(b, K)
+    _set_psi(b, psi)
+    _set_phi(b, phi)
+    _set_xi(b, xi)
+    _set_N(b, N)
+    _set_stage(b, stage)
+    _set_calm(b, calm)
+    _set_anchor(b, anchor)
+    _set_descending(b, descending)
+    _set_arrival(b, arrival)
+    _set_w1(b, _relay_in(w1))
+    _set_w2(b, _relay_in(w2))
+    return b
 
 
 def heard(msg: StateMsg) -> Heard:
     """A decoded broadcast as the neighbour table keeps it."""
-    return Heard(msg.id, msg.seq, msg.t, msg.x, msg.y, msg.vx, msg.vy, shared_from_wire(msg.shared))
+    h = _new(Heard)
+    _set_id(h, msg.id)
+    _set_seq(h, msg.seq)
+    _set_t(h, msg.t)
+    _set_x(h, msg.x)
+    _set_y(h, msg.y)
+    _set_vx(h, msg.vx)
+    _set_vy(h, msg.vy)
+    _set_shared(h, shared_from_wire(msg.shared))
+    return h
 
 
 LAW_FIELDS = (
