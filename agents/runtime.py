@@ -450,9 +450,10 @@ class Agent:
         await _first(self.started, self.stopped)
         if self.stopped.is_set():
             return
-        # What the imports and the set-up made (≈ 30k objects, numpy and Zenoh's among
+        # What the imports and the set-up made (≈ 30k objects, numpy's and Zenoh's among
         # them) lives as long as the process: out of the collector's sight, a full
-        # collection walks only what the run makes (≈ 1 ms, not ≈ 5-9 ms, a sample late).
+        # collection walks only the run's own few thousand, not ≈ 8 ms of CPU more
+        # (docs/scaling-runtime.md; none came in a 20 s run, some in a long one).
         gc.freeze()
         period = self.law.T / self.speed
         clock = self.clock
