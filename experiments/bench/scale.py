@@ -24,8 +24,9 @@ Target: N = 100 with p99 lateness < 0.1 T. The machine's core count is printed: 
 agents, the broker and the launcher share it.
 
 Run: `.venv/bin/python experiments/bench/scale.py [--sizes 25 50 100] [--duration S]
-[--per-process K]`. The lateness, too-late and delivery figures are `experiments.timing`'s,
-the same as `summary.json`'s.
+[--per-process K] [--keep DIR]`; `--keep` leaves the run directories in DIR for
+`experiments/bench/lateness.py` (where the late steps are). The lateness, too-late
+and delivery figures are `experiments.timing`'s, the same as `summary.json`'s.
 
 With `--compare`, each size runs with no security (``--insecure``), with usrpwd and
 access control (the default of every launch) and over mutual TLS (certificates from
