@@ -580,6 +580,7 @@ async def run_robots(options: Sequence[AgentOptions]) -> int:
     """
     # The loop's thread wakes at each sample for well under a millisecond: with a short
     # slice it runs at once, before threads that ask for the default (agents.slice).
+    # Asked before any session opens: Zenoh's threads, started later, inherit it.
     host = Host(short_slice=request_short_slice())
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

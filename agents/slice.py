@@ -5,7 +5,8 @@ millisecond. Linux's fair scheduler (EEVDF) gives each thread a virtual deadline
 slice after it becomes eligible; a thread that asks for a shorter slice than the
 default (≈ 0.7-3 ms, more with more CPUs) has an earlier deadline when it wakes and
 preempts a thread with a longer one at once, instead of waiting for it to use up its
-slice. The CPU share is unchanged: weights (nice) decide that, not slices. This is
+slice. The CPU share is unchanged: weights (nice) decide that, not slices. Threads
+the caller starts afterwards inherit the slice (an agent's Zenoh threads do). This is
 `sched_setattr(2)` with `sched_runtime` set and the policy left at SCHED_OTHER, which
 needs no privilege; the kernel clamps it to [0.1, 100] ms.
 
