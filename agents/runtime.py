@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import math
 import os
 import signal
@@ -46,6 +47,7 @@ from agents.clock import SampleClock
 from agents.controller import PAPER, VARIANTS, Controller, Variant
 from agents.law import AGREEMENTS, FOLDS, Agreement, Fold, LawParams
 from agents.motion import predict
+from agents.slice import request_short_slice
 from agents.state import AgentState
 from agents.wire import LAW_FIELDS, LAW_READINGS, heard, shared_to_wire
 from transport import codec
@@ -448,6 +450,11 @@ class Agent:
         await _first(self.started, self.stopped)
         if self.stopped.is_set():
             return
+        # What the imports and the set-up made (≈ 30k objects, numpy's and Zenoh's among
+        # them) lives as long as the process: out of the collector's sight, a full
+        # collection walks only the run's own few thousand, not ≈ 8 ms of CPU more
+        # (docs/scaling-runtime.md; none came in a 20 s run, some in a long one).
+        gc.freeze()
         period = self.law.T / self.speed
         clock = self.clock
         k = clock.first_after(self._sim_now())  # 0, or the next sample of a restart
@@ -539,7 +546,8 @@ class Host:
     A robot still waiting for its setup has no `Agent` yet: its task is cancelled.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, short_slice: bool = False) -> None:
+        self.short_slice = short_slice  # whether Linux gave the loop's thread a short slice
         self.agents: list[Agent] = []
         self.waiting: dict[int, asyncio.Task[int]] = {}  # robot -> its task, before setup
         self.signalled: str | None = None
@@ -570,7 +578,10 @@ async def run_robots(options: Sequence[AgentOptions]) -> int:
         AgentError: a robot could not start (the first one's message).
         TransportError: a robot's session failed.
     """
-    host = Host()
+    # The loop's thread wakes at each sample for well under a millisecond: with a short
+    # slice it runs at once, before threads that ask for the default (agents.slice).
+    # Asked before any session opens: Zenoh's threads, started later, inherit it.
+    host = Host(short_slice=request_short_slice())
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, host.stop, f"signal {sig.name}")
@@ -610,7 +621,8 @@ async def run_agent(options: AgentOptions, host: Host) -> int:
                 f"--log-dir {options.log_dir}: cannot make it ({exc.strerror})"
             ) from None
     log = AgentLog(log_path)
-    log.write({"kind": "start", "agent": options.robot, "pid": os.getpid(), "wall": time.time()})
+    log.write({"kind": "start", "agent": options.robot, "pid": os.getpid(), "wall": time.time(),
+               "short_slice": host.short_slice})  # fmt: skip
     keys = Keys(options.run)
     agent: Agent | None = None
     reason = "stopped"
