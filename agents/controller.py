@@ -56,8 +56,10 @@ class Variant:
         link_margin: with keep_connected, how far inside r/2 of a link's midpoint the
             robot stays, in periods of travel at vmax (vmax T each): room for stale
             neighbour positions (at most `link_room`).
-        agreement: how a row agrees (robust): "average" (the paper's averages) or
-            "chain" (phi by min-consensus, each robot s1 from its upstream neighbour).
+        agreement: how a row agrees (robust): "average" (the paper's averages),
+            "chain" (phi by min-consensus, each robot s1 from its upstream neighbour) or
+            "push" (phi by min-consensus, a line robot closer than s1 to its left
+            neighbour steps to s1 past it, else the paper's midpoint).
         relay_ahead: relay the side robots' offsets from where the relayer's own step
             takes it, less the drift (robust): a relay chain through robots moving along
             their rows was off by their steps, up to tenths of a metre deep in the rows.

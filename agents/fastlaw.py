@@ -31,7 +31,8 @@ P_N, P_S1, P_S2, P_T, P_V0, P_VMAX, P_SETTLE_STEPS, P_SETTLE_TOL = range(8)
 P_PHI_TOL, P_CROSS_TOL, P_GAIN, P_KEEP_COUNT, P_LANDED_TOL = range(8, 13)
 P_ANCHOR_FIRST, P_GAMMA_ACROSS, P_ROW_CHANGE_BOTH = range(13, 16)  # the readings, as 0 / 1
 P_KEEP_CONNECTED, P_R, P_LINK_MARGIN, P_CHAIN, P_RELAY_AHEAD, P_FOLD_DIRECT = range(16, 22)
-NP = 22
+P_PUSH = 22  # agreement == "push"
+NP = 23
 
 _LINE = float(STAGE_LINE)
 _RECT = float(STAGE_RECTANGLE)
@@ -51,6 +52,7 @@ def params_vector(p: LawParams) -> np.ndarray:
     v[P_ROW_CHANGE_BOTH] = p.row_change == "both"
     v[P_KEEP_CONNECTED], v[P_R], v[P_LINK_MARGIN] = float(p.keep_connected), p.r, p.link_margin
     v[P_CHAIN] = p.agreement == "chain"
+    v[P_PUSH] = p.agreement == "push"
     v[P_RELAY_AHEAD] = float(p.relay_ahead)
     v[P_FOLD_DIRECT] = p.fold == "direct"
     return v
@@ -302,6 +304,10 @@ def law_step_at(
         out[PHI] = phi_min
         if me[STAGE] == _LINE and alpha >= 0:
             Q = alpha_q + s1
+    elif P[P_PUSH] != 0.0:
+        out[PHI] = phi_min
+        if me[STAGE] == _LINE and alpha >= 0:
+            Q = max(Q, alpha_q + s1)
 
     my_N = me[N]
     has_w1, w1q, w1c = _side(

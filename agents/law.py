@@ -19,12 +19,12 @@ from agents.state import STAGE_LINE, STAGE_RECTANGLE, AgentState, Broadcast, Nei
 Anchor = Literal["newest", "first"]
 Gamma = Literal["along", "across"]
 RowChange = Literal["downstream", "both"]
-Agreement = Literal["average", "chain"]
+Agreement = Literal["average", "chain", "push"]
 Fold = Literal["paper", "direct"]
 ANCHORS: tuple[Anchor, ...] = ("newest", "first")
 GAMMAS: tuple[Gamma, ...] = ("along", "across")
 ROW_CHANGES: tuple[RowChange, ...] = ("downstream", "both")
-AGREEMENTS: tuple[Agreement, ...] = ("average", "chain")
+AGREEMENTS: tuple[Agreement, ...] = ("average", "chain", "push")
 FOLDS: tuple[Fold, ...] = ("paper", "direct")
 # keep_connected keeps a robot this share of r/2 inside a link's disk, so that the
 # rounding of the world's integration cannot carry a link past r
@@ -71,7 +71,10 @@ class LawParams:
             over same-row neighbours, (7)-(8), (12)-(14)) or "chain" (phi by
             min-consensus; a line robot s1 past its left neighbour alpha, a row member
             of stage two s1 downstream of the robot behind it; docs/algorithm.md,
-            "Faster agreement along a row").
+            "Faster agreement along a row") or "push" (phi by min-consensus; a line
+            robot closer than s1 to its left neighbour alpha steps to s1 past it, any
+            other takes the paper's (12)-(14); docs/algorithm.md, "A line that is
+            pushed, not diffused").
         relay_ahead: a relayer passes on the side robot's offset from where its own
             step takes it, less the formation's drift v0 l(psi) T, instead of from where
             it stood (the robust variant; docs/algorithm.md, "How a robot far from z_1
@@ -230,6 +233,12 @@ def step(
         phi_next = min([me.phi, *(s.msg.shared.phi for s in same)])
         if me.stage == STAGE_LINE and alpha is not None:
             Q = alpha.q + p.s1
+    elif p.agreement == "push":
+        # too close to alpha: straight to s1 past it (a compressed line stretches one hop
+        # a step); else the paper's midpoint, which also reels in a stretched line
+        phi_next = min([me.phi, *(s.msg.shared.phi for s in same)])
+        if me.stage == STAGE_LINE and alpha is not None:
+            Q = max(Q, alpha.q + p.s1)
 
     w1_pos, w1 = _side_relay(me.N == 1 and me.xi == 1, q_i, F, neighbours, frame, True, p.n)
     w2_pos, w2 = _side_relay(

@@ -266,9 +266,12 @@ class AgentConfig:
             longest link within r (its diagonal, else its sides) is used, so that the
             lattice's own links always fit.
         agreement: Robust variant: how a row agrees: ``"average"`` (the paper's
-            averages, (7)-(8) and (12)-(14)) or ``"chain"`` (phi by min-consensus, each
-            robot s1 from its upstream neighbour; default ``"average"``; docs/algorithm.md,
-            "Faster agreement along a row").
+            averages, (7)-(8) and (12)-(14)), ``"chain"`` (phi by min-consensus, each
+            robot s1 from its upstream neighbour; docs/algorithm.md, "Faster agreement
+            along a row") or ``"push"`` (phi by min-consensus; a line robot closer than
+            s1 to its left neighbour steps to s1 past it, any other takes (12)-(14);
+            docs/algorithm.md, "A line that is pushed, not diffused"); default
+            ``"average"``.
         relay_ahead: Robust variant: a robot relaying the side robots' positions passes
             on their offset from where its own step takes it, less the formation's drift,
             instead of from where it stood (default ``True``; docs/algorithm.md, "How a
