@@ -306,7 +306,10 @@ def law_step_at(
             Q = alpha_q + s1
     elif P[P_PUSH] != 0.0:
         out[PHI] = phi_min
-        if me[STAGE] == _LINE and alpha >= 0:
+        flat = abs(M - F) < P[P_SETTLE_TOL]
+        if me[STAGE] == _LINE and flat and alpha >= 0 and beta >= 0:
+            Q = max(alpha_q + s1, beta_q - s1)
+        elif me[STAGE] == _LINE and flat and alpha >= 0:
             Q = max(Q, alpha_q + s1)
 
     my_N = me[N]

@@ -237,7 +237,10 @@ def step(
         # too close to alpha: straight to s1 past it (a compressed line stretches one hop
         # a step); else the paper's midpoint, which also reels in a stretched line
         phi_next = min([me.phi, *(s.msg.shared.phi for s in same)])
-        if me.stage == STAGE_LINE and alpha is not None:
+        flat = abs(M - F) < p.settle_tol
+        if me.stage == STAGE_LINE and flat and alpha is not None and beta is not None:
+            Q = max(alpha.q + p.s1, beta.q - p.s1)
+        elif me.stage == STAGE_LINE and flat and alpha is not None:
             Q = max(Q, alpha.q + p.s1)
 
     w1_pos, w1 = _side_relay(me.N == 1 and me.xi == 1, q_i, F, neighbours, frame, True, p.n)
