@@ -103,6 +103,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     limits: set[str] = set()  # whether keep_connected cut a step short
     ahead: set[str] = set()  # whether relay_ahead moved a relay
     slots: set[str] = set()  # whether a robot of the direct fold knew z_1 (its slot)
+    pushes: set[str] = set()  # whether the push agreement moved a line robot otherwise
     for _ in range(20_000):
         n = int(rng.integers(2, 30))
         p = LawParams(
@@ -133,6 +134,9 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
         if p.keep_connected:
             free = step(state, x, y, nbs, replace(p, keep_connected=False))
             limits.add("held" if (ref.vx, ref.vy) != (free.vx, free.vy) else "free")
+        if p.agreement == "push" and me.stage == 1:
+            averaged = step(state, x, y, nbs, replace(p, agreement="average"))
+            pushes.add("other" if (ref.vx, ref.vy) != (averaged.vx, averaged.vy) else "same")
         if p.relay_ahead:
             plain = step(state, x, y, nbs, replace(p, relay_ahead=False)).state.shared
             ahead.add("moved" if plain != ref.state.shared else "same")
@@ -155,6 +159,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     assert limits == {"held", "free"}
     assert ahead == {"moved", "same"}
     assert slots == {"known", "unknown"}
+    assert pushes == {"other", "same"}
 
 
 def _compare(
@@ -184,7 +189,7 @@ def test_paper_figures_are_the_same_runs_and_the_same_logs(name: str, tmp_path: 
     assert _compare(CONFIGS / f"{name}.toml", [], tmp_path) == (0.0, True)
 
 
-@pytest.mark.parametrize(("n", "agreement"), [(14, "average"), (30, "average"), (30, "chain")])
+@pytest.mark.parametrize(("n", "agreement"), [(14, "average"), (30, "average"), (30, "chain"), (30, "push")])
 def test_the_direct_fold_forms_the_same_run_on_both_engines(n: int, agreement: str) -> None:
     overrides = [f"swarm.n={n}", 'agent.variant="robust"', 'agent.fold="direct"',
                  f'agent.agreement="{agreement}"', "run.duration=200.0"]  # fmt: skip

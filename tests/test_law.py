@@ -312,3 +312,77 @@ def test_a_robot_of_the_direct_fold_heads_straight_for_its_slot():
     assert (near.vx * p.T, near.vy * p.T) == pytest.approx((0.05, 0.02))  # deadbeat: lands
     alone = step(AgentState(6, b), 0.0, -6.0, [], p)
     assert (alone.vx, alone.vy) == (0.0, 0.0)  # z_1 not known: holds (v0 = 0)
+
+
+def line_robot(x, y=0.0, phi=math.pi / 2, **shared):
+    """A stage-one robot's broadcast at phi = pi/2, where q = x and c = y (to rounding)."""
+    return Broadcast(K=3, psi=0.0, phi=phi, **shared)
+
+
+def push_step(x, y, others, p=None):
+    """The push agreement's step of a robot at (x, y) among same-row neighbours (x, y)."""
+    p = p or replace(params(50, v0=0.0, vmax=100.0), agreement="push")
+    nbrs = [NeighbourMsg(j + 1, ox, oy, line_robot(ox)) for j, (ox, oy) in enumerate(others)]
+    return step(AgentState(0, line_robot(x)), x, y, nbrs, p)
+
+
+def test_push_steps_a_robot_closer_than_s1_to_alpha_to_s1_past_it():
+    # alpha 0.4 m to the left, beta 0.5 m to the right: to q_alpha + s1 = 0.6 (the
+    # paper's midpoint would be 0.05), whatever beta says
+    result = push_step(0.0, 0.0, [(-0.4, 0.0), (0.5, 0.0)])
+    assert result.vx * 0.1 == pytest.approx(0.6)
+    assert result.vy == pytest.approx(0.0, abs=1e-12)
+    # a right end (no beta) too close to alpha: the same, (13) would go half as far
+    assert push_step(0.0, 0.0, [(-0.4, 0.0)]).vx * 0.1 == pytest.approx(0.6)
+
+
+def test_push_pulls_a_stretched_robot_to_s1_before_beta():
+    # 2 m from alpha, 2.5 m from beta: to q_beta - s1 = 1.5, the larger of -1 and 1.5
+    assert push_step(0.0, 0.0, [(-2.0, 0.0), (2.5, 0.0)]).vx * 0.1 == pytest.approx(1.5)
+    # too far from both, beta nearer: the larger is q_alpha + s1 ... of -1.0 and -0.5
+    assert push_step(0.0, 0.0, [(-2.0, 0.0), (0.5, 0.0)]).vx * 0.1 == pytest.approx(-0.5)
+    # a right end too far from alpha keeps (13): halfway to q_alpha + s1
+    assert push_step(0.0, 0.0, [(-2.0, 0.0)]).vx * 0.1 == pytest.approx(-0.5)
+    # the left end keeps (14)
+    assert push_step(0.0, 0.0, [(2.0, 0.0)]).vx * 0.1 == pytest.approx(0.5)
+
+
+def test_push_leaves_a_line_spaced_s1_at_rest():
+    result = push_step(0.0, 0.0, [(-1.0, 0.0), (1.0, 0.0), (2.0, 0.0)])
+    assert (result.vx, result.vy) == pytest.approx((0.0, 0.0), abs=1e-12)
+
+
+def test_push_waits_until_the_robot_is_on_its_line_across():
+    # the row's offsets average 0.1 m from the robot's: (9) first, and along the
+    # line the paper's midpoint, not the push
+    result = push_step(0.0, 0.0, [(-0.4, 0.3), (0.5, 0.0)])
+    paper = push_step(0.0, 0.0, [(-0.4, 0.3), (0.5, 0.0)], replace(params(50, v0=0.0,
+                      vmax=100.0), agreement="average"))  # fmt: skip
+    assert (result.vx, result.vy) == (paper.vx, paper.vy)
+    assert result.vx * 0.1 == pytest.approx(0.05)
+
+
+def test_push_agrees_phi_by_the_minimum_over_the_row():
+    p = replace(params(50), agreement="push")
+    nbrs = [NeighbourMsg(1, 1.0, 0.0, line_robot(1.0, phi=1.2)),
+            NeighbourMsg(2, 2.0, 0.0, line_robot(2.0, phi=1.4))]  # fmt: skip
+    assert step(AgentState(0, line_robot(0.0, phi=1.3)), 0.0, 0.0, nbrs, p).state.shared.phi == 1.2
+
+
+@pytest.mark.parametrize("agreement", ["push", "average"])
+def test_a_compressed_line_spaces_out_in_order_n_steps_with_the_push(agreement):
+    # 40 robots 0.3 m apart on one line, ids in random order; n = 1000 so that nobody
+    # starts stage two. The push spaces them at s1 within 4n steps (the compression
+    # travels a hop a step, the robots at vmax); the paper's midpoints, a diffusion, do not.
+    n, steps = 40, 160
+    ic, q0, u = on_a_line(n, 3, spacing_range=(0.3, 0.3))
+    p = replace(params(1000, v0=0.0), agreement=agreement)
+    sim = Simulator(p, 3.0, ic)
+    run(sim, steps)
+    q = sim.positions @ u
+    gaps = np.diff(np.sort(q))
+    if agreement == "push":
+        assert list(np.argsort(q)) == list(np.argsort(q0))  # nobody overtook anybody
+        assert np.max(np.abs(gaps - 1.0)) < 1e-6
+    else:
+        assert np.max(np.abs(gaps - 1.0)) > 0.1
