@@ -18,7 +18,7 @@ import math
 import numpy as np
 
 from agents.jit import njit, njit_borrowing
-from agents.law import ROUNDING_ROOM, LawParams
+from agents.law import PUSH_STEP_SHARE, ROUNDING_ROOM, LawParams
 from agents.state import STAGE_LINE, STAGE_RECTANGLE, Broadcast, Relay
 
 # Columns of a shared-state row (Broadcast); W1H/W2H hold the relay's hops, or NO_RELAY.
@@ -348,6 +348,17 @@ def law_step_at(
     gain = P[P_GAIN]
     v_bar = gain * (Q_hat - q_i) / T
     v_hat = gain * (M_hat - F) / T
+    if P[P_PUSH] != 0.0 and me[STAGE] == _LINE and m > 0:
+        gap2 = math.inf
+        for j in range(m):
+            dx, dy = xs[nb[j]] - x, ys[nb[j]] - y
+            d2 = dx * dx + dy * dy
+            if d2 < gap2:
+                gap2 = d2
+        cap = PUSH_STEP_SHARE * math.sqrt(gap2) / T
+        speed = py_hypot(v_bar, v_hat)
+        if speed > cap:
+            v_bar, v_hat = v_bar * cap / speed, v_hat * cap / speed
     v0, psi = P[P_V0], me[PSI]
     vx = v_bar * sin_phi + v_hat * cos_phi + v0 * math.cos(psi)
     vy = -v_bar * cos_phi + v_hat * sin_phi + v0 * math.sin(psi)

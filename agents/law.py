@@ -29,6 +29,9 @@ FOLDS: tuple[Fold, ...] = ("paper", "direct")
 # keep_connected keeps a robot this share of r/2 inside a link's disk, so that the
 # rounding of the world's integration cannot carry a link past r
 ROUNDING_ROOM = 1e-9
+# agreement = "push": a line robot's correction per period is at most this share of the
+# distance to its nearest neighbour (docs/algorithm.md, "A line that is pushed")
+PUSH_STEP_SHARE = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -180,6 +183,30 @@ def line_target(q: float, q_alpha: float | None, q_beta: float | None, s1: float
     return q
 
 
+def push_target(q: float, q_alpha: float | None, q_beta: float | None, s1: float) -> float:
+    """Target Q_i along the line of the push agreement, from the nearest neighbours.
+
+    Between alpha and beta: the larger of q_alpha + s1 and q_beta - s1, i.e. s1 past
+    alpha where the robot is closer than s1 to it (the line is compressed there), else
+    s1 before beta where beta is farther than s1 (stretched); a line spaced s1 is its only
+    rest. A right end takes the larger of (13) and q_alpha + s1, a left end (14).
+
+    Args:
+        q: the robot's own projection q_i^i.
+        q_alpha: projection of the nearest same-row neighbour on the left, or None.
+        q_beta: projection of the nearest same-row neighbour on the right, or None.
+        s1: spacing along the row.
+
+    Returns:
+        Q_i.
+    """
+    if q_alpha is not None and q_beta is not None:
+        return max(q_alpha + s1, q_beta - s1)
+    if q_alpha is not None:
+        return max(line_target(q, q_alpha, None, s1), q_alpha + s1)
+    return line_target(q, None, q_beta, s1)
+
+
 def clip_speed(vx: float, vy: float, vmax: float) -> tuple[float, float]:
     """Scale (vx, vy) down so that its length is at most vmax."""
     speed = math.hypot(vx, vy)
@@ -234,14 +261,12 @@ def step(
         if me.stage == STAGE_LINE and alpha is not None:
             Q = alpha.q + p.s1
     elif p.agreement == "push":
-        # too close to alpha: straight to s1 past it (a compressed line stretches one hop
-        # a step); else the paper's midpoint, which also reels in a stretched line
+        # s1 past alpha or s1 before beta, whichever is farther along: a spacing error
+        # travels one hop a step instead of diffusing; only once the robot stands on its
+        # line across, so that the line is not pushed out while still a 2-D blob
         phi_next = min([me.phi, *(s.msg.shared.phi for s in same)])
-        flat = abs(M - F) < p.settle_tol
-        if me.stage == STAGE_LINE and flat and alpha is not None and beta is not None:
-            Q = max(alpha.q + p.s1, beta.q - p.s1)
-        elif me.stage == STAGE_LINE and flat and alpha is not None:
-            Q = max(Q, alpha.q + p.s1)
+        if me.stage == STAGE_LINE and abs(M - F) < p.settle_tol:
+            Q = push_target(q_i, _q(alpha), _q(beta), p.s1)
 
     w1_pos, w1 = _side_relay(me.N == 1 and me.xi == 1, q_i, F, neighbours, frame, True, p.n)
     w2_pos, w2 = _side_relay(
@@ -271,6 +296,12 @@ def step(
     # gain = 1 is the paper's deadbeat step exactly (1.0 * x == x in floating point).
     v_bar = p.gain * (Q_hat - q_i) / p.T
     v_hat = p.gain * (M_hat - F) / p.T
+    if p.agreement == "push" and me.stage == STAGE_LINE and neighbours:
+        # a line robot's correction moves it at most PUSH_STEP_SHARE of its nearest
+        # neighbour's distance a period: a neighbour's stale position then lags by less
+        # than the gap, so the order along the line a robot sees stays the true one
+        gap = math.sqrt(min((m.x - x) * (m.x - x) + (m.y - y) * (m.y - y) for m in neighbours))
+        v_bar, v_hat = clip_speed(v_bar, v_hat, PUSH_STEP_SHARE * gap / p.T)
     vx = v_bar * sin_phi + v_hat * cos_phi + p.v0 * math.cos(me.psi)
     vy = -v_bar * cos_phi + v_hat * sin_phi + p.v0 * math.sin(me.psi)
     vx, vy = clip_speed(vx, vy, p.vmax)

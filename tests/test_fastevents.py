@@ -77,7 +77,7 @@ def test_the_paper_figures_run_the_same_on_both_engines(name, sets, tmp_path):
     assert ref.tracker.formed and ref.reason == "formed"  # the whole run, to its formation
 
 
-@pytest.mark.parametrize("agreement", ["average", "chain"])
+@pytest.mark.parametrize("agreement", ["average", "chain", "push"])
 def test_the_direct_fold_forms_at_20_percent_loss_the_same_on_both_engines(agreement, tmp_path):
     sets = ['agent.variant="robust"', 'agent.fold="direct"', f'agent.agreement="{agreement}"',
             "faults.loss=0.2", "run.duration=150.0"]  # fmt: skip

@@ -189,7 +189,9 @@ def test_paper_figures_are_the_same_runs_and_the_same_logs(name: str, tmp_path: 
     assert _compare(CONFIGS / f"{name}.toml", [], tmp_path) == (0.0, True)
 
 
-@pytest.mark.parametrize(("n", "agreement"), [(14, "average"), (30, "average"), (30, "chain"), (30, "push")])
+@pytest.mark.parametrize(
+    ("n", "agreement"), [(14, "average"), (30, "average"), (30, "chain"), (30, "push")]
+)
 def test_the_direct_fold_forms_the_same_run_on_both_engines(n: int, agreement: str) -> None:
     overrides = [f"swarm.n={n}", 'agent.variant="robust"', 'agent.fold="direct"',
                  f'agent.agreement="{agreement}"', "run.duration=200.0"]  # fmt: skip

@@ -6,7 +6,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.law import LawParams, clip_speed, line_target, slot_row, slot_target, step
+from agents.law import (
+    LawParams,
+    clip_speed,
+    line_target,
+    push_target,
+    slot_row,
+    slot_target,
+    step,
+)
 from agents.state import STAGE_RECTANGLE, AgentState, Broadcast, NeighbourMsg, Relay
 from world.formation import fit_lattice, is_formed
 from world.initial import InitialConditions, draw_initial
@@ -326,25 +334,26 @@ def push_step(x, y, others, p=None):
     return step(AgentState(0, line_robot(x)), x, y, nbrs, p)
 
 
-def test_push_steps_a_robot_closer_than_s1_to_alpha_to_s1_past_it():
-    # alpha 0.4 m to the left, beta 0.5 m to the right: to q_alpha + s1 = 0.6 (the
-    # paper's midpoint would be 0.05), whatever beta says
+def test_push_target_is_s1_past_alpha_or_s1_before_beta_whichever_is_farther():
+    assert push_target(0.0, -0.4, 0.5, 1.0) == pytest.approx(0.6)  # compressed: past alpha
+    assert push_target(0.0, -2.0, 2.5, 1.0) == pytest.approx(1.5)  # stretched: before beta
+    assert push_target(0.0, -2.0, 0.5, 1.0) == pytest.approx(-0.5)  # the larger of -1, -0.5
+    assert push_target(0.0, -1.0, 1.0, 1.0) == 0.0  # spaced s1: at rest
+    assert push_target(0.0, -0.4, None, 1.0) == pytest.approx(0.6)  # a right end pushed
+    assert push_target(0.0, -2.0, None, 1.0) == pytest.approx(-0.5)  # else (13)
+    assert push_target(0.0, None, 2.0, 1.0) == pytest.approx(0.5)  # a left end: (14)
+    assert push_target(0.7, None, None, 1.0) == 0.7
+
+
+def test_push_moves_a_line_robot_at_most_half_its_nearest_neighbours_distance_a_step():
+    # alpha 0.4 m to the left, beta 0.5 m to the right: towards q_alpha + s1 = 0.6 (the
+    # paper's midpoint would be 0.05), but only 0.2 m (half of 0.4 m) this step
     result = push_step(0.0, 0.0, [(-0.4, 0.0), (0.5, 0.0)])
-    assert result.vx * 0.1 == pytest.approx(0.6)
+    assert result.vx * 0.1 == pytest.approx(0.2)
     assert result.vy == pytest.approx(0.0, abs=1e-12)
-    # a right end (no beta) too close to alpha: the same, (13) would go half as far
-    assert push_step(0.0, 0.0, [(-0.4, 0.0)]).vx * 0.1 == pytest.approx(0.6)
-
-
-def test_push_pulls_a_stretched_robot_to_s1_before_beta():
-    # 2 m from alpha, 2.5 m from beta: to q_beta - s1 = 1.5, the larger of -1 and 1.5
-    assert push_step(0.0, 0.0, [(-2.0, 0.0), (2.5, 0.0)]).vx * 0.1 == pytest.approx(1.5)
-    # too far from both, beta nearer: the larger is q_alpha + s1 ... of -1.0 and -0.5
-    assert push_step(0.0, 0.0, [(-2.0, 0.0), (0.5, 0.0)]).vx * 0.1 == pytest.approx(-0.5)
-    # a right end too far from alpha keeps (13): halfway to q_alpha + s1
-    assert push_step(0.0, 0.0, [(-2.0, 0.0)]).vx * 0.1 == pytest.approx(-0.5)
-    # the left end keeps (14)
-    assert push_step(0.0, 0.0, [(2.0, 0.0)]).vx * 0.1 == pytest.approx(0.5)
+    # 2 m from alpha, 2.5 m from beta: all the way to q_beta - s1 = 1.5 (cap 1 m)
+    assert push_step(0.0, 0.0, [(-2.0, 0.0), (2.5, 0.0)]).vx * 0.1 == pytest.approx(1.0)
+    assert push_step(0.0, 0.0, [(-2.5, 0.0), (3.5, 0.0)]).vx * 0.1 == pytest.approx(1.25)
 
 
 def test_push_leaves_a_line_spaced_s1_at_rest():
@@ -359,7 +368,7 @@ def test_push_waits_until_the_robot_is_on_its_line_across():
     paper = push_step(0.0, 0.0, [(-0.4, 0.3), (0.5, 0.0)], replace(params(50, v0=0.0,
                       vmax=100.0), agreement="average"))  # fmt: skip
     assert (result.vx, result.vy) == (paper.vx, paper.vy)
-    assert result.vx * 0.1 == pytest.approx(0.05)
+    assert result.vx * 0.1 == pytest.approx(0.05)  # (12), under the cap of 0.25 m
 
 
 def test_push_agrees_phi_by_the_minimum_over_the_row():
