@@ -381,9 +381,10 @@ def test_push_agrees_phi_by_the_minimum_over_the_row():
 @pytest.mark.parametrize("agreement", ["push", "average"])
 def test_a_compressed_line_spaces_out_in_order_n_steps_with_the_push(agreement):
     # 40 robots 0.3 m apart on one line, ids in random order; n = 1000 so that nobody
-    # starts stage two. The push spaces them at s1 within 4n steps (the compression
-    # travels a hop a step, the robots at vmax); the paper's midpoints, a diffusion, do not.
-    n, steps = 40, 160
+    # starts stage two. The push spaces them at s1 within 6n steps (measured: 86 steps
+    # at n = 20, 175 at n = 40: the compression travels a hop a step); the paper's
+    # midpoints, a diffusion, do not (still 4.5e-5 m off after 800 steps at n = 20).
+    n, steps = 40, 240
     ic, q0, u = on_a_line(n, 3, spacing_range=(0.3, 0.3))
     p = replace(params(1000, v0=0.0), agreement=agreement)
     sim = Simulator(p, 3.0, ic)
