@@ -18,7 +18,7 @@ import math
 import numpy as np
 
 from agents.jit import njit, njit_borrowing
-from agents.law import PUSH_STEP_SHARE, ROUNDING_ROOM, LawParams
+from agents.law import PUSH_FLOOR, PUSH_STEP_SHARE, ROUNDING_ROOM, LawParams
 from agents.state import STAGE_LINE, STAGE_RECTANGLE, Broadcast, Relay
 
 # Columns of a shared-state row (Broadcast); W1H/W2H hold the relay's hops, or NO_RELAY.
@@ -355,7 +355,7 @@ def law_step_at(
             d2 = dx * dx + dy * dy
             if d2 < gap2:
                 gap2 = d2
-        cap = PUSH_STEP_SHARE * math.sqrt(gap2) / T
+        cap = max(PUSH_STEP_SHARE * math.sqrt(gap2) / T, PUSH_FLOOR * P[P_VMAX])
         speed = py_hypot(v_bar, v_hat)
         if speed > cap:
             v_bar, v_hat = v_bar * cap / speed, v_hat * cap / speed

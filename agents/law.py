@@ -32,6 +32,9 @@ ROUNDING_ROOM = 1e-9
 # agreement = "push": a line robot's correction per period is at most this share of the
 # distance to its nearest neighbour (docs/algorithm.md, "A line that is pushed")
 PUSH_STEP_SHARE = 0.5
+# ... and may always correct at this share of vmax (a pair of robots almost at one spot,
+# pushed the same way, would otherwise move as one at a crawl)
+PUSH_FLOOR = 0.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -298,10 +301,12 @@ def step(
     v_hat = p.gain * (M_hat - F) / p.T
     if p.agreement == "push" and me.stage == STAGE_LINE and neighbours:
         # a line robot's correction moves it at most PUSH_STEP_SHARE of its nearest
-        # neighbour's distance a period: a neighbour's stale position then lags by less
-        # than the gap, so the order along the line a robot sees stays the true one
+        # neighbour's distance a period (a neighbour's stale position then lags by less
+        # than the gap, so the order along the line a robot sees stays the true one),
+        # but never less than PUSH_FLOOR of vmax: a close pair would crawl otherwise
         gap = math.sqrt(min((m.x - x) * (m.x - x) + (m.y - y) * (m.y - y) for m in neighbours))
-        v_bar, v_hat = clip_speed(v_bar, v_hat, PUSH_STEP_SHARE * gap / p.T)
+        cap = max(PUSH_STEP_SHARE * gap / p.T, PUSH_FLOOR * p.vmax)
+        v_bar, v_hat = clip_speed(v_bar, v_hat, cap)
     vx = v_bar * sin_phi + v_hat * cos_phi + p.v0 * math.cos(me.psi)
     vy = -v_bar * cos_phi + v_hat * sin_phi + p.v0 * math.sin(me.psi)
     vx, vy = clip_speed(vx, vy, p.vmax)
