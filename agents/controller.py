@@ -58,8 +58,8 @@ class Variant:
             neighbour positions (at most `link_room`).
         agreement: how a row agrees (robust): "average" (the paper's averages),
             "chain" (phi by min-consensus, each robot s1 from its upstream neighbour) or
-            "push" (phi by min-consensus, a line robot closer than s1 to its left
-            neighbour steps to s1 past it, else the paper's midpoint).
+            "push" (phi by min-consensus, a line robot to s1 past its left neighbour or
+            s1 before its right one, whichever is farther).
         relay_ahead: relay the side robots' offsets from where the relayer's own step
             takes it, less the drift (robust): a relay chain through robots moving along
             their rows was off by their steps, up to tenths of a metre deep in the rows.

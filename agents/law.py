@@ -78,9 +78,10 @@ class LawParams:
             min-consensus; a line robot s1 past its left neighbour alpha, a row member
             of stage two s1 downstream of the robot behind it; docs/algorithm.md,
             "Faster agreement along a row") or "push" (phi by min-consensus; a line
-            robot closer than s1 to its left neighbour alpha steps to s1 past it, any
-            other takes the paper's (12)-(14); docs/algorithm.md, "A line that is
-            pushed, not diffused").
+            robot on its line across targets `push_target`, s1 past alpha or s1 before
+            beta, and corrects at most half its nearest neighbour's distance a period,
+            a quarter of vmax at least; docs/algorithm.md, "A line that is pushed, not
+            diffused").
         relay_ahead: a relayer passes on the side robot's offset from where its own
             step takes it, less the formation's drift v0 l(psi) T, instead of from where
             it stood (the robust variant; docs/algorithm.md, "How a robot far from z_1

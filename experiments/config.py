@@ -268,8 +268,8 @@ class AgentConfig:
         agreement: Robust variant: how a row agrees: ``"average"`` (the paper's
             averages, (7)-(8) and (12)-(14)), ``"chain"`` (phi by min-consensus, each
             robot s1 from its upstream neighbour; docs/algorithm.md, "Faster agreement
-            along a row") or ``"push"`` (phi by min-consensus; a line robot closer than
-            s1 to its left neighbour steps to s1 past it, any other takes (12)-(14);
+            along a row") or ``"push"`` (phi by min-consensus; a line robot steps to s1
+            past its left neighbour or s1 before its right one, whichever is farther;
             docs/algorithm.md, "A line that is pushed, not diffused"); default
             ``"average"``.
         relay_ahead: Robust variant: a robot relaying the side robots' positions passes

@@ -345,15 +345,16 @@ def test_push_target_is_s1_past_alpha_or_s1_before_beta_whichever_is_farther():
     assert push_target(0.7, None, None, 1.0) == 0.7
 
 
-def test_push_moves_a_line_robot_at_most_half_its_nearest_neighbours_distance_a_step():
-    # alpha 0.4 m to the left, beta 0.5 m to the right: towards q_alpha + s1 = 0.6 (the
-    # paper's midpoint would be 0.05), but only 0.2 m (half of 0.4 m) this step
-    result = push_step(0.0, 0.0, [(-0.4, 0.0), (0.5, 0.0)])
-    assert result.vx * 0.1 == pytest.approx(0.2)
+def test_push_corrects_at_most_half_the_nearest_gap_a_step_but_a_quarter_of_vmax_always():
+    p = replace(params(50, v0=0.0, vmax=10.0), agreement="push")  # 1 m a step at most
+    # 0.9 m behind alpha, beta 3 m ahead: towards q_beta - s1 = 2, 0.45 m (half 0.9) a step
+    result = push_step(0.0, 0.0, [(-0.9, 0.0), (3.0, 0.0)], p)
+    assert result.vx * 0.1 == pytest.approx(0.45)
     assert result.vy == pytest.approx(0.0, abs=1e-12)
-    # 2 m from alpha, 2.5 m from beta: all the way to q_beta - s1 = 1.5 (cap 1 m)
-    assert push_step(0.0, 0.0, [(-2.0, 0.0), (2.5, 0.0)]).vx * 0.1 == pytest.approx(1.0)
-    assert push_step(0.0, 0.0, [(-2.5, 0.0), (3.5, 0.0)]).vx * 0.1 == pytest.approx(1.25)
+    # 0.1 m behind alpha: half the gap would be 0.05 m; a quarter of vmax T is 0.25 m
+    assert push_step(0.0, 0.0, [(-0.1, 0.0), (3.0, 0.0)], p).vx * 0.1 == pytest.approx(0.25)
+    # a short correction is not touched: 0.9 m from both, to q_alpha + s1 = 0.1
+    assert push_step(0.0, 0.0, [(-0.9, 0.0), (0.9, 0.0)], p).vx * 0.1 == pytest.approx(0.1)
 
 
 def test_push_leaves_a_line_spaced_s1_at_rest():
