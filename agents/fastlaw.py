@@ -18,7 +18,7 @@ import math
 import numpy as np
 
 from agents.jit import njit, njit_borrowing
-from agents.law import ROUNDING_ROOM, LawParams
+from agents.law import PUSH_FLOOR, PUSH_STEP_SHARE, ROUNDING_ROOM, LawParams
 from agents.state import STAGE_LINE, STAGE_RECTANGLE, Broadcast, Relay
 
 # Columns of a shared-state row (Broadcast); W1H/W2H hold the relay's hops, or NO_RELAY.
@@ -31,7 +31,8 @@ P_N, P_S1, P_S2, P_T, P_V0, P_VMAX, P_SETTLE_STEPS, P_SETTLE_TOL = range(8)
 P_PHI_TOL, P_CROSS_TOL, P_GAIN, P_KEEP_COUNT, P_LANDED_TOL = range(8, 13)
 P_ANCHOR_FIRST, P_GAMMA_ACROSS, P_ROW_CHANGE_BOTH = range(13, 16)  # the readings, as 0 / 1
 P_KEEP_CONNECTED, P_R, P_LINK_MARGIN, P_CHAIN, P_RELAY_AHEAD, P_FOLD_DIRECT = range(16, 22)
-NP = 22
+P_PUSH = 22  # agreement == "push"
+NP = 23
 
 _LINE = float(STAGE_LINE)
 _RECT = float(STAGE_RECTANGLE)
@@ -51,6 +52,7 @@ def params_vector(p: LawParams) -> np.ndarray:
     v[P_ROW_CHANGE_BOTH] = p.row_change == "both"
     v[P_KEEP_CONNECTED], v[P_R], v[P_LINK_MARGIN] = float(p.keep_connected), p.r, p.link_margin
     v[P_CHAIN] = p.agreement == "chain"
+    v[P_PUSH] = p.agreement == "push"
     v[P_RELAY_AHEAD] = float(p.relay_ahead)
     v[P_FOLD_DIRECT] = p.fold == "direct"
     return v
@@ -302,6 +304,13 @@ def law_step_at(
         out[PHI] = phi_min
         if me[STAGE] == _LINE and alpha >= 0:
             Q = alpha_q + s1
+    elif P[P_PUSH] != 0.0:
+        out[PHI] = phi_min
+        flat = abs(M - F) < P[P_SETTLE_TOL]
+        if me[STAGE] == _LINE and flat and alpha >= 0 and beta >= 0:
+            Q = max(alpha_q + s1, beta_q - s1)
+        elif me[STAGE] == _LINE and flat and alpha >= 0:
+            Q = max(Q, alpha_q + s1)
 
     my_N = me[N]
     has_w1, w1q, w1c = _side(
@@ -339,6 +348,17 @@ def law_step_at(
     gain = P[P_GAIN]
     v_bar = gain * (Q_hat - q_i) / T
     v_hat = gain * (M_hat - F) / T
+    if P[P_PUSH] != 0.0 and me[STAGE] == _LINE and m > 0:
+        gap2 = math.inf
+        for j in range(m):
+            dx, dy = xs[nb[j]] - x, ys[nb[j]] - y
+            d2 = dx * dx + dy * dy
+            if d2 < gap2:
+                gap2 = d2
+        cap = max(PUSH_STEP_SHARE * math.sqrt(gap2) / T, PUSH_FLOOR * P[P_VMAX])
+        speed = py_hypot(v_bar, v_hat)
+        if speed > cap:
+            v_bar, v_hat = v_bar * cap / speed, v_hat * cap / speed
     v0, psi = P[P_V0], me[PSI]
     vx = v_bar * sin_phi + v_hat * cos_phi + v0 * math.cos(psi)
     vy = -v_bar * cos_phi + v_hat * sin_phi + v0 * math.sin(psi)

@@ -19,16 +19,22 @@ from agents.state import STAGE_LINE, STAGE_RECTANGLE, AgentState, Broadcast, Nei
 Anchor = Literal["newest", "first"]
 Gamma = Literal["along", "across"]
 RowChange = Literal["downstream", "both"]
-Agreement = Literal["average", "chain"]
+Agreement = Literal["average", "chain", "push"]
 Fold = Literal["paper", "direct"]
 ANCHORS: tuple[Anchor, ...] = ("newest", "first")
 GAMMAS: tuple[Gamma, ...] = ("along", "across")
 ROW_CHANGES: tuple[RowChange, ...] = ("downstream", "both")
-AGREEMENTS: tuple[Agreement, ...] = ("average", "chain")
+AGREEMENTS: tuple[Agreement, ...] = ("average", "chain", "push")
 FOLDS: tuple[Fold, ...] = ("paper", "direct")
 # keep_connected keeps a robot this share of r/2 inside a link's disk, so that the
 # rounding of the world's integration cannot carry a link past r
 ROUNDING_ROOM = 1e-9
+# agreement = "push": a line robot's correction per period is at most this share of the
+# distance to its nearest neighbour (docs/algorithm.md, "A line that is pushed")
+PUSH_STEP_SHARE = 0.5
+# ... and may always correct at this share of vmax (a pair of robots almost at one spot,
+# pushed the same way, would otherwise move as one at a crawl)
+PUSH_FLOOR = 0.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,7 +77,11 @@ class LawParams:
             over same-row neighbours, (7)-(8), (12)-(14)) or "chain" (phi by
             min-consensus; a line robot s1 past its left neighbour alpha, a row member
             of stage two s1 downstream of the robot behind it; docs/algorithm.md,
-            "Faster agreement along a row").
+            "Faster agreement along a row") or "push" (phi by min-consensus; a line
+            robot on its line across targets `push_target`, s1 past alpha or s1 before
+            beta, and corrects at most half its nearest neighbour's distance a period,
+            a quarter of vmax at least; docs/algorithm.md, "A line that is pushed, not
+            diffused").
         relay_ahead: a relayer passes on the side robot's offset from where its own
             step takes it, less the formation's drift v0 l(psi) T, instead of from where
             it stood (the robust variant; docs/algorithm.md, "How a robot far from z_1
@@ -177,6 +187,30 @@ def line_target(q: float, q_alpha: float | None, q_beta: float | None, s1: float
     return q
 
 
+def push_target(q: float, q_alpha: float | None, q_beta: float | None, s1: float) -> float:
+    """Target Q_i along the line of the push agreement, from the nearest neighbours.
+
+    Between alpha and beta: the larger of q_alpha + s1 and q_beta - s1, i.e. s1 past
+    alpha where the robot is closer than s1 to it (the line is compressed there), else
+    s1 before beta where beta is farther than s1 (stretched); a line spaced s1 is its only
+    rest. A right end takes the larger of (13) and q_alpha + s1, a left end (14).
+
+    Args:
+        q: the robot's own projection q_i^i.
+        q_alpha: projection of the nearest same-row neighbour on the left, or None.
+        q_beta: projection of the nearest same-row neighbour on the right, or None.
+        s1: spacing along the row.
+
+    Returns:
+        Q_i.
+    """
+    if q_alpha is not None and q_beta is not None:
+        return max(q_alpha + s1, q_beta - s1)
+    if q_alpha is not None:
+        return max(line_target(q, q_alpha, None, s1), q_alpha + s1)
+    return line_target(q, None, q_beta, s1)
+
+
 def clip_speed(vx: float, vy: float, vmax: float) -> tuple[float, float]:
     """Scale (vx, vy) down so that its length is at most vmax."""
     speed = math.hypot(vx, vy)
@@ -230,6 +264,13 @@ def step(
         phi_next = min([me.phi, *(s.msg.shared.phi for s in same)])
         if me.stage == STAGE_LINE and alpha is not None:
             Q = alpha.q + p.s1
+    elif p.agreement == "push":
+        # s1 past alpha or s1 before beta, whichever is farther along: a spacing error
+        # travels one hop a step instead of diffusing; only once the robot stands on its
+        # line across, so that the line is not pushed out while still a 2-D blob
+        phi_next = min([me.phi, *(s.msg.shared.phi for s in same)])
+        if me.stage == STAGE_LINE and abs(M - F) < p.settle_tol:
+            Q = push_target(q_i, _q(alpha), _q(beta), p.s1)
 
     w1_pos, w1 = _side_relay(me.N == 1 and me.xi == 1, q_i, F, neighbours, frame, True, p.n)
     w2_pos, w2 = _side_relay(
@@ -259,6 +300,14 @@ def step(
     # gain = 1 is the paper's deadbeat step exactly (1.0 * x == x in floating point).
     v_bar = p.gain * (Q_hat - q_i) / p.T
     v_hat = p.gain * (M_hat - F) / p.T
+    if p.agreement == "push" and me.stage == STAGE_LINE and neighbours:
+        # a line robot's correction moves it at most PUSH_STEP_SHARE of its nearest
+        # neighbour's distance a period (a neighbour's stale position then lags by less
+        # than the gap, so the order along the line a robot sees stays the true one),
+        # but never less than PUSH_FLOOR of vmax: a close pair would crawl otherwise
+        gap = math.sqrt(min((m.x - x) * (m.x - x) + (m.y - y) * (m.y - y) for m in neighbours))
+        cap = max(PUSH_STEP_SHARE * gap / p.T, PUSH_FLOOR * p.vmax)
+        v_bar, v_hat = clip_speed(v_bar, v_hat, cap)
     vx = v_bar * sin_phi + v_hat * cos_phi + p.v0 * math.cos(me.psi)
     vy = -v_bar * cos_phi + v_hat * sin_phi + p.v0 * math.sin(me.psi)
     vx, vy = clip_speed(vx, vy, p.vmax)
