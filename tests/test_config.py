@@ -553,7 +553,7 @@ def config_dicts(draw):
             "pose_weight": draw(st.floats(min_value=0.0, max_value=1.0, exclude_min=True)),
             "keep_connected": draw(st.booleans()),
             "link_margin": draw(st.floats(min_value=0.0, max_value=10.0)),
-            "agreement": draw(st.sampled_from(["average", "chain"])),
+            "agreement": draw(st.sampled_from(["average", "chain", "push"])),
             "fold": draw(st.sampled_from(["paper", "direct"])),
         },
         "faults": faults,
