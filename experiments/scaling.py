@@ -10,8 +10,9 @@ phase, fitted by least squares on log-log cell medians, with a 95% percentile in
 from a bootstrap over seeds (each resample draws every cell's runs with replacement).
 
 A curve is named by its sweep directory, less a ``-n<N>`` suffix (a sweep of one cell of
-another curve, e.g. with fewer seeds): ``scale-paper``, ``scale-paper-n200`` and
-``scale-paper-n1000`` are one curve.
+another curve, e.g. with fewer seeds) or ``-n<N>-s<S>`` (more seeds of that cell, from
+seed S on): ``scale-paper``, ``scale-paper-n200``, ``scale-paper-n1000`` and
+``scale-paper-n1000-s10`` are one curve.
 
 A run that did not form counts as infinitely long in the median the fit uses (it is
 censored at the cap: it may have formed later, or never); a cell where half or more
@@ -52,7 +53,7 @@ BOOTSTRAP_RESAMPLES: Final = 2000
 FIT_MIN_CELLS: Final = 2  # cells with a finite median needed for a fit
 LINK: Final = "+"
 TIME_TO_FORM: Final = "time to form"
-CELL_SUFFIX: Final = re.compile(r"-n[0-9]+$")  # a sweep of one cell of another curve
+CELL_SUFFIX: Final = re.compile(r"-n[0-9]+(-s[0-9]+)?$")  # one cell (more seeds) of a curve
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,7 @@ class Run:
     """One run of a scale sweep, as the analysis needs it.
 
     Attributes:
-        curve: the curve's name (its sweep directory's, less ``-n<N>``).
+        curve: the curve's name (its sweep directory's, less ``-n<N>`` or ``-n<N>-s<S>``).
         variant: the robot's variant.
         loss: the loss rate (0: the fault-free, synchronous runs).
         n: robots.

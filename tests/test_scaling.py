@@ -80,6 +80,17 @@ def test_a_sweep_of_one_cell_joins_its_curve(tmp_path):
     assert fits["s"]["time to form"].ns == (10, 20, 40)
 
 
+def test_more_seeds_of_one_cell_join_its_curve_and_its_cell(tmp_path):
+    curves, _ = analyse(
+        [write_sweep_dir(tmp_path / "s", {n: [formed(0.5 * n**2)] for n in (10, 20)}),
+         write_sweep_dir(tmp_path / "s-n40", {40: [formed(800.0)]}),
+         write_sweep_dir(tmp_path / "s-n40-s1", {40: [formed(810.0), CAPPED]})],
+        resamples=20,
+    )  # fmt: skip
+    assert set(curves) == {"s"}
+    assert len(curves["s"][40]) == 3
+
+
 def test_the_command_writes_tables_and_both_figures(tmp_path):
     rows = {n: [formed(float(n)), formed(float(n) + 1)] for n in (14, 30)}
     directory = write_sweep_dir(tmp_path / "s", rows)
