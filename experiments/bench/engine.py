@@ -22,9 +22,12 @@ where it would take minutes (its steps are the same work from the same start).
 Per-robot cost at n = 10,000 against n = 1000 (fast engine, per CPU second): printed
 twice, from the runs of the table (n = 1000 simulates 10x longer than n = 10,000 for the
 same work, so it ends in a later, less dense phase of the swarm's motion), and over the
-same simulated time from the start (the 10,000-robot runs' 20 s, 3x the repeats at
-n = 1000), with the mean neighbours at the end of each, since a robot-step costs about
-its neighbours.
+same simulated time from the start (the 10,000-robot runs' 20 s), in `--repeats`
+interleaved pairs (one 10,000-robot run, then three of 1000 robots: the pair's ratio
+is the median of the three over the one), with the mean neighbours at the end of each,
+since a robot-step costs about its neighbours. The table's engines run interleaved too
+(fast, reference, fast, ...): this VM's speed moves 2x within minutes, and a ratio of
+runs minutes apart would measure that.
 
 Warm-up: the fast engine compiles its kernels once per machine (numba caches them on
 disk) and loads them once per process; both are printed apart, measured in fresh
@@ -130,19 +133,56 @@ class Rate:
     neighbours: float  # within r at the end of a run, the median of the runs
 
 
-def rate(case: Case, engine: str, repeats: int, seconds: float | None = None) -> Rate:
-    """The rates of `repeats` runs of `case` on `engine` (`seconds` simulated each)."""
-    walls, cpus, degrees = [], [], []
-    for _ in range(repeats):
-        wall, cpu, steps, degree = timed_run(case, engine, seconds)
-        walls.append(steps / wall)
-        cpus.append(steps / cpu)
-        degrees.append(degree)
+def _rate(walls: list[float], cpus: list[float], degrees: list[float]) -> Rate:
     return Rate(
         (statistics.median(walls), min(walls), max(walls)),
         (statistics.median(cpus), min(cpus), max(cpus)),
         statistics.median(degrees),
     )
+
+
+def rate(case: Case, engine: str, repeats: int, seconds: float | None = None) -> Rate:
+    """The rates of `repeats` runs of `case` on `engine` (`seconds` simulated each)."""
+    return rates(case, {engine: repeats}, seconds)[engine]
+
+
+def rates(case: Case, repeats: dict[str, int], seconds: float | None = None) -> dict[str, Rate]:
+    """The rates of each engine's `repeats[engine]` runs of `case`, the engines interleaved.
+
+    One run of each engine in turn, so that a change in the machine's speed (this VM's
+    moves 2x within minutes) falls on both engines alike rather than on one.
+    """
+    runs: dict[str, tuple[list[float], list[float], list[float]]] = {
+        engine: ([], [], []) for engine in repeats
+    }
+    for turn in range(max(repeats.values())):
+        for engine, count in repeats.items():
+            if turn < count:
+                wall, cpu, steps, degree = timed_run(case, engine, seconds)
+                walls, cpus, degrees = runs[engine]
+                walls.append(steps / wall)
+                cpus.append(steps / cpu)
+                degrees.append(degree)
+    return {engine: _rate(*lists) for engine, lists in runs.items()}
+
+
+def per_robot_ratios(mode: str, loss: float, pairs: int) -> tuple[list[float], float, float]:
+    """CPU cost per robot-step at n = 10,000 over that at n = 1000, in interleaved pairs.
+
+    Each pair: one 10,000-robot run, then three 1000-robot runs over the same simulated
+    time from the start (their median), so that both see the same phase of the motion
+    and the same speed of the machine. Returns the pairs' ratios and the neighbours at
+    the end (n = 10,000, n = 1000, medians).
+    """
+    seconds = simulated_seconds(Case(mode, 10_000, loss), "fast")
+    ratios, big_degrees, small_degrees = [], [], []
+    for _ in range(pairs):
+        big = rate(Case(mode, 10_000, loss), "fast", 1, seconds)
+        small = rate(Case(mode, 1000, loss), "fast", 3, seconds)
+        ratios.append(small.cpu[0] / big.cpu[0])
+        big_degrees.append(big.neighbours)
+        small_degrees.append(small.neighbours)
+    return ratios, statistics.median(big_degrees), statistics.median(small_degrees)
 
 
 def _cell(r: tuple[float, float, float]) -> str:
@@ -206,8 +246,8 @@ def main(sizes: list[int], repeats: int, modes: tuple[str, ...] = ("lockstep", "
     for mode, loss in (c for c in CASES if c[0] in modes):
         for n in sizes:
             case = Case(mode, n, loss)
-            fast = rate(case, "fast", repeats)
-            ref = rate(case, "reference", repeats if n <= 1000 else 1)
+            both = rates(case, {"fast": repeats, "reference": repeats if n <= 1000 else 1})
+            fast, ref = both["fast"], both["reference"]
             per_robot.setdefault((mode, loss), {})[n] = fast
             name = f"{mode} n={n} loss={loss:.0%}"
             print(
@@ -226,21 +266,21 @@ def main(sizes: list[int], repeats: int, modes: tuple[str, ...] = ("lockstep", "
     # The runs above simulate 10x longer at n = 1000 than at 10,000 (the same work), and
     # the swarm is not as dense late as early (the neighbours at the end differ): a
     # robot-step costs about its neighbours. So the cost per robot-step is also compared
-    # over the same simulated time from the start, the 10,000-robot runs' window.
-    for (mode, loss), rates in per_robot.items():
-        if 1000 in rates and 10_000 in rates:
-            big = rates[10_000]
+    # over the same simulated time from the start, the 10,000-robot runs' window, in
+    # interleaved pairs (the machine's speed moves between the table's rows).
+    for (mode, loss), by_n in per_robot.items():
+        if 1000 in by_n and 10_000 in by_n:
+            big = by_n[10_000]
             print(f"{mode} loss={loss:.0%}: CPU cost per robot-step at n = 10,000 is "
-                  f"{rates[1000].cpu[0] / big.cpu[0]:.2f}x that at n = 1000 "
+                  f"{by_n[1000].cpu[0] / big.cpu[0]:.2f}x that at n = 1000 "
                   f"(their runs above; neighbours at the end {big.neighbours:.1f} and "
-                  f"{rates[1000].neighbours:.1f})")  # fmt: skip
+                  f"{by_n[1000].neighbours:.1f})")  # fmt: skip
+            ratios, big_degree, small_degree = per_robot_ratios(mode, loss, repeats)
             seconds = simulated_seconds(Case(mode, 10_000, loss), "fast")
-            small = rate(Case(mode, 1000, loss), "fast", 3 * repeats, seconds)
             print(f"{mode} loss={loss:.0%}: over the same {seconds:g} s simulated, "
-                  f"{small.cpu[0] / big.cpu[0]:.2f}x (neighbours at the end "
-                  f"{big.neighbours:.1f} and {small.neighbours:.1f}; n = 1000: "
-                  f"{_cell(small.cpu).strip()} robot-steps per CPU s, "
-                  f"{3 * repeats} runs)")  # fmt: skip
+                  f"{statistics.median(ratios):.2f}x ({min(ratios):.2f}-{max(ratios):.2f}, "
+                  f"{repeats} interleaved pairs; neighbours at the end {big_degree:.1f} "
+                  f"and {small_degree:.1f})")  # fmt: skip
 
 
 if __name__ == "__main__":
