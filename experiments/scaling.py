@@ -44,6 +44,7 @@ matplotlib.use("Agg")  # headless: files only
 import matplotlib.pyplot as plt
 import numpy as np
 
+from experiments.config import RunConfig
 from experiments.sweep import DEFINITION_NAME, RESULTS_NAME, read_results, wilson_interval
 from world.phases import MILESTONES, PHASES, phase_durations
 
@@ -67,6 +68,7 @@ class Run:
         seed: the run's seed.
         formed: whether it formed within the cap.
         capped: it stopped at `run.duration` without forming.
+        cap: its `run.duration`, s: a run not formed by then is censored there.
         connected: whether the r-disk graph stayed connected.
         time_to_form: s, or None.
         phases: the time in each phase of `world.phases.PHASES`, s (None: not reached).
@@ -79,6 +81,7 @@ class Run:
     seed: int
     formed: bool
     capped: bool
+    cap: float
     connected: bool
     time_to_form: float | None
     phases: Mapping[str, float | None]
@@ -117,6 +120,7 @@ def read_runs(directory: Path) -> list[Run]:
                 seed=int(row["seed"]),
                 formed=bool(row["formed"]),
                 capped=not row["formed"] and row["stop_reason"] == "duration",
+                cap=float(_setting(definition, values, "run.duration") or RunConfig.duration),
                 connected=bool(row["connected"]),
                 time_to_form=row["time_to_form"],
                 phases=phase_durations(milestones, row["time_to_form"]),
@@ -209,11 +213,16 @@ def _first(cells: Mapping[int, Sequence[Run]]) -> Sequence[Run]:
     return next(iter(cells.values()))
 
 
+def caps(runs: Sequence[Run]) -> str:
+    """The caps of a cell's runs, s, largest first (one unless joined from several files)."""
+    return " / ".join(_seconds(c) for c in sorted({r.cap for r in runs}, reverse=True))
+
+
 def cell_table(curves: Mapping[str, Mapping[int, Sequence[Run]]]) -> str:
     """The markdown table of every cell."""
     lines = [
         "| curve | n | runs | formed [Wilson 95%] | lost connectivity (formed anyway) "
-        "| capped | time to form: median (quartiles, max) | " + " | ".join(PHASES) + " |",
+        "| capped (at s) | time to form: median (quartiles, max) | " + " | ".join(PHASES) + " |",
         "|---|---|---|---|---|---|---|" + "---|" * len(PHASES),
     ]
     for curve, cells in curves.items():
@@ -233,7 +242,7 @@ def cell_table(curves: Mapping[str, Mapping[int, Sequence[Run]]]) -> str:
             lines.append(
                 f"| {curve_name(curve, runs)} | {n} | {len(runs)} | {len(formed)}/{len(runs)} "
                 f"[{lo:.2f}, {hi:.2f}] | {len(lost)} ({sum(r.formed for r in lost)}) "
-                f"| {sum(r.capped for r in runs)} | {spread} | {phases} |"
+                f"| {sum(r.capped for r in runs)} ({caps(runs)}) | {spread} | {phases} |"
             )
     return "\n".join(lines)
 
@@ -282,6 +291,18 @@ def group(runs: Sequence[Run]) -> dict[str, dict[int, list[Run]]]:
     return curves
 
 
+def censored_cells(cells: Mapping[int, Sequence[Run]]) -> list[tuple[int, float]]:
+    """(n, cap) of the cells with no finite median: half or more not formed by the cap.
+
+    The figure draws them at their (largest) cap: the median is beyond it.
+    """
+    return [
+        (n, max(r.cap for r in cells[n]))
+        for n in sorted(cells)
+        if not math.isfinite(censored_median(cells[n]))
+    ]
+
+
 def plot_time_to_form(
     curves: Mapping[str, Mapping[int, Sequence[Run]]],
     fits: Mapping[str, Mapping[str, Fit]],
@@ -301,23 +322,34 @@ def plot_time_to_form(
             meds.append(m)
             lows.append(max(m - q1, 0.0))
             highs.append(max(q3 - m, 0.0))
-        if not ns:
+        censored = censored_cells(cells)
+        if not ns and not censored:
             continue
         fit = fits[curve][TIME_TO_FORM]
         label = curve_name(curve, _first(cells))
         if not math.isnan(fit.exponent):
             label += f": b = {fit.exponent:.2f} [{fit.lo:.2f}, {fit.hi:.2f}]"
-        line = ax.errorbar(ns, meds, yerr=[lows, highs], marker="o", capsize=3, label=label)
+        colour = None
+        if ns:
+            line = ax.errorbar(ns, meds, yerr=[lows, highs], marker="o", capsize=3, label=label)
+            colour = line[0].get_color()
+        if censored:
+            marks = ax.plot(
+                *zip(*censored, strict=True), "^", markerfacecolor="none", markersize=9,
+                color=colour, linestyle="none",
+                label=f"{curve}: median not formed by the cap (drawn at it)",
+            )  # fmt: skip
+            colour = marks[0].get_color()
         if not math.isnan(fit.exponent):
             x = np.log(ns)
             intercept = float(np.mean(np.log(meds) - fit.exponent * x))
             grid = np.linspace(x.min(), x.max(), 20)
             ax.plot(np.exp(grid), np.exp(intercept + fit.exponent * grid), "--",
-                    color=line[0].get_color(), alpha=0.6)  # fmt: skip
+                    color=colour, alpha=0.6)  # fmt: skip
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("robots n (constant density 0.37 /m²)")
-    ax.set_ylabel("time to form, s (median; bars: quartiles of formed runs)")
+    ax.set_ylabel("time to form, s (median; bars: quartiles of formed runs; ^: censored)")
     ax.set_title("Time to form against n (fitted exponent, 95% bootstrap interval)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)

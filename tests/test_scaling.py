@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.scaling import analyse, cell_table, main
+from experiments.scaling import analyse, cell_table, censored_cells, main
 from experiments.sweep import (
     DEFINITION_NAME,
     RESULTS_NAME,
@@ -20,19 +20,19 @@ ROOT = Path(__file__).resolve().parents[1]
 GRID_KEY = "swarm.n+run.duration+run.metric_period"
 
 
-def write_sweep_dir(out: Path, rows_by_n: dict[int, list[dict]]) -> Path:
+def write_sweep_dir(out: Path, rows_by_n: dict[int, list[dict]], cap: float = 1e6) -> Path:
     """A scale sweep's directory: its definition and one results row per run given."""
     out.mkdir(parents=True)
     definition = {
         "base_config": {"swarm": {"n": 30}, "agent": {"variant": "paper"}},
         "set": [["agent.variant", "paper"]],
-        "grid": [[GRID_KEY, [[n, 1e6, 1.0] for n in rows_by_n]]],
+        "grid": [[GRID_KEY, [[n, cap, 1.0] for n in rows_by_n]]],
     }
     (out / DEFINITION_NAME).write_text(json.dumps({"name": "s", "definition": definition}))
     with open(out / RESULTS_NAME, "w") as stream:
         for n, rows in rows_by_n.items():
             for seed, row in enumerate(rows):
-                full = {"cell": f"{GRID_KEY}=[{n}]", "values": {GRID_KEY: [n, 1e6, 1.0]},
+                full = {"cell": f"{GRID_KEY}=[{n}]", "values": {GRID_KEY: [n, cap, 1.0]},
                         "seed": seed, "connected": True, "error": None, **row}  # fmt: skip
                 stream.write(json.dumps(full) + "\n")
     return out
@@ -59,7 +59,7 @@ def test_an_exact_square_law_fits_exponent_two_and_a_mostly_capped_cell_is_left_
     assert 1.9 < fit.lo <= fit.exponent <= fit.hi < 2.1
     assert math.isclose(fits["s"]["line"].exponent, 2.0, abs_tol=1e-9)
     table = cell_table(curves)
-    assert "| s (paper, fault-free, lockstep) | 80 | 3 | 1/3 [0.06, 0.79] | 0 (0) | 2 |" in table
+    assert "| 80 | 3 | 1/3 [0.06, 0.79] | 0 (0) | 2 (1,000,000) | 3,200 (3,200–3,200," in table
 
 
 def test_min_n_fits_from_that_n_on(tmp_path):
@@ -78,6 +78,33 @@ def test_a_sweep_of_one_cell_joins_its_curve(tmp_path):
     )  # fmt: skip
     assert set(fits) == {"s"}
     assert fits["s"]["time to form"].ns == (10, 20, 40)
+
+
+def test_each_cell_shows_its_cap_and_a_cell_joined_from_another_file_its_own(tmp_path):
+    curves, _ = analyse(
+        [write_sweep_dir(tmp_path / "s", {10: [formed(50.0), CAPPED]}, cap=300.0),
+         write_sweep_dir(tmp_path / "a" / "s-n20", {20: [CAPPED, CAPPED]}, cap=7000.0),
+         write_sweep_dir(tmp_path / "b" / "s-n20", {20: [formed(200.0)]}, cap=400.0)],
+        resamples=20,
+    )  # fmt: skip
+    assert {n: sorted({r.cap for r in runs}) for n, runs in curves["s"].items()} == {
+        10: [300.0],
+        20: [400.0, 7000.0],
+    }
+    table = cell_table(curves)
+    assert "| 10 | 2 | 1/2 [0.09, 0.91] | 0 (0) | 1 (300) |" in table
+    assert "| 20 | 3 | 1/3 [0.06, 0.79] | 0 (0) | 2 (7,000 / 400) |" in table
+
+
+def test_the_cells_mostly_not_formed_are_the_censored_ones_drawn_at_their_cap(tmp_path):
+    rows = {10: [formed(50.0), formed(60.0), CAPPED], 20: [formed(90.0), CAPPED],
+            40: [CAPPED, CAPPED]}  # fmt: skip
+    directory = write_sweep_dir(tmp_path / "s", rows, cap=500.0)
+    curves, _ = analyse([directory], resamples=10)
+    assert censored_cells(curves["s"]) == [(20, 500.0), (40, 500.0)]
+    figures = tmp_path / "fig"
+    assert main([str(directory), "--figures", str(figures), "--boot", "10"]) == 0
+    assert (figures / "scaling-time.png").read_bytes().startswith(b"\x89PNG")
 
 
 def test_the_command_writes_tables_and_both_figures(tmp_path):
