@@ -349,7 +349,7 @@ def plot_time_to_form(
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("robots n (constant density 0.37 /m²)")
-    ax.set_ylabel("time to form, s (median; bars: quartiles of formed runs; ^: censored)")
+    ax.set_ylabel("time to form, s (median, quartiles; △: censored at the cap)")
     ax.set_title("Time to form against n (fitted exponent, 95% bootstrap interval)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
@@ -359,7 +359,13 @@ def plot_time_to_form(
 
 
 def plot_phases(curves: Mapping[str, Mapping[int, Sequence[Run]]], path: Path) -> None:
-    """Log-log median time in each phase against n, one panel per curve."""
+    """Log-log median time in each phase against n, a panel per curve with a finite median."""
+    drawn = {
+        curve: cells
+        for curve, cells in curves.items()
+        if any(math.isfinite(censored_median(runs)) for runs in cells.values())
+    }
+    curves = drawn or curves  # no finite median anywhere: empty panels, still a file
     fig, axes = plt.subplots(1, len(curves), figsize=(5 * len(curves), 4.5), squeeze=False)
     colours = dict(zip(PHASES, plt.get_cmap("tab10").colors, strict=False))
     for ax, (curve, cells) in zip(axes[0], curves.items(), strict=True):

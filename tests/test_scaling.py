@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.scaling import analyse, cell_table, censored_cells, main
+from experiments.scaling import analyse, cell_table, censored_cells, main, plot_phases
 from experiments.sweep import (
     DEFINITION_NAME,
     RESULTS_NAME,
@@ -105,6 +105,19 @@ def test_the_cells_mostly_not_formed_are_the_censored_ones_drawn_at_their_cap(tm
     figures = tmp_path / "fig"
     assert main([str(directory), "--figures", str(figures), "--boot", "10"]) == 0
     assert (figures / "scaling-time.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_the_phase_figure_leaves_out_a_curve_censored_in_every_cell(tmp_path, monkeypatch):
+    drawn = []
+    monkeypatch.setattr("experiments.scaling.curve_name", lambda c, rs: drawn.append(c) or c)
+    curves, _ = analyse(
+        [write_sweep_dir(tmp_path / "s", {14: [formed(10.0)], 30: [formed(40.0)]}),
+         write_sweep_dir(tmp_path / "t", {200: [CAPPED]})],
+        resamples=10,
+    )  # fmt: skip
+    plot_phases(curves, tmp_path / "phases.png")
+    assert drawn == ["s"]
+    assert (tmp_path / "phases.png").read_bytes().startswith(b"\x89PNG")
 
 
 def test_the_command_writes_tables_and_both_figures(tmp_path):
