@@ -21,7 +21,10 @@ from agents.law import Agreement, Fold, LawParams, StepResult, step
 from agents.neighbours import PAPER_MEMORY, Heard, Memory, NeighbourTable
 from agents.state import AgentState, Broadcast, NeighbourMsg, Relay
 
-StepFn = Callable[[AgentState, float, float, Sequence[NeighbourMsg], LawParams], StepResult]
+StepFn = Callable[
+    [AgentState, float, float, Sequence[NeighbourMsg], LawParams, Sequence[NeighbourMsg]],
+    StepResult,
+]
 
 VariantName = Literal["paper", "robust"]
 VARIANTS: tuple[VariantName, ...] = ("paper", "robust")
@@ -65,6 +68,13 @@ class Variant:
             their rows was off by their steps, up to tenths of a metre deep in the rows.
         fold: how stage two folds the line (robust): "paper" (the conveyor) or "direct"
             (each robot straight to its slot of (2) from z_1's relayed position).
+        hold: periods past the ttl a silent neighbour is still held by keep_connected,
+            at the position its last message gave (robust; 0: never): a robot that dies
+            stands still, and without it the others flew to their sites and left it
+            out of range (docs/algorithm.md, "Holding a silent neighbour").
+        rejoin: with the direct fold, a robot without an ID that hears robots of stage
+            two takes a vacant site's ID (robust; docs/algorithm.md, "Rejoining stage
+            two"): a restarted robot starts afresh in stage one.
     """
 
     name: VariantName = "paper"
@@ -79,13 +89,20 @@ class Variant:
     agreement: Agreement = "average"
     relay_ahead: bool = True
     fold: Fold = "direct"
+    hold: int = 0
+    rejoin: bool = False
 
     @property
     def memory(self) -> Memory:
         """How this variant keeps its neighbours' messages."""
         if self.name == "paper":
             return PAPER_MEMORY
-        return Memory(ttl=float(self.ttl), extrapolate=self.extrapolate, dedup=self.dedup)
+        return Memory(
+            ttl=float(self.ttl),
+            extrapolate=self.extrapolate,
+            dedup=self.dedup,
+            hold=float(self.hold if self.keep_connected else 0),
+        )
 
     def law(self, law: LawParams) -> LawParams:
         """The law's parameters this variant runs with (the paper's gain is 1)."""
@@ -98,6 +115,7 @@ class Variant:
                 agreement="average",
                 relay_ahead=False,
                 fold="paper",
+                rejoin=False,
             )
         return replace(
             law,
@@ -108,6 +126,7 @@ class Variant:
             agreement=self.agreement,
             relay_ahead=self.relay_ahead,
             fold=self.fold,
+            rejoin=self.rejoin,
         )
 
 
@@ -162,6 +181,7 @@ class CompiledStep:
 
         self._np = np
         self._law_step = fastlaw.law_step
+        self._law_step_held = fastlaw.law_step_held
         self._law = law
         self._params = fastlaw.params_vector(law)
         self._width = fastlaw.NS
@@ -176,7 +196,7 @@ class CompiledStep:
 
     def __call__(
         self, state: AgentState, x: float, y: float, neighbours: Sequence[NeighbourMsg],
-        law: LawParams,
+        law: LawParams, held: Sequence[NeighbourMsg] = (),
     ) -> StepResult:  # fmt: skip
         """One step of the law: the same arguments and result as `agents.law.step`."""
         if law is not self._law and law != self._law:
@@ -194,9 +214,17 @@ class CompiledStep:
             ids, xs, ys, rows = self._none
         me = np.array(_row(state.shared))
         out = self._out
-        vx, vy, calm = self._law_step(
-            state.id, me, state.calm_steps, x, y, ids, xs, ys, rows, m, self._params, out
-        )
+        if held:
+            held = sorted(held, key=_neighbour_id)
+            vx, vy, calm = self._law_step_held(
+                state.id, me, state.calm_steps, x, y, ids, xs, ys, rows, m,
+                np.array([h.x for h in held]), np.array([h.y for h in held]), len(held),
+                self._params, out,
+            )  # fmt: skip
+        else:
+            vx, vy, calm = self._law_step(
+                state.id, me, state.calm_steps, x, y, ids, xs, ys, rows, m, self._params, out
+            )
         shared = _broadcast(out.tolist())
         return StepResult(vx, vy, AgentState(state.id, shared, int(calm)))
 
@@ -241,7 +269,9 @@ class Controller:
             t0, x0, y0, vx, vy = self._last
             px, py = x0 + vx * (t - t0), y0 + vy * (t - t0)  # dead reckoning
             x, y = px + weight * (x - px), py + weight * (y - py)
-        result = self.law_step(self.state, x, y, self.table.at(t), self.law)
+        neighbours = self.table.at(t)
+        held = self.table.held(t) if self.table.memory.hold > 0.0 else []
+        result = self.law_step(self.state, x, y, neighbours, self.law, held)
         self.state = result.state
         self.position = (x, y)
         self._last = (t, x, y, result.vx, result.vy)

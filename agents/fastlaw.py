@@ -32,7 +32,8 @@ P_PHI_TOL, P_CROSS_TOL, P_GAIN, P_KEEP_COUNT, P_LANDED_TOL = range(8, 13)
 P_ANCHOR_FIRST, P_GAMMA_ACROSS, P_ROW_CHANGE_BOTH = range(13, 16)  # the readings, as 0 / 1
 P_KEEP_CONNECTED, P_R, P_LINK_MARGIN, P_CHAIN, P_RELAY_AHEAD, P_FOLD_DIRECT = range(16, 22)
 P_PUSH = 22  # agreement == "push"
-NP = 23
+P_REJOIN = 23  # rejoin (with the direct fold)
+NP = 24
 
 _LINE = float(STAGE_LINE)
 _RECT = float(STAGE_RECTANGLE)
@@ -55,6 +56,7 @@ def params_vector(p: LawParams) -> np.ndarray:
     v[P_PUSH] = p.agreement == "push"
     v[P_RELAY_AHEAD] = float(p.relay_ahead)
     v[P_FOLD_DIRECT] = p.fold == "direct"
+    v[P_REJOIN] = p.rejoin and p.fold == "direct"
     return v
 
 
@@ -236,6 +238,19 @@ def law_step(
     )
 
 
+@njit(cache=True)
+def law_step_held(
+    my_id: int, me: np.ndarray, calm_steps: int, x: float, y: float, nb_id: np.ndarray,
+    nb_x: np.ndarray, nb_y: np.ndarray, nb_sh: np.ndarray, m: int, held_x: np.ndarray,
+    held_y: np.ndarray, g: int, P: np.ndarray, out: np.ndarray,
+) -> tuple[float, float, int]:  # fmt: skip
+    """`law_step` with g held neighbours at (held_x, held_y) (agents.law.step's `held`)."""
+    return law_step_held_at(
+        my_id, me, calm_steps, x, y, np.arange(m), m, nb_id, nb_x, nb_y, nb_sh, held_x,
+        held_y, g, P, out,
+    )  # fmt: skip
+
+
 @njit_borrowing(cache=True)
 def law_step_at(
     my_id: int, me: np.ndarray, calm_steps: int, x: float, y: float, nb: np.ndarray, m: int,
@@ -247,6 +262,18 @@ def law_step_at(
     Neighbour a of the m is message nb[a]: sender ids[nb[a]], position (xs[nb[a]],
     ys[nb[a]]), variables sh[nb[a]]; ascending by id. No copy is made of them.
     """
+    return law_step_held_at(
+        my_id, me, calm_steps, x, y, nb, m, ids, xs, ys, sh, xs, ys, 0, P, out
+    )
+
+
+@njit_borrowing(cache=True)
+def law_step_held_at(
+    my_id: int, me: np.ndarray, calm_steps: int, x: float, y: float, nb: np.ndarray, m: int,
+    ids: np.ndarray, xs: np.ndarray, ys: np.ndarray, sh: np.ndarray, held_x: np.ndarray,
+    held_y: np.ndarray, g: int, P: np.ndarray, out: np.ndarray,
+) -> tuple[float, float, int]:  # fmt: skip
+    """`law_step_at` with the first g of (held_x, held_y) held (agents.law.held_share)."""
     n = int(P[P_N])
     s1, T = P[P_S1], P[P_T]
     for c in range(NS):
@@ -255,10 +282,13 @@ def law_step_at(
     q_i = sin_phi * x - cos_phi * y
     F = cos_phi * x + sin_phi * y
     row = me[XI]
+    rejoin = P[P_REJOIN] != 0.0
+    skip_late = rejoin and me[STAGE] == _RECT  # agents.law: latecomers are no row-mates
 
     # One pass over the neighbours, in id order: (4)-(6) over all of them, (7)-(11) over
     # the same row, the relays' sources, and what the line detector asks of them.
-    k_sum, psi_sum = 0, 0.0
+    k_sum, psi_sum, counted = 0, 0.0, 0
+    rect_k, rect_psi, rect_phi, rect_n = 0, 0.0, 0.0, 0  # the robots of stage two (rejoin)
     phi_sum, n_same, c_sum, n_on = 0.0, 0, 0.0, 0
     phi_min = me[PHI]
     alpha, alpha_q, beta, beta_q = -1, 0.0, -1, 0.0
@@ -266,8 +296,17 @@ def law_step_at(
     quiet, any_rect = True, False
     for j in range(m):
         p = nb[j]
+        if skip_late and sh[p, STAGE] == _LINE and sh[p, N] == 0.0:
+            continue
+        counted += 1
         k_sum += int(sh[p, K])
         psi_sum += sh[p, PSI]
+        if sh[p, STAGE] == _RECT:
+            rect_k += int(sh[p, K])
+            rect_psi += sh[p, PSI]
+            if rect_n == 0 or sh[p, PHI] < rect_phi:
+                rect_phi = sh[p, PHI]
+            rect_n += 1
         h = sh[p, W1H]
         if h >= 0 and (b1 < 0 or h < b1_hops or (h == b1_hops and ids[p] < ids[nb[b1]])):
             b1, b1_hops = j, h
@@ -294,7 +333,7 @@ def law_step_at(
             alpha, alpha_q = j, qj
         elif qj > q_i and (beta < 0 or qj < beta_q):
             beta, beta_q = j, qj
-    everyone = 1 + m
+    everyone = 1 + counted
     out[K] = (int(me[K]) + k_sum) // everyone
     out[PSI] = (me[PSI] + psi_sum) / everyone
     out[PHI] = (me[PHI] + phi_sum) / (1 + n_same)
@@ -322,9 +361,19 @@ def law_step_at(
         nb, xs, ys, sh, n, out,
     )  # fmt: skip
 
-    if me[STAGE] == _RECT and row >= 2 and P[P_FOLD_DIRECT] != 0.0:
+    late = rejoin and me[STAGE] == _LINE and my_N == 0 and rect_n > 0
+    if late:
+        out[K] = rect_k // rect_n
+        out[PSI] = rect_psi / rect_n
+        out[PHI] = rect_phi
+        Q_hat, M_hat = _rejoin(me, q_i, F, has_w1, w1q, w1c, sin_phi, cos_phi, nb, m, xs,
+                               ys, sh, n, P, out)  # fmt: skip
+        calm_next = 0
+    elif me[STAGE] == _RECT and P[P_FOLD_DIRECT] != 0.0 and (row >= 2 or rejoin):
         Q_hat, M_hat = q_i, F  # agents.law.slot_target
-        if has_w1:
+        if row == 1 and my_N == 1:
+            M_hat = M
+        elif has_w1:
             column, rows_before = (int(my_N) - 1) % int(me[K]), (int(my_N) - 1) // int(me[K])
             Q_hat, M_hat = w1q + column * s1, w1c + rows_before * P[P_S2]
         calm_next = calm_steps
@@ -369,6 +418,10 @@ def law_step_at(
     if P[P_KEEP_CONNECTED] != 0.0:
         radius = P[P_R] / 2 * (1.0 - ROUNDING_ROOM) - P[P_LINK_MARGIN]
         share = _link_share(x, y, vx * T, vy * T, nb, m, xs, ys, radius)
+        if g > 0:
+            held = _held_share(x, y, vx * T, vy * T, nb, m, xs, ys, held_x, held_y, g, radius,
+                               P[P_R])  # fmt: skip
+            share = min(share, held)
         vx, vy = share * vx, share * vy
     if P[P_RELAY_AHEAD] != 0.0:
         dx, dy = (vx - v0 * math.cos(psi)) * T, (vy - v0 * math.sin(psi)) * T
@@ -415,6 +468,93 @@ def _link_share(
         if not witnessed:
             share = bound
     return share
+
+
+@njit(cache=True, inline="always")
+def _disk_share(
+    x: float, y: float, dx: float, dy: float, jx: float, jy: float, radius: float, a: float
+) -> float:
+    """agents.law._disk_share: the share of the step the link to (jx, jy) allows."""
+    wx, wy = x - (x + jx) / 2, y - (y + jy) / 2
+    w2 = wx * wx + wy * wy
+    rho2 = max(radius * radius, w2)
+    ex, ey = wx + dx, wy + dy
+    if ex * ex + ey * ey <= rho2:
+        return 1.0
+    b = wx * dx + wy * dy
+    return max(0.0, (-b + math.sqrt(max(0.0, b * b - a * (w2 - rho2)))) / a)
+
+
+@njit_borrowing(cache=True)
+def _held_share(
+    x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, xs: np.ndarray,
+    ys: np.ndarray, gx: np.ndarray, gy: np.ndarray, g: int, radius: float, r: float,
+) -> float:  # fmt: skip
+    """agents.law.held_share: the heard neighbours and the held ones witness held links."""
+    share = 1.0
+    a = dx * dx + dy * dy
+    if a == 0.0:
+        return share
+    for j in range(g):
+        jx, jy = gx[j], gy[j]
+        if (jx - x) * (jx - x) + (jy - y) * (jy - y) > r * r:
+            continue
+        witnessed = False
+        for k in range(m):
+            kx, ky = xs[nb[k]], ys[nb[k]]
+            if (x - kx) * (jx - kx) + (y - ky) * (jy - ky) < 0.0:
+                witnessed = True
+                break
+        for k in range(g):
+            if witnessed:
+                break
+            if k != j and (x - gx[k]) * (jx - gx[k]) + (y - gy[k]) * (jy - gy[k]) < 0.0:
+                witnessed = True
+        if not witnessed:
+            share = min(share, _disk_share(x, y, dx, dy, jx, jy, radius, a))
+    return share
+
+
+@njit_borrowing(cache=True)
+def _rejoin(
+    me: np.ndarray, q_i: float, F: float, has_w1: bool, w1q: float, w1c: float,
+    sin_phi: float, cos_phi: float, nb: np.ndarray, m: int, xs: np.ndarray, ys: np.ndarray,
+    sh: np.ndarray, n: int, P: np.ndarray, out: np.ndarray,
+) -> tuple[float, float]:  # fmt: skip
+    """agents.law._rejoin (and vacant_site): a latecomer's Q̂, M̂ and its claim of an ID."""
+    out[CALM] = 0.0
+    Kb = int(me[K])
+    if not (out[K] == me[K] and abs(out[PHI] - me[PHI]) < P[P_PHI_TOL] and has_w1):
+        return q_i, F
+    s1, s2 = P[P_S1], P[P_S2]
+    best, best_d2, best_q, best_c = -1, 0.0, 0.0, 0.0
+    for cand in range(1, n + 1):
+        free = True
+        for j in range(m):
+            if sh[nb[j], N] == cand:
+                free = False
+                break
+        if not free:
+            continue
+        sq = w1q + ((cand - 1) % Kb) * s1
+        sc = w1c + ((cand - 1) // Kb) * s2
+        for j in range(m):
+            oq = sin_phi * xs[nb[j]] - cos_phi * ys[nb[j]]
+            oc = cos_phi * xs[nb[j]] + sin_phi * ys[nb[j]]
+            if abs(oq - sq) < s1 / 2 and abs(oc - sc) < s2 / 2:
+                free = False
+                break
+        if not free:
+            continue
+        d2 = (sq - q_i) * (sq - q_i) + (sc - F) * (sc - F)
+        if best < 0 or d2 < best_d2:
+            best, best_d2, best_q, best_c = cand, d2, sq, sc
+    if best < 0:
+        return q_i, F
+    if abs(best_q - q_i) < s1 / 2 and abs(best_c - F) < s2 / 2:
+        out[N], out[STAGE] = float(best), _RECT
+        out[XI] = float((best - 1) // Kb + 1)
+    return best_q, best_c
 
 
 @njit_borrowing(cache=True)

@@ -91,6 +91,14 @@ class LawParams:
             (17)-(23)) or "direct" (a robot of ID N > K̄ goes straight to its slot of
             (2), row floor((N - 1)/K̄), column (N - 1) mod K̄, from z_1's relayed
             position; docs/algorithm.md, "A direct fold").
+        rejoin: with the direct fold, a robot of stage one without an ID that hears
+            robots of stage two (restarted, or left out of the count) takes K̄, psi and
+            phi from them, goes to the nearest site of (2) whose ID no neighbour holds
+            and where no neighbour stands, and takes that ID once inside its cell; the
+            robots of stage two leave it out of (4)-(11) meanwhile, and row 1 holds its
+            sites as the lower rows do (z_1 its place), so that a robot lost from it
+            leaves a hole to fill rather than a row that closes up (docs/algorithm.md,
+            "Rejoining stage two").
     """
 
     n: int
@@ -114,6 +122,7 @@ class LawParams:
     agreement: Agreement = "average"
     relay_ahead: bool = False
     fold: Fold = "paper"
+    rejoin: bool = False
 
     @property
     def landed_tol(self) -> float:
@@ -220,7 +229,12 @@ def clip_speed(vx: float, vy: float, vmax: float) -> tuple[float, float]:
 
 
 def step(
-    state: AgentState, x: float, y: float, neighbours: Sequence[NeighbourMsg], p: LawParams
+    state: AgentState,
+    x: float,
+    y: float,
+    neighbours: Sequence[NeighbourMsg],
+    p: LawParams,
+    held: Sequence[NeighbourMsg] = (),
 ) -> StepResult:
     """One sampling step of the law for one robot.
 
@@ -230,6 +244,8 @@ def step(
         y: its sensed position at step k, m.
         neighbours: what each neighbour in N_i(kT) said at step k (position and variables).
         p: the law's parameters.
+        held: neighbours gone silent that the robot still holds links to (keep_connected
+            only; `agents.neighbours.NeighbourTable.held`), by id.
 
     Returns:
         The velocity command for [kT, (k+1)T) and the state at step k + 1.
@@ -238,6 +254,12 @@ def step(
     # Sums and "first wins" choices follow this order: fix it, whatever order the
     # messages arrived in, so that every runtime computes the same floating-point result.
     neighbours = sorted(neighbours, key=_by_id)
+    heard = neighbours  # keep_connected holds links to every robot heard
+    rejoin = p.rejoin and p.fold == "direct"
+    late = rejoin and me.stage == STAGE_LINE and me.N == 0
+    late = late and any(m.shared.stage == STAGE_RECTANGLE for m in neighbours)
+    if rejoin and me.stage == STAGE_RECTANGLE:
+        neighbours = [m for m in neighbours if not _latecomer(m.shared)]
     sin_phi, cos_phi = math.sin(me.phi), math.cos(me.phi)
     frame = _Frame(sin_phi, cos_phi)
     q_i, F = frame.q(x, y), frame.c(x, y)  # q_i^i and F_i = c_ii
@@ -276,10 +298,22 @@ def step(
     w2_pos, w2 = _side_relay(
         me.N == me.K and me.N > 0 and me.xi == 1, q_i, F, neighbours, frame, False, p.n
     )
+    if late:
+        # a latecomer takes the formation's K̄, psi and phi from the robots of stage two
+        rect = [m for m in neighbours if m.shared.stage == STAGE_RECTANGLE]
+        K_next = sum(m.shared.K for m in rect) // len(rect)
+        psi_next = sum(m.shared.psi for m in rect) / len(rect)
+        phi_next = min(m.shared.phi for m in rect)
     shared = replace(me, K=K_next, psi=psi_next, phi=phi_next, w1=w1, w2=w2)
 
-    if me.stage == STAGE_RECTANGLE and me.xi >= 2 and p.fold == "direct":
-        Q_hat, M_hat = slot_target(me.N, me.K, q_i, F, w1_pos, p)
+    if late:
+        Q_hat, M_hat, shared = _rejoin(me, shared, q_i, F, w1_pos, neighbours, frame, p)
+        calm_steps = 0
+    elif me.stage == STAGE_RECTANGLE and p.fold == "direct" and (me.xi >= 2 or rejoin):
+        if me.xi == 1 and me.N == 1:
+            Q_hat, M_hat = q_i, M  # z_1 holds its place: the sites are counted from it
+        else:
+            Q_hat, M_hat = slot_target(me.N, me.K, q_i, F, w1_pos, p)
         calm_steps = state.calm_steps
     elif me.stage == STAGE_RECTANGLE and me.xi >= 2:
         Q_hat, M_hat, shared = _lower_row(
@@ -313,7 +347,9 @@ def step(
     vx, vy = clip_speed(vx, vy, p.vmax)
     if p.keep_connected:
         radius = p.r / 2 * (1.0 - ROUNDING_ROOM) - p.link_margin
-        share = link_share(x, y, vx * p.T, vy * p.T, neighbours, radius)
+        share = link_share(x, y, vx * p.T, vy * p.T, heard, radius)
+        if held:
+            share = min(share, held_share(x, y, vx * p.T, vy * p.T, held, heard, radius, p.r))
         vx, vy = share * vx, share * vy
     if p.relay_ahead:
         dx, dy = (vx - p.v0 * math.cos(me.psi)) * p.T, (vy - p.v0 * math.sin(me.psi)) * p.T
@@ -352,6 +388,49 @@ def slot_target(
         return q, F
     column, rows_before = (N - 1) % K, (N - 1) // K
     return w1_pos[0] + column * p.s1, w1_pos[1] + rows_before * p.s2
+
+
+def vacant_site(
+    K: int,
+    w1_pos: tuple[float, float],
+    q: float,
+    F: float,
+    neighbours: Sequence[NeighbourMsg],
+    frame: _Frame,
+    p: LawParams,
+) -> tuple[int, float, float] | None:
+    """The nearest site of (2) whose ID no neighbour holds and where none stands.
+
+    A neighbour stands at a site when it is inside the site's cell (within s1/2 along
+    and s2/2 across). A site out of range looks vacant until the robot comes close
+    enough to see who stands there.
+
+    Args:
+        K: K̄.
+        w1_pos: z_1's position (q, c) in the robot's frame.
+        q: the robot's own projection q_i^i, m.
+        F: its own offset F_i, m.
+        neighbours: the robots it hears.
+        frame: its frame.
+        p: the law's parameters.
+
+    Returns:
+        (N, Q̂, M̂) of that site, the lowest N of the nearest, or None if every ID is held.
+    """
+    taken = {m.shared.N for m in neighbours}
+    stands = [(frame.q(m.x, m.y), frame.c(m.x, m.y)) for m in neighbours]
+    best: tuple[float, int, float, float] | None = None
+    for N in range(1, p.n + 1):
+        if N in taken:
+            continue
+        sq = w1_pos[0] + ((N - 1) % K) * p.s1
+        sc = w1_pos[1] + ((N - 1) // K) * p.s2
+        if any(abs(oq - sq) < p.s1 / 2 and abs(oc - sc) < p.s2 / 2 for oq, oc in stands):
+            continue
+        d2 = (sq - q) * (sq - q) + (sc - F) * (sc - F)
+        if best is None or d2 < best[0]:
+            best = (d2, N, sq, sc)
+    return None if best is None else best[1:]
 
 
 def relay_from(relay: Relay | None, frame: _Frame, dx: float, dy: float) -> Relay | None:
@@ -399,17 +478,91 @@ def link_share(
     if a == 0.0:
         return share
     for j in gabriel_links(x, y, neighbours):
-        wx, wy = x - (x + j.x) / 2, y - (y + j.y) / 2  # from the midpoint to the robot
-        w2 = wx * wx + wy * wy
-        rho2 = max(radius * radius, w2)
-        ex, ey = wx + dx, wy + dy
-        if ex * ex + ey * ey <= rho2:
-            continue
-        b = wx * dx + wy * dy
-        # |w + s d|^2 = rho^2 at s = (-b + sqrt(b^2 - a (|w|^2 - rho^2))) / a
-        root = (-b + math.sqrt(max(0.0, b * b - a * (w2 - rho2)))) / a
-        share = min(share, max(0.0, root))
+        share = min(share, _disk_share(x, y, dx, dy, j.x, j.y, radius, a))
     return share
+
+
+def held_share(
+    x: float,
+    y: float,
+    dx: float,
+    dy: float,
+    held: Sequence[NeighbourMsg],
+    neighbours: Sequence[NeighbourMsg],
+    radius: float,
+    r: float,
+) -> float:
+    """The largest share in [0, 1] of the step (dx, dy) that keeps every held link.
+
+    A held neighbour (silent, at its last known position) within r is held as a kept
+    link of `link_share` is, one-sided: unless a heard or held robot lies strictly
+    inside the circle on the link as diameter, the robot ends the step within `radius`
+    of the link's midpoint, or no farther from it than it is. It keeps the robot within
+    about 2 `radius` of where the silent one was (a robot that died stands still), and
+    never makes a held robot a witness against a link to a heard one.
+    """
+    share = 1.0
+    a = dx * dx + dy * dy
+    if a == 0.0:
+        return share
+    for g in held:
+        if (g.x - x) * (g.x - x) + (g.y - y) * (g.y - y) > r * r:
+            continue
+        witnessed = False
+        for k in (*neighbours, *held):
+            if k is not g and (x - k.x) * (g.x - k.x) + (y - k.y) * (g.y - k.y) < 0.0:
+                witnessed = True
+                break
+        if not witnessed:
+            share = min(share, _disk_share(x, y, dx, dy, g.x, g.y, radius, a))
+    return share
+
+
+def _disk_share(
+    x: float, y: float, dx: float, dy: float, jx: float, jy: float, radius: float, a: float
+) -> float:
+    """The largest share of the step (dx, dy), a = |d|^2 > 0, that the link to (jx, jy) allows."""
+    wx, wy = x - (x + jx) / 2, y - (y + jy) / 2  # from the midpoint to the robot
+    w2 = wx * wx + wy * wy
+    rho2 = max(radius * radius, w2)
+    ex, ey = wx + dx, wy + dy
+    if ex * ex + ey * ey <= rho2:
+        return 1.0
+    b = wx * dx + wy * dy
+    # |w + s d|^2 = rho^2 at s = (-b + sqrt(b^2 - a (|w|^2 - rho^2))) / a
+    root = (-b + math.sqrt(max(0.0, b * b - a * (w2 - rho2)))) / a
+    return max(0.0, root)
+
+
+def _latecomer(b: Broadcast) -> bool:
+    """A robot of stage one without an ID: among robots of stage two, one still to rejoin."""
+    return b.stage == STAGE_LINE and b.N == 0
+
+
+def _rejoin(
+    me: Broadcast,
+    shared: Broadcast,
+    q_i: float,
+    F: float,
+    w1_pos: tuple[float, float] | None,
+    neighbours: Sequence[NeighbourMsg],
+    frame: _Frame,
+    p: LawParams,
+) -> tuple[float, float, Broadcast]:
+    """Q̂, M̂ of a latecomer (`rejoin`) and its ID once it stands in a vacant site's cell.
+
+    It holds its place until it has taken the formation's K̄ and phi (its frame is then
+    the formation's) and knows z_1's position.
+    """
+    shared = replace(shared, calm=False)
+    agreed = shared.K == me.K and abs(shared.phi - me.phi) < p.phi_tol
+    site = vacant_site(me.K, w1_pos, q_i, F, neighbours, frame, p) if agreed and w1_pos else None
+    if site is None:
+        return q_i, F, shared
+    N, Q_hat, M_hat = site
+    if abs(Q_hat - q_i) < p.s1 / 2 and abs(M_hat - F) < p.s2 / 2:
+        shared = replace(shared, N=N, stage=STAGE_RECTANGLE, xi=slot_row(N, me.K))
+    return Q_hat, M_hat, shared
 
 
 def _by_id(m: NeighbourMsg) -> int:

@@ -22,7 +22,9 @@ How long a message counts is the difference between the variants:
 - robust: a neighbour's messages count for `ttl` periods; its position is carried
   forward over all that time (`extrapolate`) the way the law moves a robot, and a
   message older than or equal to one already heard from that sender, by sequence
-  number, is dropped (`dedup`).
+  number, is dropped (`dedup`). With `hold`, a neighbour that fell silent is `held`
+  for that many periods more, at the position its last message gave, for
+  keep_connected only (docs/algorithm.md, "Holding a silent neighbour").
 
 Carrying a position forward by its commanded velocity is exact for the period that
 velocity is held, and badly wrong after: the law's command is a correction that lands
@@ -121,11 +123,13 @@ class Memory:
         ttl: periods a message counts (the paper's robot: 1.5).
         extrapolate: carry positions forward to the sample time.
         dedup: drop a message not newer, by seq, than one already heard from its sender.
+        hold: periods a sender whose messages all expired is still `held` (0: never).
     """
 
     ttl: float = PAPER_WINDOW
     extrapolate: bool = True
     dedup: bool = False
+    hold: float = 0.0
 
 
 PAPER_MEMORY = Memory()
@@ -151,6 +155,7 @@ class NeighbourTable:
         self._keep = KEEP + int(memory.ttl)
         self._heard: dict[int, collections.deque[Heard]] = {}
         self._newest_seq: dict[int, int] = {}
+        self._held: dict[int, tuple[float, NeighbourMsg]] = {}  # sender: (until, where)
         self.dropped = 0  # old or duplicate messages dropped (dedup)
 
     def put(self, msg: Heard) -> None:
@@ -161,6 +166,7 @@ class NeighbourTable:
                 self.dropped += 1
                 return
             self._newest_seq[msg.id] = msg.seq
+        self._held.pop(msg.id, None)  # heard again: no longer silent
         heard = self._heard.get(msg.id)
         if heard is None:
             heard = self._heard[msg.id] = collections.deque(maxlen=self._keep)
@@ -183,6 +189,8 @@ class NeighbourTable:
         chosen: list[NeighbourMsg] = []
         for sender in sorted(self._heard):
             heard = self._heard[sender]
+            if self.memory.hold > 0.0 and heard[-1].t <= lo:
+                self._hold(heard[-1])
             while heard and heard[0].t <= lo:  # kept in order of send time
                 heard.popleft()
             if not heard:
@@ -202,6 +210,22 @@ class NeighbourTable:
             else:
                 chosen.append(meant.seen(at=t, position=newest))
         return chosen
+
+    def _hold(self, last: Heard) -> None:
+        """Hold a sender whose newest message `last` expired, where it said it was, for `hold`."""
+        until = last.t + (self.memory.ttl + self.memory.hold) * self.period
+        self._held[last.id] = (until, last.seen())
+
+    def held(self, t: float) -> list[NeighbourMsg]:
+        """The silent neighbours held at the sample at time t (s), by id (call after `at`).
+
+        Each is where its last message said it was (a robot that died stands there: the
+        world stops it), with that message's variables; a sender heard again, or held
+        for `hold` periods past its ttl, is let go.
+        """
+        for sender in [s for s, (until, _) in self._held.items() if until <= t]:
+            del self._held[sender]
+        return [self._held[s][1] for s in sorted(self._held)]
 
     def take(self) -> list[NeighbourMsg]:
         """Every neighbour's latest message, by id, and forget them (lockstep rounds)."""

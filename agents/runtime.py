@@ -173,11 +173,13 @@ def _variant(obj: Any) -> Variant:
         key: obj.get(key, True)
         for key in ("extrapolate", "dedup", "keep_count", "keep_connected", "relay_ahead")
     }
+    flags["rejoin"] = obj.get("rejoin", False)
     if not all(isinstance(v, bool) for v in flags.values()):
         raise Rejected("type", "variant flags")
     return Variant(
         name,
         ttl=codec.integer(obj, "ttl", 1, 10_000),
+        hold=codec.integer(obj, "hold", 0, 10_000) if "hold" in obj else 0,
         gain=codec.number(obj, "gain", 1.0),
         pose_weight=codec.number(obj, "pose_weight", 1.0) if "pose_weight" in obj else 1.0,
         link_margin=codec.number(obj, "link_margin", 1e3) if "link_margin" in obj else 0.0,

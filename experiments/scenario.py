@@ -31,6 +31,8 @@ def variant_of(config: Config) -> Variant:
         agreement=a.agreement,
         relay_ahead=a.relay_ahead,
         fold=a.fold,
+        hold=a.hold,
+        rejoin=a.rejoin,
     )
 
 

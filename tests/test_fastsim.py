@@ -104,6 +104,8 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     ahead: set[str] = set()  # whether relay_ahead moved a relay
     slots: set[str] = set()  # whether a robot of the direct fold knew z_1 (its slot)
     pushes: set[str] = set()  # whether the push agreement moved a line robot otherwise
+    rejoins: set[str] = set()  # what a latecomer did: held its place, went to a site, took it
+    holds: set[str] = set()  # whether a held neighbour cut a step short
     for _ in range(20_000):
         n = int(rng.integers(2, 30))
         p = LawParams(
@@ -115,7 +117,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             row_change=str(rng.choice(ROW_CHANGES)), keep_connected=bool(rng.random() < 0.5),
             r=float(rng.choice([1.0, 3.0, 6.0])), link_margin=float(rng.choice([0.0, 0.2])),
             agreement=str(rng.choice(AGREEMENTS)), relay_ahead=bool(rng.random() < 0.5),
-            fold=str(rng.choice(FOLDS)),
+            fold=str(rng.choice(FOLDS)), rejoin=bool(rng.random() < 0.5),
         )  # fmt: skip
         me = _broadcast(rng, n, None)
         state = AgentState(int(rng.integers(0, n)), me, int(rng.integers(0, 4)))
@@ -127,7 +129,21 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
                          _broadcast(rng, n, me))
             for j in ids
         ]  # fmt: skip
-        ref = step(state, x, y, nbs, p)
+        free_ids = np.setdiff1d(others, ids)
+        held = [
+            NeighbourMsg(int(j), *(float(v) for v in rng.uniform(-3, 3, size=2)),
+                         _broadcast(rng, n, me))
+            for j in np.sort(rng.choice(free_ids, size=int(rng.integers(0, 4)), replace=False))
+        ] if rng.random() < 0.4 else []  # fmt: skip
+        ref = step(state, x, y, nbs, p, held)
+        late = me.stage == 1 and me.N == 0 and any(m.shared.stage == 2 for m in nbs)
+        if p.rejoin and p.fold == "direct" and late:
+            plain = step(state, x, y, nbs, replace(p, rejoin=False), held)
+            moved = (ref.vx, ref.vy) != (plain.vx, plain.vy)
+            rejoins.add("took" if ref.state.shared.N else "went" if moved else "held")
+        if p.keep_connected and held:
+            unheld = step(state, x, y, nbs, p)
+            holds.add("held" if (ref.vx, ref.vy) != (unheld.vx, unheld.vy) else "free")
         if p.fold == "direct" and me.stage == 2 and me.xi >= 2:
             known = any(m.shared.w1 is not None and m.shared.w1.hops < n for m in nbs)
             slots.add("known" if known else "unknown")
@@ -146,12 +162,21 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
         for a, msg in enumerate(nbs):
             fastlaw.pack(msg.shared, nb_sh[a])
         fastlaw.pack(me, me_row)
-        vx, vy, calm = fastlaw.law_step(
-            state.id, me_row, state.calm_steps, x, y,
+        arrays = (
             np.array([msg.id for msg in nbs] or [0], dtype=np.int64),
             np.array([msg.x for msg in nbs] or [0.0]), np.array([msg.y for msg in nbs] or [0.0]),
-            nb_sh, m, fastlaw.params_vector(p), out,
+            nb_sh, m,
         )  # fmt: skip
+        if held or rng.random() < 0.5:
+            vx, vy, calm = fastlaw.law_step_held(
+                state.id, me_row, state.calm_steps, x, y, *arrays,
+                np.array([h.x for h in held] or [0.0]), np.array([h.y for h in held] or [0.0]),
+                len(held), fastlaw.params_vector(p), out,
+            )  # fmt: skip
+        else:
+            vx, vy, calm = fastlaw.law_step(
+                state.id, me_row, state.calm_steps, x, y, *arrays, fastlaw.params_vector(p), out
+            )
         assert (vx, vy, calm) == (ref.vx, ref.vy, ref.state.calm_steps)
         assert fastlaw.unpack(out) == ref.state.shared
         branches.add((me.stage, min(me.xi, 2), me.anchor))
@@ -160,6 +185,8 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     assert ahead == {"moved", "same"}
     assert slots == {"known", "unknown"}
     assert pushes == {"other", "same"}
+    assert rejoins == {"held", "went", "took"}
+    assert holds == {"held", "free"}
 
 
 def _compare(
