@@ -218,7 +218,8 @@ class CompiledStep:
             held = sorted(held, key=_neighbour_id)
             vx, vy, calm = self._law_step_held(
                 state.id, me, state.calm_steps, x, y, ids, xs, ys, rows, m,
-                np.array([h.x for h in held]), np.array([h.y for h in held]), len(held),
+                np.array([h.id for h in held], dtype=np.int64), np.array([h.x for h in held]),
+                np.array([h.y for h in held]), len(held),
                 self._params, out,
             )  # fmt: skip
         else:

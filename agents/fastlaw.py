@@ -241,13 +241,13 @@ def law_step(
 @njit(cache=True)
 def law_step_held(
     my_id: int, me: np.ndarray, calm_steps: int, x: float, y: float, nb_id: np.ndarray,
-    nb_x: np.ndarray, nb_y: np.ndarray, nb_sh: np.ndarray, m: int, held_x: np.ndarray,
-    held_y: np.ndarray, g: int, P: np.ndarray, out: np.ndarray,
+    nb_x: np.ndarray, nb_y: np.ndarray, nb_sh: np.ndarray, m: int, held_id: np.ndarray,
+    held_x: np.ndarray, held_y: np.ndarray, g: int, P: np.ndarray, out: np.ndarray,
 ) -> tuple[float, float, int]:  # fmt: skip
-    """`law_step` with g held neighbours at (held_x, held_y) (agents.law.step's `held`)."""
+    """`law_step` with g held neighbours (agents.law.step's `held`): ids and positions."""
     return law_step_held_at(
-        my_id, me, calm_steps, x, y, np.arange(m), m, nb_id, nb_x, nb_y, nb_sh, held_x,
-        held_y, g, P, out,
+        my_id, me, calm_steps, x, y, np.arange(m), m, nb_id, nb_x, nb_y, nb_sh, held_id,
+        held_x, held_y, g, P, out,
     )  # fmt: skip
 
 
@@ -263,17 +263,17 @@ def law_step_at(
     ys[nb[a]]), variables sh[nb[a]]; ascending by id. No copy is made of them.
     """
     return law_step_held_at(
-        my_id, me, calm_steps, x, y, nb, m, ids, xs, ys, sh, xs, ys, 0, P, out
+        my_id, me, calm_steps, x, y, nb, m, ids, xs, ys, sh, ids, xs, ys, 0, P, out
     )
 
 
 @njit_borrowing(cache=True)
 def law_step_held_at(
     my_id: int, me: np.ndarray, calm_steps: int, x: float, y: float, nb: np.ndarray, m: int,
-    ids: np.ndarray, xs: np.ndarray, ys: np.ndarray, sh: np.ndarray, held_x: np.ndarray,
-    held_y: np.ndarray, g: int, P: np.ndarray, out: np.ndarray,
+    ids: np.ndarray, xs: np.ndarray, ys: np.ndarray, sh: np.ndarray, held_id: np.ndarray,
+    held_x: np.ndarray, held_y: np.ndarray, g: int, P: np.ndarray, out: np.ndarray,
 ) -> tuple[float, float, int]:  # fmt: skip
-    """`law_step_at` with the first g of (held_x, held_y) held (agents.law.held_share)."""
+    """`law_step_at` with the first g of (held_id, held_x, held_y) held (agents.law.held_share)."""
     n = int(P[P_N])
     s1, T = P[P_S1], P[P_T]
     for c in range(NS):
@@ -419,8 +419,8 @@ def law_step_held_at(
         radius = P[P_R] / 2 * (1.0 - ROUNDING_ROOM) - P[P_LINK_MARGIN]
         share = _link_share(x, y, vx * T, vy * T, nb, m, xs, ys, radius)
         if g > 0:
-            held = _held_share(x, y, vx * T, vy * T, nb, m, xs, ys, held_x, held_y, g, radius,
-                               P[P_R])  # fmt: skip
+            held = _held_share(x, y, vx * T, vy * T, nb, m, ids, xs, ys, held_id, held_x,
+                               held_y, g, radius, P[P_R])  # fmt: skip
             share = min(share, held)
         vx, vy = share * vx, share * vy
     if P[P_RELAY_AHEAD] != 0.0:
@@ -487,8 +487,9 @@ def _disk_share(
 
 @njit_borrowing(cache=True)
 def _held_share(
-    x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, xs: np.ndarray,
-    ys: np.ndarray, gx: np.ndarray, gy: np.ndarray, g: int, radius: float, r: float,
+    x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, ids: np.ndarray,
+    xs: np.ndarray, ys: np.ndarray, gid: np.ndarray, gx: np.ndarray, gy: np.ndarray, g: int,
+    radius: float, r: float,
 ) -> float:  # fmt: skip
     """agents.law.held_share: the heard neighbours and the held ones witness held links."""
     share = 1.0
@@ -502,7 +503,7 @@ def _held_share(
         witnessed = False
         for k in range(m):
             kx, ky = xs[nb[k]], ys[nb[k]]
-            if (x - kx) * (jx - kx) + (y - ky) * (jy - ky) < 0.0:
+            if ids[nb[k]] != gid[j] and (x - kx) * (jx - kx) + (y - ky) * (jy - ky) < 0.0:
                 witnessed = True
                 break
         for k in range(g):

@@ -499,7 +499,8 @@ def held_share(
     inside the circle on the link as diameter, the robot ends the step within `radius`
     of the link's midpoint, or no farther from it than it is. It keeps the robot within
     about 2 `radius` of where the silent one was (a robot that died stands still), and
-    never makes a held robot a witness against a link to a heard one.
+    never makes a held robot a witness against a link to a heard one. A robot held
+    while still heard (silent for a few periods) is no witness against its own link.
     """
     share = 1.0
     a = dx * dx + dy * dy
@@ -510,7 +511,7 @@ def held_share(
             continue
         witnessed = False
         for k in (*neighbours, *held):
-            if k is not g and (x - k.x) * (g.x - k.x) + (y - k.y) * (g.y - k.y) < 0.0:
+            if k.id != g.id and (x - k.x) * (g.x - k.x) + (y - k.y) * (g.y - k.y) < 0.0:
                 witnessed = True
                 break
         if not witnessed:

@@ -22,9 +22,10 @@ How long a message counts is the difference between the variants:
 - robust: a neighbour's messages count for `ttl` periods; its position is carried
   forward over all that time (`extrapolate`) the way the law moves a robot, and a
   message older than or equal to one already heard from that sender, by sequence
-  number, is dropped (`dedup`). With `hold`, a neighbour that fell silent is `held`
-  for that many periods more, at the position its last message gave, for
-  keep_connected only (docs/algorithm.md, "Holding a silent neighbour").
+  number, is dropped (`dedup`). With `hold`, a neighbour silent for `HOLD_AFTER`
+  periods is also `held`, at the position its last message gave, until `hold` periods
+  past its ttl: for keep_connected only (docs/algorithm.md, "Holding a silent
+  neighbour").
 
 Carrying a position forward by its commanded velocity is exact for the period that
 velocity is held, and badly wrong after: the law's command is a correction that lands
@@ -45,6 +46,11 @@ from agents.state import Broadcast, NeighbourMsg
 PAPER_WINDOW = 1.5  # periods: the paper's robot forgets a message this old
 MEANT_AGE = 0.5  # periods: a message this old is meant for this sample
 KEEP = 4  # messages kept per neighbour beyond the ttl's worth
+# periods of silence after which a neighbour is also held where its last message put it
+# (`hold`): long enough that a few lost messages do not make a live neighbour a held one,
+# short enough that the prediction of a robot that died (one period of its last command,
+# then the drift) has not yet led its neighbours out of its range
+HOLD_AFTER = 3
 
 
 @dataclass(frozen=True, slots=True)
@@ -219,13 +225,19 @@ class NeighbourTable:
     def held(self, t: float) -> list[NeighbourMsg]:
         """The silent neighbours held at the sample at time t (s), by id (call after `at`).
 
-        Each is where its last message said it was (a robot that died stands there: the
-        world stops it), with that message's variables; a sender heard again, or held
-        for `hold` periods past its ttl, is let go.
+        A neighbour not heard for `HOLD_AFTER` periods (still counted by `at` within
+        its ttl, or expired) is held where its last message said it was (a robot that
+        died stands there: the world stops it), with that message's variables, until
+        `hold` periods past its ttl, or until it is heard again.
         """
+        if self.memory.hold <= 0.0:
+            return []
         for sender in [s for s, (until, _) in self._held.items() if until <= t]:
             del self._held[sender]
-        return [self._held[s][1] for s in sorted(self._held)]
+        silent = t - HOLD_AFTER * self.period
+        held = {s: h[-1].seen() for s, h in self._heard.items() if h[-1].t <= silent}
+        held.update((s, where) for s, (_, where) in self._held.items())
+        return [held[s] for s in sorted(held)]
 
     def take(self) -> list[NeighbourMsg]:
         """Every neighbour's latest message, by id, and forget them (lockstep rounds)."""

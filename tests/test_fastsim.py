@@ -129,11 +129,12 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
                          _broadcast(rng, n, me))
             for j in ids
         ]  # fmt: skip
-        free_ids = np.setdiff1d(others, ids)
+        free_ids = np.setdiff1d(others, ids) if rng.random() < 0.5 else others
         held = [
             NeighbourMsg(int(j), *(float(v) for v in rng.uniform(-3, 3, size=2)),
                          _broadcast(rng, n, me))
-            for j in np.sort(rng.choice(free_ids, size=int(rng.integers(0, 4)), replace=False))
+            for j in np.sort(rng.choice(free_ids, size=min(int(rng.integers(0, 4)), len(free_ids)),
+                                        replace=False))
         ] if rng.random() < 0.4 else []  # fmt: skip
         ref = step(state, x, y, nbs, p, held)
         late = me.stage == 1 and me.N == 0 and any(m.shared.stage == 2 for m in nbs)
@@ -170,6 +171,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
         if held or rng.random() < 0.5:
             vx, vy, calm = fastlaw.law_step_held(
                 state.id, me_row, state.calm_steps, x, y, *arrays,
+                np.array([h.id for h in held] or [0], dtype=np.int64),
                 np.array([h.x for h in held] or [0.0]), np.array([h.y for h in held] or [0.0]),
                 len(held), fastlaw.params_vector(p), out,
             )  # fmt: skip

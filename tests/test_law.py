@@ -9,12 +9,15 @@ from hypothesis import strategies as st
 from agents.law import (
     LawParams,
     clip_speed,
+    held_share,
     line_target,
     push_target,
     slot_row,
     slot_target,
     step,
+    vacant_site,
 )
+from agents.neighbours import Heard, Memory, NeighbourTable
 from agents.state import STAGE_RECTANGLE, AgentState, Broadcast, NeighbourMsg, Relay
 from world.formation import fit_lattice, is_formed
 from world.initial import InitialConditions, draw_initial
@@ -397,3 +400,100 @@ def test_a_compressed_line_spaces_out_in_order_n_steps_with_the_push(agreement):
         assert np.max(np.abs(gaps - 1.0)) < 1e-6
     else:
         assert np.max(np.abs(gaps - 1.0)) > 0.1
+
+
+def _rect(K=6, psi=0.0, phi=math.pi / 2, N=2, xi=1, w1=None):
+    return Broadcast(K=K, psi=psi, phi=phi, xi=xi, N=N, stage=STAGE_RECTANGLE, w1=w1)
+
+
+def test_a_held_neighbour_keeps_the_robot_within_two_radii_of_where_it_was():
+    dead = NeighbourMsg(9, 0.0, 0.0, _rect())
+    # the robot at 2 m, stepping 1 m straight away: the link's disk of radius 1.2 m
+    # around the midpoint (1, 0) lets it go to 2.2 m only
+    share = held_share(2.0, 0.0, 1.0, 0.0, [dead], [], 1.2, 3.0)
+    assert share == pytest.approx(0.2)
+    assert held_share(2.0, 0.0, -1.0, 0.0, [dead], [], 1.2, 3.0) == 1.0  # towards it: free
+    # a heard robot inside the circle on the link witnesses it: the link is not held
+    witness = NeighbourMsg(4, 1.0, 0.1, _rect())
+    assert held_share(2.0, 0.0, 1.0, 0.0, [dead], [witness], 1.2, 3.0) == 1.0
+    # a held robot beyond r is not held (a robot that left range, or a link lost anyway)
+    assert held_share(3.5, 0.0, 1.0, 0.0, [dead], [], 1.2, 3.0) == 1.0
+
+
+def test_step_cuts_a_step_short_for_a_held_neighbour_only_with_keep_connected():
+    p = replace(params(14), keep_connected=True, r=3.0, link_margin=0.2, fold="direct")
+    me = AgentState(0, _rect(N=9, xi=2, w1=Relay(-20.0, 0.0, 1)))
+    heard = [NeighbourMsg(1, 2.0, 1.0, _rect(N=8, xi=2, w1=Relay(-20.0, 0.0, 1)))]
+    dead = [NeighbourMsg(9, 2.5, 0.0, _rect())]
+    free = step(me, 0.0, 0.0, heard, p)
+    held = step(me, 0.0, 0.0, heard, p, dead)
+    assert math.hypot(free.vx, free.vy) == pytest.approx(2.0)  # flying to its far site
+    assert math.hypot(held.vx, held.vy) < math.hypot(free.vx, free.vy)
+    loose = replace(p, keep_connected=False)
+    unheld, plain = step(me, 0.0, 0.0, heard, loose, dead), step(me, 0.0, 0.0, heard, loose)
+    assert (unheld.vx, unheld.vy) == (plain.vx, plain.vy)
+
+
+def test_the_table_holds_a_silent_sender_at_its_last_position_for_hold_periods():
+    table = NeighbourTable(0.1, Memory(ttl=20.0, dedup=True, hold=30.0), v0=0.2)
+    b = _rect()
+    table.put(Heard(3, 10, 1.0, 2.0, 1.0, 0.5, 0.0, b))
+    assert [m.id for m in table.at(1.25)] == [3] and table.held(1.25) == []
+    # silent for 3 periods: still a neighbour (ttl 2 s), and held where it said it was
+    assert [m.id for m in table.at(1.35)] == [3]
+    assert table.held(1.35) == [NeighbourMsg(3, 2.0, 1.0, b)]
+    assert table.at(3.05) == []  # its message expired ...
+    assert table.held(3.05) == [NeighbourMsg(3, 2.0, 1.0, b)]  # ... and it is held still
+    assert table.held(5.95) != [] and table.held(6.05) == []  # for 3 s more
+    table.at(3.1)
+    table.put(Heard(3, 11, 3.5, 4.0, 1.0, 0.0, 0.0, b))  # heard again: let go
+    assert table.held(3.6) == [] and [m.id for m in table.at(3.6)] == [3]
+    unheld = NeighbourTable(0.1, Memory(ttl=20.0, dedup=True), v0=0.2)
+    unheld.put(Heard(3, 10, 1.0, 2.0, 1.0, 0.5, 0.0, b))
+    assert unheld.at(1.35) != [] and unheld.held(1.35) == []
+
+
+def test_the_vacant_site_is_the_nearest_whose_id_no_neighbour_holds_and_where_none_stands():
+    p = replace(params(14), fold="direct")
+    # phi = 0: q = -y, c = x; z_1 at (q, c) = (0, 0): site of N at q = (N - 1) % 6, c = (N - 1) // 6
+    nbs = [NeighbourMsg(j, float((j - 1) // 6), -float((j - 1) % 6), _rect(N=j, phi=0.0))
+           for j in range(1, 15) if j not in (8, 9)]  # fmt: skip
+    from agents.law import _Frame
+
+    frame = _Frame(math.sin(0.0), math.cos(0.0))
+    # the robot stands near site 9 (q 2, c 1): of the vacant 8 and 9, 9 is nearer
+    assert vacant_site(6, (0.0, 0.0), 2.2, 1.1, nbs, frame, p) == (9, 2.0, 1.0)
+    # a neighbour holding ID 9 elsewhere, and one standing in site 8's cell
+    held9 = NeighbourMsg(20, 5.0, -5.0, _rect(N=9, phi=0.0))
+    on8 = NeighbourMsg(21, 1.2, -0.8, _rect(N=0, phi=0.0))
+    assert vacant_site(6, (0.0, 0.0), 2.2, 1.1, [*nbs, held9], frame, p) == (8, 1.0, 1.0)
+    assert vacant_site(6, (0.0, 0.0), 2.2, 1.1, [*nbs, held9, on8], frame, p) is None
+
+
+def test_a_restarted_robot_takes_the_formations_variables_then_a_vacant_sites_id():
+    p = replace(params(14), fold="direct", rejoin=True)
+    # phi = pi/2: q = x, c = y; two robots of stage two at sites 2 and 3 of row 1, z_1 at 0
+    nbs = [NeighbourMsg(j, float(j - 1), 0.0, _rect(N=j, w1=Relay(-float(j - 1), 0.0, 1)))
+           for j in (2, 3)]  # fmt: skip
+    fresh = AgentState(5, Broadcast(K=3, psi=1.0, phi=0.3))  # a new process: stage one
+    first = step(fresh, 3.2, 0.4, nbs, p)
+    b = first.state.shared
+    assert (b.K, b.psi, b.phi, b.N, b.stage) == (6, 0.0, math.pi / 2, 0, 1)
+    # it holds its place (drifts on its old psi) until its frame is the formation's
+    assert (first.vx, first.vy) == pytest.approx((0.2 * math.cos(1.0), 0.2 * math.sin(1.0)))
+    second = step(first.state, 3.2, 0.4, nbs, p)
+    # sites 1, 4, ... are vacant; site 4 at (3, 0) is the nearest and it is in its cell
+    assert (second.state.shared.N, second.state.shared.stage, second.state.shared.xi) == (4, 2, 1)
+    # without rejoin it stays in stage one and averages K, psi and phi with them
+    plain = step(fresh, 3.2, 0.4, nbs, replace(p, rejoin=False)).state.shared
+    assert plain.stage == 1 and plain.K != 6
+
+
+def test_robots_of_stage_two_leave_a_latecomer_out_of_their_row_with_rejoin():
+    p = replace(params(14), fold="direct", rejoin=True)
+    me = AgentState(1, _rect(N=2, w1=Relay(-1.0, 0.0, 1)))
+    late = NeighbourMsg(5, 1.5, 0.0, Broadcast(K=3, psi=1.0, phi=0.3))
+    with_late = step(me, 1.0, 0.0, [late], p).state.shared
+    assert (with_late.K, with_late.psi, with_late.phi) == (6, 0.0, math.pi / 2)
+    mixed = step(me, 1.0, 0.0, [late], replace(p, rejoin=False)).state.shared
+    assert (mixed.K, mixed.psi) != (6, 0.0)
