@@ -251,7 +251,8 @@ class Controller:
         self.variant = variant
         self.law = variant.law(law)
         self.law_step: StepFn = CompiledStep(self.law) if compiled else step  # the law
-        self.table = NeighbourTable(law.T, variant.memory, self.law.v0, self.law.gain)
+        reach = self.law.r - 2 * self.law.link_margin  # keep_connected's longest kept link
+        self.table = NeighbourTable(law.T, variant.memory, self.law.v0, self.law.gain, reach)
         self.position: tuple[float, float] | None = None  # where it took itself to be
         self._last: tuple[float, float, float, float, float] | None = None  # t, x, y, vx, vy
 
@@ -270,7 +271,7 @@ class Controller:
             t0, x0, y0, vx, vy = self._last
             px, py = x0 + vx * (t - t0), y0 + vy * (t - t0)  # dead reckoning
             x, y = px + weight * (x - px), py + weight * (y - py)
-        neighbours = self.table.at(t)
+        neighbours = self.table.at(t, x, y)
         held = self.table.held(t) if self.table.memory.hold > 0.0 else []
         result = self.law_step(self.state, x, y, neighbours, self.law, held)
         self.state = result.state

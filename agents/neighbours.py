@@ -149,19 +149,30 @@ class NeighbourTable:
         memory: how long and how messages count (default: the paper's robot).
         v0: the formation's speed, m/s (robust extrapolation).
         gain: the law's gain (robust extrapolation).
+        reach: with `hold`, only a neighbour that stood within this distance of the
+            robot when its last message was new is held, m (keep_connected holds its
+            links within r minus twice the margin; a robot that left that range went
+            away, it did not go silent).
     """
 
     def __init__(
-        self, period: float, memory: Memory = PAPER_MEMORY, v0: float = 0.0, gain: float = 1.0
+        self,
+        period: float,
+        memory: Memory = PAPER_MEMORY,
+        v0: float = 0.0,
+        gain: float = 1.0,
+        reach: float = math.inf,
     ) -> None:
         self.period = period
         self.memory = memory
         self.v0 = v0
         self.gain = gain
+        self.reach = reach
         self._keep = KEEP + int(memory.ttl)
         self._heard: dict[int, collections.deque[Heard]] = {}
         self._newest_seq: dict[int, int] = {}
         self._held: dict[int, tuple[float, NeighbourMsg]] = {}  # sender: (until, where)
+        self._near: dict[int, tuple[float, bool]] = {}  # sender: (its newest t, within reach)
         self.dropped = 0  # old or duplicate messages dropped (dedup)
 
     def put(self, msg: Heard) -> None:
@@ -187,8 +198,12 @@ class NeighbourTable:
             at -= 1
         heard.insert(at, msg)
 
-    def at(self, t: float) -> list[NeighbourMsg]:
-        """The neighbours for the sample at time t (s), by id; expired messages are forgotten."""
+    def at(self, t: float, x: float | None = None, y: float | None = None) -> list[NeighbourMsg]:
+        """The neighbours for the sample at time t (s), by id; expired messages are forgotten.
+
+        With `hold`, (x, y) is where the robot stands (m): each neighbour whose newest
+        message is new since the last sample is marked within `reach` of it or not.
+        """
         lo = t - self.memory.ttl * self.period
         hi = t - MEANT_AGE * self.period
         extrapolate = self.memory.extrapolate
@@ -215,12 +230,24 @@ class NeighbourTable:
                 chosen.append(newest.predicted(t, meant, self.period, self.v0, self.gain))
             else:
                 chosen.append(meant.seen(at=t, position=newest))
+            mark = self._near.get(sender)
+            if x is not None and y is not None and self.memory.hold > 0.0 and (
+                mark is None or mark[0] != newest.t
+            ):
+                seen = chosen[-1]
+                self._near[sender] = (newest.t, math.hypot(seen.x - x, seen.y - y) <= self.reach)
         return chosen
+
+    def _within_reach(self, sender: int) -> bool:
+        mark = self._near.get(sender)
+        return mark is None or mark[1]
 
     def _hold(self, last: Heard) -> None:
         """Hold a sender whose newest message `last` expired, where it said it was, for `hold`."""
-        until = last.t + (self.memory.ttl + self.memory.hold) * self.period
-        self._held[last.id] = (until, last.seen())
+        if self._within_reach(last.id):
+            until = last.t + (self.memory.ttl + self.memory.hold) * self.period
+            self._held[last.id] = (until, last.seen())
+        self._near.pop(last.id, None)
 
     def held(self, t: float) -> list[NeighbourMsg]:
         """The silent neighbours held at the sample at time t (s), by id (call after `at`).
@@ -235,7 +262,11 @@ class NeighbourTable:
         for sender in [s for s, (until, _) in self._held.items() if until <= t]:
             del self._held[sender]
         silent = t - HOLD_AFTER * self.period
-        held = {s: h[-1].seen() for s, h in self._heard.items() if h[-1].t <= silent}
+        held = {
+            s: h[-1].seen()
+            for s, h in self._heard.items()
+            if h[-1].t <= silent and self._within_reach(s)
+        }
         held.update((s, where) for s, (_, where) in self._held.items())
         return [held[s] for s in sorted(held)]
 
