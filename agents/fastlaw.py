@@ -419,8 +419,7 @@ def law_step_held_at(
         radius = P[P_R] / 2 * (1.0 - ROUNDING_ROOM) - P[P_LINK_MARGIN]
         share = _link_share(x, y, vx * T, vy * T, nb, m, xs, ys, radius)
         if g > 0:
-            held = _held_share(x, y, vx * T, vy * T, nb, m, ids, xs, ys, held_id, held_x,
-                               held_y, g, radius, P[P_R])  # fmt: skip
+            held = _held_share(x, y, vx * T, vy * T, held_id, held_x, held_y, g, radius, P[P_R])
             share = min(share, held)
         vx, vy = share * vx, share * vy
     if P[P_RELAY_AHEAD] != 0.0:
@@ -487,11 +486,10 @@ def _disk_share(
 
 @njit_borrowing(cache=True)
 def _held_share(
-    x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, ids: np.ndarray,
-    xs: np.ndarray, ys: np.ndarray, gid: np.ndarray, gx: np.ndarray, gy: np.ndarray, g: int,
-    radius: float, r: float,
+    x: float, y: float, dx: float, dy: float, gid: np.ndarray, gx: np.ndarray, gy: np.ndarray,
+    g: int, radius: float, r: float,
 ) -> float:  # fmt: skip
-    """agents.law.held_share: the heard neighbours and the held ones witness held links."""
+    """agents.law.held_share: only held robots witness held links."""
     share = 1.0
     a = dx * dx + dy * dy
     if a == 0.0:
@@ -501,16 +499,10 @@ def _held_share(
         if (jx - x) * (jx - x) + (jy - y) * (jy - y) > r * r:
             continue
         witnessed = False
-        for k in range(m):
-            kx, ky = xs[nb[k]], ys[nb[k]]
-            if ids[nb[k]] != gid[j] and (x - kx) * (jx - kx) + (y - ky) * (jy - ky) < 0.0:
-                witnessed = True
-                break
         for k in range(g):
-            if witnessed:
-                break
-            if k != j and (x - gx[k]) * (jx - gx[k]) + (y - gy[k]) * (jy - gy[k]) < 0.0:
+            if gid[k] != gid[j] and (x - gx[k]) * (jx - gx[k]) + (y - gy[k]) * (jy - gy[k]) < 0.0:
                 witnessed = True
+                break
         if not witnessed:
             share = min(share, _disk_share(x, y, dx, dy, jx, jy, radius, a))
     return share

@@ -349,7 +349,7 @@ def step(
         radius = p.r / 2 * (1.0 - ROUNDING_ROOM) - p.link_margin
         share = link_share(x, y, vx * p.T, vy * p.T, heard, radius)
         if held:
-            share = min(share, held_share(x, y, vx * p.T, vy * p.T, held, heard, radius, p.r))
+            share = min(share, held_share(x, y, vx * p.T, vy * p.T, held, radius, p.r))
         vx, vy = share * vx, share * vy
     if p.relay_ahead:
         dx, dy = (vx - p.v0 * math.cos(me.psi)) * p.T, (vy - p.v0 * math.sin(me.psi)) * p.T
@@ -488,19 +488,18 @@ def held_share(
     dx: float,
     dy: float,
     held: Sequence[NeighbourMsg],
-    neighbours: Sequence[NeighbourMsg],
     radius: float,
     r: float,
 ) -> float:
     """The largest share in [0, 1] of the step (dx, dy) that keeps every held link.
 
     A held neighbour (silent, at its last known position) within r is held as a kept
-    link of `link_share` is, one-sided: unless a heard or held robot lies strictly
-    inside the circle on the link as diameter, the robot ends the step within `radius`
-    of the link's midpoint, or no farther from it than it is. It keeps the robot within
-    about 2 `radius` of where the silent one was (a robot that died stands still), and
-    never makes a held robot a witness against a link to a heard one. A robot held
-    while still heard (silent for a few periods) is no witness against its own link.
+    link of `link_share` is, one-sided: unless another held robot lies strictly inside
+    the circle on the link as diameter, the robot ends the step within `radius` of the
+    link's midpoint, or no farther from it than it is. It keeps the robot within about
+    2 `radius` of where the silent one was (a robot that died stands still). A heard
+    robot is no witness: it may never have heard the silent one (a robot that died
+    before it came into range), and it would let the link go and fly on.
     """
     share = 1.0
     a = dx * dx + dy * dy
@@ -510,7 +509,7 @@ def held_share(
         if (g.x - x) * (g.x - x) + (g.y - y) * (g.y - y) > r * r:
             continue
         witnessed = False
-        for k in (*neighbours, *held):
+        for k in held:
             if k.id != g.id and (x - k.x) * (g.x - k.x) + (y - k.y) * (g.y - k.y) < 0.0:
                 witnessed = True
                 break

@@ -410,14 +410,16 @@ def test_a_held_neighbour_keeps_the_robot_within_two_radii_of_where_it_was():
     dead = NeighbourMsg(9, 0.0, 0.0, _rect())
     # the robot at 2 m, stepping 1 m straight away: the link's disk of radius 1.2 m
     # around the midpoint (1, 0) lets it go to 2.2 m only
-    share = held_share(2.0, 0.0, 1.0, 0.0, [dead], [], 1.2, 3.0)
+    share = held_share(2.0, 0.0, 1.0, 0.0, [dead], 1.2, 3.0)
     assert share == pytest.approx(0.2)
-    assert held_share(2.0, 0.0, -1.0, 0.0, [dead], [], 1.2, 3.0) == 1.0  # towards it: free
-    # a heard robot inside the circle on the link witnesses it: the link is not held
+    assert held_share(2.0, 0.0, -1.0, 0.0, [dead], 1.2, 3.0) == 1.0  # towards it: free
+    # another held robot inside the circle on the link witnesses it: the link is not held
     witness = NeighbourMsg(4, 1.0, 0.1, _rect())
-    assert held_share(2.0, 0.0, 1.0, 0.0, [dead], [witness], 1.2, 3.0) == 1.0
-    # a held robot beyond r is not held (a robot that left range, or a link lost anyway)
-    assert held_share(3.5, 0.0, 1.0, 0.0, [dead], [], 1.2, 3.0) == 1.0
+    assert held_share(2.0, 0.0, 1.0, 0.0, [dead, witness], 1.2, 3.0) == pytest.approx(
+        held_share(2.0, 0.0, 1.0, 0.0, [witness], 1.2, 3.0)
+    )
+    # a held robot beyond r is not held (a link lost anyway)
+    assert held_share(3.5, 0.0, 1.0, 0.0, [dead], 1.2, 3.0) == 1.0
 
 
 def test_step_cuts_a_step_short_for_a_held_neighbour_only_with_keep_connected():
