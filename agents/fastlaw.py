@@ -289,6 +289,7 @@ def law_step_held_at(
     # the same row, the relays' sources, and what the line detector asks of them.
     k_sum, psi_sum, counted = 0, 0.0, 0
     rect_k, rect_psi, rect_phi, rect_n = 0, 0.0, 0.0, 0  # the robots of stage two (rejoin)
+    yields = False  # a robot of stage two with a lower id holds this robot's ID (rejoin)
     phi_sum, n_same, c_sum, n_on = 0.0, 0, 0.0, 0
     phi_min = me[PHI]
     alpha, alpha_q, beta, beta_q = -1, 0.0, -1, 0.0
@@ -302,6 +303,8 @@ def law_step_held_at(
         k_sum += int(sh[p, K])
         psi_sum += sh[p, PSI]
         if sh[p, STAGE] == _RECT:
+            if rejoin and me[N] > 0 and sh[p, N] == me[N] and ids[p] < my_id:
+                yields = True
             rect_k += int(sh[p, K])
             rect_psi += sh[p, PSI]
             if rect_n == 0 or sh[p, PHI] < rect_phi:
@@ -362,12 +365,17 @@ def law_step_held_at(
     )  # fmt: skip
 
     late = rejoin and me[STAGE] == _LINE and my_N == 0 and rect_n > 0
-    if late:
+    if yields:
+        Q_hat, M_hat = q_i, F
+        out[N], out[STAGE], out[XI], out[CALM] = 0.0, _LINE, 1.0, 0.0
+        out[ANCHOR], out[DESC], out[ARRIVAL] = 0.0, 0.0, 0.0
+        calm_next = 0
+    elif late:
         out[K] = rect_k // rect_n
         out[PSI] = rect_psi / rect_n
         out[PHI] = rect_phi
-        Q_hat, M_hat = _rejoin(me, q_i, F, has_w1, w1q, w1c, sin_phi, cos_phi, nb, m, xs,
-                               ys, sh, n, P, out)  # fmt: skip
+        Q_hat, M_hat = _rejoin(my_id, me, q_i, F, has_w1, w1q, w1c, sin_phi, cos_phi, nb, m,
+                               ids, xs, ys, sh, n, P, out)  # fmt: skip
         calm_next = 0
     elif me[STAGE] == _RECT and P[P_FOLD_DIRECT] != 0.0 and (row >= 2 or rejoin):
         Q_hat, M_hat = q_i, F  # agents.law.slot_target
@@ -510,9 +518,9 @@ def _held_share(
 
 @njit_borrowing(cache=True)
 def _rejoin(
-    me: np.ndarray, q_i: float, F: float, has_w1: bool, w1q: float, w1c: float,
-    sin_phi: float, cos_phi: float, nb: np.ndarray, m: int, xs: np.ndarray, ys: np.ndarray,
-    sh: np.ndarray, n: int, P: np.ndarray, out: np.ndarray,
+    my_id: int, me: np.ndarray, q_i: float, F: float, has_w1: bool, w1q: float, w1c: float,
+    sin_phi: float, cos_phi: float, nb: np.ndarray, m: int, ids: np.ndarray, xs: np.ndarray,
+    ys: np.ndarray, sh: np.ndarray, n: int, P: np.ndarray, out: np.ndarray,
 ) -> tuple[float, float]:  # fmt: skip
     """agents.law._rejoin (and vacant_site): a latecomer's Q̂, M̂ and its claim of an ID."""
     out[CALM] = 0.0
@@ -532,6 +540,8 @@ def _rejoin(
         sq = w1q + ((cand - 1) % Kb) * s1
         sc = w1c + ((cand - 1) // Kb) * s2
         for j in range(m):
+            if sh[nb[j], STAGE] == _LINE and sh[nb[j], N] == 0.0 and ids[nb[j]] > my_id:
+                continue  # a latecomer of higher id yields the cell
             oq = sin_phi * xs[nb[j]] - cos_phi * ys[nb[j]]
             oc = cos_phi * xs[nb[j]] + sin_phi * ys[nb[j]]
             if abs(oq - sq) < s1 / 2 and abs(oc - sc) < s2 / 2:

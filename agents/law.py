@@ -260,6 +260,13 @@ def step(
     late = late and any(m.shared.stage == STAGE_RECTANGLE for m in neighbours)
     if rejoin and me.stage == STAGE_RECTANGLE:
         neighbours = [m for m in neighbours if not _latecomer(m.shared)]
+    # an ID that a robot of stage two with a lower id holds too (two robots counted apart,
+    # in a partition): give it up and rejoin
+    yields = rejoin and me.N > 0
+    yields = yields and any(
+        m.shared.stage == STAGE_RECTANGLE and m.shared.N == me.N and m.id < state.id
+        for m in neighbours
+    )
     sin_phi, cos_phi = math.sin(me.phi), math.cos(me.phi)
     frame = _Frame(sin_phi, cos_phi)
     q_i, F = frame.q(x, y), frame.c(x, y)  # q_i^i and F_i = c_ii
@@ -306,8 +313,17 @@ def step(
         phi_next = min(m.shared.phi for m in rect)
     shared = replace(me, K=K_next, psi=psi_next, phi=phi_next, w1=w1, w2=w2)
 
-    if late:
-        Q_hat, M_hat, shared = _rejoin(me, shared, q_i, F, w1_pos, neighbours, frame, p)
+    if yields:
+        Q_hat, M_hat = q_i, F
+        shared = replace(
+            shared, N=0, stage=STAGE_LINE, xi=1, calm=False, anchor=False, descending=False,
+            arrival=0,
+        )  # fmt: skip
+        calm_steps = 0
+    elif late:
+        Q_hat, M_hat, shared = _rejoin(
+            state.id, me, shared, q_i, F, w1_pos, neighbours, frame, p
+        )
         calm_steps = 0
     elif me.stage == STAGE_RECTANGLE and p.fold == "direct" and (me.xi >= 2 or rejoin):
         if me.xi == 1 and me.N == 1:
@@ -391,6 +407,7 @@ def slot_target(
 
 
 def vacant_site(
+    my_id: int,
     K: int,
     w1_pos: tuple[float, float],
     q: float,
@@ -402,10 +419,11 @@ def vacant_site(
     """The nearest site of (2) whose ID no neighbour holds and where none stands.
 
     A neighbour stands at a site when it is inside the site's cell (within s1/2 along
-    and s2/2 across). A site out of range looks vacant until the robot comes close
-    enough to see who stands there.
+    and s2/2 across); of two latecomers in one cell, the lower id takes it. A site out
+    of range looks vacant until the robot comes close enough to see who stands there.
 
     Args:
+        my_id: the robot's id.
         K: K̄.
         w1_pos: z_1's position (q, c) in the robot's frame.
         q: the robot's own projection q_i^i, m.
@@ -418,7 +436,11 @@ def vacant_site(
         (N, Q̂, M̂) of that site, the lowest N of the nearest, or None if every ID is held.
     """
     taken = {m.shared.N for m in neighbours}
-    stands = [(frame.q(m.x, m.y), frame.c(m.x, m.y)) for m in neighbours]
+    stands = [
+        (frame.q(m.x, m.y), frame.c(m.x, m.y))
+        for m in neighbours
+        if not (_latecomer(m.shared) and m.id > my_id)
+    ]
     best: tuple[float, int, float, float] | None = None
     for N in range(1, p.n + 1):
         if N in taken:
@@ -540,6 +562,7 @@ def _latecomer(b: Broadcast) -> bool:
 
 
 def _rejoin(
+    my_id: int,
     me: Broadcast,
     shared: Broadcast,
     q_i: float,
@@ -556,7 +579,9 @@ def _rejoin(
     """
     shared = replace(shared, calm=False)
     agreed = shared.K == me.K and abs(shared.phi - me.phi) < p.phi_tol
-    site = vacant_site(me.K, w1_pos, q_i, F, neighbours, frame, p) if agreed and w1_pos else None
+    site = None
+    if agreed and w1_pos is not None:
+        site = vacant_site(my_id, me.K, w1_pos, q_i, F, neighbours, frame, p)
     if site is None:
         return q_i, F, shared
     N, Q_hat, M_hat = site

@@ -142,6 +142,8 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             plain = step(state, x, y, nbs, replace(p, rejoin=False), held)
             moved = (ref.vx, ref.vy) != (plain.vx, plain.vy)
             rejoins.add("took" if ref.state.shared.N else "went" if moved else "held")
+        if p.rejoin and p.fold == "direct" and me.N > 0 and ref.state.shared.N == 0:
+            rejoins.add("yielded")  # its ID held by a robot of stage two with a lower id
         if p.keep_connected and held:
             unheld = step(state, x, y, nbs, p)
             holds.add("held" if (ref.vx, ref.vy) != (unheld.vx, unheld.vy) else "free")
@@ -187,7 +189,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     assert ahead == {"moved", "same"}
     assert slots == {"known", "unknown"}
     assert pushes == {"other", "same"}
-    assert rejoins == {"held", "went", "took"}
+    assert rejoins == {"held", "went", "took", "yielded"}
     assert holds == {"held", "free"}
 
 

@@ -464,12 +464,12 @@ def test_the_vacant_site_is_the_nearest_whose_id_no_neighbour_holds_and_where_no
 
     frame = _Frame(math.sin(0.0), math.cos(0.0))
     # the robot stands near site 9 (q 2, c 1): of the vacant 8 and 9, 9 is nearer
-    assert vacant_site(6, (0.0, 0.0), 2.2, 1.1, nbs, frame, p) == (9, 2.0, 1.0)
+    assert vacant_site(0, 6, (0.0, 0.0), 2.2, 1.1, nbs, frame, p) == (9, 2.0, 1.0)
     # a neighbour holding ID 9 elsewhere, and one standing in site 8's cell
     held9 = NeighbourMsg(20, 5.0, -5.0, _rect(N=9, phi=0.0))
     on8 = NeighbourMsg(21, 1.2, -0.8, _rect(N=0, phi=0.0))
-    assert vacant_site(6, (0.0, 0.0), 2.2, 1.1, [*nbs, held9], frame, p) == (8, 1.0, 1.0)
-    assert vacant_site(6, (0.0, 0.0), 2.2, 1.1, [*nbs, held9, on8], frame, p) is None
+    assert vacant_site(0, 6, (0.0, 0.0), 2.2, 1.1, [*nbs, held9], frame, p) == (8, 1.0, 1.0)
+    assert vacant_site(0, 6, (0.0, 0.0), 2.2, 1.1, [*nbs, held9, on8], frame, p) is None
 
 
 def test_a_restarted_robot_takes_the_formations_variables_then_a_vacant_sites_id():
