@@ -75,8 +75,6 @@ class Variant:
         rejoin: with the direct fold, a robot without an ID that hears robots of stage
             two takes a vacant site's ID (robust; docs/algorithm.md, "Rejoining stage
             two"): a restarted robot starts afresh in stage one.
-        count_up: with keep_count, a recount in stage one only raises the ID (robust):
-            cut off from its left neighbour, a robot counted itself 1 again.
     """
 
     name: VariantName = "paper"
@@ -93,7 +91,6 @@ class Variant:
     fold: Fold = "direct"
     hold: int = 0
     rejoin: bool = False
-    count_up: bool = False
 
     @property
     def memory(self) -> Memory:
@@ -119,7 +116,6 @@ class Variant:
                 relay_ahead=False,
                 fold="paper",
                 rejoin=False,
-                count_up=False,
             )
         return replace(
             law,
@@ -131,7 +127,6 @@ class Variant:
             relay_ahead=self.relay_ahead,
             fold=self.fold,
             rejoin=self.rejoin,
-            count_up=self.count_up,
         )
 
 

@@ -33,8 +33,7 @@ P_ANCHOR_FIRST, P_GAMMA_ACROSS, P_ROW_CHANGE_BOTH = range(13, 16)  # the reading
 P_KEEP_CONNECTED, P_R, P_LINK_MARGIN, P_CHAIN, P_RELAY_AHEAD, P_FOLD_DIRECT = range(16, 22)
 P_PUSH = 22  # agreement == "push"
 P_REJOIN = 23  # rejoin (with the direct fold)
-P_COUNT_UP = 24  # count_up (with keep_count)
-NP = 25
+NP = 24
 
 _LINE = float(STAGE_LINE)
 _RECT = float(STAGE_RECTANGLE)
@@ -58,7 +57,6 @@ def params_vector(p: LawParams) -> np.ndarray:
     v[P_RELAY_AHEAD] = float(p.relay_ahead)
     v[P_FOLD_DIRECT] = p.fold == "direct"
     v[P_REJOIN] = p.rejoin and p.fold == "direct"
-    v[P_COUNT_UP] = p.count_up and p.keep_count
     return v
 
 
@@ -575,13 +573,10 @@ def _count_and_start(
     calm_next = calm_steps + 1 if calm_and_quiet else 0
     my_N = me[N] if P[P_KEEP_COUNT] != 0.0 else 0.0
     if calm_next >= P[P_SETTLE_STEPS]:
-        counted = my_N
         if alpha < 0:
             my_N = 1.0
         elif sh[nb[alpha], N] > 0:
             my_N = sh[nb[alpha], N] + 1
-        if P[P_COUNT_UP] != 0.0 and counted > my_N:
-            my_N = counted
     starts = my_N == n and beta < 0
     joins = me[N] > 0 and any_rect
     if joins:

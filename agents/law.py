@@ -99,11 +99,6 @@ class LawParams:
             sites as the lower rows do (z_1 its place), so that a robot lost from it
             leaves a hole to fill rather than a row that closes up (docs/algorithm.md,
             "Rejoining stage two").
-        count_up: with keep_count, a settled robot's recount only raises its ID N: a
-            robot that lost its left neighbour for longer than the ttl (a partition, a
-            long burst) counts itself 1 (or one past a cut-off segment) again
-            otherwise, and the swarm ends with two robots of one ID (docs/algorithm.md,
-            "Rejoining stage two").
     """
 
     n: int
@@ -128,7 +123,6 @@ class LawParams:
     relay_ahead: bool = False
     fold: Fold = "paper"
     rejoin: bool = False
-    count_up: bool = False
 
     @property
     def landed_tol(self) -> float:
@@ -648,13 +642,10 @@ def _count_and_start(
     calm_steps = state.calm_steps + 1 if calm and quiet else 0
     N = me.N if p.keep_count else 0
     if calm_steps >= p.settle_steps:
-        counted = N
         if alpha is None:
             N = 1
         elif alpha.msg.shared.N > 0:
             N = alpha.msg.shared.N + 1
-        if p.count_up and p.keep_count:
-            N = max(N, counted)
     starts = N == p.n and beta is None
     # Once a neighbour is in stage two the count is complete, so the ID held at the last
     # step stands even if this step's neighbours (leaving row 1) broke the calm.

@@ -174,7 +174,6 @@ def _variant(obj: Any) -> Variant:
         for key in ("extrapolate", "dedup", "keep_count", "keep_connected", "relay_ahead")
     }
     flags["rejoin"] = obj.get("rejoin", False)
-    flags["count_up"] = obj.get("count_up", False)
     if not all(isinstance(v, bool) for v in flags.values()):
         raise Rejected("type", "variant flags")
     return Variant(

@@ -23,7 +23,7 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
                           # variant, ttl, extrapolate, dedup, gain, keep_count,
                           # pose_weight, anchor, gamma, row_change,
                           # keep_connected, link_margin, agreement, relay_ahead,
-                          # fold, engine, hold, rejoin, count_up
+                          # fold, engine
     [faults]              # loss, delay, jitter, delay_dist, duplicate, reorder, pose_noise
     [faults.burst]        # p, r, h, k: Gilbert-Elliott burst loss (optional sub-table)
     [[faults.events]]     # kind, at, robots, restart_after, duration (one table per event)
@@ -295,9 +295,6 @@ class AgentConfig:
         rejoin: Robust variant, with the direct fold: a robot of stage one without an
             ID (restarted) that hears robots of stage two takes the ID of a vacant site
             (default ``False``; docs/algorithm.md, "Rejoining stage two").
-        count_up: Robust variant, with keep_count: a settled robot's recount in stage
-            one only raises its ID (default ``False``; docs/algorithm.md, "Rejoining
-            stage two").
     """
 
     settle_steps: int = 10
@@ -322,7 +319,6 @@ class AgentConfig:
     fold: Fold = "direct"
     hold: int = 0
     rejoin: bool = False
-    count_up: bool = False
 
 
 @dataclass(frozen=True)
@@ -786,7 +782,6 @@ def _agent(t: _Table) -> AgentConfig:
         fold=t.choice("fold", d.fold, FOLDS),
         hold=t.get_int("hold", d.hold, _GE0),
         rejoin=t.get_bool("rejoin", d.rejoin),
-        count_up=t.get_bool("count_up", d.count_up),
     )
 
 

@@ -33,7 +33,6 @@ def variant_of(config: Config) -> Variant:
         fold=a.fold,
         hold=a.hold,
         rejoin=a.rejoin,
-        count_up=a.count_up,
     )
 
 

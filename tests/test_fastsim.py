@@ -118,7 +118,6 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             r=float(rng.choice([1.0, 3.0, 6.0])), link_margin=float(rng.choice([0.0, 0.2])),
             agreement=str(rng.choice(AGREEMENTS)), relay_ahead=bool(rng.random() < 0.5),
             fold=str(rng.choice(FOLDS)), rejoin=bool(rng.random() < 0.5),
-            count_up=bool(rng.random() < 0.5),
         )  # fmt: skip
         me = _broadcast(rng, n, None)
         state = AgentState(int(rng.integers(0, n)), me, int(rng.integers(0, 4)))
