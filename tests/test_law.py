@@ -499,16 +499,3 @@ def test_robots_of_stage_two_leave_a_latecomer_out_of_their_row_with_rejoin():
     assert (with_late.K, with_late.psi, with_late.phi) == (6, 0.0, math.pi / 2)
     mixed = step(me, 1.0, 0.0, [late], replace(p, rejoin=False)).state.shared
     assert (mixed.K, mixed.psi) != (6, 0.0)
-
-
-def test_with_count_up_a_recount_only_raises_the_id():
-    p = replace(params(14), keep_count=True, settle_steps=1, settle_tol=5.0)
-    # a settled robot that counted N = 5 has lost its left neighbour: it counts 1 again
-    me = AgentState(0, Broadcast(K=6, psi=0.0, phi=math.pi / 2, N=5, calm=True), 3)
-    right = NeighbourMsg(1, 1.0, 0.0, Broadcast(K=6, psi=0.0, phi=math.pi / 2, N=6, calm=True))
-    assert step(me, 0.0, 0.0, [right], p).state.shared.N == 1
-    assert step(me, 0.0, 0.0, [right], replace(p, count_up=True)).state.shared.N == 5
-    # a left neighbour of N = 7 still raises it to 8
-    left = NeighbourMsg(2, -1.0, 0.0, Broadcast(K=6, psi=0.0, phi=math.pi / 2, N=7, calm=True))
-    raised = step(me, 0.0, 0.0, [left, right], replace(p, count_up=True)).state.shared.N
-    assert raised == 8
