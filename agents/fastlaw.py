@@ -401,6 +401,10 @@ def law_step_held_at(
             calm_next = _count_and_start(
                 me, calm_steps, calm and quiet, alpha, beta, any_rect, nb, sh, n, P, out
             )
+            if rejoin and out[STAGE] == _RECT and has_w1:  # agents.law: where the line put N
+                column = q_i - (w1q + (out[N] - 1) * s1)
+                if not (abs(column) < s1 / 2 and abs(F - w1c) < P[P_S2] / 2):
+                    out[N], out[STAGE], out[XI] = 0.0, _LINE, 1.0
 
     gain = P[P_GAIN]
     v_bar = gain * (Q_hat - q_i) / T

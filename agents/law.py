@@ -97,8 +97,11 @@ class LawParams:
             and where no neighbour stands, and takes that ID once inside its cell; the
             robots of stage two leave it out of (4)-(11) meanwhile, and row 1 holds its
             sites as the lower rows do (z_1 its place), so that a robot lost from it
-            leaves a hole to fill rather than a row that closes up (docs/algorithm.md,
-            "Rejoining stage two").
+            leaves a hole to fill rather than a row that closes up; a robot of stage one
+            that would enter stage two with an ID N but does not stand where the line put
+            N (s1 (N - 1) from z_1) rejoins instead, and of two robots of one ID the
+            higher id gives it up and rejoins (docs/algorithm.md, "Rejoining stage
+            two").
     """
 
     n: int
@@ -345,6 +348,13 @@ def step(
             calm_steps, shared = _count_and_start(
                 state, shared, calm, alpha, beta, same, neighbours, p
             )
+            if rejoin and shared.stage == STAGE_RECTANGLE and w1_pos is not None:
+                # a robot enters stage two with the ID N it counted only where the line
+                # put N, s1 (N - 1) from z_1; one that stands elsewhere counted apart
+                # (cut off in a partition, its line closed up) and rejoins instead
+                column = q_i - (w1_pos[0] + (shared.N - 1) * p.s1)
+                if not (abs(column) < p.s1 / 2 and abs(F - w1_pos[1]) < p.s2 / 2):
+                    shared = replace(shared, N=0, stage=STAGE_LINE, xi=1)
 
     # (15) / (23), then (16) as a vector: v_i l(theta_i) = v̄ l(phi - pi/2) + v̂ l(phi).
     # gain = 1 is the paper's deadbeat step exactly (1.0 * x == x in floating point).

@@ -23,7 +23,7 @@ A config file looks like this (every key but ``swarm.n`` is optional)::
                           # variant, ttl, extrapolate, dedup, gain, keep_count,
                           # pose_weight, anchor, gamma, row_change,
                           # keep_connected, link_margin, agreement, relay_ahead,
-                          # fold, engine
+                          # fold, engine, hold, rejoin
     [faults]              # loss, delay, jitter, delay_dist, duplicate, reorder, pose_noise
     [faults.burst]        # p, r, h, k: Gilbert-Elliott burst loss (optional sub-table)
     [[faults.events]]     # kind, at, robots, restart_after, duration (one table per event)

@@ -144,6 +144,10 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             rejoins.add("took" if ref.state.shared.N else "went" if moved else "held")
         if p.rejoin and p.fold == "direct" and me.N > 0 and ref.state.shared.N == 0:
             rejoins.add("yielded")  # its ID held by a robot of stage two with a lower id
+        if p.rejoin and p.fold == "direct" and me.stage == 1 and ref.state.shared.stage == 1:
+            joined = step(state, x, y, nbs, replace(p, rejoin=False), held).state.shared
+            if joined.stage == 2 and joined.N > 0:
+                rejoins.add("off the line")  # it would join away from where the line put N
         if p.keep_connected and held:
             unheld = step(state, x, y, nbs, p)
             holds.add("held" if (ref.vx, ref.vy) != (unheld.vx, unheld.vy) else "free")
@@ -189,7 +193,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     assert ahead == {"moved", "same"}
     assert slots == {"known", "unknown"}
     assert pushes == {"other", "same"}
-    assert rejoins == {"held", "went", "took", "yielded"}
+    assert rejoins == {"held", "went", "took", "yielded", "off the line"}
     assert holds == {"held", "free"}
 
 
