@@ -303,7 +303,9 @@ def law_step_held_at(
         k_sum += int(sh[p, K])
         psi_sum += sh[p, PSI]
         if sh[p, STAGE] == _RECT:
-            if rejoin and me[N] > 0 and sh[p, N] == me[N] and ids[p] < my_id:
+            if rejoin and me[N] > 0 and sh[p, N] == me[N] and (
+                ids[p] < my_id or me[STAGE] == _LINE
+            ):
                 yields = True
             rect_k += int(sh[p, K])
             rect_psi += sh[p, PSI]

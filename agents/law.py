@@ -99,9 +99,9 @@ class LawParams:
             sites as the lower rows do (z_1 its place), so that a robot lost from it
             leaves a hole to fill rather than a row that closes up; a robot of stage one
             that would enter stage two with an ID N but does not stand where the line put
-            N (s1 (N - 1) from z_1) rejoins instead, and of two robots of one ID the
-            higher id gives it up and rejoins (docs/algorithm.md, "Rejoining stage
-            two").
+            N (s1 (N - 1) from z_1) rejoins instead, and so does one whose ID a robot
+            of stage two holds (of two robots of stage two, the higher id;
+            docs/algorithm.md, "Rejoining stage two").
     """
 
     n: int
@@ -263,11 +263,14 @@ def step(
     late = late and any(m.shared.stage == STAGE_RECTANGLE for m in neighbours)
     if rejoin and me.stage == STAGE_RECTANGLE:
         neighbours = [m for m in neighbours if not _latecomer(m.shared)]
-    # an ID that a robot of stage two with a lower id holds too (two robots counted apart,
-    # in a partition): give it up and rejoin
+    # an ID that a robot of stage two holds too (two robots counted apart, in a
+    # partition): a robot of stage one gives it up, of two in stage two the higher id;
+    # it rejoins
     yields = rejoin and me.N > 0
     yields = yields and any(
-        m.shared.stage == STAGE_RECTANGLE and m.shared.N == me.N and m.id < state.id
+        m.shared.stage == STAGE_RECTANGLE
+        and m.shared.N == me.N
+        and (me.stage == STAGE_LINE or m.id < state.id)
         for m in neighbours
     )
     sin_phi, cos_phi = math.sin(me.phi), math.cos(me.phi)
