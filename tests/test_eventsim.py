@@ -128,3 +128,18 @@ def test_the_robust_variant_forms_under_loss_where_the_papers_robot_does_not():
     paper = run_sim(load_config(FAULTS / "loss-10.toml", [*sets, 'agent.variant="paper"']), None)
     robust = run_sim(load_config(FAULTS / "loss-10.toml", [*sets, 'agent.variant="robust"']), None)
     assert robust["formed"] and not paper["formed"]
+
+
+def test_a_robot_killed_and_restarted_in_the_pushs_stage_two_is_held_and_rejoins():
+    # With agreement = "push" stage two starts before the kill at 10 s. In seed 4 robot 3
+    # dies while the others fly to their sites and, held by nobody, is left out of range
+    # at 12.4 s (docs/robustness.md). With hold it is kept in range, and with rejoin the
+    # restarted robot (stage one, no ID) takes the site left vacant. The reference
+    # engine: the fast one's neighbour table does not hold yet.
+    push = ['agent.agreement="push"', 'run.engine="reference"', "seed=4", "run.duration=20.0"]
+    before = run_sim(load_config(FAULTS / "crash-restart.toml", push), None)
+    assert before["stage_two_at"] < 10.0 and not before["connected"]
+    held = [*push, "agent.hold=150", "agent.rejoin=true", "run.duration=40.0"]
+    after = run_sim(load_config(FAULTS / "crash-restart.toml", held), None)
+    assert after["formed"] and after["connected"] and after["rows"] == [6, 6, 2]
+    assert sorted(after["ids"]) == list(range(1, 15))
