@@ -346,7 +346,8 @@ def test_config_to_dict_is_complete_without_none(tmp_path):
     assert set(data["agent"]) == {
         "settle_steps", "settle_tol", "phi_tol", "cross_tol", "variant", "ttl", "extrapolate",
         "dedup", "gain", "keep_count", "pose_weight", "anchor", "gamma", "row_change",
-        "keep_connected", "link_margin", "agreement", "relay_ahead", "fold", "engine",
+        "keep_connected", "link_margin", "agreement", "relay_ahead", "fold", "engine", "hold",
+        "rejoin",
     }  # fmt: skip
     assert set(data["faults"]) == {
         "loss", "delay", "jitter", "delay_dist", "duplicate", "reorder", "pose_noise", "events",
@@ -1272,3 +1273,11 @@ def test_density_makes_the_square_of_n_robots_and_follows_swarm_n(tmp_path):
     again = tmp_path / "again.toml"
     again.write_text(config_to_toml(config))  # written with its density, not the area
     assert load_config(again) == config
+
+
+def test_agent_hold_asks_for_the_reference_engine_in_async_runs(tmp_path):
+    path = write(tmp_path, '[swarm]\nn = 3\n[run]\nmode = "async"\n[agent]\nhold = 50\n')
+    with pytest.raises(ConfigError, match=r"agent\.hold.*reference"):
+        load_config(path)
+    assert load_config(path, ['run.engine="reference"']).agent.hold == 50
+    assert load_config(path, ['agent.variant="paper"']).agent.hold == 50  # the paper's: unused
