@@ -22,7 +22,10 @@ How long a message counts is the difference between the variants:
 - robust: a neighbour's messages count for `ttl` periods; its position is carried
   forward over all that time (`extrapolate`) the way the law moves a robot, and a
   message older than or equal to one already heard from that sender, by sequence
-  number, is dropped (`dedup`).
+  number, is dropped (`dedup`). With `hold`, a neighbour silent for `HOLD_AFTER`
+  periods is also `held`, at the position its last message gave, until `hold` periods
+  past its ttl: for keep_connected only (docs/algorithm.md, "Holding a silent
+  neighbour").
 
 Carrying a position forward by its commanded velocity is exact for the period that
 velocity is held, and badly wrong after: the law's command is a correction that lands
@@ -43,6 +46,11 @@ from agents.state import Broadcast, NeighbourMsg
 PAPER_WINDOW = 1.5  # periods: the paper's robot forgets a message this old
 MEANT_AGE = 0.5  # periods: a message this old is meant for this sample
 KEEP = 4  # messages kept per neighbour beyond the ttl's worth
+# periods of silence after which a neighbour is also held where its last message put it
+# (`hold`): long enough that a few lost messages do not make a live neighbour a held one,
+# short enough that the prediction of a robot that died (one period of its last command,
+# then the drift) has not yet led its neighbours out of its range
+HOLD_AFTER = 3
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,11 +129,13 @@ class Memory:
         ttl: periods a message counts (the paper's robot: 1.5).
         extrapolate: carry positions forward to the sample time.
         dedup: drop a message not newer, by seq, than one already heard from its sender.
+        hold: periods a sender whose messages all expired is still `held` (0: never).
     """
 
     ttl: float = PAPER_WINDOW
     extrapolate: bool = True
     dedup: bool = False
+    hold: float = 0.0
 
 
 PAPER_MEMORY = Memory()
@@ -139,18 +149,30 @@ class NeighbourTable:
         memory: how long and how messages count (default: the paper's robot).
         v0: the formation's speed, m/s (robust extrapolation).
         gain: the law's gain (robust extrapolation).
+        reach: with `hold`, only a neighbour that stood within this distance of the
+            robot when its last message was new is held, m (keep_connected holds its
+            links within r minus twice the margin; a robot that left that range went
+            away, it did not go silent).
     """
 
     def __init__(
-        self, period: float, memory: Memory = PAPER_MEMORY, v0: float = 0.0, gain: float = 1.0
+        self,
+        period: float,
+        memory: Memory = PAPER_MEMORY,
+        v0: float = 0.0,
+        gain: float = 1.0,
+        reach: float = math.inf,
     ) -> None:
         self.period = period
         self.memory = memory
         self.v0 = v0
         self.gain = gain
+        self.reach = reach
         self._keep = KEEP + int(memory.ttl)
         self._heard: dict[int, collections.deque[Heard]] = {}
         self._newest_seq: dict[int, int] = {}
+        self._held: dict[int, tuple[float, NeighbourMsg]] = {}  # sender: (until, where)
+        self._near: dict[int, tuple[float, bool]] = {}  # sender: (its newest t, within reach)
         self.dropped = 0  # old or duplicate messages dropped (dedup)
 
     def put(self, msg: Heard) -> None:
@@ -161,6 +183,7 @@ class NeighbourTable:
                 self.dropped += 1
                 return
             self._newest_seq[msg.id] = msg.seq
+        self._held.pop(msg.id, None)  # heard again: no longer silent
         heard = self._heard.get(msg.id)
         if heard is None:
             heard = self._heard[msg.id] = collections.deque(maxlen=self._keep)
@@ -175,14 +198,20 @@ class NeighbourTable:
             at -= 1
         heard.insert(at, msg)
 
-    def at(self, t: float) -> list[NeighbourMsg]:
-        """The neighbours for the sample at time t (s), by id; expired messages are forgotten."""
+    def at(self, t: float, x: float | None = None, y: float | None = None) -> list[NeighbourMsg]:
+        """The neighbours for the sample at time t (s), by id; expired messages are forgotten.
+
+        With `hold`, (x, y) is where the robot stands (m): each neighbour whose newest
+        message is new since the last sample is marked within `reach` of it or not.
+        """
         lo = t - self.memory.ttl * self.period
         hi = t - MEANT_AGE * self.period
         extrapolate = self.memory.extrapolate
         chosen: list[NeighbourMsg] = []
         for sender in sorted(self._heard):
             heard = self._heard[sender]
+            if self.memory.hold > 0.0 and heard[-1].t <= lo:
+                self._hold(heard[-1])
             while heard and heard[0].t <= lo:  # kept in order of send time
                 heard.popleft()
             if not heard:
@@ -201,7 +230,45 @@ class NeighbourTable:
                 chosen.append(newest.predicted(t, meant, self.period, self.v0, self.gain))
             else:
                 chosen.append(meant.seen(at=t, position=newest))
+            mark = self._near.get(sender)
+            if x is not None and y is not None and self.memory.hold > 0.0 and (
+                mark is None or mark[0] != newest.t
+            ):
+                seen = chosen[-1]
+                self._near[sender] = (newest.t, math.hypot(seen.x - x, seen.y - y) <= self.reach)
         return chosen
+
+    def _within_reach(self, sender: int) -> bool:
+        mark = self._near.get(sender)
+        return mark is None or mark[1]
+
+    def _hold(self, last: Heard) -> None:
+        """Hold a sender whose newest message `last` expired, where it said it was, for `hold`."""
+        if self._within_reach(last.id):
+            until = last.t + (self.memory.ttl + self.memory.hold) * self.period
+            self._held[last.id] = (until, last.seen())
+        self._near.pop(last.id, None)
+
+    def held(self, t: float) -> list[NeighbourMsg]:
+        """The silent neighbours held at the sample at time t (s), by id (call after `at`).
+
+        A neighbour not heard for `HOLD_AFTER` periods (still counted by `at` within
+        its ttl, or expired) is held where its last message said it was (a robot that
+        died stands there: the world stops it), with that message's variables, until
+        `hold` periods past its ttl, or until it is heard again.
+        """
+        if self.memory.hold <= 0.0:
+            return []
+        for sender in [s for s, (until, _) in self._held.items() if until <= t]:
+            del self._held[sender]
+        silent = t - HOLD_AFTER * self.period
+        held = {
+            s: h[-1].seen()
+            for s, h in self._heard.items()
+            if h[-1].t <= silent and self._within_reach(s)
+        }
+        held.update((s, where) for s, (_, where) in self._held.items())
+        return [held[s] for s in sorted(held)]
 
     def take(self) -> list[NeighbourMsg]:
         """Every neighbour's latest message, by id, and forget them (lockstep rounds)."""
