@@ -21,6 +21,15 @@ sample's t - ttl T, so they choose alike: the newest, which has not expired whil
 sender counts, and the newest sent by t - T/2, taken only if it has not expired. The
 entry keeps the newest two messages of its ring, so a sample reads no ring at all
 unless the two newest were both sent within the last T/2.
+
+Holding (`Memory.hold` > 0). Beside each entry, in step with it, a hold entry (`H_*`)
+keeps what `NeighbourTable` keeps to hold a silent sender: where its newest message
+said it was (copied when the message is put: the pool may have reused its row by the
+time the message expires, the robot paused or the message late), the mark taken at the
+sample where that message was new (within `reach` of the receiver or not), and until
+when the sender is held once its messages all expired. An entry held outlives its
+slot, as the reference's `_held` outlives its deque. Without hold none of it is read
+or written: the kernels test one flag.
 """
 
 from __future__ import annotations
@@ -29,9 +38,9 @@ import math
 
 import numpy as np
 
-from agents.fastlaw import NS, PSI, unpack
+from agents.fastlaw import NS, PSI, py_hypot, unpack
 from agents.jit import njit, njit_borrowing
-from agents.neighbours import KEEP, MEANT_AGE, PAPER_WINDOW, Heard, Memory
+from agents.neighbours import HOLD_AFTER, KEEP, MEANT_AGE, PAPER_WINDOW, Heard, Memory
 from agents.prefetch import prefetch
 from agents.state import NeighbourMsg
 
@@ -51,8 +60,17 @@ E_SENDER, E_SLOT, E_SEQ, E_RING, E_PREV_T, E_PREV_SERIAL, E_LAST_T, E_LAST_SERIA
 NE = 8
 RING_SHIFT = 1 << 20  # a ring holds fewer messages than this
 
-# Columns of a message waiting for its receiver's tick (`table_put_waiting`).
-W_SERIAL, W_SENDER, W_SEQ, W_T = range(4)
+# Columns of a receiver's hold entry per sender (hold > 0 only): where its newest message
+# said it was, the send time of the newest when it was marked (NaN: not marked), the mark
+# (1.0: it stood within reach), and until when it is held (-inf: not held). Padded to
+# one cache line.
+H_X, H_Y, H_MARK_T, H_NEAR, H_UNTIL = range(5)
+NH = 8
+
+# Columns of a message waiting for its receiver's tick (`table_put_waiting`); with hold,
+# also where the sender said it was (NW_HOLD columns).
+W_SERIAL, W_SENDER, W_SEQ, W_T, W_X, W_Y = range(6)
+NW, NW_HOLD = 4, 6
 
 # How a table carries a neighbour's position to the sample (Memory -> mode).
 AS_SENT, PREDICTED, CARRIED = 0, 1, 2
@@ -118,25 +136,30 @@ def _refresh(ent: np.ndarray, slot_e: np.ndarray, receiver: int, s: int) -> None
 @njit_borrowing(cache=True)
 def table_put(
     ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
-    counts: np.ndarray, dedup: bool, receiver: int, sender: int, seq: int, t: float,
-    serial: int,
+    counts: np.ndarray, hent: np.ndarray, dedup: bool, hold: float, receiver: int, sender: int,
+    seq: int, t: float, serial: int, x: float, y: float,
 ) -> bool:  # fmt: skip
-    """NeighbourTable.put of message `serial` (sender, seq, sent at t) at `receiver`.
+    """NeighbourTable.put of message `serial` (sender, seq, sent at t from (x, y)) at `receiver`.
 
     The first five arguments are `FastTables.arrays()`, one by one (taken out of a tuple
-    they would cost reference counting at every call); the caller makes sure there is
-    room for one more sender (`FastTables.needs_room`).
+    they would cost reference counting at every call), then the hold entries (read and
+    written only if hold > 0, as x and y); the caller makes sure there is room for one
+    more sender (`FastTables.needs_room`).
 
     Returns:
         Whether the message was kept.
     """
-    return _put(ent_n, ent, slot_e, free_slots, counts, dedup, receiver, sender, seq, t, serial)
+    return _put(
+        ent_n, ent, slot_e, free_slots, counts, hent, dedup, hold, receiver, sender, seq, t,
+        serial, x, y,
+    )  # fmt: skip
 
 
 @njit_borrowing(cache=True)
 def table_put_waiting(
     ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
-    counts: np.ndarray, dedup: bool, receiver: int, waiting: np.ndarray, count: int,
+    counts: np.ndarray, hent: np.ndarray, dedup: bool, hold: float, receiver: int,
+    waiting: np.ndarray, count: int,
 ) -> None:  # fmt: skip
     """`table_put` of the messages waiting[receiver, :count] (W_* columns), in order.
 
@@ -144,7 +167,7 @@ def table_put_waiting(
     will touch are asked for first: the receiver's entries, then each message's ring
     end, found on the entries as they are before the puts (a put that moves them only
     makes a prefetch miss its line). The caller makes sure there is room for `count`
-    more senders.
+    more senders. With hold, `waiting` has the NW_HOLD columns.
     """
     known = ent_n[receiver]
     for s in range(known):
@@ -156,29 +179,35 @@ def table_put_waiting(
         if s < known and ent[receiver, s, E_SENDER] == sender and ent[receiver, s, E_SLOT] >= 0:
             head, length = _ring(ent, receiver, s)
             prefetch(slot_e, (int(ent[receiver, s, E_SLOT]), _wrap(head + length, keep), 0))
+    holding = hold > 0.0
     for q in range(count):
+        x = waiting[receiver, q, W_X] if holding else 0.0
+        y = waiting[receiver, q, W_Y] if holding else 0.0
         _put(
-            ent_n, ent, slot_e, free_slots, counts, dedup, receiver,
+            ent_n, ent, slot_e, free_slots, counts, hent, dedup, hold, receiver,
             int(waiting[receiver, q, W_SENDER]), int(waiting[receiver, q, W_SEQ]),
-            waiting[receiver, q, W_T], int(waiting[receiver, q, W_SERIAL]),
+            waiting[receiver, q, W_T], int(waiting[receiver, q, W_SERIAL]), x, y,
         )  # fmt: skip
 
 
 @njit(cache=True, inline="always")
 def _put(
     ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
-    counts: np.ndarray, dedup: bool, receiver: int, sender: int, seq: int, t: float,
-    serial: int,
+    counts: np.ndarray, hent: np.ndarray, dedup: bool, hold: float, receiver: int, sender: int,
+    seq: int, t: float, serial: int, x: float, y: float,
 ) -> bool:  # fmt: skip
     keep = slot_e.shape[1]
+    holding = hold > 0.0
     count = ent_n[receiver]
     s = _find(ent, receiver, count, sender)
     if s < count and ent[receiver, s, E_SENDER] == sender:
         if dedup:
-            if seq <= ent[receiver, s, E_SEQ]:
+            if seq <= ent[receiver, s, E_SEQ]:  # dropped: it does not let a held sender go
                 counts[1] += 1
                 return False
             ent[receiver, s, E_SEQ] = seq
+        if holding:
+            hent[receiver, s, H_UNTIL] = -math.inf  # heard again: no longer silent
         if ent[receiver, s, E_SLOT] < 0:  # heard before, but nothing of it counts any more
             counts[0] -= 1
             ent[receiver, s, E_SLOT] = free_slots[counts[0]]
@@ -187,6 +216,12 @@ def _put(
         for q in range(count, s, -1):
             for c in range(NE):
                 ent[receiver, q, c] = ent[receiver, q - 1, c]
+        if holding:
+            for q in range(count, s, -1):
+                for c in range(NH):
+                    hent[receiver, q, c] = hent[receiver, q - 1, c]
+            hent[receiver, s, H_MARK_T], hent[receiver, s, H_NEAR] = math.nan, 0.0
+            hent[receiver, s, H_UNTIL] = -math.inf
         counts[0] -= 1
         ent[receiver, s, E_SENDER], ent[receiver, s, E_SLOT] = sender, free_slots[counts[0]]
         ent[receiver, s, E_SEQ] = seq if dedup else -1
@@ -207,6 +242,8 @@ def _put(
         slot_e[slot, pos, 0], slot_e[slot, pos, 1] = t, serial
         _set_ring(ent, receiver, s, head, length + 1)
         ent[receiver, s, E_LAST_T], ent[receiver, s, E_LAST_SERIAL] = t, serial
+        if holding:  # the newest: where a hold would hold it
+            hent[receiver, s, H_X], hent[receiver, s, H_Y] = x, y
         return True
     # overtaken by a later message (delays reorder them): keep the ring in send order
     if length == keep:
@@ -278,14 +315,26 @@ def table_at(
     nb_x: np.ndarray,
     nb_y: np.ndarray,
     nb_sh: np.ndarray,
+    hent: np.ndarray,
+    hold: float,
+    reach: float,
+    rx: float,
+    ry: float,
 ) -> int:
-    """NeighbourTable.at(t) at `receiver`: the neighbours into nb_*, by id; how many.
+    """NeighbourTable.at(t, rx, ry) at `receiver`: the neighbours into nb_*, by id; how many.
 
     Expired messages are forgotten, and senders left with none leave the table (their
     newest seq stays, with dedup). `lefts[m]` is (1 - gain) ** m (`carry`'s decay), as
     far as it is tabulated. The first five arguments are `FastTables.arrays()`.
+
+    With hold > 0, as the reference: a sender whose newest message expires is held
+    (`hent`'s H_UNTIL) if it was marked within `reach`, or never marked, and its mark
+    goes; a sender whose newest message is new since it was marked is marked anew,
+    from the position handed to the law and the receiver's (rx, ry). A sender held,
+    its slot gone, stays in the table until its hold runs out.
     """
     keep = slot_e.shape[1]
+    holding = hold > 0.0
     lo = t - ttl * T
     hi = t - MEANT_AGE * T
     count = ent_n[receiver]
@@ -295,15 +344,25 @@ def table_at(
     for s in range(count):
         live = ent[receiver, s, E_SLOT] >= 0
         if live and ent[receiver, s, E_LAST_T] <= lo:  # all it holds has expired
+            if holding:
+                _hold_expired(hent, receiver, s, ent[receiver, s, E_LAST_T], ttl + hold, T)
             free_slots[counts[0]] = int(ent[receiver, s, E_SLOT])
             counts[0] += 1
             ent[receiver, s, E_SLOT] = -1.0
             live = False
-            if ent[receiver, s, E_SEQ] < 0:  # no newest seq to keep: the sender leaves
+            if ent[receiver, s, E_SEQ] < 0 and not (
+                holding and hent[receiver, s, H_UNTIL] > t
+            ):  # no newest seq to keep, not held: the sender leaves
+                continue
+        elif holding and not live and ent[receiver, s, E_SEQ] < 0:
+            if not hent[receiver, s, H_UNTIL] > t:  # its hold ran out: it leaves now
                 continue
         if kept != s:
             for c in range(NE):
                 ent[receiver, kept, c] = ent[receiver, s, c]
+            if holding:
+                for c in range(NH):
+                    hent[receiver, kept, c] = hent[receiver, s, c]
         s = kept
         kept += 1
         if not live:
@@ -339,8 +398,53 @@ def table_at(
         for c in range(NS):
             nb_sh[m, c] = pool[b, MSG_SHARED + c]
         m += 1
+        if holding and hent[receiver, s, H_MARK_T] != ent[receiver, s, E_LAST_T]:
+            # its newest is new since the last mark (NaN: never marked): mark it
+            hent[receiver, s, H_MARK_T] = ent[receiver, s, E_LAST_T]
+            hent[receiver, s, H_NEAR] = 1.0 if py_hypot(x - rx, y - ry) <= reach else 0.0
     ent_n[receiver] = kept
     return m
+
+
+@njit(cache=True, inline="always")
+def _within_reach(hent: np.ndarray, receiver: int, s: int) -> bool:
+    """NeighbourTable._within_reach: marked within reach, or never marked."""
+    return math.isnan(hent[receiver, s, H_MARK_T]) or hent[receiver, s, H_NEAR] != 0.0
+
+
+@njit(cache=True, inline="always")
+def _hold_expired(
+    hent: np.ndarray, receiver: int, s: int, last_t: float, periods: float, T: float
+) -> None:  # fmt: skip
+    """NeighbourTable._hold: the newest message (sent at last_t) expired; `periods` = ttl + hold."""
+    if _within_reach(hent, receiver, s):
+        hent[receiver, s, H_UNTIL] = last_t + periods * T
+    hent[receiver, s, H_MARK_T] = math.nan
+
+
+@njit_borrowing(cache=True)
+def table_held(
+    ent_n: np.ndarray, ent: np.ndarray, hent: np.ndarray, receiver: int, t: float, T: float,
+    held_id: np.ndarray, held_x: np.ndarray, held_y: np.ndarray,
+) -> int:  # fmt: skip
+    """NeighbourTable.held(t) at `receiver` (after `table_at` at t): into held_*, by id; how many.
+
+    A sender still counted but silent for HOLD_AFTER periods and within reach, and a
+    sender held past its messages until after t, each at where its newest message said
+    it was. Only with hold > 0.
+    """
+    silent = t - HOLD_AFTER * T
+    g = 0
+    for s in range(ent_n[receiver]):
+        if ent[receiver, s, E_SLOT] >= 0:
+            if not (ent[receiver, s, E_LAST_T] <= silent and _within_reach(hent, receiver, s)):
+                continue
+        elif not hent[receiver, s, H_UNTIL] > t:
+            continue
+        held_id[g] = int(ent[receiver, s, E_SENDER])
+        held_x[g], held_y[g] = hent[receiver, s, H_X], hent[receiver, s, H_Y]
+        g += 1
+    return g
 
 
 @njit(cache=True, inline="always")
@@ -406,17 +510,25 @@ class FastTables:
         pool_size: broadcasts the pool must hold (at least those of one ttl); rounded up
             to a power of two.
         senders: initial room per receiver for the senders it holds.
+        reach: with `memory.hold`, only a sender marked within this distance of the
+            receiver is held, m (`NeighbourTable`'s reach).
     """
 
-    def __init__(self, n: int, memory: Memory, pool_size: int, senders: int = 16) -> None:
+    def __init__(
+        self, n: int, memory: Memory, pool_size: int, senders: int = 16, reach: float = math.inf
+    ) -> None:
         self.n = n
         self.memory = memory
+        self.hold = memory.hold
+        self.reach = reach
         self.keep = keep_of(memory)
         if self.keep >= RING_SHIFT:
             raise ValueError(f"fast neighbour table: a ttl of {memory.ttl} keeps too many messages")
         self.mode = position_mode(memory)
         self.ent_n = np.zeros(n, dtype=np.int64)
         self.ent = aligned_zeros((n, senders, NE))
+        # the hold entries, beside the entries; without hold a stand-in nothing reads
+        self.hent = aligned_zeros((n, senders, NH) if self.holding else (1, 1, NH))
         slots = max(16, n * senders // 2)
         self.slot_e = aligned_zeros((slots, self.keep, 2))
         self.free_slots = np.arange(slots, dtype=np.int64)[::-1].copy()
@@ -428,6 +540,16 @@ class FastTables:
     def arrays(self) -> tuple[np.ndarray, ...]:
         """The tables' arrays, as the kernels take them (`tab`)."""
         return (self.ent_n, self.ent, self.slot_e, self.free_slots, self.counts)
+
+    @property
+    def holding(self) -> bool:
+        """Whether the tables hold silent senders (`Memory.hold` > 0)."""
+        return self.hold > 0.0
+
+    @property
+    def waiting_columns(self) -> int:
+        """The columns of a message waiting for `table_put_waiting` (NW, or NW_HOLD)."""
+        return NW_HOLD if self.holding else NW
 
     @property
     def dropped(self) -> int:
@@ -444,6 +566,10 @@ class FastTables:
             width = max(2 * self.ent.shape[1], int(self.ent_n[receiver]) + more)
             ent = aligned_zeros((self.n, width, NE))
             ent[:, : self.ent.shape[1]] = self.ent
+            if self.holding:
+                hent = aligned_zeros((self.n, width, NH))
+                hent[:, : self.ent.shape[1]] = self.hent
+                self.hent = hent
             self.ent = ent
         free = int(self.counts[0])
         if free < more:
@@ -470,12 +596,17 @@ class FastTables:
     def put(self, receiver: int, msg: Heard, serial: int) -> bool:
         """NeighbourTable.put of pooled broadcast `serial` (= msg) at `receiver`."""
         self.reserve(receiver, 1)
-        return bool(
-            table_put(*self.arrays(), self.memory.dedup, receiver, msg.id, msg.seq, msg.t, serial)
-        )
+        kept = table_put(
+            *self.arrays(), self.hent, self.memory.dedup, self.hold, receiver, msg.id,
+            msg.seq, msg.t, serial, msg.x, msg.y,
+        )  # fmt: skip
+        return bool(kept)
 
-    def at(self, receiver: int, t: float, T: float, v0: float, gain: float) -> list[NeighbourMsg]:
-        """NeighbourTable.at(t) at `receiver`, as the reference's NeighbourMsg list."""
+    def at(
+        self, receiver: int, t: float, T: float, v0: float, gain: float, x: float = 0.0,
+        y: float = 0.0,
+    ) -> list[NeighbourMsg]:  # fmt: skip
+        """NeighbourTable.at(t, x, y) at `receiver`, as the reference's NeighbourMsg list."""
         width = self.ent.shape[1]
         nb_id = np.zeros(width, dtype=np.int64)
         nb_x, nb_y = np.zeros(width), np.zeros(width)
@@ -484,11 +615,25 @@ class FastTables:
         m = table_at(
             *self.arrays(), self.pool, receiver, t, self.memory.ttl,
             self.mode, T, v0, gain, lefts, nb_id, nb_x, nb_y, nb_sh,
+            self.hent, self.hold, self.reach, x, y,
         )  # fmt: skip
         return [
             NeighbourMsg(int(nb_id[c]), float(nb_x[c]), float(nb_y[c]), unpack(nb_sh[c]))
             for c in range(m)
         ]
+
+    def held(self, receiver: int, t: float, T: float) -> list[tuple[int, float, float]]:
+        """NeighbourTable.held(t) at `receiver` (after `at`): (id, x, y) of each, by id.
+
+        The law uses only a held neighbour's id and position, all the table keeps of it.
+        """
+        if not self.holding:
+            return []
+        width = self.ent.shape[1]
+        held_id = np.zeros(width, dtype=np.int64)
+        held_x, held_y = np.zeros(width), np.zeros(width)
+        g = table_held(self.ent_n, self.ent, self.hent, receiver, t, T, held_id, held_x, held_y)
+        return [(int(held_id[c]), float(held_x[c]), float(held_y[c])) for c in range(g)]
 
     def clear(self, receiver: int) -> None:
         """A fresh table at `receiver` (a restarted process)."""

@@ -290,8 +290,9 @@ class AgentConfig:
         hold: Robust variant, with keep_connected: control periods past ``ttl`` a
             neighbour gone silent is still held as a link, at the position its last
             message gave (int >= 0; default 0: not held; docs/algorithm.md, "Holding a
-            silent neighbour"). ``zenform sim`` runs it on ``run.engine = "reference"``
-            only: the fast engine's neighbour table does not hold yet.
+            silent neighbour"). Both engines of ``zenform sim`` hold, bit for bit alike
+            (tests/test_fastevents.py); in lockstep no robot keeps a table, and it does
+            nothing.
         rejoin: Robust variant, with the direct fold: a robot of stage one without an
             ID (restarted) that hears robots of stage two takes the ID of a vacant site
             (default ``False``; docs/algorithm.md, "Rejoining stage two").
@@ -943,18 +944,6 @@ def _check_lockstep(run: RunConfig, sections: Mapping[str, tuple[_Table, Any]]) 
             )
 
 
-def _check_hold(run: RunConfig, agent: AgentConfig, t: _Table) -> None:
-    """Raise if ``agent.hold`` is asked of the fast event simulator, which cannot hold yet."""
-    robust = agent.variant == "robust"
-    if agent.hold > 0 and robust and run.mode == "async" and run.engine == "fast":
-        raise t.error(
-            "hold",
-            '0 with run.engine = "fast"',
-            agent.hold,
-            reason='the fast engine\'s neighbour table does not hold: set run.engine = "reference"',
-        )
-
-
 def _check_shared_processes(k: int, n: int, t: _Table, events: Sequence[FaultEvent]) -> None:
     """Raise if two kill/pause events strike one process of ``k`` of ``n`` robots at once.
 
@@ -1039,7 +1028,6 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Confi
     clocks = _clocks(clocks_table)
     _check_lockstep(run, {"faults": (faults_table, faults), "clocks": (clocks_table, clocks)})
     _check_shared_processes(run.agents_per_process, swarm.n, faults_table, faults.events)
-    _check_hold(run, agent, _section_table(source, data, "agent"))
     return Config(
         name=name,
         seed=seed,

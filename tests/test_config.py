@@ -1275,9 +1275,8 @@ def test_density_makes_the_square_of_n_robots_and_follows_swarm_n(tmp_path):
     assert load_config(again) == config
 
 
-def test_agent_hold_asks_for_the_reference_engine_in_async_runs(tmp_path):
+def test_agent_hold_is_taken_by_either_engine_in_either_mode(tmp_path):
     path = write(tmp_path, '[swarm]\nn = 3\n[run]\nmode = "async"\n[agent]\nhold = 50\n')
-    with pytest.raises(ConfigError, match=r"agent\.hold.*reference"):
-        load_config(path)
-    assert load_config(path, ['run.engine="reference"']).agent.hold == 50
-    assert load_config(path, ['agent.variant="paper"']).agent.hold == 50  # the paper's: unused
+    assert load_config(path).run.engine == "fast"  # the default engine: it holds too
+    for sets in ([], ['run.engine="reference"'], ['run.mode="lockstep"']):
+        assert load_config(path, sets).agent.hold == 50

@@ -135,7 +135,7 @@ def test_a_robot_killed_and_restarted_in_the_pushs_stage_two_is_held_and_rejoins
     # dies while the others fly to their sites and, held by nobody, is left out of range
     # at 12.4 s (docs/robustness.md). With hold it is kept in range, and with rejoin the
     # restarted robot (stage one, no ID) takes the site left vacant. The reference
-    # engine: the fast one's neighbour table does not hold yet.
+    # engine, the specification (tests/test_fastevents.py runs the fast one against it).
     push = ['agent.agreement="push"', 'run.engine="reference"', "seed=4", "run.duration=20.0"]
     before = run_sim(load_config(FAULTS / "crash-restart.toml", push), None)
     assert before["stage_two_at"] < 10.0 and not before["connected"]

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agents.neighbours import NeighbourTable
 from experiments.config import Config, load_config
 from experiments.scenario import channel_of
 from experiments.simulate import event_settings, initial_conditions, law_params
@@ -55,6 +56,15 @@ def assert_same_run(config: Config, tmp_path: Path) -> tuple[EventResult, bytes]
     logged = (tmp_path / "reference.msgpack").read_bytes()
     assert (tmp_path / "fast.msgpack").read_bytes() == logged
     return ref, logged
+
+
+def test_a_robot_killed_in_the_pushs_stage_two_is_held_the_same_on_both_engines(tmp_path):
+    # tests/test_eventsim.py's crash-restart of seed 4: robot 3 dies at 10 s in stage two
+    # and is held by the robots flying to their sites, then restarts at 15 s and rejoins
+    sets = ['agent.agreement="push"', "agent.hold=150", "agent.rejoin=true", "seed=4",
+            "run.duration=20.0"]  # fmt: skip
+    ref, _ = assert_same_run(load_config(CONFIGS / "faults" / "crash-restart.toml", sets), tmp_path)
+    assert ref.tracker.stage_two_at < 10.0 and ref.tracker.disconnected_at is None
 
 
 def _decisions(log: Path) -> list[tuple]:
@@ -168,3 +178,83 @@ def test_the_random_cases_cover_both_variants_every_fault_clock_and_nemesis():
               "agent.extrapolate=false", "swarm.n=2 ", "swarm.n=200 "]  # fmt: skip
     assert [w for w in wanted if w not in keys + " "] == []
     assert keys.count('kind = "kill"') > keys.count("restart_after")  # kills for good too
+
+
+def _hold_case(rng: np.random.Generator, case: int) -> list[str]:
+    """A random event-mode config of the robust robot that holds silent neighbours.
+
+    Silence of every kind: robots killed (for good, or restarted: a fresh table), paused
+    (a receiver that samples nothing for a while), cut off, and loss, bursts, delays
+    (late messages), duplicates (dropped by dedup, which does not let a held robot go).
+    A hold of 20 periods past a short ttl runs out within the run; 150 does not.
+    """
+    n = [2, 3, 5, 8, 14, 20, 30, 45, 60][case % 9]
+    duration = float(rng.uniform(4.0, 9.0)) if n <= 30 else float(rng.uniform(3.0, 5.0))
+    side = math.sqrt(n / 0.37)
+    k = int(rng.integers(1, n + 1))
+    sets = [f"seed={2000 + case}", f"swarm.n={n}", f"swarm.K0=[{k},{k}]",
+            f"swarm.area=[{side:.3f},{side:.3f}]", f"run.duration={duration:.2f}",
+            "run.stop_when_formed=false", 'agent.variant="robust"',
+            f"agent.hold={rng.choice([20, 20, 150])}", f"agent.ttl={rng.choice([3, 5, 10, 20])}",
+            f'agent.agreement="{rng.choice(["push", "average"])}"',
+            f"agent.rejoin={str(rng.random() < 0.5).lower()}",
+            f"agent.dedup={str(rng.random() < 0.8).lower()}",
+            f"agent.extrapolate={str(rng.random() < 0.8).lower()}"]  # fmt: skip
+    if rng.random() < 0.7:
+        sets.append(f"faults.loss={rng.uniform(0, 0.5):.3f}")
+    if rng.random() < 0.3:
+        sets.append(f"faults.burst={{p = {rng.uniform(0.05, 0.3):.3f}, r = 0.3, h = 0.1}}")
+    if rng.random() < 0.4:
+        dist = rng.choice(["uniform", "pareto"])
+        sets += [f"faults.delay={rng.uniform(0, 0.1):.3f}", f'faults.delay_dist="{dist}"',
+                 f"faults.jitter={rng.uniform(0, 0.08):.3f}"]  # fmt: skip
+    for key in ("reorder", "duplicate"):
+        if rng.random() < 0.3:
+            sets.append(f"faults.{key}={rng.uniform(0, 0.3):.3f}")
+    if rng.random() < 0.5:
+        sets += ['clocks.phase="random"', f"clocks.jitter={rng.uniform(0, 0.3):.3f}"]
+    robots = rng.choice(n, size=max(1, n // 3), replace=False).tolist()
+    at = float(rng.uniform(0.5, duration / 3))
+    length = round(float(rng.uniform(0.5, 0.6 * (duration - at))), 2)
+    kind = ["kill", "kill-restart", "partition", "pause"][case % 4] if n > 2 else "pause"
+    if kind == "kill":
+        event = f'{{kind = "kill", at = {at:.2f}, robots = {robots}}}'
+    elif kind == "kill-restart":
+        event = f'{{kind = "kill", at = {at:.2f}, robots = {robots}, restart_after = {length}}}'
+    else:
+        event = f'{{kind = "{kind}", at = {at:.2f}, robots = {robots}, duration = {length}}}'
+    return [*sets, f"faults.events=[{event}]"]
+
+
+@pytest.fixture
+def hold_counts(monkeypatch) -> dict[str, int]:
+    """What the reference's tables did with holds in a test: counted as they run."""
+    counts = {"held": 0, "expired": 0, "heard again": 0}
+    held, put = NeighbourTable.held, NeighbourTable.put
+
+    def counting_held(self: NeighbourTable, t: float) -> list:
+        counts["expired"] += sum(1 for until, _ in self._held.values() if until <= t)
+        out = held(self, t)
+        counts["held"] += len(out)
+        return out
+
+    def counting_put(self: NeighbourTable, msg) -> None:
+        was = msg.id in self._held
+        put(self, msg)
+        counts["heard again"] += was and msg.id not in self._held
+
+    monkeypatch.setattr(NeighbourTable, "held", counting_held)
+    monkeypatch.setattr(NeighbourTable, "put", counting_put)
+    return counts
+
+
+HOLD_CASES = 27
+
+
+@pytest.mark.parametrize("case", range(HOLD_CASES))
+def test_random_runs_that_hold_silent_neighbours_are_the_same_on_both_engines(
+    case, tmp_path, hold_counts
+):
+    sets = _hold_case(np.random.default_rng(100 + case), case)
+    assert_same_run(load_config(BASE, sets), tmp_path)
+    assert hold_counts["held"] > 0  # every case holds someone, some time

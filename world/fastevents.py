@@ -7,7 +7,9 @@ decisions (world.fastchannel), neighbour tables (agents.fasttable) and law
 (agents.fastlaw), and the same floating-point operations in the same order, so the
 same positions and variables bit for bit. The whole event loop runs compiled; it
 returns to Python at every period, where the tracker, the log and the progress run as
-the reference runs them, on arrays instead of a Python object per robot.
+the reference runs them, on arrays instead of a Python object per robot. With
+`agent.hold` the tables hold silent neighbours as the reference's do and the law
+takes them (`agents.fastlaw.law_step_held_at`); without it none of that runs.
 
 Who is in range of a broadcast is found on a grid of cells rebuilt every period: no
 robot moves faster than vmax, so a cell of r + 2 vmax T holds every robot within r of
@@ -31,7 +33,17 @@ import math
 import numpy as np
 from numba.typed import Dict
 
-from agents.fastlaw import NS, PSI, STAGE, law_step_at, pack, params_vector, py_hypot, unpack_all
+from agents.fastlaw import (
+    NS,
+    PSI,
+    STAGE,
+    law_step_at,
+    law_step_held_at,
+    pack,
+    params_vector,
+    py_hypot,
+    unpack_all,
+)
 from agents.fasttable import (
     MSG_COS,
     MSG_SERIAL,
@@ -46,11 +58,14 @@ from agents.fasttable import (
     W_SEQ,
     W_SERIAL,
     W_T,
+    W_X,
+    W_Y,
     FastTables,
     aligned_zeros,
     decay_powers,
     table_at,
     table_clear,
+    table_held,
     table_put_waiting,
 )
 from agents.jit import njit, njit_borrowing
@@ -88,9 +103,11 @@ C_PHASE, C_RATE, C_JITTER, C_T = range(4)
  N_DECISIONS, N_RECORDS, N_PERIOD, N_LOGGING) = range(12)  # fmt: skip
 NCTR = 12
 # Scalars: the time of the last event, the period's time, the law's T, r, vmax, the
-# pose weight, duration, v0 and gain of the tables' extrapolation, ttl, the cell size.
-S_NOW, S_PERIOD_T, S_T, S_R, S_VMAX, S_WEIGHT, S_DURATION, S_V0, S_GAIN, S_TTL, S_CELL = range(11)
-NSC = 11
+# pose weight, duration, v0 and gain of the tables' extrapolation, ttl, the cell size,
+# the tables' hold (periods; 0: none) and the reach of a held sender (m).
+(S_NOW, S_PERIOD_T, S_T, S_R, S_VMAX, S_WEIGHT, S_DURATION, S_V0, S_GAIN, S_TTL, S_CELL,
+ S_HOLD, S_REACH) = range(13)  # fmt: skip
+NSC = 13
 
 # Log records buffered between periods: timing and nemesis, in the order they happen.
 LOG_TIMING, LOG_NEMESIS = 0, 1
@@ -115,8 +132,8 @@ def _before(ta: float, ka: int, tb: float, kb: int) -> bool:
 def _push(
     heap_t: Arr, heap_k: Arr, heap_r: Arr, rec: Arr, rec_t: Arr, rec_free: Arr, ctr: Arr,
     t: float, kind: int, robot: int, k: int, a: int, b: int, mt: float,
-) -> None:  # fmt: skip
-    """Push an event (the reference's `_push`: the next push order breaks ties)."""
+) -> int:  # fmt: skip
+    """Push an event (the reference's `_push`: the next push order breaks ties); its record."""
     ctr[N_ORDER] += 1
     key = (kind << _KIND_SHIFT) | ctr[N_ORDER]
     ctr[N_REC_FREE] -= 1
@@ -133,6 +150,7 @@ def _push(
         else:
             break
     heap_t[pos], heap_k[pos], heap_r[pos] = t, key, r
+    return r
 
 
 @njit_borrowing(cache=True)
@@ -293,11 +311,19 @@ def _batch_append(
     sender: int,
     seq: int,
     mt: float,
+    holding: bool,
+    x: float,
+    y: float,
 ) -> None:
-    """A message reaches robot j: it waits in j's batch (in order) until j's tick."""
+    """A message reaches robot j: it waits in j's batch (in order) until j's tick.
+
+    With hold, with where its sender said it was (sent at mt from (x, y)).
+    """
     q = batch_n[j]
     batch[j, q, W_SERIAL], batch[j, q, W_SENDER], batch[j, q, W_SEQ] = serial, sender, seq
     batch[j, q, W_T] = mt
+    if holding:
+        batch[j, q, W_X], batch[j, q, W_Y] = x, y
     batch_n[j] = q + 1
     if q + 1 > ctr[N_BATCH_MAX]:
         ctr[N_BATCH_MAX] = q + 1
@@ -307,9 +333,9 @@ def _batch_append(
 def _run(
     sc: Arr, ctr: Arr, rf: Arr, ri: Arr, shared: Arr, initial: Arr, clocks: Arr,
     clock_keys: Arr, P: Arr,
-    heap_t: Arr, heap_k: Arr, heap_r: Arr, rec: Arr, rec_t: Arr, rec_free: Arr,
+    heap_t: Arr, heap_k: Arr, heap_r: Arr, rec: Arr, rec_t: Arr, rec_free: Arr, rec_xy: Arr,
     batch_n: Arr, batch: Arr,
-    ent_n: Arr, ent: Arr, slot_e: Arr, free_slots: Arr, counts: Arr,
+    ent_n: Arr, ent: Arr, slot_e: Arr, free_slots: Arr, counts: Arr, hent: Arr,
     dedup: bool, mode: int, lefts: Arr, pool: Arr,
     key: np.uint64, fp: Arr, ip: Arr, cut_start: Arr, cut_end: Arr, cut_member: Arr,
     chains: Dict, noise_key: np.uint64, sigma: float,
@@ -317,6 +343,7 @@ def _run(
     grid_f: Arr, cell_of: Arr, cell_start: Arr, cell_items: Arr, pos: Arr,
     in_range: Arr, out_recv: Arr, out_delay: Arr, out_lost: Arr,
     nb_idx: Arr, nb_id: Arr, nb_x: Arr, nb_y: Arr, nb_sh: Arr, out_row: Arr,
+    held_id: Arr, held_x: Arr, held_y: Arr,
     dec: Arr, dec_delay: Arr, logs: Arr, log_f: Arr,
 ) -> int:  # fmt: skip
     """Run events until the next period's (handled, its successor pushed), or the end.
@@ -326,10 +353,16 @@ def _run(
     might not fit the next event: the caller grows it and calls again. Every array is
     an argument of its own: arrays taken out of tuples cost reference counting (atomic
     operations) wherever they are used in the loop, a third of the time.
+
+    With hold (sc[S_HOLD] > 0) a delayed message's record keeps where its sender said
+    it was (rec_xy) and so does the batch (its W_X, W_Y columns): the table copies it
+    out when the message is put, the pool's row may be gone before it expires.
     """
     n = rf.shape[0]
     T, r, vmax, weight = sc[S_T], sc[S_R], sc[S_VMAX], sc[S_WEIGHT]
     ttl, v0, gain = sc[S_TTL], sc[S_V0], sc[S_GAIN]
+    hold, reach = sc[S_HOLD], sc[S_REACH]
+    holding = hold > 0.0
     logging = ctr[N_LOGGING] != 0
     r2_in, r2_out = r * r * (1.0 - 1e-9), r * r * (1.0 + 1e-9)
     while True:
@@ -382,8 +415,8 @@ def _run(
             rf[i, R_PT], rf[i, R_PX], rf[i, R_PY] = t, x + dx, y + dy
             rf[i, R_PVX], rf[i, R_PVY] = vx, vy
             ri[i, I_POSE] = 1
-            table_put_waiting(ent_n, ent, slot_e, free_slots, counts, dedup, i, batch,
-                              batch_n[i])  # fmt: skip
+            table_put_waiting(ent_n, ent, slot_e, free_slots, counts, hent, dedup, hold, i,
+                              batch, batch_n[i])  # fmt: skip
             batch_n[i] = 0
         elif kind == _SAMPLE:
             i = robot
@@ -405,9 +438,17 @@ def _run(
             if ent_n[i] > nb_id.shape[0]:
                 raise RuntimeError("fast event simulator: neighbour scratch smaller than a table")
             m = table_at(ent_n, ent, slot_e, free_slots, counts, pool, i, t, ttl,
-                         mode, T, v0, gain, lefts, nb_id, nb_x, nb_y, nb_sh)  # fmt: skip
-            vx, vy, calm = law_step_at(i, shared[i], ri[i, I_CALM], x, y, nb_idx, m, nb_id,
-                                       nb_x, nb_y, nb_sh, P, out_row)  # fmt: skip
+                         mode, T, v0, gain, lefts, nb_id, nb_x, nb_y, nb_sh, hent, hold,
+                         reach, x, y)  # fmt: skip
+            if holding:
+                g = table_held(ent_n, ent, hent, i, t, T, held_id, held_x, held_y)
+                vx, vy, calm = law_step_held_at(
+                    i, shared[i], ri[i, I_CALM], x, y, nb_idx, m, nb_id, nb_x, nb_y, nb_sh,
+                    held_id, held_x, held_y, g, P, out_row,
+                )  # fmt: skip
+            else:
+                vx, vy, calm = law_step_at(i, shared[i], ri[i, I_CALM], x, y, nb_idx, m,
+                                           nb_id, nb_x, nb_y, nb_sh, P, out_row)  # fmt: skip
             for c in range(NS):
                 shared[i, c] = out_row[c]
             ri[i, I_CALM] = calm
@@ -472,11 +513,13 @@ def _run(
             for c in range(copies):
                 j, delay = out_recv[c], out_delay[c]
                 if delay <= 0.0:
-                    _batch_append(batch_n, batch, ctr, j, serial, i, k, t)
+                    _batch_append(batch_n, batch, ctr, j, serial, i, k, t, holding, x, y)
                 else:
                     # an arrival's record: its receiver, the seq, the serial, the sender
-                    _push(heap_t, heap_k, heap_r, rec, rec_t, rec_free, ctr, t + delay,
-                          _ARRIVAL, j, k, serial, i, t)  # fmt: skip
+                    arrival = _push(heap_t, heap_k, heap_r, rec, rec_t, rec_free, ctr,
+                                    t + delay, _ARRIVAL, j, k, serial, i, t)  # fmt: skip
+                    if holding:
+                        rec_xy[arrival, 0], rec_xy[arrival, 1] = x, y
             if logging:
                 w = ctr[N_DECISIONS]
                 for c in range(copies):
@@ -489,8 +532,10 @@ def _run(
                     dec_delay[w] = _NO_DELAY
                     w += 1
                 ctr[N_DECISIONS] = w
-        elif kind == _ARRIVAL:
-            _batch_append(batch_n, batch, ctr, robot, a, b, k, mt)
+        elif kind == _ARRIVAL:  # its record is free again, but nothing has reused it yet
+            mx = rec_xy[h, 0] if holding else 0.0
+            my = rec_xy[h, 1] if holding else 0.0
+            _batch_append(batch_n, batch, ctr, robot, a, b, k, mt, holding, mx, my)
         else:  # _OUTAGE: a = its index in `outages`, b = 0 down / 1 up
             i = robot
             down = b == 0
@@ -585,7 +630,8 @@ class FastEventSimulator:
         controller_law = variant.law(law)
         self.P = params_vector(controller_law)
         memory = variant.memory
-        self.tables = FastTables(n, memory, _pool_size(settings, memory.ttl))
+        reach = controller_law.r - 2 * controller_law.link_margin  # as the Controller's
+        self.tables = FastTables(n, memory, _pool_size(settings, memory.ttl), reach=reach)
         self.lefts = decay_powers(controller_law.gain, int(memory.ttl) + 4)
         self.sc = np.zeros(NSC)
         self.sc[S_T], self.sc[S_R], self.sc[S_VMAX] = law.T, settings.r, law.vmax
@@ -593,6 +639,7 @@ class FastEventSimulator:
         self.sc[S_DURATION] = settings.duration
         self.sc[S_V0], self.sc[S_GAIN], self.sc[S_TTL] = law.v0, controller_law.gain, memory.ttl
         self.sc[S_CELL] = settings.r + 2.0 * law.vmax * law.T * (1.0 + _MOVE_MARGIN) + 1e-9
+        self.sc[S_HOLD], self.sc[S_REACH] = memory.hold, reach
         self.ctr = np.zeros(NCTR, dtype=np.int64)
         self.ctr[N_LOGGING] = log is not None
         size = 8 * n + 64
@@ -600,9 +647,10 @@ class FastEventSimulator:
         self.rec = np.zeros((size, 4), dtype=np.int64)
         self.rec_t = np.zeros(size)
         self.rec_free = np.arange(size - 1, -1, -1, dtype=np.int64)
+        self.rec_xy = np.zeros((size if self.tables.holding else 1, 2))  # read with hold only
         self.ctr[N_REC_FREE] = size
         self.batch_n = np.zeros(n, dtype=np.int64)
-        self.batch = np.zeros((n, 32, 4))
+        self.batch = np.zeros((n, 32, self.tables.waiting_columns))
         self.outages = np.array(
             [[o.robot, _OUTAGE_KINDS.index(o.kind)] for o in settings.outages], dtype=np.int64
         ).reshape(-1, 2)
@@ -636,6 +684,9 @@ class FastEventSimulator:
         self.nb_id = np.zeros(width, dtype=np.int64)
         self.nb_x, self.nb_y = np.zeros(width), np.zeros(width)
         self.nb_sh = np.zeros((width, NS))
+        held = width if self.tables.holding else 1  # the held senders: written with hold only
+        self.held_id = np.zeros(held, dtype=np.int64)
+        self.held_x, self.held_y = np.zeros(held), np.zeros(held)
 
     def _push(
         self, t: float, kind: int, robot: int = -1, k: int = 0, a: int = 0, b: int = 0
@@ -723,13 +774,14 @@ class FastEventSimulator:
         args = (
             self.sc, self.ctr, self.rf, self.ri, self.shared, self.initial, self.clocks,
             self.clock_keys, self.P, *self.heap, self.rec, self.rec_t, self.rec_free,
-            self.batch_n, self.batch,
-            *t.arrays(), t.memory.dedup, t.mode, self.lefts, t.pool,
+            self.rec_xy, self.batch_n, self.batch,
+            *t.arrays(), t.hent, t.memory.dedup, t.mode, self.lefts, t.pool,
             c.key, c.fp, c.ip, c.cut_start, c.cut_end, c.cut_member, c.chains, c.noise_key,
             c.sigma, self.outages,
             self.grid_f, self.cell_of, self.cell_start, self.cell_items, self.pos,
             *self.scratch, self.nb_idx, self.nb_id, self.nb_x, self.nb_y, self.nb_sh,
-            self.out_row, self.dec, self.dec_delay, self.logs, self.log_f,
+            self.out_row, self.held_id, self.held_x, self.held_y,
+            self.dec, self.dec_delay, self.logs, self.log_f,
         )  # fmt: skip
         with signals_held():  # Ctrl-C lands between kernel calls, as a KeyboardInterrupt
             return int(_run(*args))
@@ -743,10 +795,12 @@ class FastEventSimulator:
             new = 2 * size
             self.heap = (_grown(heap_t, new), _grown(heap_k, new), _grown(heap_r, new))
             self.rec, self.rec_t = _grown(self.rec, new), _grown(self.rec_t, new)
+            if self.tables.holding:
+                self.rec_xy = _grown(self.rec_xy, new)
             self.rec_free = _grown_stack(self.rec_free, int(ctr[N_REC_FREE]), size, new)
             ctr[N_REC_FREE] += new - size
         if ctr[N_BATCH_MAX] + 2 > self.batch.shape[1]:
-            batch = np.zeros((n, 2 * self.batch.shape[1], 4))
+            batch = np.zeros((n, 2 * self.batch.shape[1], self.batch.shape[2]))
             batch[:, : self.batch.shape[1]] = self.batch
             self.batch = batch
         if self.log is not None:
