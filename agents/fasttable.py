@@ -28,8 +28,9 @@ said it was (copied when the message is put: the pool may have reused its row by
 time the message expires, the robot paused or the message late), the mark taken at the
 sample where that message was new (within `reach` of the receiver or not), and until
 when the sender is held once its messages all expired. An entry held outlives its
-slot, as the reference's `_held` outlives its deque. Without hold none of it is read
-or written: the kernels test one flag.
+slot, as the reference's `_held` outlives its deque. Without hold the hold entries are
+None: numba compiles the kernels for that apart, with the hold's code pruned away, and
+the default run's code is what it was without holding.
 """
 
 from __future__ import annotations
@@ -136,29 +137,29 @@ def _refresh(ent: np.ndarray, slot_e: np.ndarray, receiver: int, s: int) -> None
 @njit_borrowing(cache=True)
 def table_put(
     ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
-    counts: np.ndarray, hent: np.ndarray, dedup: bool, hold: float, receiver: int, sender: int,
+    counts: np.ndarray, hent: np.ndarray | None, dedup: bool, receiver: int, sender: int,
     seq: int, t: float, serial: int, x: float, y: float,
 ) -> bool:  # fmt: skip
     """NeighbourTable.put of message `serial` (sender, seq, sent at t from (x, y)) at `receiver`.
 
     The first five arguments are `FastTables.arrays()`, one by one (taken out of a tuple
-    they would cost reference counting at every call), then the hold entries (read and
-    written only if hold > 0, as x and y); the caller makes sure there is room for one
-    more sender (`FastTables.needs_room`).
+    they would cost reference counting at every call), then the hold entries (None
+    without hold: then x and y are not read); the caller makes sure there is room for
+    one more sender (`FastTables.needs_room`).
 
     Returns:
         Whether the message was kept.
     """
     return _put(
-        ent_n, ent, slot_e, free_slots, counts, hent, dedup, hold, receiver, sender, seq, t,
-        serial, x, y,
+        ent_n, ent, slot_e, free_slots, counts, hent, dedup, receiver, sender, seq, t, serial,
+        x, y,
     )  # fmt: skip
 
 
 @njit_borrowing(cache=True)
 def table_put_waiting(
     ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
-    counts: np.ndarray, hent: np.ndarray, dedup: bool, hold: float, receiver: int,
+    counts: np.ndarray, hent: np.ndarray | None, dedup: bool, receiver: int,
     waiting: np.ndarray, count: int,
 ) -> None:  # fmt: skip
     """`table_put` of the messages waiting[receiver, :count] (W_* columns), in order.
@@ -179,12 +180,12 @@ def table_put_waiting(
         if s < known and ent[receiver, s, E_SENDER] == sender and ent[receiver, s, E_SLOT] >= 0:
             head, length = _ring(ent, receiver, s)
             prefetch(slot_e, (int(ent[receiver, s, E_SLOT]), _wrap(head + length, keep), 0))
-    holding = hold > 0.0
     for q in range(count):
-        x = waiting[receiver, q, W_X] if holding else 0.0
-        y = waiting[receiver, q, W_Y] if holding else 0.0
+        x, y = 0.0, 0.0
+        if hent is not None:
+            x, y = waiting[receiver, q, W_X], waiting[receiver, q, W_Y]
         _put(
-            ent_n, ent, slot_e, free_slots, counts, hent, dedup, hold, receiver,
+            ent_n, ent, slot_e, free_slots, counts, hent, dedup, receiver,
             int(waiting[receiver, q, W_SENDER]), int(waiting[receiver, q, W_SEQ]),
             waiting[receiver, q, W_T], int(waiting[receiver, q, W_SERIAL]), x, y,
         )  # fmt: skip
@@ -193,11 +194,10 @@ def table_put_waiting(
 @njit(cache=True, inline="always")
 def _put(
     ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
-    counts: np.ndarray, hent: np.ndarray, dedup: bool, hold: float, receiver: int, sender: int,
+    counts: np.ndarray, hent: np.ndarray | None, dedup: bool, receiver: int, sender: int,
     seq: int, t: float, serial: int, x: float, y: float,
 ) -> bool:  # fmt: skip
     keep = slot_e.shape[1]
-    holding = hold > 0.0
     count = ent_n[receiver]
     s = _find(ent, receiver, count, sender)
     if s < count and ent[receiver, s, E_SENDER] == sender:
@@ -206,7 +206,7 @@ def _put(
                 counts[1] += 1
                 return False
             ent[receiver, s, E_SEQ] = seq
-        if holding:
+        if hent is not None:
             hent[receiver, s, H_UNTIL] = -math.inf  # heard again: no longer silent
         if ent[receiver, s, E_SLOT] < 0:  # heard before, but nothing of it counts any more
             counts[0] -= 1
@@ -216,7 +216,7 @@ def _put(
         for q in range(count, s, -1):
             for c in range(NE):
                 ent[receiver, q, c] = ent[receiver, q - 1, c]
-        if holding:
+        if hent is not None:
             for q in range(count, s, -1):
                 for c in range(NH):
                     hent[receiver, q, c] = hent[receiver, q - 1, c]
@@ -242,7 +242,7 @@ def _put(
         slot_e[slot, pos, 0], slot_e[slot, pos, 1] = t, serial
         _set_ring(ent, receiver, s, head, length + 1)
         ent[receiver, s, E_LAST_T], ent[receiver, s, E_LAST_SERIAL] = t, serial
-        if holding:  # the newest: where a hold would hold it
+        if hent is not None:  # the newest: where a hold would hold it
             hent[receiver, s, H_X], hent[receiver, s, H_Y] = x, y
         return True
     # overtaken by a later message (delays reorder them): keep the ring in send order
@@ -315,7 +315,7 @@ def table_at(
     nb_x: np.ndarray,
     nb_y: np.ndarray,
     nb_sh: np.ndarray,
-    hent: np.ndarray,
+    hent: np.ndarray | None,
     hold: float,
     reach: float,
     rx: float,
@@ -327,14 +327,13 @@ def table_at(
     newest seq stays, with dedup). `lefts[m]` is (1 - gain) ** m (`carry`'s decay), as
     far as it is tabulated. The first five arguments are `FastTables.arrays()`.
 
-    With hold > 0, as the reference: a sender whose newest message expires is held
+    With hold entries (hold > 0), as the reference: a sender whose newest message expires is held
     (`hent`'s H_UNTIL) if it was marked within `reach`, or never marked, and its mark
     goes; a sender whose newest message is new since it was marked is marked anew,
     from the position handed to the law and the receiver's (rx, ry). A sender held,
     its slot gone, stays in the table until its hold runs out.
     """
     keep = slot_e.shape[1]
-    holding = hold > 0.0
     lo = t - ttl * T
     hi = t - MEANT_AGE * T
     count = ent_n[receiver]
@@ -344,23 +343,24 @@ def table_at(
     for s in range(count):
         live = ent[receiver, s, E_SLOT] >= 0
         if live and ent[receiver, s, E_LAST_T] <= lo:  # all it holds has expired
-            if holding:
+            if hent is not None:
                 _hold_expired(hent, receiver, s, ent[receiver, s, E_LAST_T], ttl + hold, T)
             free_slots[counts[0]] = int(ent[receiver, s, E_SLOT])
             counts[0] += 1
             ent[receiver, s, E_SLOT] = -1.0
             live = False
-            if ent[receiver, s, E_SEQ] < 0 and not (
-                holding and hent[receiver, s, H_UNTIL] > t
-            ):  # no newest seq to keep, not held: the sender leaves
-                continue
-        elif holding and not live and ent[receiver, s, E_SEQ] < 0:
-            if not hent[receiver, s, H_UNTIL] > t:  # its hold ran out: it leaves now
-                continue
+            if ent[receiver, s, E_SEQ] < 0:  # no newest seq to keep: the sender leaves ...
+                if hent is None:
+                    continue
+                if not hent[receiver, s, H_UNTIL] > t:  # ... unless held
+                    continue
+        elif hent is not None:
+            if not live and ent[receiver, s, E_SEQ] < 0 and not hent[receiver, s, H_UNTIL] > t:
+                continue  # its hold ran out, and no newest seq to keep: it leaves now
         if kept != s:
             for c in range(NE):
                 ent[receiver, kept, c] = ent[receiver, s, c]
-            if holding:
+            if hent is not None:
                 for c in range(NH):
                     hent[receiver, kept, c] = hent[receiver, s, c]
         s = kept
@@ -398,10 +398,11 @@ def table_at(
         for c in range(NS):
             nb_sh[m, c] = pool[b, MSG_SHARED + c]
         m += 1
-        if holding and hent[receiver, s, H_MARK_T] != ent[receiver, s, E_LAST_T]:
-            # its newest is new since the last mark (NaN: never marked): mark it
-            hent[receiver, s, H_MARK_T] = ent[receiver, s, E_LAST_T]
-            hent[receiver, s, H_NEAR] = 1.0 if py_hypot(x - rx, y - ry) <= reach else 0.0
+        if hent is not None:
+            if hent[receiver, s, H_MARK_T] != ent[receiver, s, E_LAST_T]:
+                # its newest is new since the last mark (NaN: never marked): mark it
+                hent[receiver, s, H_MARK_T] = ent[receiver, s, E_LAST_T]
+                hent[receiver, s, H_NEAR] = 1.0 if py_hypot(x - rx, y - ry) <= reach else 0.0
     ent_n[receiver] = kept
     return m
 
@@ -527,8 +528,8 @@ class FastTables:
         self.mode = position_mode(memory)
         self.ent_n = np.zeros(n, dtype=np.int64)
         self.ent = aligned_zeros((n, senders, NE))
-        # the hold entries, beside the entries; without hold a stand-in nothing reads
-        self.hent = aligned_zeros((n, senders, NH) if self.holding else (1, 1, NH))
+        # the hold entries, beside the entries; None without hold (the kernels without it)
+        self.hent = aligned_zeros((n, senders, NH)) if self.holding else None
         slots = max(16, n * senders // 2)
         self.slot_e = aligned_zeros((slots, self.keep, 2))
         self.free_slots = np.arange(slots, dtype=np.int64)[::-1].copy()
@@ -566,7 +567,7 @@ class FastTables:
             width = max(2 * self.ent.shape[1], int(self.ent_n[receiver]) + more)
             ent = aligned_zeros((self.n, width, NE))
             ent[:, : self.ent.shape[1]] = self.ent
-            if self.holding:
+            if self.hent is not None:
                 hent = aligned_zeros((self.n, width, NH))
                 hent[:, : self.ent.shape[1]] = self.hent
                 self.hent = hent
@@ -597,8 +598,8 @@ class FastTables:
         """NeighbourTable.put of pooled broadcast `serial` (= msg) at `receiver`."""
         self.reserve(receiver, 1)
         kept = table_put(
-            *self.arrays(), self.hent, self.memory.dedup, self.hold, receiver, msg.id,
-            msg.seq, msg.t, serial, msg.x, msg.y,
+            *self.arrays(), self.hent, self.memory.dedup, receiver, msg.id, msg.seq, msg.t,
+            serial, msg.x, msg.y,
         )  # fmt: skip
         return bool(kept)
 
@@ -627,7 +628,7 @@ class FastTables:
 
         The law uses only a held neighbour's id and position, all the table keeps of it.
         """
-        if not self.holding:
+        if self.hent is None:
             return []
         width = self.ent.shape[1]
         held_id = np.zeros(width, dtype=np.int64)

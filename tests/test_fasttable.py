@@ -156,8 +156,8 @@ def test_random_messages_are_held_as_the_reference_holds_them(ttl, dedup, extrap
     assert both.fast.held(0, t, T) == []
 
 
-def test_without_hold_nothing_is_held_and_the_hold_entries_are_a_stand_in():
+def test_without_hold_nothing_is_held_and_there_are_no_hold_entries():
     both = Both(Memory(ttl=5.0, dedup=True))
     both.put(_msg(3, 1, 1.0, 0.5))
     assert both.sample(1.35) == [] and both.sample(2.0) == []
-    assert both.fast.hent.shape[:2] == (1, 1) and not math.isinf(both.fast.reach)
+    assert both.fast.hent is None and not math.isinf(both.fast.reach)  # no hold entries

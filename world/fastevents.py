@@ -311,22 +311,21 @@ def _batch_append(
     sender: int,
     seq: int,
     mt: float,
-    holding: bool,
-    x: float,
-    y: float,
 ) -> None:
-    """A message reaches robot j: it waits in j's batch (in order) until j's tick.
-
-    With hold, with where its sender said it was (sent at mt from (x, y)).
-    """
+    """A message reaches robot j: it waits in j's batch (in order) until j's tick."""
     q = batch_n[j]
     batch[j, q, W_SERIAL], batch[j, q, W_SENDER], batch[j, q, W_SEQ] = serial, sender, seq
     batch[j, q, W_T] = mt
-    if holding:
-        batch[j, q, W_X], batch[j, q, W_Y] = x, y
     batch_n[j] = q + 1
     if q + 1 > ctr[N_BATCH_MAX]:
         ctr[N_BATCH_MAX] = q + 1
+
+
+@njit(cache=True, inline="always")
+def _batch_where(batch_n: Arr, batch: Arr, j: int, x: float, y: float) -> None:
+    """With hold: where the sender of the message last appended to j's batch said it was."""
+    q = batch_n[j] - 1
+    batch[j, q, W_X], batch[j, q, W_Y] = x, y
 
 
 @njit(cache=True)
@@ -335,7 +334,7 @@ def _run(
     clock_keys: Arr, P: Arr,
     heap_t: Arr, heap_k: Arr, heap_r: Arr, rec: Arr, rec_t: Arr, rec_free: Arr, rec_xy: Arr,
     batch_n: Arr, batch: Arr,
-    ent_n: Arr, ent: Arr, slot_e: Arr, free_slots: Arr, counts: Arr, hent: Arr,
+    ent_n: Arr, ent: Arr, slot_e: Arr, free_slots: Arr, counts: Arr, hent: Arr | None,
     dedup: bool, mode: int, lefts: Arr, pool: Arr,
     key: np.uint64, fp: Arr, ip: Arr, cut_start: Arr, cut_end: Arr, cut_member: Arr,
     chains: Dict, noise_key: np.uint64, sigma: float,
@@ -354,15 +353,15 @@ def _run(
     an argument of its own: arrays taken out of tuples cost reference counting (atomic
     operations) wherever they are used in the loop, a third of the time.
 
-    With hold (sc[S_HOLD] > 0) a delayed message's record keeps where its sender said
-    it was (rec_xy) and so does the batch (its W_X, W_Y columns): the table copies it
-    out when the message is put, the pool's row may be gone before it expires.
+    With hold (hent, the tables' hold entries, not None; numba compiles the loop for
+    each case apart) a delayed message's record keeps where its sender said it was
+    (rec_xy) and so does the batch (its W_X, W_Y columns): the table copies it out when
+    the message is put, the pool's row may be gone before it expires.
     """
     n = rf.shape[0]
     T, r, vmax, weight = sc[S_T], sc[S_R], sc[S_VMAX], sc[S_WEIGHT]
     ttl, v0, gain = sc[S_TTL], sc[S_V0], sc[S_GAIN]
     hold, reach = sc[S_HOLD], sc[S_REACH]
-    holding = hold > 0.0
     logging = ctr[N_LOGGING] != 0
     r2_in, r2_out = r * r * (1.0 - 1e-9), r * r * (1.0 + 1e-9)
     while True:
@@ -415,8 +414,8 @@ def _run(
             rf[i, R_PT], rf[i, R_PX], rf[i, R_PY] = t, x + dx, y + dy
             rf[i, R_PVX], rf[i, R_PVY] = vx, vy
             ri[i, I_POSE] = 1
-            table_put_waiting(ent_n, ent, slot_e, free_slots, counts, hent, dedup, hold, i,
-                              batch, batch_n[i])  # fmt: skip
+            table_put_waiting(ent_n, ent, slot_e, free_slots, counts, hent, dedup, i, batch,
+                              batch_n[i])  # fmt: skip
             batch_n[i] = 0
         elif kind == _SAMPLE:
             i = robot
@@ -440,7 +439,7 @@ def _run(
             m = table_at(ent_n, ent, slot_e, free_slots, counts, pool, i, t, ttl,
                          mode, T, v0, gain, lefts, nb_id, nb_x, nb_y, nb_sh, hent, hold,
                          reach, x, y)  # fmt: skip
-            if holding:
+            if hent is not None:
                 g = table_held(ent_n, ent, hent, i, t, T, held_id, held_x, held_y)
                 vx, vy, calm = law_step_held_at(
                     i, shared[i], ri[i, I_CALM], x, y, nb_idx, m, nb_id, nb_x, nb_y, nb_sh,
@@ -513,12 +512,14 @@ def _run(
             for c in range(copies):
                 j, delay = out_recv[c], out_delay[c]
                 if delay <= 0.0:
-                    _batch_append(batch_n, batch, ctr, j, serial, i, k, t, holding, x, y)
+                    _batch_append(batch_n, batch, ctr, j, serial, i, k, t)
+                    if hent is not None:
+                        _batch_where(batch_n, batch, j, x, y)
                 else:
                     # an arrival's record: its receiver, the seq, the serial, the sender
                     arrival = _push(heap_t, heap_k, heap_r, rec, rec_t, rec_free, ctr,
                                     t + delay, _ARRIVAL, j, k, serial, i, t)  # fmt: skip
-                    if holding:
+                    if hent is not None:
                         rec_xy[arrival, 0], rec_xy[arrival, 1] = x, y
             if logging:
                 w = ctr[N_DECISIONS]
@@ -532,10 +533,10 @@ def _run(
                     dec_delay[w] = _NO_DELAY
                     w += 1
                 ctr[N_DECISIONS] = w
-        elif kind == _ARRIVAL:  # its record is free again, but nothing has reused it yet
-            mx = rec_xy[h, 0] if holding else 0.0
-            my = rec_xy[h, 1] if holding else 0.0
-            _batch_append(batch_n, batch, ctr, robot, a, b, k, mt, holding, mx, my)
+        elif kind == _ARRIVAL:
+            _batch_append(batch_n, batch, ctr, robot, a, b, k, mt)
+            if hent is not None:  # its record is free again, but nothing has reused it yet
+                _batch_where(batch_n, batch, robot, rec_xy[h, 0], rec_xy[h, 1])
         else:  # _OUTAGE: a = its index in `outages`, b = 0 down / 1 up
             i = robot
             down = b == 0
