@@ -401,8 +401,9 @@ def law_step_held_at(
         calm_next = calm_steps
         if me[STAGE] == _LINE:
             calm_next = _count_and_start(
-                me, calm_steps, calm and quiet, alpha, beta, any_rect, nb, sh, n, P, out
-            )
+                me, calm_steps, calm and quiet, alpha, beta, any_rect, rejoin and g > 0, nb, sh,
+                n, P, out,
+            )  # fmt: skip
             if rejoin and out[STAGE] == _RECT and has_w1:  # agents.law: where the line put N
                 column = q_i - (w1q + (out[N] - 1) * s1)
                 if not (abs(column) < s1 / 2 and abs(F - w1c) < P[P_S2] / 2):
@@ -569,20 +570,25 @@ def _rejoin(
 @njit_borrowing(cache=True)
 def _count_and_start(
     me: np.ndarray, calm_steps: int, calm_and_quiet: bool, alpha: int, beta: int,
-    any_rect: bool, nb: np.ndarray, sh: np.ndarray, n: int, P: np.ndarray, out: np.ndarray,
+    any_rect: bool, holding: bool, nb: np.ndarray, sh: np.ndarray, n: int, P: np.ndarray,
+    out: np.ndarray,
 ) -> int:  # fmt: skip
     """agents.law._count_and_start: the line detector, the count, the start of stage two.
 
     `calm_and_quiet`: the robot and every line neighbour of its row were calm and agreed
-    on K and phi; `any_rect`: a neighbour is in stage two.
+    on K and phi; `any_rect`: a neighbour is in stage two; `holding`: rejoin, and a
+    silent neighbour held (a robot that holds an ID keeps it).
     """
     calm_next = calm_steps + 1 if calm_and_quiet else 0
-    my_N = me[N] if P[P_KEEP_COUNT] != 0.0 else 0.0
-    if calm_next >= P[P_SETTLE_STEPS]:
-        if alpha < 0:
-            my_N = 1.0
-        elif sh[nb[alpha], N] > 0:
-            my_N = sh[nb[alpha], N] + 1
+    if holding and me[N] > 0:
+        my_N = me[N]
+    else:
+        my_N = me[N] if P[P_KEEP_COUNT] != 0.0 else 0.0
+        if calm_next >= P[P_SETTLE_STEPS]:
+            if alpha < 0:
+                my_N = 1.0
+            elif sh[nb[alpha], N] > 0:
+                my_N = sh[nb[alpha], N] + 1
     starts = my_N == n and beta < 0
     joins = me[N] > 0 and any_rect
     if joins:

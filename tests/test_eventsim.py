@@ -143,3 +143,18 @@ def test_a_robot_killed_and_restarted_in_the_pushs_stage_two_is_held_and_rejoins
     after = run_sim(load_config(FAULTS / "crash-restart.toml", held), None)
     assert after["formed"] and after["connected"] and after["rows"] == [6, 6, 2]
     assert sorted(after["ids"]) == list(range(1, 15))
+
+
+@pytest.mark.parametrize("seed", [15, 19])
+def test_a_side_cut_off_in_the_pushs_stage_one_keeps_its_ids_and_the_swarm_forms(seed):
+    # With the push stage two starts at 8 s, as the partition cuts robots 0-4 off. The
+    # side left in stage one counted its line again (robots that lost their left
+    # neighbour took N = 1) and entered stage two at the heal with a second and third
+    # z_1: two lattices and shared IDs. With rejoin a robot that holds a silent
+    # neighbour keeps its ID, so every ID is one robot's at the heal (docs/algorithm.md).
+    sets = ['agent.agreement="push"', 'run.engine="reference"', f"seed={seed}",
+            "agent.hold=150", "agent.rejoin=true", "run.duration=60.0"]  # fmt: skip
+    summary = run_sim(load_config(FAULTS / "partition.toml", sets), None)
+    assert summary["stage_two_at"] < 8.5
+    assert summary["formed"] and summary["connected"] and summary["rows"] == [6, 6, 2]
+    assert sorted(summary["ids"]) == list(range(1, 15))

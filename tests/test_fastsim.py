@@ -148,6 +148,9 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             joined = step(state, x, y, nbs, replace(p, rejoin=False), held).state.shared
             if joined.stage == 2 and joined.N > 0:
                 rejoins.add("off the line")  # it would join away from where the line put N
+        if p.rejoin and p.fold == "direct" and me.stage == 1 and me.N > 0 and held:
+            if step(state, x, y, nbs, p).state.shared.N != ref.state.shared.N:
+                rejoins.add("kept its ID")  # it holds a silent neighbour: no count again
         if p.keep_connected and held:
             unheld = step(state, x, y, nbs, p)
             holds.add("held" if (ref.vx, ref.vy) != (unheld.vx, unheld.vy) else "free")
@@ -193,7 +196,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     assert ahead == {"moved", "same"}
     assert slots == {"known", "unknown"}
     assert pushes == {"other", "same"}
-    assert rejoins == {"held", "went", "took", "yielded", "off the line"}
+    assert rejoins == {"held", "went", "took", "yielded", "off the line", "kept its ID"}
     assert holds == {"held", "free"}
 
 

@@ -499,3 +499,20 @@ def test_robots_of_stage_two_leave_a_latecomer_out_of_their_row_with_rejoin():
     assert (with_late.K, with_late.psi, with_late.phi) == (6, 0.0, math.pi / 2)
     mixed = step(me, 1.0, 0.0, [late], replace(p, rejoin=False)).state.shared
     assert (mixed.K, mixed.psi) != (6, 0.0)
+
+
+def test_a_line_robot_that_holds_a_silent_neighbour_keeps_its_id_with_rejoin():
+    # phi = pi/2: q = x. Robot 0 held N = 7 and stands settled at the left end of what it
+    # hears: its left neighbour (N = 6) went silent, cut off by a partition. Counting
+    # again it would take N = 1, a second z_1; with rejoin it keeps 7 while it holds the
+    # silent robot (docs/algorithm.md, "Holding a silent neighbour, and rejoining").
+    p = replace(params(14), keep_count=True, fold="direct", rejoin=True)
+    line = Broadcast(K=6, psi=0.0, phi=math.pi / 2, N=7, calm=True)
+    me = AgentState(0, line, calm_steps=p.settle_steps)
+    right = [NeighbourMsg(3, 1.0, 0.0, replace(line, N=8))]
+    silent = [NeighbourMsg(5, -1.0, 0.0, replace(line, N=6))]
+    assert step(me, 0.0, 0.0, right, p, silent).state.shared.N == 7
+    assert step(me, 0.0, 0.0, right, p).state.shared.N == 1  # nobody held: it counts again
+    assert step(me, 0.0, 0.0, right, replace(p, rejoin=False), silent).state.shared.N == 1
+    fresh = AgentState(0, replace(line, N=0), calm_steps=p.settle_steps)
+    assert step(fresh, 0.0, 0.0, right, p, silent).state.shared.N == 1  # no ID yet: counts
