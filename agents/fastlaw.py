@@ -577,18 +577,17 @@ def _count_and_start(
 
     `calm_and_quiet`: the robot and every line neighbour of its row were calm and agreed
     on K and phi; `any_rect`: a neighbour is in stage two; `holding`: rejoin, and a
-    silent neighbour held (a robot that holds an ID keeps it).
+    silent neighbour held (a robot that holds an ID and has no alpha keeps it).
     """
     calm_next = calm_steps + 1 if calm_and_quiet else 0
-    if holding and me[N] > 0:
-        my_N = me[N]
-    else:
-        my_N = me[N] if P[P_KEEP_COUNT] != 0.0 else 0.0
-        if calm_next >= P[P_SETTLE_STEPS]:
-            if alpha < 0:
-                my_N = 1.0
-            elif sh[nb[alpha], N] > 0:
-                my_N = sh[nb[alpha], N] + 1
+    my_N = me[N] if P[P_KEEP_COUNT] != 0.0 else 0.0
+    if calm_next >= P[P_SETTLE_STEPS]:
+        if alpha < 0 and holding and me[N] > 0:
+            my_N = me[N]
+        elif alpha < 0:
+            my_N = 1.0
+        elif sh[nb[alpha], N] > 0:
+            my_N = sh[nb[alpha], N] + 1
     starts = my_N == n and beta < 0
     joins = me[N] > 0 and any_rect
     if joins:

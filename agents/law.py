@@ -649,22 +649,21 @@ def _count_and_start(
     (same row, still in stage one) were calm and agreed on K and phi. A settled robot
     with no alpha takes N = 1; one whose alpha holds N takes N_alpha + 1. Stage two
     starts at the rightmost robot once it holds N = n, and spreads through neighbours.
-    `holding` (rejoin, a silent neighbour held): a robot that holds an ID keeps it
-    rather than count again.
+    `holding` (rejoin, a silent neighbour held): a robot that holds an ID and hears no
+    alpha keeps its ID rather than take N = 1.
     """
     me = state.shared
     line = [s.msg.shared for s in same if s.msg.shared.stage == STAGE_LINE]
     quiet = all(b.calm and b.K == me.K and abs(b.phi - me.phi) < p.phi_tol for b in line)
     calm_steps = state.calm_steps + 1 if calm and quiet else 0
-    if holding and me.N > 0:
-        N = me.N  # a robot it counted with is silent (cut off, restarting): no count again
-    else:
-        N = me.N if p.keep_count else 0
-        if calm_steps >= p.settle_steps:
-            if alpha is None:
-                N = 1
-            elif alpha.msg.shared.N > 0:
-                N = alpha.msg.shared.N + 1
+    N = me.N if p.keep_count else 0
+    if calm_steps >= p.settle_steps:
+        if alpha is None and holding and me.N > 0:
+            N = me.N  # its left neighbour may be silent (cut off, restarting), not gone
+        elif alpha is None:
+            N = 1
+        elif alpha.msg.shared.N > 0:
+            N = alpha.msg.shared.N + 1
     starts = N == p.n and beta is None
     # Once a neighbour is in stage two the count is complete, so the ID held at the last
     # step stands even if this step's neighbours (leaving row 1) broke the calm.

@@ -150,7 +150,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
                 rejoins.add("off the line")  # it would join away from where the line put N
         if p.rejoin and p.fold == "direct" and me.stage == 1 and me.N > 0 and held:
             if step(state, x, y, nbs, p).state.shared.N != ref.state.shared.N:
-                rejoins.add("kept its ID")  # it holds a silent neighbour: no count again
+                rejoins.add("kept its ID")  # no alpha, a silent neighbour held: not the left end
         if p.keep_connected and held:
             unheld = step(state, x, y, nbs, p)
             holds.add("held" if (ref.vx, ref.vy) != (unheld.vx, unheld.vy) else "free")

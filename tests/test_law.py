@@ -501,7 +501,7 @@ def test_robots_of_stage_two_leave_a_latecomer_out_of_their_row_with_rejoin():
     assert (mixed.K, mixed.psi) != (6, 0.0)
 
 
-def test_a_line_robot_that_holds_a_silent_neighbour_keeps_its_id_with_rejoin():
+def test_a_line_robot_that_holds_a_silent_neighbour_is_not_the_lines_left_end_with_rejoin():
     # phi = pi/2: q = x. Robot 0 held N = 7 and stands settled at the left end of what it
     # hears: its left neighbour (N = 6) went silent, cut off by a partition. Counting
     # again it would take N = 1, a second z_1; with rejoin it keeps 7 while it holds the
@@ -516,3 +516,6 @@ def test_a_line_robot_that_holds_a_silent_neighbour_keeps_its_id_with_rejoin():
     assert step(me, 0.0, 0.0, right, replace(p, rejoin=False), silent).state.shared.N == 1
     fresh = AgentState(0, replace(line, N=0), calm_steps=p.settle_steps)
     assert step(fresh, 0.0, 0.0, right, p, silent).state.shared.N == 1  # no ID yet: counts
+    # a left neighbour it hears still counts it on, held robot or not
+    left = NeighbourMsg(4, -1.0, 0.0, replace(line, N=4))
+    assert step(me, 0.0, 0.0, [left, *right], p, silent).state.shared.N == 5
