@@ -297,6 +297,12 @@ def law_step_held_at(
     quiet, any_rect = True, False
     for j in range(m):
         p = nb[j]
+        h = sh[p, W1H]  # the relays' sources: every robot heard, latecomers too
+        if h >= 0 and (b1 < 0 or h < b1_hops or (h == b1_hops and ids[p] < ids[nb[b1]])):
+            b1, b1_hops = j, h
+        h = sh[p, W2H]
+        if h >= 0 and (b2 < 0 or h < b2_hops or (h == b2_hops and ids[p] < ids[nb[b2]])):
+            b2, b2_hops = j, h
         if skip_late and sh[p, STAGE] == _LINE and sh[p, N] == 0.0:
             continue
         counted += 1
@@ -312,12 +318,6 @@ def law_step_held_at(
             if rect_n == 0 or sh[p, PHI] < rect_phi:
                 rect_phi = sh[p, PHI]
             rect_n += 1
-        h = sh[p, W1H]
-        if h >= 0 and (b1 < 0 or h < b1_hops or (h == b1_hops and ids[p] < ids[nb[b1]])):
-            b1, b1_hops = j, h
-        h = sh[p, W2H]
-        if h >= 0 and (b2 < 0 or h < b2_hops or (h == b2_hops and ids[p] < ids[nb[b2]])):
-            b2, b2_hops = j, h
         stage = sh[p, STAGE]
         any_rect = any_rect or stage == _RECT
         if sh[p, XI] != row:

@@ -307,9 +307,11 @@ def step(
         if me.stage == STAGE_LINE and abs(M - F) < p.settle_tol:
             Q = push_target(q_i, _q(alpha), _q(beta), p.s1)
 
-    w1_pos, w1 = _side_relay(me.N == 1 and me.xi == 1, q_i, F, neighbours, frame, True, p.n)
+    # the side lines' relays come from every robot heard, latecomers too: one may be the
+    # only link between robots of stage two and the rest
+    w1_pos, w1 = _side_relay(me.N == 1 and me.xi == 1, q_i, F, heard, frame, True, p.n)
     w2_pos, w2 = _side_relay(
-        me.N == me.K and me.N > 0 and me.xi == 1, q_i, F, neighbours, frame, False, p.n
+        me.N == me.K and me.N > 0 and me.xi == 1, q_i, F, heard, frame, False, p.n
     )
     if late:
         # a latecomer takes the formation's K̄, psi and phi from the robots of stage two

@@ -151,6 +151,11 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
         if p.rejoin and p.fold == "direct" and me.stage == 1 and me.N > 0 and held:
             if step(state, x, y, nbs, p).state.shared.N != ref.state.shared.N:
                 rejoins.add("kept its ID")  # no alpha, a silent neighbour held: not the left end
+        if p.rejoin and p.fold == "direct" and me.stage == 2 and not (me.N == 1 and me.xi == 1):
+            sources = sorted((m.shared.w1.hops, m.id, m) for m in nbs if m.shared.w1 is not None)
+            if sources and sources[0][0] < n and sources[0][2].shared.stage == 1:
+                if sources[0][2].shared.N == 0:
+                    rejoins.add("relayed by a latecomer")  # its relay, not its K, psi, phi
         if p.keep_connected and held:
             unheld = step(state, x, y, nbs, p)
             holds.add("held" if (ref.vx, ref.vy) != (unheld.vx, unheld.vy) else "free")
@@ -196,7 +201,8 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     assert ahead == {"moved", "same"}
     assert slots == {"known", "unknown"}
     assert pushes == {"other", "same"}
-    assert rejoins == {"held", "went", "took", "yielded", "off the line", "kept its ID"}
+    assert rejoins == {"held", "went", "took", "yielded", "off the line", "kept its ID",
+                       "relayed by a latecomer"}  # fmt: skip
     assert holds == {"held", "free"}
 
 

@@ -519,3 +519,17 @@ def test_a_line_robot_that_holds_a_silent_neighbour_is_not_the_lines_left_end_wi
     # a left neighbour it hears still counts it on, held robot or not
     left = NeighbourMsg(4, -1.0, 0.0, replace(line, N=4))
     assert step(me, 0.0, 0.0, [left, *right], p, silent).state.shared.N == 5
+
+
+def test_a_robot_of_stage_two_takes_z1s_relay_from_a_latecomer_with_rejoin():
+    # phi = pi/2: q = x, c = y. A robot of stage two (N = 9, row 2) hears z_1 only
+    # through a latecomer (stage one, no ID) 1 m to its left: z_1 relayed 5 m beyond it.
+    # It leaves the latecomer out of K, psi, phi, but not out of the relay (a latecomer
+    # may be the only link to the lattice), and heads for its slot.
+    p = replace(params(14), fold="direct", rejoin=True)
+    me = AgentState(1, _rect(N=9, xi=2))
+    late = NeighbourMsg(5, -1.0, 0.0, Broadcast(K=3, psi=1.0, phi=0.3, w1=Relay(-5.0, 0.0, 2)))
+    b = step(me, 0.0, 0.0, [late], p).state.shared
+    assert (b.K, b.psi, b.phi) == (6, 0.0, math.pi / 2)
+    assert b.w1 is not None and b.w1.hops == 3
+    assert b.w1.dq == pytest.approx(-6.0) and b.w1.dc == pytest.approx(0.0)
