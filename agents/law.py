@@ -307,9 +307,11 @@ def step(
         if me.stage == STAGE_LINE and abs(M - F) < p.settle_tol:
             Q = push_target(q_i, _q(alpha), _q(beta), p.s1)
 
-    w1_pos, w1 = _side_relay(me.N == 1 and me.xi == 1, q_i, F, neighbours, frame, True, p.n)
+    # the side lines' relays come from every robot heard, latecomers too: one may be the
+    # only link between robots of stage two and the rest
+    w1_pos, w1 = _side_relay(me.N == 1 and me.xi == 1, q_i, F, heard, frame, True, p.n)
     w2_pos, w2 = _side_relay(
-        me.N == me.K and me.N > 0 and me.xi == 1, q_i, F, neighbours, frame, False, p.n
+        me.N == me.K and me.N > 0 and me.xi == 1, q_i, F, heard, frame, False, p.n
     )
     if late:
         # a latecomer takes the formation's K̄, psi and phi from the robots of stage two
@@ -349,7 +351,7 @@ def step(
         calm_steps = state.calm_steps
         if me.stage == STAGE_LINE:
             calm_steps, shared = _count_and_start(
-                state, shared, calm, alpha, beta, same, neighbours, p
+                state, shared, calm, alpha, beta, same, neighbours, p, rejoin and bool(held)
             )
             if rejoin and shared.stage == STAGE_RECTANGLE and w1_pos is not None:
                 # a robot enters stage two with the ID N it counted only where the line
@@ -641,6 +643,7 @@ def _count_and_start(
     same: Sequence[_Seen],
     neighbours: Sequence[NeighbourMsg],
     p: LawParams,
+    holding: bool = False,
 ) -> tuple[int, Broadcast]:
     """Stage one's bookkeeping: detect the line locally, count N, start stage two.
 
@@ -648,6 +651,8 @@ def _count_and_start(
     (same row, still in stage one) were calm and agreed on K and phi. A settled robot
     with no alpha takes N = 1; one whose alpha holds N takes N_alpha + 1. Stage two
     starts at the rightmost robot once it holds N = n, and spreads through neighbours.
+    `holding` (rejoin, a silent neighbour held): a robot that holds an ID and hears no
+    alpha keeps its ID rather than take N = 1.
     """
     me = state.shared
     line = [s.msg.shared for s in same if s.msg.shared.stage == STAGE_LINE]
@@ -655,7 +660,9 @@ def _count_and_start(
     calm_steps = state.calm_steps + 1 if calm and quiet else 0
     N = me.N if p.keep_count else 0
     if calm_steps >= p.settle_steps:
-        if alpha is None:
+        if alpha is None and holding and me.N > 0:
+            N = me.N  # its left neighbour may be silent (cut off, restarting), not gone
+        elif alpha is None:
             N = 1
         elif alpha.msg.shared.N > 0:
             N = alpha.msg.shared.N + 1
