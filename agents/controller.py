@@ -86,11 +86,11 @@ class Variant:
     pose_weight: float = 0.3
     keep_connected: bool = True
     link_margin: float = 1.0
-    agreement: Agreement = "average"
+    agreement: Agreement = "push"
     relay_ahead: bool = True
     fold: Fold = "direct"
-    hold: int = 0
-    rejoin: bool = False
+    hold: int = 150
+    rejoin: bool = True
 
     @property
     def memory(self) -> Memory:

@@ -161,6 +161,10 @@ def parse_setup(data: bytes, robot: int) -> Setup:
     )
 
 
+# A setup that leaves an option out gets the variant's own default for it.
+OPTION_DEFAULTS = Variant()
+
+
 def _variant(obj: Any) -> Variant:
     if obj is None:
         return PAPER
@@ -173,18 +177,18 @@ def _variant(obj: Any) -> Variant:
         key: obj.get(key, True)
         for key in ("extrapolate", "dedup", "keep_count", "keep_connected", "relay_ahead")
     }
-    flags["rejoin"] = obj.get("rejoin", False)
+    flags["rejoin"] = obj.get("rejoin", OPTION_DEFAULTS.rejoin)
     if not all(isinstance(v, bool) for v in flags.values()):
         raise Rejected("type", "variant flags")
     return Variant(
         name,
         ttl=codec.integer(obj, "ttl", 1, 10_000),
-        hold=codec.integer(obj, "hold", 0, 10_000) if "hold" in obj else 0,
+        hold=codec.integer(obj, "hold", 0, 10_000) if "hold" in obj else OPTION_DEFAULTS.hold,
         gain=codec.number(obj, "gain", 1.0),
         pose_weight=codec.number(obj, "pose_weight", 1.0) if "pose_weight" in obj else 1.0,
         link_margin=codec.number(obj, "link_margin", 1e3) if "link_margin" in obj else 0.0,
-        agreement=_agreement(obj.get("agreement", "average")),
-        fold=_fold(obj.get("fold", "direct")),
+        agreement=_agreement(obj.get("agreement", OPTION_DEFAULTS.agreement)),
+        fold=_fold(obj.get("fold", OPTION_DEFAULTS.fold)),
         **flags,
     )
 

@@ -271,7 +271,7 @@ class AgentConfig:
             along a row") or ``"push"`` (phi by min-consensus; a line robot steps to s1
             past its left neighbour or s1 before its right one, whichever is farther;
             docs/algorithm.md, "A line that is pushed, not diffused"); default
-            ``"average"``.
+            ``"push"``.
         relay_ahead: Robust variant: a robot relaying the side robots' positions passes
             on their offset from where its own step takes it, less the formation's drift,
             instead of from where it stood (default ``True``; docs/algorithm.md, "How a
@@ -289,12 +289,11 @@ class AgentConfig:
             docs/algorithm.md, "A direct fold").
         hold: Robust variant, with keep_connected: control periods past ``ttl`` a
             neighbour gone silent is still held as a link, at the position its last
-            message gave (int >= 0; default 0: not held; docs/algorithm.md, "Holding a
-            silent neighbour"). ``zenform sim`` runs it on ``run.engine = "reference"``
-            only: the fast engine's neighbour table does not hold yet.
+            message gave (int >= 0; 0: not held; default 150; docs/algorithm.md,
+            "Holding a silent neighbour").
         rejoin: Robust variant, with the direct fold: a robot of stage one without an
             ID (restarted) that hears robots of stage two takes the ID of a vacant site
-            (default ``False``; docs/algorithm.md, "Rejoining stage two").
+            (default ``True``; docs/algorithm.md, "Rejoining stage two").
     """
 
     settle_steps: int = 10
@@ -313,12 +312,12 @@ class AgentConfig:
     row_change: RowChange = "downstream"
     keep_connected: bool = True
     link_margin: float = 1.0
-    agreement: Agreement = "average"
+    agreement: Agreement = "push"
     relay_ahead: bool = True
     engine: Engine = "reference"
     fold: Fold = "direct"
-    hold: int = 0
-    rejoin: bool = False
+    hold: int = 150
+    rejoin: bool = True
 
 
 @dataclass(frozen=True)

@@ -177,8 +177,8 @@ def test_defaults_of_the_agent_variant_and_fault_keys(tmp_path):
     assert (agent.variant, agent.ttl, agent.extrapolate, agent.dedup) == ("robust", 20, True, True)
     assert agent.gain == 1.0 and type(agent.gain) is float
     assert agent.keep_count is True and agent.pose_weight == 0.3
-    assert (agent.keep_connected, agent.link_margin, agent.agreement) == (True, 1.0, "average")
-    assert agent.fold == "direct"
+    assert (agent.keep_connected, agent.link_margin, agent.agreement) == (True, 1.0, "push")
+    assert (agent.fold, agent.hold, agent.rejoin) == ("direct", 150, True)
     assert agent.relay_ahead is True
     assert faults.delay_dist == "uniform"
     assert faults.pose_noise == 0.0
