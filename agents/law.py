@@ -100,8 +100,11 @@ class LawParams:
             leaves a hole to fill rather than a row that closes up; a robot of stage one
             that would enter stage two with an ID N but does not stand where the line put
             N (s1 (N - 1) from z_1) rejoins instead, and so does one whose ID a robot
-            of stage two holds (of two robots of stage two, the higher id;
-            docs/algorithm.md, "Rejoining stage two").
+            of stage two holds (of two robots of stage two, the higher id); a robot of
+            stage one with an ID and no alpha keeps its ID rather than take N = 1 while
+            it holds a silent neighbour (`step`'s `held`), and the robots of stage two
+            take the side lines' relays from latecomers too (docs/algorithm.md,
+            "Holding a silent neighbour, and rejoining stage two").
     """
 
     n: int

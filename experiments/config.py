@@ -294,7 +294,8 @@ class AgentConfig:
             only: the fast engine's neighbour table does not hold yet.
         rejoin: Robust variant, with the direct fold: a robot of stage one without an
             ID (restarted) that hears robots of stage two takes the ID of a vacant site
-            (default ``False``; docs/algorithm.md, "Rejoining stage two").
+            (default ``False``; docs/algorithm.md, "Holding a silent neighbour, and
+            rejoining stage two").
     """
 
     settle_steps: int = 10
