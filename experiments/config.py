@@ -295,7 +295,8 @@ class AgentConfig:
             it does nothing.
         rejoin: Robust variant, with the direct fold: a robot of stage one without an
             ID (restarted) that hears robots of stage two takes the ID of a vacant site
-            (default ``True``; docs/algorithm.md, "Rejoining stage two").
+            (default ``True``; docs/algorithm.md, "Holding a silent neighbour, and
+            rejoining stage two").
     """
 
     settle_steps: int = 10
