@@ -76,7 +76,9 @@ def test_each_robot_samples_with_its_own_skewed_period(tmp_path):
 
 
 def test_a_robot_killed_and_restarted_during_stage_one_does_not_stop_the_swarm(tmp_path):
-    summary = run_sim(load_config(FAULTS / "crash-restart.toml"), tmp_path / "run")
+    # the averages' stage one lasts past the restart (with the push it is over by 10 s)
+    config = load_config(FAULTS / "crash-restart.toml", ['agent.agreement="average"'])
+    summary = run_sim(config, tmp_path / "run")
     assert summary["formed"] and summary["rows"] == [6, 6, 2]
     assert summary["stage_two_at"] > 15.0  # the restart (t = 15 s) came in stage one
     events = list(read_log(tmp_path / "run" / LOG_NAME).of_kind("nemesis"))
@@ -89,8 +91,10 @@ def test_a_robot_killed_and_restarted_during_stage_one_does_not_stop_the_swarm(t
 def test_after_a_permanent_crash_the_survivors_cruise_as_one_counted_line(tmp_path):
     # The documented behaviour (docs/robustness.md): stage two starts when the rightmost
     # robot counts N = n, so n - 1 survivors align, count 1..n-1 and go on as a line.
+    # With the averages stage one lasts past the kill at 10 s (the push's ends at 8 s).
     kill = 'faults.events=[{kind = "kill", at = 10.0, robots = [3]}]'
-    config = load_config(FAULTS / "crash-restart.toml", [kill, "run.duration=150.0"])
+    sets = [kill, "run.duration=150.0", 'agent.agreement="average"']
+    config = load_config(FAULTS / "crash-restart.toml", sets)
     summary = run_sim(config, tmp_path / "run")
     assert not summary["formed"]
     survivors = [i for i in range(14) if i != 3]
@@ -100,6 +104,17 @@ def test_after_a_permanent_crash_the_survivors_cruise_as_one_counted_line(tmp_pa
     assert line.rows == (13,) and line.error < 0.05
     dead = np.array(summary["final_positions"][3])
     assert np.hypot(*(line.sites.mean(axis=0) - dead)) > 15.0  # left where it died
+
+
+def test_after_a_permanent_crash_in_stage_two_the_survivors_keep_their_ids():
+    # The robust defaults: the push's stage two has begun when robot 3 dies for good; its
+    # site stays empty (docs/algorithm.md, "Holding a silent neighbour"), no ID is taken
+    # twice and none of the survivors takes the dead robot's.
+    kill = 'faults.events=[{kind = "kill", at = 10.0, robots = [3]}]'
+    summary = run_sim(load_config(FAULTS / "crash-restart.toml", [kill, "run.duration=60.0"]), None)
+    assert summary["stage_two_at"] < 10.0 and not summary["formed"]
+    survivors = [summary["ids"][i] for i in range(14) if i != 3]
+    assert sorted([*survivors, summary["ids"][3]]) == list(range(1, 15))
 
 
 def test_a_partition_during_stage_one_heals_and_the_swarm_forms(tmp_path):
@@ -136,10 +151,11 @@ def test_a_robot_killed_and_restarted_in_the_pushs_stage_two_is_held_and_rejoins
     # at 12.4 s (docs/robustness.md). With hold it is kept in range, and with rejoin the
     # restarted robot (stage one, no ID) takes the site left vacant. The reference
     # engine, the specification (tests/test_fastevents.py runs the fast one against it).
-    push = ['agent.agreement="push"', 'run.engine="reference"', "seed=4", "run.duration=20.0"]
-    before = run_sim(load_config(FAULTS / "crash-restart.toml", push), None)
+    push = ['agent.agreement="push"', 'run.engine="reference"', "seed=4"]
+    unheld = [*push, "agent.hold=0", "agent.rejoin=false", "run.duration=20.0"]
+    before = run_sim(load_config(FAULTS / "crash-restart.toml", unheld), None)
     assert before["stage_two_at"] < 10.0 and not before["connected"]
-    held = [*push, "agent.hold=150", "agent.rejoin=true", "run.duration=40.0"]
+    held = [*push, "agent.hold=150", "agent.rejoin=true", "run.duration=40.0"]  # the defaults
     after = run_sim(load_config(FAULTS / "crash-restart.toml", held), None)
     assert after["formed"] and after["connected"] and after["rows"] == [6, 6, 2]
     assert sorted(after["ids"]) == list(range(1, 15))

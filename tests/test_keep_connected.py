@@ -97,17 +97,25 @@ def _disconnected_at(seed: int, sets: list[str]) -> float | None:
     return run_sim(config, None)["disconnected_at"]
 
 
+# The averages' robot without keep_connected breaks these starts' graphs; the push's
+# capped line steps (the default) happen not to, so the control is the averages'.
+AVERAGES = 'agent.agreement="average"'
+
+
 def test_starts_the_papers_law_disconnects_stay_connected_in_lockstep() -> None:
     lockstep = ['run.mode="lockstep"']
     for seed in (6, 47):  # base-n30 starts whose graph the paper's law breaks at 0.4 s
         assert _disconnected_at(seed, [*lockstep, 'agent.variant="paper"']) is not None
-        assert _disconnected_at(seed, [*lockstep, "agent.keep_connected=false"]) is not None
+        without = [*lockstep, AVERAGES, "agent.keep_connected=false"]
+        assert _disconnected_at(seed, without) is not None
+        assert _disconnected_at(seed, [*lockstep, AVERAGES]) is None
         assert _disconnected_at(seed, lockstep) is None
 
 
 def test_a_start_that_disconnects_under_loss_stays_connected_in_event_mode() -> None:
     loss = ["faults.loss=0.2"]
-    assert _disconnected_at(6, [*loss, "agent.keep_connected=false"]) is not None
+    assert _disconnected_at(6, [*loss, AVERAGES, "agent.keep_connected=false"]) is not None
+    assert _disconnected_at(6, [*loss, AVERAGES]) is None
     assert _disconnected_at(6, loss) is None
     assert _disconnected_at(6, [*loss, 'run.engine="reference"']) is None
 
