@@ -59,14 +59,17 @@ CACHE_LINE = 64  # bytes
 # touch the entry only, one cache line, which stays in cache while the receiver works.
 E_SENDER, E_SLOT, E_SEQ, E_RING, E_PREV_T, E_PREV_SERIAL, E_LAST_T, E_LAST_SERIAL = range(8)
 NE = 8
+# E_SLOT of a sender held past its messages (no slot, as -1; until when: its hold entry):
+# a sample then reads the hold entries of the senders held only, not of every one heard
+HELD = -2.0
 RING_SHIFT = 1 << 20  # a ring holds fewer messages than this
 
 # Columns of a receiver's hold entry per sender (hold > 0 only): where its newest message
-# said it was, the send time of the newest when it was marked (NaN: not marked), the mark
-# (1.0: it stood within reach), and until when it is held (-inf: not held). Padded to
-# one cache line.
-H_X, H_Y, H_MARK_T, H_NEAR, H_UNTIL = range(5)
-NH = 8
+# said it was, the send time of the newest when it was marked (NaN: not marked) or, while
+# E_SLOT is HELD, until when it is held (it has no mark then), and the mark (1.0: it
+# stood within reach). Two entries to a cache line: a sample reads one per neighbour.
+H_X, H_Y, H_WHEN, H_NEAR = range(4)
+NH = 4
 
 # Columns of a message waiting for its receiver's tick (`table_put_waiting`); with hold,
 # also where the sender said it was (NW_HOLD columns).
@@ -177,9 +180,12 @@ def table_put_waiting(
     for q in range(count):
         sender = waiting[receiver, q, W_SENDER]
         s = _find(ent, receiver, known, sender)
-        if s < known and ent[receiver, s, E_SENDER] == sender and ent[receiver, s, E_SLOT] >= 0:
-            head, length = _ring(ent, receiver, s)
-            prefetch(slot_e, (int(ent[receiver, s, E_SLOT]), _wrap(head + length, keep), 0))
+        if s < known and ent[receiver, s, E_SENDER] == sender:
+            if hent is not None:  # a put that appends writes the sender's hold entry
+                prefetch(hent, (receiver, s, 0))
+            if ent[receiver, s, E_SLOT] >= 0:
+                head, length = _ring(ent, receiver, s)
+                prefetch(slot_e, (int(ent[receiver, s, E_SLOT]), _wrap(head + length, keep), 0))
     for q in range(count):
         x, y = 0.0, 0.0
         if hent is not None:
@@ -206,9 +212,10 @@ def _put(
                 counts[1] += 1
                 return False
             ent[receiver, s, E_SEQ] = seq
-        if hent is not None:
-            hent[receiver, s, H_UNTIL] = -math.inf  # heard again: no longer silent
-        if ent[receiver, s, E_SLOT] < 0:  # heard before, but nothing of it counts any more
+        # heard before, but nothing of it counts any more (or HELD: heard again, let go)
+        if ent[receiver, s, E_SLOT] < 0:
+            if hent is not None and ent[receiver, s, E_SLOT] == HELD:
+                hent[receiver, s, H_WHEN] = math.nan  # no mark: its column held `until`
             counts[0] -= 1
             ent[receiver, s, E_SLOT] = free_slots[counts[0]]
             ent[receiver, s, E_RING] = 0.0
@@ -220,8 +227,7 @@ def _put(
             for q in range(count, s, -1):
                 for c in range(NH):
                     hent[receiver, q, c] = hent[receiver, q - 1, c]
-            hent[receiver, s, H_MARK_T], hent[receiver, s, H_NEAR] = math.nan, 0.0
-            hent[receiver, s, H_UNTIL] = -math.inf
+            hent[receiver, s, H_WHEN], hent[receiver, s, H_NEAR] = math.nan, 0.0
         counts[0] -= 1
         ent[receiver, s, E_SENDER], ent[receiver, s, E_SLOT] = sender, free_slots[counts[0]]
         ent[receiver, s, E_SEQ] = seq if dedup else -1
@@ -272,13 +278,14 @@ def _pooled(pool: np.ndarray, serial: float) -> int:
 
 @njit_borrowing(cache=True)
 def _prefetch_senders(
-    ent: np.ndarray, pool: np.ndarray, receiver: int, count: int, lo: float, hi: float
+    ent: np.ndarray, pool: np.ndarray, receiver: int, count: int, lo: float, hi: float,
+    hent: np.ndarray | None,
 ) -> None:  # fmt: skip
     """Ask for the lines `table_at` will read, all at once.
 
-    Each sender's entry and its newest pooled message; where that one is meant for the
-    next sample, the one before it. Read one sender after another, each would be a
-    wait on memory.
+    Each sender's entry and its newest pooled message (and, with hold, its hold entry);
+    where that one is meant for the next sample, the one before it. Read one sender after another,
+    each would be a wait on memory.
     """
     mask = pool.shape[0] - 1
     for s in range(count):
@@ -286,6 +293,8 @@ def _prefetch_senders(
     for s in range(count):
         if ent[receiver, s, E_SLOT] < 0 or ent[receiver, s, E_LAST_T] <= lo:
             continue
+        if hent is not None:  # where the sender's mark is (a neighbour's, read at the sample)
+            prefetch(hent, (receiver, s, 0))
         row = int(ent[receiver, s, E_LAST_SERIAL]) & mask
         for c in range(0, NM, CACHE_LINE // 8):
             prefetch(pool, (row, c))
@@ -328,35 +337,36 @@ def table_at(
     far as it is tabulated. The first five arguments are `FastTables.arrays()`.
 
     With hold entries (hold > 0), as the reference: a sender whose newest message expires is held
-    (`hent`'s H_UNTIL) if it was marked within `reach`, or never marked, and its mark
-    goes; a sender whose newest message is new since it was marked is marked anew,
-    from the position handed to the law and the receiver's (rx, ry). A sender held,
-    its slot gone, stays in the table until its hold runs out.
+    (E_SLOT HELD, until `hent`'s H_WHEN) if it was marked within `reach`, or never
+    marked, and its mark goes; a sender whose newest message is new since it was marked
+    is marked anew, from the position handed to the law and the receiver's (rx, ry). A
+    sender held, its slot gone, stays in the table until its hold runs out.
     """
     keep = slot_e.shape[1]
     lo = t - ttl * T
     hi = t - MEANT_AGE * T
     count = ent_n[receiver]
-    _prefetch_senders(ent, pool, receiver, count, lo, hi)
+    _prefetch_senders(ent, pool, receiver, count, lo, hi, hent)
     kept = 0
     m = 0
     for s in range(count):
         live = ent[receiver, s, E_SLOT] >= 0
         if live and ent[receiver, s, E_LAST_T] <= lo:  # all it holds has expired
-            if hent is not None:
-                _hold_expired(hent, receiver, s, ent[receiver, s, E_LAST_T], ttl + hold, T)
             free_slots[counts[0]] = int(ent[receiver, s, E_SLOT])
             counts[0] += 1
             ent[receiver, s, E_SLOT] = -1.0
             live = False
-            if ent[receiver, s, E_SEQ] < 0:  # no newest seq to keep: the sender leaves ...
-                if hent is None:
-                    continue
-                if not hent[receiver, s, H_UNTIL] > t:  # ... unless held
-                    continue
+            if hent is not None:
+                if _hold_expired(hent, receiver, s, ent[receiver, s, E_LAST_T], ttl + hold, T, t):
+                    ent[receiver, s, E_SLOT] = HELD
+            if ent[receiver, s, E_SEQ] < 0 and ent[receiver, s, E_SLOT] != HELD:
+                continue  # no newest seq to keep, not held: the sender leaves
         elif hent is not None:
-            if not live and ent[receiver, s, E_SEQ] < 0 and not hent[receiver, s, H_UNTIL] > t:
-                continue  # its hold ran out, and no newest seq to keep: it leaves now
+            if ent[receiver, s, E_SLOT] == HELD and not hent[receiver, s, H_WHEN] > t:
+                if ent[receiver, s, E_SEQ] < 0:
+                    continue  # its hold ran out, and no newest seq to keep: it leaves
+                ent[receiver, s, E_SLOT] = -1.0  # its hold ran out: no mark, no hold
+                hent[receiver, s, H_WHEN] = math.nan
         if kept != s:
             for c in range(NE):
                 ent[receiver, kept, c] = ent[receiver, s, c]
@@ -399,28 +409,48 @@ def table_at(
             nb_sh[m, c] = pool[b, MSG_SHARED + c]
         m += 1
         if hent is not None:
-            if hent[receiver, s, H_MARK_T] != ent[receiver, s, E_LAST_T]:
+            if hent[receiver, s, H_WHEN] != ent[receiver, s, E_LAST_T]:
                 # its newest is new since the last mark (NaN: never marked): mark it
-                hent[receiver, s, H_MARK_T] = ent[receiver, s, E_LAST_T]
-                hent[receiver, s, H_NEAR] = 1.0 if py_hypot(x - rx, y - ry) <= reach else 0.0
+                hent[receiver, s, H_WHEN] = ent[receiver, s, E_LAST_T]
+                hent[receiver, s, H_NEAR] = 1.0 if _within(x - rx, y - ry, reach) else 0.0
     ent_n[receiver] = kept
     return m
 
 
 @njit(cache=True, inline="always")
+def _within(dx: float, dy: float, reach: float) -> bool:
+    """math.hypot(dx, dy) <= reach, decided on the squares where they are clear of reach.
+
+    Clear by far more than their rounding (1e-9 against 1e-16): only near reach, or
+    where a square overflows, is the hypot computed (`py_hypot`, CPython's, bit for bit).
+    """
+    if reach > 0.0:
+        d2, r2 = dx * dx + dy * dy, reach * reach
+        if d2 < r2 * (1.0 - 1e-9):
+            return True
+        if d2 > r2 * (1.0 + 1e-9):
+            return False
+    return py_hypot(dx, dy) <= reach
+
+
+@njit(cache=True, inline="always")
 def _within_reach(hent: np.ndarray, receiver: int, s: int) -> bool:
     """NeighbourTable._within_reach: marked within reach, or never marked."""
-    return math.isnan(hent[receiver, s, H_MARK_T]) or hent[receiver, s, H_NEAR] != 0.0
+    return math.isnan(hent[receiver, s, H_WHEN]) or hent[receiver, s, H_NEAR] != 0.0
 
 
 @njit(cache=True, inline="always")
 def _hold_expired(
-    hent: np.ndarray, receiver: int, s: int, last_t: float, periods: float, T: float
-) -> None:  # fmt: skip
-    """NeighbourTable._hold: the newest message (sent at last_t) expired; `periods` = ttl + hold."""
-    if _within_reach(hent, receiver, s):
-        hent[receiver, s, H_UNTIL] = last_t + periods * T
-    hent[receiver, s, H_MARK_T] = math.nan
+    hent: np.ndarray, receiver: int, s: int, last_t: float, periods: float, T: float, t: float
+) -> bool:  # fmt: skip
+    """NeighbourTable._hold at t: the newest message (sent at last_t) expired; held after t?
+
+    `periods` is ttl + hold. The mark goes either way; if held, H_WHEN is until when.
+    """
+    until = last_t + periods * T
+    held = _within_reach(hent, receiver, s) and until > t
+    hent[receiver, s, H_WHEN] = until if held else math.nan
+    return held
 
 
 @njit_borrowing(cache=True)
@@ -437,10 +467,11 @@ def table_held(
     silent = t - HOLD_AFTER * T
     g = 0
     for s in range(ent_n[receiver]):
-        if ent[receiver, s, E_SLOT] >= 0:
+        slot = ent[receiver, s, E_SLOT]
+        if slot >= 0:
             if not (ent[receiver, s, E_LAST_T] <= silent and _within_reach(hent, receiver, s)):
                 continue
-        elif not hent[receiver, s, H_UNTIL] > t:
+        elif slot != HELD or not hent[receiver, s, H_WHEN] > t:
             continue
         held_id[g] = int(ent[receiver, s, E_SENDER])
         held_x[g], held_y[g] = hent[receiver, s, H_X], hent[receiver, s, H_Y]

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from agents.fastlaw import NS, pack
-from agents.fasttable import FastTables
+from agents.fasttable import FastTables, _within
 from agents.neighbours import Heard, Memory, NeighbourTable
 from agents.state import Broadcast
 
@@ -161,3 +161,20 @@ def test_without_hold_nothing_is_held_and_there_are_no_hold_entries():
     both.put(_msg(3, 1, 1.0, 0.5))
     assert both.sample(1.35) == [] and both.sample(2.0) == []
     assert both.fast.hent is None and not math.isinf(both.fast.reach)  # no hold entries
+
+
+def test_within_reach_is_decided_as_math_hypot_decides_it_also_at_the_edge():
+    rng = np.random.default_rng(3)
+    cases = 0
+    for reach in (1.5, 2.6, 1e-3, math.inf, 0.0):
+        for angle in rng.uniform(0, 2 * math.pi, size=300).tolist():
+            edge = reach if math.isfinite(reach) else 1.0
+            dx, dy = edge * math.cos(angle), edge * math.sin(angle)
+            for ulps in (-3, -1, 0, 1, 3):  # a few ulps off the circle, either way
+                x = dx
+                for _ in range(abs(ulps)):
+                    x = math.nextafter(x, math.inf if ulps > 0 else -math.inf)
+                assert _within(x, dy, reach) == (math.hypot(x, dy) <= reach)
+                cases += 1
+    assert _within(3.0, 4.0, 5.0) and not _within(3.0, 4.0000001, 5.0)
+    assert cases == 5 * 300 * 5
