@@ -404,7 +404,7 @@ def law_step_held_at(
                 me, calm_steps, calm and quiet, alpha, beta, any_rect, rejoin and g > 0, nb, sh,
                 n, P, out,
             )  # fmt: skip
-            if rejoin and out[STAGE] == _RECT and has_w1:  # agents.law: where the line put N
+            if rejoin and g > 0 and out[STAGE] == _RECT and has_w1:  # agents.law: where N was put
                 column = q_i - (w1q + (out[N] - 1) * s1)
                 if not (abs(column) < s1 / 2 and abs(F - w1c) < P[P_S2] / 2):
                     out[N], out[STAGE], out[XI] = 0.0, _LINE, 1.0

@@ -356,10 +356,12 @@ def step(
             calm_steps, shared = _count_and_start(
                 state, shared, calm, alpha, beta, same, neighbours, p, rejoin and bool(held)
             )
-            if rejoin and shared.stage == STAGE_RECTANGLE and w1_pos is not None:
-                # a robot enters stage two with the ID N it counted only where the line
-                # put N, s1 (N - 1) from z_1; one that stands elsewhere counted apart
-                # (cut off in a partition, its line closed up) and rejoins instead
+            if rejoin and held and shared.stage == STAGE_RECTANGLE and w1_pos is not None:
+                # a robot that holds a silent neighbour (cut off?) enters stage two with
+                # the ID N it counted only where the line put N, s1 (N - 1) from z_1; one
+                # that stands elsewhere counted apart (its line closed up) and rejoins
+                # instead. Not asked of every robot: at n = 1000, fault-free, it stopped
+                # stage two in 7 of 24 starts (docs/algorithm.md)
                 column = q_i - (w1_pos[0] + (shared.N - 1) * p.s1)
                 if not (abs(column) < p.s1 / 2 and abs(F - w1_pos[1]) < p.s2 / 2):
                     shared = replace(shared, N=0, stage=STAGE_LINE, xi=1)
