@@ -295,7 +295,7 @@ def test_async_launch_forms_with_skewed_jittered_clocks(tmp_path):
     assert max(medians) - min(medians) > 0.01  # periods differ by more than 10 % of T
 
 
-def test_a_robot_killed_and_restarted_in_stage_one_rejoins_and_the_swarm_forms(tmp_path):
+def test_a_robot_killed_and_restarted_rejoins_and_the_swarm_forms(tmp_path):
     out, summary = launched(tmp_path, "crash-restart.toml")
     assert summary["formed"] and summary["rows"] == [6, 6, 2]
     actions = [(a["robot"], a["action"]) for a in summary["nemesis"]]
