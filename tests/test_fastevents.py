@@ -107,6 +107,21 @@ def test_a_faulty_run_logs_every_kind_of_decision_the_same(tmp_path):
     assert any(d == 0.0 for *_, d in decisions)  # reordered: at once
 
 
+def _late_and_copied(
+    rng: np.random.Generator, chance: float, dists: list[str], delay: float, jitter: float
+) -> list[str]:
+    """Random delays (with `chance`, up to `delay` and `jitter` s), reordering, duplicates."""
+    sets = []
+    if rng.random() < chance:
+        dist = rng.choice(dists)
+        sets += [f"faults.delay={rng.uniform(0, delay):.3f}", f'faults.delay_dist="{dist}"',
+                 f"faults.jitter={rng.uniform(0, jitter):.3f}"]  # fmt: skip
+    for key in ("reorder", "duplicate"):
+        if rng.random() < 0.3:
+            sets.append(f"faults.{key}={rng.uniform(0, 0.3):.3f}")
+    return sets
+
+
 def _random_case(rng: np.random.Generator, case: int) -> list[str]:
     """A random event-mode config: swarm, variant, faults, clocks and nemesis."""
     n = [2, 3, 5, 8, 12, 20, 30, 45][case % 8] if case < 28 else [100, 200][case % 2]
@@ -129,13 +144,7 @@ def _random_case(rng: np.random.Generator, case: int) -> list[str]:
         sets.append(f"faults.loss={rng.uniform(0, 0.4):.3f}")
     if rng.random() < 0.3:
         sets.append(f"faults.burst={{p = {rng.uniform(0.01, 0.3):.3f}, r = 0.4, h = 0.1}}")
-    if rng.random() < 0.6:
-        dist = rng.choice(["uniform", "normal", "pareto"])
-        sets += [f"faults.delay={rng.uniform(0, 0.08):.3f}", f'faults.delay_dist="{dist}"',
-                 f"faults.jitter={rng.uniform(0, 0.06):.3f}"]  # fmt: skip
-    for key in ("reorder", "duplicate"):
-        if rng.random() < 0.3:
-            sets.append(f"faults.{key}={rng.uniform(0, 0.3):.3f}")
+    sets += _late_and_copied(rng, 0.6, ["uniform", "normal", "pareto"], 0.08, 0.06)
     if rng.random() < 0.3:
         sets.append(f"faults.pose_noise={rng.uniform(0, 0.01):.4f}")
     if rng.random() < 0.5:
@@ -204,13 +213,7 @@ def _hold_case(rng: np.random.Generator, case: int) -> list[str]:
         sets.append(f"faults.loss={rng.uniform(0, 0.5):.3f}")
     if rng.random() < 0.3:
         sets.append(f"faults.burst={{p = {rng.uniform(0.05, 0.3):.3f}, r = 0.3, h = 0.1}}")
-    if rng.random() < 0.4:
-        dist = rng.choice(["uniform", "pareto"])
-        sets += [f"faults.delay={rng.uniform(0, 0.1):.3f}", f'faults.delay_dist="{dist}"',
-                 f"faults.jitter={rng.uniform(0, 0.08):.3f}"]  # fmt: skip
-    for key in ("reorder", "duplicate"):
-        if rng.random() < 0.3:
-            sets.append(f"faults.{key}={rng.uniform(0, 0.3):.3f}")
+    sets += _late_and_copied(rng, 0.4, ["uniform", "pareto"], 0.1, 0.08)
     if rng.random() < 0.5:
         sets += ['clocks.phase="random"', f"clocks.jitter={rng.uniform(0, 0.3):.3f}"]
     robots = rng.choice(n, size=max(1, n // 3), replace=False).tolist()
