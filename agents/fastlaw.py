@@ -404,7 +404,10 @@ def law_step_held_at(
                 me, calm_steps, calm and quiet, alpha, beta, any_rect, rejoin and g > 0, nb, sh,
                 n, P, out,
             )  # fmt: skip
-            if rejoin and g > 0 and out[STAGE] == _RECT and has_w1:  # agents.law: where N was put
+            if (  # agents.law: where N was put, asked of a robot cut off (agents.law.cut_off)
+                rejoin and g > 0 and out[STAGE] == _RECT and has_w1
+                and _cut_off(nb, m, ids, held_id, g)
+            ):  # fmt: skip
                 column = q_i - (w1q + (out[N] - 1) * s1)
                 if not (abs(column) < s1 / 2 and abs(F - w1c) < P[P_S2] / 2):
                     out[N], out[STAGE], out[XI] = 0.0, _LINE, 1.0
@@ -497,6 +500,20 @@ def _disk_share(
         return 1.0
     b = wx * dx + wy * dy
     return max(0.0, (-b + math.sqrt(max(0.0, b * b - a * (w2 - rho2)))) / a)
+
+
+@njit_borrowing(cache=True)
+def _cut_off(nb: np.ndarray, m: int, ids: np.ndarray, held_id: np.ndarray, g: int) -> bool:
+    """agents.law.cut_off: one of the g held robots is not among the m heard."""
+    for h in range(g):
+        heard = False
+        for j in range(m):
+            if ids[nb[j]] == held_id[h]:
+                heard = True
+                break
+        if not heard:
+            return True
+    return False
 
 
 @njit_borrowing(cache=True)

@@ -356,12 +356,16 @@ def step(
             calm_steps, shared = _count_and_start(
                 state, shared, calm, alpha, beta, same, neighbours, p, rejoin and bool(held)
             )
-            if rejoin and held and shared.stage == STAGE_RECTANGLE and w1_pos is not None:
-                # a robot that holds a silent neighbour (cut off?) enters stage two with
-                # the ID N it counted only where the line put N, s1 (N - 1) from z_1; one
-                # that stands elsewhere counted apart (its line closed up) and rejoins
-                # instead. Not asked of every robot: at n = 1000, fault-free, it stopped
-                # stage two in 7 of 24 starts (docs/algorithm.md)
+            if rejoin and cut_off(heard, held) and shared.stage == STAGE_RECTANGLE and (
+                w1_pos is not None
+            ):
+                # a robot that holds a neighbour silent past its ttl (cut off?) enters
+                # stage two with the ID N it counted only where the line put N, s1 (N - 1)
+                # from z_1; one that stands elsewhere counted apart (its line closed up)
+                # and rejoins instead. Not asked of every robot: at n = 1000, fault-free,
+                # it stopped stage two in 7 of 24 starts; nor of one whose held robots
+                # are all still heard (a few messages lost): at n = 100, 20% loss, z_1's
+                # relay 30-40 hops away was off by 0.5-1.6 m (docs/algorithm.md)
                 column = q_i - (w1_pos[0] + (shared.N - 1) * p.s1)
                 if not (abs(column) < p.s1 / 2 and abs(F - w1_pos[1]) < p.s2 / 2):
                     shared = replace(shared, N=0, stage=STAGE_LINE, xi=1)
@@ -392,6 +396,25 @@ def step(
         shared = replace(shared, w1=relay_from(shared.w1, frame, dx, dy),
                          w2=relay_from(shared.w2, frame, dx, dy))  # fmt: skip
     return StepResult(vx, vy, AgentState(state.id, shared, calm_steps))
+
+
+def cut_off(heard: Sequence[NeighbourMsg], held: Sequence[NeighbourMsg]) -> bool:
+    """Whether the robot holds a neighbour silent past its ttl: one held, not heard.
+
+    A held neighbour (silent for `HOLD_AFTER` periods) whose messages are still within
+    their ttl is among the robots heard too: under loss, a few of its messages were
+    lost. One held and no longer heard has been silent for the whole ttl: cut off by a
+    partition, crashed, or restarting.
+
+    Args:
+        heard: the neighbours whose messages are within their ttl.
+        held: the neighbours held (`step`'s `held`).
+
+    Returns:
+        True if some held neighbour is not among those heard.
+    """
+    heard_ids = {m.id for m in heard}
+    return any(g.id not in heard_ids for g in held)
 
 
 def slot_row(N: int, K: int) -> int:

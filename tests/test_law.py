@@ -533,3 +533,24 @@ def test_a_robot_of_stage_two_takes_z1s_relay_from_a_latecomer_with_rejoin():
     assert (b.K, b.psi, b.phi) == (6, 0.0, math.pi / 2)
     assert b.w1 is not None and b.w1.hops == 3
     assert b.w1.dq == pytest.approx(-6.0) and b.w1.dc == pytest.approx(0.0)
+
+
+def test_only_a_robot_that_no_longer_hears_a_held_neighbour_is_asked_where_the_line_put_it():
+    # phi = pi/2: q = x, c = y. Robot 0 (N = 5, stage one) stands at q = 4 and hears a
+    # robot of stage two (N = 6) that relays z_1 at q = 0.8: the line put N = 5 at 4.8,
+    # 0.8 m from where it stands (a relay 30-40 hops long was off by this much at n = 100,
+    # 20% loss). It enters stage two with its ID while every robot it holds is still heard
+    # (a few messages lost); holding one silent past its ttl (cut off?), it rejoins.
+    p = replace(params(14), keep_count=True, fold="direct", rejoin=True)
+    line = Broadcast(K=6, psi=0.0, phi=math.pi / 2, N=5, calm=True)
+    me = AgentState(0, line)
+    left = NeighbourMsg(4, 3.0, 0.0, replace(line, N=4))
+    right = NeighbourMsg(3, 5.0, 0.0, _rect(N=6, w1=Relay(-4.2, 0.0, 3)))
+    joined = step(me, 4.0, 0.0, [left, right], p, [left]).state.shared
+    assert (joined.N, joined.stage) == (5, STAGE_RECTANGLE)
+    gone = NeighbourMsg(9, 2.0, 0.0, replace(line, N=3))
+    rejoins = step(me, 4.0, 0.0, [left, right], p, [left, gone]).state.shared
+    assert (rejoins.N, rejoins.stage) == (0, 1)
+    # standing where the line put it, it enters stage two either way
+    placed = step(me, 4.6, 0.0, [left, right], p, [left, gone]).state.shared
+    assert (placed.N, placed.stage) == (5, STAGE_RECTANGLE)
