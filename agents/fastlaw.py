@@ -289,6 +289,7 @@ def law_step_held_at(
     # the same row, the relays' sources, and what the line detector asks of them.
     k_sum, psi_sum, counted = 0, 0.0, 0
     rect_k, rect_psi, rect_phi, rect_n = 0, 0.0, 0.0, 0  # the robots of stage two (rejoin)
+    rect_low = -1  # of them, the lowest N (ties: low id): agents.law.lattice_origin
     yields = False  # a robot of stage two with a lower id holds this robot's ID (rejoin)
     phi_sum, n_same, c_sum, n_on = 0.0, 0, 0.0, 0
     phi_min = me[PHI]
@@ -318,6 +319,8 @@ def law_step_held_at(
             if rect_n == 0 or sh[p, PHI] < rect_phi:
                 rect_phi = sh[p, PHI]
             rect_n += 1
+            if rect_low < 0 or sh[p, N] < sh[rect_low, N]:
+                rect_low = p
         stage = sh[p, STAGE]
         any_rect = any_rect or stage == _RECT
         if sh[p, XI] != row:
@@ -376,8 +379,16 @@ def law_step_held_at(
         out[K] = rect_k // rect_n
         out[PSI] = rect_psi / rect_n
         out[PHI] = rect_phi
-        Q_hat, M_hat = _rejoin(my_id, me, q_i, F, has_w1, w1q, w1c, sin_phi, cos_phi, nb, m,
-                               ids, xs, ys, sh, n, P, out)  # fmt: skip
+        site_w1, site_q, site_c, last = has_w1, w1q, w1c, n
+        if not has_w1:  # agents.law.lattice_origin: site 1 from a robot of stage two, alone
+            low_N, Kb = int(sh[rect_low, N]), int(me[K])
+            site_w1, last = True, 1
+            site_q = sin_phi * xs[rect_low] - cos_phi * ys[rect_low] - ((low_N - 1) % Kb) * s1
+            site_c = cos_phi * xs[rect_low] + sin_phi * ys[rect_low] - (
+                (low_N - 1) // Kb
+            ) * P[P_S2]
+        Q_hat, M_hat = _rejoin(my_id, me, q_i, F, site_w1, site_q, site_c, sin_phi, cos_phi,
+                               nb, m, ids, xs, ys, sh, last, P, out)  # fmt: skip
         calm_next = 0
     elif me[STAGE] == _RECT and P[P_FOLD_DIRECT] != 0.0 and (row >= 2 or rejoin):
         Q_hat, M_hat = q_i, F  # agents.law.slot_target
@@ -527,16 +538,19 @@ def _held_share(
 def _rejoin(
     my_id: int, me: np.ndarray, q_i: float, F: float, has_w1: bool, w1q: float, w1c: float,
     sin_phi: float, cos_phi: float, nb: np.ndarray, m: int, ids: np.ndarray, xs: np.ndarray,
-    ys: np.ndarray, sh: np.ndarray, n: int, P: np.ndarray, out: np.ndarray,
+    ys: np.ndarray, sh: np.ndarray, last: int, P: np.ndarray, out: np.ndarray,
 ) -> tuple[float, float]:  # fmt: skip
-    """agents.law._rejoin (and vacant_site): a latecomer's Q̂, M̂ and its claim of an ID."""
+    """agents.law._rejoin (and vacant_site): a latecomer's Q̂, M̂ and its claim of an ID.
+
+    The sites sought are 1 to `last` (vacant_site's `last`: n, or 1 with no relay of z_1).
+    """
     out[CALM] = 0.0
     Kb = int(me[K])
     if not (out[K] == me[K] and abs(out[PHI] - me[PHI]) < P[P_PHI_TOL] and has_w1):
         return q_i, F
     s1, s2 = P[P_S1], P[P_S2]
     best, best_d2, best_q, best_c = -1, 0.0, 0.0, 0.0
-    for cand in range(1, n + 1):
+    for cand in range(1, last + 1):
         free = True
         for j in range(m):
             if sh[nb[j], N] == cand:

@@ -435,6 +435,7 @@ def vacant_site(
     neighbours: Sequence[NeighbourMsg],
     frame: _Frame,
     p: LawParams,
+    last: int | None = None,
 ) -> tuple[int, float, float] | None:
     """The nearest site of (2) whose ID no neighbour holds and where none stands.
 
@@ -451,6 +452,7 @@ def vacant_site(
         neighbours: the robots it hears.
         frame: its frame.
         p: the law's parameters.
+        last: the highest ID sought (sites 1 to `last`); None: all n.
 
     Returns:
         (N, Q̂, M̂) of that site, the lowest N of the nearest, or None if every ID is held.
@@ -462,7 +464,7 @@ def vacant_site(
         if not (_latecomer(m.shared) and m.id > my_id)
     ]
     best: tuple[float, int, float, float] | None = None
-    for N in range(1, p.n + 1):
+    for N in range(1, (p.n if last is None else last) + 1):
         if N in taken:
             continue
         sq = w1_pos[0] + ((N - 1) % K) * p.s1
@@ -473,6 +475,37 @@ def vacant_site(
         if best is None or d2 < best[0]:
             best = (d2, N, sq, sc)
     return None if best is None else best[1:]
+
+
+def lattice_origin(
+    K: int, neighbours: Sequence[NeighbourMsg], frame: _Frame, p: LawParams
+) -> tuple[float, float] | None:
+    """Site 1 of (2), z_1's, in the robot's frame, as a robot of stage two puts it.
+
+    A robot of stage two with ID N heads for its site, (N - 1) mod K̄ columns along and
+    floor((N - 1)/K̄) rows across from z_1's: from where it stands, site 1 lies that far
+    back. Of the robots of stage two heard, the lowest N (ties: the lowest id) gives it.
+
+    Args:
+        K: K̄.
+        neighbours: the robots heard, by id.
+        frame: the robot's frame (the formation's).
+        p: the law's parameters.
+
+    Returns:
+        (q, c) of site 1, or None if no robot of stage two is heard.
+    """
+    low: NeighbourMsg | None = None
+    for m in neighbours:
+        if m.shared.stage == STAGE_RECTANGLE and (low is None or m.shared.N < low.shared.N):
+            low = m
+    if low is None:
+        return None
+    N = low.shared.N
+    return (
+        frame.q(low.x, low.y) - ((N - 1) % K) * p.s1,
+        frame.c(low.x, low.y) - ((N - 1) // K) * p.s2,
+    )
 
 
 def relay_from(relay: Relay | None, frame: _Frame, dx: float, dy: float) -> Relay | None:
@@ -595,13 +628,21 @@ def _rejoin(
     """Q̂, M̂ of a latecomer (`rejoin`) and its ID once it stands in a vacant site's cell.
 
     It holds its place until it has taken the formation's K̄ and phi (its frame is then
-    the formation's) and knows z_1's position.
+    the formation's) and knows z_1's position: relayed, or, with no relay (z_1 silent),
+    where a robot of stage two puts site 1 (`lattice_origin`).
     """
     shared = replace(shared, calm=False)
     agreed = shared.K == me.K and abs(shared.phi - me.phi) < p.phi_tol
+    last = p.n
+    if agreed and w1_pos is None:
+        # z_1 is silent (dead, restarting, cut off) and its relay gone: site 1 is where
+        # the lattice puts it, from a robot of stage two and its ID, and it is the only
+        # site sought (a new z_1 is a source of the relay again, and the others' sites,
+        # from lattice positions that may disagree, are sought from it)
+        w1_pos, last = lattice_origin(me.K, neighbours, frame, p), 1
     site = None
     if agreed and w1_pos is not None:
-        site = vacant_site(my_id, me.K, w1_pos, q_i, F, neighbours, frame, p)
+        site = vacant_site(my_id, me.K, w1_pos, q_i, F, neighbours, frame, p, last)
     if site is None:
         return q_i, F, shared
     N, Q_hat, M_hat = site

@@ -161,6 +161,21 @@ def test_a_robot_killed_and_restarted_in_the_pushs_stage_two_is_held_and_rejoins
     assert sorted(after["ids"]) == list(range(1, 15))
 
 
+def test_seven_robots_restarted_at_once_in_stage_two_with_z1_among_them_rejoin():
+    # Robots 0-6 die at 10 s, in the push's stage two (from 8 s), and restart at 15 s;
+    # robot 6 was z_1, so the survivors' relay of it has run out by 14 s. The restarted
+    # robots seek site 1 where the lattice of the survivors puts it; the first inside its
+    # cell is z_1 again, and the others take the vacant sites from its relay. Without
+    # that every latecomer held its place: not formed by 200 s (docs/robustness.md).
+    kill = 'faults.events=[{kind = "kill", at = 10.0, robots = [0, 1, 2, 3, 4, 5, 6], ' \
+        "restart_after = 5.0}]"
+    sets = [kill, 'run.engine="reference"', "run.duration=40.0"]  # the robust defaults
+    summary = run_sim(load_config(FAULTS / "crash-restart.toml", sets), None)
+    assert summary["stage_two_at"] < 10.0
+    assert summary["formed"] and summary["connected"] and summary["rows"] == [6, 6, 2]
+    assert sorted(summary["ids"]) == list(range(1, 15))
+
+
 @pytest.mark.parametrize("seed", [15, 19])
 def test_a_side_cut_off_in_the_pushs_stage_one_keeps_its_ids_and_the_swarm_forms(seed):
     # With the push stage two starts at 8 s, as the partition cuts robots 0-4 off. The

@@ -142,6 +142,9 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             plain = step(state, x, y, nbs, replace(p, rejoin=False), held)
             moved = (ref.vx, ref.vy) != (plain.vx, plain.vy)
             rejoins.add("took" if ref.state.shared.N else "went" if moved else "held")
+            relayed = any(m.shared.w1 is not None and m.shared.w1.hops < n for m in nbs)
+            if not relayed and (moved or ref.state.shared.N):
+                rejoins.add("site 1 from the lattice")  # no relay of z_1: agents.law.lattice_origin
         if p.rejoin and p.fold == "direct" and me.N > 0 and ref.state.shared.N == 0:
             rejoins.add("yielded")  # its ID held by a robot of stage two with a lower id
         if p.rejoin and p.fold == "direct" and me.stage == 1 and ref.state.shared.stage == 1:
@@ -202,7 +205,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     assert slots == {"known", "unknown"}
     assert pushes == {"other", "same"}
     assert rejoins == {"held", "went", "took", "yielded", "off the line", "kept its ID",
-                       "relayed by a latecomer"}  # fmt: skip
+                       "relayed by a latecomer", "site 1 from the lattice"}  # fmt: skip
     assert holds == {"held", "free"}
 
 

@@ -48,16 +48,15 @@ def start_pids(log: Path) -> list[int]:
 def test_a_kill_takes_exactly_the_robots_of_its_process_and_the_swarm_still_forms(tmp_path):
     """crash-restart.toml kills robot 3 at 10 s: with 7 a process, robots 0-6 go and come.
 
-    With the averages the kill falls in stage one, as the scenario meant. With the push
-    (the default) it falls in stage two, and seven robots restarted at once never take
-    their vacant sites (docs/robustness.md, "What does not work yet").
+    With the push (the default) the kill falls in stage two, and z_1 is among the seven
+    (robot 6 in the event simulator): restarted, one takes site 1 where the lattice puts
+    it, the others the vacant sites from it (docs/algorithm.md, "Holding a silent
+    neighbour, and rejoining stage two").
     """
     out = tmp_path / "run"
-    averages = ["--set", 'agent.agreement="average"']
     result = zenform(
-        "launch", str(FAULTS / "crash-restart.toml"), *HOSTED, *averages, "--out", str(out),
-        "--quiet",
-    )  # fmt: skip
+        "launch", str(FAULTS / "crash-restart.toml"), *HOSTED, "--out", str(out), "--quiet"
+    )
     assert result.returncode == 0, result.stderr + (out / "stderr.log").read_text()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["formed"] and summary["rows"] == [6, 6, 2]

@@ -533,3 +533,27 @@ def test_a_robot_of_stage_two_takes_z1s_relay_from_a_latecomer_with_rejoin():
     assert (b.K, b.psi, b.phi) == (6, 0.0, math.pi / 2)
     assert b.w1 is not None and b.w1.hops == 3
     assert b.w1.dq == pytest.approx(-6.0) and b.w1.dc == pytest.approx(0.0)
+
+
+def test_a_latecomer_that_hears_no_relay_of_z1_seeks_site_1_where_the_lattice_puts_it():
+    # phi = pi/2: q = x, c = y. z_1 died with six others; the survivors of stage two still
+    # stand at their sites (IDs 4 and 5 of row 1 at q 3 and 4, ID 7 of row 2 at q 0, c 1)
+    # but their relay of z_1 has run out. A latecomer that has taken the formation's
+    # variables seeks site 1, (0, 0), where the robot of the lowest ID puts it: inside its
+    # cell it becomes z_1, the relay's new source. Without that it held its place forever.
+    p = replace(params(14), fold="direct", rejoin=True)
+    nbs = [NeighbourMsg(12, 3.0, 0.0, _rect(N=4)), NeighbourMsg(13, 4.0, 0.0, _rect(N=5)),
+           NeighbourMsg(7, 0.0, 1.0, _rect(N=7, xi=2))]  # fmt: skip
+    agreed = Broadcast(K=6, psi=0.0, phi=math.pi / 2)
+    inside = step(AgentState(3, agreed), 0.2, 0.1, nbs, p).state.shared
+    assert (inside.N, inside.stage, inside.xi, inside.w1) == (1, STAGE_RECTANGLE, 1, None)
+    # from site 2's cell (vacant, nearer) it still heads for site 1, straight along -q
+    away = step(AgentState(3, agreed), 1.1, 0.0, nbs, p)
+    assert away.state.shared.N == 0 and away.vx < -1.0 and away.vy == pytest.approx(0.0)
+    # a latecomer of lower id already standing in site 1's cell: it waits for its relay
+    first = NeighbourMsg(2, 0.1, 0.0, agreed)
+    wait = step(AgentState(3, agreed), 1.1, 0.0, [*nbs, first], p)
+    assert wait.state.shared.N == 0 and (wait.vx, wait.vy) == pytest.approx((0.2, 0.0))
+    # with z_1's relay heard it takes the nearest vacant site, 2, as before
+    relayed = [replace(m, shared=replace(m.shared, w1=Relay(-m.x, -m.y, 1))) for m in nbs]
+    assert step(AgentState(3, agreed), 1.1, 0.0, relayed, p).state.shared.N == 2
