@@ -94,8 +94,10 @@ class LawParams:
         rejoin: with the direct fold, a robot of stage one without an ID that hears
             robots of stage two (restarted, or left out of the count) takes K̄, psi and
             phi from them, goes to the nearest site of (2) whose ID no neighbour holds
-            and where no neighbour stands, and takes that ID once inside its cell; the
-            robots of stage two leave it out of (4)-(11) meanwhile, and row 1 holds its
+            and where no neighbour stands (hearing no relay of z_1: site 1 only, where
+            a robot of stage two puts it, `lattice_origin`), and takes that ID once
+            inside its cell; the robots of stage two leave it out of (4)-(11)
+            meanwhile, and row 1 holds its
             sites as the lower rows do (z_1 its place), so that a robot lost from it
             leaves a hole to fill rather than a row that closes up; a robot of stage one
             that would enter stage two with an ID N but does not stand where the line put

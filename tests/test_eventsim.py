@@ -167,8 +167,10 @@ def test_seven_robots_restarted_at_once_in_stage_two_with_z1_among_them_rejoin()
     # robots seek site 1 where the lattice of the survivors puts it; the first inside its
     # cell is z_1 again, and the others take the vacant sites from its relay. Without
     # that every latecomer held its place: not formed by 200 s (docs/robustness.md).
-    kill = 'faults.events=[{kind = "kill", at = 10.0, robots = [0, 1, 2, 3, 4, 5, 6], ' \
+    kill = (
+        'faults.events=[{kind = "kill", at = 10.0, robots = [0, 1, 2, 3, 4, 5, 6], '
         "restart_after = 5.0}]"
+    )
     sets = [kill, 'run.engine="reference"', "run.duration=40.0"]  # the robust defaults
     summary = run_sim(load_config(FAULTS / "crash-restart.toml", sets), None)
     assert summary["stage_two_at"] < 10.0
