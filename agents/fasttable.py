@@ -165,36 +165,70 @@ def table_put_waiting(
     counts: np.ndarray, hent: np.ndarray | None, dedup: bool, receiver: int,
     waiting: np.ndarray, count: int,
 ) -> None:  # fmt: skip
-    """`table_put` of the messages waiting[receiver, :count] (W_* columns), in order.
+    """`table_put` of the messages waiting[receiver, :count] (W_* columns).
 
-    A robot's tick: one call for all it received since the last. The lines the puts
-    will touch are asked for first: the receiver's entries, then each message's ring
-    end, found on the entries as they are before the puts (a put that moves them only
-    makes a prefetch miss its line). The caller makes sure there is room for `count`
-    more senders. With hold, `waiting` has the NW_HOLD columns.
+    A robot's tick: one call for all it received since the last, sorted by sender
+    first (`_sort_waiting`: each sender's messages stay in their order, which is all a
+    put's outcome depends on), so that one walk along the receiver's sorted entries
+    finds every sender's place. The lines the puts will touch are asked for first: the
+    receiver's entries, then each message's ring end, found on the entries as they are
+    before the puts (a put that moves them only makes a prefetch miss its line). The
+    caller makes sure there is room for `count` more senders. With hold, `waiting` has
+    the NW_HOLD columns. The rows of `waiting` are left sorted.
     """
+    _sort_waiting(waiting, receiver, count)
     known = ent_n[receiver]
     for s in range(known):
         prefetch(ent, (receiver, s, 0))
     keep = slot_e.shape[1]
+    s = 0
     for q in range(count):
         sender = waiting[receiver, q, W_SENDER]
-        s = _find(ent, receiver, known, sender)
+        while s < known and ent[receiver, s, E_SENDER] < sender:
+            s += 1
         if s < known and ent[receiver, s, E_SENDER] == sender:
             if hent is not None:  # a put that appends writes the sender's hold entry
                 prefetch(hent, (receiver, s, 0))
             if ent[receiver, s, E_SLOT] >= 0:
                 head, length = _ring(ent, receiver, s)
                 prefetch(slot_e, (int(ent[receiver, s, E_SLOT]), _wrap(head + length, keep), 0))
+    s = 0
     for q in range(count):
+        sender = int(waiting[receiver, q, W_SENDER])
+        known = ent_n[receiver]
+        while s < known and ent[receiver, s, E_SENDER] < sender:
+            s += 1
         x, y = 0.0, 0.0
         if hent is not None:
             x, y = waiting[receiver, q, W_X], waiting[receiver, q, W_Y]
-        _put(
-            ent_n, ent, slot_e, free_slots, counts, hent, dedup, receiver,
-            int(waiting[receiver, q, W_SENDER]), int(waiting[receiver, q, W_SEQ]),
-            waiting[receiver, q, W_T], int(waiting[receiver, q, W_SERIAL]), x, y,
+        _put_at(
+            ent_n, ent, slot_e, free_slots, counts, hent, dedup, receiver, s, sender,
+            int(waiting[receiver, q, W_SEQ]), waiting[receiver, q, W_T],
+            int(waiting[receiver, q, W_SERIAL]), x, y,
         )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _sort_waiting(waiting: np.ndarray, receiver: int, count: int) -> None:
+    """waiting[receiver, :count] by sender, each sender's messages in their order.
+
+    Puts of different senders touch different entries (only which free slot each takes
+    depends on their order, and no value depends on that): sorted, the puts find their
+    entries in one walk along the receiver's sorted entries instead of a search each.
+    """
+    width = waiting.shape[2]
+    for q in range(1, count):
+        sender = waiting[receiver, q, W_SENDER]
+        at = q
+        while at > 0 and waiting[receiver, at - 1, W_SENDER] > sender:
+            at -= 1
+        if at == q:
+            continue
+        for c in range(width):  # row q to `at`, the rows between one down
+            v = waiting[receiver, q, c]
+            for r in range(q, at, -1):
+                waiting[receiver, r, c] = waiting[receiver, r - 1, c]
+            waiting[receiver, at, c] = v
 
 
 @njit(cache=True, inline="always")
@@ -203,9 +237,22 @@ def _put(
     counts: np.ndarray, hent: np.ndarray | None, dedup: bool, receiver: int, sender: int,
     seq: int, t: float, serial: int, x: float, y: float,
 ) -> bool:  # fmt: skip
+    s = _find(ent, receiver, ent_n[receiver], sender)
+    return _put_at(
+        ent_n, ent, slot_e, free_slots, counts, hent, dedup, receiver, s, sender, seq, t,
+        serial, x, y,
+    )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _put_at(
+    ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
+    counts: np.ndarray, hent: np.ndarray | None, dedup: bool, receiver: int, s: int,
+    sender: int, seq: int, t: float, serial: int, x: float, y: float,
+) -> bool:  # fmt: skip
+    """`_put` with the sender's place among the receiver's entries found (`_find`)."""
     keep = slot_e.shape[1]
     count = ent_n[receiver]
-    s = _find(ent, receiver, count, sender)
     if s < count and ent[receiver, s, E_SENDER] == sender:
         if dedup:
             if seq <= ent[receiver, s, E_SEQ]:  # dropped: it does not let a held sender go
