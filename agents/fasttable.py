@@ -11,8 +11,12 @@ sorted by id, each pointing at a slot: a ring of at most `keep` entries (send ti
 serial, side by side), in send order, as the reference's deque. A message's content is read only
 while it counts (sent after t - ttl T), so the pool needs room for the broadcasts of
 one ttl only; every read checks the serial, and a pool too small is an error, never a
-silent wrong answer. With dedup a sender's entry keeps its newest seq after its slot
-is gone, as the reference's `_newest_seq` outlives its deque.
+silent wrong answer. With dedup a sender's newest seq outlives its entry, as the
+reference's `_newest_seq` outlives its deque: a sender that leaves the table goes to the
+receiver's list of the departed (`dead`: sender and newest seq, sorted by sender), which
+a put reads only for a sender it does not find among the entries. A robot hears every
+robot it ever passed, and only a few of them now: the entries a tick walks along and a
+sample reads are those few (at n = 1000, 7 of 43 a receiver after 200 s).
 
 Expiry is lazy. The reference pops a sender's expired messages at every sample; here a
 ring keeps them until it is full or its newest has expired too (then the slot goes,
@@ -70,6 +74,10 @@ RING_SHIFT = 1 << 20  # a ring holds fewer messages than this
 # stood within reach). Two entries to a cache line: a sample reads one per neighbour.
 H_X, H_Y, H_WHEN, H_NEAR = range(4)
 NH = 4
+
+# Columns of a departed sender (`dead`): its id and its newest seq (dedup only).
+D_SENDER, D_SEQ = range(2)
+ND = 2
 
 # Columns of a message waiting for its receiver's tick (`table_put_waiting`); with hold,
 # also where the sender said it was (NW_HOLD columns).
@@ -140,12 +148,13 @@ def _refresh(ent: np.ndarray, slot_e: np.ndarray, receiver: int, s: int) -> None
 @njit_borrowing(cache=True)
 def table_put(
     ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
-    counts: np.ndarray, hent: np.ndarray | None, dedup: bool, receiver: int, sender: int,
-    seq: int, t: float, serial: int, x: float, y: float,
+    counts: np.ndarray, dead_n: np.ndarray, dead: np.ndarray, hent: np.ndarray | None,
+    dedup: bool, receiver: int, sender: int, seq: int, t: float, serial: int, x: float,
+    y: float,
 ) -> bool:  # fmt: skip
     """NeighbourTable.put of message `serial` (sender, seq, sent at t from (x, y)) at `receiver`.
 
-    The first five arguments are `FastTables.arrays()`, one by one (taken out of a tuple
+    The first seven arguments are `FastTables.arrays()`, one by one (taken out of a tuple
     they would cost reference counting at every call), then the hold entries (None
     without hold: then x and y are not read); the caller makes sure there is room for
     one more sender (`FastTables.needs_room`).
@@ -154,16 +163,16 @@ def table_put(
         Whether the message was kept.
     """
     return _put(
-        ent_n, ent, slot_e, free_slots, counts, hent, dedup, receiver, sender, seq, t, serial,
-        x, y,
+        ent_n, ent, slot_e, free_slots, counts, dead_n, dead, hent, dedup, receiver, sender,
+        seq, t, serial, x, y,
     )  # fmt: skip
 
 
 @njit_borrowing(cache=True)
 def table_put_waiting(
     ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
-    counts: np.ndarray, hent: np.ndarray | None, dedup: bool, receiver: int,
-    waiting: np.ndarray, count: int,
+    counts: np.ndarray, dead_n: np.ndarray, dead: np.ndarray, hent: np.ndarray | None,
+    dedup: bool, receiver: int, waiting: np.ndarray, count: int,
 ) -> None:  # fmt: skip
     """`table_put` of the messages waiting[receiver, :count] (W_* columns).
 
@@ -202,8 +211,8 @@ def table_put_waiting(
         if hent is not None:
             x, y = waiting[receiver, q, W_X], waiting[receiver, q, W_Y]
         _put_at(
-            ent_n, ent, slot_e, free_slots, counts, hent, dedup, receiver, s, sender,
-            int(waiting[receiver, q, W_SEQ]), waiting[receiver, q, W_T],
+            ent_n, ent, slot_e, free_slots, counts, dead_n, dead, hent, dedup, receiver, s,
+            sender, int(waiting[receiver, q, W_SEQ]), waiting[receiver, q, W_T],
             int(waiting[receiver, q, W_SERIAL]), x, y,
         )  # fmt: skip
 
@@ -234,23 +243,31 @@ def _sort_waiting(waiting: np.ndarray, receiver: int, count: int) -> None:
 @njit(cache=True, inline="always")
 def _put(
     ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
-    counts: np.ndarray, hent: np.ndarray | None, dedup: bool, receiver: int, sender: int,
-    seq: int, t: float, serial: int, x: float, y: float,
+    counts: np.ndarray, dead_n: np.ndarray, dead: np.ndarray, hent: np.ndarray | None,
+    dedup: bool, receiver: int, sender: int, seq: int, t: float, serial: int, x: float,
+    y: float,
 ) -> bool:  # fmt: skip
     s = _find(ent, receiver, ent_n[receiver], sender)
     return _put_at(
-        ent_n, ent, slot_e, free_slots, counts, hent, dedup, receiver, s, sender, seq, t,
-        serial, x, y,
+        ent_n, ent, slot_e, free_slots, counts, dead_n, dead, hent, dedup, receiver, s,
+        sender, seq, t, serial, x, y,
     )  # fmt: skip
 
 
 @njit(cache=True, inline="always")
 def _put_at(
     ent_n: np.ndarray, ent: np.ndarray, slot_e: np.ndarray, free_slots: np.ndarray,
-    counts: np.ndarray, hent: np.ndarray | None, dedup: bool, receiver: int, s: int,
-    sender: int, seq: int, t: float, serial: int, x: float, y: float,
+    counts: np.ndarray, dead_n: np.ndarray, dead: np.ndarray, hent: np.ndarray | None,
+    dedup: bool, receiver: int, s: int, sender: int, seq: int, t: float, serial: int,
+    x: float, y: float,
 ) -> bool:  # fmt: skip
-    """`_put` with the sender's place among the receiver's entries found (`_find`)."""
+    """`_put` with the sender's place among the receiver's entries found (`_find`).
+
+    A sender not among them that departed (dedup) comes back with its newest seq: its
+    message is dropped as the reference drops it, or it takes a new entry, as one
+    heard for the first time does (the departed entry's hold had run out: no mark, no
+    hold, as a new one's).
+    """
     keep = slot_e.shape[1]
     count = ent_n[receiver]
     if s < count and ent[receiver, s, E_SENDER] == sender:
@@ -259,7 +276,7 @@ def _put_at(
                 counts[1] += 1
                 return False
             ent[receiver, s, E_SEQ] = seq
-        # heard before, but nothing of it counts any more (or HELD: heard again, let go)
+        # HELD: heard again, let go (a sender none of whose messages counts has departed)
         if ent[receiver, s, E_SLOT] < 0:
             if hent is not None and ent[receiver, s, E_SLOT] == HELD:
                 hent[receiver, s, H_WHEN] = math.nan  # no mark: its column held `until`
@@ -267,6 +284,13 @@ def _put_at(
             ent[receiver, s, E_SLOT] = free_slots[counts[0]]
             ent[receiver, s, E_RING] = 0.0
     else:
+        if dedup:
+            d = _find_dead(dead, receiver, dead_n[receiver], sender)
+            if d < dead_n[receiver] and dead[receiver, d, D_SENDER] == sender:
+                if seq <= dead[receiver, d, D_SEQ]:  # dropped, as by the entry it had
+                    counts[1] += 1
+                    return False
+                _dead_remove(dead_n, dead, receiver, d)
         for q in range(count, s, -1):
             for c in range(NE):
                 ent[receiver, q, c] = ent[receiver, q - 1, c]
@@ -323,6 +347,43 @@ def _pooled(pool: np.ndarray, serial: float) -> int:
     return row
 
 
+@njit(cache=True, inline="always")
+def _find_dead(dead: np.ndarray, receiver: int, count: int, sender: float) -> int:
+    """The place of `sender` among dead[receiver, :count] (sorted): where it is or would go."""
+    lo, hi = 0, count
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if dead[receiver, mid, D_SENDER] < sender:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True, inline="always")
+def _depart(
+    dead_n: np.ndarray, dead: np.ndarray, receiver: int, sender: float, seq: float
+) -> None:  # fmt: skip
+    """A sender leaves the entries with its newest seq (it was not there: see `reserve`)."""
+    count = dead_n[receiver]
+    d = _find_dead(dead, receiver, count, sender)
+    for q in range(count, d, -1):
+        dead[receiver, q, D_SENDER] = dead[receiver, q - 1, D_SENDER]
+        dead[receiver, q, D_SEQ] = dead[receiver, q - 1, D_SEQ]
+    dead[receiver, d, D_SENDER], dead[receiver, d, D_SEQ] = sender, seq
+    dead_n[receiver] = count + 1
+
+
+@njit(cache=True, inline="always")
+def _dead_remove(dead_n: np.ndarray, dead: np.ndarray, receiver: int, d: int) -> None:
+    """A departed sender is back: it leaves the list of the departed."""
+    count = dead_n[receiver] - 1
+    for q in range(d, count):
+        dead[receiver, q, D_SENDER] = dead[receiver, q + 1, D_SENDER]
+        dead[receiver, q, D_SEQ] = dead[receiver, q + 1, D_SEQ]
+    dead_n[receiver] = count
+
+
 @njit_borrowing(cache=True)
 def _prefetch_senders(
     ent: np.ndarray, pool: np.ndarray, receiver: int, count: int, lo: float, hi: float,
@@ -358,6 +419,8 @@ def table_at(
     slot_e: np.ndarray,
     free_slots: np.ndarray,
     counts: np.ndarray,
+    dead_n: np.ndarray,
+    dead: np.ndarray,
     pool: np.ndarray,
     receiver: int,
     t: float,
@@ -379,9 +442,10 @@ def table_at(
 ) -> int:
     """NeighbourTable.at(t, rx, ry) at `receiver`: the neighbours into nb_*, by id; how many.
 
-    Expired messages are forgotten, and senders left with none leave the table (their
-    newest seq stays, with dedup). `lefts[m]` is (1 - gain) ** m (`carry`'s decay), as
-    far as it is tabulated. The first five arguments are `FastTables.arrays()`.
+    Expired messages are forgotten, and senders left with none leave the table (with
+    dedup, for the departed: their newest seq stays). `lefts[m]` is (1 - gain) ** m
+    (`carry`'s decay), as far as it is tabulated. The first seven arguments are
+    `FastTables.arrays()`; the caller makes sure the departed have room for every entry.
 
     With hold entries (hold > 0), as the reference: a sender whose newest message expires is held
     (E_SLOT HELD, until `hent`'s H_WHEN) if it was marked within `reach`, or never
@@ -406,14 +470,17 @@ def table_at(
             if hent is not None:
                 if _hold_expired(hent, receiver, s, ent[receiver, s, E_LAST_T], ttl + hold, T, t):
                     ent[receiver, s, E_SLOT] = HELD
-            if ent[receiver, s, E_SEQ] < 0 and ent[receiver, s, E_SLOT] != HELD:
-                continue  # no newest seq to keep, not held: the sender leaves
+            if ent[receiver, s, E_SLOT] != HELD:  # not held: the sender leaves
+                if ent[receiver, s, E_SEQ] >= 0:
+                    _depart(dead_n, dead, receiver, ent[receiver, s, E_SENDER],
+                            ent[receiver, s, E_SEQ])  # fmt: skip
+                continue
         elif hent is not None:
             if ent[receiver, s, E_SLOT] == HELD and not hent[receiver, s, H_WHEN] > t:
-                if ent[receiver, s, E_SEQ] < 0:
-                    continue  # its hold ran out, and no newest seq to keep: it leaves
-                ent[receiver, s, E_SLOT] = -1.0  # its hold ran out: no mark, no hold
-                hent[receiver, s, H_WHEN] = math.nan
+                if ent[receiver, s, E_SEQ] >= 0:  # its hold ran out: it leaves
+                    _depart(dead_n, dead, receiver, ent[receiver, s, E_SENDER],
+                            ent[receiver, s, E_SEQ])  # fmt: skip
+                continue
         if kept != s:
             for c in range(NE):
                 ent[receiver, kept, c] = ent[receiver, s, c]
@@ -568,14 +635,16 @@ def decay_powers(gain: float, count: int) -> np.ndarray:
 
 @njit_borrowing(cache=True)
 def table_clear(
-    ent_n: np.ndarray, ent: np.ndarray, free_slots: np.ndarray, counts: np.ndarray, receiver: int
-) -> None:
+    ent_n: np.ndarray, ent: np.ndarray, free_slots: np.ndarray, counts: np.ndarray,
+    dead_n: np.ndarray, receiver: int,
+) -> None:  # fmt: skip
     """Forget everything `receiver` holds, newest seqs included (its process died)."""
     for s in range(ent_n[receiver]):
         if ent[receiver, s, E_SLOT] >= 0:
             free_slots[counts[0]] = int(ent[receiver, s, E_SLOT])
             counts[0] += 1
     ent_n[receiver] = 0
+    dead_n[receiver] = 0
 
 
 class FastTables:
@@ -610,6 +679,8 @@ class FastTables:
         self.hent = aligned_zeros((n, senders, NH)) if self.holding else None
         slots = max(16, n * senders // 2)
         self.slot_e = aligned_zeros((slots, self.keep, 2))
+        self.dead_n = np.zeros(n, dtype=np.int64)  # departed senders' newest seqs (dedup)
+        self.dead = aligned_zeros((n, senders, ND))
         self.free_slots = np.arange(slots, dtype=np.int64)[::-1].copy()
         self.counts = np.array([slots, 0], dtype=np.int64)  # free slots, dropped by dedup
         size = 1 << max(4, (pool_size - 1).bit_length())
@@ -618,7 +689,10 @@ class FastTables:
 
     def arrays(self) -> tuple[np.ndarray, ...]:
         """The tables' arrays, as the kernels take them (`tab`)."""
-        return (self.ent_n, self.ent, self.slot_e, self.free_slots, self.counts)
+        return (
+            self.ent_n, self.ent, self.slot_e, self.free_slots, self.counts, self.dead_n,
+            self.dead,
+        )  # fmt: skip
 
     @property
     def holding(self) -> bool:
@@ -636,11 +710,21 @@ class FastTables:
         return int(self.counts[1])
 
     def needs_room(self, receiver: int, more: int) -> bool:
-        """Whether `more` new senders might not fit at `receiver`."""
-        return bool(self.ent_n[receiver] + more > self.ent.shape[1] or self.counts[0] < more)
+        """Whether `more` new senders might not fit at `receiver` (or not all depart)."""
+        senders = self.ent_n[receiver] + more
+        return bool(
+            senders > self.ent.shape[1]
+            or self.counts[0] < more
+            or self.dead_n[receiver] + senders > self.dead.shape[1]
+        )
 
     def reserve(self, receiver: int, more: int) -> None:
-        """Make room for `more` new senders at `receiver`."""
+        """Make room for `more` new senders at `receiver`, and for all of them to depart."""
+        departed = int(self.dead_n[receiver] + self.ent_n[receiver]) + more
+        if departed > self.dead.shape[1]:
+            dead = aligned_zeros((self.n, max(2 * self.dead.shape[1], departed), ND))
+            dead[:, : self.dead.shape[1]] = self.dead
+            self.dead = dead
         if self.ent_n[receiver] + more > self.ent.shape[1]:
             width = max(2 * self.ent.shape[1], int(self.ent_n[receiver]) + more)
             ent = aligned_zeros((self.n, width, NE))
@@ -691,6 +775,7 @@ class FastTables:
         nb_x, nb_y = np.zeros(width), np.zeros(width)
         nb_sh = np.zeros((width, NS))
         lefts = decay_powers(gain, int(self.memory.ttl) + 4)
+        self.reserve(receiver, 0)
         m = table_at(
             *self.arrays(), self.pool, receiver, t, self.memory.ttl,
             self.mode, T, v0, gain, lefts, nb_id, nb_x, nb_y, nb_sh,
@@ -716,7 +801,7 @@ class FastTables:
 
     def clear(self, receiver: int) -> None:
         """A fresh table at `receiver` (a restarted process)."""
-        table_clear(self.ent_n, self.ent, self.free_slots, self.counts, receiver)
+        table_clear(self.ent_n, self.ent, self.free_slots, self.counts, self.dead_n, receiver)
 
 
 @njit(cache=True)

@@ -334,7 +334,8 @@ def _run(
     clock_keys: Arr, P: Arr,
     heap_t: Arr, heap_k: Arr, heap_r: Arr, rec: Arr, rec_t: Arr, rec_free: Arr, rec_xy: Arr,
     batch_n: Arr, batch: Arr,
-    ent_n: Arr, ent: Arr, slot_e: Arr, free_slots: Arr, counts: Arr, hent: Arr | None,
+    ent_n: Arr, ent: Arr, slot_e: Arr, free_slots: Arr, counts: Arr, dead_n: Arr, dead: Arr,
+    hent: Arr | None,
     dedup: bool, mode: int, lefts: Arr, pool: Arr,
     key: np.uint64, fp: Arr, ip: Arr, cut_start: Arr, cut_end: Arr, cut_member: Arr,
     chains: Dict, noise_key: np.uint64, sigma: float,
@@ -379,8 +380,15 @@ def _run(
         robot = rec[h, 0]
         if kind == _TICK and ri[robot, I_ALIVE] != 0:
             more = batch_n[robot]
-            if ent_n[robot] + more > ent.shape[1] or counts[0] < more:
+            senders = ent_n[robot] + more
+            if (
+                senders > ent.shape[1]
+                or counts[0] < more
+                or dead_n[robot] + senders > dead.shape[1]
+            ):
                 return _NEEDS_ROOM
+        elif kind == _SAMPLE and dead_n[robot] + ent_n[robot] > dead.shape[1]:
+            return _NEEDS_ROOM
         if t > sc[S_DURATION]:
             return _AT_END
         _pop(heap_t, heap_k, heap_r, ctr)
@@ -414,8 +422,8 @@ def _run(
             rf[i, R_PT], rf[i, R_PX], rf[i, R_PY] = t, x + dx, y + dy
             rf[i, R_PVX], rf[i, R_PVY] = vx, vy
             ri[i, I_POSE] = 1
-            table_put_waiting(ent_n, ent, slot_e, free_slots, counts, hent, dedup, i, batch,
-                              batch_n[i])  # fmt: skip
+            table_put_waiting(ent_n, ent, slot_e, free_slots, counts, dead_n, dead, hent, dedup,
+                              i, batch, batch_n[i])  # fmt: skip
             batch_n[i] = 0
         elif kind == _SAMPLE:
             i = robot
@@ -436,7 +444,7 @@ def _run(
                 x, y = px + weight * (x - px), py + weight * (y - py)
             if ent_n[i] > nb_id.shape[0]:
                 raise RuntimeError("fast event simulator: neighbour scratch smaller than a table")
-            m = table_at(ent_n, ent, slot_e, free_slots, counts, pool, i, t, ttl,
+            m = table_at(ent_n, ent, slot_e, free_slots, counts, dead_n, dead, pool, i, t, ttl,
                          mode, T, v0, gain, lefts, nb_id, nb_x, nb_y, nb_sh, hent, hold,
                          reach, x, y)  # fmt: skip
             if hent is not None:
@@ -548,7 +556,7 @@ def _run(
                 _hold(rf, i, t, 0.0, 0.0, vmax)
             else:  # restarted: a fresh process, its setup from the world again
                 ri[i, I_ALIVE], ri[i, I_LAST], ri[i, I_CALM] = 1, 0, 0
-                table_clear(ent_n, ent, free_slots, counts, i)
+                table_clear(ent_n, ent, free_slots, counts, dead_n, i)
                 for c in range(NS):
                     shared[i, c] = initial[i, c]
             if logging:
@@ -812,8 +820,11 @@ class FastEventSimulator:
                 new = 2 * self.logs.shape[0]
                 self.logs, self.log_f = _grown(self.logs, new), _grown(self.log_f, new)
         robot = int(self.rec[heap_r[0], 0])
-        if int(heap_k[0]) >> _KIND_SHIFT == _TICK:
+        kind = int(heap_k[0]) >> _KIND_SHIFT
+        if kind == _TICK:
             self.tables.reserve(robot, int(self.batch_n[robot]))
+        elif kind == _SAMPLE:
+            self.tables.reserve(robot, 0)
         if self.tables.ent.shape[1] > self.nb_id.shape[0]:
             self._neighbour_room(self.tables.ent.shape[1])
 
