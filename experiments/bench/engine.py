@@ -212,22 +212,42 @@ def warm_up(mode: str, cache: str | None) -> float:
     return float(out.stdout.decode().split()[-1])
 
 
+PEAK_RSS = """
+import sys
+from experiments.cli import main
+try:
+    code = main(sys.argv[1:])
+finally:  # this process's own high-water mark (VmHWM), in kB
+    with open("/proc/self/status") as status:
+        hwm = next(line for line in status if line.startswith("VmHWM:"))
+    print("VmHWM", hwm.split()[1], file=sys.stderr)
+sys.exit(code)
+"""
+
+
 def peak_rss(case: Case, seconds: float) -> tuple[float, float, int]:
     """A `zenform sim` of `case` with the default log, in its own process.
 
-    Returns its peak RSS (MB), its wall seconds and the size of its log (bytes).
+    Returns its peak RSS (MB), its wall seconds and the size of its log (bytes). The
+    peak is the process's own VmHWM: the ru_maxrss of a child counts the parent's RSS
+    when it was spawned (the high-water mark of the memory it left at exec), and this
+    process has run 10,000-robot swarms by then.
     """
     with tempfile.TemporaryDirectory() as out:
         sets = [a for o in case.overrides("fast", seconds) for a in ("--set", o)]
-        argv = [sys.executable, "-m", "experiments.cli", "sim", str(BASE), "--quiet"]
+        argv = [sys.executable, "-c", PEAK_RSS, "sim", str(BASE), "--quiet", "--out", out]
         started = time.perf_counter()
-        proc = subprocess.Popen([*argv, "--out", out, *sets], stdout=subprocess.DEVNULL)
-        _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
+        proc = subprocess.run(
+            [*argv, *sets], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, check=True
+        )
         wall = time.perf_counter() - started
+        kb = next(
+            int(line.split()[1]) for line in proc.stderr.decode().splitlines()
+            if line.startswith("VmHWM ")
+        )  # fmt: skip
         log = Path(out) / "log.msgpack"
         size = log.stat().st_size if log.exists() else 0
-    return usage.ru_maxrss / 1024, wall, size
+    return kb / 1024, wall, size
 
 
 def main(sizes: list[int], repeats: int, modes: tuple[str, ...] = ("lockstep", "events")) -> None:
