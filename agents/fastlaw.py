@@ -446,7 +446,9 @@ def law_step_held_at(
         vx, vy = vx * vmax / speed, vy * vmax / speed
     if P[P_KEEP_CONNECTED] != 0.0:
         radius = P[P_R] / 2 * (1.0 - ROUNDING_ROOM) - P[P_LINK_MARGIN]
-        share = _link_share(x, y, vx * T, vy * T, nb, m, xs, ys, radius)
+        share = _link_share(
+            x, y, vx * T, vy * T, nb, m, ids, xs, ys, radius, P[P_LINK_MARGIN], held_id, g
+        )
         if g > 0:
             held = _held_share(x, y, vx * T, vy * T, held_id, held_x, held_y, g, radius, P[P_R])
             share = min(share, held)
@@ -462,14 +464,16 @@ def law_step_held_at(
 
 @njit_borrowing(cache=True)
 def _link_share(
-    x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, xs: np.ndarray,
-    ys: np.ndarray, radius: float,
+    x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, ids: np.ndarray,
+    xs: np.ndarray, ys: np.ndarray, radius: float, margin: float, held_id: np.ndarray, g: int,
 ) -> float:  # fmt: skip
     """agents.law.link_share over the Gabriel links (agents.law.gabriel_links).
 
     A link's bound is computed first and the link tested for a witness only if that
     bound would lower the share: the share is a minimum, so skipping links that cannot
     lower it gives the same value, and the O(m) witness test runs for a few links, not m.
+    With `margin` > 0 a witness lies that far inside the circle and is none of the g
+    held robots (`held_id`), as gabriel_links's `margin` and `silent`.
     """
     share = 1.0
     a = dx * dx + dy * dy
@@ -488,11 +492,29 @@ def _link_share(
         if bound >= share:
             continue
         witnessed = False
-        for k in range(m):
-            kx, ky = xs[nb[k]], ys[nb[k]]
-            if k != j and (x - kx) * (jx - kx) + (y - ky) * (jy - ky) < 0.0:
-                witnessed = True
-                break
+        if margin > 0.0:
+            half = 0.5 * math.sqrt((x - jx) * (x - jx) + (y - jy) * (y - jy)) - margin
+            mx, my = (x + jx) / 2, (y + jy) / 2
+            for k in range(m):
+                if half <= 0.0:
+                    break
+                kx, ky = xs[nb[k]], ys[nb[k]]
+                if k == j or (kx - mx) * (kx - mx) + (ky - my) * (ky - my) >= half * half:
+                    continue
+                silent = False
+                for h in range(g):
+                    if held_id[h] == ids[nb[k]]:
+                        silent = True
+                        break
+                if not silent:
+                    witnessed = True
+                    break
+        else:
+            for k in range(m):
+                kx, ky = xs[nb[k]], ys[nb[k]]
+                if k != j and (x - kx) * (jx - kx) + (y - ky) * (jy - ky) < 0.0:
+                    witnessed = True
+                    break
         if not witnessed:
             share = bound
     return share

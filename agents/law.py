@@ -10,7 +10,7 @@ and records every decision where the paper is silent.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -72,7 +72,8 @@ class LawParams:
         r: the communication radius, m (used by keep_connected only).
         link_margin: how far inside r/2 of a kept link's midpoint the robot stays, m:
             room for its neighbours' positions being stale (exact in lockstep, where it
-            only costs mobility).
+            only costs mobility); and how far inside a link's circle a witness must lie
+            to take the link out, a held neighbour being no witness (`gabriel_links`).
         agreement: how a row agrees: "average" (the paper: phi and the spacing averaged
             over same-row neighbours, (7)-(8), (12)-(14)) or "chain" (phi by
             min-consensus; a line robot s1 past its left neighbour alpha, a row member
@@ -389,7 +390,9 @@ def step(
     vx, vy = clip_speed(vx, vy, p.vmax)
     if p.keep_connected:
         radius = p.r / 2 * (1.0 - ROUNDING_ROOM) - p.link_margin
-        share = link_share(x, y, vx * p.T, vy * p.T, heard, radius)
+        share = link_share(
+            x, y, vx * p.T, vy * p.T, heard, radius, p.link_margin, {g.id for g in held}
+        )
         if held:
             share = min(share, held_share(x, y, vx * p.T, vy * p.T, held, radius, p.r))
         vx, vy = share * vx, share * vy
@@ -543,28 +546,64 @@ def relay_from(relay: Relay | None, frame: _Frame, dx: float, dy: float) -> Rela
     return Relay(relay.dq - frame.q(dx, dy), relay.dc - frame.c(dx, dy), relay.hops)
 
 
-def gabriel_links(x: float, y: float, neighbours: Sequence[NeighbourMsg]) -> list[NeighbourMsg]:
+def gabriel_links(
+    x: float,
+    y: float,
+    neighbours: Sequence[NeighbourMsg],
+    margin: float = 0.0,
+    silent: Collection[int] = (),
+) -> list[NeighbourMsg]:
     """The neighbours j whose link to the robot at (x, y) is a Gabriel edge.
 
     No other neighbour k lies strictly inside the circle on the link as diameter, i.e.
     no k sees i and j at an obtuse angle. A witness k is closer than |p_i - p_j| to both
     ends, so in range of both: both ends decide alike from what they know, and the
     expression is symmetric in i and j, so in lockstep they decide bit for bit alike.
+
+    With a `margin` > 0 a witness must lie that far inside the circle (its distance to
+    the link's midpoint below |p_i - p_j|/2 - margin), and a neighbour whose id is in
+    `silent` (held: not heard for `HOLD_AFTER` periods, its position a stale
+    prediction) is no witness. Positions known up to an error e_k (the witness) and e_j
+    (the link's far end) cannot make a k outside the circle look inside when margin >=
+    e_k + e_j: without it, two robots flying side by side, each with the other's
+    position lagging behind, each saw the other inside its circle to a robot behind
+    them and both let that link go (n = 200, 20% loss, seed 14: robots 51 and 172 to
+    165 at 424.8 s; docs/algorithm.md, "Keeping the swarm connected").
     """
     links = []
     for j in neighbours:
         witnessed = False
-        for k in neighbours:
-            if k is not j and (x - k.x) * (j.x - k.x) + (y - k.y) * (j.y - k.y) < 0.0:
-                witnessed = True
-                break
+        if margin > 0.0:
+            # symmetric in i and j as floats: both ends of a link compute the same
+            half = 0.5 * math.sqrt((x - j.x) * (x - j.x) + (y - j.y) * (y - j.y)) - margin
+            mx, my = (x + j.x) / 2, (y + j.y) / 2
+            for k in neighbours:
+                if half <= 0.0:
+                    break
+                if k is j or k.id in silent:
+                    continue
+                if (k.x - mx) * (k.x - mx) + (k.y - my) * (k.y - my) < half * half:
+                    witnessed = True
+                    break
+        else:
+            for k in neighbours:
+                if k is not j and (x - k.x) * (j.x - k.x) + (y - k.y) * (j.y - k.y) < 0.0:
+                    witnessed = True
+                    break
         if not witnessed:
             links.append(j)
     return links
 
 
 def link_share(
-    x: float, y: float, dx: float, dy: float, neighbours: Sequence[NeighbourMsg], radius: float
+    x: float,
+    y: float,
+    dx: float,
+    dy: float,
+    neighbours: Sequence[NeighbourMsg],
+    radius: float,
+    margin: float = 0.0,
+    silent: Collection[int] = (),
 ) -> float:
     """The largest share in [0, 1] of the step (dx, dy) that keeps every kept link.
 
@@ -572,12 +611,14 @@ def link_share(
     link's midpoint (or, if it already stands outside that disk, no farther from the
     midpoint than it is): the disk is convex and holds the robot's start, so the whole
     straight step stays in it, and the allowed shares of the step form an interval [0, s].
+    `margin` and `silent` are `gabriel_links`'s (how far inside a witness must lie; the
+    held neighbours, no witnesses).
     """
     share = 1.0
     a = dx * dx + dy * dy
     if a == 0.0:
         return share
-    for j in gabriel_links(x, y, neighbours):
+    for j in gabriel_links(x, y, neighbours, margin, silent):
         share = min(share, _disk_share(x, y, dx, dy, j.x, j.y, radius, a))
     return share
 
