@@ -178,7 +178,10 @@ def test_seven_robots_restarted_at_once_in_stage_two_with_z1_among_them_rejoin()
     assert sorted(summary["ids"]) == list(range(1, 15))
 
 
-@pytest.mark.parametrize("seed", [15, 19])
+# seeds whose stage two starts at 8.1 s, as the cut; without rejoin neither forms (their
+# IDs are shared). 15 and 19 were, until the witness margin of keep_connected (branch
+# n200s14) moved their stage two past the heal (22.5 and 21.0 s; both still form)
+@pytest.mark.parametrize("seed", [1, 14])
 def test_a_side_cut_off_in_the_pushs_stage_one_keeps_its_ids_and_the_swarm_forms(seed):
     # With the push stage two starts at 8 s, as the partition cuts robots 0-4 off. The
     # side left in stage one counted its line again (robots that lost their left
