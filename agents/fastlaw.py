@@ -446,9 +446,7 @@ def law_step_held_at(
         vx, vy = vx * vmax / speed, vy * vmax / speed
     if P[P_KEEP_CONNECTED] != 0.0:
         radius = P[P_R] / 2 * (1.0 - ROUNDING_ROOM) - P[P_LINK_MARGIN]
-        share = _link_share(
-            x, y, vx * T, vy * T, nb, m, ids, xs, ys, radius, P[P_LINK_MARGIN], held_id, g
-        )
+        share = _link_share(x, y, vx * T, vy * T, nb, m, xs, ys, radius, P[P_LINK_MARGIN])
         if g > 0:
             held = _held_share(x, y, vx * T, vy * T, held_id, held_x, held_y, g, radius, P[P_R])
             share = min(share, held)
@@ -464,16 +462,15 @@ def law_step_held_at(
 
 @njit_borrowing(cache=True)
 def _link_share(
-    x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, ids: np.ndarray,
-    xs: np.ndarray, ys: np.ndarray, radius: float, margin: float, held_id: np.ndarray, g: int,
+    x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, xs: np.ndarray,
+    ys: np.ndarray, radius: float, margin: float,
 ) -> float:  # fmt: skip
     """agents.law.link_share over the Gabriel links (agents.law.gabriel_links).
 
     A link's bound is computed first and the link tested for a witness only if that
     bound would lower the share: the share is a minimum, so skipping links that cannot
     lower it gives the same value, and the O(m) witness test runs for a few links, not m.
-    With `margin` > 0 a witness lies that far inside the circle and is none of the g
-    held robots (`held_id`), as gabriel_links's `margin` and `silent`.
+    With `margin` > 0 a witness lies that far inside the circle (gabriel_links's).
     """
     share = 1.0
     a = dx * dx + dy * dy
@@ -499,14 +496,7 @@ def _link_share(
                 if half <= 0.0:
                     break
                 kx, ky = xs[nb[k]], ys[nb[k]]
-                if k == j or (kx - mx) * (kx - mx) + (ky - my) * (ky - my) >= half * half:
-                    continue
-                silent = False
-                for h in range(g):
-                    if held_id[h] == ids[nb[k]]:
-                        silent = True
-                        break
-                if not silent:
+                if k != j and (kx - mx) * (kx - mx) + (ky - my) * (ky - my) < half * half:
                     witnessed = True
                     break
         else:

@@ -10,7 +10,7 @@ and records every decision where the paper is silent.
 from __future__ import annotations
 
 import math
-from collections.abc import Collection, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -73,7 +73,7 @@ class LawParams:
         link_margin: how far inside r/2 of a kept link's midpoint the robot stays, m:
             room for its neighbours' positions being stale (exact in lockstep, where it
             only costs mobility); and how far inside a link's circle a witness must lie
-            to take the link out, a held neighbour being no witness (`gabriel_links`).
+            to take the link out (`gabriel_links`).
         agreement: how a row agrees: "average" (the paper: phi and the spacing averaged
             over same-row neighbours, (7)-(8), (12)-(14)) or "chain" (phi by
             min-consensus; a line robot s1 past its left neighbour alpha, a row member
@@ -390,9 +390,7 @@ def step(
     vx, vy = clip_speed(vx, vy, p.vmax)
     if p.keep_connected:
         radius = p.r / 2 * (1.0 - ROUNDING_ROOM) - p.link_margin
-        share = link_share(
-            x, y, vx * p.T, vy * p.T, heard, radius, p.link_margin, {g.id for g in held}
-        )
+        share = link_share(x, y, vx * p.T, vy * p.T, heard, radius, p.link_margin)
         if held:
             share = min(share, held_share(x, y, vx * p.T, vy * p.T, held, radius, p.r))
         vx, vy = share * vx, share * vy
@@ -551,7 +549,6 @@ def gabriel_links(
     y: float,
     neighbours: Sequence[NeighbourMsg],
     margin: float = 0.0,
-    silent: Collection[int] = (),
 ) -> list[NeighbourMsg]:
     """The neighbours j whose link to the robot at (x, y) is a Gabriel edge.
 
@@ -561,14 +558,12 @@ def gabriel_links(
     expression is symmetric in i and j, so in lockstep they decide bit for bit alike.
 
     With a `margin` > 0 a witness must lie that far inside the circle (its distance to
-    the link's midpoint below |p_i - p_j|/2 - margin), and a neighbour whose id is in
-    `silent` (held: not heard for `HOLD_AFTER` periods, its position a stale
-    prediction) is no witness. Positions known up to an error e_k (the witness) and e_j
-    (the link's far end) cannot make a k outside the circle look inside when margin >=
-    e_k + e_j: without it, two robots flying side by side, each with the other's
-    position lagging behind, each saw the other inside its circle to a robot behind
-    them and both let that link go (n = 200, 20% loss, seed 14: robots 51 and 172 to
-    165 at 424.8 s; docs/algorithm.md, "Keeping the swarm connected").
+    the link's midpoint below |p_i - p_j|/2 - margin). Positions known up to an error
+    e_k (the witness) and e_j (the link's far end) cannot make a k outside the circle
+    look inside when margin >= e_k + e_j: without it, robots flying side by side, each
+    with the others' positions lagging behind, each saw another inside its circle to a
+    robot behind them and all let that link go (n = 200, 20% loss, seed 14: robots 51,
+    172 and 156 to 165 at 424.8 s; docs/algorithm.md, "Keeping the swarm connected").
     """
     links = []
     for j in neighbours:
@@ -580,7 +575,7 @@ def gabriel_links(
             for k in neighbours:
                 if half <= 0.0:
                     break
-                if k is j or k.id in silent:
+                if k is j:
                     continue
                 if (k.x - mx) * (k.x - mx) + (k.y - my) * (k.y - my) < half * half:
                     witnessed = True
@@ -603,7 +598,6 @@ def link_share(
     neighbours: Sequence[NeighbourMsg],
     radius: float,
     margin: float = 0.0,
-    silent: Collection[int] = (),
 ) -> float:
     """The largest share in [0, 1] of the step (dx, dy) that keeps every kept link.
 
@@ -611,14 +605,13 @@ def link_share(
     link's midpoint (or, if it already stands outside that disk, no farther from the
     midpoint than it is): the disk is convex and holds the robot's start, so the whole
     straight step stays in it, and the allowed shares of the step form an interval [0, s].
-    `margin` and `silent` are `gabriel_links`'s (how far inside a witness must lie; the
-    held neighbours, no witnesses).
+    `margin` is `gabriel_links`'s: how far inside its circle a witness must lie.
     """
     share = 1.0
     a = dx * dx + dy * dy
     if a == 0.0:
         return share
-    for j in gabriel_links(x, y, neighbours, margin, silent):
+    for j in gabriel_links(x, y, neighbours, margin):
         share = min(share, _disk_share(x, y, dx, dy, j.x, j.y, radius, a))
     return share
 

@@ -142,26 +142,22 @@ def test_formation_sweep_cases_that_stalled_with_the_rule_form(case: int) -> Non
 
 
 def test_a_stale_packmate_inside_the_circle_does_not_take_the_link_out() -> None:
-    # n = 200, 20% loss, seed 14 at 424.7 s, rotated: robot 51 flies away from 165 at
-    # the edge of the link's disk; its packmate 172 (truly abreast of it, farther from
-    # 165) is known at a position 0.5 m stale, which lies inside the circle on 51-165,
-    # and 156, abreast too, is known 0.15 m behind. The old witness test took the link
-    # out on either, 172 took its own link to 165 out on 51, and 51 flew out of range.
+    # n = 200, 20% loss, seed 14 near 424 s, rotated: robot 51 flies away from 165 at
+    # the edge of the link's disk; its packmate 156, truly abreast of it (farther from
+    # 165), is known 0.15 m behind, inside the circle on 51-165. The old witness test
+    # took the link out on it (and 156 its own link to 165 on 51): 51 flew out of range.
     law = LawParams(n=200, s1=1.0, s2=1.0, T=0.1, v0=0.2, vmax=2.0, keep_connected=True,
                     r=R, link_margin=0.2)  # fmt: skip
     state = AgentState.initial(51, 10, math.pi / 2, 0.0)  # drifts at v0 along +y
     far = NeighbourMsg(165, 0.0, -2.59, Broadcast(K=10, psi=math.pi / 2, phi=0.0, xi=2))
-    held = NeighbourMsg(172, 0.05, -0.37, Broadcast(K=10, psi=math.pi / 2, phi=0.0, xi=2))
     behind = NeighbourMsg(156, 0.1, -0.1, Broadcast(K=10, psi=math.pi / 2, phi=0.0, xi=2))
-    for witness, silent in ((held, [held]), (behind, [])):
-        nbs = [far, witness]
-        old = link_share(0.0, 0.0, 0.0, 0.02, nbs, 1.3)  # the rule without margin
-        assert old == 1.0  # the witness took the link to 165 out
-        assert gabriel_links(0.0, 0.0, nbs, 0.2, {m.id for m in silent}) == nbs
-        res = step(state, 0.0, 0.0, nbs, law, silent)
-        assert 0.0 < res.vy < law.v0  # the step is cut: the link to 165 is kept
-        end = np.array([res.vx * law.T, res.vy * law.T])
-        assert float(np.hypot(*(end - [0.0, -1.295]))) <= 1.3 + 1e-9
+    nbs = [far, behind]
+    assert link_share(0.0, 0.0, 0.0, 0.02, nbs, 1.3) == 1.0  # without the margin: out
+    assert gabriel_links(0.0, 0.0, nbs, 0.2) == nbs
+    res = step(state, 0.0, 0.0, nbs, law)
+    assert 0.0 < res.vy < law.v0  # the step is cut: the link to 165 is kept
+    end = np.array([res.vx * law.T, res.vy * law.T])
+    assert float(np.hypot(*(end - [0.0, -1.295]))) <= 1.3 + 1e-9
     inside = NeighbourMsg(7, 0.0, -1.0, Broadcast(K=10, psi=math.pi / 2, phi=0.0, xi=2))
     res = step(state, 0.0, 0.0, [far, inside], law)
     assert res.vy == pytest.approx(law.v0)  # a witness well inside still takes it out
