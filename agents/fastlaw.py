@@ -446,11 +446,22 @@ def law_step_held_at(
         vx, vy = vx * vmax / speed, vy * vmax / speed
     if P[P_KEEP_CONNECTED] != 0.0:
         radius = P[P_R] / 2 * (1.0 - ROUNDING_ROOM) - P[P_LINK_MARGIN]
-        share = _link_share(x, y, vx * T, vy * T, nb, m, xs, ys, radius, P[P_LINK_MARGIN])
+        margin, r = P[P_LINK_MARGIN], P[P_R]
+        dx, dy = vx * T, vy * T
+        share, tx, ty, tid = _link_share(x, y, dx, dy, nb, m, ids, xs, ys, radius, margin)
         if g > 0:
-            held = _held_share(x, y, vx * T, vy * T, held_id, held_x, held_y, g, radius, P[P_R])
-            share = min(share, held)
-        vx, vy = share * vx, share * vy
+            hs, hx, hy, hid = _held_share(x, y, dx, dy, held_id, held_x, held_y, g, radius, r)
+            if hs < share or (hs == share and hid >= 0 and tid >= 0 and hid < tid):
+                share, tx, ty, tid = hs, hx, hy, hid
+        if tid < 0:
+            vx, vy = share * vx, share * vy
+        else:  # agents.law.slide_onto the tightest link, then every link's share
+            dx, dy = _slide_onto(x, y, dx, dy, tx, ty, radius)
+            share = _link_share(x, y, dx, dy, nb, m, ids, xs, ys, radius, margin)[0]
+            if g > 0:
+                hs = _held_share(x, y, dx, dy, held_id, held_x, held_y, g, radius, r)[0]
+                share = min(share, hs)
+            vx, vy = share * (dx / T), share * (dy / T)
     if P[P_RELAY_AHEAD] != 0.0:
         dx, dy = (vx - v0 * math.cos(psi)) * T, (vy - v0 * math.sin(psi)) * T
         for h in (W1H, W2H):
@@ -462,20 +473,22 @@ def law_step_held_at(
 
 @njit_borrowing(cache=True)
 def _link_share(
-    x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, xs: np.ndarray,
-    ys: np.ndarray, radius: float, margin: float,
-) -> float:  # fmt: skip
-    """agents.law.link_share over the Gabriel links (agents.law.gabriel_links).
+    x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, ids: np.ndarray,
+    xs: np.ndarray, ys: np.ndarray, radius: float, margin: float,
+) -> tuple[float, float, float, int]:  # fmt: skip
+    """agents.law._tightest_link over the Gabriel links (agents.law.gabriel_links).
 
+    Returns the share and the tightest kept link's position and id (-1 at share 1).
     A link's bound is computed first and the link tested for a witness only if that
-    bound would lower the share: the share is a minimum, so skipping links that cannot
-    lower it gives the same value, and the O(m) witness test runs for a few links, not m.
+    bound would lower the share (or tie it with a lower id): the share is a minimum, so
+    skipping links that cannot lower it gives the same value, and the O(m) witness test
+    runs for a few links, not m.
     With `margin` > 0 a witness lies that far inside the circle (gabriel_links's).
     """
-    share = 1.0
+    share, tx, ty, tid = 1.0, 0.0, 0.0, -1
     a = dx * dx + dy * dy
     if a == 0.0:
-        return share
+        return share, tx, ty, tid
     for j in range(m):
         jx, jy = xs[nb[j]], ys[nb[j]]
         wx, wy = x - (x + jx) / 2, y - (y + jy) / 2
@@ -486,7 +499,8 @@ def _link_share(
             continue
         b = wx * dx + wy * dy
         bound = max(0.0, (-b + math.sqrt(max(0.0, b * b - a * (w2 - rho2)))) / a)
-        if bound >= share:
+        jid = ids[nb[j]]
+        if not (bound < share or (bound == share and tid >= 0 and jid < tid)):
             continue
         witnessed = False
         if margin > 0.0:
@@ -506,8 +520,8 @@ def _link_share(
                     witnessed = True
                     break
         if not witnessed:
-            share = bound
-    return share
+            share, tx, ty, tid = bound, jx, jy, jid
+    return share, tx, ty, tid
 
 
 @njit(cache=True, inline="always")
@@ -543,15 +557,22 @@ def _cut_off(nb: np.ndarray, m: int, ids: np.ndarray, held_id: np.ndarray, g: in
 def _held_share(
     x: float, y: float, dx: float, dy: float, gid: np.ndarray, gx: np.ndarray, gy: np.ndarray,
     g: int, radius: float, r: float,
-) -> float:  # fmt: skip
-    """agents.law.held_share: only held robots witness held links."""
-    share = 1.0
+) -> tuple[float, float, float, int]:  # fmt: skip
+    """agents.law._tightest_held: only held robots witness held links.
+
+    Returns the share and the tightest held link's position and id (-1 at share 1).
+    """
+    share, tx, ty, tid = 1.0, 0.0, 0.0, -1
     a = dx * dx + dy * dy
     if a == 0.0:
-        return share
+        return share, tx, ty, tid
     for j in range(g):
         jx, jy = gx[j], gy[j]
         if (jx - x) * (jx - x) + (jy - y) * (jy - y) > r * r:
+            continue
+        bound = _disk_share(x, y, dx, dy, jx, jy, radius, a)
+        jid = gid[j]
+        if not (bound < share or (bound == share and tid >= 0 and jid < tid)):
             continue
         witnessed = False
         for k in range(g):
@@ -559,8 +580,24 @@ def _held_share(
                 witnessed = True
                 break
         if not witnessed:
-            share = min(share, _disk_share(x, y, dx, dy, jx, jy, radius, a))
-    return share
+            share, tx, ty, tid = bound, jx, jy, jid
+    return share, tx, ty, tid
+
+
+@njit(cache=True, inline="always")
+def _slide_onto(
+    x: float, y: float, dx: float, dy: float, jx: float, jy: float, radius: float
+) -> tuple[float, float]:
+    """agents.law.slide_onto: the step's end point onto the link's disk."""
+    mx, my = (x + jx) / 2, (y + jy) / 2
+    wx, wy = x - mx, y - my
+    rho2 = max(radius * radius, wx * wx + wy * wy)
+    ex, ey = wx + dx, wy + dy
+    e2 = ex * ex + ey * ey
+    if e2 <= rho2:
+        return dx, dy
+    f = math.sqrt(rho2) / math.sqrt(e2)
+    return ex * f - wx, ey * f - wy
 
 
 @njit_borrowing(cache=True)

@@ -390,15 +390,66 @@ def step(
     vx, vy = clip_speed(vx, vy, p.vmax)
     if p.keep_connected:
         radius = p.r / 2 * (1.0 - ROUNDING_ROOM) - p.link_margin
-        share = link_share(x, y, vx * p.T, vy * p.T, heard, radius, p.link_margin)
-        if held:
-            share = min(share, held_share(x, y, vx * p.T, vy * p.T, held, radius, p.r))
-        vx, vy = share * vx, share * vy
+        vx, vy = connected_velocity(x, y, vx, vy, p.T, heard, held, radius, p.link_margin, p.r)
     if p.relay_ahead:
         dx, dy = (vx - p.v0 * math.cos(me.psi)) * p.T, (vy - p.v0 * math.sin(me.psi)) * p.T
         shared = replace(shared, w1=relay_from(shared.w1, frame, dx, dy),
                          w2=relay_from(shared.w2, frame, dx, dy))  # fmt: skip
     return StepResult(vx, vy, AgentState(state.id, shared, calm_steps))
+
+
+def connected_velocity(
+    x: float,
+    y: float,
+    vx: float,
+    vy: float,
+    T: float,
+    heard: Sequence[NeighbourMsg],
+    held: Sequence[NeighbourMsg],
+    radius: float,
+    margin: float,
+    r: float,
+) -> tuple[float, float]:
+    """The command (vx, vy) cut so that the step keeps every kept and held link.
+
+    With no link binding the step (share 1) the command is returned as it is. Otherwise
+    the step's end point slides onto the disk of the link that cuts it most (ties: the
+    lowest id; `slide_onto`), and the shares of every kept and held link (`link_share`,
+    `held_share`) then scale the new step: the final step ends in every disk, as
+    before, and a robot at one link's limit moves along that disk instead of stopping.
+    One pass: the slid step can still be cut by another link, to 0 at a corner of two.
+
+    Args:
+        x: the robot's position, m.
+        y: the robot's position, m.
+        vx: the command after the vmax clip, m/s.
+        vy: the command after the vmax clip, m/s.
+        T: the sampling period, s.
+        heard: the neighbours heard (`link_share`'s).
+        held: the neighbours held silent (`held_share`'s).
+        radius: rho, the disks' radius, m.
+        margin: how far inside its circle a witness must lie, m (`gabriel_links`).
+        r: the communication range, m.
+
+    Returns:
+        The command for the period, m/s.
+    """
+    dx, dy = vx * T, vy * T
+    share, tight = _tightest_link(x, y, dx, dy, heard, radius, margin)
+    if held:
+        held_tight_share, held_tight = _tightest_held(x, y, dx, dy, held, radius, r)
+        if held_tight_share < share or (
+            held_tight_share == share and held_tight is not None and tight is not None
+            and held_tight.id < tight.id
+        ):  # fmt: skip
+            share, tight = held_tight_share, held_tight
+    if tight is None:
+        return share * vx, share * vy
+    dx, dy = slide_onto(x, y, dx, dy, tight.x, tight.y, radius)
+    share = link_share(x, y, dx, dy, heard, radius, margin)
+    if held:
+        share = min(share, held_share(x, y, dx, dy, held, radius, r))
+    return share * (dx / T), share * (dy / T)
 
 
 def cut_off(heard: Sequence[NeighbourMsg], held: Sequence[NeighbourMsg]) -> bool:
@@ -607,13 +658,28 @@ def link_share(
     straight step stays in it, and the allowed shares of the step form an interval [0, s].
     `margin` is `gabriel_links`'s: how far inside its circle a witness must lie.
     """
-    share = 1.0
+    return _tightest_link(x, y, dx, dy, neighbours, radius, margin)[0]
+
+
+def _tightest_link(
+    x: float,
+    y: float,
+    dx: float,
+    dy: float,
+    neighbours: Sequence[NeighbourMsg],
+    radius: float,
+    margin: float,
+) -> tuple[float, NeighbourMsg | None]:
+    """`link_share` and the kept link that allows it (ties: the lowest id), None at 1."""
+    share, tight = 1.0, None
     a = dx * dx + dy * dy
     if a == 0.0:
-        return share
+        return share, tight
     for j in gabriel_links(x, y, neighbours, margin):
-        share = min(share, _disk_share(x, y, dx, dy, j.x, j.y, radius, a))
-    return share
+        bound = _disk_share(x, y, dx, dy, j.x, j.y, radius, a)
+        if bound < share or (bound == share and tight is not None and j.id < tight.id):
+            share, tight = bound, j
+    return share, tight
 
 
 def held_share(
@@ -635,21 +701,60 @@ def held_share(
     robot is no witness: it may never have heard the silent one (a robot that died
     before it came into range), and it would let the link go and fly on.
     """
-    share = 1.0
+    return _tightest_held(x, y, dx, dy, held, radius, r)[0]
+
+
+def _tightest_held(
+    x: float,
+    y: float,
+    dx: float,
+    dy: float,
+    held: Sequence[NeighbourMsg],
+    radius: float,
+    r: float,
+) -> tuple[float, NeighbourMsg | None]:
+    """`held_share` and the held link that allows it (ties: the lowest id), None at 1."""
+    share, tight = 1.0, None
     a = dx * dx + dy * dy
     if a == 0.0:
-        return share
+        return share, tight
     for g in held:
         if (g.x - x) * (g.x - x) + (g.y - y) * (g.y - y) > r * r:
             continue
+        bound = _disk_share(x, y, dx, dy, g.x, g.y, radius, a)
+        if not (bound < share or (bound == share and tight is not None and g.id < tight.id)):
+            continue  # cannot lower the share: its witness test is not needed
         witnessed = False
         for k in held:
             if k.id != g.id and (x - k.x) * (g.x - k.x) + (y - k.y) * (g.y - k.y) < 0.0:
                 witnessed = True
                 break
         if not witnessed:
-            share = min(share, _disk_share(x, y, dx, dy, g.x, g.y, radius, a))
-    return share
+            share, tight = bound, g
+    return share, tight
+
+
+def slide_onto(
+    x: float, y: float, dx: float, dy: float, jx: float, jy: float, radius: float
+) -> tuple[float, float]:
+    """The step (dx, dy) with its end point moved to the nearest point of the link's disk.
+
+    The disk is `_disk_share`'s: B(m, rho) with m the midpoint of (x, y) and (jx, jy) and
+    rho = max(radius, |p - m|), so it holds the start. An end point inside stays; one
+    outside goes to m + rho (e - m)/|e - m|, the disk's nearest point. The projection onto
+    a convex set is non-expansive and the start is its own projection, so the new step
+    is no longer than the old one (never above vmax), and a robot at its link's limit
+    slides along the circle instead of stopping.
+    """
+    mx, my = (x + jx) / 2, (y + jy) / 2
+    wx, wy = x - mx, y - my
+    rho2 = max(radius * radius, wx * wx + wy * wy)
+    ex, ey = wx + dx, wy + dy
+    e2 = ex * ex + ey * ey
+    if e2 <= rho2:
+        return dx, dy
+    f = math.sqrt(rho2) / math.sqrt(e2)
+    return ex * f - wx, ey * f - wy
 
 
 def _disk_share(

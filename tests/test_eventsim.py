@@ -146,12 +146,13 @@ def test_the_robust_variant_forms_under_loss_where_the_papers_robot_does_not():
 
 
 def test_a_robot_killed_and_restarted_in_the_pushs_stage_two_is_held_and_rejoins():
-    # With agreement = "push" stage two starts before the kill at 10 s. In seed 4 robot 3
+    # With agreement = "push" stage two starts before the kill at 10 s. In seed 6 robot 3
     # dies while the others fly to their sites and, held by nobody, is left out of range
-    # at 12.4 s (docs/robustness.md). With hold it is kept in range, and with rejoin the
+    # at 12.4 s (docs/robustness.md: seed 4 until keep_connected's slide, branch kcslide,
+    # moved its stage two to 10.2 s). With hold it is kept in range, and with rejoin the
     # restarted robot (stage one, no ID) takes the site left vacant. The reference
     # engine, the specification (tests/test_fastevents.py runs the fast one against it).
-    push = ['agent.agreement="push"', 'run.engine="reference"', "seed=4"]
+    push = ['agent.agreement="push"', 'run.engine="reference"', "seed=6"]
     unheld = [*push, "agent.hold=0", "agent.rejoin=false", "run.duration=20.0"]
     before = run_sim(load_config(FAULTS / "crash-restart.toml", unheld), None)
     assert before["stage_two_at"] < 10.0 and not before["connected"]
@@ -178,10 +179,11 @@ def test_seven_robots_restarted_at_once_in_stage_two_with_z1_among_them_rejoin()
     assert sorted(summary["ids"]) == list(range(1, 15))
 
 
-# seeds whose stage two starts at 8.1 s, as the cut; without rejoin neither forms (their
+# seeds whose stage two starts at 8.0-8.1 s, as the cut; without rejoin neither forms (their
 # IDs are shared). 15 and 19 were, until the witness margin of keep_connected (branch
-# n200s14) moved their stage two past the heal (22.5 and 21.0 s; both still form)
-@pytest.mark.parametrize("seed", [1, 14])
+# n200s14) moved their stage two past the heal (22.5 and 21.0 s; both still form); 14
+# was, until keep_connected's slide (branch kcslide) moved its stage two to 28.4 s
+@pytest.mark.parametrize("seed", [1, 2])
 def test_a_side_cut_off_in_the_pushs_stage_one_keeps_its_ids_and_the_swarm_forms(seed):
     # With the push stage two starts at 8 s, as the partition cuts robots 0-4 off. The
     # side left in stage one counted its line again (robots that lost their left

@@ -59,9 +59,9 @@ def assert_same_run(config: Config, tmp_path: Path) -> tuple[EventResult, bytes]
 
 
 def test_a_robot_killed_in_the_pushs_stage_two_is_held_the_same_on_both_engines(tmp_path):
-    # tests/test_eventsim.py's crash-restart of seed 4: robot 3 dies at 10 s in stage two
+    # tests/test_eventsim.py's crash-restart of seed 6: robot 3 dies at 10 s in stage two
     # and is held by the robots flying to their sites, then restarts at 15 s and rejoins
-    sets = ['agent.agreement="push"', "agent.hold=150", "agent.rejoin=true", "seed=4",
+    sets = ['agent.agreement="push"', "agent.hold=150", "agent.rejoin=true", "seed=6",
             "run.duration=20.0"]  # fmt: skip
     ref, _ = assert_same_run(load_config(CONFIGS / "faults" / "crash-restart.toml", sets), tmp_path)
     assert ref.tracker.stage_two_at < 10.0 and ref.tracker.disconnected_at is None

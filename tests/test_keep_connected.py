@@ -10,7 +10,15 @@ import numpy as np
 import pytest
 
 from agents.controller import Variant, link_room
-from agents.law import LawParams, gabriel_links, link_share, step
+from agents.law import (
+    LawParams,
+    connected_velocity,
+    gabriel_links,
+    held_share,
+    link_share,
+    slide_onto,
+    step,
+)
 from agents.state import AgentState, Broadcast, NeighbourMsg
 from experiments.config import load_config
 from experiments.formation_sweep import run_case
@@ -161,3 +169,44 @@ def test_a_stale_packmate_inside_the_circle_does_not_take_the_link_out() -> None
     inside = NeighbourMsg(7, 0.0, -1.0, Broadcast(K=10, psi=math.pi / 2, phi=0.0, xi=2))
     res = step(state, 0.0, 0.0, [far, inside], law)
     assert res.vy == pytest.approx(law.v0)  # a witness well inside still takes it out
+
+
+@pytest.mark.parametrize("held", [False, True])
+def test_a_robot_at_its_links_limit_slides_along_the_disk_instead_of_stopping(held: bool) -> None:
+    # n = 1000, 20% loss, seed 1 near 2,300 s: robots of row 7 stood beside a pinned
+    # robot with their link at 2 rho, each wanting to go up and away from it; every
+    # such step lengthens the link, and scaling the whole step stopped them for good.
+    # Here i at (0, 0), its neighbour (heard, or held silent) 2 rho to the right.
+    T, rho = 0.1, R / 2
+    other = _msg(1, 2 * rho, 0.0)
+    heard, silent = ([], [other]) if held else ([other], [])
+    vx, vy = -1.0, 1.0  # up and away, 0.1414 m a period
+    dx, dy = vx * T, vy * T
+    cut = held_share(0.0, 0.0, dx, dy, silent, rho, R) if held else link_share(
+        0.0, 0.0, dx, dy, heard, rho
+    )  # fmt: skip
+    assert cut == 0.0  # the whole step scaled: no motion at all
+    ux, uy = connected_velocity(0.0, 0.0, vx, vy, T, heard, silent, rho, 0.0, R)
+    assert uy * T > 0.09  # it slides up along the disk (most of the step's 0.1 m up)
+    assert math.hypot(ux, uy) <= math.hypot(vx, vy)  # never longer than the command
+    end = np.array([ux * T, uy * T])
+    assert float(np.hypot(*(end - [rho, 0.0]))) <= rho  # ends in the link's disk
+    assert float(np.hypot(*(end - [2 * rho, 0.0]))) <= R  # so the link stays within r
+    # the other end, stepping alike from its side (mirrored), keeps the link within r
+    wx, wy = connected_velocity(2 * rho, 0.0, -vx, vy, T, [_msg(0, 0.0, 0.0)], [], rho, 0.0, R)
+    assert float(np.hypot(*(end - [2 * rho + wx * T, wy * T]))) <= R
+
+
+def test_a_slid_step_is_still_cut_by_the_other_links() -> None:
+    # the slide goes onto the tightest link's disk; a second link with 0.05 m of room
+    # across the slide's way still holds: the final step is scaled by every link's share
+    T, rho = 0.1, R / 2
+    right, below = _msg(1, 2 * rho, 0.0), _msg(2, 0.0, -2.9)  # neither witnesses the other
+    nbs = [right, below]
+    assert gabriel_links(0.0, 0.0, nbs) == nbs
+    slid = slide_onto(0.0, 0.0, -0.1, 0.1, right.x, right.y, rho)
+    assert 0.0 < link_share(0.0, 0.0, *slid, nbs, rho) < 0.6  # the slide alone would break it
+    ux, uy = connected_velocity(0.0, 0.0, -1.0, 1.0, T, nbs, [], rho, 0.0, R)
+    assert uy * T > 0.04  # still up by most of below's 0.05 m of room
+    for j in nbs:  # ends in every kept link's disk
+        assert math.hypot(ux * T - j.x / 2, uy * T - j.y / 2) <= rho
