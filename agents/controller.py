@@ -22,7 +22,10 @@ from agents.neighbours import PAPER_MEMORY, Heard, Memory, NeighbourTable
 from agents.state import AgentState, Broadcast, NeighbourMsg, Relay
 
 StepFn = Callable[
-    [AgentState, float, float, Sequence[NeighbourMsg], LawParams, Sequence[NeighbourMsg]],
+    [
+        AgentState, float, float, Sequence[NeighbourMsg], LawParams, Sequence[NeighbourMsg],
+        Sequence[int],
+    ],
     StepResult,
 ]
 
@@ -196,7 +199,7 @@ class CompiledStep:
 
     def __call__(
         self, state: AgentState, x: float, y: float, neighbours: Sequence[NeighbourMsg],
-        law: LawParams, held: Sequence[NeighbourMsg] = (),
+        law: LawParams, held: Sequence[NeighbourMsg] = (), quiet: Sequence[int] = (),
     ) -> StepResult:  # fmt: skip
         """One step of the law: the same arguments and result as `agents.law.step`."""
         if law is not self._law and law != self._law:
@@ -216,10 +219,12 @@ class CompiledStep:
         out = self._out
         if held:
             held = sorted(held, key=_neighbour_id)
+            quiet_ids = set(quiet)
             vx, vy, calm = self._law_step_held(
                 state.id, me, state.calm_steps, x, y, ids, xs, ys, rows, m,
                 np.array([h.id for h in held], dtype=np.int64), np.array([h.x for h in held]),
-                np.array([h.y for h in held]), len(held),
+                np.array([h.y for h in held]),
+                np.array([1.0 if h.id in quiet_ids else 0.0 for h in held]), len(held),
                 self._params, out,
             )  # fmt: skip
         else:
@@ -273,7 +278,8 @@ class Controller:
             x, y = px + weight * (x - px), py + weight * (y - py)
         neighbours = self.table.at(t, x, y)
         held = self.table.held(t) if self.table.memory.hold > 0.0 else []
-        result = self.law_step(self.state, x, y, neighbours, self.law, held)
+        quiet = self.table.quiet(t) if held else []
+        result = self.law_step(self.state, x, y, neighbours, self.law, held, quiet)
         self.state = result.state
         self.position = (x, y)
         self._last = (t, x, y, result.vx, result.vy)

@@ -242,12 +242,16 @@ def law_step(
 def law_step_held(
     my_id: int, me: np.ndarray, calm_steps: int, x: float, y: float, nb_id: np.ndarray,
     nb_x: np.ndarray, nb_y: np.ndarray, nb_sh: np.ndarray, m: int, held_id: np.ndarray,
-    held_x: np.ndarray, held_y: np.ndarray, g: int, P: np.ndarray, out: np.ndarray,
+    held_x: np.ndarray, held_y: np.ndarray, held_quiet: np.ndarray, g: int, P: np.ndarray,
+    out: np.ndarray,
 ) -> tuple[float, float, int]:  # fmt: skip
-    """`law_step` with g held neighbours (agents.law.step's `held`): ids and positions."""
+    """`law_step` with g held neighbours (agents.law.step's `held`): ids and positions.
+
+    `held_quiet` is 1.0 for a held neighbour in agents.law.step's `quiet`, else 0.0.
+    """
     return law_step_held_at(
         my_id, me, calm_steps, x, y, np.arange(m), m, nb_id, nb_x, nb_y, nb_sh, held_id,
-        held_x, held_y, g, P, out,
+        held_x, held_y, held_quiet, g, P, out,
     )  # fmt: skip
 
 
@@ -263,7 +267,7 @@ def law_step_at(
     ys[nb[a]]), variables sh[nb[a]]; ascending by id. No copy is made of them.
     """
     return law_step_held_at(
-        my_id, me, calm_steps, x, y, nb, m, ids, xs, ys, sh, ids, xs, ys, 0, P, out
+        my_id, me, calm_steps, x, y, nb, m, ids, xs, ys, sh, ids, xs, ys, xs, 0, P, out
     )
 
 
@@ -271,9 +275,13 @@ def law_step_at(
 def law_step_held_at(
     my_id: int, me: np.ndarray, calm_steps: int, x: float, y: float, nb: np.ndarray, m: int,
     ids: np.ndarray, xs: np.ndarray, ys: np.ndarray, sh: np.ndarray, held_id: np.ndarray,
-    held_x: np.ndarray, held_y: np.ndarray, g: int, P: np.ndarray, out: np.ndarray,
+    held_x: np.ndarray, held_y: np.ndarray, held_quiet: np.ndarray, g: int, P: np.ndarray,
+    out: np.ndarray,
 ) -> tuple[float, float, int]:  # fmt: skip
-    """`law_step_at` with the first g of (held_id, held_x, held_y) held (agents.law.held_share)."""
+    """`law_step_at` with the first g of (held_id, held_x, held_y) held (agents.law.held_share).
+
+    Those with `held_quiet` 1.0 are agents.law.step's `quiet` (`_link_share`).
+    """
     n = int(P[P_N])
     s1, T = P[P_S1], P[P_T]
     for c in range(NS):
@@ -448,7 +456,9 @@ def law_step_held_at(
         radius = P[P_R] / 2 * (1.0 - ROUNDING_ROOM) - P[P_LINK_MARGIN]
         margin, r = P[P_LINK_MARGIN], P[P_R]
         dx, dy = vx * T, vy * T
-        share, tx, ty, tid = _link_share(x, y, dx, dy, nb, m, ids, xs, ys, radius, margin)
+        share, tx, ty, tid = _link_share(
+            x, y, dx, dy, nb, m, ids, xs, ys, radius, margin, held_id, held_quiet, g
+        )
         if g > 0:
             hs, hx, hy, hid = _held_share(x, y, dx, dy, held_id, held_x, held_y, g, radius, r)
             if hs < share or (hs == share and hid >= 0 and tid >= 0 and hid < tid):
@@ -457,7 +467,9 @@ def law_step_held_at(
             vx, vy = share * vx, share * vy
         else:  # agents.law.slide_onto the tightest link, then every link's share
             dx, dy = _slide_onto(x, y, dx, dy, tx, ty, radius)
-            share = _link_share(x, y, dx, dy, nb, m, ids, xs, ys, radius, margin)[0]
+            share = _link_share(
+                x, y, dx, dy, nb, m, ids, xs, ys, radius, margin, held_id, held_quiet, g
+            )[0]
             if g > 0:
                 hs = _held_share(x, y, dx, dy, held_id, held_x, held_y, g, radius, r)[0]
                 share = min(share, hs)
@@ -474,7 +486,8 @@ def law_step_held_at(
 @njit_borrowing(cache=True)
 def _link_share(
     x: float, y: float, dx: float, dy: float, nb: np.ndarray, m: int, ids: np.ndarray,
-    xs: np.ndarray, ys: np.ndarray, radius: float, margin: float,
+    xs: np.ndarray, ys: np.ndarray, radius: float, margin: float, held_id: np.ndarray,
+    held_quiet: np.ndarray, g: int,
 ) -> tuple[float, float, float, int]:  # fmt: skip
     """agents.law._tightest_link over the Gabriel links (agents.law.gabriel_links).
 
@@ -483,7 +496,9 @@ def _link_share(
     bound would lower the share (or tie it with a lower id): the share is a minimum, so
     skipping links that cannot lower it gives the same value, and the O(m) witness test
     runs for a few links, not m.
-    With `margin` > 0 a witness lies that far inside the circle (gabriel_links's).
+    With `margin` > 0 a witness lies that far inside the circle (gabriel_links's). One
+    of the first g of `held_id` with `held_quiet` 1.0 (gabriel_links's `quiet`)
+    witnesses only a link to another such one.
     """
     share, tx, ty, tid = 1.0, 0.0, 0.0, -1
     a = dx * dx + dy * dy
@@ -503,6 +518,7 @@ def _link_share(
         if not (bound < share or (bound == share and tid >= 0 and jid < tid)):
             continue
         witnessed = False
+        j_quiet = _is_quiet(jid, held_id, held_quiet, g)
         if margin > 0.0:
             half = 0.5 * math.sqrt((x - jx) * (x - jx) + (y - jy) * (y - jy)) - margin
             mx, my = (x + jx) / 2, (y + jy) / 2
@@ -510,18 +526,31 @@ def _link_share(
                 if half <= 0.0:
                     break
                 kx, ky = xs[nb[k]], ys[nb[k]]
-                if k != j and (kx - mx) * (kx - mx) + (ky - my) * (ky - my) < half * half:
+                if k != j and (kx - mx) * (kx - mx) + (ky - my) * (ky - my) < half * half and (
+                    j_quiet or not _is_quiet(ids[nb[k]], held_id, held_quiet, g)
+                ):
                     witnessed = True
                     break
         else:
             for k in range(m):
                 kx, ky = xs[nb[k]], ys[nb[k]]
-                if k != j and (x - kx) * (jx - kx) + (y - ky) * (jy - ky) < 0.0:
+                if k != j and (x - kx) * (jx - kx) + (y - ky) * (jy - ky) < 0.0 and (
+                    j_quiet or not _is_quiet(ids[nb[k]], held_id, held_quiet, g)
+                ):
                     witnessed = True
                     break
         if not witnessed:
             share, tx, ty, tid = bound, jx, jy, jid
     return share, tx, ty, tid
+
+
+@njit_borrowing(cache=True)
+def _is_quiet(robot: int, held_id: np.ndarray, held_quiet: np.ndarray, g: int) -> bool:
+    """Whether `robot` is among the first g of `held_id` with `held_quiet` 1.0."""
+    for h in range(g):
+        if held_id[h] == robot:
+            return held_quiet[h] != 0.0
+    return False
 
 
 @njit(cache=True, inline="always")

@@ -41,7 +41,15 @@ import numpy as np
 
 from agents.fastlaw import NS, PSI, py_hypot, unpack
 from agents.jit import njit, njit_borrowing
-from agents.neighbours import HOLD_AFTER, KEEP, MEANT_AGE, PAPER_WINDOW, Heard, Memory
+from agents.neighbours import (
+    HOLD_AFTER,
+    KEEP,
+    MEANT_AGE,
+    PAPER_WINDOW,
+    WITNESS_SILENCE,
+    Heard,
+    Memory,
+)
 from agents.prefetch import prefetch
 from agents.state import NeighbourMsg
 
@@ -456,15 +464,17 @@ def _hold_expired(
 @njit_borrowing(cache=True)
 def table_held(
     ent_n: np.ndarray, ent: np.ndarray, hent: np.ndarray, receiver: int, t: float, T: float,
-    held_id: np.ndarray, held_x: np.ndarray, held_y: np.ndarray,
+    held_id: np.ndarray, held_x: np.ndarray, held_y: np.ndarray, held_quiet: np.ndarray,
 ) -> int:  # fmt: skip
     """NeighbourTable.held(t) at `receiver` (after `table_at` at t): into held_*, by id; how many.
 
     A sender still counted but silent for HOLD_AFTER periods and within reach, and a
     sender held past its messages until after t, each at where its newest message said
-    it was. Only with hold > 0.
+    it was. Only with hold > 0. `held_quiet` is 1.0 for one in NeighbourTable.quiet(t)
+    (silent for WITNESS_SILENCE periods, or held past its messages), else 0.0.
     """
     silent = t - HOLD_AFTER * T
+    quiet = t - WITNESS_SILENCE * T
     g = 0
     for s in range(ent_n[receiver]):
         slot = ent[receiver, s, E_SLOT]
@@ -475,6 +485,7 @@ def table_held(
             continue
         held_id[g] = int(ent[receiver, s, E_SENDER])
         held_x[g], held_y[g] = hent[receiver, s, H_X], hent[receiver, s, H_Y]
+        held_quiet[g] = 1.0 if slot < 0 or ent[receiver, s, E_LAST_T] <= quiet else 0.0
         g += 1
     return g
 
@@ -663,9 +674,23 @@ class FastTables:
             return []
         width = self.ent.shape[1]
         held_id = np.zeros(width, dtype=np.int64)
-        held_x, held_y = np.zeros(width), np.zeros(width)
-        g = table_held(self.ent_n, self.ent, self.hent, receiver, t, T, held_id, held_x, held_y)
+        held_x, held_y, held_quiet = np.zeros(width), np.zeros(width), np.zeros(width)
+        g = table_held(
+            self.ent_n, self.ent, self.hent, receiver, t, T, held_id, held_x, held_y, held_quiet
+        )
         return [(int(held_id[c]), float(held_x[c]), float(held_y[c])) for c in range(g)]
+
+    def quiet(self, receiver: int, t: float, T: float) -> list[int]:
+        """NeighbourTable.quiet(t) at `receiver` (after `at`): the quiet held senders' ids."""
+        if self.hent is None:
+            return []
+        width = self.ent.shape[1]
+        held_id = np.zeros(width, dtype=np.int64)
+        held_x, held_y, held_quiet = np.zeros(width), np.zeros(width), np.zeros(width)
+        g = table_held(
+            self.ent_n, self.ent, self.hent, receiver, t, T, held_id, held_x, held_y, held_quiet
+        )
+        return [int(held_id[c]) for c in range(g) if held_quiet[c] != 0.0]
 
     def clear(self, receiver: int) -> None:
         """A fresh table at `receiver` (a restarted process)."""

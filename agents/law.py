@@ -10,7 +10,7 @@ and records every decision where the paper is silent.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -244,6 +244,7 @@ def step(
     neighbours: Sequence[NeighbourMsg],
     p: LawParams,
     held: Sequence[NeighbourMsg] = (),
+    quiet: Collection[int] = (),
 ) -> StepResult:
     """One sampling step of the law for one robot.
 
@@ -255,6 +256,10 @@ def step(
         p: the law's parameters.
         held: neighbours gone silent that the robot still holds links to (keep_connected
             only; `agents.neighbours.NeighbourTable.held`), by id.
+        quiet: the ids of the held neighbours silent for `WITNESS_SILENCE` periods or
+            held past their messages (`agents.neighbours.NeighbourTable.quiet`):
+            keep_connected takes none of them as the witness of a link to a robot not
+            quiet (`gabriel_links`).
 
     Returns:
         The velocity command for [kT, (k+1)T) and the state at step k + 1.
@@ -390,7 +395,9 @@ def step(
     vx, vy = clip_speed(vx, vy, p.vmax)
     if p.keep_connected:
         radius = p.r / 2 * (1.0 - ROUNDING_ROOM) - p.link_margin
-        vx, vy = connected_velocity(x, y, vx, vy, p.T, heard, held, radius, p.link_margin, p.r)
+        vx, vy = connected_velocity(
+            x, y, vx, vy, p.T, heard, held, radius, p.link_margin, p.r, quiet
+        )
     if p.relay_ahead:
         dx, dy = (vx - p.v0 * math.cos(me.psi)) * p.T, (vy - p.v0 * math.sin(me.psi)) * p.T
         shared = replace(shared, w1=relay_from(shared.w1, frame, dx, dy),
@@ -409,6 +416,7 @@ def connected_velocity(
     radius: float,
     margin: float,
     r: float,
+    quiet: Collection[int] = (),
 ) -> tuple[float, float]:
     """The command (vx, vy) cut so that the step keeps every kept and held link.
 
@@ -430,12 +438,14 @@ def connected_velocity(
         radius: rho, the disks' radius, m.
         margin: how far inside its circle a witness must lie, m (`gabriel_links`).
         r: the communication range, m.
+        quiet: the ids of the neighbours that witness only links to one another
+            (`gabriel_links`).
 
     Returns:
         The command for the period, m/s.
     """
     dx, dy = vx * T, vy * T
-    share, tight = _tightest_link(x, y, dx, dy, heard, radius, margin)
+    share, tight = _tightest_link(x, y, dx, dy, heard, radius, margin, quiet)
     if held:
         held_tight_share, held_tight = _tightest_held(x, y, dx, dy, held, radius, r)
         if held_tight_share < share or (
@@ -446,7 +456,7 @@ def connected_velocity(
     if tight is None:
         return share * vx, share * vy
     dx, dy = slide_onto(x, y, dx, dy, tight.x, tight.y, radius)
-    share = link_share(x, y, dx, dy, heard, radius, margin)
+    share = link_share(x, y, dx, dy, heard, radius, margin, quiet)
     if held:
         share = min(share, held_share(x, y, dx, dy, held, radius, r))
     return share * (dx / T), share * (dy / T)
@@ -600,6 +610,7 @@ def gabriel_links(
     y: float,
     neighbours: Sequence[NeighbourMsg],
     margin: float = 0.0,
+    quiet: Collection[int] = (),
 ) -> list[NeighbourMsg]:
     """The neighbours j whose link to the robot at (x, y) is a Gabriel edge.
 
@@ -615,15 +626,25 @@ def gabriel_links(
     with the others' positions lagging behind, each saw another inside its circle to a
     robot behind them and all let that link go (n = 200, 20% loss, seed 14: robots 51,
     172 and 156 to 165 at 424.8 s; docs/algorithm.md, "Keeping the swarm connected").
+
+    A neighbour whose id is in `quiet` (silent for a while: cut off, dead, or its
+    messages lost) witnesses only a link to another quiet one: it may not hear j at all.
+    Without it, in a partition a robot cut off (still counted within its ttl, at its
+    predicted position) witnessed the links of robots on the other side to their own
+    neighbours, and they let them go (partition-n14 seed 15: robot 11 flew from 6 and 7
+    at 9.0-9.4 s on robot 0, silent since the cut at 8.0 s).
     """
+    heard_lately = [k for k in neighbours if k.id not in quiet]
     links = []
     for j in neighbours:
         witnessed = False
+        # a quiet witness stands in only for a link to a robot quiet too
+        witnesses = neighbours if j.id in quiet else heard_lately
         if margin > 0.0:
             # symmetric in i and j as floats: both ends of a link compute the same
             half = 0.5 * math.sqrt((x - j.x) * (x - j.x) + (y - j.y) * (y - j.y)) - margin
             mx, my = (x + j.x) / 2, (y + j.y) / 2
-            for k in neighbours:
+            for k in witnesses:
                 if half <= 0.0:
                     break
                 if k is j:
@@ -632,7 +653,7 @@ def gabriel_links(
                     witnessed = True
                     break
         else:
-            for k in neighbours:
+            for k in witnesses:
                 if k is not j and (x - k.x) * (j.x - k.x) + (y - k.y) * (j.y - k.y) < 0.0:
                     witnessed = True
                     break
@@ -649,6 +670,7 @@ def link_share(
     neighbours: Sequence[NeighbourMsg],
     radius: float,
     margin: float = 0.0,
+    quiet: Collection[int] = (),
 ) -> float:
     """The largest share in [0, 1] of the step (dx, dy) that keeps every kept link.
 
@@ -656,9 +678,10 @@ def link_share(
     link's midpoint (or, if it already stands outside that disk, no farther from the
     midpoint than it is): the disk is convex and holds the robot's start, so the whole
     straight step stays in it, and the allowed shares of the step form an interval [0, s].
-    `margin` is `gabriel_links`'s: how far inside its circle a witness must lie.
+    `margin` is `gabriel_links`'s: how far inside its circle a witness must lie, and
+    `quiet` its neighbours that witness only links to one another.
     """
-    return _tightest_link(x, y, dx, dy, neighbours, radius, margin)[0]
+    return _tightest_link(x, y, dx, dy, neighbours, radius, margin, quiet)[0]
 
 
 def _tightest_link(
@@ -669,13 +692,14 @@ def _tightest_link(
     neighbours: Sequence[NeighbourMsg],
     radius: float,
     margin: float,
+    quiet: Collection[int] = (),
 ) -> tuple[float, NeighbourMsg | None]:
     """`link_share` and the kept link that allows it (ties: the lowest id), None at 1."""
     share, tight = 1.0, None
     a = dx * dx + dy * dy
     if a == 0.0:
         return share, tight
-    for j in gabriel_links(x, y, neighbours, margin):
+    for j in gabriel_links(x, y, neighbours, margin, quiet):
         bound = _disk_share(x, y, dx, dy, j.x, j.y, radius, a)
         if bound < share or (bound == share and tight is not None and j.id < tight.id):
             share, tight = bound, j

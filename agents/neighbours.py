@@ -25,7 +25,9 @@ How long a message counts is the difference between the variants:
   number, is dropped (`dedup`). With `hold`, a neighbour silent for `HOLD_AFTER`
   periods is also `held`, at the position its last message gave, until `hold` periods
   past its ttl: for keep_connected only (docs/algorithm.md, "Holding a silent
-  neighbour").
+  neighbour"). A held neighbour silent for `WITNESS_SILENCE` periods, or held past its
+  ttl, is also `quiet`: keep_connected's witness of no link to a robot heard lately
+  (docs/algorithm.md, "A quiet witness").
 
 Carrying a position forward by its commanded velocity is exact for the period that
 velocity is held, and badly wrong after: the law's command is a correction that lands
@@ -51,6 +53,11 @@ KEEP = 4  # messages kept per neighbour beyond the ttl's worth
 # short enough that the prediction of a robot that died (one period of its last command,
 # then the drift) has not yet led its neighbours out of its range
 HOLD_AFTER = 3
+# periods of silence after which a held neighbour is also `quiet`: keep_connected takes it
+# as the witness of no link to a robot heard lately. Past every message's age under a
+# delay of 2 T plus a jitter of T (the newest message is then up to 4 periods old: with
+# HOLD_AFTER itself, delay-n30 at 0.2 s formed 0/30), short of the ttl
+WITNESS_SILENCE = 8
 
 
 @dataclass(frozen=True, slots=True)
@@ -269,6 +276,20 @@ class NeighbourTable:
         }
         held.update((s, where) for s, (_, where) in self._held.items())
         return [held[s] for s in sorted(held)]
+
+    def quiet(self, t: float) -> list[int]:
+        """The ids of the neighbours held at t (s) silent for `WITNESS_SILENCE` periods, by id.
+
+        Call after `held`. A sender held past its messages is quiet too.
+        """
+        if self.memory.hold <= 0.0:
+            return []
+        silent = t - WITNESS_SILENCE * self.period
+        quiet = {
+            s for s, h in self._heard.items() if h[-1].t <= silent and self._within_reach(s)
+        }
+        quiet.update(self._held)
+        return sorted(quiet)
 
     def take(self) -> list[NeighbourMsg]:
         """Every neighbour's latest message, by id, and forget them (lockstep rounds)."""

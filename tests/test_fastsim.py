@@ -106,6 +106,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     pushes: set[str] = set()  # whether the push agreement moved a line robot otherwise
     rejoins: set[str] = set()  # what a latecomer did: held its place, went to a site, took it
     holds: set[str] = set()  # whether a held neighbour cut a step short
+    quiets: set[str] = set()  # whether a quiet neighbour's lost witness changed the step
     for _ in range(20_000):
         n = int(rng.integers(2, 30))
         p = LawParams(
@@ -136,10 +137,11 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
             for j in np.sort(rng.choice(free_ids, size=min(int(rng.integers(0, 4)), len(free_ids)),
                                         replace=False))
         ] if rng.random() < 0.4 else []  # fmt: skip
-        ref = step(state, x, y, nbs, p, held)
+        quiet = [h.id for h in held if rng.random() < 0.5]
+        ref = step(state, x, y, nbs, p, held, quiet)
         late = me.stage == 1 and me.N == 0 and any(m.shared.stage == 2 for m in nbs)
         if p.rejoin and p.fold == "direct" and late:
-            plain = step(state, x, y, nbs, replace(p, rejoin=False), held)
+            plain = step(state, x, y, nbs, replace(p, rejoin=False), held, quiet)
             moved = (ref.vx, ref.vy) != (plain.vx, plain.vy)
             rejoins.add("took" if ref.state.shared.N else "went" if moved else "held")
             relayed = any(m.shared.w1 is not None and m.shared.w1.hops < n for m in nbs)
@@ -148,7 +150,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
         if p.rejoin and p.fold == "direct" and me.N > 0 and ref.state.shared.N == 0:
             rejoins.add("yielded")  # its ID held by a robot of stage two with a lower id
         if p.rejoin and p.fold == "direct" and me.stage == 1 and ref.state.shared.stage == 1:
-            joined = step(state, x, y, nbs, replace(p, rejoin=False), held).state.shared
+            joined = step(state, x, y, nbs, replace(p, rejoin=False), held, quiet).state.shared
             if joined.stage == 2 and joined.N > 0:
                 rejoins.add("off the line")  # it would join away from where the line put N
         if p.rejoin and p.fold == "direct" and me.stage == 1 and me.N > 0 and held:
@@ -162,6 +164,9 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
         if p.keep_connected and held:
             unheld = step(state, x, y, nbs, p)
             holds.add("held" if (ref.vx, ref.vy) != (unheld.vx, unheld.vy) else "free")
+        if p.keep_connected and quiet:
+            heard_all = step(state, x, y, nbs, p, held)
+            quiets.add("other" if (ref.vx, ref.vy) != (heard_all.vx, heard_all.vy) else "same")
         if p.fold == "direct" and me.stage == 2 and me.xi >= 2:
             known = any(m.shared.w1 is not None and m.shared.w1.hops < n for m in nbs)
             slots.add("known" if known else "unknown")
@@ -190,6 +195,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
                 state.id, me_row, state.calm_steps, x, y, *arrays,
                 np.array([h.id for h in held] or [0], dtype=np.int64),
                 np.array([h.x for h in held] or [0.0]), np.array([h.y for h in held] or [0.0]),
+                np.array([1.0 if h.id in quiet else 0.0 for h in held] or [0.0]),
                 len(held), fastlaw.params_vector(p), out,
             )  # fmt: skip
         else:
@@ -207,6 +213,7 @@ def test_law_step_is_agents_law_step_bit_for_bit() -> None:
     assert rejoins == {"held", "went", "took", "yielded", "off the line", "kept its ID",
                        "relayed by a latecomer", "site 1 from the lattice"}  # fmt: skip
     assert holds == {"held", "free"}
+    assert quiets == {"other", "same"}
 
 
 def _compare(

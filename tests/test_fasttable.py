@@ -15,7 +15,7 @@ import pytest
 
 from agents.fastlaw import NS, pack
 from agents.fasttable import FastTables, _within
-from agents.neighbours import Heard, Memory, NeighbourTable
+from agents.neighbours import WITNESS_SILENCE, Heard, Memory, NeighbourTable
 from agents.state import Broadcast
 
 T = 0.1
@@ -31,6 +31,7 @@ class Both:
         self.reference = NeighbourTable(T, memory, V0, GAIN, REACH)
         self.fast = FastTables(3, memory, pool_size=pool_size, senders=2, reach=REACH)
         self.serial = 0
+        self.quiet_seen = 0  # quiet senders over all samples
 
     def put(self, msg: Heard) -> None:
         row = np.zeros(NS)
@@ -41,11 +42,18 @@ class Both:
         self.serial += 1
 
     def sample(self, t: float, x: float = 0.0, y: float = 0.0) -> list[tuple[int, float, float]]:
-        """Both tables' sample at t from (x, y): the held (id, x, y), checked equal."""
+        """Both tables' sample at t from (x, y): the held (id, x, y), checked equal.
+
+        The quiet ones among them too (`NeighbourTable.quiet`).
+        """
         chosen = self.reference.at(t, x, y)
         assert self.fast.at(RECEIVER, t, T, V0, GAIN, x, y) == chosen
         held = [(m.id, m.x, m.y) for m in self.reference.held(t)]
         assert self.fast.held(RECEIVER, t, T) == held
+        quiet = self.reference.quiet(t)
+        assert self.fast.quiet(RECEIVER, t, T) == quiet
+        assert set(quiet) <= {h[0] for h in held}
+        self.quiet_seen += len(quiet)
         return held
 
     def clear(self) -> None:
@@ -151,6 +159,9 @@ def test_random_messages_are_held_as_the_reference_holds_them(ttl, dedup, extrap
             both.clear()
             before, heard_since = set(), set()
     assert held > 300
+    assert both.quiet_seen > 0
+    if ttl > WITNESS_SILENCE:  # else every sender held in its ttl is quiet past it
+        assert both.quiet_seen < held  # some held senders quiet, not all
     assert min(counts.values()) > 20
     assert both.fast.at(0, t, T, V0, GAIN) == [] == both.fast.at(2, t, T, V0, GAIN)
     assert both.fast.held(0, t, T) == []
@@ -178,3 +189,17 @@ def test_within_reach_is_decided_as_math_hypot_decides_it_also_at_the_edge():
                 cases += 1
     assert _within(3.0, 4.0, 5.0) and not _within(3.0, 4.0000001, 5.0)
     assert cases == 5 * 300 * 5
+
+
+def test_a_held_sender_is_quiet_after_the_witness_silence_or_past_its_messages():
+    both = Both(Memory(ttl=20.0, dedup=True, hold=10.0))
+    both.put(_msg(3, 1, 1.0, 0.5))
+    both.put(_msg(7, 1, 1.0, 0.9, 0.2))
+    assert both.sample(1.35) == [(3, 0.5, 0.0), (7, 0.9, 0.2)]  # silent 3 periods: held
+    assert both.reference.quiet(1.35) == []  # not quiet yet
+    both.put(_msg(7, 2, 1.5, 0.9, 0.2))
+    t = 1.0 + WITNESS_SILENCE * T + 0.01
+    assert both.sample(t) == [(3, 0.5, 0.0), (7, 0.9, 0.2)]
+    assert both.reference.quiet(t) == [3]  # 3 silent WITNESS_SILENCE periods, 7 fewer
+    both.sample(3.05)  # 3's message expired (ttl 20 periods): held past it, still quiet
+    assert both.reference.quiet(3.05) == [3, 7]

@@ -210,3 +210,26 @@ def test_a_slid_step_is_still_cut_by_the_other_links() -> None:
     assert uy * T > 0.04  # still up by most of below's 0.05 m of room
     for j in nbs:  # ends in every kept link's disk
         assert math.hypot(ux * T - j.x / 2, uy * T - j.y / 2) <= rho
+
+
+def test_a_quiet_witness_takes_no_link_to_a_robot_heard_out() -> None:
+    # partition-n14 seed 15 at 9.0 s: robot 11 (stage two) flies up at vmax, 2.2 m from
+    # robot 6 below; robot 0, cut off since 8.0 s (silent 10 periods, still counted
+    # within its ttl at its predicted position), lies inside the circle on 11-6. As a
+    # witness it took the link out and 11 flew out of 6's range by 9.4 s.
+    law = LawParams(n=14, s1=1.0, s2=1.0, T=0.1, v0=0.2, vmax=2.0, keep_connected=True,
+                    r=R, link_margin=0.2)  # fmt: skip
+    me = Broadcast(K=6, psi=math.pi / 2, phi=0.0, stage=2, N=9, xi=2)
+    below = NeighbourMsg(6, 3.819, 0.269, replace(me, N=10))
+    cut_off = NeighbourMsg(0, 3.209, 1.791, Broadcast(K=6, psi=math.pi / 2, phi=0.0))
+    x, y = 3.384, 2.453
+    assert gabriel_links(x, y, [cut_off, below], 0.2) == [cut_off]  # 0 witnesses 11-6
+    assert gabriel_links(x, y, [cut_off, below], 0.2, quiet=[0]) == [cut_off, below]
+    assert gabriel_links(x, y, [cut_off, below], 0.2, quiet=[0, 6]) == [cut_off]  # both quiet
+    held = [NeighbourMsg(0, 3.308, 1.595, cut_off.shared)]
+    up = connected_velocity(x, y, 0.0, 2.0, law.T, [cut_off, below], held, 1.3, 0.2, R)
+    kept = connected_velocity(x, y, 0.0, 2.0, law.T, [cut_off, below], held, 1.3, 0.2, R, [0])
+    assert up == (0.0, 2.0)  # nothing holds 11 to 6
+    assert math.hypot(*kept) < 1.9  # the link to 6 cuts the step
+    end = np.array([x + kept[0] * law.T, y + kept[1] * law.T])
+    assert float(np.hypot(*(end - [(x + below.x) / 2, (y + below.y) / 2]))) <= 1.3 + 1e-9

@@ -342,7 +342,7 @@ def _run(
     grid_f: Arr, cell_of: Arr, cell_start: Arr, cell_items: Arr, pos: Arr,
     in_range: Arr, out_recv: Arr, out_delay: Arr, out_lost: Arr,
     nb_idx: Arr, nb_id: Arr, nb_x: Arr, nb_y: Arr, nb_sh: Arr, out_row: Arr,
-    held_id: Arr, held_x: Arr, held_y: Arr,
+    held_id: Arr, held_x: Arr, held_y: Arr, held_quiet: Arr,
     dec: Arr, dec_delay: Arr, logs: Arr, log_f: Arr,
 ) -> int:  # fmt: skip
     """Run events until the next period's (handled, its successor pushed), or the end.
@@ -440,10 +440,10 @@ def _run(
                          mode, T, v0, gain, lefts, nb_id, nb_x, nb_y, nb_sh, hent, hold,
                          reach, x, y)  # fmt: skip
             if hent is not None:
-                g = table_held(ent_n, ent, hent, i, t, T, held_id, held_x, held_y)
+                g = table_held(ent_n, ent, hent, i, t, T, held_id, held_x, held_y, held_quiet)
                 vx, vy, calm = law_step_held_at(
                     i, shared[i], ri[i, I_CALM], x, y, nb_idx, m, nb_id, nb_x, nb_y, nb_sh,
-                    held_id, held_x, held_y, g, P, out_row,
+                    held_id, held_x, held_y, held_quiet, g, P, out_row,
                 )  # fmt: skip
             else:
                 vx, vy, calm = law_step_at(i, shared[i], ri[i, I_CALM], x, y, nb_idx, m,
@@ -688,6 +688,7 @@ class FastEventSimulator:
         held = width if self.tables.holding else 1  # the held senders: written with hold only
         self.held_id = np.zeros(held, dtype=np.int64)
         self.held_x, self.held_y = np.zeros(held), np.zeros(held)
+        self.held_quiet = np.zeros(held)  # 1.0: quiet (agents.neighbours.WITNESS_SILENCE)
 
     def _push(
         self, t: float, kind: int, robot: int = -1, k: int = 0, a: int = 0, b: int = 0
@@ -781,7 +782,7 @@ class FastEventSimulator:
             c.sigma, self.outages,
             self.grid_f, self.cell_of, self.cell_start, self.cell_items, self.pos,
             *self.scratch, self.nb_idx, self.nb_id, self.nb_x, self.nb_y, self.nb_sh,
-            self.out_row, self.held_id, self.held_x, self.held_y,
+            self.out_row, self.held_id, self.held_x, self.held_y, self.held_quiet,
             self.dec, self.dec_delay, self.logs, self.log_f,
         )  # fmt: skip
         with signals_held():  # Ctrl-C lands between kernel calls, as a KeyboardInterrupt
