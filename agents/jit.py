@@ -2,9 +2,11 @@
 
 numba caches a compiled function on disk and checks only that function's own file when
 it loads it again: a kernel that calls the law from another file would run the old law
-after the law changed. So every kernel of the fast engine is cached in one directory
-named by a digest of all their source files, and any change to any of them compiles
-them all anew. `NUMBA_CACHE_DIR`, if set, is where those directories go.
+after the law changed, and a constant it takes from another module (numba compiles a
+global's value in) would keep its old value. So every kernel of the fast engine is
+cached in one directory named by a digest of their source files and of the modules
+they take constants from, and any change to any of them compiles them all anew.
+`NUMBA_CACHE_DIR`, if set, is where those directories go.
 """
 
 from __future__ import annotations
@@ -27,6 +29,12 @@ KERNEL_SOURCES = (
     "world/fastsim.py",
     "world/fastchannel.py",
     "world/fastevents.py",
+    # the modules whose constants the kernels compile in (numba freezes a global's value)
+    "agents/law.py",
+    "agents/neighbours.py",
+    "agents/state.py",
+    "world/channel.py",
+    "world/eventsim.py",
 )
 
 

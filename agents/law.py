@@ -10,7 +10,7 @@ and records every decision where the paper is silent.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -72,7 +72,8 @@ class LawParams:
         r: the communication radius, m (used by keep_connected only).
         link_margin: how far inside r/2 of a kept link's midpoint the robot stays, m:
             room for its neighbours' positions being stale (exact in lockstep, where it
-            only costs mobility).
+            only costs mobility); and how far inside a link's circle a witness must lie
+            to take the link out (`gabriel_links`).
         agreement: how a row agrees: "average" (the paper: phi and the spacing averaged
             over same-row neighbours, (7)-(8), (12)-(14)) or "chain" (phi by
             min-consensus; a line robot s1 past its left neighbour alpha, a row member
@@ -243,6 +244,7 @@ def step(
     neighbours: Sequence[NeighbourMsg],
     p: LawParams,
     held: Sequence[NeighbourMsg] = (),
+    quiet: Collection[int] = (),
 ) -> StepResult:
     """One sampling step of the law for one robot.
 
@@ -254,6 +256,10 @@ def step(
         p: the law's parameters.
         held: neighbours gone silent that the robot still holds links to (keep_connected
             only; `agents.neighbours.NeighbourTable.held`), by id.
+        quiet: the ids of the held neighbours silent for `WITNESS_SILENCE` periods or
+            held past their messages (`agents.neighbours.NeighbourTable.quiet`):
+            keep_connected takes none of them as the witness of a link to a robot not
+            quiet (`gabriel_links`).
 
     Returns:
         The velocity command for [kT, (k+1)T) and the state at step k + 1.
@@ -389,15 +395,71 @@ def step(
     vx, vy = clip_speed(vx, vy, p.vmax)
     if p.keep_connected:
         radius = p.r / 2 * (1.0 - ROUNDING_ROOM) - p.link_margin
-        share = link_share(x, y, vx * p.T, vy * p.T, heard, radius)
-        if held:
-            share = min(share, held_share(x, y, vx * p.T, vy * p.T, held, radius, p.r))
-        vx, vy = share * vx, share * vy
+        vx, vy = connected_velocity(
+            x, y, vx, vy, p.T, heard, held, radius, p.link_margin, p.r, quiet
+        )
     if p.relay_ahead:
         dx, dy = (vx - p.v0 * math.cos(me.psi)) * p.T, (vy - p.v0 * math.sin(me.psi)) * p.T
         shared = replace(shared, w1=relay_from(shared.w1, frame, dx, dy),
                          w2=relay_from(shared.w2, frame, dx, dy))  # fmt: skip
     return StepResult(vx, vy, AgentState(state.id, shared, calm_steps))
+
+
+def connected_velocity(
+    x: float,
+    y: float,
+    vx: float,
+    vy: float,
+    T: float,
+    heard: Sequence[NeighbourMsg],
+    held: Sequence[NeighbourMsg],
+    radius: float,
+    margin: float,
+    r: float,
+    quiet: Collection[int] = (),
+) -> tuple[float, float]:
+    """The command (vx, vy) cut so that the step keeps every kept and held link.
+
+    With no link binding the step (share 1) the command is returned as it is. Otherwise
+    the step's end point slides onto the disk of the link that cuts it most (ties: the
+    lowest id; `slide_onto`), and the shares of every kept and held link (`link_share`,
+    `held_share`) then scale the new step: the final step ends in every disk, as
+    before, and a robot at one link's limit moves along that disk instead of stopping.
+    One pass: the slid step can still be cut by another link, to 0 at a corner of two.
+
+    Args:
+        x: the robot's position, m.
+        y: the robot's position, m.
+        vx: the command after the vmax clip, m/s.
+        vy: the command after the vmax clip, m/s.
+        T: the sampling period, s.
+        heard: the neighbours heard (`link_share`'s).
+        held: the neighbours held silent (`held_share`'s).
+        radius: rho, the disks' radius, m.
+        margin: how far inside its circle a witness must lie, m (`gabriel_links`).
+        r: the communication range, m.
+        quiet: the ids of the neighbours that witness only links to one another
+            (`gabriel_links`).
+
+    Returns:
+        The command for the period, m/s.
+    """
+    dx, dy = vx * T, vy * T
+    share, tight = _tightest_link(x, y, dx, dy, heard, radius, margin, quiet)
+    if held:
+        held_tight_share, held_tight = _tightest_held(x, y, dx, dy, held, radius, r)
+        if held_tight_share < share or (
+            held_tight_share == share and held_tight is not None and tight is not None
+            and held_tight.id < tight.id
+        ):  # fmt: skip
+            share, tight = held_tight_share, held_tight
+    if tight is None:
+        return share * vx, share * vy
+    dx, dy = slide_onto(x, y, dx, dy, tight.x, tight.y, radius)
+    share = link_share(x, y, dx, dy, heard, radius, margin, quiet)
+    if held:
+        share = min(share, held_share(x, y, dx, dy, held, radius, r))
+    return share * (dx / T), share * (dy / T)
 
 
 def cut_off(heard: Sequence[NeighbourMsg], held: Sequence[NeighbourMsg]) -> bool:
@@ -543,28 +605,72 @@ def relay_from(relay: Relay | None, frame: _Frame, dx: float, dy: float) -> Rela
     return Relay(relay.dq - frame.q(dx, dy), relay.dc - frame.c(dx, dy), relay.hops)
 
 
-def gabriel_links(x: float, y: float, neighbours: Sequence[NeighbourMsg]) -> list[NeighbourMsg]:
+def gabriel_links(
+    x: float,
+    y: float,
+    neighbours: Sequence[NeighbourMsg],
+    margin: float = 0.0,
+    quiet: Collection[int] = (),
+) -> list[NeighbourMsg]:
     """The neighbours j whose link to the robot at (x, y) is a Gabriel edge.
 
     No other neighbour k lies strictly inside the circle on the link as diameter, i.e.
     no k sees i and j at an obtuse angle. A witness k is closer than |p_i - p_j| to both
     ends, so in range of both: both ends decide alike from what they know, and the
     expression is symmetric in i and j, so in lockstep they decide bit for bit alike.
+
+    With a `margin` > 0 a witness must lie that far inside the circle (its distance to
+    the link's midpoint below |p_i - p_j|/2 - margin). Positions known up to an error
+    e_k (the witness) and e_j (the link's far end) cannot make a k outside the circle
+    look inside when margin >= e_k + e_j: without it, robots flying side by side, each
+    with the others' positions lagging behind, each saw another inside its circle to a
+    robot behind them and all let that link go (n = 200, 20% loss, seed 14: robots 51,
+    172 and 156 to 165 at 424.8 s; docs/algorithm.md, "Keeping the swarm connected").
+
+    A neighbour whose id is in `quiet` (silent for a while: cut off, dead, or its
+    messages lost) witnesses only a link to another quiet one: it may not hear j at all.
+    Without it, in a partition a robot cut off (still counted within its ttl, at its
+    predicted position) witnessed the links of robots on the other side to their own
+    neighbours, and they let them go (partition-n14 seed 15: robot 11 flew from 6 and 7
+    at 9.0-9.4 s on robot 0, silent since the cut at 8.0 s).
     """
+    heard_lately = [k for k in neighbours if k.id not in quiet]
     links = []
     for j in neighbours:
         witnessed = False
-        for k in neighbours:
-            if k is not j and (x - k.x) * (j.x - k.x) + (y - k.y) * (j.y - k.y) < 0.0:
-                witnessed = True
-                break
+        # a quiet witness stands in only for a link to a robot quiet too
+        witnesses = neighbours if j.id in quiet else heard_lately
+        if margin > 0.0:
+            # symmetric in i and j as floats: both ends of a link compute the same
+            half = 0.5 * math.sqrt((x - j.x) * (x - j.x) + (y - j.y) * (y - j.y)) - margin
+            mx, my = (x + j.x) / 2, (y + j.y) / 2
+            for k in witnesses:
+                if half <= 0.0:
+                    break
+                if k is j:
+                    continue
+                if (k.x - mx) * (k.x - mx) + (k.y - my) * (k.y - my) < half * half:
+                    witnessed = True
+                    break
+        else:
+            for k in witnesses:
+                if k is not j and (x - k.x) * (j.x - k.x) + (y - k.y) * (j.y - k.y) < 0.0:
+                    witnessed = True
+                    break
         if not witnessed:
             links.append(j)
     return links
 
 
 def link_share(
-    x: float, y: float, dx: float, dy: float, neighbours: Sequence[NeighbourMsg], radius: float
+    x: float,
+    y: float,
+    dx: float,
+    dy: float,
+    neighbours: Sequence[NeighbourMsg],
+    radius: float,
+    margin: float = 0.0,
+    quiet: Collection[int] = (),
 ) -> float:
     """The largest share in [0, 1] of the step (dx, dy) that keeps every kept link.
 
@@ -572,14 +678,32 @@ def link_share(
     link's midpoint (or, if it already stands outside that disk, no farther from the
     midpoint than it is): the disk is convex and holds the robot's start, so the whole
     straight step stays in it, and the allowed shares of the step form an interval [0, s].
+    `margin` is `gabriel_links`'s: how far inside its circle a witness must lie, and
+    `quiet` its neighbours that witness only links to one another.
     """
-    share = 1.0
+    return _tightest_link(x, y, dx, dy, neighbours, radius, margin, quiet)[0]
+
+
+def _tightest_link(
+    x: float,
+    y: float,
+    dx: float,
+    dy: float,
+    neighbours: Sequence[NeighbourMsg],
+    radius: float,
+    margin: float,
+    quiet: Collection[int] = (),
+) -> tuple[float, NeighbourMsg | None]:
+    """`link_share` and the kept link that allows it (ties: the lowest id), None at 1."""
+    share, tight = 1.0, None
     a = dx * dx + dy * dy
     if a == 0.0:
-        return share
-    for j in gabriel_links(x, y, neighbours):
-        share = min(share, _disk_share(x, y, dx, dy, j.x, j.y, radius, a))
-    return share
+        return share, tight
+    for j in gabriel_links(x, y, neighbours, margin, quiet):
+        bound = _disk_share(x, y, dx, dy, j.x, j.y, radius, a)
+        if bound < share or (bound == share and tight is not None and j.id < tight.id):
+            share, tight = bound, j
+    return share, tight
 
 
 def held_share(
@@ -601,21 +725,60 @@ def held_share(
     robot is no witness: it may never have heard the silent one (a robot that died
     before it came into range), and it would let the link go and fly on.
     """
-    share = 1.0
+    return _tightest_held(x, y, dx, dy, held, radius, r)[0]
+
+
+def _tightest_held(
+    x: float,
+    y: float,
+    dx: float,
+    dy: float,
+    held: Sequence[NeighbourMsg],
+    radius: float,
+    r: float,
+) -> tuple[float, NeighbourMsg | None]:
+    """`held_share` and the held link that allows it (ties: the lowest id), None at 1."""
+    share, tight = 1.0, None
     a = dx * dx + dy * dy
     if a == 0.0:
-        return share
+        return share, tight
     for g in held:
         if (g.x - x) * (g.x - x) + (g.y - y) * (g.y - y) > r * r:
             continue
+        bound = _disk_share(x, y, dx, dy, g.x, g.y, radius, a)
+        if not (bound < share or (bound == share and tight is not None and g.id < tight.id)):
+            continue  # cannot lower the share: its witness test is not needed
         witnessed = False
         for k in held:
             if k.id != g.id and (x - k.x) * (g.x - k.x) + (y - k.y) * (g.y - k.y) < 0.0:
                 witnessed = True
                 break
         if not witnessed:
-            share = min(share, _disk_share(x, y, dx, dy, g.x, g.y, radius, a))
-    return share
+            share, tight = bound, g
+    return share, tight
+
+
+def slide_onto(
+    x: float, y: float, dx: float, dy: float, jx: float, jy: float, radius: float
+) -> tuple[float, float]:
+    """The step (dx, dy) with its end point moved to the nearest point of the link's disk.
+
+    The disk is `_disk_share`'s: B(m, rho) with m the midpoint of (x, y) and (jx, jy) and
+    rho = max(radius, |p - m|), so it holds the start. An end point inside stays; one
+    outside goes to m + rho (e - m)/|e - m|, the disk's nearest point. The projection onto
+    a convex set is non-expansive and the start is its own projection, so the new step
+    is no longer than the old one (never above vmax), and a robot at its link's limit
+    slides along the circle instead of stopping.
+    """
+    mx, my = (x + jx) / 2, (y + jy) / 2
+    wx, wy = x - mx, y - my
+    rho2 = max(radius * radius, wx * wx + wy * wy)
+    ex, ey = wx + dx, wy + dy
+    e2 = ex * ex + ey * ey
+    if e2 <= rho2:
+        return dx, dy
+    f = math.sqrt(rho2) / math.sqrt(e2)
+    return ex * f - wx, ey * f - wy
 
 
 def _disk_share(

@@ -10,7 +10,15 @@ import numpy as np
 import pytest
 
 from agents.controller import Variant, link_room
-from agents.law import LawParams, gabriel_links, link_share, step
+from agents.law import (
+    LawParams,
+    connected_velocity,
+    gabriel_links,
+    held_share,
+    link_share,
+    slide_onto,
+    step,
+)
 from agents.state import AgentState, Broadcast, NeighbourMsg
 from experiments.config import load_config
 from experiments.formation_sweep import run_case
@@ -139,3 +147,89 @@ def test_formation_sweep_cases_that_stalled_with_the_rule_form(case: int) -> Non
     # the lattice's sides only
     result = run_case(case, overrides=("agent.keep_connected=true",))
     assert result.connected and result.formed, result.cause
+
+
+def test_a_stale_packmate_inside_the_circle_does_not_take_the_link_out() -> None:
+    # n = 200, 20% loss, seed 14 near 424 s, rotated: robot 51 flies away from 165 at
+    # the edge of the link's disk; its packmate 156, truly abreast of it (farther from
+    # 165), is known 0.15 m behind, inside the circle on 51-165. The old witness test
+    # took the link out on it (and 156 its own link to 165 on 51): 51 flew out of range.
+    law = LawParams(n=200, s1=1.0, s2=1.0, T=0.1, v0=0.2, vmax=2.0, keep_connected=True,
+                    r=R, link_margin=0.2)  # fmt: skip
+    state = AgentState.initial(51, 10, math.pi / 2, 0.0)  # drifts at v0 along +y
+    far = NeighbourMsg(165, 0.0, -2.59, Broadcast(K=10, psi=math.pi / 2, phi=0.0, xi=2))
+    behind = NeighbourMsg(156, 0.1, -0.1, Broadcast(K=10, psi=math.pi / 2, phi=0.0, xi=2))
+    nbs = [far, behind]
+    assert link_share(0.0, 0.0, 0.0, 0.02, nbs, 1.3) == 1.0  # without the margin: out
+    assert gabriel_links(0.0, 0.0, nbs, 0.2) == nbs
+    res = step(state, 0.0, 0.0, nbs, law)
+    assert 0.0 < res.vy < law.v0  # the step is cut: the link to 165 is kept
+    end = np.array([res.vx * law.T, res.vy * law.T])
+    assert float(np.hypot(*(end - [0.0, -1.295]))) <= 1.3 + 1e-9
+    inside = NeighbourMsg(7, 0.0, -1.0, Broadcast(K=10, psi=math.pi / 2, phi=0.0, xi=2))
+    res = step(state, 0.0, 0.0, [far, inside], law)
+    assert res.vy == pytest.approx(law.v0)  # a witness well inside still takes it out
+
+
+@pytest.mark.parametrize("held", [False, True])
+def test_a_robot_at_its_links_limit_slides_along_the_disk_instead_of_stopping(held: bool) -> None:
+    # n = 1000, 20% loss, seed 1 near 2,300 s: robots of row 7 stood beside a pinned
+    # robot with their link at 2 rho, each wanting to go up and away from it; every
+    # such step lengthens the link, and scaling the whole step stopped them for good.
+    # Here i at (0, 0), its neighbour (heard, or held silent) 2 rho to the right.
+    T, rho = 0.1, R / 2
+    other = _msg(1, 2 * rho, 0.0)
+    heard, silent = ([], [other]) if held else ([other], [])
+    vx, vy = -1.0, 1.0  # up and away, 0.1414 m a period
+    dx, dy = vx * T, vy * T
+    cut = held_share(0.0, 0.0, dx, dy, silent, rho, R) if held else link_share(
+        0.0, 0.0, dx, dy, heard, rho
+    )  # fmt: skip
+    assert cut == 0.0  # the whole step scaled: no motion at all
+    ux, uy = connected_velocity(0.0, 0.0, vx, vy, T, heard, silent, rho, 0.0, R)
+    assert uy * T > 0.09  # it slides up along the disk (most of the step's 0.1 m up)
+    assert math.hypot(ux, uy) <= math.hypot(vx, vy)  # never longer than the command
+    end = np.array([ux * T, uy * T])
+    assert float(np.hypot(*(end - [rho, 0.0]))) <= rho  # ends in the link's disk
+    assert float(np.hypot(*(end - [2 * rho, 0.0]))) <= R  # so the link stays within r
+    # the other end, stepping alike from its side (mirrored), keeps the link within r
+    wx, wy = connected_velocity(2 * rho, 0.0, -vx, vy, T, [_msg(0, 0.0, 0.0)], [], rho, 0.0, R)
+    assert float(np.hypot(*(end - [2 * rho + wx * T, wy * T]))) <= R
+
+
+def test_a_slid_step_is_still_cut_by_the_other_links() -> None:
+    # the slide goes onto the tightest link's disk; a second link with 0.05 m of room
+    # across the slide's way still holds: the final step is scaled by every link's share
+    T, rho = 0.1, R / 2
+    right, below = _msg(1, 2 * rho, 0.0), _msg(2, 0.0, -2.9)  # neither witnesses the other
+    nbs = [right, below]
+    assert gabriel_links(0.0, 0.0, nbs) == nbs
+    slid = slide_onto(0.0, 0.0, -0.1, 0.1, right.x, right.y, rho)
+    assert 0.0 < link_share(0.0, 0.0, *slid, nbs, rho) < 0.6  # the slide alone would break it
+    ux, uy = connected_velocity(0.0, 0.0, -1.0, 1.0, T, nbs, [], rho, 0.0, R)
+    assert uy * T > 0.04  # still up by most of below's 0.05 m of room
+    for j in nbs:  # ends in every kept link's disk
+        assert math.hypot(ux * T - j.x / 2, uy * T - j.y / 2) <= rho
+
+
+def test_a_quiet_witness_takes_no_link_to_a_robot_heard_out() -> None:
+    # partition-n14 seed 15 at 9.0 s: robot 11 (stage two) flies up at vmax, 2.2 m from
+    # robot 6 below; robot 0, cut off since 8.0 s (silent 10 periods, still counted
+    # within its ttl at its predicted position), lies inside the circle on 11-6. As a
+    # witness it took the link out and 11 flew out of 6's range by 9.4 s.
+    law = LawParams(n=14, s1=1.0, s2=1.0, T=0.1, v0=0.2, vmax=2.0, keep_connected=True,
+                    r=R, link_margin=0.2)  # fmt: skip
+    me = Broadcast(K=6, psi=math.pi / 2, phi=0.0, stage=2, N=9, xi=2)
+    below = NeighbourMsg(6, 3.819, 0.269, replace(me, N=10))
+    cut_off = NeighbourMsg(0, 3.209, 1.791, Broadcast(K=6, psi=math.pi / 2, phi=0.0))
+    x, y = 3.384, 2.453
+    assert gabriel_links(x, y, [cut_off, below], 0.2) == [cut_off]  # 0 witnesses 11-6
+    assert gabriel_links(x, y, [cut_off, below], 0.2, quiet=[0]) == [cut_off, below]
+    assert gabriel_links(x, y, [cut_off, below], 0.2, quiet=[0, 6]) == [cut_off]  # both quiet
+    held = [NeighbourMsg(0, 3.308, 1.595, cut_off.shared)]
+    up = connected_velocity(x, y, 0.0, 2.0, law.T, [cut_off, below], held, 1.3, 0.2, R)
+    kept = connected_velocity(x, y, 0.0, 2.0, law.T, [cut_off, below], held, 1.3, 0.2, R, [0])
+    assert up == (0.0, 2.0)  # nothing holds 11 to 6
+    assert math.hypot(*kept) < 1.9  # the link to 6 cuts the step
+    end = np.array([x + kept[0] * law.T, y + kept[1] * law.T])
+    assert float(np.hypot(*(end - [(x + below.x) / 2, (y + below.y) / 2]))) <= 1.3 + 1e-9
