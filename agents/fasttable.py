@@ -84,7 +84,7 @@ H_X, H_Y, H_WHEN, H_NEAR = range(4)
 NH = 4
 
 # Columns of a departed sender (`dead`): its id and its newest seq (dedup only).
-D_SENDER, D_SEQ = range(2)
+D_SENDER, D_SEQ = E_SENDER, 1  # the sender first, as in an entry (`_find`)
 ND = 2
 
 # Columns of a message waiting for its receiver's tick (`table_put_waiting`); with hold,
@@ -121,8 +121,11 @@ def _set_ring(ent: np.ndarray, receiver: int, s: int, head: int, length: int) ->
 
 
 @njit(cache=True, inline="always")
-def _find(ent: np.ndarray, receiver: int, count: int, sender: int) -> int:
-    """The place of `sender` among ent[receiver, :count] (sorted): where it is or would go."""
+def _find(ent: np.ndarray, receiver: int, count: int, sender: float) -> int:
+    """The place of `sender` among ent[receiver, :count] (sorted): where it is or would go.
+
+    Also among the departed (`dead`): a sender is the first column of both.
+    """
     lo, hi = 0, count
     while lo < hi:
         mid = (lo + hi) >> 1
@@ -293,7 +296,7 @@ def _put_at(
             ent[receiver, s, E_RING] = 0.0
     else:
         if dedup:
-            d = _find_dead(dead, receiver, dead_n[receiver], sender)
+            d = _find(dead, receiver, dead_n[receiver], sender)
             if d < dead_n[receiver] and dead[receiver, d, D_SENDER] == sender:
                 if seq <= dead[receiver, d, D_SEQ]:  # dropped, as by the entry it had
                     counts[1] += 1
@@ -356,25 +359,12 @@ def _pooled(pool: np.ndarray, serial: float) -> int:
 
 
 @njit(cache=True, inline="always")
-def _find_dead(dead: np.ndarray, receiver: int, count: int, sender: float) -> int:
-    """The place of `sender` among dead[receiver, :count] (sorted): where it is or would go."""
-    lo, hi = 0, count
-    while lo < hi:
-        mid = (lo + hi) >> 1
-        if dead[receiver, mid, D_SENDER] < sender:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
-
-
-@njit(cache=True, inline="always")
 def _depart(
     dead_n: np.ndarray, dead: np.ndarray, receiver: int, sender: float, seq: float
 ) -> None:  # fmt: skip
     """A sender leaves the entries with its newest seq (it was not there: see `reserve`)."""
     count = dead_n[receiver]
-    d = _find_dead(dead, receiver, count, sender)
+    d = _find(dead, receiver, count, sender)
     for q in range(count, d, -1):
         dead[receiver, q, D_SENDER] = dead[receiver, q - 1, D_SENDER]
         dead[receiver, q, D_SEQ] = dead[receiver, q - 1, D_SEQ]
