@@ -792,18 +792,14 @@ class FastTables:
 
         The law uses only a held neighbour's id and position, all the table keeps of it.
         """
-        if self.hent is None:
-            return []
-        width = self.ent.shape[1]
-        held_id = np.zeros(width, dtype=np.int64)
-        held_x, held_y, held_quiet = np.zeros(width), np.zeros(width), np.zeros(width)
-        g = table_held(
-            self.ent_n, self.ent, self.hent, receiver, t, T, held_id, held_x, held_y, held_quiet
-        )
-        return [(int(held_id[c]), float(held_x[c]), float(held_y[c])) for c in range(g)]
+        return [(i, x, y) for i, x, y, _ in self._held(receiver, t, T)]
 
     def quiet(self, receiver: int, t: float, T: float) -> list[int]:
         """NeighbourTable.quiet(t) at `receiver` (after `at`): the quiet held senders' ids."""
+        return [i for i, _, _, quiet in self._held(receiver, t, T) if quiet]
+
+    def _held(self, receiver: int, t: float, T: float) -> list[tuple[int, float, float, bool]]:
+        """`table_held` at `receiver`: (id, x, y, quiet) of each held sender, by id."""
         if self.hent is None:
             return []
         width = self.ent.shape[1]
@@ -812,7 +808,10 @@ class FastTables:
         g = table_held(
             self.ent_n, self.ent, self.hent, receiver, t, T, held_id, held_x, held_y, held_quiet
         )
-        return [int(held_id[c]) for c in range(g) if held_quiet[c] != 0.0]
+        return [
+            (int(held_id[c]), float(held_x[c]), float(held_y[c]), held_quiet[c] != 0.0)
+            for c in range(g)
+        ]
 
     def clear(self, receiver: int) -> None:
         """A fresh table at `receiver` (a restarted process)."""
