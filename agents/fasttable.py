@@ -40,6 +40,7 @@ the default run's code is what it was without holding.
 from __future__ import annotations
 
 import math
+import mmap
 
 import numpy as np
 
@@ -658,13 +659,14 @@ class FastTables:
         memory: how every robot keeps its neighbours' messages.
         pool_size: broadcasts the pool must hold (at least those of one ttl); rounded up
             to a power of two.
-        senders: initial room per receiver for the senders it holds.
+        senders: initial room per receiver for the senders it holds (64: a receiver's
+            entries fill one page; the pages are zeroed only where written, `sparse_zeros`).
         reach: with `memory.hold`, only a sender marked within this distance of the
             receiver is held, m (`NeighbourTable`'s reach).
     """
 
     def __init__(
-        self, n: int, memory: Memory, pool_size: int, senders: int = 16, reach: float = math.inf
+        self, n: int, memory: Memory, pool_size: int, senders: int = 64, reach: float = math.inf
     ) -> None:
         self.n = n
         self.memory = memory
@@ -675,13 +677,13 @@ class FastTables:
             raise ValueError(f"fast neighbour table: a ttl of {memory.ttl} keeps too many messages")
         self.mode = position_mode(memory)
         self.ent_n = np.zeros(n, dtype=np.int64)
-        self.ent = aligned_zeros((n, senders, NE))
+        self.ent = sparse_zeros((n, senders, NE))
         # the hold entries, beside the entries; None without hold (the kernels without it)
-        self.hent = aligned_zeros((n, senders, NH)) if self.holding else None
+        self.hent = sparse_zeros((n, senders, NH)) if self.holding else None
         slots = max(16, n * senders // 2)
         self.slot_e = aligned_zeros((slots, self.keep, 2))
         self.dead_n = np.zeros(n, dtype=np.int64)  # departed senders' newest seqs (dedup)
-        self.dead = aligned_zeros((n, senders, ND))
+        self.dead = sparse_zeros((n, senders, ND))
         self.free_slots = np.arange(slots, dtype=np.int64)[::-1].copy()
         self.counts = np.array([slots, 0], dtype=np.int64)  # free slots, dropped by dedup
         size = 1 << max(4, (pool_size - 1).bit_length())
@@ -723,18 +725,12 @@ class FastTables:
         """Make room for `more` new senders at `receiver`, and for all of them to depart."""
         departed = int(self.dead_n[receiver] + self.ent_n[receiver]) + more
         if departed > self.dead.shape[1]:
-            dead = aligned_zeros((self.n, max(2 * self.dead.shape[1], departed), ND))
-            dead[:, : self.dead.shape[1]] = self.dead
-            self.dead = dead
+            self.dead = widened(self.dead, max(2 * self.dead.shape[1], departed), self.dead_n)
         if self.ent_n[receiver] + more > self.ent.shape[1]:
             width = max(2 * self.ent.shape[1], int(self.ent_n[receiver]) + more)
-            ent = aligned_zeros((self.n, width, NE))
-            ent[:, : self.ent.shape[1]] = self.ent
             if self.hent is not None:
-                hent = aligned_zeros((self.n, width, NH))
-                hent[:, : self.ent.shape[1]] = self.hent
-                self.hent = hent
-            self.ent = ent
+                self.hent = widened(self.hent, width, self.ent_n)
+            self.ent = widened(self.ent, width, self.ent_n)
         free = int(self.counts[0])
         if free < more:
             old = self.slot_e.shape[0]
@@ -832,6 +828,38 @@ def _lengthen(a: np.ndarray, size: int) -> np.ndarray:
     out = aligned_zeros((size, *a.shape[1:]))
     out[: a.shape[0]] = a
     return out
+
+
+def sparse_zeros(shape: tuple[int, ...]) -> np.ndarray:
+    """A float64 array of zeros in memory of its own, whose pages are zeroed when written.
+
+    For rows as wide as the widest robot's (a table's entries, the departed, a batch),
+    mostly never written. numpy asks for huge pages on a large array, and the kernel then
+    zeroes 2 MB at the first write to any line of it: at n = 10,000 that zeroing was 12%
+    of the run. An anonymous map asks for none; its pages start on a cache line too.
+    """
+    count = math.prod(shape)
+    buffer = mmap.mmap(-1, max(count, 1) * 8)
+    return np.frombuffer(buffer, count=count).reshape(shape)
+
+
+def widened(rows: np.ndarray, width: int, counts: np.ndarray) -> np.ndarray:
+    """`rows` (robot, place, column) `width` places wide, rows[i, :counts[i]] copied.
+
+    Only the places in use are copied: the rest of a row is never read, and left unwritten
+    its pages are never zeroed (`sparse_zeros`).
+    """
+    out = sparse_zeros((rows.shape[0], width, rows.shape[2]))
+    _copy_used(rows, out, counts)
+    return out
+
+
+@njit(cache=True)
+def _copy_used(rows: np.ndarray, out: np.ndarray, counts: np.ndarray) -> None:
+    for i in range(rows.shape[0]):
+        for s in range(counts[i]):
+            for c in range(rows.shape[2]):
+                out[i, s, c] = rows[i, s, c]
 
 
 def aligned_zeros(shape: tuple[int, ...]) -> np.ndarray:

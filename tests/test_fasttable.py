@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from agents.fastlaw import NS, pack
-from agents.fasttable import FastTables, _within
+from agents.fasttable import FastTables, _within, sparse_zeros, widened
 from agents.neighbours import WITNESS_SILENCE, Heard, Memory, NeighbourTable
 from agents.state import Broadcast
 
@@ -203,3 +203,14 @@ def test_a_held_sender_is_quiet_after_the_witness_silence_or_past_its_messages()
     assert both.reference.quiet(t) == [3]  # 3 silent WITNESS_SILENCE periods, 7 fewer
     both.sample(3.05)  # 3's message expired (ttl 20 periods): held past it, still quiet
     assert both.reference.quiet(3.05) == [3, 7]
+
+
+def test_widened_rows_keep_the_places_in_use_and_zeros_beyond():
+    rows = sparse_zeros((3, 2, 4))
+    rows[:] = np.arange(24.0).reshape(3, 2, 4) + 1.0
+    counts = np.array([0, 1, 2])
+    wide = widened(rows, 5, counts)
+    assert wide.shape == (3, 5, 4) and wide.flags.writeable
+    for i, used in enumerate(counts):
+        np.testing.assert_array_equal(wide[i, :used], rows[i, :used])
+        assert not wide[i, used:].any()  # never copied: a place past the count is never read

@@ -63,10 +63,12 @@ from agents.fasttable import (
     FastTables,
     aligned_zeros,
     decay_powers,
+    sparse_zeros,
     table_at,
     table_clear,
     table_held,
     table_put_waiting,
+    widened,
 )
 from agents.jit import njit, njit_borrowing
 from agents.prefetch import prefetch
@@ -659,7 +661,7 @@ class FastEventSimulator:
         self.rec_xy = np.zeros((size if self.tables.holding else 1, 2))  # read with hold only
         self.ctr[N_REC_FREE] = size
         self.batch_n = np.zeros(n, dtype=np.int64)
-        self.batch = np.zeros((n, 32, self.tables.waiting_columns))
+        self.batch = sparse_zeros((n, 32, self.tables.waiting_columns))
         self.outages = np.array(
             [[o.robot, _OUTAGE_KINDS.index(o.kind)] for o in settings.outages], dtype=np.int64
         ).reshape(-1, 2)
@@ -810,9 +812,7 @@ class FastEventSimulator:
             self.rec_free = _grown_stack(self.rec_free, int(ctr[N_REC_FREE]), size, new)
             ctr[N_REC_FREE] += new - size
         if ctr[N_BATCH_MAX] + 2 > self.batch.shape[1]:
-            batch = np.zeros((n, 2 * self.batch.shape[1], self.batch.shape[2]))
-            batch[:, : self.batch.shape[1]] = self.batch
-            self.batch = batch
+            self.batch = widened(self.batch, 2 * self.batch.shape[1], self.batch_n)
         if self.log is not None:
             if ctr[N_DECISIONS] + 2 * n + 2 > self.dec.shape[0]:
                 new = 2 * self.dec.shape[0]

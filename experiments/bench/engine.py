@@ -23,9 +23,10 @@ Per-robot cost at n = 10,000 against n = 1000 (fast engine, per CPU second): pri
 twice, from the runs of the table (n = 1000 simulates 10x longer than n = 10,000 for the
 same work, so it ends in a later, less dense phase of the swarm's motion), and over the
 same simulated time from the start (the 10,000-robot runs' 20 s), in `--repeats`
-interleaved pairs (one 10,000-robot run, then three of 1000 robots: the pair's ratio
-is the median of the three over the one), with the mean neighbours at the end of each,
-since a robot-step costs about its neighbours. The table's engines run interleaved too
+interleaved pairs (one 10,000-robot run, then ten of 1000 robots, the same robot-steps
+and about as long: the pair's ratio is their CPU per robot-step over the one's), with
+the mean neighbours at the end of each, since a robot-step costs about its neighbours.
+`--ratios-only` prints these pairs alone. The table's engines run interleaved too
 (fast, reference, fast, ...): this VM's speed moves 2x within minutes, and a ratio of
 runs minutes apart would measure that.
 
@@ -33,7 +34,8 @@ Warm-up: the fast engine compiles its kernels once per machine (numba caches the
 disk) and loads them once per process; both are printed apart, measured in fresh
 processes (compile: with an empty NUMBA_CACHE_DIR).
 
-Run: `.venv/bin/python experiments/bench/engine.py [--sizes 100 1000 10000] [--repeats 3]`.
+Run: `.venv/bin/python experiments/bench/engine.py [--sizes 100 1000 10000] [--repeats 3]
+[--ratios-only]`.
 A benchmark, not a test: it prints its figures and exits 0 either way.
 """
 
@@ -169,20 +171,27 @@ def rates(case: Case, repeats: dict[str, int], seconds: float | None = None) -> 
 def per_robot_ratios(mode: str, loss: float, pairs: int) -> tuple[list[float], float, float]:
     """CPU cost per robot-step at n = 10,000 over that at n = 1000, in interleaved pairs.
 
-    Each pair: one 10,000-robot run, then three 1000-robot runs over the same simulated
-    time from the start (their median), so that both see the same phase of the motion
-    and the same speed of the machine. Returns the pairs' ratios and the neighbours at
-    the end (n = 10,000, n = 1000, medians).
+    Each pair: one 10,000-robot run, then ten 1000-robot runs over the same simulated
+    time from the start, so that both see the same phase of the motion, do the same
+    robot-steps and take about as long (a 1000-robot run alone is over in a second, and
+    this VM's speed moves within seconds). Returns the pairs' ratios and the neighbours
+    at the end (n = 10,000, n = 1000, medians).
     """
     seconds = simulated_seconds(Case(mode, 10_000, loss), "fast")
     ratios, big_degrees, small_degrees = [], [], []
     for _ in range(pairs):
-        big = rate(Case(mode, 10_000, loss), "fast", 1, seconds)
-        small = rate(Case(mode, 1000, loss), "fast", 3, seconds)
-        ratios.append(small.cpu[0] / big.cpu[0])
-        big_degrees.append(big.neighbours)
-        small_degrees.append(small.neighbours)
+        _, cpu, steps, degree = timed_run(Case(mode, 10_000, loss), "fast", seconds)
+        big_degrees.append(degree)
+        small_cpu, small_steps = 0.0, 0
+        for _ in range(SMALL_RUNS):
+            _, c, s, degree = timed_run(Case(mode, 1000, loss), "fast", seconds)
+            small_cpu, small_steps = small_cpu + c, small_steps + s
+            small_degrees.append(degree)
+        ratios.append((cpu / steps) / (small_cpu / small_steps))
     return ratios, statistics.median(big_degrees), statistics.median(small_degrees)
+
+
+SMALL_RUNS = 10  # 1000-robot runs to a 10,000-robot one in `per_robot_ratios`
 
 
 def _cell(r: tuple[float, float, float]) -> str:
@@ -295,12 +304,17 @@ def main(sizes: list[int], repeats: int, modes: tuple[str, ...] = ("lockstep", "
                   f"{by_n[1000].cpu[0] / big.cpu[0]:.2f}x that at n = 1000 "
                   f"(their runs above; neighbours at the end {big.neighbours:.1f} and "
                   f"{by_n[1000].neighbours:.1f})")  # fmt: skip
-            ratios, big_degree, small_degree = per_robot_ratios(mode, loss, repeats)
-            seconds = simulated_seconds(Case(mode, 10_000, loss), "fast")
-            print(f"{mode} loss={loss:.0%}: over the same {seconds:g} s simulated, "
-                  f"{statistics.median(ratios):.2f}x ({min(ratios):.2f}-{max(ratios):.2f}, "
-                  f"{repeats} interleaved pairs; neighbours at the end {big_degree:.1f} "
-                  f"and {small_degree:.1f})")  # fmt: skip
+            print_ratios(mode, loss, repeats)
+
+
+def print_ratios(mode: str, loss: float, pairs: int) -> None:
+    """Print `per_robot_ratios`: their median and range."""
+    ratios, big_degree, small_degree = per_robot_ratios(mode, loss, pairs)
+    seconds = simulated_seconds(Case(mode, 10_000, loss), "fast")
+    print(f"{mode} loss={loss:.0%}: over the same {seconds:g} s simulated, "
+          f"{statistics.median(ratios):.2f}x ({min(ratios):.2f}-{max(ratios):.2f}, "
+          f"{pairs} interleaved pairs: {', '.join(f'{r:.2f}' for r in ratios)}; neighbours "
+          f"at the end {big_degree:.1f} and {small_degree:.1f})", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":
@@ -309,6 +323,13 @@ if __name__ == "__main__":
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--modes", nargs="+", choices=["lockstep", "events"],
                         default=["lockstep", "events"])  # fmt: skip
+    parser.add_argument("--ratios-only", action="store_true",
+                        help="only the per-robot cost at n = 10,000 against n = 1000")  # fmt: skip
     args = parser.parse_args()
-    main(args.sizes, args.repeats, tuple(args.modes))
+    if args.ratios_only:
+        print(f"load average at the start {os.getloadavg()}")
+        for mode, loss in (c for c in CASES if c[0] in args.modes):
+            print_ratios(mode, loss, args.repeats)
+    else:
+        main(args.sizes, args.repeats, tuple(args.modes))
     print(f"load average at the end {os.getloadavg()}")
