@@ -2,7 +2,7 @@
 
 `EventSimulator` is the specification; `FastEventSimulator` takes the same settings,
 channel and log and returns the same `EventResult`: the same events in the same order
-(a binary heap on the reference's key: time, kind, push order), the same channel
+(a 4-ary heap on the reference's key: time, kind, push order), the same channel
 decisions (world.fastchannel), neighbour tables (agents.fasttable) and law
 (agents.fastlaw), and the same floating-point operations in the same order, so the
 same positions and variables bit for bit. The whole event loop runs compiled; it
@@ -145,7 +145,7 @@ def _push(
     pos = ctr[N_HEAP]
     ctr[N_HEAP] += 1
     while pos > 0:
-        parent = (pos - 1) >> 1
+        parent = (pos - 1) >> 2
         if _before(t, key, heap_t[parent], heap_k[parent]):
             heap_t[pos], heap_k[pos], heap_r[pos] = heap_t[parent], heap_k[parent], heap_r[parent]
             pos = parent
@@ -157,7 +157,12 @@ def _push(
 
 @njit_borrowing(cache=True)
 def _pop(heap_t: Arr, heap_k: Arr, heap_r: Arr, ctr: Arr) -> tuple[float, int, int]:
-    """Remove the earliest event; its (time, key, record)."""
+    """Remove the earliest event; its (time, key, record).
+
+    Four children a node: half the depth of a binary heap, and a node's children side by
+    side, in one or two cache lines (at n = 10,000 the heap is beyond L2). Keys are
+    unique (push order), so any heap pops the same events in the same order.
+    """
     t, key, r = heap_t[0], heap_k[0], heap_r[0]
     size = ctr[N_HEAP] - 1
     ctr[N_HEAP] = size
@@ -165,16 +170,16 @@ def _pop(heap_t: Arr, heap_k: Arr, heap_r: Arr, ctr: Arr) -> tuple[float, int, i
         lt, lk, lr = heap_t[size], heap_k[size], heap_r[size]
         pos = 0
         while True:
-            child = 2 * pos + 1
-            if child >= size:
+            first = 4 * pos + 1
+            if first >= size:
                 break
-            if child + 1 < size and _before(
-                heap_t[child + 1], heap_k[child + 1], heap_t[child], heap_k[child]
-            ):
-                child += 1
-            if _before(heap_t[child], heap_k[child], lt, lk):
-                heap_t[pos], heap_k[pos], heap_r[pos] = heap_t[child], heap_k[child], heap_r[child]
-                pos = child
+            best = first
+            for child in range(first + 1, min(first + 4, size)):
+                if _before(heap_t[child], heap_k[child], heap_t[best], heap_k[best]):
+                    best = child
+            if _before(heap_t[best], heap_k[best], lt, lk):
+                heap_t[pos], heap_k[pos], heap_r[pos] = heap_t[best], heap_k[best], heap_r[best]
+                pos = best
             else:
                 break
         heap_t[pos], heap_k[pos], heap_r[pos] = lt, lk, lr
