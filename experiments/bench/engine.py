@@ -168,17 +168,20 @@ def rates(case: Case, repeats: dict[str, int], seconds: float | None = None) -> 
     return {engine: _rate(*lists) for engine, lists in runs.items()}
 
 
-def per_robot_ratios(mode: str, loss: float, pairs: int) -> tuple[list[float], float, float]:
+def per_robot_ratios(
+    mode: str, loss: float, pairs: int
+) -> tuple[list[float], float, float, tuple[float, float]]:  # fmt: skip
     """CPU cost per robot-step at n = 10,000 over that at n = 1000, in interleaved pairs.
 
     Each pair: one 10,000-robot run, then ten 1000-robot runs over the same simulated
     time from the start, so that both see the same phase of the motion, do the same
     robot-steps and take about as long (a 1000-robot run alone is over in a second, and
-    this VM's speed moves within seconds). Returns the pairs' ratios and the neighbours
-    at the end (n = 10,000, n = 1000, medians).
+    this VM's speed moves within seconds). Returns the pairs' ratios, the neighbours at
+    the end (n = 10,000, n = 1000, medians) and the robot-steps per CPU second at both
+    (n = 10,000, n = 1000, medians of the pairs).
     """
     seconds = simulated_seconds(Case(mode, 10_000, loss), "fast")
-    ratios, big_degrees, small_degrees = [], [], []
+    ratios, big_degrees, small_degrees, big_rates, small_rates = [], [], [], [], []
     for _ in range(pairs):
         _, cpu, steps, degree = timed_run(Case(mode, 10_000, loss), "fast", seconds)
         big_degrees.append(degree)
@@ -188,7 +191,10 @@ def per_robot_ratios(mode: str, loss: float, pairs: int) -> tuple[list[float], f
             small_cpu, small_steps = small_cpu + c, small_steps + s
             small_degrees.append(degree)
         ratios.append((cpu / steps) / (small_cpu / small_steps))
-    return ratios, statistics.median(big_degrees), statistics.median(small_degrees)
+        big_rates.append(steps / cpu)
+        small_rates.append(small_steps / small_cpu)
+    rates = (statistics.median(big_rates), statistics.median(small_rates))
+    return ratios, statistics.median(big_degrees), statistics.median(small_degrees), rates
 
 
 SMALL_RUNS = 10  # 1000-robot runs to a 10,000-robot one in `per_robot_ratios`
@@ -309,12 +315,13 @@ def main(sizes: list[int], repeats: int, modes: tuple[str, ...] = ("lockstep", "
 
 def print_ratios(mode: str, loss: float, pairs: int) -> None:
     """Print `per_robot_ratios`: their median and range."""
-    ratios, big_degree, small_degree = per_robot_ratios(mode, loss, pairs)
+    ratios, big_degree, small_degree, (big, small) = per_robot_ratios(mode, loss, pairs)
     seconds = simulated_seconds(Case(mode, 10_000, loss), "fast")
     print(f"{mode} loss={loss:.0%}: over the same {seconds:g} s simulated, "
           f"{statistics.median(ratios):.2f}x ({min(ratios):.2f}-{max(ratios):.2f}, "
           f"{pairs} interleaved pairs: {', '.join(f'{r:.2f}' for r in ratios)}; neighbours "
-          f"at the end {big_degree:.1f} and {small_degree:.1f})", flush=True)  # fmt: skip
+          f"at the end {big_degree:.1f} and {small_degree:.1f}; robot-steps per CPU s "
+          f"{big:,.0f} and {small:,.0f})", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":
