@@ -836,7 +836,7 @@ def sparse_zeros(shape: tuple[int, ...]) -> np.ndarray:
     For rows as wide as the widest robot's (a table's entries, the departed, a batch),
     mostly never written. numpy asks for huge pages on a large array, and the kernel then
     zeroes 2 MB at the first write to any line of it: at n = 10,000 that zeroing was 12%
-    of the run. An anonymous map asks for none; its pages start on a cache line too.
+    of a run's CPU. An anonymous map asks for none; its pages start on a cache line too.
     """
     count = math.prod(shape)
     buffer = mmap.mmap(-1, max(count, 1) * 8)
