@@ -14,7 +14,13 @@ from agents.law import AGREEMENTS, ANCHORS, FOLDS, GAMMAS, ROW_CHANGES, LawParam
 from agents.state import AgentState, Broadcast, NeighbourMsg, Relay
 from experiments.config import load_config
 from experiments.simulate import run_sim
-from world.fastsim import graph_connected, integrate, neighbour_lists
+from world.fastsim import (
+    CompiledLinks,
+    graph_connected,
+    integrate,
+    lists_work,
+    neighbour_lists,
+)
 from world.kinematics import integrate as reference_integrate
 from world.spatial import neighbourhoods
 
@@ -47,14 +53,32 @@ def _points(rng: np.random.Generator, trial: int) -> tuple[np.ndarray, float]:
 
 def test_neighbour_lists_are_the_k_d_trees_pairs() -> None:
     rng = np.random.default_rng(3)
+    work = lists_work()  # reused across swarms of every size, as a simulator reuses it
     for trial in range(200):
         pts, r = _points(rng, trial)
-        start, senders, order = neighbour_lists(pts, r)
-        assert sorted(order.tolist()) == list(range(len(pts)))
+        start, senders, work = neighbour_lists(pts, r, np.arange(len(pts)), work)
         ref = neighbourhoods(pts, r)
         assert np.array_equal(start, ref.start), trial
         assert np.array_equal(senders, ref.senders), trial
         assert graph_connected(start, senders) == ref.connected(), trial
+
+
+def test_lists_of_robots_in_slots_are_the_k_d_trees_by_id() -> None:
+    rng = np.random.default_rng(4)
+    work = lists_work()
+    for trial in range(100):
+        pts, r = _points(rng, trial)
+        ids = rng.permutation(len(pts))  # the robot in each slot, as FastSimulator keeps them
+        slot = np.argsort(ids)
+        start, senders, work = neighbour_lists(pts[ids], r, slot, work)
+        links = CompiledLinks(len(pts), start, senders, ids, slot)
+        ref = neighbourhoods(pts, r)
+        assert np.array_equal(links.by_id.start, ref.start), trial
+        assert np.array_equal(links.senders, ref.senders), trial
+        assert np.array_equal(links.receivers, ref.receivers), trial
+        assert links.links == ref.links and links.connected() == ref.connected(), trial
+        for s in range(len(pts)):  # each slot's list in ascending id: the law's sum order
+            assert np.all(np.diff(ids[senders[start[s] : start[s + 1]]]) > 0), trial
 
 
 def test_integrate_is_the_worlds_bit_for_bit() -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -29,6 +30,8 @@ from world.spatial import Neighbourhoods
 from world.tracking import RunTracker
 
 _TINY = float(np.finfo(float).tiny)
+ListsWork = tuple[np.ndarray, np.ndarray, np.ndarray]  # neighbour_lists' room, reused
+RESORT_EVERY = 16  # steps between re-sortings of FastSimulator's slots
 # cells a little wider than r: two robots r apart can then never round into cells two apart
 CELL_MARGIN = 1.000001
 
@@ -71,17 +74,25 @@ def _cells(
 
 
 @njit(cache=True)
-def neighbour_lists(pos: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The r-disk graph as CSR: senders[start[i]:start[i + 1]] are N_i, ascending.
+def neighbour_lists(
+    pos: np.ndarray, r: float, by: np.ndarray, work: ListsWork
+) -> tuple[np.ndarray, np.ndarray, ListsWork]:  # fmt: skip
+    """The r-disk graph as CSR: senders[start[i]:start[i + 1]] are N_i, in the order of `by`.
 
-    The same pairs as scipy's cKDTree.query_pairs(r): dx*dx + dy*dy <= r*r. Also returns
-    the robots in order of their cells: visiting them in that order, each robot's
-    neighbours were visited just before (what the caches of the processor like).
+    The same pairs as scipy's cKDTree.query_pairs(r): dx*dx + dy*dy <= r*r. Each list
+    holds its robots in the order they come in `by` (a permutation of the robots):
+    `np.arange(n)` gives ascending lists.
+
+    `work` is the room of the last call (`lists_work()` to start): (the pairs, the lists
+    unsorted, the senders). It returns the same room, grown where it was too small; the
+    senders returned are a view of it, valid until the next call with it. At n = 10,000
+    fresh arrays of these sizes came from the kernel at every step, zeroed page by page,
+    and that was half the cost of a call.
     """
     n = pos.shape[0]
     start = np.zeros(n + 1, dtype=np.int64)
     if n == 0:
-        return start, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        return start, work[2][:0], work
     keys, order, cell_start, rows = _cells(pos, r)
     sx = np.empty(n)  # the positions in cell order: the scan reads them in sequence
     sy = np.empty(n)
@@ -94,7 +105,9 @@ def neighbour_lists(pos: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, 
         key = keys[order[a]]
         room += cell_start[key + 2] - a - 1
         room += cell_start[key + rows + 2] - cell_start[key + rows - 1]
-    other = np.empty(room, dtype=np.int32)  # the pairs' second robots, by first
+    other = work[0]  # the pairs' second robots, by first
+    if other.shape[0] < room:
+        other = np.empty(room + room // 4, dtype=np.int32)
     until = np.empty(n, dtype=np.int64)  # a's pairs end at other[until[a]]
     r2 = r * r
     pairs = 0
@@ -119,9 +132,12 @@ def neighbour_lists(pos: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, 
         p0 = until[a]
     for i in range(n):
         start[i + 1] += start[i]
-    # The lists in no order, then transposed: robot i, taken in ascending order, is
-    # written into the list of each of its neighbours, so every list comes out ascending.
-    unsorted = np.empty(start[n], dtype=np.int64)
+    # The lists in no order, then transposed: robot i, taken in the order of `by`, is
+    # written into the list of each of its neighbours, so every list comes out in it.
+    unsorted, senders = work[1], work[2]
+    if unsorted.shape[0] < start[n]:
+        unsorted = np.empty(start[n] + start[n] // 4, dtype=np.int64)
+        senders = np.empty(start[n] + start[n] // 4, dtype=np.int64)
     fill = start[:-1].copy()
     p0 = 0
     for a in range(n):
@@ -133,31 +149,65 @@ def neighbour_lists(pos: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, 
             unsorted[fill[j]] = i
             fill[j] += 1
         p0 = until[a]
-    senders = np.empty(start[n], dtype=np.int64)
     fill[:] = start[:-1]
-    for i in range(n):
+    for i in by:
         for a in range(start[i], start[i + 1]):
             j = unsorted[a]
             senders[fill[j]] = i
             fill[j] += 1
-    return start, senders, order
+    return start, senders[: start[n]], (other, unsorted, senders)
+
+
+@njit(cache=True)
+def cell_order(pos: np.ndarray, r: float) -> np.ndarray:
+    """The robots in order of their cells of `neighbour_lists` (column by column)."""
+    return _cells(pos, r)[1]
+
+
+def lists_work() -> ListsWork:
+    """Empty room for `neighbour_lists`: it grows to the swarm's at the first call."""
+    return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
 
 
 @njit(cache=True)
 def step_all(
     pos: np.ndarray, rows: np.ndarray, calm: np.ndarray, start: np.ndarray,
-    senders: np.ndarray, order: np.ndarray, P: np.ndarray, new_rows: np.ndarray,
+    senders: np.ndarray, ids: np.ndarray, P: np.ndarray, new_rows: np.ndarray,
     new_calm: np.ndarray, vel: np.ndarray,
 ) -> None:  # fmt: skip
-    """One step of the law for every robot (in `order`) on what its neighbours broadcast."""
+    """One step of the law for every robot on what its neighbours broadcast.
+
+    Robot s of the arrays has id ids[s]; its neighbours' lists are in ascending id.
+    """
     xs, ys = pos[:, 0].copy(), pos[:, 1].copy()
-    ids = np.arange(pos.shape[0])
-    for i in order:
-        nb = senders[start[i] : start[i + 1]]
+    for s in range(pos.shape[0]):
+        nb = senders[start[s] : start[s + 1]]
         vx, vy, c = law_step_at(
-            i, rows[i], calm[i], xs[i], ys[i], nb, nb.shape[0], ids, xs, ys, rows, P, new_rows[i]
-        )
-        vel[i, 0], vel[i, 1], new_calm[i] = vx, vy, c
+            ids[s], rows[s], calm[s], xs[s], ys[s], nb, nb.shape[0], ids, xs, ys, rows, P,
+            new_rows[s],
+        )  # fmt: skip
+        vel[s, 0], vel[s, 1], new_calm[s] = vx, vy, c
+
+
+@njit(cache=True)
+def lists_by_id(
+    start: np.ndarray, senders: np.ndarray, ids: np.ndarray, slot: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """CSR lists of robots in slots (robot s has id ids[s], id i is in slot[i]) by id.
+
+    The lists must already be in ascending id; they come out as `neighbour_lists` of the
+    robots in id order would give them.
+    """
+    n = start.shape[0] - 1
+    by_start = np.zeros(n + 1, dtype=np.int64)
+    for i in range(n):
+        by_start[i + 1] = by_start[i] + start[slot[i] + 1] - start[slot[i]]
+    by_senders = np.empty(by_start[n], dtype=np.int64)
+    for i in range(n):
+        a0 = start[slot[i]]
+        for a in range(by_start[i], by_start[i + 1]):
+            by_senders[a] = ids[senders[a0 + a - by_start[i]]]
+    return by_start, by_senders
 
 
 @njit(cache=True)
@@ -197,20 +247,44 @@ def graph_connected(start: np.ndarray, senders: np.ndarray) -> bool:
 
 
 @dataclass(frozen=True)
-class CompiledLinks(Neighbourhoods):
-    """Neighbourhoods whose connectivity is found by compiled code."""
+class CompiledLinks:
+    """The r-disk graph of one step, as the simulator keeps it: robots in slots.
+
+    Robot s of the lists has id ids[s], and id i is in slot[i]. Connectivity is found on
+    the slots; the lists by id (world.spatial.Neighbourhoods') are built when asked.
+    """
+
+    n: int
+    slot_start: np.ndarray
+    slot_senders: np.ndarray  # each list in ascending id
+    ids: np.ndarray
+    slot: np.ndarray
+
+    @property
+    def links(self) -> int:
+        """Number of directed links (deliveries of one broadcast round)."""
+        return int(self.slot_senders.size)
 
     def connected(self) -> bool:
         """Whether the undirected graph is connected (Assumption 2.1)."""
-        return bool(graph_connected(self.start, self.senders))
+        return bool(graph_connected(self.slot_start, self.slot_senders))
 
+    @cached_property
+    def by_id(self) -> Neighbourhoods:
+        """The same graph as world.spatial.Neighbourhoods: ids, receivers sorted."""
+        start, senders = lists_by_id(self.slot_start, self.slot_senders, self.ids, self.slot)
+        return Neighbourhoods(self.n, senders.astype(np.intp, copy=False),
+                              start.astype(np.intp, copy=False))  # fmt: skip
 
-def links_of(start: np.ndarray, senders: np.ndarray) -> CompiledLinks:
-    """The CSR lists as world.spatial.Neighbourhoods (receivers sorted, senders ascending)."""
-    n = len(start) - 1
-    receivers = np.repeat(np.arange(n, dtype=np.intp), np.diff(start))
-    return CompiledLinks(n, receivers, senders.astype(np.intp, copy=False),
-                         start.astype(np.intp, copy=False))  # fmt: skip
+    @property
+    def senders(self) -> np.ndarray:
+        """Sending robot of each link, by receiver id (Neighbourhoods.senders)."""
+        return self.by_id.senders
+
+    @property
+    def receivers(self) -> np.ndarray:
+        """Receiving robot of each link, sorted (Neighbourhoods.receivers)."""
+        return self.by_id.receivers
 
 
 def stage_one_view_rows(rows: np.ndarray) -> StageOneView:
@@ -247,6 +321,13 @@ def agents_record_rows(k: int, t: float, rows: np.ndarray) -> dict[str, Any]:
 class FastSimulator:
     """Steps all robots synchronously: world.sim.Simulator's system on arrays.
 
+    The robots are kept in slots in the order of their cells, re-sorted every
+    `RESORT_EVERY` steps, so that a robot's neighbours lie near it in memory: at
+    n = 10,000 the rows in id order overflow the processor's second-level cache, and each
+    of some 20 neighbours read was a miss. Every list of neighbours is in ascending id,
+    so the law takes each sum in the reference's order. `positions` and the rows read
+    from outside are by id.
+
     Args:
         params: the law's parameters.
         r: communication radius, m.
@@ -257,60 +338,81 @@ class FastSimulator:
         self.params = params
         self.r = float(r)
         self.k = 0
-        self.positions = np.ascontiguousarray(initial.positions, dtype=float).copy()
         n = initial.n
-        self.rows = np.zeros((n, NS))
+        self._pos = np.ascontiguousarray(initial.positions, dtype=float).copy()
+        self._rows = np.zeros((n, NS))
         for i in range(n):
             fastlaw.pack(
                 Broadcast(K=int(initial.K[i]), psi=float(initial.headings[i]),
                           phi=float(initial.phi[i])),
-                self.rows[i],
+                self._rows[i],
             )  # fmt: skip
-        self.calm = np.zeros(n, dtype=np.int64)
+        self._calm = np.zeros(n, dtype=np.int64)
+        self._ids = np.arange(n, dtype=np.int64)  # the id of the robot in each slot
+        self._slot = np.arange(n, dtype=np.int64)  # the slot of each id
         self._P = fastlaw.params_vector(params)
-        self._new_rows = np.empty_like(self.rows)
-        self._new_calm = np.empty_like(self.calm)
-        self._vel = np.empty_like(self.positions)
-        self.start = np.zeros(n + 1, dtype=np.int64)
-        self.senders = np.zeros(0, dtype=np.int64)
-        self.order = np.arange(n, dtype=np.int64)
+        self._new_rows = np.empty_like(self._rows)
+        self._new_calm = np.empty_like(self._calm)
+        self._vel = np.empty_like(self._pos)
+        self._lists_work = lists_work()
 
     @property
     def t(self) -> float:
         """Simulated time of the current step, s."""
         return self.k * self.params.T
 
+    @property
+    def positions(self) -> np.ndarray:
+        """Every robot's position, by id, m."""
+        return self._pos[self._slot]
+
+    @property
+    def rows(self) -> np.ndarray:
+        """Every robot's shared row (agents.fastlaw's columns), by id."""
+        return self._rows[self._slot]
+
+    def _resort(self) -> None:
+        """Put the robots into slots in the order of their cells."""
+        order = cell_order(self._pos, self.r)
+        self._pos, self._rows, self._calm = self._pos[order], self._rows[order], self._calm[order]
+        self._ids = self._ids[order]
+        self._slot[self._ids] = np.arange(len(order))
+
     def advance(self, tracker: RunTracker | None = None) -> None:
         """Run step k -> k + 1; `tracker` observes the swarm at step k before it moves."""
         with signals_held():
-            self.start, self.senders, self.order = neighbour_lists(self.positions, self.r)
+            if self.k % RESORT_EVERY == 0:
+                self._resort()
+            start, senders, self._lists_work = neighbour_lists(
+                self._pos, self.r, self._slot, self._lists_work
+            )
         if tracker is not None:
-            k, t, rows = self.k, self.t, self.rows
+            k, t = self.k, self.t
             tracker.observe_swarm(
                 k,
                 t,
                 self.positions,
-                bool((rows[:, fastlaw.STAGE] == STAGE_RECTANGLE).any()),
-                lambda: agents_record_rows(k, t, rows),
-                links_of(self.start, self.senders),
-                lambda: stage_one_view_rows(rows),
+                bool((self._rows[:, fastlaw.STAGE] == STAGE_RECTANGLE).any()),
+                lambda: agents_record_rows(k, t, self.rows),
+                CompiledLinks(len(start) - 1, start, senders, self._ids, self._slot),
+                lambda: stage_one_view_rows(self.rows),
             )
         with signals_held():
-            step_all(self.positions, self.rows, self.calm, self.start, self.senders, self.order,
-                     self._P, self._new_rows, self._new_calm, self._vel)  # fmt: skip
-            self.positions = integrate(self.positions, self._vel, self.params.T, self.params.vmax)
-        self.rows, self._new_rows = self._new_rows, self.rows
-        self.calm, self._new_calm = self._new_calm, self.calm
+            step_all(self._pos, self._rows, self._calm, start, senders, self._ids, self._P,
+                     self._new_rows, self._new_calm, self._vel)  # fmt: skip
+            self._pos = integrate(self._pos, self._vel, self.params.T, self.params.vmax)
+        self._rows, self._new_rows = self._new_rows, self._rows
+        self._calm, self._new_calm = self._new_calm, self._calm
         self.k += 1
 
     def Ks(self) -> list[int]:
-        """Every robot's K."""
+        """Every robot's K, by id."""
         return self.rows[:, fastlaw.K].astype(np.int64).tolist()
 
     def stages(self) -> list[int]:
-        """Every robot's stage."""
+        """Every robot's stage, by id."""
         return self.rows[:, fastlaw.STAGE].astype(np.int64).tolist()
 
     def shared(self) -> list[Broadcast]:
-        """Every robot's variables as Broadcasts (for summaries, not every step)."""
+        """Every robot's variables as Broadcasts, by id (for summaries, not every step)."""
         return fastlaw.unpack_all(self.rows)

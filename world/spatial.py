@@ -7,11 +7,41 @@ The world answers "who is near", never the agents. Robots i != j are neighbours 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
+from typing import Protocol
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
+
+
+class Links(Protocol):
+    """What a broadcast round's bookkeeping reads of the r-disk graph (world.tracking)."""
+
+    @property
+    def n(self) -> int:
+        """Number of robots."""
+        ...
+
+    @property
+    def links(self) -> int:
+        """Number of directed links."""
+        ...
+
+    @property
+    def senders(self) -> np.ndarray:
+        """(m,) sending robot of each link, ascending within a receiver."""
+        ...
+
+    @property
+    def receivers(self) -> np.ndarray:
+        """(m,) receiving robot of each link, sorted."""
+        ...
+
+    def connected(self) -> bool:
+        """Whether the undirected graph is connected."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -20,15 +50,18 @@ class Neighbourhoods:
 
     Attributes:
         n: number of robots.
-        receivers: (m,) receiving robot of each directed link, sorted.
         senders: (m,) sending robot of each link, ascending within a receiver.
         start: (n + 1,) links of receiver i are start[i]:start[i + 1].
     """
 
     n: int
-    receivers: np.ndarray
     senders: np.ndarray
     start: np.ndarray
+
+    @cached_property
+    def receivers(self) -> np.ndarray:
+        """(m,) receiving robot of each directed link, sorted (built when first asked)."""
+        return np.repeat(np.arange(self.n, dtype=np.intp), np.diff(self.start))
 
     def of(self, i: int) -> np.ndarray:
         """The neighbours N_i of robot i, ascending ids."""
@@ -61,7 +94,7 @@ def neighbourhoods(positions: np.ndarray, r: float) -> Neighbourhoods:
     receivers, senders = receivers[order], senders[order]
     start = np.zeros(n + 1, dtype=np.intp)
     np.cumsum(np.bincount(receivers, minlength=n), out=start[1:])
-    return Neighbourhoods(n, receivers, senders, start)
+    return Neighbourhoods(n, senders, start)
 
 
 def is_connected(positions: np.ndarray, r: float) -> bool:

@@ -17,7 +17,7 @@ from agents.state import STAGE_RECTANGLE, Broadcast
 from world.formation import LatticeFit, fit_lattice, is_formed
 from world.phases import PhaseClock, StageOneView
 from world.runlog import LogWriter, agents_record, deliveries_record, pose_record
-from world.spatial import Neighbourhoods
+from world.spatial import Links
 
 # A run that stays formed this long counts as finished even if its error never falls to
 # the final tolerance: under faults the robots jitter about their sites for ever.
@@ -81,7 +81,7 @@ class RunTracker:
         t: float,
         positions: np.ndarray,
         shared: list[Broadcast],
-        links: Neighbourhoods | None = None,
+        links: Links | None = None,
     ) -> None:
         """Record sample k: ground truth and every robot's variables (and a sync round)."""
         self.observe_swarm(
@@ -101,7 +101,7 @@ class RunTracker:
         positions: np.ndarray,
         stage_two: bool,
         agents: Callable[[], dict[str, Any]],
-        links: Neighbourhoods | None = None,
+        links: Links | None = None,
         view: Callable[[], StageOneView] | None = None,
     ) -> None:
         """`observe` for any engine: whether a robot is in stage two, the `agents` record.
@@ -121,7 +121,7 @@ class RunTracker:
         if links is not None:
             self.round(k, t, links)
 
-    def round(self, k: int, t: float, links: Neighbourhoods) -> None:
+    def round(self, k: int, t: float, links: Links) -> None:
         """Record one synchronous broadcast round: every link delivered."""
         self.sent += links.n
         self.delivered += links.links
