@@ -181,6 +181,7 @@ def per_robot_ratios(
     (n = 10,000, n = 1000, medians of the pairs).
     """
     seconds = simulated_seconds(Case(mode, 10_000, loss), "fast")
+    timed_run(Case(mode, 1000, loss), "fast", 2 * T)  # compiles or loads the kernels
     ratios, big_degrees, small_degrees, big_rates, small_rates = [], [], [], [], []
     for _ in range(pairs):
         _, cpu, steps, degree = timed_run(Case(mode, 10_000, loss), "fast", seconds)
