@@ -136,8 +136,8 @@ def neighbour_lists(
     # written into the list of each of its neighbours, so every list comes out in it.
     unsorted, senders = work[1], work[2]
     if unsorted.shape[0] < start[n]:
-        unsorted = np.empty(start[n] + start[n] // 4, dtype=np.int64)
-        senders = np.empty(start[n] + start[n] // 4, dtype=np.int64)
+        unsorted = np.empty(start[n] + start[n] // 4, dtype=np.int32)
+        senders = np.empty(start[n] + start[n] // 4, dtype=np.int32)
     fill = start[:-1].copy()
     p0 = 0
     for a in range(n):
@@ -166,7 +166,7 @@ def cell_order(pos: np.ndarray, r: float) -> np.ndarray:
 
 def lists_work() -> ListsWork:
     """Empty room for `neighbour_lists`: it grows to the swarm's at the first call."""
-    return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int32)
 
 
 @njit(cache=True)
