@@ -1,21 +1,16 @@
-"""Run-log size at n = 1000: MB per simulated second, and a 2,000-s run extrapolated.
+"""Run-log size at n = 1000: a whole 2,000-s run with the default log, and its report.
 
-What it measures: `zenform sim experiments/configs/paper_fig3.toml` at n = 1000 in a
-50 m x 50 m box (0.4 robots/m², a connected start), stop_when_formed off, in lockstep
-and in event mode (`run.mode = "async"`), with the default log (`run.log = "budget"`,
-200 MB) as it is chosen for a run of `--target` s: that policy is computed for the
-target duration. The short run of `--seconds` s is logged in full; its bytes by record
-kind over the simulated seconds give each kind's MB/s, the default log keeps 1 in m of a
-kind's records (m its policy factor), and the rate times the target duration (plus the
-run's fixed records) gives the size of the full-length run.
+What it measures: `zenform sim experiments/configs/paper_fig3_fixedK.toml` at n = 1000
+in a 50 m x 50 m box (0.4 robots/m², a connected start, every K_i(0) = 10), stop_when_formed
+off, in lockstep and in event mode (`run.mode = "async"`), for `--target` s simulated on
+the fast engine with the default log (`run.log = "budget"`, 200 MB). It prints the log's
+bytes by record kind, the policy's factors and its own estimate (which assumes a square
+lattice's degree throughout, an upper estimate), and the wall time of `zenform report`
+on the run (every figure, the GIF, report.md) and of loading it for the notebook
+(`experiments.analysis.load_run`), and of the analysis notebook run top to bottom on
+it, headless (nbclient, as tests/test_notebook.py runs it).
 
-That figure is an extrapolation from the first `--seconds` s, not a measurement of a
-2,000-s run (the reference engine would take hours). The first seconds are stage one
-in a random start; a formed lattice has more neighbours in range per robot, hence more
-delivery decisions per period: the script also prints the policy's own estimate, which
-assumes the square lattice's degree for the whole run (an upper estimate).
-
-Run: `.venv/bin/python experiments/bench/logsize.py [--seconds S] [--target S]`.
+Run: `.venv/bin/python experiments/bench/logsize.py [--target S]`.
 A benchmark, not a test: it prints its figures and exits 0 either way.
 """
 
@@ -23,20 +18,26 @@ from __future__ import annotations
 
 import argparse
 import collections
+import os
 import tempfile
 import time
 from pathlib import Path
 
 import msgpack
+import nbformat
+from nbclient import NotebookClient
 
+from experiments.analysis import load_run
 from experiments.config import load_config
+from experiments.report import write_report
 from experiments.simulate import initial_conditions, log_estimate, log_policy, run_sim
-from world.runlog import DECISION_KINDS, LOG_NAME, STATE_KINDS, LogPolicy, read_log
+from world.runlog import LOG_NAME, read_log
 
-FIG3 = Path(__file__).resolve().parents[1] / "configs" / "paper_fig3.toml"
+# the fixed-K figure: paper_fig3.toml's K_i(0) are 15 explicit values, for n = 15 only
+FIG3 = Path(__file__).resolve().parents[1] / "configs" / "paper_fig3_fixedK.toml"
+NOTEBOOK = Path(__file__).resolve().parents[1] / "analysis.ipynb"
 SWARM = ["swarm.n=1000", "swarm.area=[50.0,50.0]", "run.stop_when_formed=false"]
 MB = 1e6  # bytes
-FIXED_KINDS = ("run", "end")  # written once a run, whatever its length
 
 
 def _sizes(log: Path) -> collections.Counter[str]:
@@ -47,58 +48,69 @@ def _sizes(log: Path) -> collections.Counter[str]:
     return sizes
 
 
-def _factor(policy: LogPolicy, kind: str) -> int:
-    """The share (1 in m) of a kind's records the policy keeps."""
-    if kind in STATE_KINDS:
-        return policy.state_every
-    return policy.decisions_every if kind in DECISION_KINDS else 1
+def _notebook(run: Path) -> float:
+    """Wall seconds of experiments/analysis.ipynb run headless on `run` (kernel start too)."""
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    saved = os.environ.get("ZENFORM_RUN")
+    os.environ["ZENFORM_RUN"] = str(run)  # the kernel inherits it when it starts
+    started = time.perf_counter()
+    try:
+        client = NotebookClient(
+            nb, kernel_name="python3", resources={"metadata": {"path": str(run)}}
+        )
+        client.execute()
+    finally:
+        if saved is None:
+            os.environ.pop("ZENFORM_RUN")
+        else:
+            os.environ["ZENFORM_RUN"] = saved
+    return time.perf_counter() - started
 
 
-def measure(mode: str, seconds: float, target: float) -> None:
-    """Log one mode fully for `seconds`; print the MB/s of the full and the default log."""
-    sets = [*SWARM, f'run.mode="{mode}"']
-    planned = load_config(FIG3, [*sets, f"run.duration={target}"])
-    ic = initial_conditions(planned)
-    policy, estimate = log_policy(planned, ic), log_estimate(planned, ic)
+def measure(mode: str, target: float) -> None:
+    """Run one mode for `target` s with the default log; print its size and report time."""
+    config = load_config(FIG3, [*SWARM, f'run.mode="{mode}"', f"run.duration={target}"])
+    ic = initial_conditions(config)
+    policy, estimate = log_policy(config, ic), log_estimate(config, ic)
     print(
-        f"\n{mode}: n = 1000, default policy for a {target:g}-s run: poses/variables "
-        f"every {policy.state_every} periods, decisions/timing every "
-        f"{policy.decisions_every}; its own estimate (a square lattice's degree "
-        f"throughout): full log {(estimate.state_bytes + estimate.decision_bytes) / MB:.0f} "
-        f"MB, default log {estimate.decimated(policy) / MB:.0f} MB"
+        f"\n{mode}: n = 1000, {target:g} s, default policy: poses/variables every "
+        f"{policy.state_every} periods, decisions/timing every {policy.decisions_every}; "
+        f"its own estimate (a square lattice's degree throughout): full log "
+        f"{(estimate.state_bytes + estimate.decision_bytes) / MB:.0f} MB, default log "
+        f"{estimate.decimated(policy) / MB:.0f} MB",
+        flush=True,
     )
-    config = load_config(FIG3, [*sets, f"run.duration={seconds}", 'run.log="full"'])
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         started = time.perf_counter()
         summary = run_sim(config, out)
         wall = time.perf_counter() - started
+        size = (out / LOG_NAME).stat().st_size
         sizes = _sizes(out / LOG_NAME)
-    simulated = float(summary["final_time"])
-    periodic = {k: v / simulated / MB for k, v in sizes.items() if k not in FIXED_KINDS}
-    fixed = sum(sizes[k] for k in FIXED_KINDS) / MB
-    kinds = ", ".join(f"{k} {v:.3f}" for k, v in sorted(periodic.items(), key=lambda kv: -kv[1]))
-    full_rate = sum(periodic.values())
-    default_rate = sum(v / _factor(policy, k) for k, v in periodic.items())
+        started = time.perf_counter()
+        load_run(out)
+        loading = time.perf_counter() - started
+        started = time.perf_counter()
+        write_report(out, say=lambda _: None)
+        report = time.perf_counter() - started
+        notebook = _notebook(out)
+    kinds = ", ".join(f"{k} {v / MB:.1f}" for k, v in sorted(sizes.items(), key=lambda kv: -kv[1]))
     print(
-        f"  measured: full log of {simulated:g} s simulated ({wall:.0f} s wall): "
-        f"{full_rate:.3f} MB per simulated s ({kinds})"
-    )
-    print(
-        f"  default log: {default_rate:.4f} MB per simulated s (each kind's rate over its "
-        f"factor)\n  extrapolated to {target:g} s: full log {fixed + full_rate * target:.0f} MB, "
-        f"default log {fixed + default_rate * target:.0f} MB"
+        f"  measured: {float(summary['final_time']):g} s simulated in {wall:.0f} s wall; "
+        f"log {size / MB:.1f} MB ({kinds} MB by kind)\n"
+        f"  load_run {loading:.1f} s, zenform report {report:.1f} s, the analysis notebook "
+        f"top to bottom {notebook:.1f} s",
+        flush=True,
     )
 
 
 def main() -> None:
     """Parse the arguments and measure both modes."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=30.0, help="simulated s to run")
-    parser.add_argument("--target", type=float, default=2000.0, help="run length to plan for")
+    parser.add_argument("--target", type=float, default=2000.0, help="simulated s to run")
     args = parser.parse_args()
     for mode in ("lockstep", "async"):
-        measure(mode, args.seconds, args.target)
+        measure(mode, args.target)
 
 
 if __name__ == "__main__":
