@@ -407,11 +407,11 @@ class FastSimulator:
 
     def Ks(self) -> list[int]:
         """Every robot's K, by id."""
-        return self.rows[:, fastlaw.K].astype(np.int64).tolist()
+        return self._rows[self._slot, fastlaw.K].astype(np.int64).tolist()
 
     def stages(self) -> list[int]:
         """Every robot's stage, by id."""
-        return self.rows[:, fastlaw.STAGE].astype(np.int64).tolist()
+        return self._rows[self._slot, fastlaw.STAGE].astype(np.int64).tolist()
 
     def shared(self) -> list[Broadcast]:
         """Every robot's variables as Broadcasts, by id (for summaries, not every step)."""
