@@ -78,6 +78,10 @@ class Variant:
         rejoin: with the direct fold, a robot without an ID that hears robots of stage
             two takes a vacant site's ID (robust; docs/algorithm.md, "Rejoining stage
             two"): a restarted robot starts afresh in stage one.
+        start_hold: samples a robot commands zero velocity when it starts (robust,
+            asynchronous runs; 0: none), its law running all the same: its neighbours
+            hear it, and it them, before it moves. keep_connected holds a link only at an
+            end that has heard the other (docs/algorithm.md, "The first messages, lost").
     """
 
     name: VariantName = "paper"
@@ -94,6 +98,7 @@ class Variant:
     fold: Fold = "direct"
     hold: int = 150
     rejoin: bool = True
+    start_hold: int = 10
 
     @property
     def memory(self) -> Memory:
@@ -259,6 +264,7 @@ class Controller:
         reach = self.law.r - 2 * self.law.link_margin  # keep_connected's longest kept link
         self.table = NeighbourTable(law.T, variant.memory, self.law.v0, self.law.gain, reach)
         self.position: tuple[float, float] | None = None  # where it took itself to be
+        self._still = variant.start_hold if variant.name == "robust" else 0  # samples left
         self._last: tuple[float, float, float, float, float] | None = None  # t, x, y, vx, vy
 
     def hear(self, msg: Heard) -> None:
@@ -280,6 +286,9 @@ class Controller:
         held = self.table.held(t) if self.table.memory.hold > 0.0 else []
         quiet = self.table.quiet(t) if held else []
         result = self.law_step(self.state, x, y, neighbours, self.law, held, quiet)
+        if self._still > 0:  # start_hold: the law runs, the robot stands
+            self._still -= 1
+            result = StepResult(0.0, 0.0, result.state)
         self.state = result.state
         self.position = (x, y)
         self._last = (t, x, y, result.vx, result.vy)

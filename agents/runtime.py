@@ -184,6 +184,11 @@ def _variant(obj: Any) -> Variant:
         name,
         ttl=codec.integer(obj, "ttl", 1, 10_000),
         hold=codec.integer(obj, "hold", 0, 10_000) if "hold" in obj else OPTION_DEFAULTS.hold,
+        start_hold=(
+            codec.integer(obj, "start_hold", 0, 10_000)
+            if "start_hold" in obj
+            else OPTION_DEFAULTS.start_hold
+        ),
         gain=codec.number(obj, "gain", 1.0),
         pose_weight=codec.number(obj, "pose_weight", 1.0) if "pose_weight" in obj else 1.0,
         link_margin=codec.number(obj, "link_margin", 1e3) if "link_margin" in obj else 0.0,

@@ -297,6 +297,12 @@ class AgentConfig:
             ID (restarted) that hears robots of stage two takes the ID of a vacant site
             (default ``True``; docs/algorithm.md, "Holding a silent neighbour, and
             rejoining stage two").
+        start_hold: Robust variant: samples a robot stands still when it starts (or
+            restarts), running its law all the same, so that it has heard its neighbours,
+            and they it, before it moves (int >= 0; 0: none; default 10;
+            docs/algorithm.md, "The first messages, lost"). Asynchronous runs only: in
+            lockstep every robot hears every neighbour at every step, and it does
+            nothing.
     """
 
     settle_steps: int = 10
@@ -321,6 +327,7 @@ class AgentConfig:
     fold: Fold = "direct"
     hold: int = 150
     rejoin: bool = True
+    start_hold: int = 10
 
 
 @dataclass(frozen=True)
@@ -784,6 +791,7 @@ def _agent(t: _Table) -> AgentConfig:
         fold=t.choice("fold", d.fold, FOLDS),
         hold=t.get_int("hold", d.hold, _GE0),
         rejoin=t.get_bool("rejoin", d.rejoin),
+        start_hold=t.get_int("start_hold", d.start_hold, _GE0),
     )
 
 

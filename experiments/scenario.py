@@ -33,6 +33,7 @@ def variant_of(config: Config) -> Variant:
         fold=a.fold,
         hold=a.hold,
         rejoin=a.rejoin,
+        start_hold=a.start_hold,
     )
 
 

@@ -1,5 +1,6 @@
 """The compiled controller steps a swarm exactly as the reference one does."""
 
+import math
 from pathlib import Path
 
 import pytest
@@ -71,3 +72,18 @@ def test_a_compiled_step_refuses_other_parameters():
     with pytest.raises(ValueError, match="other parameters"):
         compiled(state, 0.0, 0.0, [], law_params(load_config(
             ROOT / "experiments" / "configs" / "paper_fig3.toml")))  # fmt: skip
+
+
+def test_a_robust_robot_stands_for_its_start_hold_while_its_law_runs():
+    law = law_params(load_config(ROOT / "experiments" / "configs" / "paper_fig2.toml"))
+    start = AgentState.initial(0, 3, 0.4, 0.4)
+    held = Controller(start, law, Variant("robust", start_hold=3))
+    free = Controller(start, law, Variant("robust", start_hold=0))
+    paper = Controller(start, law, Variant("paper", start_hold=3))  # the paper's robot: none
+    for k in range(5):
+        got, want = held.sample(k * law.T, 0.0, 0.0), free.sample(k * law.T, 0.0, 0.0)
+        assert got.state == want.state  # the law ran as if it moved
+        assert (got.vx, got.vy) == ((0.0, 0.0) if k < 3 else (want.vx, want.vy))
+        assert math.hypot(want.vx, want.vy) > 0.0
+        moved = paper.sample(k * law.T, 0.0, 0.0)
+        assert math.hypot(moved.vx, moved.vy) > 0.0

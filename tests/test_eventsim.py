@@ -190,8 +190,10 @@ def test_a_side_cut_off_in_the_pushs_stage_one_keeps_its_ids_and_the_swarm_forms
     # neighbour took N = 1) and entered stage two at the heal with a second and third
     # z_1: two lattices and shared IDs. With rejoin a robot that holds a silent
     # neighbour keeps its ID, so every ID is one robot's at the heal (docs/algorithm.md).
+    # The partition's time is the robot's without a start hold (1 s later with the default).
     sets = ['agent.agreement="push"', 'run.engine="reference"', f"seed={seed}",
-            "agent.hold=150", "agent.rejoin=true", "run.duration=60.0"]  # fmt: skip
+            "agent.hold=150", "agent.rejoin=true", "agent.start_hold=0",
+            "run.duration=60.0"]  # fmt: skip
     summary = run_sim(load_config(FAULTS / "partition.toml", sets), None)
     assert summary["stage_two_at"] < 8.5
     assert summary["formed"] and summary["connected"] and summary["rows"] == [6, 6, 2]

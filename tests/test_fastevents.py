@@ -131,7 +131,8 @@ def _random_case(rng: np.random.Generator, case: int) -> list[str]:
     sets = [f"seed={1000 + case}", f"swarm.n={n}", f"swarm.K0=[{k},{k}]",
             f"swarm.area=[{side:.3f},{side:.3f}]", f"run.duration={duration:.2f}",
             "run.stop_when_formed=false", f"run.metric_period={rng.choice([0.5, 1.0])}",
-            f'agent.variant="{rng.choice(["paper", "robust"])}"']  # fmt: skip
+            f'agent.variant="{rng.choice(["paper", "robust"])}"',
+            f"agent.start_hold={(0, 3, 10, 25)[case % 4]}"]  # fmt: skip
     if rng.random() < 0.5:
         sets += [f"agent.ttl={int(rng.integers(1, 25))}", f"agent.gain={rng.uniform(0.3, 1):.3f}",
                  f"agent.extrapolate={str(rng.random() < 0.7).lower()}",

@@ -128,6 +128,19 @@ def test_a_start_that_disconnects_under_loss_stays_connected_in_event_mode() -> 
     assert _disconnected_at(6, [*loss, 'run.engine="reference"']) is None
 
 
+def test_a_start_whose_first_messages_are_lost_stays_connected_with_the_start_hold() -> None:
+    # scale-loss-default-n1000, seed 19: two links longer than 2 rho, each heard at one end
+    # only (the first messages the other way lost), broke at 0.3 s; with the hold both
+    # ends hear each other before either moves
+    keys = ['agent.variant="robust"', 'run.mode="async"', "faults.loss=0.2", "swarm.n=1000",
+            "seed=19", "run.duration=3.0"]  # fmt: skip
+    scale = ROOT / "experiments" / "configs" / "scale.toml"
+    unheld = run_sim(load_config(scale, [*keys, "agent.start_hold=0"]), None)
+    assert unheld["disconnected_at"] == pytest.approx(0.3)
+    held = run_sim(load_config(scale, keys), None)  # the default: 10 samples, 1 s
+    assert held["disconnected_at"] is None
+
+
 def test_the_margin_leaves_room_for_the_lattices_diagonal() -> None:
     # a square's diagonal is a Gabriel link (the other corners lie on its circle)
     law = LawParams(n=9, s1=1.0, s2=1.0, T=0.1, v0=0.2, vmax=2.0, r=1.9)

@@ -95,8 +95,8 @@ _AT_PERIOD, _AT_END, _NEEDS_ROOM = 0, 1, 2
  R_LT, R_LX, R_LY, R_LVX, R_LVY) = range(16)  # fmt: skip
 NRF = 16
 # Columns of the robots' int state.
-I_ALIVE, I_PAUSED, I_POSE, I_SAMPLED, I_LAST, I_CALM = range(6)
-NRI = 6
+I_ALIVE, I_PAUSED, I_POSE, I_SAMPLED, I_LAST, I_CALM, I_TAKEN = range(7)
+NRI = 7
 # Columns of the clocks: phase, rate, jitter, T.
 C_PHASE, C_RATE, C_JITTER, C_T = range(4)
 
@@ -106,10 +106,11 @@ C_PHASE, C_RATE, C_JITTER, C_T = range(4)
 NCTR = 12
 # Scalars: the time of the last event, the period's time, the law's T, r, vmax, the
 # pose weight, duration, v0 and gain of the tables' extrapolation, ttl, the cell size,
-# the tables' hold (periods; 0: none) and the reach of a held sender (m).
+# the tables' hold (periods; 0: none), the reach of a held sender (m) and the start hold
+# (samples).
 (S_NOW, S_PERIOD_T, S_T, S_R, S_VMAX, S_WEIGHT, S_DURATION, S_V0, S_GAIN, S_TTL, S_CELL,
- S_HOLD, S_REACH) = range(13)  # fmt: skip
-NSC = 13
+ S_HOLD, S_REACH, S_START_HOLD) = range(14)  # fmt: skip
+NSC = 14
 
 # Log records buffered between periods: timing and nemesis, in the order they happen.
 LOG_TIMING, LOG_NEMESIS = 0, 1
@@ -369,7 +370,7 @@ def _run(
     n = rf.shape[0]
     T, r, vmax, weight = sc[S_T], sc[S_R], sc[S_VMAX], sc[S_WEIGHT]
     ttl, v0, gain = sc[S_TTL], sc[S_V0], sc[S_GAIN]
-    hold, reach = sc[S_HOLD], sc[S_REACH]
+    hold, reach, start_hold = sc[S_HOLD], sc[S_REACH], sc[S_START_HOLD]
     logging = ctr[N_LOGGING] != 0
     r2_in, r2_out = r * r * (1.0 - 1e-9), r * r * (1.0 + 1e-9)
     while True:
@@ -463,6 +464,9 @@ def _run(
             else:
                 vx, vy, calm = law_step_at(i, shared[i], ri[i, I_CALM], x, y, nb_idx, m,
                                            nb_id, nb_x, nb_y, nb_sh, P, out_row)  # fmt: skip
+            if ri[i, I_TAKEN] < start_hold:  # Controller.sample's start hold
+                vx, vy = 0.0, 0.0
+            ri[i, I_TAKEN] += 1
             for c in range(NS):
                 shared[i, c] = out_row[c]
             ri[i, I_CALM] = calm
@@ -562,7 +566,7 @@ def _run(
                 batch_n[i] = 0
                 _hold(rf, i, t, 0.0, 0.0, vmax)
             else:  # restarted: a fresh process, its setup from the world again
-                ri[i, I_ALIVE], ri[i, I_LAST], ri[i, I_CALM] = 1, 0, 0
+                ri[i, I_ALIVE], ri[i, I_LAST], ri[i, I_CALM], ri[i, I_TAKEN] = 1, 0, 0, 0
                 table_clear(ent_n, ent, free_slots, counts, dead_n, i)
                 for c in range(NS):
                     shared[i, c] = initial[i, c]
@@ -656,6 +660,7 @@ class FastEventSimulator:
         self.sc[S_V0], self.sc[S_GAIN], self.sc[S_TTL] = law.v0, controller_law.gain, memory.ttl
         self.sc[S_CELL] = settings.r + 2.0 * law.vmax * law.T * (1.0 + _MOVE_MARGIN) + 1e-9
         self.sc[S_HOLD], self.sc[S_REACH] = memory.hold, reach
+        self.sc[S_START_HOLD] = variant.start_hold if variant.name == "robust" else 0
         self.ctr = np.zeros(NCTR, dtype=np.int64)
         self.ctr[N_LOGGING] = log is not None
         size = 8 * n + 64
