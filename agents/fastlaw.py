@@ -419,9 +419,13 @@ def law_step_held_at(
         out[CALM] = 1.0 if calm else 0.0
         calm_next = calm_steps
         if me[STAGE] == _LINE:
+            left_silent = (
+                rejoin and g > 0 and alpha < 0
+                and _cut_off_left(nb, m, ids, held_id, held_x, held_y, g, sin_phi, cos_phi, q_i)
+            )  # fmt: skip
             calm_next = _count_and_start(
-                me, calm_steps, calm and quiet, alpha, beta, any_rect, rejoin and g > 0, nb, sh,
-                n, P, out,
+                me, calm_steps, calm and quiet, alpha, beta, any_rect, rejoin and g > 0,
+                left_silent, nb, sh, n, P, out,
             )  # fmt: skip
             if (  # agents.law: where N was put, asked of a robot cut off (agents.law.cut_off)
                 rejoin and g > 0 and out[STAGE] == _RECT and has_w1
@@ -583,6 +587,25 @@ def _cut_off(nb: np.ndarray, m: int, ids: np.ndarray, held_id: np.ndarray, g: in
 
 
 @njit_borrowing(cache=True)
+def _cut_off_left(
+    nb: np.ndarray, m: int, ids: np.ndarray, held_id: np.ndarray, held_x: np.ndarray,
+    held_y: np.ndarray, g: int, sin_phi: float, cos_phi: float, q_i: float,
+) -> bool:  # fmt: skip
+    """agents.law.cut_off_left: a held robot not among the m heard was last left of q_i."""
+    for h in range(g):
+        if not sin_phi * held_x[h] - cos_phi * held_y[h] < q_i:
+            continue
+        heard = False
+        for j in range(m):
+            if ids[nb[j]] == held_id[h]:
+                heard = True
+                break
+        if not heard:
+            return True
+    return False
+
+
+@njit_borrowing(cache=True)
 def _held_share(
     x: float, y: float, dx: float, dy: float, gid: np.ndarray, gx: np.ndarray, gy: np.ndarray,
     g: int, radius: float, r: float,
@@ -679,19 +702,20 @@ def _rejoin(
 @njit_borrowing(cache=True)
 def _count_and_start(
     me: np.ndarray, calm_steps: int, calm_and_quiet: bool, alpha: int, beta: int,
-    any_rect: bool, holding: bool, nb: np.ndarray, sh: np.ndarray, n: int, P: np.ndarray,
-    out: np.ndarray,
+    any_rect: bool, holding: bool, left_silent: bool, nb: np.ndarray, sh: np.ndarray, n: int,
+    P: np.ndarray, out: np.ndarray,
 ) -> int:  # fmt: skip
     """agents.law._count_and_start: the line detector, the count, the start of stage two.
 
     `calm_and_quiet`: the robot and every line neighbour of its row were calm and agreed
     on K and phi; `any_rect`: a neighbour is in stage two; `holding`: rejoin, and a
-    silent neighbour held (a robot that holds an ID and has no alpha keeps it).
+    silent neighbour held (a robot that holds an ID and has no alpha keeps it);
+    `left_silent`: agents.law.cut_off_left (one without an ID does not take N = 1).
     """
     calm_next = calm_steps + 1 if calm_and_quiet else 0
     my_N = me[N] if P[P_KEEP_COUNT] != 0.0 else 0.0
     if calm_next >= P[P_SETTLE_STEPS]:
-        if alpha < 0 and holding and me[N] > 0:
+        if alpha < 0 and ((holding and me[N] > 0) or left_silent):
             my_N = me[N]
         elif alpha < 0:
             my_N = 1.0

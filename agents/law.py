@@ -362,7 +362,8 @@ def step(
         calm_steps = state.calm_steps
         if me.stage == STAGE_LINE:
             calm_steps, shared = _count_and_start(
-                state, shared, calm, alpha, beta, same, neighbours, p, rejoin and bool(held)
+                state, shared, calm, alpha, beta, same, neighbours, p, rejoin and bool(held),
+                rejoin and alpha is None and cut_off_left(heard, held, frame, q_i),
             )
             if rejoin and cut_off(heard, held) and shared.stage == STAGE_RECTANGLE and (
                 w1_pos is not None
@@ -479,6 +480,18 @@ def cut_off(heard: Sequence[NeighbourMsg], held: Sequence[NeighbourMsg]) -> bool
     """
     heard_ids = {m.id for m in heard}
     return any(g.id not in heard_ids for g in held)
+
+
+def cut_off_left(
+    heard: Sequence[NeighbourMsg], held: Sequence[NeighbourMsg], frame: _Frame, q_i: float
+) -> bool:
+    """Whether a held neighbour silent past its ttl was last heard left of the robot.
+
+    Such a neighbour may be the robot's alpha, cut off or restarting: a robot without
+    an alpha does not start the count (N = 1) while it holds one (`rejoin`).
+    """
+    heard_ids = {m.id for m in heard}
+    return any(g.id not in heard_ids and frame.q(g.x, g.y) < q_i for g in held)
 
 
 def slot_row(N: int, K: int) -> int:
@@ -878,6 +891,7 @@ def _count_and_start(
     neighbours: Sequence[NeighbourMsg],
     p: LawParams,
     holding: bool = False,
+    left_silent: bool = False,
 ) -> tuple[int, Broadcast]:
     """Stage one's bookkeeping: detect the line locally, count N, start stage two.
 
@@ -886,7 +900,9 @@ def _count_and_start(
     with no alpha takes N = 1; one whose alpha holds N takes N_alpha + 1. Stage two
     starts at the rightmost robot once it holds N = n, and spreads through neighbours.
     `holding` (rejoin, a silent neighbour held): a robot that holds an ID and hears no
-    alpha keeps its ID rather than take N = 1.
+    alpha keeps its ID rather than take N = 1. `left_silent` (rejoin, `cut_off_left`):
+    one without an ID and no alpha does not take N = 1 either, while the neighbour it
+    holds on its left may be its alpha.
     """
     me = state.shared
     line = [s.msg.shared for s in same if s.msg.shared.stage == STAGE_LINE]
@@ -894,7 +910,7 @@ def _count_and_start(
     calm_steps = state.calm_steps + 1 if calm and quiet else 0
     N = me.N if p.keep_count else 0
     if calm_steps >= p.settle_steps:
-        if alpha is None and holding and me.N > 0:
+        if alpha is None and ((holding and me.N > 0) or left_silent):
             N = me.N  # its left neighbour may be silent (cut off, restarting), not gone
         elif alpha is None:
             N = 1

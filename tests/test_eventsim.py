@@ -183,6 +183,17 @@ def test_seven_robots_restarted_at_once_in_stage_two_with_z1_among_them_rejoin()
 # IDs are shared). 15 and 19 were, until the witness margin of keep_connected (branch
 # n200s14) moved their stage two past the heal (22.5 and 21.0 s; both still form); 14
 # was, until keep_connected's slide (branch kcslide) moved its stage two to 28.4 s
+def test_a_side_cut_off_mid_count_brings_no_second_z1():
+    # With the start hold the count of seed 17 runs from 7.8 s: the partition at 8 s cut
+    # robot 12's left neighbour off before the count reached it, and 12 took N = 1, a
+    # second z_1 that never yielded (error 8.7 m at 200 s). It now waits while it holds
+    # the silent robot on its left (agents.law.cut_off_left).
+    config = load_config(FAULTS / "partition.toml", ["seed=17", "run.duration=200.0"])
+    summary = run_sim(config, None)
+    assert summary["counted_at"] < 8.0 < summary["stage_two_at"]  # cut off mid-count
+    assert summary["formed"] and sorted(summary["ids"]) == list(range(1, 15))
+
+
 @pytest.mark.parametrize("seed", [1, 2])
 def test_a_side_cut_off_in_the_pushs_stage_one_keeps_its_ids_and_the_swarm_forms(seed):
     # With the push stage two starts at 8 s, as the partition cuts robots 0-4 off. The

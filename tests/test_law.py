@@ -514,8 +514,14 @@ def test_a_line_robot_that_holds_a_silent_neighbour_is_not_the_lines_left_end_wi
     assert step(me, 0.0, 0.0, right, p, silent).state.shared.N == 7
     assert step(me, 0.0, 0.0, right, p).state.shared.N == 1  # nobody held: it counts again
     assert step(me, 0.0, 0.0, right, replace(p, rejoin=False), silent).state.shared.N == 1
+    # no ID yet: it does not start a count while the silent robot, on its left, may be
+    # its alpha (partition-n14 seed 17: cut off mid-count, it became a second z_1); a
+    # silent robot on its right does not stop it
     fresh = AgentState(0, replace(line, N=0), calm_steps=p.settle_steps)
-    assert step(fresh, 0.0, 0.0, right, p, silent).state.shared.N == 1  # no ID yet: counts
+    assert step(fresh, 0.0, 0.0, right, p, silent).state.shared.N == 0
+    assert step(fresh, 0.0, 0.0, right, replace(p, rejoin=False), silent).state.shared.N == 1
+    silent_right = [NeighbourMsg(5, 2.0, 0.0, replace(line, N=9))]
+    assert step(fresh, 0.0, 0.0, right, p, silent_right).state.shared.N == 1
     # a left neighbour it hears still counts it on, held robot or not
     left = NeighbourMsg(4, -1.0, 0.0, replace(line, N=4))
     assert step(me, 0.0, 0.0, [left, *right], p, silent).state.shared.N == 5
