@@ -105,7 +105,9 @@ class LawParams:
             N (s1 (N - 1) from z_1) rejoins instead, and so does one whose ID a robot
             of stage two holds (of two robots of stage two, the higher id); a robot of
             stage one with an ID and no alpha keeps its ID rather than take N = 1 while
-            it holds a silent neighbour (`step`'s `held`), and the robots of stage two
+            it holds a silent neighbour (`step`'s `held`), one without an ID does not
+            take N = 1 while it holds one silent past its ttl on its left
+            (`cut_off_left`), and the robots of stage two
             take the side lines' relays from latecomers too (docs/algorithm.md,
             "Holding a silent neighbour, and rejoining stage two").
     """
