@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint sweep sweeps scale bench notebook view clean
+.PHONY: demo test typecheck lint sweep sweeps scale bench notebook view clean
 
 $(STAMP): pyproject.toml
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
@@ -17,10 +17,18 @@ demo: $(STAMP)
 	$(BIN)/zenform launch experiments/configs/paper_fig2.toml --set 'run.mode="async"' --out runs/paper-fig2
 	$(BIN)/zenform report runs/paper-fig2
 
-test: $(STAMP)
+test: $(STAMP) typecheck
 	command -v chromium >/dev/null || (apt-get update && apt-get install -y chromium)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# mypy, strict (pyproject.toml), on the package under its name: mypy does not follow the
+# editable install's import hook, so it reads the checkout through a link named zenform.
+TYPECHECK := $(VENV)/typecheck
+typecheck: $(STAMP)
+	mkdir -p $(TYPECHECK) && ln -sfn $(CURDIR) $(TYPECHECK)/zenform
+	cd $(TYPECHECK) && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml \
+		-m zenform -p zenform.agents -p zenform.world -p zenform.transport -p zenform.experiments
 
 # The analysis notebook in JupyterLab (the `notebook` extra) on a run: make notebook RUN=runs/x
 RUN ?= runs/paper-fig2
@@ -38,7 +46,7 @@ view: $(STAMP)
 	$(BIN)/zenform view $(RUN)
 
 sweep: $(STAMP)
-	$(BIN)/python -m experiments.formation_sweep --cases 200
+	$(BIN)/python -m zenform.experiments.formation_sweep --cases 200
 
 sweeps: $(STAMP)
 	for f in $(filter-out experiments/sweeps/scale-%,$(wildcard experiments/sweeps/*.toml)); do $(BIN)/zenform sweep $$f --out runs/sweeps/$$(basename $$f .toml) || exit 1; done
@@ -47,7 +55,7 @@ sweeps: $(STAMP)
 SCALE_SWEEPS := paper square-paper robust loss-robust loss-paper fold fold-average loss-fold paper-n1000 robust-n1000 loss-robust-n1000 loss-paper-n1000 fold-n1000
 scale: $(STAMP)
 	for s in $(SCALE_SWEEPS); do nice -n 19 $(BIN)/zenform sweep experiments/sweeps/scale-$$s.toml --out runs/scale/scale-$$s || exit 1; done
-	$(BIN)/python -m experiments.scaling runs/scale/scale-* --md runs/scale/tables.md --figures docs/figures
+	$(BIN)/python -m zenform.experiments.scaling runs/scale/scale-* --md runs/scale/tables.md --figures docs/figures
 
 bench: $(STAMP)
 	$(BIN)/python experiments/bench/engine.py

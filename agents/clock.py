@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from agents.draws import uniform
+from zenform.agents.draws import uniform
 
 JITTER_DRAW = 0  # purpose counter of the per-step jitter draws
 

@@ -13,21 +13,25 @@ CPU; numba is imported only by a controller that asks for it.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import Literal, Protocol
 
-from agents.law import Agreement, Fold, LawParams, StepResult, step
-from agents.neighbours import PAPER_MEMORY, Heard, Memory, NeighbourTable
-from agents.state import AgentState, Broadcast, NeighbourMsg, Relay
+from zenform.agents.law import Agreement, Fold, LawParams, StepResult, step
+from zenform.agents.neighbours import PAPER_MEMORY, Heard, Memory, NeighbourTable
+from zenform.agents.state import AgentState, Broadcast, NeighbourMsg, Relay
 
-StepFn = Callable[
-    [
-        AgentState, float, float, Sequence[NeighbourMsg], LawParams, Sequence[NeighbourMsg],
-        Sequence[int],
-    ],
-    StepResult,
-]
+
+class StepFn(Protocol):
+    """One step of the law: `agents.law.step`, or its compiled mirror `CompiledStep`."""
+
+    def __call__(
+        self, state: AgentState, x: float, y: float, neighbours: Sequence[NeighbourMsg],
+        law: LawParams, held: Sequence[NeighbourMsg] = (), quiet: Sequence[int] = (), /,
+    ) -> StepResult:  # fmt: skip
+        """(state, sensed pose, neighbours, params, held, quiet) -> command and new state."""
+        ...
+
 
 VariantName = Literal["paper", "robust"]
 VARIANTS: tuple[VariantName, ...] = ("paper", "robust")
@@ -185,7 +189,7 @@ class CompiledStep:
     def __init__(self, law: LawParams) -> None:
         import numpy as np
 
-        from agents import fastlaw  # numba: only a robot that runs compiled pays for it
+        from zenform.agents import fastlaw  # numba: only a robot that runs compiled pays for it
 
         self._np = np
         self._law_step = fastlaw.law_step

@@ -17,9 +17,9 @@ import math
 
 import numpy as np
 
-from agents.jit import njit, njit_borrowing
-from agents.law import PUSH_FLOOR, PUSH_STEP_SHARE, ROUNDING_ROOM, LawParams
-from agents.state import STAGE_LINE, STAGE_RECTANGLE, Broadcast, Relay
+from zenform.agents.jit import njit, njit_borrowing
+from zenform.agents.law import PUSH_FLOOR, PUSH_STEP_SHARE, ROUNDING_ROOM, LawParams
+from zenform.agents.state import STAGE_LINE, STAGE_RECTANGLE, Broadcast, Relay
 
 # Columns of a shared-state row (Broadcast); W1H/W2H hold the relay's hops, or NO_RELAY.
 K, PSI, PHI, XI, N, STAGE, CALM, ANCHOR, DESC, ARRIVAL, W1H, W1Q, W1C, W2H, W2Q, W2C = range(16)

@@ -44,9 +44,9 @@ import mmap
 
 import numpy as np
 
-from agents.fastlaw import NS, PSI, py_hypot, unpack
-from agents.jit import njit, njit_borrowing
-from agents.neighbours import (
+from zenform.agents.fastlaw import NS, PSI, py_hypot, unpack
+from zenform.agents.jit import njit, njit_borrowing
+from zenform.agents.neighbours import (
     HOLD_AFTER,
     KEEP,
     MEANT_AGE,
@@ -55,8 +55,8 @@ from agents.neighbours import (
     Heard,
     Memory,
 )
-from agents.prefetch import prefetch
-from agents.state import NeighbourMsg
+from zenform.agents.prefetch import prefetch
+from zenform.agents.state import NeighbourMsg
 
 # Columns of a pooled broadcast (cos and sin of its psi, which `carry` needs, computed
 # once; its serial, -1 in a row never written); its shared row follows from MSG_SHARED.

@@ -15,11 +15,9 @@ import hashlib
 import os
 from collections.abc import Callable
 from pathlib import Path
-from typing import TypeVar
+from typing import Any
 
 import numba
-
-F = TypeVar("F", bound=Callable[..., object])
 
 _ROOT = Path(__file__).resolve().parents[1]
 KERNEL_SOURCES = (
@@ -57,7 +55,7 @@ numba.config.CACHE_DIR = str(_cache_dir())
 njit = numba.njit
 
 
-def njit_borrowing(**options: object) -> Callable[[F], F]:
+def njit_borrowing(**options: object) -> Callable[[Callable[..., Any]], Any]:
     """`njit` without numba's reference counting, for a helper that allocates nothing.
 
     numba counts references to the arrays a compiled function is passed; where it cannot
@@ -68,4 +66,4 @@ def njit_borrowing(**options: object) -> Callable[[F], F]:
     needs no counts of its own: it only borrows them. It may not allocate (no new
     arrays, no typed containers): numba refuses to compile one that does.
     """
-    return numba.njit(_nrt=False, **options)  # type: ignore[no-any-return]
+    return numba.njit(_nrt=False, **options)

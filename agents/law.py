@@ -14,7 +14,14 @@ from collections.abc import Collection, Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
 
-from agents.state import STAGE_LINE, STAGE_RECTANGLE, AgentState, Broadcast, NeighbourMsg, Relay
+from zenform.agents.state import (
+    STAGE_LINE,
+    STAGE_RECTANGLE,
+    AgentState,
+    Broadcast,
+    NeighbourMsg,
+    Relay,
+)
 
 Anchor = Literal["newest", "first"]
 Gamma = Literal["along", "across"]

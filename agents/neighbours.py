@@ -43,7 +43,7 @@ import collections
 import math
 from dataclasses import dataclass
 
-from agents.state import Broadcast, NeighbourMsg
+from zenform.agents.state import Broadcast, NeighbourMsg
 
 PAPER_WINDOW = 1.5  # periods: the paper's robot forgets a message this old
 MEANT_AGE = 0.5  # periods: a message this old is meant for this sample

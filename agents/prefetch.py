@@ -12,6 +12,8 @@ them inside anyway.
 
 from __future__ import annotations
 
+from typing import Any
+
 from llvmlite import ir
 from numba import types
 from numba.core import cgutils
@@ -21,7 +23,7 @@ _READ, _KEEP_IN_ALL_CACHES, _DATA = 0, 3, 1  # llvm.prefetch's rw, locality, cac
 
 
 @intrinsic
-def prefetch(typingctx, array, index):
+def prefetch(typingctx: Any, array: Any, index: Any) -> Any:
     """Prefetch the line of `array[index]` (index: an int, or a tuple of one per axis)."""
     if not isinstance(array, types.Array):
         return None
@@ -35,7 +37,7 @@ def prefetch(typingctx, array, index):
         return None
     signature = types.void(array, index)
 
-    def codegen(context, builder, sig, args):
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
         array_type, index_type = sig.args
         data = context.make_array(array_type)(context, builder, args[0])
         if isinstance(index_type, types.Integer):

@@ -43,19 +43,19 @@ from typing import Any, BinaryIO
 
 import msgpack
 
-from agents.clock import SampleClock
-from agents.controller import PAPER, VARIANTS, Controller, Variant
-from agents.law import AGREEMENTS, FOLDS, Agreement, Fold, LawParams
-from agents.motion import predict
-from agents.slice import request_short_slice
-from agents.state import AgentState
-from agents.wire import LAW_FIELDS, LAW_READINGS, heard, shared_to_wire
-from transport import codec
-from transport.bridge import Bridge, Inbox, open_bridge
-from transport.codec import CommandMsg, PoseMsg, RejectCounter, Rejected, StateMsg
-from transport.errors import TransportError
-from transport.keys import Keys
-from transport.session import INSECURE, Security, client
+from zenform.agents.clock import SampleClock
+from zenform.agents.controller import PAPER, VARIANTS, Controller, Variant
+from zenform.agents.law import AGREEMENTS, FOLDS, Agreement, Fold, LawParams
+from zenform.agents.motion import predict
+from zenform.agents.slice import request_short_slice
+from zenform.agents.state import AgentState
+from zenform.agents.wire import LAW_FIELDS, LAW_READINGS, heard, shared_to_wire
+from zenform.transport import codec
+from zenform.transport.bridge import Bridge, Inbox, open_bridge
+from zenform.transport.codec import CommandMsg, PoseMsg, RejectCounter, Rejected, StateMsg
+from zenform.transport.errors import TransportError
+from zenform.transport.keys import Keys
+from zenform.transport.session import INSECURE, Security, client
 
 FAILSAFE_PERIODS = 3  # periods without a pose before the robot stops
 INBOX_PERIODS = 64  # deliveries (one a period) held for a robot between its samples

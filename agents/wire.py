@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from agents.law import ANCHORS, GAMMAS, ROW_CHANGES, LawParams
-from agents.neighbours import Heard
-from agents.state import Broadcast, Relay
-from transport.codec import SHARED_FIELDS, Shared, StateMsg
+from zenform.agents.law import ANCHORS, GAMMAS, ROW_CHANGES, LawParams
+from zenform.agents.neighbours import Heard
+from zenform.agents.state import Broadcast, Relay
+from zenform.transport.codec import SHARED_FIELDS, Shared, StateMsg
 
 
 def _relay_out(relay: Relay | None) -> tuple[float, float, int] | None:

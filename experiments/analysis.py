@@ -34,11 +34,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from agents.state import STAGE_RECTANGLE
-from experiments.errors import ExperimentError
-from experiments.rundir import CONFIG_NAME, SUMMARY_NAME
-from world.formation import LatticeFit, fit_lattice
-from world.runlog import (
+from zenform.agents.state import STAGE_RECTANGLE
+from zenform.experiments.errors import ExperimentError
+from zenform.experiments.rundir import CONFIG_NAME, SUMMARY_NAME
+from zenform.world.formation import LatticeFit, fit_lattice
+from zenform.world.runlog import (
     DELIVERED,
     DUPLICATE,
     FULL_LOG,

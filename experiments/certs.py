@@ -18,10 +18,10 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from experiments.errors import ExperimentError
-from experiments.fleet import CA_KEY_NAME, CA_NAME, certificate_names
-from transport.security import OBSERVER_USER, WORLD_USER, robot_user, write_private
-from transport.session import LOOPBACK
+from zenform.experiments.errors import ExperimentError
+from zenform.experiments.fleet import CA_KEY_NAME, CA_NAME, certificate_names
+from zenform.transport.security import OBSERVER_USER, WORLD_USER, robot_user, write_private
+from zenform.transport.session import LOOPBACK
 
 VALID_DAYS = 365
 CA_NAME_TEXT = "zenform run CA"
@@ -57,7 +57,9 @@ def _alt_names(hosts: Sequence[str]) -> list[x509.GeneralName]:
     return names
 
 
-def _builder(subject: x509.Name, issuer: x509.Name, public: ec.EllipticCurvePublicKey):
+def _builder(
+    subject: x509.Name, issuer: x509.Name, public: ec.EllipticCurvePublicKey
+) -> x509.CertificateBuilder:
     now = datetime.datetime.now(datetime.UTC)
     return (
         x509.CertificateBuilder()

@@ -7,13 +7,13 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
-from experiments.config import load_config
-from experiments.errors import ExperimentError
-from experiments.progress import Progress
-from experiments.rundir import SUMMARY_NAME, TRAJECTORIES_NAME
-from world.runlog import LOG_NAME
+from zenform.experiments.config import load_config
+from zenform.experiments.errors import ExperimentError
+from zenform.experiments.progress import Progress
+from zenform.experiments.rundir import SUMMARY_NAME, TRAJECTORIES_NAME
+from zenform.world.runlog import LOG_NAME
 
 EXIT_RUN_FAILED = 1
 EXIT_BAD_INPUT = 2
@@ -25,7 +25,7 @@ def sim(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> 
     config = load_config(config_path, overrides)
     # Imported after the config is checked: numpy, scipy and matplotlib take a second to
     # load, and a typo in a config should be reported at once.
-    from experiments.simulate import run_sim
+    from zenform.experiments.simulate import run_sim
 
     summary = run_sim(config, out, progress=None if quiet else Progress())
     _report(config.name, summary)
@@ -44,11 +44,11 @@ def launch(args: argparse.Namespace) -> int:
     """Run a config as processes over Zenoh (lockstep or async) and write the run directory."""
     config, out, quiet = load_config(args.config, args.overrides), args.out, args.quiet
     if args.tls is not None:
-        from experiments.certs import check_launch_certificates
+        from zenform.experiments.certs import check_launch_certificates
 
         check_launch_certificates(args.tls, config.swarm.n)
-    from experiments.launch import LaunchError
-    from experiments.launch import launch as run_launch
+    from zenform.experiments.launch import LaunchError
+    from zenform.experiments.launch import launch as run_launch
 
     try:
         summary = run_launch(
@@ -70,10 +70,10 @@ def launch(args: argparse.Namespace) -> int:
 
 def _access(args: argparse.Namespace, endpoints: Sequence[str]) -> Access:
     """The --credentials / --tls / --insecure of `zenform world` and `zenform agent`."""
-    from experiments.fleet import INSECURE_WARNING, Access, check_insecure
-    from transport.errors import TransportError
-    from transport.keys import Keys
-    from transport.session import check_endpoint
+    from zenform.experiments.fleet import INSECURE_WARNING, Access, check_insecure
+    from zenform.transport.errors import TransportError
+    from zenform.transport.keys import Keys
+    from zenform.transport.session import check_endpoint
 
     try:  # bad input first, in one line, before any warning
         if args.run is not None:
@@ -99,19 +99,19 @@ def _access(args: argparse.Namespace, endpoints: Sequence[str]) -> Access:
 
 
 if TYPE_CHECKING:
-    from experiments.fleet import Access
+    from zenform.experiments.fleet import Access
 
 
 def world(args: argparse.Namespace) -> int:
     """Serve one run as the world (the Zenoh hub) until it ends."""
     config = load_config(args.config, args.overrides)
-    from experiments.launch import run_world
+    from zenform.experiments.launch import run_world
 
     listen = args.listen or ["tcp/127.0.0.1:7447"]
     run = args.run or config.name
     access = _access(args, listen)
     if args.credentials is not None and not args.credentials.exists():
-        from transport.security import Credentials, write_credentials
+        from zenform.transport.security import Credentials, write_credentials
 
         write_credentials(args.credentials, Credentials.fresh(config.swarm.n))
         print(f"zenform world: made {args.credentials} (0600): give each robot host a copy",
@@ -134,7 +134,7 @@ def world(args: argparse.Namespace) -> int:
 
 def agent(args: argparse.Namespace) -> int:
     """Run robots as agents of a world reached through Zenoh endpoints."""
-    from experiments.fleet import parse_ids, run_agents
+    from zenform.experiments.fleet import parse_ids, run_agents
 
     if args.timeout <= 0:
         raise ExperimentError(f"--timeout {args.timeout}: expected > 0 seconds")
@@ -151,7 +151,7 @@ def agent(args: argparse.Namespace) -> int:
 
 def certs(args: argparse.Namespace) -> int:
     """Make a certificate authority, the world's certificate and one per robot."""
-    from experiments.certs import make_certificates
+    from zenform.experiments.certs import make_certificates
 
     made = make_certificates(args.dir, args.n, args.host or ["localhost", "127.0.0.1"])
     print(f"{len(made)} files in {args.dir}: give each host ca.pem and its own pair "
@@ -162,7 +162,7 @@ def certs(args: argparse.Namespace) -> int:
 
 def sweep(args: argparse.Namespace) -> int:
     """Run a sweep file (a grid of configs over many seeds) and print its success table."""
-    from experiments.sweep import (
+    from zenform.experiments.sweep import (
         SweepStopped,
         default_workers,
         load_summaries,
@@ -199,8 +199,8 @@ def sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def _report(name: str, summary: dict[str, object]) -> None:
-    rows = "-".join(str(r) for r in summary["rows"])  # type: ignore[attr-defined]
+def _report(name: str, summary: dict[str, Any]) -> None:
+    rows = "-".join(str(r) for r in summary["rows"])
     state = "formed" if summary["formed"] else "NOT formed"
     ttf = summary["time_to_form"]
     print(
@@ -370,11 +370,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "certs":
             return certs(args)
         if args.command == "report":
-            from experiments.report import report_command  # matplotlib: loaded only here
+            from zenform.experiments.report import report_command  # matplotlib: loaded only here
 
             return report_command(args.run_dir, args.animation)
         if args.command == "view":
-            from experiments.view.server import view_command  # aiohttp: loaded only here
+            from zenform.experiments.view.server import view_command  # aiohttp: loaded only here
 
             return view_command(args.run_dir, args.live, args.port)
     except ExperimentError as exc:

@@ -32,8 +32,8 @@ from distributed import Client, KilledWorker
 from distributed.comm import connect
 from distributed.comm.addressing import get_address_host_port, parse_address
 
-from experiments.errors import ExperimentError
-from experiments.sweep import RunFailure, RunTask, execute_run
+from zenform.experiments.errors import ExperimentError
+from zenform.experiments.sweep import RunFailure, RunTask, execute_run
 
 __all__ = ["SCHEMES", "ClusterRunner", "check_address", "open_cluster"]
 

@@ -50,7 +50,7 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Final, Literal
 
-from agents.law import (
+from zenform.agents.law import (
     AGREEMENTS,
     ANCHORS,
     FOLDS,
@@ -62,7 +62,7 @@ from agents.law import (
     Gamma,
     RowChange,
 )
-from experiments.errors import MISSING, ConfigError
+from zenform.experiments.errors import MISSING, ConfigError
 
 __all__ = [
     "OVERRIDE_FILE",
@@ -680,9 +680,10 @@ def _swarm(t: _Table) -> SwarmConfig:
     if area is MISSING:
         area_box = SwarmConfig.area
     else:
-        area_box = _pair(_GT0)(area)
-        if area_box is None:
+        given = _pair(_GT0)(area)
+        if given is None:
             raise t.error("area", "[width, height], two finite floats > 0", area)
+        area_box = given
     if t.raw("density") is not MISSING:
         if area is not MISSING:
             raise t.error(

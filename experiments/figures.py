@@ -20,7 +20,7 @@ import textwrap
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import matplotlib
 
@@ -31,12 +31,13 @@ import numpy as np
 import pandas as pd
 from matplotlib.animation import FFMpegWriter
 from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from PIL import Image
 
-from experiments.analysis import (
+from zenform.experiments.analysis import (
     Run,
     StageTimes,
     consensus_K,
@@ -48,8 +49,8 @@ from experiments.analysis import (
     success_table,
     sweep_parameter,
 )
-from experiments.plots import draw_sites, robot_colours
-from world.formation import FORMED_TOLERANCE, formation_error
+from zenform.experiments.plots import draw_sites, robot_colours
+from zenform.world.formation import FORMED_TOLERANCE, formation_error
 
 DPI = 120  # dots per inch of the PNG files
 WIDTH_IN = 7.5  # in: a figure as wide as a two-column paper page
@@ -250,7 +251,7 @@ def _per_robot(
         for i in range(n):
             ax.plot(t, values[:, i], color=colours[i], lw=0.9, drawstyle=style)
         return
-    step = "post" if steps else None
+    step: Literal["post"] | None = "post" if steps else None
     low, high = np.nanpercentile(values, BAND_PERCENTILES, axis=1)
     ax.fill_between(t, np.nanmin(values, axis=1), np.nanmax(values, axis=1), step=step,
                     color="0.88", lw=0, label="min to max over the robots")  # fmt: skip
@@ -1018,6 +1019,8 @@ class _Scene:
     def blit(self, frames: np.ndarray) -> list[Image.Image]:
         """Each frame as an image: the static figure once, then only the moving artists."""
         canvas = self.fig.canvas
+        if not isinstance(canvas, FigureCanvasAgg):  # matplotlib.use("Agg") above
+            raise TypeError(f"blit needs the Agg canvas, not {type(canvas).__name__}")
         canvas.draw()
         background = canvas.copy_from_bbox(self.fig.bbox)
         moving = [*self.trails, self.dots, *self.labels, self.clock]

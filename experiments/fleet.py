@@ -22,11 +22,11 @@ from typing import IO
 
 import uvloop
 
-from agents.runtime import AgentError, AgentOptions, run_robots
-from experiments.errors import ExperimentError
-from transport.errors import TransportError
-from transport.security import read_credentials, robot_user
-from transport.session import Security, Tls, is_loopback
+from zenform.agents.runtime import AgentError, AgentOptions, run_robots
+from zenform.experiments.errors import ExperimentError
+from zenform.transport.errors import TransportError
+from zenform.transport.security import read_credentials, robot_user
+from zenform.transport.session import Security, Tls, is_loopback
 
 STOP_DEADLINE = 5.0  # wall s from the stop request until every child is gone
 WORLD_GRACE = 3.0  # of which the world gets this long to write its log and summary
@@ -185,7 +185,7 @@ def agent_argv(
     access: Access,
 ) -> list[str]:
     """The command line of one process of `robots` (paths to credentials, never a secret)."""
-    argv = [sys.executable, "-m", "experiments.cli", "agent", "--run", run]
+    argv = [sys.executable, "-m", "zenform.experiments.cli", "agent", "--run", run]
     argv += ["--id", ids_text(robots)]
     if len(robots) > 1:
         argv += ["--per-process", str(len(robots))]

@@ -34,11 +34,11 @@ from typing import Any
 import numpy as np
 import uvloop
 
-from agents.runtime import LOG_PREFIX
-from experiments import rundir
-from experiments.config import Config
-from experiments.errors import ExperimentError
-from experiments.fleet import (
+from zenform.agents.runtime import LOG_PREFIX
+from zenform.experiments import rundir
+from zenform.experiments.config import Config
+from zenform.experiments.errors import ExperimentError
+from zenform.experiments.fleet import (
     INSECURE_WARNING,
     STOP_DEADLINE,
     Access,
@@ -50,11 +50,11 @@ from experiments.fleet import (
     robots_label,
     wait_until,
 )
-from experiments.nemesis import Nemesis
-from experiments.plots import plot_trajectories
-from experiments.progress import Progress
-from experiments.scenario import channel_of, clocks_of, outages_of, variant_of
-from experiments.simulate import (
+from zenform.experiments.nemesis import Nemesis
+from zenform.experiments.plots import plot_trajectories
+from zenform.experiments.progress import Progress
+from zenform.experiments.scenario import channel_of, clocks_of, outages_of, variant_of
+from zenform.experiments.simulate import (
     FINAL_TOLERANCE,
     MAX_TRAJECTORY_FLOATS,
     initial_conditions,
@@ -63,12 +63,12 @@ from experiments.simulate import (
     params_dict,
     summarise,
 )
-from experiments.timing import run_timing
-from transport import codec
-from transport.bridge import open_bridge
-from transport.errors import TransportError
-from transport.keys import Keys, robot_of
-from transport.security import (
+from zenform.experiments.timing import run_timing
+from zenform.transport import codec
+from zenform.transport.bridge import open_bridge
+from zenform.transport.errors import TransportError
+from zenform.transport.keys import Keys, robot_of
+from zenform.transport.security import (
     OBSERVER_USER,
     WORLD_USER,
     Credentials,
@@ -77,9 +77,9 @@ from transport.security import (
     write_credentials,
     write_private,
 )
-from transport.session import Security, client, free_port, loopback
-from world.broker import Broker, BrokerSettings
-from world.runlog import LOG_NAME, read_log
+from zenform.transport.session import Security, client, free_port, loopback
+from zenform.world.broker import Broker, BrokerSettings
+from zenform.world.runlog import LOG_NAME, read_log
 
 READY = "zenform-world ready"  # the world's first line on stdout once it listens
 POLL = 0.25  # wall s between looks at the children and the world's snapshot
@@ -382,11 +382,12 @@ async def _monitor(launch: _Launch) -> str:
                         last = (now, count)
                         launch.progress.update(status_line(snap, rate))
                 wait = POLL
-                if launch.nemesis is not None and (now := launch.sim_time()) is not None:
-                    launch.nemesis.act(now)
+                t_sim = launch.sim_time()
+                if launch.nemesis is not None and t_sim is not None and launch.clock:
+                    launch.nemesis.act(t_sim)
                     due = launch.nemesis.next_at()
                     if due is not None:
-                        wait = min(POLL, max(0.0, (due - now) / launch.clock[1]))
+                        wait = min(POLL, max(0.0, (due - t_sim) / launch.clock[1]))
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(launch.stop.wait(), wait)
     finally:
@@ -528,7 +529,7 @@ def _start_view(children: Children, out: Path) -> Child:
     and stderr.log says why.
     """
     port = free_port()
-    argv = [sys.executable, "-m", "experiments.cli", "view", "--live", str(out)]
+    argv = [sys.executable, "-m", "zenform.experiments.cli", "view", "--live", str(out)]
     child = children.start("the view", [*argv, "--port", str(port)])
     print(f"view: http://127.0.0.1:{port}/", file=sys.stderr, flush=True)
     return child
@@ -546,7 +547,8 @@ def _start_world(
         endpoint = loopback(free_port())
         if access.tls is not None:
             endpoint = endpoint.replace("tcp/", "tls/", 1)
-        argv = [sys.executable, "-m", "experiments.cli", "world", str(out / rundir.CONFIG_NAME)]
+        argv = [sys.executable, "-m", "zenform.experiments.cli", "world"]
+        argv += [str(out / rundir.CONFIG_NAME)]
         argv += ["--out", str(out), "--listen", endpoint, "--run", run, "--quiet"]
         argv += [*access.argv(), "--parent-pid", str(os.getpid())]
         world = children.start("the world", argv, stdout=subprocess.PIPE)

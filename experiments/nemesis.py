@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Literal
 
-from experiments.fleet import Child
-from world.nemesis import Outage
+from zenform.experiments.fleet import Child
+from zenform.world.nemesis import Outage
 
 NEMESIS_NAME = "nemesis.jsonl"
 
@@ -52,7 +52,8 @@ def actions_of(outages: tuple[Outage, ...], process_of: Callable[[int], int]) ->
     """
     actions: dict[tuple[float, int, Act], int] = {}
     for o in outages:
-        down, up = ("kill", "restart") if o.kind == "kill" else ("pause", "resume")
+        down: Act = "kill" if o.kind == "kill" else "pause"
+        up: Act = "restart" if o.kind == "kill" else "resume"
         process = process_of(o.robot)
         for t, act in ((o.start, down), (o.end, up)):
             if t is not None:

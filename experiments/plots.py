@@ -59,9 +59,9 @@ def plot_trajectories(
     for i in range(n):
         ax.plot(trajectory[:, i, 0], trajectory[:, i, 1], "-", color=colours[i], lw=0.8, alpha=0.7)
     first, last = trajectory[0], trajectory[-1]
-    robots = {"c": colours, "edgecolors": "k", "linewidths": 0.5}
-    ax.scatter(first[:, 0], first[:, 1], marker="^", s=46, zorder=3, label="initial", **robots)
-    ax.scatter(last[:, 0], last[:, 1], marker="o", s=30, zorder=4, label="final", **robots)
+    for at, marker, size, z, label in ((first, "^", 46, 3, "initial"), (last, "o", 30, 4, "final")):
+        ax.scatter(at[:, 0], at[:, 1], marker=marker, s=size, zorder=z, label=label, c=colours,
+                   edgecolors="k", linewidths=0.5)  # fmt: skip
     if sites is not None:
         draw_sites(ax, sites, label="fitted lattice")
     ax.set_aspect("equal", adjustable="datalim")

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from experiments.analysis import (
+from zenform.experiments.analysis import (
     LogStats,
     Run,
     is_sweep_dir,
@@ -28,8 +28,8 @@ from experiments.analysis import (
     success_table,
     sweep_parameter,
 )
-from experiments.errors import ExperimentError
-from world.runlog import LOG_NAME
+from zenform.experiments.errors import ExperimentError
+from zenform.world.runlog import LOG_NAME
 
 REPORT_NAME = "report.md"
 ANIMATION_STEM = "formation"
@@ -90,7 +90,7 @@ def write_report(
 
 def _write_run_report(run: Run, animation: str, say: Callable[[str], None]) -> ReportFiles:
     # matplotlib loads here, after the arguments are checked
-    from experiments import figures
+    from zenform.experiments import figures
 
     written = []
     sections = []
@@ -142,7 +142,7 @@ def _cell(text: str) -> str:
 
 
 def _write_sweep_report(sweep_dir: Path, say: Callable[[str], None]) -> ReportFiles:
-    from experiments import figures
+    from zenform.experiments import figures
 
     frame = load_sweep(sweep_dir)
     by = sweep_parameter(frame)

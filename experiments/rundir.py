@@ -8,9 +8,9 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from experiments.config import Config, config_to_toml
-from experiments.errors import ExperimentError
-from world.runlog import LOG_NAME
+from zenform.experiments.config import Config, config_to_toml
+from zenform.experiments.errors import ExperimentError
+from zenform.world.runlog import LOG_NAME
 
 CONFIG_NAME = "config.toml"
 SUMMARY_NAME = "summary.json"

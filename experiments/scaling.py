@@ -21,7 +21,7 @@ are fitted over the same cells (their medians over the formed runs).
 
 Usage::
 
-    python -m experiments.scaling runs/scale/* [--md docs/scaling-tables.md]
+    python -m zenform.experiments.scaling runs/scale/* [--md docs/scaling-tables.md]
         [--figures docs/figures] [--boot 2000]
 """
 
@@ -45,9 +45,9 @@ matplotlib.use("Agg")  # headless: files only
 import matplotlib.pyplot as plt
 import numpy as np
 
-from experiments.config import RunConfig
-from experiments.sweep import DEFINITION_NAME, RESULTS_NAME, read_results, wilson_interval
-from world.phases import MILESTONES, PHASES, phase_durations
+from zenform.experiments.config import RunConfig
+from zenform.experiments.sweep import DEFINITION_NAME, RESULTS_NAME, read_results, wilson_interval
+from zenform.world.phases import MILESTONES, PHASES, phase_durations
 
 BOOTSTRAP_SEED: Final = 2026
 BOOTSTRAP_RESAMPLES: Final = 2000
@@ -138,7 +138,7 @@ def censored_median(runs: Sequence[Run]) -> float:
 
 def phase_median(runs: Sequence[Run], phase: str) -> float:
     """Median time in `phase` over the formed runs (nan if none)."""
-    times = [r.phases[phase] for r in runs if r.formed and r.phases[phase] is not None]
+    times = [t for r in runs if r.formed and (t := r.phases[phase]) is not None]
     return float(np.median(times)) if times else math.nan
 
 
@@ -368,7 +368,7 @@ def plot_phases(curves: Mapping[str, Mapping[int, Sequence[Run]]], path: Path) -
     }
     curves = drawn or curves  # no finite median anywhere: empty panels, still a file
     fig, axes = plt.subplots(1, len(curves), figsize=(5 * len(curves), 4.5), squeeze=False)
-    colours = dict(zip(PHASES, plt.get_cmap("tab10").colors, strict=False))
+    colours = dict(zip(PHASES, plt.get_cmap("tab10")(range(len(PHASES))), strict=True))
     for ax, (curve, cells) in zip(axes[0], curves.items(), strict=True):
         ns = [n for n in sorted(cells) if math.isfinite(censored_median(cells[n]))]
         for phase in PHASES:

@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from agents.clock import SampleClock
-from agents.controller import Variant
-from experiments.config import Config
-from world import seeds
-from world.channel import Burst, FaultChannel, Faults, Partition
-from world.nemesis import Outage
+from zenform.agents.clock import SampleClock
+from zenform.agents.controller import Variant
+from zenform.experiments.config import Config
+from zenform.world import seeds
+from zenform.world.channel import Burst, FaultChannel, Faults, Partition
+from zenform.world.nemesis import Outage
 
 
 def variant_of(config: Config) -> Variant:

@@ -15,25 +15,25 @@ from typing import Any
 
 import numpy as np
 
-from agents.law import LawParams
-from agents.state import STAGE_RECTANGLE, Broadcast
-from experiments import rundir
-from experiments.config import Config
-from experiments.errors import ConfigError
-from experiments.plots import plot_trajectories
-from experiments.progress import Progress
-from experiments.scenario import channel_of, clocks_of, outages_of, variant_of
-from world.errors import InitialConditionError
-from world.eventsim import EventSettings, EventSimulator
-from world.fastevents import FastEventSimulator
-from world.fastsim import FastSimulator
-from world.formation import FORMED_TOLERANCE, LatticeFit, fit_lattice, is_formed_strict
-from world.initial import InitialConditions, draw_initial
-from world.phases import phase_durations
-from world.runlog import FULL_LOG, LOG_NAME, LogEstimate, LogPolicy, LogWriter, pose_record
-from world.sim import Simulator, SwarmSnapshot
-from world.spatial import neighbourhoods
-from world.tracking import RunTracker, consensus_K
+from zenform.agents.law import LawParams
+from zenform.agents.state import STAGE_RECTANGLE, Broadcast
+from zenform.experiments import rundir
+from zenform.experiments.config import Config
+from zenform.experiments.errors import ConfigError
+from zenform.experiments.plots import plot_trajectories
+from zenform.experiments.progress import Progress
+from zenform.experiments.scenario import channel_of, clocks_of, outages_of, variant_of
+from zenform.world.errors import InitialConditionError
+from zenform.world.eventsim import EventSettings, EventSimulator
+from zenform.world.fastevents import FastEventSimulator
+from zenform.world.fastsim import FastSimulator
+from zenform.world.formation import FORMED_TOLERANCE, LatticeFit, fit_lattice, is_formed_strict
+from zenform.world.initial import InitialConditions, draw_initial
+from zenform.world.phases import phase_durations
+from zenform.world.runlog import FULL_LOG, LOG_NAME, LogEstimate, LogPolicy, LogWriter, pose_record
+from zenform.world.sim import Simulator, SwarmSnapshot
+from zenform.world.spatial import neighbourhoods
+from zenform.world.tracking import RunTracker, consensus_K
 
 # stop_when_formed stops once the run is formed, its error is below this fraction of
 # min(s1, s2), and every robot is in stage two (with K̄ = 1 and s1 = s2 the stage-one line
@@ -255,9 +255,8 @@ def _run_lockstep(
                 log.flush()
     except KeyboardInterrupt:
         reason = "interrupted"
-    fit = tracker.fit
-    if fit is None or tracker.measured_at != sim.k:
-        fit = measure()
+    last = tracker.fit
+    fit = measure() if last is None or tracker.measured_at != sim.k else last
     if progress is not None:
         progress.update(_status(sim.t, fit, sim.stages(), tracker.formed), force=True)
         progress.close()
@@ -389,7 +388,7 @@ def summarise(
             {**milestones, "stage_two_at": tracker.stage_two_at}, tracker.time_to_form
         ),
         "formation_velocity": velocity,
-        "formation_speed": float(np.hypot(*velocity)),
+        "formation_speed": float(np.hypot(velocity[0], velocity[1])),
         "psi": [s.psi for s in shared],
         "connected": tracker.disconnected_at is None,
         "disconnected_at": tracker.disconnected_at,

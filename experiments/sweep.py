@@ -104,10 +104,10 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, Final, Literal, Protocol
 
-from experiments.config import OVERRIDE_FILE, Config, apply_overrides, config_from_dict
-from experiments.errors import MISSING, ConfigError, ExperimentError
-from experiments.progress import Progress
-from experiments.rundir import write_atomic
+from zenform.experiments.config import OVERRIDE_FILE, Config, apply_overrides, config_from_dict
+from zenform.experiments.errors import MISSING, ConfigError, ExperimentError
+from zenform.experiments.progress import Progress
+from zenform.experiments.rundir import write_atomic
 
 __all__ = [
     "DEFINITION_NAME",
@@ -157,8 +157,8 @@ SweepMode = Literal["sim", "launch"]
 
 MODES: Final[tuple[SweepMode, ...]] = ("sim", "launch")
 RUNNER_MODULES: Final[Mapping[SweepMode, str]] = {
-    "sim": "experiments.simulate",
-    "launch": "experiments.launch",
+    "sim": "zenform.experiments.simulate",
+    "launch": "zenform.experiments.launch",
 }  # the module that does a run of each mode
 SWEEP_KEYS: Final = ("name", "base", "seeds", "mode", "order", "set", "grid")
 SweepOrder = Literal["seeds", "cells"]
@@ -760,11 +760,11 @@ def execute_run(task: RunTask) -> dict[str, Any]:
     _RUNNING = True
     try:
         if task.mode == "sim":
-            from experiments.simulate import run_sim
+            from zenform.experiments.simulate import run_sim
 
             summary = run_sim(task.config, None)
         else:
-            from experiments.launch import launch
+            from zenform.experiments.launch import launch
 
             assert task.run_dir is not None
             summary = launch(task.config, task.run_dir, quiet=True)
@@ -1132,7 +1132,7 @@ def run_sweep(
     with contextlib.ExitStack() as stack:
         cluster = None
         if scheduler is not None:
-            from experiments.cluster import open_cluster  # distributed takes a second
+            from zenform.experiments.cluster import open_cluster  # distributed takes a second
 
             cluster = stack.enter_context(open_cluster(scheduler))
         previous = _prepare_out(out, sweep_definition(sweep, base_data), sweep)

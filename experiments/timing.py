@@ -26,8 +26,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from agents.runtime import LOG_PREFIX
-from world.runlog import LOG_NAME, gc_paused
+from zenform.agents.runtime import LOG_PREFIX
+from zenform.world.runlog import LOG_NAME, gc_paused
 
 
 @dataclass(frozen=True)

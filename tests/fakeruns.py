@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.state import Broadcast
-from experiments.simulate import lattice_degree
-from world.runlog import (
+from zenform.agents.state import Broadcast
+from zenform.experiments.simulate import lattice_degree
+from zenform.world.runlog import (
     DELIVERED,
     LOG_NAME,
     LogEstimate,
@@ -29,7 +29,7 @@ from world.runlog import (
     pose_record,
     read_log,
 )
-from world.spatial import neighbourhoods
+from zenform.world.spatial import neighbourhoods
 
 LOSS = 0.15  # share of deliveries dropped by "loss" (outcome 1)
 DUPLICATE = 0.05  # share delivered twice (the extra copy: outcome 2)

@@ -16,10 +16,10 @@ import sys
 import time
 from pathlib import Path
 
-from transport.bridge import open_bridge
-from transport.keys import Keys
-from transport.security import read_credentials
-from transport.session import Security, client
+from zenform.transport.bridge import open_bridge
+from zenform.transport.keys import Keys
+from zenform.transport.security import read_credentials
+from zenform.transport.session import Security, client
 
 PAYLOAD_BYTES = 64
 BURST = 256  # puts between two turns of the loop (the bridge's own work)

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import msgpack
 
-from transport import codec
-from transport.bridge import open_bridge
-from transport.keys import Keys
-from transport.security import read_credentials
-from transport.session import Security, client
+from zenform.transport import codec
+from zenform.transport.bridge import open_bridge
+from zenform.transport.keys import Keys
+from zenform.transport.security import read_credentials
+from zenform.transport.session import Security, client
 
 BIG = 10 * 1024 * 1024  # bytes
 ROBOT_PACE = 0.035  # s between puts on robot keys: the hub lets 3 a period T/speed through

@@ -17,13 +17,13 @@ import sys
 import time
 from pathlib import Path
 
-from transport import codec
-from transport.bridge import open_bridge
-from transport.codec import CommandMsg, ControlMsg, PoseMsg, StateMsg
-from transport.errors import TransportError
-from transport.keys import Keys
-from transport.security import read_credentials
-from transport.session import Login, Security, client
+from zenform.transport import codec
+from zenform.transport.bridge import open_bridge
+from zenform.transport.codec import CommandMsg, ControlMsg, PoseMsg, StateMsg
+from zenform.transport.errors import TransportError
+from zenform.transport.keys import Keys
+from zenform.transport.security import read_credentials
+from zenform.transport.session import Login, Security, client
 
 SHARED = (6, 0.3, 1.2, 1, 0, 1, False, False, False, 0, (1.5, 0.0, 2), None)
 LISTEN = 3.0  # s spent listening and publishing

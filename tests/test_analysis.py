@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from fakeruns import faulty_async_copy, tear
 
-from experiments import analysis, figures
-from experiments.config import load_config
-from experiments.errors import ExperimentError
-from experiments.simulate import run_sim
-from world.runlog import LOG_NAME, LogWriter
+from zenform.experiments import analysis, figures
+from zenform.experiments.config import load_config
+from zenform.experiments.errors import ExperimentError
+from zenform.experiments.simulate import run_sim
+from zenform.world.runlog import LOG_NAME, LogWriter
 
 FIG2 = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "paper_fig2.toml"
 FIG2_FIXED_K = FIG2.with_name("paper_fig2_fixedK.toml")

@@ -3,8 +3,8 @@
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.clock import SampleClock
-from agents.runtime import last_sample_before
+from zenform.agents.clock import SampleClock
+from zenform.agents.runtime import last_sample_before
 
 T = 0.1
 

@@ -4,11 +4,11 @@ import time
 
 import numpy as np
 
-from experiments.config import config_from_dict
-from experiments.launch import broker_settings
-from transport.codec import StateMsg
-from world.broker import Broker
-from world.channel import FaultChannel, Faults
+from zenform.experiments.config import config_from_dict
+from zenform.experiments.launch import broker_settings
+from zenform.transport.codec import StateMsg
+from zenform.world.broker import Broker
+from zenform.world.channel import FaultChannel, Faults
 
 SHARED = (2, 0.3, 1.2, 1, 0, 1, False, False, False, 0, None, None)
 

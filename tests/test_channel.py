@@ -3,8 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from agents.draws import uniform
-from world.channel import Burst, Decisions, FaultChannel, Faults, Partition, PerfectChannel
+from zenform.agents.draws import uniform
+from zenform.world.channel import Burst, Decisions, FaultChannel, Faults, Partition, PerfectChannel
 
 N = 20
 OTHERS = np.arange(1, N)

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from experiments.config import load_config
-from world.runlog import read_log
+from zenform.experiments.config import load_config
+from zenform.world.runlog import read_log
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "experiments" / "configs"
@@ -22,7 +22,7 @@ FIG2 = CONFIGS / "paper_fig2.toml"
 FIG3 = CONFIGS / "paper_fig3.toml"
 
 _SCRIPT = Path(sys.executable).with_name("zenform")
-ZENFORM = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "experiments.cli"]
+ZENFORM = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "zenform.experiments.cli"]
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TIMEOUT = 300  # s; a guard against a hung process, not a wait

@@ -5,10 +5,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.state import Broadcast, Relay
-from agents.wire import shared_from_wire, shared_to_wire
-from transport import codec
-from transport.codec import CommandMsg, ControlMsg, PoseMsg, RejectCounter, Rejected, StateMsg
+from zenform.agents.state import Broadcast, Relay
+from zenform.agents.wire import shared_from_wire, shared_to_wire
+from zenform.transport import codec
+from zenform.transport.codec import (
+    CommandMsg,
+    ControlMsg,
+    PoseMsg,
+    RejectCounter,
+    Rejected,
+    StateMsg,
+)
 
 N = 14
 

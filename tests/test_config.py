@@ -7,7 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from experiments.config import (
+from zenform.experiments.config import (
     AgentConfig,
     BurstConfig,
     ClocksConfig,
@@ -24,7 +24,7 @@ from experiments.config import (
     load_config,
     parse_override,
 )
-from experiments.errors import MISSING, ConfigError, ExperimentError
+from zenform.experiments.errors import MISSING, ConfigError, ExperimentError
 
 FULL = """
 name = "paper-fig2"

@@ -5,12 +5,12 @@ from pathlib import Path
 
 import pytest
 
-from agents.controller import CompiledStep, Controller, Variant
-from agents.law import step
-from agents.neighbours import Heard
-from agents.state import STAGE_RECTANGLE, AgentState
-from experiments.config import load_config
-from experiments.simulate import initial_conditions, law_params
+from zenform.agents.controller import CompiledStep, Controller, Variant
+from zenform.agents.law import step
+from zenform.agents.neighbours import Heard
+from zenform.agents.state import STAGE_RECTANGLE, AgentState
+from zenform.experiments.config import load_config
+from zenform.experiments.simulate import initial_conditions, law_params
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 600  # enough for paper_fig2's 14 robots to fold into rows

@@ -5,11 +5,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.config import load_config
-from experiments.scenario import channel_of, clocks_of
-from experiments.simulate import run_sim
-from world.formation import fit_lattice
-from world.runlog import DELIVERED, DUPLICATE, LOG_NAME, LOST, read_log
+from zenform.experiments.config import load_config
+from zenform.experiments.scenario import channel_of, clocks_of
+from zenform.experiments.simulate import run_sim
+from zenform.world.formation import fit_lattice
+from zenform.world.runlog import DELIVERED, DUPLICATE, LOG_NAME, LOST, read_log
 
 CONFIGS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
 FIG2 = CONFIGS / "paper_fig2.toml"

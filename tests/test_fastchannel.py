@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.draws import uniform
-from agents.fastlaw import NS, pack
-from agents.fasttable import FastTables
-from agents.neighbours import PAPER_MEMORY, Heard, Memory, NeighbourTable
-from agents.state import Broadcast, Relay
-from world.channel import Burst, FaultChannel, Faults, Partition
-from world.fastchannel import FastChannel, uniform3
+from zenform.agents.draws import uniform
+from zenform.agents.fastlaw import NS, pack
+from zenform.agents.fasttable import FastTables
+from zenform.agents.neighbours import PAPER_MEMORY, Heard, Memory, NeighbourTable
+from zenform.agents.state import Broadcast, Relay
+from zenform.world.channel import Burst, FaultChannel, Faults, Partition
+from zenform.world.fastchannel import FastChannel, uniform3
 
 N = 40
 T = 0.1

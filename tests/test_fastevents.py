@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.neighbours import NeighbourTable
-from experiments.config import Config, load_config
-from experiments.scenario import channel_of
-from experiments.simulate import event_settings, initial_conditions, law_params
-from world.eventsim import EventResult, EventSettings, EventSimulator
-from world.fastevents import FastEventSimulator
-from world.runlog import DUPLICATE, LOST, LogWriter, read_log
+from zenform.agents.neighbours import NeighbourTable
+from zenform.experiments.config import Config, load_config
+from zenform.experiments.scenario import channel_of
+from zenform.experiments.simulate import event_settings, initial_conditions, law_params
+from zenform.world.eventsim import EventResult, EventSettings, EventSimulator
+from zenform.world.fastevents import FastEventSimulator
+from zenform.world.runlog import DUPLICATE, LOST, LogWriter, read_log
 
 CONFIGS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
 BASE = CONFIGS / "faults" / "base-n30.toml"

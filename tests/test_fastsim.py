@@ -9,20 +9,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents import fastlaw
-from agents.law import AGREEMENTS, ANCHORS, FOLDS, GAMMAS, ROW_CHANGES, LawParams, step
-from agents.state import AgentState, Broadcast, NeighbourMsg, Relay
-from experiments.config import load_config
-from experiments.simulate import run_sim
-from world.fastsim import (
+from zenform.agents import fastlaw
+from zenform.agents.law import AGREEMENTS, ANCHORS, FOLDS, GAMMAS, ROW_CHANGES, LawParams, step
+from zenform.agents.state import AgentState, Broadcast, NeighbourMsg, Relay
+from zenform.experiments.config import load_config
+from zenform.experiments.simulate import run_sim
+from zenform.world.fastsim import (
     CompiledLinks,
     graph_connected,
     integrate,
     lists_work,
     neighbour_lists,
 )
-from world.kinematics import integrate as reference_integrate
-from world.spatial import neighbourhoods
+from zenform.world.kinematics import integrate as reference_integrate
+from zenform.world.spatial import neighbourhoods
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "experiments" / "configs"

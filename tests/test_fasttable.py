@@ -13,10 +13,10 @@ import math
 import numpy as np
 import pytest
 
-from agents.fastlaw import NS, pack
-from agents.fasttable import FastTables, _within, sparse_zeros, widened
-from agents.neighbours import WITNESS_SILENCE, Heard, Memory, NeighbourTable
-from agents.state import Broadcast
+from zenform.agents.fastlaw import NS, pack
+from zenform.agents.fasttable import FastTables, _within, sparse_zeros, widened
+from zenform.agents.neighbours import WITNESS_SILENCE, Heard, Memory, NeighbourTable
+from zenform.agents.state import Broadcast
 
 T = 0.1
 V0, GAIN, REACH = 0.2, 0.8, 1.5

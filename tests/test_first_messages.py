@@ -4,7 +4,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.first_messages import main, unheard_runs
+from zenform.experiments.first_messages import main, unheard_runs
 
 SCALE = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "scale.toml"
 ASYNC = ['run.mode="async"', "swarm.n=200", "seed=3"]

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from world import formation
-from world.formation import (
+from zenform.world import formation
+from zenform.world.formation import (
     FORMED_TOLERANCE,
     LatticeFit,
     fit_lattice,

@@ -15,18 +15,18 @@ from pathlib import Path
 import pytest
 from waiting import alive, wait_for
 
-from experiments.config import config_from_dict
-from experiments.errors import ConfigError
-from experiments.fleet import child_processes
-from experiments.nemesis import actions_of
-from transport.session import free_port, loopback
-from world.nemesis import Outage
-from world.runlog import read_log
+from zenform.experiments.config import config_from_dict
+from zenform.experiments.errors import ConfigError
+from zenform.experiments.fleet import child_processes
+from zenform.experiments.nemesis import actions_of
+from zenform.transport.session import free_port, loopback
+from zenform.world.nemesis import Outage
+from zenform.world.runlog import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
 FAULTS = ROOT / "experiments" / "configs" / "faults"
 FIG2 = ROOT / "experiments" / "configs" / "paper_fig2.toml"
-ZENFORM = [sys.executable, "-m", "experiments.cli"]
+ZENFORM = [sys.executable, "-m", "zenform.experiments.cli"]
 HOSTED = ["--set", "run.agents_per_process=7", "--set", "run.speed=2.0"]
 FIRST, SECOND = list(range(7)), list(range(7, 14))
 

@@ -6,8 +6,8 @@ import time
 import numpy as np
 import pytest
 
-from world.errors import InitialConditionError, WorldError
-from world.initial import MAX_DRAWS, draw_initial
+from zenform.world.errors import InitialConditionError, WorldError
+from zenform.world.initial import MAX_DRAWS, draw_initial
 
 
 def brute_connected(p: np.ndarray, r: float) -> bool:

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.controller import Variant, link_room
-from agents.law import (
+from zenform.agents.controller import Variant, link_room
+from zenform.agents.law import (
     LawParams,
     connected_velocity,
     gabriel_links,
@@ -19,12 +19,12 @@ from agents.law import (
     slide_onto,
     step,
 )
-from agents.state import AgentState, Broadcast, NeighbourMsg
-from experiments.config import load_config
-from experiments.formation_sweep import run_case
-from experiments.simulate import run_sim
-from world.kinematics import integrate
-from world.spatial import neighbourhoods
+from zenform.agents.state import AgentState, Broadcast, NeighbourMsg
+from zenform.experiments.config import load_config
+from zenform.experiments.formation_sweep import run_case
+from zenform.experiments.simulate import run_sim
+from zenform.world.kinematics import integrate
+from zenform.world.spatial import neighbourhoods
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE_N30 = ROOT / "experiments" / "configs" / "faults" / "base-n30.toml"

@@ -1,8 +1,8 @@
 import pytest
 
-from transport.errors import TransportError
-from transport.keys import Keys, robot_of
-from transport.session import Endpoints, client, hub, loopback
+from zenform.transport.errors import TransportError
+from zenform.transport.keys import Keys, robot_of
+from zenform.transport.session import Endpoints, client, hub, loopback
 
 
 def test_keys_are_under_the_run_prefix_and_carry_the_robot():

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 from waiting import alive, wait_for
 
-from experiments.fleet import child_processes
-from transport.session import free_port, loopback
-from world.runlog import read_log
+from zenform.experiments.fleet import child_processes
+from zenform.transport.session import free_port, loopback
+from zenform.world.runlog import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
 FIG2 = ROOT / "experiments" / "configs" / "paper_fig2.toml"
-ZENFORM = [sys.executable, "-m", "experiments.cli"]
+ZENFORM = [sys.executable, "-m", "zenform.experiments.cli"]
 STOP_DEADLINE = 5.0  # s: every child gone after SIGINT to the launcher
 
 
@@ -73,7 +73,7 @@ def test_lockstep_launch_equals_sim(tmp_path):
     processes = b["processes"]
     assert isinstance(processes["world"], int) and len(set(processes["agents"])) == 14
     assert b["exit_codes"] == {"world": 0, "agents": [0] * 14}
-    left = [cmd for cmd in child_processes(os.getpid()).values() if "experiments.cli" in cmd]
+    left = [c for c in child_processes(os.getpid()).values() if "zenform.experiments.cli" in c]
     assert not left  # nothing left behind
 
 

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.law import (
+from zenform.agents.law import (
     LawParams,
     clip_speed,
     held_share,
@@ -17,12 +17,12 @@ from agents.law import (
     step,
     vacant_site,
 )
-from agents.neighbours import Heard, Memory, NeighbourTable
-from agents.state import STAGE_RECTANGLE, AgentState, Broadcast, NeighbourMsg, Relay
-from world.formation import fit_lattice, is_formed
-from world.initial import InitialConditions, draw_initial
-from world.sim import Simulator
-from world.spatial import neighbourhoods
+from zenform.agents.neighbours import Heard, Memory, NeighbourTable
+from zenform.agents.state import STAGE_RECTANGLE, AgentState, Broadcast, NeighbourMsg, Relay
+from zenform.world.formation import fit_lattice, is_formed
+from zenform.world.initial import InitialConditions, draw_initial
+from zenform.world.sim import Simulator
+from zenform.world.spatial import neighbourhoods
 
 
 def params(n, s1=1.0, s2=1.0, v0=0.2, vmax=2.0):
@@ -460,7 +460,7 @@ def test_the_vacant_site_is_the_nearest_whose_id_no_neighbour_holds_and_where_no
     # phi = 0: q = -y, c = x; z_1 at (q, c) = (0, 0): site of N at q = (N - 1) % 6, c = (N - 1) // 6
     nbs = [NeighbourMsg(j, float((j - 1) // 6), -float((j - 1) % 6), _rect(N=j, phi=0.0))
            for j in range(1, 15) if j not in (8, 9)]  # fmt: skip
-    from agents.law import _Frame
+    from zenform.agents.law import _Frame
 
     frame = _Frame(math.sin(0.0), math.cos(0.0))
     # the robot stands near site 9 (q 2, c 1): of the vacant 8 and 9, 9 is nearer

@@ -2,8 +2,8 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from agents.motion import predict
-from world.kinematics import integrate
+from zenform.agents.motion import predict
+from zenform.world.kinematics import integrate
 
 coord = st.floats(min_value=-1e4, max_value=1e4, allow_nan=False)
 speed = st.floats(min_value=-10.0, max_value=10.0, allow_nan=False)

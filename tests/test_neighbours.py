@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from agents.controller import Controller, Variant
-from agents.law import LawParams
-from agents.neighbours import Heard, Memory, NeighbourTable
-from agents.state import AgentState, Broadcast, Relay
-from agents.wire import heard, shared_from_wire, shared_to_wire
-from transport.codec import StateMsg
+from zenform.agents.controller import Controller, Variant
+from zenform.agents.law import LawParams
+from zenform.agents.neighbours import Heard, Memory, NeighbourTable
+from zenform.agents.state import AgentState, Broadcast, Relay
+from zenform.agents.wire import heard, shared_from_wire, shared_to_wire
+from zenform.transport.codec import StateMsg
 
 T = 0.1
 

@@ -15,9 +15,9 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
-from experiments.config import load_config
-from experiments.simulate import run_sim
-from experiments.sweep import read_sweep, run_sweep
+from zenform.experiments.config import load_config
+from zenform.experiments.simulate import run_sim
+from zenform.experiments.sweep import read_sweep, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOK = ROOT / "experiments" / "analysis.ipynb"
@@ -25,7 +25,7 @@ FIG2 = ROOT / "experiments" / "configs" / "paper_fig2.toml"
 CELL_TIMEOUT = 120  # s per cell; a guard, not a wait
 LAUNCH_TIMEOUT = 600  # s
 _SCRIPT = Path(sys.executable).with_name("zenform")
-ZENFORM = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "experiments.cli"]
+ZENFORM = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "zenform.experiments.cli"]
 ASYNC = ["run.mode=async", "run.duration=10", 'clocks.phase="random"']
 LOSS_10 = ROOT / "experiments" / "configs" / "faults" / "loss-10.toml"
 # A real sweep, small: 2 loss values x 2 variants x 2 seeds of a short run.

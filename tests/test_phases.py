@@ -5,10 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.config import load_config
-from experiments.simulate import run_sim
-from world.phases import MILESTONES, PHASES, StageOneView, agreed, phase_durations
-from world.runlog import read_log
+from zenform.experiments.config import load_config
+from zenform.experiments.simulate import run_sim
+from zenform.world.phases import MILESTONES, PHASES, StageOneView, agreed, phase_durations
+from zenform.world.runlog import read_log
 
 CONFIGS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from numba import errors, njit
 
-from agents.jit import njit_borrowing
-from agents.prefetch import prefetch
+from zenform.agents.jit import njit_borrowing
+from zenform.agents.prefetch import prefetch
 
 
 @njit

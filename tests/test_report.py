@@ -11,15 +11,15 @@ import pytest
 from fakeruns import faulty_async_copy, large_run, tear
 from PIL import Image
 
-from experiments.cli import main
-from experiments.config import load_config
-from experiments.report import REPORT_NAME, SWEEP_FIGURE_NAME
-from experiments.simulate import run_sim
+from zenform.experiments.cli import main
+from zenform.experiments.config import load_config
+from zenform.experiments.report import REPORT_NAME, SWEEP_FIGURE_NAME
+from zenform.experiments.simulate import run_sim
 
 ROOT = Path(__file__).resolve().parents[1]
 FIG2 = ROOT / "experiments" / "configs" / "paper_fig2.toml"
 _SCRIPT = Path(sys.executable).with_name("zenform")
-ZENFORM = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "experiments.cli"]
+ZENFORM = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "zenform.experiments.cli"]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TIMEOUT = 300  # s; a guard against a hung process, not a wait
 MIN_FIGURES = 5

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.sweep import (
+from zenform.experiments.sweep import (
     DEFINITION_NAME,
     RESULTS_NAME,
     expand_cells,

@@ -7,10 +7,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from experiments.analysis import load_run, message_counts
-from experiments.config import load_config
-from experiments.simulate import initial_conditions, log_estimate, log_policy, run_sim
-from world.runlog import DELIVERED, LOG_NAME, LogEstimate, LogPolicy, LogWriter, read_log
+from zenform.experiments.analysis import load_run, message_counts
+from zenform.experiments.config import load_config
+from zenform.experiments.simulate import initial_conditions, log_estimate, log_policy, run_sim
+from zenform.world.runlog import DELIVERED, LOG_NAME, LogEstimate, LogPolicy, LogWriter, read_log
 
 FIG2 = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "paper_fig2.toml"
 FIG2_FIXED_K = FIG2.with_name("paper_fig2_fixedK.toml")  # its n can be overridden

@@ -4,15 +4,15 @@ from pathlib import Path
 
 import pytest
 
-from agents.controller import CompiledStep, Controller
-from agents.law import step
-from agents.runtime import parse_setup
-from agents.state import AgentState
-from agents.wire import law_to_wire
-from experiments.config import load_config
-from experiments.simulate import law_params
-from transport import codec
-from transport.codec import Rejected
+from zenform.agents.controller import CompiledStep, Controller
+from zenform.agents.law import step
+from zenform.agents.runtime import parse_setup
+from zenform.agents.state import AgentState
+from zenform.agents.wire import law_to_wire
+from zenform.experiments.config import load_config
+from zenform.experiments.simulate import law_params
+from zenform.transport import codec
+from zenform.transport.codec import Rejected
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from experiments.scaling import analyse, cell_table, censored_cells, main, plot_phases
-from experiments.sweep import (
+from zenform.experiments.scaling import analyse, cell_table, censored_cells, main, plot_phases
+from zenform.experiments.sweep import (
     DEFINITION_NAME,
     RESULTS_NAME,
     build_config,
@@ -120,7 +120,9 @@ def test_the_cells_mostly_not_formed_are_the_censored_ones_drawn_at_their_cap(tm
 
 def test_the_phase_figure_leaves_out_a_curve_censored_in_every_cell(tmp_path, monkeypatch):
     drawn = []
-    monkeypatch.setattr("experiments.scaling.curve_name", lambda c, rs: drawn.append(c) or c)
+    monkeypatch.setattr(
+        "zenform.experiments.scaling.curve_name", lambda c, rs: drawn.append(c) or c
+    )
     curves, _ = analyse(
         [write_sweep_dir(tmp_path / "s", {14: [formed(10.0)], 30: [formed(40.0)]}),
          write_sweep_dir(tmp_path / "t", {200: [CAPPED]})],

@@ -11,15 +11,15 @@ from pathlib import Path
 
 from waiting import alive, wait_for
 
-from experiments.fleet import child_processes
-from transport.session import free_port
-from world.broker import RATE_SLACK
-from world.runlog import read_log
+from zenform.experiments.fleet import child_processes
+from zenform.transport.session import free_port
+from zenform.world.broker import RATE_SLACK
+from zenform.world.runlog import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE = ROOT / "experiments" / "configs" / "faults" / "base-n14.toml"
 FIG2 = ROOT / "experiments" / "configs" / "paper_fig2.toml"
-ZENFORM = [sys.executable, "-m", "experiments.cli"]
+ZENFORM = [sys.executable, "-m", "zenform.experiments.cli"]
 STOP_DEADLINE = 5.0  # s: every child gone once the launcher is
 SPEED = 2.0  # simulated s per wall s
 FAST = ["--set", f"run.speed={SPEED}"]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from agents.slice import SLICE_NS, request_short_slice
+from zenform.agents.slice import SLICE_NS, request_short_slice
 
 
 def _in_a_thread() -> tuple[bool, int, int, str]:

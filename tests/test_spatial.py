@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from world.spatial import Neighbourhoods, is_connected, neighbourhoods
+from zenform.world.spatial import Neighbourhoods, is_connected, neighbourhoods
 
 
 def brute_adjacency(p: np.ndarray, r: float) -> np.ndarray:

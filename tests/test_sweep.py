@@ -21,10 +21,10 @@ from pathlib import Path
 
 import pytest
 
-from experiments.cli import main
-from experiments.config import parse_override
-from experiments.errors import ConfigError, ExperimentError
-from experiments.sweep import (
+from zenform.experiments.cli import main
+from zenform.experiments.config import parse_override
+from zenform.experiments.errors import ConfigError, ExperimentError
+from zenform.experiments.sweep import (
     DEFINITION_NAME,
     RESULTS_NAME,
     TABLE_CSV_NAME,
@@ -480,7 +480,7 @@ def test_ctrl_c_stops_the_pool_keeps_the_results_and_exits_130(tmp_path):
     path = write_sweep(tmp_path, text)
     out = tmp_path / "out"
     process = subprocess.Popen(
-        [sys.executable, "-m", "experiments.cli", "sweep", str(path), "--out", str(out),
+        [sys.executable, "-m", "zenform.experiments.cli", "sweep", str(path), "--out", str(out),
          "--workers", "2"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         start_new_session=True,  # its own process group: Ctrl-C reaches it and its workers

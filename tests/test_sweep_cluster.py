@@ -28,10 +28,10 @@ import pytest
 from distributed import Client, LocalCluster
 from test_sweep import BASE, SWEEP, deadline, jsonl_lines, write_sweep
 
-from experiments.cli import main
-from experiments.cluster import open_cluster
-from experiments.progress import Progress
-from experiments.sweep import (
+from zenform.experiments.cli import main
+from zenform.experiments.cluster import open_cluster
+from zenform.experiments.progress import Progress
+from zenform.experiments.sweep import (
     RESULTS_NAME,
     RunTask,
     _run_tasks,
@@ -81,7 +81,7 @@ def cluster():
             n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
         )
         with Client(local) as client:  # the workers warm, as after a first sweep
-            client.run(importlib.import_module, "experiments.simulate")
+            client.run(importlib.import_module, "zenform.experiments.simulate")
     with local:
         yield local
 
@@ -113,7 +113,7 @@ def until(condition, what: str, seconds: float = WAIT):
 
 def sweep_process(path: Path, out: Path, scheduler: str) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "experiments.cli", "sweep", str(path), "--out", str(out),
+        [sys.executable, "-m", "zenform.experiments.cli", "sweep", str(path), "--out", str(out),
          "--scheduler", scheduler, "--quiet"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
@@ -333,7 +333,7 @@ def test_a_scheduler_that_disappears_stops_the_sweep_resumably(cluster, tmp_path
     commands = [
         [DASK, "scheduler", "--port", port, "--no-dashboard"],
         [DASK, "worker", address, "--nworkers", "1", "--nthreads", "1", "--no-dashboard",
-         "--preload", "experiments.simulate"],  # warm, as after a first sweep
+         "--preload", "zenform.experiments.simulate"],  # warm, as after a first sweep
     ]  # fmt: skip
     # each in its own process group: a worker is a nanny and its child
     cluster_processes = [

@@ -10,11 +10,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from experiments.view.frames import DeltaEncoder, Frame, unpack
-from experiments.view.live import rates
-from experiments.view.replay import RunLog
 from tests.viewhelp import ROOT, ZENFORM, Served, synthetic_log
-from world.runlog import LOG_NAME
+from zenform.experiments.view.frames import DeltaEncoder, Frame, unpack
+from zenform.experiments.view.live import rates
+from zenform.experiments.view.replay import RunLog
+from zenform.world.runlog import LOG_NAME
 
 
 def test_frame_round_trip_and_deltas():

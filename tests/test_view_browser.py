@@ -17,9 +17,9 @@ import pytest
 from matplotlib import image
 from playwright.sync_api import Page, sync_playwright
 
-from experiments.bench.view import CHROMIUM_ARGS  # one set of flags for Chromium here
 from tests.viewhelp import ROOT, URL, ZENFORM, Served, synthetic_log
-from world.runlog import LOG_NAME
+from zenform.experiments.bench.view import CHROMIUM_ARGS  # one set of flags for Chromium here
+from zenform.world.runlog import LOG_NAME
 
 CHROMIUM = Path("/usr/bin/chromium")
 FIG2 = ROOT / "experiments" / "configs" / "paper_fig2.toml"

@@ -6,10 +6,10 @@ import dataclasses
 
 import numpy as np
 
-from agents.neighbours import Heard
-from agents.state import Broadcast, Relay
-from agents.wire import _HEARD_FIELDS, heard, shared_from_wire, shared_to_wire
-from transport.codec import SHARED_FIELDS, StateMsg
+from zenform.agents.neighbours import Heard
+from zenform.agents.state import Broadcast, Relay
+from zenform.agents.wire import _HEARD_FIELDS, heard, shared_from_wire, shared_to_wire
+from zenform.transport.codec import SHARED_FIELDS, StateMsg
 
 
 def _relay(rng: np.random.Generator) -> tuple[float, float, int] | None:

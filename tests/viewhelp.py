@@ -8,10 +8,10 @@ import threading
 import time
 from pathlib import Path
 
-from world.runlog import LogWriter
+from zenform.world.runlog import LogWriter
 
 ROOT = Path(__file__).resolve().parent.parent
-ZENFORM = [sys.executable, "-m", "experiments.cli"]
+ZENFORM = [sys.executable, "-m", "zenform.experiments.cli"]
 URL = re.compile(r"http://127\.0\.0\.1:\d+/")
 
 

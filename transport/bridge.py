@@ -20,12 +20,13 @@ import contextlib
 import functools
 import traceback
 from collections.abc import AsyncIterator, Callable
+from typing import Any
 
 import zenoh
 
-from transport.codec import RejectCounter
-from transport.errors import TransportError
-from transport.session import Endpoints, open_session
+from zenform.transport.codec import RejectCounter
+from zenform.transport.errors import TransportError
+from zenform.transport.session import Endpoints, open_session
 
 MAX_REPORTED_ERRORS = 10  # handler tracebacks printed to stderr; the rest are counted
 FAIR_SHARE = 256  # items run before the pump yields to the loop's other tasks
@@ -59,7 +60,9 @@ class Inbox:
     robot's deliveries, one a period, that is a stall of `capacity` periods).
     """
 
-    def __init__(self, subscriber: zenoh.Subscriber, max_bytes: int, rejected: RejectCounter):
+    def __init__(
+        self, subscriber: zenoh.Subscriber[Any], max_bytes: int, rejected: RejectCounter
+    ) -> None:
         self._subscriber = subscriber
         self._max_bytes = max_bytes
         self._rejected = rejected
@@ -178,7 +181,7 @@ class Bridge:
             max_bytes: larger payloads are dropped when taken, counted as ``oversize``.
             capacity: samples held at most; the oldest go first.
         """
-        ring = zenoh.handlers.RingChannel(capacity)
+        ring: zenoh.handlers.RingChannel[zenoh.Sample] = zenoh.handlers.RingChannel(capacity)
         return Inbox(self._session.declare_subscriber(key, ring), max_bytes, self.rejected)
 
     def watch_liveliness(self, key: str, handler: OnLiveliness) -> None:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from transport.errors import TransportError
+from zenform.transport.errors import TransportError
 
 PREFIX = "zenform"
 _RUN_NAME = re.compile(r"[A-Za-z0-9_.\-]+")

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from transport.errors import TransportError
-from transport.keys import Keys
-from transport.session import Login
+from zenform.transport.errors import TransportError
+from zenform.transport.keys import Keys
+from zenform.transport.session import Login
 
 WORLD_USER = "world"
 OBSERVER_USER = "observer"

@@ -22,7 +22,7 @@ from typing import Literal
 
 import zenoh
 
-from transport.errors import TransportError
+from zenform.transport.errors import TransportError
 
 Mode = Literal["router", "client"]
 LOOPBACK = "127.0.0.1"

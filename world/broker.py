@@ -45,25 +45,25 @@ from typing import Any, Literal
 
 import numpy as np
 
-from agents.clock import SampleClock
-from agents.controller import PAPER, Variant
-from agents.law import LawParams
-from agents.state import STAGE_RECTANGLE, AgentState, Broadcast
-from agents.wire import law_to_wire, shared_from_wire
-from transport import codec
-from transport.bridge import Bridge, Inbox, Publisher, open_bridge
-from transport.codec import ControlMsg, PoseMsg, RejectCounter, StateMsg
-from transport.keys import Keys, robot_of
-from transport.refusals import RefusalTap
-from transport.security import rate_limits
-from transport.session import INSECURE, Security, hub
-from world.channel import Channel, Decisions, PerfectChannel
-from world.errors import BrokerError
-from world.initial import InitialConditions
-from world.kinematics import integrate
-from world.runlog import FULL_LOG, LogPolicy, LogWriter, pose_record
-from world.spatial import Neighbourhoods, neighbourhoods
-from world.tracking import RunTracker
+from zenform.agents.clock import SampleClock
+from zenform.agents.controller import PAPER, Variant
+from zenform.agents.law import LawParams
+from zenform.agents.state import STAGE_RECTANGLE, AgentState, Broadcast
+from zenform.agents.wire import law_to_wire, shared_from_wire
+from zenform.transport import codec
+from zenform.transport.bridge import Bridge, Inbox, Publisher, open_bridge
+from zenform.transport.codec import ControlMsg, PoseMsg, RejectCounter, StateMsg
+from zenform.transport.keys import Keys, robot_of
+from zenform.transport.refusals import RefusalTap
+from zenform.transport.security import rate_limits
+from zenform.transport.session import INSECURE, Security, hub
+from zenform.world.channel import Channel, Decisions, PerfectChannel
+from zenform.world.errors import BrokerError
+from zenform.world.initial import InitialConditions
+from zenform.world.kinematics import integrate
+from zenform.world.runlog import FULL_LOG, LogPolicy, LogWriter, pose_record
+from zenform.world.spatial import Neighbourhoods, neighbourhoods
+from zenform.world.tracking import RunTracker
 
 START_LEAD = 0.5  # wall s between the start announcement and simulated time 0
 TICK_LEAD = 0.25  # x T: a robot's tick (pose + deliveries) goes out this long before its sample

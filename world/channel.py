@@ -33,8 +33,8 @@ from typing import Any, Literal, Protocol
 import numpy as np
 from scipy import special
 
-from agents.draws import uniform
-from world.runlog import DELIVERED, DUPLICATE, LOST, deliveries_record
+from zenform.agents.draws import uniform
+from zenform.world.runlog import DELIVERED, DUPLICATE, LOST, deliveries_record
 
 DelayDist = Literal["uniform", "normal", "pareto"]
 PARETO_SHAPE = 3.0  # tail index of the pareto jitter: finite mean and variance
@@ -292,8 +292,8 @@ class FaultChannel:
         if f.burst is not None:
             start = np.searchsorted(which, np.arange(len(senders) + 1))
             for b, (i, q) in enumerate(zip(senders.tolist(), seqs.tolist(), strict=True)):
-                links = slice(start[b], start[b + 1])
-                lost[links] |= ~self._burst_passes(i, receivers[links], q)
+                its = slice(start[b], start[b + 1])
+                lost[its] |= ~self._burst_passes(i, receivers[its], q)
         for cut in f.partitions:
             sent = times[which]
             active = (cut.start <= sent) & (sent < cut.end)

@@ -20,18 +20,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.clock import SampleClock
-from agents.controller import PAPER, Controller, Variant
-from agents.law import LawParams
-from agents.neighbours import Heard
-from agents.state import AgentState, Broadcast
-from world.channel import Channel, Decisions, PerfectChannel
-from world.formation import LatticeFit
-from world.initial import InitialConditions
-from world.nemesis import Outage
-from world.runlog import LogWriter
-from world.spatial import neighbourhoods
-from world.tracking import RunTracker
+from zenform.agents.clock import SampleClock
+from zenform.agents.controller import PAPER, Controller, Variant
+from zenform.agents.law import LawParams
+from zenform.agents.neighbours import Heard
+from zenform.agents.state import AgentState, Broadcast
+from zenform.world.channel import Channel, Decisions, PerfectChannel
+from zenform.world.formation import LatticeFit
+from zenform.world.initial import InitialConditions
+from zenform.world.nemesis import Outage
+from zenform.world.runlog import LogWriter
+from zenform.world.spatial import neighbourhoods
+from zenform.world.tracking import RunTracker
 
 TICK_LEAD = 0.25  # x T: a robot's tick (pose + deliveries) comes this long before its sample
 
@@ -168,9 +168,9 @@ class EventSimulator:
     def run(self, progress: Progress | None = None) -> EventResult:
         """Run until the duration, or until formed (if asked), or Ctrl-C."""
         s, T = self.s, self.s.law.T
-        for i, robot in enumerate(self.robots):
-            self._push(max(0.0, robot.clock.time(0) - TICK_LEAD * T), _TICK, i, 0)
-            self._push(robot.clock.time(0), _SAMPLE, i, 0)
+        for i, r in enumerate(self.robots):
+            self._push(max(0.0, r.clock.time(0) - TICK_LEAD * T), _TICK, i, 0)
+            self._push(r.clock.time(0), _SAMPLE, i, 0)
         for outage in s.outages:
             self._push(outage.start, _OUTAGE, outage.robot, 0, ("down", outage))
             if outage.end is not None:

@@ -23,8 +23,8 @@ from numba import objmode, types
 from numba.extending import get_cython_function_address
 from numba.typed import Dict
 
-from agents.jit import njit
-from world.channel import (
+from zenform.agents.jit import njit
+from zenform.world.channel import (
     _BURST_MOVE,
     _BURST_PASS,
     _DELAY,

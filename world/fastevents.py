@@ -33,7 +33,7 @@ import math
 import numpy as np
 from numba.typed import Dict
 
-from agents.fastlaw import (
+from zenform.agents.fastlaw import (
     NS,
     PSI,
     STAGE,
@@ -44,7 +44,7 @@ from agents.fastlaw import (
     py_hypot,
     unpack_all,
 )
-from agents.fasttable import (
+from zenform.agents.fasttable import (
     MSG_COS,
     MSG_SERIAL,
     MSG_SHARED,
@@ -70,17 +70,17 @@ from agents.fasttable import (
     table_put_waiting,
     widened,
 )
-from agents.jit import njit, njit_borrowing
-from agents.prefetch import prefetch
-from agents.state import STAGE_RECTANGLE, AgentState
-from world.channel import FaultChannel, PerfectChannel
-from world.eventsim import TICK_LEAD, EventResult, EventSettings, Progress
-from world.fastchannel import FastChannel, pose_noise, send, uniform3
-from world.fastsim import agents_record_rows, stage_one_view_rows
-from world.interrupts import signals_held
-from world.runlog import DELIVERED, DUPLICATE, LOST, LogWriter
-from world.spatial import neighbourhoods
-from world.tracking import RunTracker
+from zenform.agents.jit import njit, njit_borrowing
+from zenform.agents.prefetch import prefetch
+from zenform.agents.state import STAGE_RECTANGLE, AgentState
+from zenform.world.channel import FaultChannel, PerfectChannel
+from zenform.world.eventsim import TICK_LEAD, EventResult, EventSettings, Progress
+from zenform.world.fastchannel import FastChannel, pose_noise, send, uniform3
+from zenform.world.fastsim import agents_record_rows, stage_one_view_rows
+from zenform.world.interrupts import signals_held
+from zenform.world.runlog import DELIVERED, DUPLICATE, LOST, LogWriter
+from zenform.world.spatial import neighbourhoods
+from zenform.world.tracking import RunTracker
 
 # Event kinds, in the order they happen at equal times (world.eventsim's).
 _OUTAGE, _PERIOD, _TICK, _ARRIVAL, _SAMPLE = range(5)
@@ -775,7 +775,7 @@ class FastEventSimulator:
         return EventResult(period, self.t, self.positions, shared, self.tracker, reason)
 
     def _Ks(self) -> list[int]:
-        from agents.fastlaw import K
+        from zenform.agents.fastlaw import K
 
         return self.shared[:, K].astype(np.int64).tolist()
 
@@ -872,7 +872,7 @@ class FastEventSimulator:
 
     def _deliveries(self, k: int, t: float) -> dict[str, object]:
         """world.channel.Decisions.record of the period's decisions, and start anew."""
-        from world.runlog import deliveries_record
+        from zenform.world.runlog import deliveries_record
 
         w = int(self.ctr[N_DECISIONS])
         dec = self.dec[:w]

@@ -18,16 +18,16 @@ from typing import Any
 
 import numpy as np
 
-from agents import fastlaw
-from agents.fastlaw import NS, law_step_at
-from agents.jit import njit
-from agents.law import LawParams
-from agents.state import STAGE_RECTANGLE, Broadcast
-from world.initial import InitialConditions
-from world.interrupts import signals_held
-from world.phases import StageOneView
-from world.spatial import Neighbourhoods
-from world.tracking import RunTracker
+from zenform.agents import fastlaw
+from zenform.agents.fastlaw import NS, law_step_at
+from zenform.agents.jit import njit
+from zenform.agents.law import LawParams
+from zenform.agents.state import STAGE_RECTANGLE, Broadcast
+from zenform.world.initial import InitialConditions
+from zenform.world.interrupts import signals_held
+from zenform.world.phases import StageOneView
+from zenform.world.spatial import Neighbourhoods
+from zenform.world.tracking import RunTracker
 
 _TINY = float(np.finfo(float).tiny)
 ListsWork = tuple[np.ndarray, np.ndarray, np.ndarray]  # neighbour_lists' room, reused

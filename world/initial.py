@@ -8,9 +8,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from world import seeds
-from world.errors import InitialConditionError
-from world.spatial import is_connected
+from zenform.world import seeds
+from zenform.world.errors import InitialConditionError
+from zenform.world.spatial import is_connected
 
 MAX_DRAWS = 10_000  # redraws of random positions before giving up
 

@@ -46,7 +46,7 @@ from typing import Any, BinaryIO
 import msgpack
 import numpy as np
 
-from agents.state import Broadcast
+from zenform.agents.state import Broadcast
 
 SCHEMA = 1
 LOG_NAME = "log.msgpack"

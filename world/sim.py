@@ -12,11 +12,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.law import LawParams, step
-from agents.state import AgentState, Broadcast, NeighbourMsg
-from world.initial import InitialConditions
-from world.kinematics import integrate
-from world.spatial import Neighbourhoods, neighbourhoods
+from zenform.agents.law import LawParams, step
+from zenform.agents.state import AgentState, Broadcast, NeighbourMsg
+from zenform.world.initial import InitialConditions
+from zenform.world.kinematics import integrate
+from zenform.world.spatial import Neighbourhoods, neighbourhoods
 
 
 @dataclass

@@ -13,11 +13,11 @@ from typing import Any
 
 import numpy as np
 
-from agents.state import STAGE_RECTANGLE, Broadcast
-from world.formation import LatticeFit, fit_lattice, is_formed
-from world.phases import PhaseClock, StageOneView
-from world.runlog import LogWriter, agents_record, deliveries_record, pose_record
-from world.spatial import Links
+from zenform.agents.state import STAGE_RECTANGLE, Broadcast
+from zenform.world.formation import LatticeFit, fit_lattice, is_formed
+from zenform.world.phases import PhaseClock, StageOneView
+from zenform.world.runlog import LogWriter, agents_record, deliveries_record, pose_record
+from zenform.world.spatial import Links
 
 # A run that stays formed this long counts as finished even if its error never falls to
 # the final tolerance: under faults the robots jitter about their sites for ever.

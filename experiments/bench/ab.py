@@ -23,11 +23,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+from zenform.experiments.bench import tree_env
+
 RUN = """
 import json
-from experiments.bench import engine
-from experiments.config import load_config
-from experiments.simulate import run_sim
+from zenform.experiments.bench import engine
+from zenform.experiments.config import load_config
+from zenform.experiments.simulate import run_sim
 
 extra = {extra!r}
 
@@ -46,7 +48,7 @@ print(json.dumps({{"wall": wall, "cpu": cpu, "steps": steps, "degree": degree}})
 
 def run(root: Path, n: int, loss: float, extra: list[str]) -> dict[str, float]:
     """One timed run in a fresh process on the checkout at `root`."""
-    env = dict(os.environ, PYTHONPATH=str(root), NUMBA_CACHE_DIR=str(root / ".numba-cache"))
+    env = {**tree_env(root), "NUMBA_CACHE_DIR": str(root / ".numba-cache")}
     code = RUN.format(n=n, loss=loss, extra=extra)
     out = subprocess.run(
         [sys.executable, "-c", code], env=env, cwd=root, check=True, capture_output=True

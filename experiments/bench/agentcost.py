@@ -51,7 +51,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from experiments.bench.worldcost import (
+from zenform.experiments.bench import tree_env
+from zenform.experiments.bench.worldcost import (
     BASE,
     PROFILED,
     RUN,
@@ -61,11 +62,11 @@ from experiments.bench.worldcost import (
     print_medians,
     role_swarm,
 )
-from experiments.config import load_config
-from experiments.fleet import Access
-from transport.security import Credentials, write_credentials
-from transport.session import free_port, loopback
-from world.runlog import LOG_NAME
+from zenform.experiments.config import load_config
+from zenform.experiments.fleet import Access
+from zenform.transport.security import Credentials, write_credentials
+from zenform.transport.session import free_port, loopback
+from zenform.world.runlog import LOG_NAME
 
 ROOT = Path(__file__).resolve().parents[2]
 EXTRA: list[str] = []
@@ -150,12 +151,12 @@ def measure(
     sets = [*overrides(n, duration, "random"), "run.decisions_every=1", *EXTRA]
     access = Access(workdir / "credentials.json")
     out = workdir / f"run-{tree.name}-k{k}"
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    world_cmd = [sys.executable, "-m", "experiments.cli", "world", str(BASE), "--listen",
+    env = tree_env(tree)
+    world_cmd = [sys.executable, "-m", "zenform.experiments.cli", "world", str(BASE), "--listen",
                  endpoint, "--run", RUN, "--out", str(out), "--quiet", *access.argv()]  # fmt: skip
     for s in sets:
         world_cmd += ["--set", s]
-    agent_cmd = [sys.executable, "-m", "experiments.cli"]
+    agent_cmd = [sys.executable, "-m", "zenform.experiments.cli"]
     if profile is not None:
         profile.mkdir(parents=True, exist_ok=True)
         agent_cmd = [sys.executable, "-c", PROFILED, str(profile / f"agent-{tree.name}-k{k}.prof")]

@@ -55,9 +55,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from experiments.config import load_config
-from experiments.simulate import run_sim
-from world.formation import fit_lattice
+from zenform.experiments.config import load_config
+from zenform.experiments.simulate import run_sim
+from zenform.world.formation import fit_lattice
 
 BASE = Path(__file__).resolve().parents[1] / "configs" / "faults" / "base-n30.toml"
 DENSITY = 0.4  # robots per m²
@@ -210,8 +210,8 @@ import time; t = time.perf_counter()
 import numpy as np
 from scipy.spatial import cKDTree
 
-from experiments.config import load_config
-from experiments.simulate import run_sim
+from zenform.experiments.config import load_config
+from zenform.experiments.simulate import run_sim
 config = load_config({base!r}, ["swarm.n=30", "run.duration=0.2", 'run.mode="{mode}"'])
 run_sim(config, None)
 print(time.perf_counter() - t)
@@ -230,7 +230,7 @@ def warm_up(mode: str, cache: str | None) -> float:
 
 PEAK_RSS = """
 import sys
-from experiments.cli import main
+from zenform.experiments.cli import main
 try:
     code = main(sys.argv[1:])
 finally:  # this process's own high-water mark (VmHWM), in kB

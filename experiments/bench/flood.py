@@ -51,14 +51,14 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.fleet import child_processes
-from transport import codec
-from transport.bridge import open_bridge
-from transport.codec import StateMsg
-from transport.keys import Keys
-from transport.security import read_credentials, robot_user
-from transport.session import Security, client
-from world.runlog import read_log
+from zenform.experiments.fleet import child_processes
+from zenform.transport import codec
+from zenform.transport.bridge import open_bridge
+from zenform.transport.codec import StateMsg
+from zenform.transport.keys import Keys
+from zenform.transport.security import read_credentials, robot_user
+from zenform.transport.session import Security, client
+from zenform.world.runlog import read_log
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "experiments" / "configs" / "faults" / "base-n14.toml"
@@ -101,7 +101,8 @@ async def role_flood(endpoint: str, run: str, credentials: Path, kind: str) -> N
 
 def one_run(kind: str, duration: float, out: Path) -> dict[str, float]:
     """One launch under `kind`; its figures."""
-    args = [sys.executable, "-m", "experiments.cli", "launch", str(CONFIG), "--out", str(out),
+    args = [sys.executable, "-m", "zenform.experiments.cli", "launch", str(CONFIG),
+            "--out", str(out),
             "--quiet", "--set", f"run.duration={duration}", "--set",
             "run.stop_when_formed=false"]  # fmt: skip
     pinned = kind.endswith("-pinned")

@@ -36,12 +36,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from transport import session as session_module
-from transport.bridge import open_bridge
-from transport.keys import Keys
-from transport.refusals import RefusalTap
-from transport.security import rate_limits
-from transport.session import Endpoints, Security, client, free_port, hub, loopback
+from zenform.transport import session as session_module
+from zenform.transport.bridge import open_bridge
+from zenform.transport.keys import Keys
+from zenform.transport.refusals import RefusalTap
+from zenform.transport.security import rate_limits
+from zenform.transport.session import Endpoints, Security, client, free_port, hub, loopback
 
 RUN = "hubdrop-bench"
 MAX_HZ = 30.0  # the rate limit: 3 x a robot's 10 samples a second, as at T = 0.1 s
@@ -102,7 +102,7 @@ def by_name(
     before: dict[int, tuple[str, float]], after: dict[int, tuple[str, float]], wall: float
 ) -> dict[str, float]:
     """Cores used between two `thread_cpu` readings, summed by thread name."""
-    cores: collections.Counter[str] = collections.Counter()
+    cores: collections.defaultdict[str, float] = collections.defaultdict(float)
     for tid, (name, cpu) in after.items():
         cores[name] += (cpu - before.get(tid, (name, 0.0))[1]) / wall
     return dict(cores)
@@ -206,7 +206,7 @@ def put_rate(first: tuple[float, int], last: tuple[float, int]) -> float:
     return (last[1] - first[1]) / max(1e-9, last[0] - first[0])
 
 
-def measure(seconds: float, mode: Mode) -> dict:
+def measure(seconds: float, mode: Mode) -> dict[str, Any]:
     """One hub under one flood; its figures."""
     args = ["--role", "hub", "--endpoint", loopback(free_port()) + mode.endpoint_suffix,
             "--seconds", str(seconds), "--settings", json.dumps(mode.settings)]  # fmt: skip
@@ -221,7 +221,7 @@ def measure(seconds: float, mode: Mode) -> dict:
 def main(seconds: float, repeats: int, modes: list[str]) -> None:
     """Each mode in turn, `repeats` times; the medians and ranges."""
     print(f"{os.cpu_count()} cores; load average at start {os.getloadavg()}")
-    runs: dict[str, list[dict]] = {name: [] for name in modes}
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in modes}
     for r in range(repeats):
         for mode, got in runs.items():
             got.append(measure(seconds, MODES[mode]))

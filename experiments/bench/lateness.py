@@ -25,7 +25,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from world.runlog import LOG_NAME
+from zenform.world.runlog import LOG_NAME
 
 LATE = 0.1  # × T: the target's line
 SOMEWHAT_LATE = 0.05  # × T: counted as late beside a late step

@@ -27,11 +27,11 @@ import msgpack
 import nbformat
 from nbclient import NotebookClient
 
-from experiments.analysis import load_run
-from experiments.config import load_config
-from experiments.report import write_report
-from experiments.simulate import initial_conditions, log_estimate, log_policy, run_sim
-from world.runlog import LOG_NAME, read_log
+from zenform.experiments.analysis import load_run
+from zenform.experiments.config import load_config
+from zenform.experiments.report import write_report
+from zenform.experiments.simulate import initial_conditions, log_estimate, log_policy, run_sim
+from zenform.world.runlog import LOG_NAME, read_log
 
 # the fixed-K figure: paper_fig3.toml's K_i(0) are 15 explicit values, for n = 15 only
 FIG3 = Path(__file__).resolve().parents[1] / "configs" / "paper_fig3_fixedK.toml"
@@ -50,7 +50,7 @@ def _sizes(log: Path) -> collections.Counter[str]:
 
 def _notebook(run: Path) -> float:
     """Wall seconds of experiments/analysis.ipynb run headless on `run` (kernel start too)."""
-    nb = nbformat.read(NOTEBOOK, as_version=4)
+    nb = nbformat.read(NOTEBOOK, as_version=4)  # type: ignore[no-untyped-call]
     saved = os.environ.get("ZENFORM_RUN")
     os.environ["ZENFORM_RUN"] = str(run)  # the kernel inherits it when it starts
     started = time.perf_counter()

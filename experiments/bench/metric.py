@@ -20,7 +20,7 @@ import tracemalloc
 
 import numpy as np
 
-from world.formation import fit_lattice
+from zenform.world.formation import fit_lattice
 
 SIZES = (100, 1000, 10_000)
 NOISE = 0.01  # m, of the formed swarm

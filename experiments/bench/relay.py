@@ -62,14 +62,14 @@ import tempfile
 import time
 from pathlib import Path
 
-from experiments.certs import make_certificates
-from experiments.fleet import Access
-from transport import codec
-from transport.bridge import open_bridge
-from transport.codec import StateMsg
-from transport.keys import Keys
-from transport.security import Credentials, robot_user, write_credentials
-from transport.session import Security, client, free_port, hub, loopback
+from zenform.experiments.certs import make_certificates
+from zenform.experiments.fleet import Access
+from zenform.transport import codec
+from zenform.transport.bridge import open_bridge
+from zenform.transport.codec import StateMsg
+from zenform.transport.keys import Keys
+from zenform.transport.security import Credentials, robot_user, write_credentials
+from zenform.transport.session import Security, client, free_port, hub, loopback
 
 ROOT = Path(__file__).resolve().parents[2]
 RAW_KEY = "bench/raw"
@@ -245,7 +245,7 @@ def measure(mode: str, messages: int, workdir: Path, security: str = "none") -> 
             "metric_period = 1.0\n"
         )
         server = subprocess.Popen(
-            [sys.executable, "-m", "experiments.cli", "world", str(config), "--listen",
+            [sys.executable, "-m", "zenform.experiments.cli", "world", str(config), "--listen",
              endpoint, "--run", RUN, "--out", str(workdir / "run"), "--quiet",
              "--no-rate-limit", *access.argv()],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True, cwd=ROOT,

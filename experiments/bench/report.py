@@ -19,8 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from experiments.analysis import load_run
-from experiments.report import write_report
+from zenform.experiments.analysis import load_run
+from zenform.experiments.report import write_report
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
 from fakeruns import large_run  # a test helper, not a package

@@ -49,12 +49,12 @@ from typing import Any
 
 import numpy as np
 
-from experiments.certs import make_certificates
-from experiments.config import config_from_dict
-from experiments.fleet import child_processes
-from experiments.launch import launch
-from experiments.timing import run_timing
-from transport.session import LOOPBACK
+from zenform.experiments.certs import make_certificates
+from zenform.experiments.config import Config, config_from_dict
+from zenform.experiments.fleet import child_processes
+from zenform.experiments.launch import launch
+from zenform.experiments.timing import run_timing
+from zenform.transport.session import LOOPBACK
 
 DENSITY = 14 / 36.0  # robots per m², as in paper_fig2
 SAMPLE = 0.5  # s between /proc samples
@@ -124,7 +124,9 @@ def _cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
 
 
-def config_for(n: int, duration: float, seed: int, phase: str, per_process: int = 1):
+def config_for(
+    n: int, duration: float, seed: int, phase: str, per_process: int = 1
+) -> Config:
     """An async run of n robots at Fig. 2's density that runs its full duration."""
     side = math.sqrt(n / DENSITY)
     return config_from_dict(

@@ -22,8 +22,8 @@ import sys
 import time
 from pathlib import Path
 
-from transport.bridge import open_bridge
-from transport.session import client, free_port, hub, loopback
+from zenform.transport.bridge import open_bridge
+from zenform.transport.session import client, free_port, hub, loopback
 
 IDLE_S = 3.0  # wall s the sessions sit open while CPU is counted
 HUB_LIFETIME_S = 120.0  # the hub process ends by itself at the latest after this

@@ -50,9 +50,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy
 
-from agents.law import LawParams
-from world.initial import InitialConditions, draw_initial
-from world.sim import Simulator
+from zenform.agents.law import LawParams
+from zenform.world.initial import InitialConditions, draw_initial
+from zenform.world.sim import Simulator
 
 R = 3.0  # m, communication radius
 S1 = 1.0  # m, spacing along a row

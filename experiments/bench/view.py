@@ -29,10 +29,10 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from playwright.sync_api import Browser, Page, sync_playwright
+from playwright.sync_api import Browser, Page, ViewportSize, sync_playwright
 
 ROOT = Path(__file__).resolve().parents[2]
-ZENFORM = [sys.executable, "-m", "experiments.cli"]
+ZENFORM = [sys.executable, "-m", "zenform.experiments.cli"]
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -43,7 +43,7 @@ CRASH = ROOT / "experiments" / "configs" / "faults" / "crash-restart.toml"
 LOSS10 = ROOT / "experiments" / "configs" / "faults" / "loss-10.toml"
 N1000 = ["--set", "swarm.n=1000", "--set", "swarm.area=[50.0,50.0]", "--set", "run.duration=5"]
 N1000 += ["--set", "swarm.K0=[30,30]"]
-VIEWPORT = {"width": 1400, "height": 860}
+VIEWPORT: ViewportSize = {"width": 1400, "height": 860}
 URL = re.compile(r"http://127\.0\.0\.1:\d+/")
 TIMEOUT_MS = 120_000
 
@@ -60,6 +60,8 @@ def served(*args: str) -> Iterator[str]:
     """A `zenform view` process; yields its address."""
     process = subprocess.Popen([*ZENFORM, "view", *args], stdout=subprocess.PIPE, text=True,
                                cwd=ROOT)  # fmt: skip
+    if process.stdout is None:
+        raise RuntimeError("zenform view: no stdout pipe")
     try:
         for line in process.stdout:
             if match := URL.search(line):

@@ -53,16 +53,17 @@ from typing import Any
 
 import numpy as np
 
-from experiments.config import load_config
-from experiments.fleet import Access
-from experiments.scenario import clocks_of
-from experiments.simulate import initial_conditions
-from transport import codec
-from transport.bridge import open_bridge
-from transport.codec import StateMsg
-from transport.keys import Keys
-from transport.security import Credentials, read_credentials, robot_user, write_credentials
-from transport.session import Security, client, free_port, loopback
+from zenform.experiments.bench import tree_env
+from zenform.experiments.config import load_config
+from zenform.experiments.fleet import Access
+from zenform.experiments.scenario import clocks_of
+from zenform.experiments.simulate import initial_conditions
+from zenform.transport import codec
+from zenform.transport.bridge import open_bridge
+from zenform.transport.codec import StateMsg
+from zenform.transport.keys import Keys
+from zenform.transport.security import Credentials, read_credentials, robot_user, write_credentials
+from zenform.transport.session import Security, client, free_port, loopback
 
 ROOT = Path(__file__).resolve().parents[2]
 BASE = ROOT / "experiments" / "configs" / "faults" / "base-n30.toml"
@@ -80,7 +81,7 @@ out, sys.argv = sys.argv[1], ["zenform", *sys.argv[2:]]
 profile = cProfile.Profile(time.thread_time)
 profile.enable()
 try:
-    runpy.run_module("experiments.cli", run_name="__main__")
+    runpy.run_module("zenform.experiments.cli", run_name="__main__")
 except SystemExit:
     pass
 finally:
@@ -241,7 +242,7 @@ def measure(
     sets = overrides(n, duration, phase)
     access = Access(workdir / "credentials.json")
     out = workdir / f"run-{tree.name}-{n}"
-    world_cmd = [sys.executable, "-m", "experiments.cli"]
+    world_cmd = [sys.executable, "-m", "zenform.experiments.cli"]
     if profile is not None:
         profile.mkdir(parents=True, exist_ok=True)
         world_cmd = [sys.executable, "-c", PROFILED, str(profile / f"world-{tree.name}-n{n}.prof")]
@@ -249,7 +250,7 @@ def measure(
                   "--run", RUN, "--out", str(out), "--quiet", *access.argv()]  # fmt: skip
     for s in sets:
         world_cmd += ["--set", s]
-    env = {**os.environ, "PYTHONPATH": str(tree)}
+    env = tree_env(tree)
     world = subprocess.Popen(
         world_cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True, cwd=tree, env=env
     )

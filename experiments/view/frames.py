@@ -174,7 +174,7 @@ def lattice_sites(
     """
     if not s1 or not s2 or len(x) == 0:
         return None
-    from world.formation import fit_lattice  # scipy: a second to load, only needed here
+    from zenform.world.formation import fit_lattice  # scipy: a second to load, only needed here
 
     if K is not None and len(K) == len(x):
         values, counts = np.unique(np.asarray(K, dtype=np.int64), return_counts=True)

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from experiments.errors import ExperimentError
-from experiments.view.frames import (
+from zenform.experiments.errors import ExperimentError
+from zenform.experiments.view.frames import (
     FLAG_ANCHOR,
     FLAG_CALM,
     FLAG_DESCENDING,
@@ -35,18 +35,18 @@ from experiments.view.frames import (
     finite_or_none,
     lattice_sites,
 )
-from experiments.view.runinfo import (
+from zenform.experiments.view.runinfo import (
     nemesis_actions,
     outages_of,
     read_config,
     read_summary,
     run_info,
 )
-from transport import codec
-from transport.bridge import Bridge, open_bridge
-from transport.errors import TransportError
-from transport.keys import Keys, robot_of
-from transport.session import client
+from zenform.transport import codec
+from zenform.transport.bridge import Bridge, open_bridge
+from zenform.transport.errors import TransportError
+from zenform.transport.keys import Keys, robot_of
+from zenform.transport.session import client
 
 SNAPSHOT_PERIOD_S = 0.1  # wall s between questions to the world's snapshot queryable
 SNAPSHOT_TIMEOUT_S = 1.0
@@ -73,8 +73,8 @@ async def connect_observer(
     Raises:
         ExperimentError: the credentials cannot be read, or the world cannot be reached.
     """
-    from experiments.fleet import Access
-    from transport.security import OBSERVER_USER
+    from zenform.experiments.fleet import Access
+    from zenform.transport.security import OBSERVER_USER
 
     security = Access(credentials).client(OBSERVER_USER)
     try:
@@ -121,7 +121,9 @@ class LiveRun:
     """
 
     def __init__(self, run_dir: Path) -> None:
-        from experiments.launch import LAUNCH_NAME  # matplotlib & co: loaded for --live only
+        from zenform.experiments.launch import (
+            LAUNCH_NAME,  # matplotlib & co: loaded for --live only
+        )
 
         self.run_dir = run_dir
         try:
@@ -151,7 +153,7 @@ class LiveRun:
         self.y = np.zeros(n)
         self.have_positions = False
         self.lattice: np.ndarray | None = None
-        self.variables = {
+        self.variables: dict[str, np.ndarray] = {
             "stage": np.ones(n, dtype=np.uint8),
             "N": np.zeros(n, dtype=np.uint16),
             "xi": np.ones(n, dtype=np.uint16),

@@ -22,7 +22,7 @@ from typing import Any, BinaryIO
 import msgpack
 import numpy as np
 
-from experiments.view.frames import (
+from zenform.experiments.view.frames import (
     FLAG_ANCHOR,
     FLAG_CALM,
     FLAG_DESCENDING,
@@ -35,8 +35,8 @@ from experiments.view.frames import (
     lattice_sites,
     stage_counts,
 )
-from experiments.view.runinfo import Outage
-from world.runlog import LOST
+from zenform.experiments.view.runinfo import Outage
+from zenform.world.runlog import LOST
 
 LOSS_WINDOW_S = 0.5  # simulated s of lost deliveries drawn at each instant
 RATE_WINDOW_S = 1.0  # simulated s over which messages/s is counted

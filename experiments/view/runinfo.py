@@ -8,9 +8,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from experiments.nemesis import NEMESIS_NAME
-from experiments.rundir import CONFIG_NAME, SUMMARY_NAME
-from experiments.view.frames import LATTICE_EVERY_FRAME_MAX_N
+from zenform.experiments.nemesis import NEMESIS_NAME
+from zenform.experiments.rundir import CONFIG_NAME, SUMMARY_NAME
+from zenform.experiments.view.frames import LATTICE_EVERY_FRAME_MAX_N
 
 
 @dataclass(frozen=True)

@@ -21,18 +21,18 @@ from typing import Any
 import msgpack
 from aiohttp import WSMsgType, web
 
-from experiments.errors import ExperimentError
-from experiments.view.frames import DeltaEncoder
-from experiments.view.live import LiveRun
-from experiments.view.replay import Event, RunLog
-from experiments.view.runinfo import (
+from zenform.experiments.errors import ExperimentError
+from zenform.experiments.view.frames import DeltaEncoder
+from zenform.experiments.view.live import LiveRun
+from zenform.experiments.view.replay import Event, RunLog
+from zenform.experiments.view.runinfo import (
     nemesis_actions,
     outages_of,
     read_config,
     read_summary,
     run_info,
 )
-from world.runlog import LOG_NAME
+from zenform.world.runlog import LOG_NAME
 
 STATIC_DIR = Path(__file__).parent / "static"
 HOST = "127.0.0.1"
