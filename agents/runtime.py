@@ -36,7 +36,7 @@ import math
 import os
 import signal
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -161,7 +161,8 @@ def parse_setup(data: bytes, robot: int) -> Setup:
     )
 
 
-# A setup that leaves an option out gets the variant's own default for it.
+# A setup that leaves an option out gets the variant's own default for it (the same
+# defaults as the config's [agent] section: tests/test_runtime.py).
 OPTION_DEFAULTS = Variant()
 
 
@@ -173,27 +174,25 @@ def _variant(obj: Any) -> Variant:
     name = obj.get("name")
     if name not in VARIANTS:
         raise Rejected("range", f"variant {name!r}")
-    flags = {
-        key: obj.get(key, True)
-        for key in ("extrapolate", "dedup", "keep_count", "keep_connected", "relay_ahead")
-    }
-    flags["rejoin"] = obj.get("rejoin", OPTION_DEFAULTS.rejoin)
+
+    def option(key: str, read: Callable[[dict[str, Any], str], Any]) -> Any:
+        """The option `key` as the setup gives it, or the variant's default if absent."""
+        return read(obj, key) if key in obj else getattr(OPTION_DEFAULTS, key)
+
+    names = ("extrapolate", "dedup", "keep_count", "keep_connected", "relay_ahead", "rejoin")
+    flags = {key: option(key, dict.__getitem__) for key in names}
     if not all(isinstance(v, bool) for v in flags.values()):
         raise Rejected("type", "variant flags")
     return Variant(
         name,
-        ttl=codec.integer(obj, "ttl", 1, 10_000),
-        hold=codec.integer(obj, "hold", 0, 10_000) if "hold" in obj else OPTION_DEFAULTS.hold,
-        start_hold=(
-            codec.integer(obj, "start_hold", 0, 10_000)
-            if "start_hold" in obj
-            else OPTION_DEFAULTS.start_hold
-        ),
-        gain=codec.number(obj, "gain", 1.0),
-        pose_weight=codec.number(obj, "pose_weight", 1.0) if "pose_weight" in obj else 1.0,
-        link_margin=codec.number(obj, "link_margin", 1e3) if "link_margin" in obj else 0.0,
-        agreement=_agreement(obj.get("agreement", OPTION_DEFAULTS.agreement)),
-        fold=_fold(obj.get("fold", OPTION_DEFAULTS.fold)),
+        ttl=option("ttl", lambda o, k: codec.integer(o, k, 1, 10_000)),
+        hold=option("hold", lambda o, k: codec.integer(o, k, 0, 10_000)),
+        start_hold=option("start_hold", lambda o, k: codec.integer(o, k, 0, 10_000)),
+        gain=option("gain", lambda o, k: codec.number(o, k, 1.0)),
+        pose_weight=option("pose_weight", lambda o, k: codec.number(o, k, 1.0)),
+        link_margin=option("link_margin", lambda o, k: codec.number(o, k, 1e3)),
+        agreement=_agreement(option("agreement", dict.__getitem__)),
+        fold=_fold(option("fold", dict.__getitem__)),
         **flags,
     )
 

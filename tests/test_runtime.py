@@ -1,15 +1,16 @@
 """What a robot makes of the world's setup reply (agents.runtime.parse_setup)."""
 
+from dataclasses import fields
 from pathlib import Path
 
 import pytest
 
-from zenform.agents.controller import CompiledStep, Controller
+from zenform.agents.controller import CompiledStep, Controller, Variant
 from zenform.agents.law import step
 from zenform.agents.runtime import parse_setup
 from zenform.agents.state import AgentState
 from zenform.agents.wire import law_to_wire
-from zenform.experiments.config import load_config
+from zenform.experiments.config import AgentConfig, load_config
 from zenform.experiments.simulate import law_params
 from zenform.transport import codec
 from zenform.transport.codec import Rejected
@@ -37,3 +38,23 @@ def test_an_unknown_engine_is_rejected(engine: object):
     with pytest.raises(Rejected) as info:
         parse_setup(_reply(engine=engine), 3)
     assert info.value.reason == "range"
+
+
+def test_an_option_the_setup_leaves_out_takes_the_configs_default():
+    setup = parse_setup(_reply(variant={"name": "robust"}), 3)
+    config = AgentConfig()
+    shared = [f.name for f in fields(Variant) if f.name != "name"]
+    assert len(shared) >= 14  # every option of the robust robot is also a config key
+    assert {k: getattr(setup.variant, k) for k in shared} == {
+        k: getattr(config, k) for k in shared
+    }
+    assert setup.variant.pose_weight == 0.3 and setup.variant.link_margin == 1.0
+
+
+def test_an_option_the_setup_gives_is_taken_and_checked():
+    setup = parse_setup(_reply(variant={"name": "robust", "pose_weight": 0.5, "ttl": 7}), 3)
+    assert (setup.variant.pose_weight, setup.variant.ttl, setup.variant.gain) == (0.5, 7, 1.0)
+    with pytest.raises(Rejected):
+        parse_setup(_reply(variant={"name": "robust", "pose_weight": 1.5}), 3)
+    with pytest.raises(Rejected):
+        parse_setup(_reply(variant={"name": "robust", "dedup": "yes"}), 3)
