@@ -33,6 +33,7 @@ KERNEL_SOURCES = (
     "agents/state.py",
     "world/channel.py",
     "world/eventsim.py",
+    "world/asyncworld.py",
 )
 
 

@@ -37,6 +37,7 @@ import pandas as pd
 from zenform.agents.state import STAGE_RECTANGLE
 from zenform.experiments.errors import ExperimentError
 from zenform.experiments.rundir import CONFIG_NAME, SUMMARY_NAME
+from zenform.experiments.stats import wilson_interval
 from zenform.world.formation import LatticeFit, fit_lattice
 from zenform.world.runlog import (
     DELIVERED,
@@ -54,7 +55,6 @@ DEFAULT_RUN = Path("runs") / "paper-fig2"  # the demo's run (`make demo`), from 
 ENV_RUN = "ZENFORM_RUN"
 ENV_SWEEP = "ZENFORM_SWEEP"
 
-WILSON_Z = 1.959963984540054  # standard normal quantile of a 95 % two-sided interval
 MESSAGE_BINS = 200  # time bins of the message counts over a run
 BIN_EDGE_NUDGE = 1e-6  # fraction of a bin: rounding slack of times on bin edges
 MAX_SWEEP_GROUPS = 8  # a numeric sweep parameter with more distinct values is binned
@@ -1003,19 +1003,6 @@ def sweep_parameter(frame: pd.DataFrame) -> str | None:
         if values.notna().any() and values.nunique(dropna=True) > 1:
             return column
     return None
-
-
-def wilson_interval(successes: int, trials: int, z: float = WILSON_Z) -> tuple[float, float]:
-    """The Wilson score interval of a success rate (95 % by default); (nan, nan) for 0 trials."""
-    if trials <= 0:
-        return math.nan, math.nan
-    p = successes / trials
-    denom = 1.0 + z * z / trials
-    centre = (p + z * z / (2 * trials)) / denom
-    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    lo = 0.0 if successes <= 0 else max(0.0, centre - half)  # exact at the ends
-    hi = 1.0 if successes >= trials else min(1.0, centre + half)
-    return lo, hi
 
 
 def success_table(frame: pd.DataFrame, by: str | None = None) -> pd.DataFrame:

@@ -46,7 +46,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from zenform.experiments.config import RunConfig
-from zenform.experiments.sweep import DEFINITION_NAME, RESULTS_NAME, read_results, wilson_interval
+from zenform.experiments.stats import wilson_interval
+from zenform.experiments.sweep import DEFINITION_NAME, RESULTS_NAME, read_results
 from zenform.world.phases import MILESTONES, PHASES, phase_durations
 
 BOOTSTRAP_SEED: Final = 2026

@@ -108,6 +108,7 @@ from zenform.experiments.config import OVERRIDE_FILE, Config, apply_overrides, c
 from zenform.experiments.errors import MISSING, ConfigError, ExperimentError
 from zenform.experiments.progress import Progress
 from zenform.experiments.rundir import write_atomic
+from zenform.experiments.stats import wilson_interval
 
 __all__ = [
     "DEFINITION_NAME",
@@ -149,7 +150,6 @@ __all__ = [
     "table_csv",
     "toml_value",
     "validate_sweep",
-    "wilson_interval",
     "write_outputs",
 ]
 
@@ -165,7 +165,6 @@ SweepOrder = Literal["seeds", "cells"]
 ORDERS: Final[tuple[SweepOrder, ...]] = ("seeds", "cells")
 SERIES_KEY: Final = "agent.variant"  # drawn as one line per value, never on the x axis
 BASE_CELL_ID: Final = "base"  # the id of the only cell of a sweep without a grid
-WILSON_Z: Final = 1.959963984540054  # standard normal quantile of a two-sided 95 % interval
 
 DEFINITION_NAME: Final = "sweep.json"
 RESULTS_NAME: Final = "results.jsonl"
@@ -1216,35 +1215,6 @@ def _unique_rows(
 
 
 # --------------------------------------------------------------------------- tables
-
-
-def wilson_interval(successes: int, n: int, z: float = WILSON_Z) -> tuple[float, float]:
-    """The Wilson score interval of a success rate (95 % for the default ``z``).
-
-    Args:
-        successes: Runs that succeeded (0 <= successes <= n).
-        n: Runs.
-        z: The standard normal quantile of the interval's confidence.
-
-    Returns:
-        ``(lo, hi)`` within [0, 1]; exactly 0 (1) at 0 (n) successes; ``(0.0, 1.0)`` for
-        ``n = 0`` (nothing is known).
-
-    Raises:
-        ValueError: ``successes`` is not within 0..n.
-    """
-    if not 0 <= successes <= n:
-        raise ValueError(f"successes {successes} not within 0..n = {n}")
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    z2 = z * z
-    denominator = 1.0 + z2 / n
-    centre = (p + z2 / (2 * n)) / denominator
-    half = z * math.sqrt(p * (1.0 - p) / n + z2 / (4 * n * n)) / denominator
-    lo = 0.0 if successes == 0 else max(0.0, centre - half)
-    hi = 1.0 if successes == n else min(1.0, centre + half)
-    return lo, hi
 
 
 @dataclass(frozen=True)

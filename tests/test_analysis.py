@@ -14,6 +14,7 @@ from zenform.experiments import analysis, figures
 from zenform.experiments.config import load_config
 from zenform.experiments.errors import ExperimentError
 from zenform.experiments.simulate import run_sim
+from zenform.experiments.stats import wilson_interval
 from zenform.world.runlog import LOG_NAME, LogWriter
 
 FIG2 = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "paper_fig2.toml"
@@ -273,10 +274,10 @@ def test_bad_sweep_directories_are_refused(tmp_path: Path) -> None:
 
 
 def test_wilson_interval() -> None:
-    lo, hi = analysis.wilson_interval(0, 10)
+    lo, hi = wilson_interval(0, 10)
     assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
-    lo, hi = analysis.wilson_interval(10, 10)
+    lo, hi = wilson_interval(10, 10)
     assert lo == pytest.approx(0.7225, abs=1e-4) and hi == 1.0
-    lo, hi = analysis.wilson_interval(5, 10)
+    lo, hi = wilson_interval(5, 10)
     assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
-    assert all(math.isnan(v) for v in analysis.wilson_interval(0, 0))
+    assert wilson_interval(0, 0) == (0.0, 1.0)  # nothing is known

@@ -31,36 +31,6 @@ def within(b: Broker, i: int) -> list[int]:
     return [j for j in np.flatnonzero(d <= b.s.r).tolist() if j != i]
 
 
-def test_in_range_is_every_robot_within_r_while_the_robots_move_at_vmax():
-    b = broker(200, 22.0)
-    rng = np.random.default_rng(1)
-    senders = np.arange(b.n)
-    t = 0.0
-    for _ in range(30):  # three periods in steps of T/10, headings changing every step
-        angle = rng.uniform(0.0, 2 * np.pi, b.n)
-        for i in range(b.n):
-            b._hold(i, 5.0 * np.cos(angle[i]), 5.0 * np.sin(angle[i]))  # clipped to vmax
-        t += b.s.law.T / 10
-        b._advance_to(t)
-        which, receivers = b._in_range(senders, t)
-        for i in senders.tolist():
-            assert receivers[which == i].tolist() == within(b, i)
-        assert which.tolist() == sorted(which.tolist())
-
-
-def test_a_pair_closing_at_vmax_for_a_whole_period_is_found():
-    b = broker(2, 30.0)
-    T, vmax, r = b.s.law.T, b.s.law.vmax, b.s.r
-    gap = r + 2 * vmax * T - 1e-9  # just inside the candidates' reach at the start
-    b.positions = np.array([[0.0, 0.0], [gap, 0.0]])
-    b._t_integrated = 0.0
-    assert b._in_range(np.array([0]), 0.0)[1].tolist() == []  # the candidates: found now
-    b._hold(0, vmax, 0.0)
-    b._hold(1, -vmax, 0.0)
-    b._advance_to(T)  # a period later, not yet rebuilt: now within r
-    assert b._in_range(np.array([0, 1]), T)[1].tolist() == [1, 0]
-
-
 def test_broadcasts_long_due_go_straight_to_their_receivers_batches():
     n = 30
     channel = FaultChannel(Faults(delay=0.05, jitter=0.04), n, key=9)

@@ -20,7 +20,8 @@ from zenform.agents.neighbours import NeighbourTable
 from zenform.experiments.config import Config, load_config
 from zenform.experiments.scenario import channel_of
 from zenform.experiments.simulate import event_settings, initial_conditions, law_params
-from zenform.world.eventsim import EventResult, EventSettings, EventSimulator
+from zenform.world.asyncworld import RunResult
+from zenform.world.eventsim import EventSettings, EventSimulator
 from zenform.world.fastevents import FastEventSimulator
 from zenform.world.runlog import DUPLICATE, LOST, LogWriter, read_log
 
@@ -32,12 +33,12 @@ def _settings(config: Config) -> EventSettings:
     return event_settings(config, initial_conditions(config), law_params(config), stride=3)
 
 
-def _run(engine: type, config: Config, log_path: Path) -> EventResult:
+def _run(engine: type, config: Config, log_path: Path) -> RunResult:
     with LogWriter(log_path) as log:
         return engine(_settings(config), channel_of(config), log).run()
 
 
-def assert_same_run(config: Config, tmp_path: Path) -> tuple[EventResult, bytes]:
+def assert_same_run(config: Config, tmp_path: Path) -> tuple[RunResult, bytes]:
     """Run both engines on `config`; everything they return and log must be equal."""
     ref = _run(EventSimulator, config, tmp_path / "reference.msgpack")
     fast = _run(FastEventSimulator, config, tmp_path / "fast.msgpack")

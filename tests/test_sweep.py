@@ -24,6 +24,7 @@ import pytest
 from zenform.experiments.cli import main
 from zenform.experiments.config import parse_override
 from zenform.experiments.errors import ConfigError, ExperimentError
+from zenform.experiments.stats import wilson_interval
 from zenform.experiments.sweep import (
     DEFINITION_NAME,
     RESULTS_NAME,
@@ -42,7 +43,6 @@ from zenform.experiments.sweep import (
     run_sweep,
     sweep_definition,
     toml_value,
-    wilson_interval,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -282,7 +282,7 @@ def test_wilson_interval_known_values():
     assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
     lo, hi = wilson_interval(3, 7)
     assert close(wilson_interval(4, 7), (1 - hi, 1 - lo))  # symmetric
-    lo99, hi99 = wilson_interval(3, 7, z=2.5758293035489004)
+    lo99, hi99 = wilson_interval(3, 7, confidence=0.99)
     assert lo99 < lo and hi99 > hi
     with pytest.raises(ValueError):
         wilson_interval(11, 10)

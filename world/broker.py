@@ -57,16 +57,16 @@ from zenform.transport.keys import Keys, robot_of
 from zenform.transport.refusals import RefusalTap
 from zenform.transport.security import rate_limits
 from zenform.transport.session import INSECURE, Security, hub
+from zenform.world.asyncworld import TICK_LEAD, InRange, RunResult, ZeroOrderHold
 from zenform.world.channel import Channel, Decisions, PerfectChannel
 from zenform.world.errors import BrokerError
 from zenform.world.initial import InitialConditions
 from zenform.world.kinematics import integrate
 from zenform.world.runlog import FULL_LOG, LogPolicy, LogWriter, pose_record
-from zenform.world.spatial import Neighbourhoods, neighbourhoods
+from zenform.world.spatial import neighbourhoods
 from zenform.world.tracking import RunTracker
 
 START_LEAD = 0.5  # wall s between the start announcement and simulated time 0
-TICK_LEAD = 0.25  # x T: a robot's tick (pose + deliveries) goes out this long before its sample
 STATUS_PERIOD = 1.0  # wall s between progress reports
 MAX_BATCH = 2000  # deliveries per message to one robot
 PARENT_CHECK = 0.5  # wall s between checks that the launcher is still there
@@ -76,7 +76,6 @@ ROBOTS_GONE_GRACE = 3.0  # wall s every robot may be gone (a restart) before the
 TAKE_PERIOD = 0.02  # x T: how often the world takes the broadcasts that arrived (async)
 BROADCAST_INBOX = 1 << 16  # broadcasts held for the world between two takes (async)
 TAKE_MAX = 256  # broadcasts relayed per take: under a flood the ticks still go out
-NEAR_SLACK = 1e-6  # relative slack on r + 2 vmax T, the reach of `_in_range`'s candidates
 
 
 @dataclass(frozen=True)
@@ -142,35 +141,6 @@ class BrokerSettings:
 
 
 @dataclass
-class BrokerResult:
-    """A run as the broker ends it.
-
-    Attributes:
-        steps: lockstep steps done, or periods T elapsed (async).
-        t: simulated time at the end, s.
-        positions: ground truth at the end, (n, 2).
-        shared: every robot's last broadcast variables.
-        tracker: the run's measurements.
-        reason: why it ended (``duration``, ``formed``, ``interrupted``, ``error``).
-        rejected: messages rejected by every process, by reason.
-        error: what went wrong, if reason is ``error``.
-        wall_seconds: wall time of the run proper (after every robot came up), s.
-        refused: what the hub refused (`RefusalTap.counts`), or None if not counted.
-    """
-
-    steps: int
-    t: float
-    positions: np.ndarray
-    shared: list[Broadcast]
-    tracker: RunTracker
-    reason: str
-    rejected: dict[str, int]
-    error: str | None = None
-    wall_seconds: float = 0.0
-    refused: dict[str, Any] | None = None
-
-
-@dataclass
 class _Pending:
     """Answers still to come in the current lockstep phase: (robot, kind) pairs."""
 
@@ -214,8 +184,8 @@ class Broker:
         self.keys = Keys(settings.run)
         ic = settings.initial
         self.n = ic.n
-        self.positions = ic.positions.astype(float).copy()
-        self.velocities = np.zeros_like(self.positions)  # held (async), clipped to vmax
+        self.motion = ZeroOrderHold(ic.positions, settings.law.vmax)  # the ground truth
+        self.in_range = InRange(settings.r, settings.law.vmax, settings.law.T)
         self.shared: list[Broadcast] = [
             AgentState.initial(i, int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i])).shared
             for i in range(self.n)
@@ -245,16 +215,13 @@ class Broker:
         self._pending = _Pending()
         self._raw: list[bytes] = [b""] * self.n
         self._said: list[tuple[float, float]] = [(0.0, 0.0)] * self.n  # broadcast positions
-        self._commands = np.zeros_like(self.positions)
+        self._commands = np.zeros((self.n, 2))
         # async
         self._wall0 = 0.0
-        self._t_integrated = 0.0
         self._clocks = [settings.clock(i) for i in range(self.n)]
         self._batches: list[list[tuple[int, bytes]]] = [[] for _ in range(self.n)]
         self._delayed: list[tuple[float, int, int, tuple[int, bytes]]] = []  # `_release`
         self._delayed_order = 0  # ties of `_delayed` go in the order they were decided
-        self._near: Neighbourhoods | None = None  # `_in_range`: candidates, and since when
-        self._near_t = 0.0
         self._key_robot: dict[str, int] = {}  # every robot's broadcast key, once seen
         self._broadcasts: Inbox | None = None  # async: taken by `_take_broadcasts`
         self._decisions = Decisions()
@@ -269,12 +236,17 @@ class Broker:
 
     # ------------------------------------------------------------------ public
 
+    @property
+    def positions(self) -> np.ndarray:
+        """Every robot's true position at the last time the world advanced to, (n, 2) m."""
+        return self.motion.positions
+
     def stop(self, reason: str = "interrupted") -> None:
         """Ask the run to end at the next opportunity (SIGINT/SIGTERM call this)."""
         self._stop_reason = reason
         self._stop.set()
 
-    async def run(self, ready: Callable[[], None] | None = None) -> BrokerResult:
+    async def run(self, ready: Callable[[], None] | None = None) -> RunResult:
         """Serve the run until it ends; `ready` is called once the hub listens."""
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -314,7 +286,7 @@ class Broker:
             self._finish_log(reason)
             if tap is not None:
                 tap.stop()
-        return BrokerResult(
+        return RunResult(
             steps=self.k,
             t=self.t,
             positions=self.positions.copy(),
@@ -454,8 +426,9 @@ class Broker:
             gone = f"robot {robot} is gone (its liveliness token vanished)"
             self._fail(BrokerError(gone, (robot,)))
         else:
-            self._advance_to(self._now())
-            self.velocities[robot] = 0.0  # a robot whose process died stops where it is
+            t = self._now()
+            self.motion.advance_to(t)
+            self.motion.hold(robot, t, 0.0, 0.0)  # a robot whose process died stops where it is
             if not self.alive and self._everyone.is_set():
                 asyncio.get_running_loop().call_later(ROBOTS_GONE_GRACE, self._all_gone, self.t)
 
@@ -531,9 +504,9 @@ class Broker:
                     self._deliveries[i].put(payload)
 
             await self._phase_round("command", deliver, with_broadcast=True)
-            self.positions = integrate(self.positions, self._commands, law.T, law.vmax)
             self.k += 1
             self.t = self.k * law.T
+            self.motion.place(integrate(self.positions, self._commands, law.T, law.vmax), self.t)
             self._check_predictions()
             if self.log is not None:
                 self.log.flush()
@@ -639,8 +612,9 @@ class Broker:
             if self._pending.answer(msg.id, "command"):
                 self._commands[msg.id] = msg.vx, msg.vy
             return
-        self._advance_to(self._now())
-        self._hold(msg.id, msg.vx, msg.vy)
+        t = self._now()
+        self.motion.advance_to(t)
+        self.motion.hold(msg.id, t, msg.vx, msg.vy)
 
     def _within_rate(self, robot: int, now: float) -> bool:
         """Whether a message of `robot` at `now` (monotonic s) is within its allowance.
@@ -671,20 +645,6 @@ class Broker:
             return 0.0
         return max(0.0, (time.time() - self._wall0) * self.s.speed)
 
-    def _advance_to(self, t: float) -> None:
-        """Integrate every robot's held command up to simulated time t."""
-        dt = t - self._t_integrated
-        if dt > 0:
-            self.positions = self.positions + self.velocities * dt  # held, so clipped already
-            self._t_integrated = t
-
-    def _hold(self, robot: int, vx: float, vy: float) -> None:
-        """Hold robot's velocity command from now on, clipped to vmax once (eq. (1))."""
-        speed = math.hypot(vx, vy)
-        vmax = self.s.law.vmax
-        scale = vmax / speed if speed > vmax else 1.0
-        self.velocities[robot] = vx * scale, vy * scale
-
     def _relay(self, msgs: list[StateMsg], datas: list[bytes]) -> None:
         """Deliver broadcasts, taken together, to every robot in range of each sender now.
 
@@ -693,22 +653,22 @@ class Broker:
         go to are found for all the broadcasts at once.
         """
         t = self._now()
-        self._advance_to(t)
+        self.motion.advance_to(t)
         self._release(t)  # what was due before these go first, as it came first
         items = []
         for msg, data in zip(msgs, datas, strict=True):
             i = msg.id
             if msg.failsafe:
-                self.velocities[i] = 0.0
+                self.motion.hold(i, t, 0.0, 0.0)
             else:
-                self._hold(i, msg.vx, msg.vy)  # the broadcast carries its command
+                self.motion.hold(i, t, msg.vx, msg.vy)  # the broadcast carries its command
             self._latest[i] = msg.shared  # turned into a Broadcast when a sample needs it
             self._timing(msg, t)
             items.append((i, data))
         senders = np.fromiter((msg.id for msg in msgs), dtype=np.intp, count=len(msgs))
         seqs = np.fromiter((msg.seq for msg in msgs), dtype=np.int64, count=len(msgs))
         sent = np.fromiter((msg.t for msg in msgs), dtype=float, count=len(msgs))
-        which, receivers = self._in_range(senders, t)
+        which, receivers = self.in_range.links(self.positions, senders, t)
         fates = self.channel.send_many(senders, seqs, sent, which, receivers)
         self.tracker.sent += len(msgs)
         self.tracker.delivered += int(np.count_nonzero(~fates.duplicate))
@@ -731,29 +691,6 @@ class Broker:
                 heapq.heappush(self._delayed, (when, self._delayed_order, j, items[b]))
         if self.log is not None:
             self._decisions.add_many(senders, seqs, fates)
-
-    def _in_range(self, senders: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Every robot within r of each sender at t: (which, receivers), by sender.
-
-        Link l goes from senders[which[l]] to receivers[l]; which ascends, and each
-        sender's receivers ascend. The candidates are the pairs within r + 2 vmax T
-        when they were found, at most a period ago: no robot moves faster than vmax (its
-        command is clipped when held), so every pair within r now is among them; the
-        test itself is exact, at t.
-        """
-        law = self.s.law
-        if self._near is None or t - self._near_t > law.T:
-            reach = (self.s.r + 2.0 * law.vmax * law.T) * (1.0 + NEAR_SLACK)
-            self._near, self._near_t = neighbourhoods(self.positions, reach), t
-        near = self._near
-        first, counts = near.start[senders], near.start[senders + 1] - near.start[senders]
-        of = np.repeat(np.arange(len(senders)), counts)  # each candidate's sender
-        # candidate c of sender b is near.senders[first[b] + c - (where b's begin)]
-        at = np.arange(len(of)) + (first - (np.cumsum(counts) - counts))[of]
-        candidates = near.senders[at]
-        d = self.positions[candidates] - self.positions[senders[of]]
-        inside = np.hypot(d[:, 0], d[:, 1]) <= self.s.r
-        return of[inside], candidates[inside]
 
     def _release(self, t: float) -> None:
         """Put every delayed delivery due by t in its receiver's batch, in order."""
@@ -847,7 +784,7 @@ class Broker:
         try:
             while True:
                 now = self._now()
-                self._advance_to(now)
+                self.motion.advance_to(now)
                 self.t = now
                 while now >= next_sample * law.T:
                     self._sample(next_sample, now)
@@ -875,11 +812,11 @@ class Broker:
     def _tick(self, due: list[tuple[int, int]]) -> None:
         """Send each robot of `due` (robot, k) its pose and what reached it since its last."""
         t = self._now()
-        self._advance_to(t)
+        self.motion.advance_to(t)
         self._release(t)
         robots = [robot for robot, _ in due]
         poses = self.positions[robots].tolist()
-        velocities = self.velocities[robots].tolist()
+        velocities = self.motion.velocities[robots].tolist()
         for (robot, k), (x, y), v in zip(due, poses, velocities, strict=True):
             batch, self._batches[robot] = self._batches[robot], []
             if robot not in self.alive:

@@ -7,6 +7,8 @@ robot's last command held (zero-order hold), decides every delivery through the 
 `Channel` as the broker, holds what reached a robot until its tick (its pose, the
 velocity the world applies and those messages, `TICK_LEAD` periods before its sample),
 and applies the nemesis schedule: robots killed (and restarted), paused, partitioned.
+The world's ground truth, who hears a broadcast and the result are the broker's
+(`world.asyncworld`); only the clock differs.
 
 Same seed, same events, same floating-point operations: the same run, every time.
 """
@@ -14,7 +16,6 @@ Same seed, same events, same floating-point operations: the same run, every time
 from __future__ import annotations
 
 import heapq
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -25,6 +26,7 @@ from zenform.agents.controller import PAPER, Controller, Variant
 from zenform.agents.law import LawParams
 from zenform.agents.neighbours import Heard
 from zenform.agents.state import AgentState, Broadcast
+from zenform.world.asyncworld import TICK_LEAD, InRange, RunResult, ZeroOrderHold
 from zenform.world.channel import Channel, Decisions, PerfectChannel
 from zenform.world.formation import LatticeFit
 from zenform.world.initial import InitialConditions
@@ -32,8 +34,6 @@ from zenform.world.nemesis import Outage
 from zenform.world.runlog import LogWriter
 from zenform.world.spatial import neighbourhoods
 from zenform.world.tracking import RunTracker
-
-TICK_LEAD = 0.25  # x T: a robot's tick (pose + deliveries) comes this long before its sample
 
 # Event kinds, in the order they happen at equal times.
 _OUTAGE, _PERIOD, _TICK, _ARRIVAL, _SAMPLE = range(5)
@@ -80,27 +80,6 @@ class _Robot:
     sampled: float | None = None  # time of its last sample
 
 
-@dataclass
-class EventResult:
-    """A finished event run.
-
-    Attributes:
-        steps: periods T elapsed.
-        t: simulated time at the end, s.
-        positions: ground truth at the end, (n, 2).
-        shared: every robot's last variables.
-        tracker: the run's measurements.
-        reason: why it ended: "duration", "formed" or "interrupted".
-    """
-
-    steps: int
-    t: float
-    positions: np.ndarray
-    shared: list[Broadcast]
-    tracker: RunTracker
-    reason: str
-
-
 Progress = Callable[[float, LatticeFit, list[Broadcast], bool], None]
 
 
@@ -122,12 +101,8 @@ class EventSimulator:
         self.channel = channel if channel is not None else PerfectChannel(ic.n)
         self.log = log
         self.tracker = RunTracker(settings.law.s1, settings.law.s2, log, settings.stride)
-        self.positions = ic.positions.astype(float).copy()
-        # Zero-order hold, robot by robot: each moves from where it was at its last change
-        # of command with that command (clipped to vmax) ever since.
-        self._held_from = self.positions.copy()
-        self._held_since = np.zeros(self.n)
-        self._held = np.zeros_like(self.positions)
+        self.motion = ZeroOrderHold(ic.positions, settings.law.vmax)
+        self.in_range = InRange(settings.r, settings.law.vmax, settings.law.T)
         self.t = 0.0
         self.robots = [_Robot(self._controller(i), settings.clocks[i]) for i in range(self.n)]
         self.shared = [r.controller.state.shared for r in self.robots if r.controller]
@@ -144,28 +119,14 @@ class EventSimulator:
         self._order += 1
         heapq.heappush(self._events, (t, kind, self._order, robot, k, data))
 
-    def _advance_to(self, t: float) -> None:
-        """Every robot's true position at time t (s), in `positions`."""
-        dt = t - self._held_since
-        self.positions = self._held_from + self._held * dt[:, None]
-
-    def _position(self, i: int, t: float) -> tuple[float, float]:
-        (x, y), (vx, vy) = self._held_from[i].tolist(), self._held[i].tolist()
-        dt = t - float(self._held_since[i])
-        return x + vx * dt, y + vy * dt
-
-    def _hold(self, i: int, t: float, vx: float, vy: float) -> None:
-        """Robot i applies (vx, vy), clipped to vmax, from time t (s)."""
-        self._held_from[i] = self._position(i, t)
-        self._held_since[i] = t
-        speed, vmax = math.hypot(vx, vy), self.s.law.vmax
-        if speed > vmax:
-            vx, vy = vx * vmax / speed, vy * vmax / speed
-        self._held[i] = vx, vy
+    @property
+    def positions(self) -> np.ndarray:
+        """Every robot's true position at the last time the world advanced to, (n, 2) m."""
+        return self.motion.positions
 
     # ------------------------------------------------------------------ the run
 
-    def run(self, progress: Progress | None = None) -> EventResult:
+    def run(self, progress: Progress | None = None) -> RunResult:
         """Run until the duration, or until formed (if asked), or Ctrl-C."""
         s, T = self.s, self.s.law.T
         for i, r in enumerate(self.robots):
@@ -206,12 +167,12 @@ class EventSimulator:
                     self._outage(robot, t, *data)  # type: ignore[misc]
         except KeyboardInterrupt:
             reason = "interrupted"
-        self._advance_to(self.t)
+        self.motion.advance_to(self.t)
         if reason == "duration":
             self.t = min(self.t, s.duration)
         if self.tracker.measured_at != period or self.tracker.fit is None:
             self.tracker.measure(period, self.t, self.positions, self.shared)
-        return EventResult(period, self.t, self.positions, list(self.shared), self.tracker, reason)
+        return RunResult(period, self.t, self.positions, list(self.shared), self.tracker, reason)
 
     def _finished(self, t: float) -> bool:
         return self.s.stop_when_formed and self.tracker.finished(
@@ -222,7 +183,7 @@ class EventSimulator:
 
     def _period(self, k: int, t: float) -> None:
         """Log one period: ground truth, latest variables, the period's decisions."""
-        self._advance_to(t)
+        self.motion.advance_to(t)
         self.tracker.observe(k, t, self.positions, self.shared)
         if self.tracker.disconnected_at is None:
             if not neighbourhoods(self.positions, self.s.r).connected():
@@ -239,8 +200,8 @@ class EventSimulator:
         if robot.controller is None:
             robot.batch.clear()
             return
-        vx, vy = self._held[i].tolist()
-        x, y = self._position(i, t)
+        vx, vy = self.motion.velocities[i].tolist()
+        x, y = self.motion.position(i, t)
         dx, dy = self.channel.pose_noise(i, k)
         robot.pose = (t, x + dx, y + dy, vx, vy)
         for msg in robot.batch:
@@ -257,8 +218,8 @@ class EventSimulator:
         x, y = px + pvx * (t - pt), py + pvy * (t - pt)  # the fix carried to the sample
         result = robot.controller.sample(t, x, y)
         x, y = robot.controller.position or (x, y)
-        self._hold(i, t, result.vx, result.vy)
-        self._advance_to(t)  # who is in range now
+        self.motion.hold(i, t, result.vx, result.vy)
+        self.motion.advance_to(t)  # who is in range now
         self.shared[i] = result.state.shared
         if (
             self.log is not None
@@ -275,9 +236,7 @@ class EventSimulator:
         """Hand one broadcast to the channel for every robot in range of its sender now."""
         i = msg.id
         self.tracker.sent += 1
-        d = self.positions - self.positions[i]
-        in_range = np.flatnonzero(np.hypot(d[:, 0], d[:, 1]) <= self.s.r)
-        receivers = in_range[in_range != i]
+        _, receivers = self.in_range.links(self.positions, np.array([i]), msg.t)
         fate = self.channel.send(i, receivers, msg.seq, msg.t)
         self.tracker.delivered += int(np.count_nonzero(~fate.duplicate))
         self.tracker.dropped += len(fate.lost)
@@ -296,7 +255,7 @@ class EventSimulator:
         elif what == "down":  # killed: the world stops it where it is
             robot.controller, robot.pose, robot.sampled = None, None, None
             robot.batch.clear()
-            self._hold(i, t, 0.0, 0.0)
+            self.motion.hold(i, t, 0.0, 0.0)
         else:  # restarted: a fresh process, its setup from the world again
             robot.controller = self._controller(i)
             self.shared[i] = robot.controller.state.shared

@@ -1,7 +1,7 @@
 """The event simulator compiled: `world.eventsim.EventSimulator`, event for event, in numba.
 
 `EventSimulator` is the specification; `FastEventSimulator` takes the same settings,
-channel and log and returns the same `EventResult`: the same events in the same order
+channel and log and returns the same `RunResult`: the same events in the same order
 (a 4-ary heap on the reference's key: time, kind, push order), the same channel
 decisions (world.fastchannel), neighbour tables (agents.fasttable) and law
 (agents.fastlaw), and the same floating-point operations in the same order, so the
@@ -73,8 +73,9 @@ from zenform.agents.fasttable import (
 from zenform.agents.jit import njit, njit_borrowing
 from zenform.agents.prefetch import prefetch
 from zenform.agents.state import STAGE_RECTANGLE, AgentState
+from zenform.world.asyncworld import TICK_LEAD, RunResult
 from zenform.world.channel import FaultChannel, PerfectChannel
-from zenform.world.eventsim import TICK_LEAD, EventResult, EventSettings, Progress
+from zenform.world.eventsim import EventSettings, Progress
 from zenform.world.fastchannel import FastChannel, pose_noise, send, uniform3
 from zenform.world.fastsim import agents_record_rows, stage_one_view_rows
 from zenform.world.interrupts import signals_held
@@ -731,7 +732,7 @@ class FastEventSimulator:
 
     # ------------------------------------------------------------------ the run
 
-    def run(self, progress: Progress | None = None) -> EventResult:
+    def run(self, progress: Progress | None = None) -> RunResult:
         """Run until the duration, or until formed (if asked), or Ctrl-C."""
         s, T = self.s, self.s.law.T
         metric_every = max(1, round(s.metric_period / T))
@@ -772,7 +773,7 @@ class FastEventSimulator:
         if self.tracker.measured_at != period or self.tracker.fit is None:
             self.tracker.measure_K(period, self.t, self.positions, self._Ks())
         shared = unpack_all(self.shared)
-        return EventResult(period, self.t, self.positions, shared, self.tracker, reason)
+        return RunResult(period, self.t, self.positions, shared, self.tracker, reason)
 
     def _Ks(self) -> list[int]:
         from zenform.agents.fastlaw import K
