@@ -46,7 +46,7 @@ view: $(STAMP)
 	$(BIN)/zenform view $(RUN)
 
 sweep: $(STAMP)
-	$(BIN)/python -m zenform.experiments.formation_sweep --cases 200
+	$(BIN)/python -m zenform.experiments.sweep.formation --cases 200
 
 sweeps: $(STAMP)
 	for f in $(filter-out experiments/sweeps/scale-%,$(wildcard experiments/sweeps/*.toml)); do $(BIN)/zenform sweep $$f --out runs/sweeps/$$(basename $$f .toml) || exit 1; done
@@ -55,7 +55,7 @@ sweeps: $(STAMP)
 SCALE_SWEEPS := paper square-paper robust loss-robust loss-paper fold fold-average loss-fold paper-n1000 robust-n1000 loss-robust-n1000 loss-paper-n1000 fold-n1000
 scale: $(STAMP)
 	for s in $(SCALE_SWEEPS); do nice -n 19 $(BIN)/zenform sweep experiments/sweeps/scale-$$s.toml --out runs/scale/scale-$$s || exit 1; done
-	$(BIN)/python -m zenform.experiments.scaling runs/scale/scale-* --md runs/scale/tables.md --figures docs/figures
+	$(BIN)/python -m zenform.experiments.analysis.scaling runs/scale/scale-* --md runs/scale/tables.md --figures docs/figures
 
 bench: $(STAMP)
 	$(BIN)/python experiments/bench/engine.py

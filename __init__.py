@@ -29,9 +29,9 @@ import importlib.metadata
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from zenform.experiments.config import Config, load_config
     from zenform.experiments.errors import ConfigError, ExperimentError
-    from zenform.experiments.simulate import run_sim
+    from zenform.experiments.run.config import Config, load_config
+    from zenform.experiments.run.simulate import run_sim
 
 __all__ = ["Config", "ConfigError", "ExperimentError", "__version__", "load_config", "run_sim"]
 
@@ -41,9 +41,9 @@ except importlib.metadata.PackageNotFoundError:  # run from a checkout that is n
     __version__ = "0+unknown"
 
 _LAZY: dict[str, str] = {
-    "Config": "zenform.experiments.config",
-    "load_config": "zenform.experiments.config",
-    "run_sim": "zenform.experiments.simulate",
+    "Config": "zenform.experiments.run.config",
+    "load_config": "zenform.experiments.run.config",
+    "run_sim": "zenform.experiments.run.simulate",
     "ConfigError": "zenform.experiments.errors",
     "ExperimentError": "zenform.experiments.errors",
 }

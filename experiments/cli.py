@@ -9,10 +9,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from zenform.experiments.config import load_config
 from zenform.experiments.errors import ExperimentError
 from zenform.experiments.progress import Progress
-from zenform.experiments.rundir import SUMMARY_NAME, TRAJECTORIES_NAME
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.rundir import SUMMARY_NAME, TRAJECTORIES_NAME
 from zenform.world.runlog import LOG_NAME
 
 EXIT_RUN_FAILED = 1
@@ -25,7 +25,7 @@ def sim(config_path: Path, out: Path, overrides: Sequence[str], quiet: bool) -> 
     config = load_config(config_path, overrides)
     # Imported after the config is checked: numpy, scipy and matplotlib take a second to
     # load, and a typo in a config should be reported at once.
-    from zenform.experiments.simulate import run_sim
+    from zenform.experiments.run.simulate import run_sim
 
     summary = run_sim(config, out, progress=None if quiet else Progress())
     _report(config.name, summary)
@@ -44,11 +44,11 @@ def launch(args: argparse.Namespace) -> int:
     """Run a config as processes over Zenoh (lockstep or async) and write the run directory."""
     config, out, quiet = load_config(args.config, args.overrides), args.out, args.quiet
     if args.tls is not None:
-        from zenform.experiments.certs import check_launch_certificates
+        from zenform.experiments.run.certs import check_launch_certificates
 
         check_launch_certificates(args.tls, config.swarm.n)
-    from zenform.experiments.launch import LaunchError
-    from zenform.experiments.launch import launch as run_launch
+    from zenform.experiments.run.launch import LaunchError
+    from zenform.experiments.run.launch import launch as run_launch
 
     try:
         summary = run_launch(
@@ -70,7 +70,7 @@ def launch(args: argparse.Namespace) -> int:
 
 def _access(args: argparse.Namespace, endpoints: Sequence[str]) -> Access:
     """The --credentials / --tls / --insecure of `zenform world` and `zenform agent`."""
-    from zenform.experiments.fleet import INSECURE_WARNING, Access, check_insecure
+    from zenform.experiments.run.fleet import INSECURE_WARNING, Access, check_insecure
     from zenform.transport.errors import TransportError
     from zenform.transport.keys import Keys
     from zenform.transport.session import check_endpoint
@@ -99,13 +99,13 @@ def _access(args: argparse.Namespace, endpoints: Sequence[str]) -> Access:
 
 
 if TYPE_CHECKING:
-    from zenform.experiments.fleet import Access
+    from zenform.experiments.run.fleet import Access
 
 
 def world(args: argparse.Namespace) -> int:
     """Serve one run as the world (the Zenoh hub) until it ends."""
     config = load_config(args.config, args.overrides)
-    from zenform.experiments.launch import run_world
+    from zenform.experiments.run.launch import run_world
 
     listen = args.listen or ["tcp/127.0.0.1:7447"]
     run = args.run or config.name
@@ -134,7 +134,7 @@ def world(args: argparse.Namespace) -> int:
 
 def agent(args: argparse.Namespace) -> int:
     """Run robots as agents of a world reached through Zenoh endpoints."""
-    from zenform.experiments.fleet import parse_ids, run_agents
+    from zenform.experiments.run.fleet import parse_ids, run_agents
 
     if args.timeout <= 0:
         raise ExperimentError(f"--timeout {args.timeout}: expected > 0 seconds")
@@ -151,7 +151,7 @@ def agent(args: argparse.Namespace) -> int:
 
 def certs(args: argparse.Namespace) -> int:
     """Make a certificate authority, the world's certificate and one per robot."""
-    from zenform.experiments.certs import make_certificates
+    from zenform.experiments.run.certs import make_certificates
 
     made = make_certificates(args.dir, args.n, args.host or ["localhost", "127.0.0.1"])
     print(f"{len(made)} files in {args.dir}: give each host ca.pem and its own pair "
@@ -162,7 +162,7 @@ def certs(args: argparse.Namespace) -> int:
 
 def sweep(args: argparse.Namespace) -> int:
     """Run a sweep file (a grid of configs over many seeds) and print its success table."""
-    from zenform.experiments.sweep import (
+    from zenform.experiments.sweep.grid import (
         SweepStopped,
         default_workers,
         load_summaries,
@@ -370,7 +370,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "certs":
             return certs(args)
         if args.command == "report":
-            from zenform.experiments.report import report_command  # matplotlib: loaded only here
+            from zenform.experiments.analysis.report import (
+                report_command,  # matplotlib: loaded only here
+            )
 
             return report_command(args.run_dir, args.animation)
         if args.command == "view":

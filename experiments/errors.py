@@ -55,7 +55,7 @@ class ConfigError(ExperimentError):
 
     Attributes:
         file: The config file's path, ``"--set"`` for an override, or the ``source`` name
-            given to :func:`experiments.config.config_from_dict`.
+            given to :func:`experiments.run.config.config_from_dict`.
         key: The offending key: a top-level key (``seed``), ``section.key``
             (``swarm.n``), a section name, ``<file>`` for a file that cannot be read or
             parsed, or the override text for a malformed override.

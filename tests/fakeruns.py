@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from zenform.agents.state import Broadcast
-from zenform.experiments.simulate import lattice_degree
+from zenform.experiments.run.simulate import lattice_degree
 from zenform.world.runlog import (
     DELIVERED,
     LOG_NAME,

@@ -21,6 +21,11 @@ ROOT = Path(__file__).resolve().parents[1]
 LAYERS = ("experiments", "world", "agents", "transport")
 SUBPACKAGES = frozenset(LAYERS)
 
+# Within experiments, highest first (cli, view and bench sit above them all; errors and
+# progress, below them all, serve every one).
+EXPERIMENTS_LAYERS = ("analysis", "sweep", "run")
+EXPERIMENTS_TOP = frozenset({"cli", "view", "bench"})
+
 # The control law: a pure function of its inputs (no I/O, clock, random draws or asyncio).
 LAW_MODULES = ("agents/law.py", "agents/state.py", "agents/fastlaw.py")
 LAW_MAY_IMPORT = frozenset({"__future__", "math", "collections", "dataclasses", "typing",
@@ -53,16 +58,33 @@ def violations(subpackage: str, source: str) -> list[str]:
     return wrong
 
 
+def experiments_violations(role: str, source: str) -> list[str]:
+    """What in `source`, a module of experiments/`role`/, imports against the roles' order."""
+    wrong = []
+    for line, module in imported(source):
+        parts = module.split(".")
+        if parts[:2] != ["zenform", "experiments"] or len(parts) < 3:
+            continue
+        target = parts[2]
+        above = target in EXPERIMENTS_TOP or (
+            target in EXPERIMENTS_LAYERS
+            and EXPERIMENTS_LAYERS.index(target) < EXPERIMENTS_LAYERS.index(role)
+        )
+        if above:
+            wrong.append(f"line {line}: experiments.{role} imports {module}, a role above it")
+    return wrong
+
+
 def modules(subpackage: str) -> list[Path]:
     return sorted((ROOT / subpackage).rglob("*.py"))
 
 
 def test_the_checker_catches_each_kind_of_violation():
-    source = ("import agents.law\nfrom zenform.experiments.config import Config\n"
+    source = ("import agents.law\nfrom zenform.experiments.run.config import Config\n"
               "import zenoh\nfrom zenform.transport import codec\nimport numpy\n")  # fmt: skip
     assert violations("world", source) == [
         "line 1: imports agents.law by its bare name, not zenform.agents.law",
-        "line 2: world imports zenform.experiments.config, a layer above it",
+        "line 2: world imports zenform.experiments.run.config, a layer above it",
         "line 3: world imports zenoh (only transport may)",
     ]
     assert violations("transport", "import zenoh\n") == []
@@ -74,6 +96,29 @@ def test_imports_point_one_way(subpackage):
     assert len(files) >= 5  # the subpackage is where this test looks for it
     wrong = {
         str(f.relative_to(ROOT)): v for f in files if (v := violations(subpackage, f.read_text()))
+    }
+    assert wrong == {}
+
+
+def test_the_checker_catches_an_import_against_the_roles_of_experiments():
+    source = ("from zenform.experiments.analysis.runs import load_run\n"
+              "from zenform.experiments.run.config import Config\n"
+              "from zenform.experiments.cli import main\n")  # fmt: skip
+    assert experiments_violations("sweep", source) == [
+        "line 1: experiments.sweep imports zenform.experiments.analysis.runs, a role above it",
+        "line 3: experiments.sweep imports zenform.experiments.cli, a role above it",
+    ]
+    assert experiments_violations("analysis", source) == [
+        "line 3: experiments.analysis imports zenform.experiments.cli, a role above it"
+    ]
+
+
+@pytest.mark.parametrize("role", EXPERIMENTS_LAYERS)
+def test_experiments_roles_import_one_way(role):
+    files = sorted((ROOT / "experiments" / role).glob("*.py"))
+    assert len(files) >= 4
+    wrong = {
+        f.name: v for f in files if (v := experiments_violations(role, f.read_text()))
     }
     assert wrong == {}
 

@@ -4,8 +4,8 @@ import time
 
 import numpy as np
 
-from zenform.experiments.config import config_from_dict
-from zenform.experiments.launch import broker_settings
+from zenform.experiments.run.config import config_from_dict
+from zenform.experiments.run.launch import broker_settings
 from zenform.transport.codec import StateMsg
 from zenform.world.broker import Broker
 from zenform.world.channel import FaultChannel, Faults

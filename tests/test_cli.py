@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from zenform.experiments.config import load_config
+from zenform.experiments.run.config import load_config
 from zenform.world.runlog import read_log
 
 ROOT = Path(__file__).resolve().parents[1]

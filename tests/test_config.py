@@ -7,7 +7,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from zenform.experiments.config import (
+from zenform.experiments.errors import MISSING, ConfigError, ExperimentError
+from zenform.experiments.run.config import (
     AgentConfig,
     BurstConfig,
     ClocksConfig,
@@ -24,7 +25,6 @@ from zenform.experiments.config import (
     load_config,
     parse_override,
 )
-from zenform.experiments.errors import MISSING, ConfigError, ExperimentError
 
 FULL = """
 name = "paper-fig2"

@@ -9,8 +9,8 @@ from zenform.agents.controller import CompiledStep, Controller, Variant
 from zenform.agents.law import step
 from zenform.agents.neighbours import Heard
 from zenform.agents.state import STAGE_RECTANGLE, AgentState
-from zenform.experiments.config import load_config
-from zenform.experiments.simulate import initial_conditions, law_params
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import initial_conditions, law_params
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 600  # enough for paper_fig2's 14 robots to fold into rows

@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from zenform.experiments.config import load_config
-from zenform.experiments.scenario import channel_of, clocks_of
-from zenform.experiments.simulate import run_sim
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.scenario import channel_of, clocks_of
+from zenform.experiments.run.simulate import run_sim
 from zenform.world.formation import fit_lattice
 from zenform.world.runlog import DELIVERED, DUPLICATE, LOG_NAME, LOST, read_log
 

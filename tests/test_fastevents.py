@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from zenform.agents.neighbours import NeighbourTable
-from zenform.experiments.config import Config, load_config
-from zenform.experiments.scenario import channel_of
-from zenform.experiments.simulate import event_settings, initial_conditions, law_params
+from zenform.experiments.run.config import Config, load_config
+from zenform.experiments.run.scenario import channel_of
+from zenform.experiments.run.simulate import event_settings, initial_conditions, law_params
 from zenform.world.asyncworld import RunResult
 from zenform.world.eventsim import EventSettings, EventSimulator
 from zenform.world.fastevents import FastEventSimulator

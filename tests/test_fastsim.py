@@ -12,8 +12,8 @@ import pytest
 from zenform.agents import fastlaw
 from zenform.agents.law import AGREEMENTS, ANCHORS, FOLDS, GAMMAS, ROW_CHANGES, LawParams, step
 from zenform.agents.state import AgentState, Broadcast, NeighbourMsg, Relay
-from zenform.experiments.config import load_config
-from zenform.experiments.simulate import run_sim
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import run_sim
 from zenform.world.fastsim import (
     CompiledLinks,
     graph_connected,

@@ -1,10 +1,10 @@
-"""experiments.first_messages counts the long start links whose first broadcasts were lost."""
+"""analysis.first_messages: the long start links whose first broadcasts were lost, counted."""
 
 from pathlib import Path
 
 import numpy as np
 
-from zenform.experiments.first_messages import main, unheard_runs
+from zenform.experiments.analysis.first_messages import main, unheard_runs
 
 SCALE = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "scale.toml"
 ASYNC = ['run.mode="async"', "swarm.n=200", "seed=3"]

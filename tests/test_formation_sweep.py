@@ -2,7 +2,7 @@
 
 import os
 
-from zenform.experiments.formation_sweep import case_config, report, sweep
+from zenform.experiments.sweep.formation import case_config, report, sweep
 
 CI_CASES = range(40)
 

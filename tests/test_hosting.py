@@ -15,10 +15,10 @@ from pathlib import Path
 import pytest
 from waiting import alive, wait_for
 
-from zenform.experiments.config import config_from_dict
 from zenform.experiments.errors import ConfigError
-from zenform.experiments.fleet import child_processes
-from zenform.experiments.nemesis import actions_of
+from zenform.experiments.run.config import config_from_dict
+from zenform.experiments.run.fleet import child_processes
+from zenform.experiments.run.nemesis import actions_of
 from zenform.transport.session import free_port, loopback
 from zenform.world.nemesis import Outage
 from zenform.world.runlog import read_log

@@ -20,9 +20,9 @@ from zenform.agents.law import (
     step,
 )
 from zenform.agents.state import AgentState, Broadcast, NeighbourMsg
-from zenform.experiments.config import load_config
-from zenform.experiments.formation_sweep import run_case
-from zenform.experiments.simulate import run_sim
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import run_sim
+from zenform.experiments.sweep.formation import run_case
 from zenform.world.kinematics import integrate
 from zenform.world.spatial import neighbourhoods
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from waiting import alive, wait_for
 
-from zenform.experiments.fleet import child_processes
+from zenform.experiments.run.fleet import child_processes
 from zenform.transport.session import free_port, loopback
 from zenform.world.runlog import read_log
 

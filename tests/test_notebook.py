@@ -15,9 +15,9 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
-from zenform.experiments.config import load_config
-from zenform.experiments.simulate import run_sim
-from zenform.experiments.sweep import read_sweep, run_sweep
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import run_sim
+from zenform.experiments.sweep.grid import read_sweep, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOK = ROOT / "experiments" / "analysis.ipynb"

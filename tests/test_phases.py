@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from zenform.experiments.config import load_config
-from zenform.experiments.simulate import run_sim
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import run_sim
 from zenform.world.phases import MILESTONES, PHASES, StageOneView, agreed, phase_durations
 from zenform.world.runlog import read_log
 

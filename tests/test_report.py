@@ -11,10 +11,10 @@ import pytest
 from fakeruns import faulty_async_copy, large_run, tear
 from PIL import Image
 
+from zenform.experiments.analysis.report import REPORT_NAME, SWEEP_FIGURE_NAME
 from zenform.experiments.cli import main
-from zenform.experiments.config import load_config
-from zenform.experiments.report import REPORT_NAME, SWEEP_FIGURE_NAME
-from zenform.experiments.simulate import run_sim
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import run_sim
 
 ROOT = Path(__file__).resolve().parents[1]
 FIG2 = ROOT / "experiments" / "configs" / "paper_fig2.toml"

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from zenform.experiments.sweep import (
+from zenform.experiments.sweep.grid import (
     DEFINITION_NAME,
     RESULTS_NAME,
     expand_cells,

@@ -7,9 +7,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from zenform.experiments.analysis import load_run, message_counts
-from zenform.experiments.config import load_config
-from zenform.experiments.simulate import initial_conditions, log_estimate, log_policy, run_sim
+from zenform.experiments.analysis.runs import load_run, message_counts
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import initial_conditions, log_estimate, log_policy, run_sim
 from zenform.world.runlog import DELIVERED, LOG_NAME, LogEstimate, LogPolicy, LogWriter, read_log
 
 FIG2 = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "paper_fig2.toml"

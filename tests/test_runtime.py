@@ -10,8 +10,8 @@ from zenform.agents.law import step
 from zenform.agents.runtime import parse_setup
 from zenform.agents.state import AgentState
 from zenform.agents.wire import law_to_wire
-from zenform.experiments.config import AgentConfig, load_config
-from zenform.experiments.simulate import law_params
+from zenform.experiments.run.config import AgentConfig, load_config
+from zenform.experiments.run.simulate import law_params
 from zenform.transport import codec
 from zenform.transport.codec import Rejected
 

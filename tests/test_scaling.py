@@ -1,4 +1,4 @@
-"""experiments.scaling on sweep directories written here: tables, fits, figures."""
+"""experiments.analysis.scaling on sweep directories written here: tables, fits, figures."""
 
 import json
 import math
@@ -6,8 +6,14 @@ from pathlib import Path
 
 import pytest
 
-from zenform.experiments.scaling import analyse, cell_table, censored_cells, main, plot_phases
-from zenform.experiments.sweep import (
+from zenform.experiments.analysis.scaling import (
+    analyse,
+    cell_table,
+    censored_cells,
+    main,
+    plot_phases,
+)
+from zenform.experiments.sweep.grid import (
     DEFINITION_NAME,
     RESULTS_NAME,
     build_config,
@@ -121,7 +127,7 @@ def test_the_cells_mostly_not_formed_are_the_censored_ones_drawn_at_their_cap(tm
 def test_the_phase_figure_leaves_out_a_curve_censored_in_every_cell(tmp_path, monkeypatch):
     drawn = []
     monkeypatch.setattr(
-        "zenform.experiments.scaling.curve_name", lambda c, rs: drawn.append(c) or c
+        "zenform.experiments.analysis.scaling.curve_name", lambda c, rs: drawn.append(c) or c
     )
     curves, _ = analyse(
         [write_sweep_dir(tmp_path / "s", {14: [formed(10.0)], 30: [formed(40.0)]}),

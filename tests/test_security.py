@@ -11,7 +11,7 @@ from pathlib import Path
 
 from waiting import alive, wait_for
 
-from zenform.experiments.fleet import child_processes
+from zenform.experiments.run.fleet import child_processes
 from zenform.transport.session import free_port
 from zenform.world.broker import RATE_SLACK
 from zenform.world.runlog import read_log

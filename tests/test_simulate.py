@@ -3,9 +3,9 @@ from pathlib import Path
 
 import pytest
 
-from zenform.experiments.config import load_config
 from zenform.experiments.errors import ConfigError
-from zenform.experiments.simulate import law_params, run_sim
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import law_params, run_sim
 
 FIG2 = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "paper_fig2.toml"
 

@@ -22,10 +22,9 @@ from pathlib import Path
 import pytest
 
 from zenform.experiments.cli import main
-from zenform.experiments.config import parse_override
 from zenform.experiments.errors import ConfigError, ExperimentError
-from zenform.experiments.stats import wilson_interval
-from zenform.experiments.sweep import (
+from zenform.experiments.run.config import parse_override
+from zenform.experiments.sweep.grid import (
     DEFINITION_NAME,
     RESULTS_NAME,
     TABLE_CSV_NAME,
@@ -44,6 +43,7 @@ from zenform.experiments.sweep import (
     sweep_definition,
     toml_value,
 )
+from zenform.experiments.sweep.stats import wilson_interval
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

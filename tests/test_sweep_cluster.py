@@ -29,9 +29,9 @@ from distributed import Client, LocalCluster
 from test_sweep import BASE, SWEEP, deadline, jsonl_lines, write_sweep
 
 from zenform.experiments.cli import main
-from zenform.experiments.cluster import open_cluster
 from zenform.experiments.progress import Progress
-from zenform.experiments.sweep import (
+from zenform.experiments.sweep.cluster import open_cluster
+from zenform.experiments.sweep.grid import (
     RESULTS_NAME,
     RunTask,
     _run_tasks,
@@ -81,7 +81,7 @@ def cluster():
             n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
         )
         with Client(local) as client:  # the workers warm, as after a first sweep
-            client.run(importlib.import_module, "zenform.experiments.simulate")
+            client.run(importlib.import_module, "zenform.experiments.run.simulate")
     with local:
         yield local
 
@@ -333,7 +333,7 @@ def test_a_scheduler_that_disappears_stops_the_sweep_resumably(cluster, tmp_path
     commands = [
         [DASK, "scheduler", "--port", port, "--no-dashboard"],
         [DASK, "worker", address, "--nworkers", "1", "--nthreads", "1", "--no-dashboard",
-         "--preload", "zenform.experiments.simulate"],  # warm, as after a first sweep
+         "--preload", "zenform.experiments.run.simulate"],  # warm, as after a first sweep
     ]  # fmt: skip
     # each in its own process group: a worker is a nanny and its child
     cluster_processes = [

@@ -28,8 +28,8 @@ from zenform.experiments.bench import tree_env
 RUN = """
 import json
 from zenform.experiments.bench import engine
-from zenform.experiments.config import load_config
-from zenform.experiments.simulate import run_sim
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import run_sim
 
 extra = {extra!r}
 

@@ -62,8 +62,8 @@ from zenform.experiments.bench.worldcost import (
     print_medians,
     role_swarm,
 )
-from zenform.experiments.config import load_config
-from zenform.experiments.fleet import Access
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.fleet import Access
 from zenform.transport.security import Credentials, write_credentials
 from zenform.transport.session import free_port, loopback
 from zenform.world.runlog import LOG_NAME

@@ -55,8 +55,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from zenform.experiments.config import load_config
-from zenform.experiments.simulate import run_sim
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import run_sim
 from zenform.world.formation import fit_lattice
 
 BASE = Path(__file__).resolve().parents[1] / "configs" / "faults" / "base-n30.toml"
@@ -210,8 +210,8 @@ import time; t = time.perf_counter()
 import numpy as np
 from scipy.spatial import cKDTree
 
-from zenform.experiments.config import load_config
-from zenform.experiments.simulate import run_sim
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import run_sim
 config = load_config({base!r}, ["swarm.n=30", "run.duration=0.2", 'run.mode="{mode}"'])
 run_sim(config, None)
 print(time.perf_counter() - t)

@@ -21,8 +21,8 @@ import statistics
 import time
 from pathlib import Path
 
-from zenform.experiments.config import load_config
-from zenform.experiments.simulate import run_sim
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import run_sim
 
 LOSS_10 = Path(__file__).resolve().parents[1] / "configs" / "faults" / "loss-10.toml"
 SWARMS = {14: ["swarm.K0=[6,6]"], 30: ["swarm.K0=[10,10]", "swarm.area=[9.0,9.0]"]}

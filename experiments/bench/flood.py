@@ -51,7 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
-from zenform.experiments.fleet import child_processes
+from zenform.experiments.run.fleet import child_processes
 from zenform.transport import codec
 from zenform.transport.bridge import open_bridge
 from zenform.transport.codec import StateMsg

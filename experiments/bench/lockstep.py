@@ -21,8 +21,8 @@ import statistics
 import tempfile
 from pathlib import Path
 
-from zenform.experiments.config import load_config
-from zenform.experiments.launch import launch
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.launch import launch
 
 FIG2 = Path(__file__).resolve().parents[1] / "configs" / "paper_fig2.toml"
 TARGET = 100.0  # steps/s

@@ -7,7 +7,7 @@ the fast engine with the default log (`run.log = "budget"`, 200 MB). It prints t
 bytes by record kind, the policy's factors and its own estimate (which assumes a square
 lattice's degree throughout, an upper estimate), and the wall time of `zenform report`
 on the run (every figure, the GIF, report.md) and of loading it for the notebook
-(`experiments.analysis.load_run`), and of the analysis notebook run top to bottom on
+(`experiments.analysis.runs.load_run`), and of the analysis notebook run top to bottom on
 it, headless (nbclient, as tests/test_notebook.py runs it).
 
 Run: `.venv/bin/python experiments/bench/logsize.py [--target S]`.
@@ -27,10 +27,10 @@ import msgpack
 import nbformat
 from nbclient import NotebookClient
 
-from zenform.experiments.analysis import load_run
-from zenform.experiments.config import load_config
-from zenform.experiments.report import write_report
-from zenform.experiments.simulate import initial_conditions, log_estimate, log_policy, run_sim
+from zenform.experiments.analysis.report import write_report
+from zenform.experiments.analysis.runs import load_run
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import initial_conditions, log_estimate, log_policy, run_sim
 from zenform.world.runlog import LOG_NAME, read_log
 
 # the fixed-K figure: paper_fig3.toml's K_i(0) are 15 explicit values, for n = 15 only

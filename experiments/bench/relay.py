@@ -62,8 +62,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from zenform.experiments.certs import make_certificates
-from zenform.experiments.fleet import Access
+from zenform.experiments.run.certs import make_certificates
+from zenform.experiments.run.fleet import Access
 from zenform.transport import codec
 from zenform.transport.bridge import open_bridge
 from zenform.transport.codec import StateMsg

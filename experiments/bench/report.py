@@ -19,8 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from zenform.experiments.analysis import load_run
-from zenform.experiments.report import write_report
+from zenform.experiments.analysis.report import write_report
+from zenform.experiments.analysis.runs import load_run
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
 from fakeruns import large_run  # a test helper, not a package

@@ -1,6 +1,6 @@
 """Async runs with N agent processes: does every robot keep its period T?
 
-For each N (default 25, 50, 100) it launches a real async run (`experiments.launch`:
+For each N (default 25, 50, 100) it launches a real async run (`experiments.run.launch`:
 the world broker plus N agent processes on this machine, T = 0.1 s, real time) for
 `--duration` simulated seconds, with the robots uniform at the density of the paper's
 Fig. 2 (14 robots in 6 m x 6 m, r = 3 m), and prints:
@@ -26,7 +26,7 @@ agents, the broker and the launcher share it.
 Run: `.venv/bin/python experiments/bench/scale.py [--sizes 25 50 100] [--duration S]
 [--per-process K] [--keep DIR]`; `--keep` leaves the run directories in DIR for
 `experiments/bench/lateness.py` (where the late steps are). The lateness, too-late
-and delivery figures are `experiments.timing`'s, the same as `summary.json`'s.
+and delivery figures are `experiments.run.timing`'s, the same as `summary.json`'s.
 
 With `--compare`, each size runs with no security (``--insecure``), with usrpwd and
 access control (the default of every launch) and over mutual TLS (certificates from
@@ -49,11 +49,11 @@ from typing import Any
 
 import numpy as np
 
-from zenform.experiments.certs import make_certificates
-from zenform.experiments.config import Config, config_from_dict
-from zenform.experiments.fleet import child_processes
-from zenform.experiments.launch import launch
-from zenform.experiments.timing import run_timing
+from zenform.experiments.run.certs import make_certificates
+from zenform.experiments.run.config import Config, config_from_dict
+from zenform.experiments.run.fleet import child_processes
+from zenform.experiments.run.launch import launch
+from zenform.experiments.run.timing import run_timing
 from zenform.transport.session import LOOPBACK
 
 DENSITY = 14 / 36.0  # robots per m², as in paper_fig2

@@ -54,10 +54,10 @@ from typing import Any
 import numpy as np
 
 from zenform.experiments.bench import tree_env
-from zenform.experiments.config import load_config
-from zenform.experiments.fleet import Access
-from zenform.experiments.scenario import clocks_of
-from zenform.experiments.simulate import initial_conditions
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.fleet import Access
+from zenform.experiments.run.scenario import clocks_of
+from zenform.experiments.run.simulate import initial_conditions
 from zenform.transport import codec
 from zenform.transport.bridge import open_bridge
 from zenform.transport.codec import StateMsg

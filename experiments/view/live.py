@@ -73,7 +73,7 @@ async def connect_observer(
     Raises:
         ExperimentError: the credentials cannot be read, or the world cannot be reached.
     """
-    from zenform.experiments.fleet import Access
+    from zenform.experiments.run.fleet import Access
     from zenform.transport.security import OBSERVER_USER
 
     security = Access(credentials).client(OBSERVER_USER)
@@ -121,7 +121,7 @@ class LiveRun:
     """
 
     def __init__(self, run_dir: Path) -> None:
-        from zenform.experiments.launch import (
+        from zenform.experiments.run.launch import (
             LAUNCH_NAME,  # matplotlib & co: loaded for --live only
         )
 

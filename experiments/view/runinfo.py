@@ -8,8 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from zenform.experiments.nemesis import NEMESIS_NAME
-from zenform.experiments.rundir import CONFIG_NAME, SUMMARY_NAME
+from zenform.experiments.run.nemesis import NEMESIS_NAME
+from zenform.experiments.run.rundir import CONFIG_NAME, SUMMARY_NAME
 from zenform.experiments.view.frames import LATTICE_EVERY_FRAME_MAX_N
 
 

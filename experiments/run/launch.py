@@ -35,10 +35,11 @@ import numpy as np
 import uvloop
 
 from zenform.agents.runtime import LOG_PREFIX
-from zenform.experiments import rundir
-from zenform.experiments.config import Config
 from zenform.experiments.errors import ExperimentError
-from zenform.experiments.fleet import (
+from zenform.experiments.progress import Progress
+from zenform.experiments.run import rundir
+from zenform.experiments.run.config import Config
+from zenform.experiments.run.fleet import (
     INSECURE_WARNING,
     STOP_DEADLINE,
     Access,
@@ -50,11 +51,10 @@ from zenform.experiments.fleet import (
     robots_label,
     wait_until,
 )
-from zenform.experiments.nemesis import Nemesis
-from zenform.experiments.plots import plot_trajectories
-from zenform.experiments.progress import Progress
-from zenform.experiments.scenario import channel_of, clocks_of, outages_of, variant_of
-from zenform.experiments.simulate import (
+from zenform.experiments.run.nemesis import Nemesis
+from zenform.experiments.run.plots import plot_trajectories
+from zenform.experiments.run.scenario import channel_of, clocks_of, outages_of, variant_of
+from zenform.experiments.run.simulate import (
     FINAL_TOLERANCE,
     MAX_TRAJECTORY_FLOATS,
     initial_conditions,
@@ -63,7 +63,7 @@ from zenform.experiments.simulate import (
     params_dict,
     summarise,
 )
-from zenform.experiments.timing import run_timing
+from zenform.experiments.run.timing import run_timing
 from zenform.transport import codec
 from zenform.transport.bridge import open_bridge
 from zenform.transport.errors import TransportError
@@ -599,7 +599,7 @@ def _final_summary(
     ``processes.agents`` and ``exit_codes.agents`` are by robot id (robots that share a
     process share its pid and code); ``processes.hosts`` says which robots each agent
     process held (the last one, after a restart). Async runs get the robots' timing
-    (`experiments.timing`).
+    (`experiments.run.timing`).
     """
     path = out / rundir.SUMMARY_NAME
     try:

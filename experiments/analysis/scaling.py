@@ -21,7 +21,7 @@ are fitted over the same cells (their medians over the formed runs).
 
 Usage::
 
-    python -m zenform.experiments.scaling runs/scale/* [--md docs/scaling-tables.md]
+    python -m zenform.experiments.analysis.scaling runs/scale/* [--md docs/scaling-tables.md]
         [--figures docs/figures] [--boot 2000]
 """
 
@@ -45,9 +45,9 @@ matplotlib.use("Agg")  # headless: files only
 import matplotlib.pyplot as plt
 import numpy as np
 
-from zenform.experiments.config import RunConfig
-from zenform.experiments.stats import wilson_interval
-from zenform.experiments.sweep import DEFINITION_NAME, RESULTS_NAME, read_results
+from zenform.experiments.run.config import RunConfig
+from zenform.experiments.sweep.grid import DEFINITION_NAME, RESULTS_NAME, read_results
+from zenform.experiments.sweep.stats import wilson_interval
 from zenform.world.phases import MILESTONES, PHASES, phase_durations
 
 BOOTSTRAP_SEED: Final = 2026

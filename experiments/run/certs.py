@@ -19,7 +19,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from zenform.experiments.errors import ExperimentError
-from zenform.experiments.fleet import CA_KEY_NAME, CA_NAME, certificate_names
+from zenform.experiments.run.fleet import CA_KEY_NAME, CA_NAME, certificate_names
 from zenform.transport.security import OBSERVER_USER, WORLD_USER, robot_user, write_private
 from zenform.transport.session import LOOPBACK
 

@@ -1,7 +1,7 @@
 """`zenform report RUN_DIR`: the analysis figures as PNGs, an animation, and report.md.
 
 Into a run directory it writes `report_<figure>.png` for every figure of
-`experiments.figures.RUN_FIGURES` (the notebook shows the same ones), `formation.gif`
+`experiments.analysis.figures.RUN_FIGURES` (the notebook shows the same ones), `formation.gif`
 (or `formation.mp4` with `--animation mp4` where ffmpeg exists), and `report.md`: the
 run at a glance, how much of the log was read (a torn log is reported, not refused),
 and the pictures with a sentence each on what to look for.
@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from zenform.experiments.analysis import (
+from zenform.experiments.analysis.runs import (
     LogStats,
     Run,
     is_sweep_dir,
@@ -90,7 +90,7 @@ def write_report(
 
 def _write_run_report(run: Run, animation: str, say: Callable[[str], None]) -> ReportFiles:
     # matplotlib loads here, after the arguments are checked
-    from zenform.experiments import figures
+    from zenform.experiments.analysis import figures
 
     written = []
     sections = []
@@ -142,7 +142,7 @@ def _cell(text: str) -> str:
 
 
 def _write_sweep_report(sweep_dir: Path, say: Callable[[str], None]) -> ReportFiles:
-    from zenform.experiments import figures
+    from zenform.experiments.analysis import figures
 
     frame = load_sweep(sweep_dir)
     by = sweep_parameter(frame)

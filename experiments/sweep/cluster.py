@@ -3,13 +3,13 @@
 A user starts ``dask scheduler`` on one machine and ``dask worker tcp://HOST:8786`` on
 each of the others (every one with the same zenform installed); the sweep's client, on
 any machine that reaches the scheduler, submits one task per run and appends each row
-to results.jsonl itself, as :func:`experiments.sweep.run_sweep` does with its local pool.
+to results.jsonl itself, as :func:`experiments.sweep.grid.run_sweep` does with its local pool.
 
 Dask's scheduler reschedules the tasks of a worker that dies: the run it was doing and
 any run waiting on it (up to ``distributed.scheduler.allowed-failures`` deaths per run,
 3 by default, after which the run fails with ``KilledWorker``: it is left out, named in
 the sweep's last line, and a rerun does it). No ``retries=`` is asked for, because a
-run's own exception is already a row (:func:`experiments.sweep.execute_run` catches it)
+run's own exception is already a row (:func:`experiments.sweep.grid.execute_run` catches it)
 and running it again would raise it again. When the client loses the scheduler, Dask
 cancels every task of the client: the sweep stops there with the rows it has.
 """
@@ -33,7 +33,7 @@ from distributed.comm import connect
 from distributed.comm.addressing import get_address_host_port, parse_address
 
 from zenform.experiments.errors import ExperimentError
-from zenform.experiments.sweep import RunFailure, RunTask, execute_run
+from zenform.experiments.sweep.grid import RunFailure, RunTask, execute_run
 
 __all__ = ["SCHEMES", "ClusterRunner", "check_address", "open_cluster"]
 

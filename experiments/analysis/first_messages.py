@@ -8,8 +8,8 @@ decisions (keyed by sender, receiver and sequence number, as the run draws them)
 links a robot that moves after H samples (`agent.start_hold`) may stretch without
 knowing it. Each direction counts apart. docs/algorithm.md ("The first messages, lost").
 
-    python -m zenform.experiments.first_messages experiments/configs/scale.toml --seeds 35 \
-        --set 'run.mode="async"' --set faults.loss=0.2 --set swarm.n=1000
+    python -m zenform.experiments.analysis.first_messages experiments/configs/scale.toml \
+        --seeds 35 --set 'run.mode="async"' --set faults.loss=0.2 --set swarm.n=1000
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from zenform.agents.controller import link_room
-from zenform.experiments.config import load_config
-from zenform.experiments.scenario import channel_of
-from zenform.experiments.simulate import initial_conditions, law_params
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.scenario import channel_of
+from zenform.experiments.run.simulate import initial_conditions, law_params
 
 HOLDS = (1, 2, 3, 4, 5, 6, 8, 10)  # broadcasts heard before moving
 

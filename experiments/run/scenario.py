@@ -9,7 +9,7 @@ import numpy as np
 
 from zenform.agents.clock import SampleClock
 from zenform.agents.controller import Variant
-from zenform.experiments.config import Config
+from zenform.experiments.run.config import Config
 from zenform.world import seeds
 from zenform.world.channel import Burst, FaultChannel, Faults, Partition
 from zenform.world.nemesis import Outage

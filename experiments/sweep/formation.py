@@ -7,8 +7,8 @@ synchronous simulator. The rate counts only the cases whose r-disk graph stayed
 connected throughout (the paper's Assumption 2.1, which its law does not guarantee);
 each failure is printed with its case index, seed and cause.
 
-    python -m zenform.experiments.formation_sweep --cases 200            # the issue's sweep
-    python -m zenform.experiments.formation_sweep --case 17 --out runs/c17  # rerun one case
+    python -m zenform.experiments.sweep.formation --cases 200            # the issue's sweep
+    python -m zenform.experiments.sweep.formation --case 17 --out runs/c17  # rerun one case
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from zenform.experiments.config import Config, apply_overrides, config_from_dict
-from zenform.experiments.simulate import run_sim
+from zenform.experiments.run.config import Config, apply_overrides, config_from_dict
+from zenform.experiments.run.simulate import run_sim
 from zenform.world import seeds
 
 SWEEP_SEED = 20261213

@@ -36,8 +36,8 @@ import pandas as pd
 
 from zenform.agents.state import STAGE_RECTANGLE
 from zenform.experiments.errors import ExperimentError
-from zenform.experiments.rundir import CONFIG_NAME, SUMMARY_NAME
-from zenform.experiments.stats import wilson_interval
+from zenform.experiments.run.rundir import CONFIG_NAME, SUMMARY_NAME
+from zenform.experiments.sweep.stats import wilson_interval
 from zenform.world.formation import LatticeFit, fit_lattice
 from zenform.world.runlog import (
     DELIVERED,
@@ -292,7 +292,7 @@ def default_run_dir() -> Path:
     value = os.environ.get(ENV_RUN)
     if value:
         return Path(value)
-    return Path(__file__).resolve().parents[1] / DEFAULT_RUN
+    return Path(__file__).resolve().parents[2] / DEFAULT_RUN
 
 
 def load_run(path: str | os.PathLike[str]) -> Run:

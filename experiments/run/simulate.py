@@ -17,12 +17,12 @@ import numpy as np
 
 from zenform.agents.law import LawParams
 from zenform.agents.state import STAGE_RECTANGLE, Broadcast
-from zenform.experiments import rundir
-from zenform.experiments.config import Config
 from zenform.experiments.errors import ConfigError
-from zenform.experiments.plots import plot_trajectories
 from zenform.experiments.progress import Progress
-from zenform.experiments.scenario import channel_of, clocks_of, outages_of, variant_of
+from zenform.experiments.run import rundir
+from zenform.experiments.run.config import Config
+from zenform.experiments.run.plots import plot_trajectories
+from zenform.experiments.run.scenario import channel_of, clocks_of, outages_of, variant_of
 from zenform.world.errors import InitialConditionError
 from zenform.world.eventsim import EventSettings, EventSimulator
 from zenform.world.fastevents import FastEventSimulator

@@ -1,9 +1,9 @@
 """The figures of a run (and of a sweep), shared by the notebook and `zenform report`.
 
-Every function takes what `experiments.analysis` loads and returns a matplotlib Figure
+Every function takes what `experiments.analysis.runs` loads and returns a matplotlib Figure
 (the caller shows or saves it and closes it). Conventions, the same in every figure:
 
-- robot i is drawn in `robot_colours(n)[i]` (experiments.plots), in every figure;
+- robot i is drawn in `robot_colours(n)[i]` (experiments.run.plots), in every figure;
 - initial positions are triangles, final positions dots, the fitted lattice rings (as
   in trajectories.png);
 - time is simulated time in seconds; positions in metres; angles in radians;
@@ -37,7 +37,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from PIL import Image
 
-from zenform.experiments.analysis import (
+from zenform.experiments.analysis.runs import (
     Run,
     StageTimes,
     consensus_K,
@@ -49,7 +49,7 @@ from zenform.experiments.analysis import (
     success_table,
     sweep_parameter,
 )
-from zenform.experiments.plots import draw_sites, robot_colours
+from zenform.experiments.run.plots import draw_sites, robot_colours
 from zenform.world.formation import FORMED_TOLERANCE, formation_error
 
 DPI = 120  # dots per inch of the PNG files
@@ -823,7 +823,7 @@ def sweep(frame: pd.DataFrame, by: str | None = None) -> Figure:
     """Success rate with 95 % Wilson intervals, and time to form, per swept parameter.
 
     Args:
-        frame: a sweep, from `experiments.analysis.load_sweep`.
+        frame: a sweep, from `experiments.analysis.runs.load_sweep`.
         by: the parameter; default `sweep_parameter(frame)`.
     """
     by = by if by is not None else sweep_parameter(frame)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Literal
 
-from zenform.experiments.fleet import Child
+from zenform.experiments.run.fleet import Child
 from zenform.world.nemesis import Outage
 
 NEMESIS_NAME = "nemesis.jsonl"

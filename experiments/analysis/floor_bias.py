@@ -6,7 +6,8 @@ This draws `--draws` sets of initial K_i (each uniform in [lo, hi]) for the star
 config, runs the synchronous law until K agrees (`--seconds` of simulated time) and
 prints how K̄ sits against the mean: the table of docs/algorithm.md and a plot.
 
-    python -m zenform.experiments.floor_bias --draws 1000 --plot docs/figures/floor-bias.png
+    python -m zenform.experiments.analysis.floor_bias --draws 1000 \
+        --plot docs/figures/floor-bias.png
 """
 
 from __future__ import annotations
@@ -19,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from zenform.experiments.config import load_config
-from zenform.experiments.simulate import run_sim
+from zenform.experiments.run.config import load_config
+from zenform.experiments.run.simulate import run_sim
 from zenform.world import seeds
 
-FIG2 = Path(__file__).resolve().parent / "configs" / "paper_fig2.toml"
+FIG2 = Path(__file__).resolve().parents[1] / "configs" / "paper_fig2.toml"
 BIAS_STREAM = 0xB1A5  # the draws' own stream of the sweep seed
 
 

@@ -68,7 +68,7 @@ Usage::
 
 ``--out`` defaults to ``runs/<sweep file stem>``, ``--workers`` to every core in sim mode
 and 1 in launch mode. ``--scheduler`` sends the runs of a sim-mode sweep to a Dask
-distributed cluster instead (:mod:`experiments.cluster`): the same seeds give the same
+distributed cluster instead (:mod:`experiments.sweep.cluster`): the same seeds give the same
 rows, and this process alone writes results.jsonl, so resuming is the same. A live
 progress line (done/total, rate, ETA, formed so far) is drawn on stderr when it is a
 terminal, unless ``--quiet``. Ctrl-C stops the pool (pending runs are cancelled, running
@@ -104,11 +104,11 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, Final, Literal, Protocol
 
-from zenform.experiments.config import OVERRIDE_FILE, Config, apply_overrides, config_from_dict
 from zenform.experiments.errors import MISSING, ConfigError, ExperimentError
 from zenform.experiments.progress import Progress
-from zenform.experiments.rundir import write_atomic
-from zenform.experiments.stats import wilson_interval
+from zenform.experiments.run.config import OVERRIDE_FILE, Config, apply_overrides, config_from_dict
+from zenform.experiments.run.rundir import write_atomic
+from zenform.experiments.sweep.stats import wilson_interval
 
 __all__ = [
     "DEFINITION_NAME",
@@ -157,8 +157,8 @@ SweepMode = Literal["sim", "launch"]
 
 MODES: Final[tuple[SweepMode, ...]] = ("sim", "launch")
 RUNNER_MODULES: Final[Mapping[SweepMode, str]] = {
-    "sim": "zenform.experiments.simulate",
-    "launch": "zenform.experiments.launch",
+    "sim": "zenform.experiments.run.simulate",
+    "launch": "zenform.experiments.run.launch",
 }  # the module that does a run of each mode
 SWEEP_KEYS: Final = ("name", "base", "seeds", "mode", "order", "set", "grid")
 SweepOrder = Literal["seeds", "cells"]
@@ -759,11 +759,11 @@ def execute_run(task: RunTask) -> dict[str, Any]:
     _RUNNING = True
     try:
         if task.mode == "sim":
-            from zenform.experiments.simulate import run_sim
+            from zenform.experiments.run.simulate import run_sim
 
             summary = run_sim(task.config, None)
         else:
-            from zenform.experiments.launch import launch
+            from zenform.experiments.run.launch import launch
 
             assert task.run_dir is not None
             summary = launch(task.config, task.run_dir, quiet=True)
@@ -1131,7 +1131,7 @@ def run_sweep(
     with contextlib.ExitStack() as stack:
         cluster = None
         if scheduler is not None:
-            from zenform.experiments.cluster import open_cluster  # distributed takes a second
+            from zenform.experiments.sweep.cluster import open_cluster  # distributed takes a second
 
             cluster = stack.enter_context(open_cluster(scheduler))
         previous = _prepare_out(out, sweep_definition(sweep, base_data), sweep)

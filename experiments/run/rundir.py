@@ -8,8 +8,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from zenform.experiments.config import Config, config_to_toml
 from zenform.experiments.errors import ExperimentError
+from zenform.experiments.run.config import Config, config_to_toml
 from zenform.world.runlog import LOG_NAME
 
 CONFIG_NAME = "config.toml"

@@ -1,0 +1,1 @@
+"""Reading runs and sweeps back: frames, figures, reports, scaling tables, the law's studies."""

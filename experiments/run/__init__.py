@@ -1,0 +1,1 @@
+"""One run: its config, run in process (`zenform sim`) or launched as processes; its directory."""

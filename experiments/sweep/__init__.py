@@ -1,0 +1,1 @@
+"""Many runs: `zenform sweep` over seeds, locally or on a Dask cluster; their success rates."""
