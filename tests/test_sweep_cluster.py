@@ -29,11 +29,11 @@ from distributed import Client, LocalCluster
 from test_sweep import BASE, SWEEP, deadline, jsonl_lines, write_sweep
 
 from zenform.experiments.cli import main
-from zenform.experiments.progress import Progress
 from zenform.experiments.sweep.cluster import open_cluster
 from zenform.experiments.sweep.grid import (
     RESULTS_NAME,
     RunTask,
+    SweepProgress,
     _run_tasks,
     _Tally,
     build_config,
@@ -154,17 +154,17 @@ def test_a_run_that_completes_twice_is_written_once_and_counted_once(cluster, tm
     cells = expand_cells(sweep)
     tasks = [task_of(sweep, cell, 0) for cell in cells for _ in range(2)]  # twice: one key
     results = tmp_path / RESULTS_NAME
-    tally = _Tally(name="x", total=len(cells), done=0, formed=0, errors=0, started=0.0)
+    tally = _Tally(name="x", total=len(cells), done=0, formed=0, errors=0)
     drawn = io.StringIO()
     with open_cluster(cluster.scheduler_address) as runner:
         rows, failures = _run_tasks(
-            tasks, results, runner, tally, Progress(stream=drawn, enabled=True)
+            tasks, results, runner, tally, SweepProgress(tally, stream=drawn, enabled=True)
         )
     assert failures == []
     assert sorted((r["cell"], r["seed"]) for r in rows) == [(c.id, 0) for c in cells]
     assert len(results.read_text().splitlines()) == len(cells) == tally.done
-    last = drawn.getvalue().rstrip().rsplit("\r", 1)[-1]  # the progress line, as it ends
-    assert last.startswith(f"x [{'#' * 24}] 2/2 ") and last.endswith(" formed 1/2"), last
+    last = drawn.getvalue().rstrip().rsplit("\r", 1)[-1]  # the progress bar, as it ends
+    assert last.startswith("x: 100%|") and " 2/2 [" in last and last.endswith("formed 1/2]")
 
 
 def cut_short(client: Client, keys: list[str]) -> list[tuple[str, int]]:

@@ -70,7 +70,7 @@ Usage::
 and 1 in launch mode. ``--scheduler`` sends the runs of a sim-mode sweep to a Dask
 distributed cluster instead (:mod:`experiments.sweep.cluster`): the same seeds give the same
 rows, and this process alone writes results.jsonl, so resuming is the same. A live
-progress line (done/total, rate, ETA, formed so far) is drawn on stderr when it is a
+progress bar (tqdm: done/total, rate, ETA, formed so far) is drawn on stderr when it is a
 terminal, unless ``--quiet``. Ctrl-C stops the pool (pending runs are cancelled, running
 ones interrupted and not recorded; a cluster's workers finish theirs, unrecorded) and
 exits 130; a rerun resumes. Exit 2 for a bad sweep file or config or a scheduler that
@@ -95,6 +95,7 @@ import os
 import re
 import signal
 import statistics
+import sys
 import time
 import tomllib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -102,10 +103,11 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import Any, Final, Literal, Protocol
+from typing import Any, Final, Literal, Protocol, TextIO
+
+from tqdm import tqdm
 
 from zenform.experiments.errors import MISSING, ConfigError, ExperimentError
-from zenform.experiments.progress import Progress
 from zenform.experiments.run.config import OVERRIDE_FILE, Config, apply_overrides, config_from_dict
 from zenform.experiments.run.rundir import write_atomic
 from zenform.experiments.sweep.stats import wilson_interval
@@ -851,41 +853,51 @@ def _prepare_out(out: Path, definition: Mapping[str, Any], sweep: Sweep) -> list
 
 @dataclass
 class _Tally:
-    """Counts of a sweep going on, for the progress line."""
+    """Counts of a sweep going on, for the progress bar."""
 
     name: str
     total: int
     done: int
     formed: int
     errors: int
-    started: float
-    new: int = 0
 
     def add(self, row: Mapping[str, Any]) -> None:
         self.done += 1
-        self.new += 1
         self.formed += bool(row.get("formed"))
         self.errors += row.get("error") is not None
 
-    def line(self) -> str:
-        width = 24
-        filled = round(width * self.done / self.total) if self.total else width
-        elapsed = time.monotonic() - self.started
-        rate = self.new / elapsed if self.new and elapsed > 0 else None
-        left = self.total - self.done
-        eta = _clock(left / rate) if rate else "?"
-        shown_rate = f"{rate:.2f} runs/s" if rate else "- runs/s"
-        text = (
-            f"{self.name} [{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total}"
-            f"  {shown_rate}  ETA {eta}  formed {self.formed}/{self.done - self.errors}"
-        )
-        return text + (f"  errors {self.errors}" if self.errors else "")
+    def outcome(self) -> str:
+        """Formed of the runs that finished (and the errors, if any)."""
+        text = f"formed {self.formed}/{self.done - self.errors}"
+        return text + (f", errors {self.errors}" if self.errors else "")
 
 
-def _clock(seconds: float) -> str:
-    """Return seconds as ``h:mm:ss``."""
-    s = round(seconds)
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+class SweepProgress:
+    """The sweep's progress bar (tqdm): runs done of all, rate, ETA, formed so far.
+
+    The rate and the ETA count only the runs of this invocation (a resumed sweep's
+    earlier rows are its starting point). Drawn on `stream` (stderr) when it is a
+    terminal, or always if `enabled`.
+    """
+
+    def __init__(self, tally: _Tally, stream: TextIO | None = None, enabled: bool | None = None):
+        out = stream if stream is not None else sys.stderr
+        self._bar = tqdm(
+            total=tally.total, initial=tally.done, desc=tally.name, unit="run", file=out,
+            disable=not (out.isatty() if enabled is None else enabled), mininterval=0.2,
+            smoothing=0.0, dynamic_ncols=True,
+        )  # fmt: skip
+        self._bar.set_postfix_str(tally.outcome(), refresh=False)
+
+    def update(self, tally: _Tally) -> None:
+        """Show the tally's counts."""
+        self._bar.set_postfix_str(tally.outcome(), refresh=False)
+        self._bar.update(tally.done - self._bar.n)
+
+    def close(self) -> None:
+        """Draw the bar as it ends and leave it."""
+        self._bar.refresh()
+        self._bar.close()
 
 
 def _append(stream: io.TextIOBase, row: Mapping[str, Any]) -> None:
@@ -1012,7 +1024,7 @@ def _run_tasks(
     results: Path,
     runner: Runner,
     tally: _Tally,
-    progress: Progress | None,
+    progress: SweepProgress | None,
 ) -> tuple[list[dict[str, Any]], list[RunFailure]]:
     """Do the tasks with ``runner``, appending each row to ``results`` as its run ends.
 
@@ -1041,7 +1053,7 @@ def _run_tasks(
         rows.append(row)
         tally.add(row)
         if progress is not None:
-            progress.update(tally.line())
+            progress.update(tally)
 
     def record_the_rest(stream: io.TextIOBase) -> None:
         for future in futures:  # runs that finished while the loop stopped
@@ -1070,7 +1082,7 @@ def _run_tasks(
             raise
         finally:
             if progress is not None:
-                progress.update(tally.line(), force=True)
+                progress.update(tally)
                 progress.close()
     return rows, failures
 
@@ -1138,9 +1150,7 @@ def run_sweep(
         tasks, kept, tally = _plan(sweep, out, cells, base_data, previous)
         if tasks:
             runner = cluster or stack.enter_context(open_pool(min(workers, len(tasks)), sweep.mode))
-            progress = None if quiet else Progress()
-            if progress is not None:
-                progress.update(tally.line(), force=True)
+            progress = None if quiet else SweepProgress(tally)
             new_rows, failures = _run_tasks(tasks, out / RESULTS_NAME, runner, tally, progress)
     write_outputs(sweep, out, cells, [*kept, *new_rows])
     if failures:
@@ -1197,7 +1207,6 @@ def _plan(
         done=len(kept),
         formed=sum(bool(r.get("formed")) for r in kept),
         errors=sum(r.get("error") is not None for r in kept),
-        started=time.monotonic(),
     )
     return tasks, kept, tally
 
