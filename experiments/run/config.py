@@ -46,10 +46,12 @@ import math
 import re
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import MISSING as MISSING_FIELD
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Final, Literal
 
+from zenform.agents.controller import Variant as RobotVariant
 from zenform.agents.law import (
     AGREEMENTS,
     ANCHORS,
@@ -60,6 +62,7 @@ from zenform.agents.law import (
     Anchor,
     Fold,
     Gamma,
+    LawParams,
     RowChange,
 )
 from zenform.experiments.errors import MISSING, ConfigError
@@ -219,6 +222,10 @@ class RunConfig:
     agents_per_process: int = 1
 
 
+_LAW: Final = {f.name: f.default for f in fields(LawParams) if f.default is not MISSING_FIELD}
+_ROBOT: Final = RobotVariant("robust")  # the robust robot's options, as it defaults them
+
+
 @dataclass(frozen=True)
 class AgentConfig:
     """The ``[agent]`` section: the agent's variant and its "line formed" detector.
@@ -305,29 +312,31 @@ class AgentConfig:
             nothing.
     """
 
-    settle_steps: int = 10
-    settle_tol: float = 0.002
-    phi_tol: float = 1e-4
-    cross_tol: float = 0.1
+    # One set of defaults: the detector's and the readings' are the law's (LawParams),
+    # the robust robot's options are its own (agents.controller.Variant).
+    settle_steps: int = _LAW["settle_steps"]
+    settle_tol: float = _LAW["settle_tol"]
+    phi_tol: float = _LAW["phi_tol"]
+    cross_tol: float = _LAW["cross_tol"]
     variant: Variant = "robust"
-    ttl: int = 20
-    extrapolate: bool = True
-    dedup: bool = True
-    gain: float = 1.0
-    keep_count: bool = True
-    pose_weight: float = 0.3
-    anchor: Anchor = "newest"
-    gamma: Gamma = "along"
-    row_change: RowChange = "downstream"
-    keep_connected: bool = True
-    link_margin: float = 1.0
-    agreement: Agreement = "push"
-    relay_ahead: bool = True
+    ttl: int = _ROBOT.ttl
+    extrapolate: bool = _ROBOT.extrapolate
+    dedup: bool = _ROBOT.dedup
+    gain: float = _ROBOT.gain
+    keep_count: bool = _ROBOT.keep_count
+    pose_weight: float = _ROBOT.pose_weight
+    anchor: Anchor = _LAW["anchor"]
+    gamma: Gamma = _LAW["gamma"]
+    row_change: RowChange = _LAW["row_change"]
+    keep_connected: bool = _ROBOT.keep_connected
+    link_margin: float = _ROBOT.link_margin
+    agreement: Agreement = _ROBOT.agreement
+    relay_ahead: bool = _ROBOT.relay_ahead
     engine: Engine = "reference"
-    fold: Fold = "direct"
-    hold: int = 150
-    rejoin: bool = True
-    start_hold: int = 10
+    fold: Fold = _ROBOT.fold
+    hold: int = _ROBOT.hold
+    rejoin: bool = _ROBOT.rejoin
+    start_hold: int = _ROBOT.start_hold
 
 
 @dataclass(frozen=True)
