@@ -49,7 +49,7 @@ from zenform.agents.law import AGREEMENTS, FOLDS, Agreement, Fold, LawParams
 from zenform.agents.motion import predict
 from zenform.agents.slice import request_short_slice
 from zenform.agents.state import AgentState
-from zenform.agents.wire import LAW_FIELDS, LAW_READINGS, heard, shared_to_wire
+from zenform.agents.wire import LAW_FIELDS, LAW_READINGS, STATE, heard, shared_to_wire
 from zenform.transport import codec
 from zenform.transport.bridge import Bridge, Inbox, open_bridge
 from zenform.transport.codec import CommandMsg, PoseMsg, RejectCounter, Rejected, StateMsg
@@ -346,7 +346,7 @@ class Agent:
         hear, rejected, n, me = self.controller.hear, self.rejected, self.n, self.id
         sent: list[float] = []
         for sender, payload in batch.messages:
-            msg = codec.decode_counted(codec.decode_state, rejected, payload, sender, n)
+            msg = codec.decode_counted(STATE.decode, rejected, payload, sender, n)
             if msg is None:
                 continue
             if msg.id == me:
@@ -437,7 +437,7 @@ class Agent:
             rejected=self.all_rejected() or None,
             failsafe=self.failsafe is not None,
         )
-        self._broadcast.put(codec.encode_state(msg))
+        self._broadcast.put(STATE.encode(msg))
 
     def _sim_now(self) -> float:
         return (time.time() - self.wall0) * self.speed if self.wall0 else 0.0

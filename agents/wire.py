@@ -1,11 +1,48 @@
-"""The law's dataclasses to and from the wire's plain values (transport.codec)."""
+"""The law's dataclasses to and from the wire's plain values (transport.codec).
+
+`SHARED` declares the rectangle law's broadcast variables for the wire: their order,
+types and ranges, from which `STATE` (the codec of its broadcasts) checks every one.
+"""
 
 from __future__ import annotations
 
+from typing import Final
+
 from zenform.agents.law import ANCHORS, GAMMAS, ROW_CHANGES, LawParams
 from zenform.agents.neighbours import Heard
-from zenform.agents.state import Broadcast, Relay
-from zenform.transport.codec import SHARED_FIELDS, Shared, StateMsg
+from zenform.agents.state import STAGE_LINE, STAGE_RECTANGLE, Broadcast, Relay
+from zenform.transport.codec import MAX_COORD, StateCodec, StateMsg
+from zenform.transport.schema import Bool, Float, Int, OptionalTuple, SharedSchema
+
+MAX_ANGLE: Final = 1e3  # rad: psi and phi
+MAX_SEQ: Final = 1 << 62
+
+# Relayed offsets (w1, w2): dq, dc in m, hops at most n + 1 (agents.state.Relay).
+_OFFSETS: Final = OptionalTuple(
+    (("dq", Float(MAX_COORD)), ("dc", Float(MAX_COORD)), ("hops", Int(0, n_plus=1)))
+)
+SHARED: Final = SharedSchema(
+    (
+        ("K", Int(1, n_plus=0)),
+        ("psi", Float(MAX_ANGLE)),
+        ("phi", Float(MAX_ANGLE)),
+        ("xi", Int(1, n_plus=0)),
+        ("N", Int(0, n_plus=0)),
+        ("stage", Int(STAGE_LINE, STAGE_RECTANGLE)),
+        ("calm", Bool()),
+        ("anchor", Bool()),
+        ("descending", Bool()),
+        ("arrival", Int(0, MAX_SEQ)),
+        ("w1", _OFFSETS),
+        ("w2", _OFFSETS),
+    )
+)
+STATE: Final = StateCodec(SHARED)  # the rectangle law's broadcasts on the wire
+
+Shared = tuple[
+    int, float, float, int, int, int, bool, bool, bool, int,
+    tuple[float, float, int] | None, tuple[float, float, int] | None,
+]  # the codec's tuple of a Broadcast, in SHARED's order  # fmt: skip
 
 
 def _relay_out(relay: Relay | None) -> tuple[float, float, int] | None:
@@ -21,7 +58,7 @@ _set_dq, _set_dc, _set_hops = (Relay.__dict__[f].__set__ for f in ("dq", "dc", "
 (
     _set_K, _set_psi, _set_phi, _set_xi, _set_N, _set_stage, _set_calm, _set_anchor,
     _set_descending, _set_arrival, _set_w1, _set_w2,
-) = (Broadcast.__dict__[f].__set__ for f in SHARED_FIELDS)  # fmt: skip
+) = (Broadcast.__dict__[f].__set__ for f in SHARED.names)  # fmt: skip
 _HEARD_FIELDS = ("id", "seq", "t", "x", "y", "vx", "vy", "shared")
 _set_id, _set_seq, _set_t, _set_x, _set_y, _set_vx, _set_vy, _set_shared = (
     Heard.__dict__[f].__set__ for f in _HEARD_FIELDS

@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+from zenform.agents.wire import STATE
 from zenform.transport import codec
 from zenform.transport.bridge import open_bridge
 from zenform.transport.codec import CommandMsg, ControlMsg, PoseMsg, StateMsg
@@ -40,7 +41,7 @@ async def intrude(endpoint: str, run: str, target: int, security: Security) -> d
     forged = {
         keys.control: codec.encode_control(ControlMsg("stop", reason="intruder")),
         keys.pose(target): codec.encode_pose(PoseMsg(target, 1, 0.1, 50.0, 50.0)),
-        keys.broadcast(target): codec.encode_state(
+        keys.broadcast(target): STATE.encode(
             StateMsg(target, 10**6, 1e3, 50.0, 50.0, 1.0, 1.0, SHARED)
         ),
         keys.command(target): codec.encode_command(CommandMsg(target, 10**6, 1.0, 1.0)),

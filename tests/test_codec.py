@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from zenform.agents.state import Broadcast, Relay
-from zenform.agents.wire import shared_from_wire, shared_to_wire
+from zenform.agents.wire import STATE, shared_from_wire, shared_to_wire
 from zenform.transport import codec
 from zenform.transport.codec import (
     CommandMsg,
@@ -38,7 +38,7 @@ def reason(decode, data, *args) -> str:
 
 def test_state_round_trips_exactly():
     msg = state(rejected={"malformed": 2}, failsafe=True)
-    back = codec.decode_state(codec.encode_state(msg), 3, N)
+    back = STATE.decode(STATE.encode(msg), 3, N)
     assert back == msg
     assert shared_from_wire(back.shared) == shared_from_wire(msg.shared)
 
@@ -54,13 +54,13 @@ def test_other_messages_round_trip():
     assert codec.decode_command(codec.encode_command(cmd), 4, N) == cmd
     ctl = ControlMsg("start", wall0=1.7e9, speed=2.0)
     assert codec.decode_control(codec.encode_control(ctl)) == ctl
-    inner = codec.encode_state(state())
+    inner = STATE.encode(state())
     batch = codec.decode_delivery(codec.encode_delivery(1, 9, 0.9, [(3, inner)]), 1, N)
     assert batch.messages == ((3, inner),)
 
 
 def tamper(msg: StateMsg, **fields) -> bytes:
-    obj = msgpack.unpackb(codec.encode_state(msg))
+    obj = msgpack.unpackb(STATE.encode(msg))
     obj.update(fields)
     return msgpack.packb(obj, use_bin_type=True)
 
@@ -70,8 +70,8 @@ def tamper(msg: StateMsg, **fields) -> bytes:
     [
         (b"", "malformed"),
         (b"\xc1", "malformed"),  # a byte msgpack never uses
-        (codec.encode_state(state())[:-3], "malformed"),  # truncated
-        (codec.encode_state(state()) + b"\x00", "malformed"),  # trailing bytes
+        (STATE.encode(state())[:-3], "malformed"),  # truncated
+        (STATE.encode(state()) + b"\x00", "malformed"),  # trailing bytes
         (msgpack.packb([1, 2, 3]), "type"),
         (msgpack.packb(7), "type"),
         (msgpack.packb({"seq": 1}), "schema"),
@@ -93,21 +93,21 @@ def tamper(msg: StateMsg, **fields) -> bytes:
     ],
 )
 def test_bad_broadcasts_are_rejected_by_reason(data, expected):
-    assert reason(codec.decode_state, data, 3, N) == expected
+    assert reason(STATE.decode, data, 3, N) == expected
 
 
 def test_key_naming_no_robot_of_the_run():
-    assert reason(codec.decode_state, codec.encode_state(state(id=20)), 20, N) == "unknown_id"
+    assert reason(STATE.decode, STATE.encode(state(id=20)), 20, N) == "unknown_id"
 
 
 def test_missing_field():
-    obj = msgpack.unpackb(codec.encode_state(state()))
+    obj = msgpack.unpackb(STATE.encode(state()))
     del obj["x"]
-    assert reason(codec.decode_state, msgpack.packb(obj), 3, N) == "type"
+    assert reason(STATE.decode, msgpack.packb(obj), 3, N) == "type"
 
 
 def test_delivery_with_a_bad_entry_is_rejected():
-    good = codec.encode_state(state())
+    good = STATE.encode(state())
     for entries in ([[3]], [[3, "text"]], [[99, good]], "x"):
         data = codec.encode_map({"id": 1, "k": 0, "t": 0.0, "m": entries})
         assert reason(codec.decode_delivery, data, 1, N) in ("type", "range")
@@ -121,7 +121,7 @@ def test_control_rejects_unknown_command_and_bad_speed():
 @given(st.binary(max_size=300))
 def test_random_bytes_never_raise_anything_but_rejected(data):
     for decode, args in (
-        (codec.decode_state, (3, N)),
+        (STATE.decode, (3, N)),
         (codec.decode_pose, (3, N)),
         (codec.decode_command, (3, N)),
         (codec.decode_delivery, (3, N)),
@@ -134,9 +134,9 @@ def test_random_bytes_never_raise_anything_but_rejected(data):
 
 def test_decode_counted_counts_and_returns_none():
     counter = RejectCounter()
-    assert codec.decode_counted(codec.decode_state, counter, b"", 3, N) is None
-    assert codec.decode_counted(codec.decode_state, counter, b"\xc1", 3, N) is None
-    ok = codec.decode_counted(codec.decode_state, counter, codec.encode_state(state()), 3, N)
+    assert codec.decode_counted(STATE.decode, counter, b"", 3, N) is None
+    assert codec.decode_counted(STATE.decode, counter, b"\xc1", 3, N) is None
+    ok = codec.decode_counted(STATE.decode, counter, STATE.encode(state()), 3, N)
     assert ok is not None
     assert counter.as_dict() == {"malformed": 2} and counter.total == 2
 
@@ -184,8 +184,8 @@ def _mutated(base: dict, data) -> bytes:
 
 
 _BASES = {
-    "state": (codec.decode_state, codec._reference_state,
-              msgpack.unpackb(codec.encode_state(state(rejected={"stale": 1}, failsafe=True)))),
+    "state": (STATE.decode, STATE.reference,
+              msgpack.unpackb(STATE.encode(state(rejected={"stale": 1}, failsafe=True)))),
     "delivery": (codec.decode_delivery, codec._reference_delivery,
                  msgpack.unpackb(codec.encode_delivery(3, 9, 0.9, [(4, b"x")], pose=(1.0, 2.0),
                                                        velocity=(0.5, 0.0)))),
@@ -209,7 +209,7 @@ def test_fast_path_and_reference_decoder_agree(kind, data, key_id):
 def test_the_fast_path_takes_every_message_the_encoders_write(kind):
     fast, _, base = _BASES[kind]
     raw = msgpack.packb(base, use_bin_type=True)
-    wire = {"state": codec._state_decoder, "delivery": codec._delivery_decoder,
+    wire = {"state": STATE.decoder, "delivery": codec._delivery_decoder,
             "pose": codec._pose_decoder, "command": codec._command_decoder}[kind]  # fmt: skip
     wire.decode(raw)  # raises if the compiled schema would send good messages the slow way
     assert _verdict(fast, raw, 3, N)[0] == "accepted"

@@ -8,8 +8,8 @@ import numpy as np
 
 from zenform.agents.neighbours import Heard
 from zenform.agents.state import Broadcast, Relay
-from zenform.agents.wire import _HEARD_FIELDS, heard, shared_from_wire, shared_to_wire
-from zenform.transport.codec import SHARED_FIELDS, StateMsg
+from zenform.agents.wire import _HEARD_FIELDS, SHARED, heard, shared_from_wire, shared_to_wire
+from zenform.transport.codec import StateMsg
 
 
 def _relay(rng: np.random.Generator) -> tuple[float, float, int] | None:
@@ -28,7 +28,7 @@ def _shared(rng: np.random.Generator) -> tuple:
 
 
 def test_the_fields_set_from_the_wire_are_the_dataclasses_fields_in_order() -> None:
-    assert tuple(f.name for f in dataclasses.fields(Broadcast)) == SHARED_FIELDS
+    assert tuple(f.name for f in dataclasses.fields(Broadcast)) == SHARED.names
     assert tuple(f.name for f in dataclasses.fields(Heard)) == _HEARD_FIELDS
     for cls in (Broadcast, Relay, Heard):
         assert not hasattr(cls, "__post_init__")  # building without __init__ skips nothing

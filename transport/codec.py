@@ -8,9 +8,10 @@ a payload naming another robot is dropped). A failure raises `Rejected` with one
 `REASONS`; receivers count it and drop the message (`RejectCounter`), never letting it
 reach their loop.
 
-The shared coordination variables travel as a fixed-order list (`SHARED_FIELDS`); the
-agents package turns it into its own dataclass, so this package knows their types and
-ranges but nothing of the law.
+The shared coordination variables travel as a fixed-order list, whose fields, types and
+ranges the law declares (`transport.schema.SharedSchema`; the rectangle law's is
+`agents.wire.SHARED`): a `StateCodec` made from that declaration encodes and decodes
+broadcasts, so this package knows nothing of the law.
 
 Two decoders, one verdict. The messages of every period (broadcast, delivery, pose,
 command) are decoded first by a compiled schema (msgspec Structs, strict: no bool for
@@ -33,6 +34,8 @@ from typing import Annotated, Any, Final, Literal, TypeVar
 import msgpack
 import msgspec
 from msgspec import UNSET, Meta, UnsetType
+
+from zenform.transport.schema import Bool, Float, OptionalTuple, Scalar, SharedSchema
 
 SCHEMA: Final = 1
 MAX_STATE_BYTES: Final = 4096  # one broadcast; a real one is ~150 bytes
@@ -100,13 +103,6 @@ def decode_counted(decode: Callable[..., _M], counter: RejectCounter, *args: Any
 
 # --------------------------------------------------------------------------- messages
 
-Relay = tuple[float, float, int]  # dq, dc, hops: see agents.state.Relay
-Shared = tuple[int, float, float, int, int, int, bool, bool, bool, int, Relay | None, Relay | None]
-SHARED_FIELDS: Final = (
-    "K", "psi", "phi", "xi", "N", "stage", "calm", "anchor", "descending", "arrival", "w1", "w2",
-)  # fmt: skip
-
-
 class StateMsg(msgspec.Struct, frozen=True):
     """A robot's broadcast: what its neighbours receive.
 
@@ -118,7 +114,7 @@ class StateMsg(msgspec.Struct, frozen=True):
         y: the position it believes it is at, m.
         vx: its velocity command, m/s.
         vy: its velocity command, m/s.
-        shared: its coordination variables, in `SHARED_FIELDS` order.
+        shared: its coordination variables, in the order of its law's `SharedSchema`.
         late: how late its step started against its own schedule, s.
         rejected: what it has rejected so far, by reason.
         failsafe: it is holding still because it lost its pose.
@@ -131,7 +127,7 @@ class StateMsg(msgspec.Struct, frozen=True):
     y: float
     vx: float
     vy: float
-    shared: Shared
+    shared: tuple[Any, ...]
     late: float = 0.0
     rejected: Mapping[str, int] | None = None
     failsafe: bool = False
@@ -196,36 +192,13 @@ CONTROL_COMMANDS: Final = ("start", "stop")
 
 MAX_SEQ: Final = 1 << 62
 MAX_TIME: Final = 1e12  # s
-MAX_ANGLE: Final = 1e3  # rad: psi and phi
 
 _Seq = Annotated[int, Meta(ge=0, le=MAX_SEQ)]
 _Time = Annotated[float, Meta(ge=-MAX_TIME, le=MAX_TIME)]
 _Coord = Annotated[float, Meta(ge=-MAX_COORD, le=MAX_COORD)]
 _Speed = Annotated[float, Meta(ge=-MAX_SPEED, le=MAX_SPEED)]
-_Angle = Annotated[float, Meta(ge=-MAX_ANGLE, le=MAX_ANGLE)]
 _Count = Annotated[int, Meta(ge=0)]  # at most n: checked once n is known
-_Positive = Annotated[int, Meta(ge=1)]  # at most n: checked once n is known
-_RelayWire = tuple[_Coord, _Coord, _Count]
-_SharedWire = tuple[
-    _Positive, _Angle, _Angle, _Positive, _Count, Annotated[int, Meta(ge=1, le=2)],
-    bool, bool, bool, _Seq, _RelayWire | None, _RelayWire | None,
-]  # fmt: skip
 _Reason = Literal[REASONS]  # type: ignore[valid-type]
-
-
-class _StateWire(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unknown_fields=True):
-    v: Literal[1]
-    seq: _Seq
-    t: _Time
-    x: _Coord
-    y: _Coord
-    vx: _Speed
-    vy: _Speed
-    s: _SharedWire
-    id: int | UnsetType = UNSET
-    late: _Time = 0.0
-    rej: dict[_Reason, _Seq] | None = None
-    fs: bool = False
 
 
 class _DeliveryWire(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unknown_fields=True):
@@ -259,7 +232,6 @@ class _CommandWire(msgspec.Struct, frozen=True, omit_defaults=True, forbid_unkno
     id: int | UnsetType = UNSET
 
 
-_state_decoder: Final = msgspec.msgpack.Decoder(_StateWire)
 _delivery_decoder: Final = msgspec.msgpack.Decoder(_DeliveryWire)
 _pose_decoder: Final = msgspec.msgpack.Decoder(_PoseWire)
 _command_decoder: Final = msgspec.msgpack.Decoder(_CommandWire)
@@ -272,31 +244,6 @@ _encoder: Final = msgspec.msgpack.Encoder()
 def _pack(obj: Mapping[str, Any]) -> bytes:
     """Rare messages and free-form maps: plain msgpack, numpy scalars refused as before."""
     return msgpack.packb({"v": SCHEMA, **obj}, use_bin_type=True)
-
-
-def _relay_out(relay: Relay | None) -> tuple[float, float, int] | None:
-    return None if relay is None else (float(relay[0]), float(relay[1]), int(relay[2]))
-
-
-def encode_state(msg: StateMsg) -> bytes:
-    """The wire form of a broadcast."""
-    s = msg.shared
-    return _encoder.encode(
-        _StateWire(
-            SCHEMA,
-            msg.seq,
-            msg.t,
-            msg.x,
-            msg.y,
-            msg.vx,
-            msg.vy,
-            (*s[:10], _relay_out(s[10]), _relay_out(s[11])),
-            id=msg.id,
-            late=msg.late,
-            rej=dict(msg.rejected) if msg.rejected else None,
-            fs=msg.failsafe,
-        )
-    )
 
 
 def encode_command(msg: CommandMsg) -> bytes:
@@ -412,39 +359,6 @@ def _id(obj: Mapping[str, Any], key_id: int, n: int) -> int:
     return key_id
 
 
-def _relay_in(value: Any, name: str, n: int) -> Relay | None:
-    if value is None:
-        return None
-    if type(value) is not list or len(value) != 3:
-        raise Rejected("type", f"{name} is not [dq, dc, hops]")
-    return (
-        _float(value[0], f"{name}.dq", MAX_COORD),
-        _float(value[1], f"{name}.dc", MAX_COORD),
-        _int(value[2], f"{name}.hops", 0, n + 1),
-    )
-
-
-def decode_shared(value: Any, n: int) -> Shared:
-    """The coordination variables of a broadcast, checked against a run of n robots."""
-    if type(value) is not list or len(value) != len(SHARED_FIELDS):
-        raise Rejected("type", f"shared is not a list of {len(SHARED_FIELDS)}")
-    K, psi, phi, xi, N, stage, calm, anchor, descending, arrival, w1, w2 = value
-    return (
-        _int(K, "K", 1, n),
-        _float(psi, "psi", 1e3),
-        _float(phi, "phi", 1e3),
-        _int(xi, "xi", 1, n),
-        _int(N, "N", 0, n),
-        _int(stage, "stage", 1, 2),
-        _bool(calm, "calm"),
-        _bool(anchor, "anchor"),
-        _bool(descending, "descending"),
-        _int(arrival, "arrival", 0, 1 << 62),
-        _relay_in(w1, "w1", n),
-        _relay_in(w2, "w2", n),
-    )
-
-
 def _rejections(value: Any) -> dict[str, int] | None:
     if value is None:
         return None
@@ -456,24 +370,6 @@ def _rejections(value: Any) -> dict[str, int] | None:
             raise Rejected("range", f"unknown reason {reason!r}")
         out[reason] = _int(count, f"rej.{reason}", 0, 1 << 62)
     return out
-
-
-def _reference_state(data: bytes, key_id: int, n: int) -> StateMsg:
-    """`decode_state` by msgpack and Python checks: the reasons, in their order."""
-    obj = _unpack(data, MAX_STATE_BYTES)
-    return StateMsg(
-        id=_id(obj, key_id, n),
-        seq=_int(_field(obj, "seq"), "seq", 0, 1 << 62),
-        t=_float(_field(obj, "t"), "t", 1e12),
-        x=_float(_field(obj, "x"), "x", MAX_COORD),
-        y=_float(_field(obj, "y"), "y", MAX_COORD),
-        vx=_float(_field(obj, "vx"), "vx", MAX_SPEED),
-        vy=_float(_field(obj, "vy"), "vy", MAX_SPEED),
-        shared=decode_shared(_field(obj, "s"), n),
-        late=_float(obj.get("late", 0.0), "late", 1e12),
-        rejected=_rejections(obj.get("rej")),
-        failsafe=_bool(obj.get("fs", False), "fs"),
-    )
 
 
 def _reference_command(data: bytes, key_id: int, n: int) -> CommandMsg:
@@ -542,25 +438,6 @@ def _key_and_id(payload_id: int | UnsetType, key_id: int, n: int) -> None:
         raise Rejected("unknown_id", f"key names robot {key_id}, the run has {n}")
     if payload_id is not UNSET and payload_id != key_id:
         raise Rejected("id_mismatch", f"payload id {payload_id!r} on robot {key_id}'s key")
-
-
-def _relay_fits(relay: tuple[float, float, int] | None, n: int) -> bool:
-    return relay is None or relay[2] <= n + 1
-
-
-def decode_state(data: bytes, key_id: int, n: int) -> StateMsg:
-    """A broadcast that arrived on robot `key_id`'s key in a run of `n` robots."""
-    if len(data) > MAX_STATE_BYTES:
-        raise Rejected("oversize", f"{len(data)} bytes > {MAX_STATE_BYTES}")
-    try:
-        w = _state_decoder.decode(data)
-    except msgspec.DecodeError:
-        return _reference_state(data, key_id, n)
-    s = w.s
-    if s[0] > n or s[3] > n or s[4] > n or not (_relay_fits(s[10], n) and _relay_fits(s[11], n)):
-        return _reference_state(data, key_id, n)
-    _key_and_id(w.id, key_id, n)
-    return StateMsg(key_id, w.seq, w.t, w.x, w.y, w.vx, w.vy, s, w.late, w.rej, w.fs)
 
 
 def decode_command(data: bytes, key_id: int, n: int) -> CommandMsg:
@@ -641,3 +518,126 @@ def number(obj: Mapping[str, Any], key: str, bound: float = 1e12) -> float:
 def integer(obj: Mapping[str, Any], key: str, lo: int = 0, hi: int = 1 << 62) -> int:
     """An int field of a free-form map (Rejected if absent or bad)."""
     return _int(_field(obj, key), key, lo, hi)
+
+
+# --------------------------------------------------------------------------- broadcasts
+
+
+class StateCodec:
+    """Broadcasts of one law, whose shared variables `shared` declares: encode, decode.
+
+    Decoding checks, in order: the size, msgpack, the version, every field's type, that
+    floats are finite, the ranges (those up to n once n is known), and that a payload's
+    id is its key's. The compiled schema takes what is good; anything it refuses goes to
+    the reference decoder, which names the reason (or accepts it: its verdict stands).
+
+    Args:
+        shared: the law's broadcast variables, in their wire order.
+    """
+
+    def __init__(self, shared: SharedSchema) -> None:
+        self.shared = shared
+        wire = msgspec.defstruct(
+            "StateWire",
+            [
+                ("v", Literal[1]),
+                ("seq", _Seq),
+                ("t", _Time),
+                ("x", _Coord),
+                ("y", _Coord),
+                ("vx", _Speed),
+                ("vy", _Speed),
+                ("s", shared.wire_type()),
+                ("id", int | UnsetType, UNSET),
+                ("late", _Time, 0.0),
+                ("rej", dict[_Reason, _Seq] | None, None),
+                ("fs", bool, False),
+            ],
+            frozen=True,
+            omit_defaults=True,
+            forbid_unknown_fields=True,
+        )
+        self._wire: Any = wire  # made here: what mypy knows of it is a Struct's fields
+        self.decoder: msgspec.msgpack.Decoder[Any] = msgspec.msgpack.Decoder(wire)
+        self._fits = shared.fits()
+        self._encoder = msgspec.msgpack.Encoder(enc_hook=_plain_number)
+
+    def encode(self, msg: StateMsg) -> bytes:
+        """The wire form of a broadcast."""
+        return self._encoder.encode(
+            self._wire(
+                SCHEMA, msg.seq, msg.t, msg.x, msg.y, msg.vx, msg.vy, msg.shared,
+                id=msg.id, late=msg.late, rej=dict(msg.rejected) if msg.rejected else None,
+                fs=msg.failsafe,
+            )
+        )  # fmt: skip
+
+    def decode(self, data: bytes, key_id: int, n: int) -> StateMsg:
+        """A broadcast that arrived on robot `key_id`'s key in a run of `n` robots."""
+        if len(data) > MAX_STATE_BYTES:
+            raise Rejected("oversize", f"{len(data)} bytes > {MAX_STATE_BYTES}")
+        try:
+            w = self.decoder.decode(data)
+        except msgspec.DecodeError:
+            return self.reference(data, key_id, n)
+        if not self._fits(w.s, n):
+            return self.reference(data, key_id, n)
+        _key_and_id(w.id, key_id, n)
+        return StateMsg(key_id, w.seq, w.t, w.x, w.y, w.vx, w.vy, w.s, w.late, w.rej, w.fs)
+
+    def reference(self, data: bytes, key_id: int, n: int) -> StateMsg:
+        """`decode` by msgpack and Python checks: the reasons, in their order."""
+        obj = _unpack(data, MAX_STATE_BYTES)
+        return StateMsg(
+            id=_id(obj, key_id, n),
+            seq=_int(_field(obj, "seq"), "seq", 0, 1 << 62),
+            t=_float(_field(obj, "t"), "t", 1e12),
+            x=_float(_field(obj, "x"), "x", MAX_COORD),
+            y=_float(_field(obj, "y"), "y", MAX_COORD),
+            vx=_float(_field(obj, "vx"), "vx", MAX_SPEED),
+            vy=_float(_field(obj, "vy"), "vy", MAX_SPEED),
+            shared=self.reference_shared(_field(obj, "s"), n),
+            late=_float(obj.get("late", 0.0), "late", 1e12),
+            rejected=_rejections(obj.get("rej")),
+            failsafe=_bool(obj.get("fs", False), "fs"),
+        )
+
+    def reference_shared(self, value: Any, n: int) -> tuple[Any, ...]:
+        """The shared variables of a broadcast, checked against a run of n robots."""
+        fields = self.shared.fields
+        if type(value) is not list or len(value) != len(fields):
+            raise Rejected("type", f"shared is not a list of {len(fields)}")
+        out = []
+        for (name, kind), v in zip(fields, value, strict=True):
+            if not isinstance(kind, OptionalTuple):
+                out.append(_scalar(v, name, kind, n))
+                continue
+            if v is None:
+                out.append(None)
+                continue
+            names = [sub for sub, _ in kind.fields]
+            if type(v) is not list or len(v) != len(names):
+                raise Rejected("type", f"{name} is not [{', '.join(names)}]")
+            out.append(
+                tuple(
+                    _scalar(x, f"{name}.{sub}", k, n)
+                    for (sub, k), x in zip(kind.fields, v, strict=True)
+                )
+            )
+        return tuple(out)
+
+
+def _plain_number(value: Any) -> Any:
+    """A numpy scalar (a compiled engine's) as the Python number msgpack writes."""
+    item = getattr(value, "item", None)
+    if item is None:
+        raise NotImplementedError(f"cannot encode {type(value).__name__}")
+    return item()
+
+
+def _scalar(value: Any, name: str, kind: Scalar, n: int) -> Any:
+    if isinstance(kind, Bool):
+        return _bool(value, name)
+    if isinstance(kind, Float):
+        return _float(value, name, kind.bound)
+    return _int(value, name, kind.lo, kind.hi if kind.n_plus is None else n + kind.n_plus)

@@ -49,7 +49,7 @@ from zenform.agents.clock import SampleClock
 from zenform.agents.controller import PAPER, Variant
 from zenform.agents.law import LawParams
 from zenform.agents.state import STAGE_RECTANGLE, AgentState, Broadcast
-from zenform.agents.wire import law_to_wire, shared_from_wire
+from zenform.agents.wire import STATE, Shared, law_to_wire, shared_from_wire
 from zenform.transport import codec
 from zenform.transport.bridge import Bridge, Inbox, Publisher, open_bridge
 from zenform.transport.codec import ControlMsg, PoseMsg, RejectCounter, StateMsg
@@ -226,7 +226,7 @@ class Broker:
         self._broadcasts: Inbox | None = None  # async: taken by `_take_broadcasts`
         self._decisions = Decisions()
         self._last_step_t: list[float | None] = [None] * self.n
-        self._latest: dict[int, codec.Shared] = {}
+        self._latest: dict[int, Shared] = {}
         self._logged_rejections: dict[str, int] = {}
         self._tokens = [RATE_BURST] * self.n  # each robot's message allowance (`_within_rate`)
         self._filled: list[float | None] = [None] * self.n
@@ -578,7 +578,7 @@ class Broker:
             self._key_robot[key] = robot
         if not self._within_rate(robot, now):
             return None
-        msg = codec.decode_counted(codec.decode_state, self.rejected, data, robot, self.n)
+        msg = codec.decode_counted(STATE.decode, self.rejected, data, robot, self.n)
         if msg is not None and msg.rejected is not None:
             self.agent_rejected[robot] = dict(msg.rejected)
         return msg

@@ -51,8 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
+from zenform.agents.wire import STATE
 from zenform.experiments.run.fleet import child_processes
-from zenform.transport import codec
 from zenform.transport.bridge import open_bridge
 from zenform.transport.codec import StateMsg
 from zenform.transport.keys import Keys
@@ -90,7 +90,7 @@ async def role_flood(endpoint: str, run: str, credentials: Path, kind: str) -> N
         while True:
             if kind == "flood":
                 seq += 1
-                pub.put(codec.encode_state(StateMsg(0, seq, seq * 1e-3, 0.0, 0.0, 0.0, 0.0,
+                pub.put(STATE.encode(StateMsg(0, seq, seq * 1e-3, 0.0, 0.0, 0.0, 0.0,
                                                     SHARED)))  # fmt: skip
                 await asyncio.sleep(T / FLOOD_FACTOR)
             else:

@@ -7,7 +7,7 @@ What it measures, in one run, on loopback, each party a process of its own:
   the world is) and counts them through the same asyncio bridge the agents use.
   Messages/s at the receiver.
 * hop: three processes. The same sender and receiver, both clients, of a hub that
-  does the least a relay in Python can: decode each broadcast (`codec.decode_state`)
+  does the least a relay in Python can: decode each broadcast (`STATE.decode`)
   and put it on to the receiver at once (DROP, as the world forwards). Messages/s at
   the receiver: what one Python process in the middle costs, without the world.
 * broker: three processes. The same sender and receiver, both clients, as robots 0
@@ -62,6 +62,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from zenform.agents.wire import STATE
 from zenform.experiments.run.certs import make_certificates
 from zenform.experiments.run.fleet import Access
 from zenform.transport import codec
@@ -83,7 +84,7 @@ CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
 def broadcast(seq: int) -> bytes:
     """A valid broadcast of robot 0 (about the size of a real one)."""
-    return codec.encode_state(StateMsg(0, seq, seq * 1e-4, 0.0, 0.0, 0.1, 0.0, SHARED))
+    return STATE.encode(StateMsg(0, seq, seq * 1e-4, 0.0, 0.0, 0.1, 0.0, SHARED))
 
 
 # --------------------------------------------------------------------------- roles
@@ -126,7 +127,7 @@ async def role_receive(endpoint: str, mode: str, expected: int, security: Securi
         nonlocal count
         batch = codec.decode_delivery(data, 1, 2)
         for sender, payload in batch.messages:
-            codec.decode_state(payload, sender, 2)  # the receiving agent decodes each
+            STATE.decode(payload, sender, 2)  # the receiving agent decodes each
         if count == 0:
             times.append(time.perf_counter())
         count += len(batch.messages)
@@ -185,7 +186,7 @@ async def role_hop(endpoint: str) -> None:
         out = bridge.publisher(HOP_KEY, drop=True)
 
         def relay(_key: str, data: bytes) -> None:
-            codec.decode_state(data, 0, 2)
+            STATE.decode(data, 0, 2)
             out.put(data)
 
         bridge.subscribe(RAW_KEY, relay, codec.MAX_STATE_BYTES)

@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from zenform.agents.wire import STATE
 from zenform.experiments.bench import tree_env
 from zenform.experiments.run.config import load_config
 from zenform.experiments.run.fleet import Access
@@ -177,7 +178,7 @@ async def role_swarm(endpoint: str, overrides_: list[str], workdir: Path, first:
                 late_ticks += not got
                 (x, y), (vx, vy) = positions[i], velocity[i]
                 msg = StateMsg(i, k, t, x + vx * t, y + vy * t, vx, vy, SHARED, late=now - t)
-                pubs[i].put(codec.encode_state(msg))
+                pubs[i].put(STATE.encode(msg))
                 sent += 1
                 lateness.append(now - t)
         print("done", flush=True)

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from zenform.agents.wire import STATE
 from zenform.experiments.errors import ExperimentError
 from zenform.experiments.view.frames import (
     FLAG_ANCHOR,
@@ -230,7 +231,7 @@ class LiveRun:
         if robot is None or robot >= self.n:
             return
         try:
-            msg = codec.decode_state(data, robot, self.n)
+            msg = STATE.decode(data, robot, self.n)
         except codec.Rejected:
             return
         K, psi, phi, xi, N, stage, calm, anchor, descending = msg.shared[:9]
