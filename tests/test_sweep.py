@@ -23,7 +23,7 @@ import pytest
 
 from zenform.experiments.cli import main
 from zenform.experiments.errors import ConfigError, ExperimentError
-from zenform.experiments.run.config import parse_override
+from zenform.experiments.run.config import parse_override, toml_value
 from zenform.experiments.sweep.grid import (
     DEFINITION_NAME,
     RESULTS_NAME,
@@ -41,7 +41,6 @@ from zenform.experiments.sweep.grid import (
     read_sweep,
     run_sweep,
     sweep_definition,
-    toml_value,
 )
 from zenform.experiments.sweep.stats import wilson_interval
 

@@ -42,14 +42,16 @@ names the file, the key, what was expected and what was found.
 
 from __future__ import annotations
 
+import json
 import math
-import re
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import MISSING as MISSING_FIELD
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Final, Literal
+
+import tomli_w
 
 from zenform.agents.controller import Variant as RobotVariant
 from zenform.agents.law import (
@@ -84,6 +86,7 @@ __all__ = [
     "config_to_toml",
     "load_config",
     "parse_override",
+    "toml_value",
 ]
 
 OVERRIDE_FILE: Final = "--set"
@@ -995,13 +998,46 @@ def _check_shared_processes(k: int, n: int, t: _Table, events: Sequence[FaultEve
         seen.append((j, processes, outage))
 
 
+def toml_value(value: Any) -> str:
+    """Return ``value`` as a TOML value that reads back with the same type and value.
+
+    Args:
+        value: A str, int, float, bool, or a list or table of them.
+
+    Returns:
+        The TOML text (the VALUE of a ``KEY=VALUE`` override).
+
+    Raises:
+        TypeError: ``value`` is of another type (a TOML date, for example).
+    """
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return int.__repr__(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return float.__repr__(value)
+    if isinstance(value, str):
+        # JSON's escapes are TOML's; DEL is the one control character JSON leaves bare.
+        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, Mapping):
+        pairs = ", ".join(f"{toml_value(str(k))} = {toml_value(v)}" for k, v in value.items())
+        return "{" + pairs + "}"
+    raise TypeError(f"cannot write {type(value).__name__} {value!r} as a config value")
+
+
 def _describe(default: Any) -> str:
     """Return a default value in words for an error message."""
     if default is None:
         return "absent"
     if default == ():
         return "no events"
-    return _toml_value(default)
+    return toml_value(default)
 
 
 def config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Config:
@@ -1282,53 +1318,8 @@ def config_to_dict(config: Config) -> dict[str, Any]:
     return result
 
 
-_BARE_KEY: Final = re.compile(r"[A-Za-z0-9_-]+")
-_ESCAPES: Final = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n",
-                   "\f": "\\f", "\r": "\\r"}  # fmt: skip
-
-
-def _toml_string(text: str) -> str:
-    """Return ``text`` as a TOML basic string."""
-    out = []
-    for char in text:
-        if char in _ESCAPES:
-            out.append(_ESCAPES[char])
-        elif ord(char) < 0x20 or ord(char) == 0x7F:
-            out.append(f"\\u{ord(char):04x}")
-        else:
-            out.append(char)
-    return '"' + "".join(out) + '"'
-
-
-def _toml_value(value: Any) -> str:
-    """Return ``value`` (str, int, float, bool or a list of them) as a TOML value."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return int.__repr__(value)
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            raise ValueError(f"cannot write the non-finite float {value!r}")
-        return float.__repr__(value)  # shortest repr: reads back exactly
-    if isinstance(value, str):
-        return _toml_string(value)
-    if isinstance(value, list | tuple):
-        if value and all(isinstance(v, list | tuple) for v in value):
-            rows = "".join(f"    {_toml_value(v)},\n" for v in value)
-            return f"[\n{rows}]"
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {type(value).__name__} {value!r} as TOML")
-
-
-def _toml_pair(key: str, value: Any) -> str:
-    """Return the TOML line(s) ``key = value``."""
-    if not _BARE_KEY.fullmatch(key):
-        raise ValueError(f"not a bare TOML key: {key!r}")
-    return f"{key} = {_toml_value(value)}\n"
-
-
 def config_to_toml(config: Config) -> str:
-    """Return the fully resolved config as TOML text.
+    """Return the fully resolved config as TOML text (tomli-w's).
 
     Every key is written explicitly (defaults included; absent optional keys omitted),
     floats with their shortest round-tripping repr, so :func:`load_config` reads the
@@ -1342,21 +1333,4 @@ def config_to_toml(config: Config) -> str:
     Returns:
         The TOML document.
     """
-    data = config_to_dict(config)
-    parts = ["# zenform config, fully resolved\n"]
-    parts += [_toml_pair(key, data[key]) for key in _TOP_SCALARS]
-    for section in _SECTION_TYPES:
-        parts.append(f"\n[{section}]\n")
-        tables = []
-        for key, value in data[section].items():
-            if isinstance(value, dict):
-                tables.append(f"\n[{section}.{key}]\n")
-                tables += [_toml_pair(k, v) for k, v in value.items()]
-            elif value and isinstance(value, list) and all(isinstance(v, dict) for v in value):
-                for item in value:
-                    tables.append(f"\n[[{section}.{key}]]\n")
-                    tables += [_toml_pair(k, v) for k, v in item.items()]
-            else:
-                parts.append(_toml_pair(key, value))
-        parts += tables
-    return "".join(parts)
+    return "# zenform config, fully resolved\n" + tomli_w.dumps(config_to_dict(config))

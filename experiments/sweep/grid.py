@@ -108,7 +108,13 @@ from typing import Any, Final, Literal, Protocol, TextIO
 from tqdm import tqdm
 
 from zenform.experiments.errors import MISSING, ConfigError, ExperimentError
-from zenform.experiments.run.config import OVERRIDE_FILE, Config, apply_overrides, config_from_dict
+from zenform.experiments.run.config import (
+    OVERRIDE_FILE,
+    Config,
+    apply_overrides,
+    config_from_dict,
+    toml_value,
+)
 from zenform.experiments.run.rundir import write_atomic
 from zenform.experiments.sweep.stats import wilson_interval
 
@@ -150,7 +156,6 @@ __all__ = [
     "run_sweep",
     "sweep_definition",
     "table_csv",
-    "toml_value",
     "validate_sweep",
     "write_outputs",
 ]
@@ -314,39 +319,6 @@ def format_value(value: Any) -> str:
     if isinstance(value, Mapping):
         return "{" + ",".join(f"{k}={format_value(v)}" for k, v in value.items()) + "}"
     return str(value)
-
-
-def toml_value(value: Any) -> str:
-    """Return ``value`` as a TOML value that reads back with the same type and value.
-
-    Args:
-        value: A str, int, float, bool, or a list or table of them.
-
-    Returns:
-        The TOML text (the VALUE of a ``KEY=VALUE`` override).
-
-    Raises:
-        TypeError: ``value`` is of another type (a TOML date, for example).
-    """
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return int.__repr__(value)
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return float.__repr__(value)
-    if isinstance(value, str):
-        # JSON's escapes are TOML's; DEL is the one control character JSON leaves bare.
-        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(toml_value(v) for v in value) + "]"
-    if isinstance(value, Mapping):
-        pairs = ", ".join(f"{toml_value(str(k))} = {toml_value(v)}" for k, v in value.items())
-        return "{" + pairs + "}"
-    raise TypeError(f"cannot write {type(value).__name__} {value!r} as a config value")
 
 
 # --------------------------------------------------------------------------- parsing
