@@ -3,8 +3,9 @@
 What an asynchronous run's world is, whichever clock drives it: each robot moves with its
 last command held (zero-order hold, clipped to vmax: kinematics (1) between samples);
 who hears a broadcast is every robot within r of its sender when it is sent; a robot's
-tick (its pose and what reached it) comes `TICK_LEAD` periods before its sample; and a
-run ends as a `RunResult`. `world.broker.Broker` (a launched run) and
+tick (its pose and what reached it) comes `TICK_LEAD` periods before its sample; each
+link's fate is the channel's, counted and logged alike (`decide`); and a run ends as a
+`RunResult`. `world.broker.Broker` (a launched run) and
 `world.eventsim.EventSimulator` (and its compiled twin `world.fastevents`) both use
 these, so the two worlds cannot drift apart.
 """
@@ -18,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from zenform.agents.state import Broadcast
+from zenform.world.channel import Channel, Decisions, Fates
 from zenform.world.spatial import Neighbourhoods, neighbourhoods
 from zenform.world.tracking import RunTracker
 
@@ -139,3 +141,31 @@ class InRange:
         d = positions[candidates] - positions[senders[of]]
         inside = np.hypot(d[:, 0], d[:, 1]) <= self.r
         return of[inside], candidates[inside]
+
+
+def decide(
+    channel: Channel,
+    tracker: RunTracker,
+    decisions: Decisions | None,
+    broadcasts: tuple[np.ndarray, np.ndarray, np.ndarray],
+    which: np.ndarray,
+    receivers: np.ndarray,
+) -> Fates:
+    """Each link's fate for broadcasts sent together, counted in `tracker` and logged.
+
+    Args:
+        channel: the delivery decisions.
+        tracker: the run's message counts (sent, delivered, dropped).
+        decisions: the period's decision log, or None (no log).
+        broadcasts: (senders, seqs, sent times) of each broadcast.
+        which: the broadcast of each link, ascending (`InRange.links`).
+        receivers: the receiver of each link.
+    """
+    senders, seqs, sent = broadcasts
+    fates = channel.send_many(senders, seqs, sent, which, receivers)
+    tracker.sent += len(senders)
+    tracker.delivered += int(np.count_nonzero(~fates.duplicate))
+    tracker.dropped += len(fates.lost)
+    if decisions is not None:
+        decisions.add_many(senders, seqs, fates)
+    return fates

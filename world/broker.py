@@ -57,7 +57,7 @@ from zenform.transport.keys import Keys, robot_of
 from zenform.transport.refusals import RefusalTap
 from zenform.transport.security import rate_limits
 from zenform.transport.session import INSECURE, Security, hub
-from zenform.world.asyncworld import TICK_LEAD, InRange, RunResult, ZeroOrderHold
+from zenform.world.asyncworld import TICK_LEAD, InRange, RunResult, ZeroOrderHold, decide
 from zenform.world.channel import Channel, Decisions, PerfectChannel
 from zenform.world.errors import BrokerError
 from zenform.world.initial import InitialConditions
@@ -669,10 +669,9 @@ class Broker:
         seqs = np.fromiter((msg.seq for msg in msgs), dtype=np.int64, count=len(msgs))
         sent = np.fromiter((msg.t for msg in msgs), dtype=float, count=len(msgs))
         which, receivers = self.in_range.links(self.positions, senders, t)
-        fates = self.channel.send_many(senders, seqs, sent, which, receivers)
-        self.tracker.sent += len(msgs)
-        self.tracker.delivered += int(np.count_nonzero(~fates.duplicate))
-        self.tracker.dropped += len(fates.lost)
+        decisions = self._decisions if self.log is not None else None
+        broadcasts = (senders, seqs, sent)
+        fates = decide(self.channel, self.tracker, decisions, broadcasts, which, receivers)
         # the delay counts from the sample: the hop to the world took some of it
         due = sent[fates.broadcast] + fates.delays
         now = due <= t
@@ -689,8 +688,6 @@ class Broker:
             ):
                 self._delayed_order += 1
                 heapq.heappush(self._delayed, (when, self._delayed_order, j, items[b]))
-        if self.log is not None:
-            self._decisions.add_many(senders, seqs, fates)
 
     def _release(self, t: float) -> None:
         """Put every delayed delivery due by t in its receiver's batch, in order."""

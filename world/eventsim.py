@@ -26,7 +26,7 @@ from zenform.agents.controller import PAPER, Controller, Variant
 from zenform.agents.law import LawParams
 from zenform.agents.neighbours import Heard
 from zenform.agents.state import AgentState, Broadcast
-from zenform.world.asyncworld import TICK_LEAD, InRange, RunResult, ZeroOrderHold
+from zenform.world.asyncworld import TICK_LEAD, InRange, RunResult, ZeroOrderHold, decide
 from zenform.world.channel import Channel, Decisions, PerfectChannel
 from zenform.world.formation import LatticeFit
 from zenform.world.initial import InitialConditions
@@ -234,19 +234,16 @@ class EventSimulator:
 
     def _relay(self, msg: Heard) -> None:
         """Hand one broadcast to the channel for every robot in range of its sender now."""
-        i = msg.id
-        self.tracker.sent += 1
-        _, receivers = self.in_range.links(self.positions, np.array([i]), msg.t)
-        fate = self.channel.send(i, receivers, msg.seq, msg.t)
-        self.tracker.delivered += int(np.count_nonzero(~fate.duplicate))
-        self.tracker.dropped += len(fate.lost)
-        for j, delay in zip(fate.receivers.tolist(), fate.delays.tolist(), strict=True):
+        sender = np.array([msg.id])
+        which, receivers = self.in_range.links(self.positions, sender, msg.t)
+        decisions = self._decisions if self.log is not None else None
+        broadcast = (sender, np.array([msg.seq]), np.array([msg.t]))
+        fates = decide(self.channel, self.tracker, decisions, broadcast, which, receivers)
+        for j, delay in zip(fates.receivers.tolist(), fates.delays.tolist(), strict=True):
             if delay <= 0.0:
                 self.robots[j].batch.append(msg)
             else:
                 self._push(msg.t + delay, _ARRIVAL, j, 0, msg)
-        if self.log is not None:
-            self._decisions.add(i, msg.seq, fate)
 
     def _outage(self, i: int, t: float, what: str, outage: Outage) -> None:
         robot = self.robots[i]
