@@ -88,7 +88,7 @@ class Variant:
             end that has heard the other (docs/algorithm.md, "The first messages, lost").
     """
 
-    name: VariantName = "paper"
+    name: VariantName = "robust"  # as the config's agent.variant
     ttl: int = 20
     extrapolate: bool = True
     dedup: bool = True
@@ -142,7 +142,7 @@ class Variant:
         )
 
 
-PAPER = Variant()
+PAPER = Variant("paper")
 
 
 def link_room(law: LawParams) -> float:

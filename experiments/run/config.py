@@ -226,7 +226,7 @@ class RunConfig:
 
 
 _LAW: Final = {f.name: f.default for f in fields(LawParams) if f.default is not MISSING_FIELD}
-_ROBOT: Final = RobotVariant("robust")  # the robust robot's options, as it defaults them
+_ROBOT: Final = RobotVariant()  # the robust robot's options, as it defaults them
 
 
 @dataclass(frozen=True)

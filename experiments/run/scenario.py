@@ -5,6 +5,9 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
+from typing import Final
+
 import numpy as np
 
 from zenform.agents.clock import SampleClock
@@ -14,27 +17,13 @@ from zenform.world import seeds
 from zenform.world.channel import Burst, FaultChannel, Faults, Partition
 from zenform.world.nemesis import Outage
 
+ROBOT_OPTIONS: Final = tuple(f.name for f in fields(Variant) if f.name != "name")
+
 
 def variant_of(config: Config) -> Variant:
-    """The robot the config runs (agent.variant and its options)."""
+    """The robot the config runs (agent.variant and its options, which [agent] names alike)."""
     a = config.agent
-    return Variant(
-        a.variant,
-        ttl=a.ttl,
-        extrapolate=a.extrapolate,
-        dedup=a.dedup,
-        gain=a.gain,
-        keep_count=a.keep_count,
-        pose_weight=a.pose_weight,
-        keep_connected=a.keep_connected,
-        link_margin=a.link_margin,
-        agreement=a.agreement,
-        relay_ahead=a.relay_ahead,
-        fold=a.fold,
-        hold=a.hold,
-        rejoin=a.rejoin,
-        start_hold=a.start_hold,
-    )
+    return Variant(a.variant, **{name: getattr(a, name) for name in ROBOT_OPTIONS})
 
 
 def clocks_of(config: Config) -> tuple[SampleClock, ...]:
