@@ -29,17 +29,20 @@ EXPERIMENTS_TOP = frozenset({"cli", "view", "bench"})
 # The control law: a pure function of its inputs (no I/O, clock, random draws or asyncio).
 LAW_MODULES = ("agents/law.py", "agents/state.py", "agents/fastlaw.py")
 LAW_MAY_IMPORT = frozenset({"__future__", "math", "collections", "dataclasses", "typing",
-                            "numpy", "zenform"})  # fmt: skip
+                            "numpy"})  # fmt: skip
+# ... and of zenform only the law itself and numba's decorator (fastlaw is compiled)
+LAW_MAY_IMPORT_ZENFORM = frozenset({"zenform.agents.law", "zenform.agents.state",
+                                    "zenform.agents.jit"})  # fmt: skip
 
 
 def imported(source: str) -> list[tuple[int, str]]:
-    """Each absolute import of `source`: (line, dotted module name)."""
+    """Each import of `source`: (line, dotted module name; a relative one as "." + its name)."""
     found = []
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.Import):
             found += [(node.lineno, alias.name) for alias in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            found.append((node.lineno, node.module))
+        elif isinstance(node, ast.ImportFrom):
+            found.append((node.lineno, "." * node.level + (node.module or "")))
     return found
 
 
@@ -48,7 +51,9 @@ def violations(subpackage: str, source: str) -> list[str]:
     wrong = []
     for line, module in imported(source):
         parts = module.split(".")
-        if parts[0] in SUBPACKAGES:
+        if module.startswith("."):
+            wrong.append(f"line {line}: a relative import ({module}): name it from zenform")
+        elif parts[0] in SUBPACKAGES:
             wrong.append(f"line {line}: imports {module} by its bare name, not zenform.{module}")
         elif parts[0] == "zenform" and len(parts) > 1 and parts[1] in SUBPACKAGES:
             if LAYERS.index(parts[1]) < LAYERS.index(subpackage):
@@ -88,6 +93,9 @@ def test_the_checker_catches_each_kind_of_violation():
         "line 3: world imports zenoh (only transport may)",
     ]
     assert violations("transport", "import zenoh\n") == []
+    assert violations("agents", "from ..world import sim\n") == [
+        "line 1: a relative import (..world): name it from zenform"
+    ]
 
 
 @pytest.mark.parametrize("subpackage", LAYERS)
@@ -140,8 +148,18 @@ def test_the_tests_and_the_notebook_import_zenform_by_its_name():
 
 @pytest.mark.parametrize("path", LAW_MODULES)
 def test_the_law_imports_nothing_with_a_clock_io_or_randomness(path):
-    tops = {m.split(".")[0] for _, m in imported((ROOT / path).read_text())}
-    assert tops <= LAW_MAY_IMPORT, tops - LAW_MAY_IMPORT
+    modules = {m for _, m in imported((ROOT / path).read_text())}
+    ours = {m for m in modules if m.split(".")[0] == "zenform"}
+    assert {m.split(".")[0] for m in modules - ours} <= LAW_MAY_IMPORT, modules
+    assert ours <= LAW_MAY_IMPORT_ZENFORM, ours - LAW_MAY_IMPORT_ZENFORM
+
+
+@pytest.mark.parametrize("base", ["errors.py", "progress.py"])
+def test_experiments_base_modules_import_no_role(base):
+    roles = {*EXPERIMENTS_LAYERS, *EXPERIMENTS_TOP}
+    modules = [m for _, m in imported((ROOT / "experiments" / base).read_text())]
+    assert [m for m in modules if m.split(".")[:2] == ["zenform", "experiments"]
+            and m.split(".")[2:3] and m.split(".")[2] in roles] == []  # fmt: skip
 
 
 def test_zenform_is_importable_from_anywhere_and_the_bare_names_are_not(tmp_path):

@@ -6,8 +6,9 @@ who hears a broadcast is every robot within r of its sender when it is sent; a r
 tick (its pose and what reached it) comes `TICK_LEAD` periods before its sample; each
 link's fate is the channel's, counted and logged alike (`decide`); and a run ends as a
 `RunResult`. `world.broker.Broker` (a launched run) and
-`world.eventsim.EventSimulator` (and its compiled twin `world.fastevents`) both use
-these, so the two worlds cannot drift apart.
+`world.eventsim.EventSimulator` both use these, so the two worlds cannot drift apart; the
+simulator's compiled twin `world.fastevents` takes `TICK_LEAD` and `RunResult` from here
+and mirrors the rest in its kernels, tested event for event against the simulator.
 """
 
 from __future__ import annotations

@@ -218,6 +218,7 @@ class Broker:
         self._commands = np.zeros((self.n, 2))
         # async
         self._wall0 = 0.0
+        self._last_now = 0.0  # `_now`: simulated time never goes back
         self._clocks = [settings.clock(i) for i in range(self.n)]
         self._batches: list[list[tuple[int, bytes]]] = [[] for _ in range(self.n)]
         self._delayed: list[tuple[float, int, int, tuple[int, bytes]]] = []  # `_release`
@@ -640,10 +641,12 @@ class Broker:
     # ------------------------------------------------------------------ async
 
     def _now(self) -> float:
-        """Simulated time now (async), s."""
+        """Simulated time now (async), s; never earlier than the last time asked."""
         if self._wall0 == 0.0:
             return 0.0
-        return max(0.0, (time.time() - self._wall0) * self.s.speed)
+        # the wall clock may step back (NTP): the world's time may not
+        self._last_now = max(self._last_now, (time.time() - self._wall0) * self.s.speed)
+        return self._last_now
 
     def _relay(self, msgs: list[StateMsg], datas: list[bytes]) -> None:
         """Deliver broadcasts, taken together, to every robot in range of each sender now.

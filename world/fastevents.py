@@ -246,7 +246,7 @@ def _build_grid(
 
 @njit_borrowing(cache=True)
 def _positions_at(rf: Arr, n: int, t: float, pos: Arr) -> None:
-    """`_advance_to(t)`: every robot's true position at t, into pos."""
+    """`ZeroOrderHold.advance_to(t)`: every robot's true position at t, into pos."""
     for i in range(n):
         dt = t - rf[i, R_HS]
         pos[i, 0] = rf[i, R_HX] + rf[i, R_VX] * dt
