@@ -199,7 +199,10 @@ class CompiledStep:
         self._width = fastlaw.NS
         self._out = np.zeros(fastlaw.NS)
         self._none = (  # no neighbours: the kernel still wants arrays of one row
-            np.zeros(1, dtype=np.int64), np.zeros(1), np.zeros(1), np.zeros((1, fastlaw.NS))
+            np.zeros(1, dtype=np.int64),
+            np.zeros(1),
+            np.zeros(1),
+            np.zeros((1, fastlaw.NS)),
         )
         # numba loads the kernel from its cache at the first call (~0.3 s): here, not at
         # the robot's first sample
@@ -270,6 +273,11 @@ class Controller:
         self.position: tuple[float, float] | None = None  # where it took itself to be
         self._still = variant.start_hold if variant.name == "robust" else 0  # samples left
         self._last: tuple[float, float, float, float, float] | None = None  # t, x, y, vx, vy
+
+    @property
+    def shared(self) -> Broadcast:
+        """What it broadcasts now."""
+        return self.state.shared
 
     def hear(self, msg: Heard) -> None:
         """Keep a neighbour's broadcast that reached the robot."""

@@ -137,12 +137,16 @@ class Memory:
         extrapolate: carry positions forward to the sample time.
         dedup: drop a message not newer, by seq, than one already heard from its sender.
         hold: periods a sender whose messages all expired is still `held` (0: never).
+        predict: past the paper's window, carry a position the way the rectangle law
+            moves a robot (`Heard.predicted`); off, with its commanded velocity, as
+            within the window (any other law: its broadcast has no psi).
     """
 
     ttl: float = PAPER_WINDOW
     extrapolate: bool = True
     dedup: bool = False
     hold: float = 0.0
+    predict: bool = True
 
 
 PAPER_MEMORY = Memory()
@@ -233,13 +237,16 @@ class NeighbourTable:
             # newest: carried forward the least, across no later change of velocity
             if not extrapolate:
                 chosen.append(meant.seen(position=newest))
-            elif self.memory.ttl > PAPER_WINDOW:
+            elif self.memory.ttl > PAPER_WINDOW and self.memory.predict:
                 chosen.append(newest.predicted(t, meant, self.period, self.v0, self.gain))
             else:
                 chosen.append(meant.seen(at=t, position=newest))
             mark = self._near.get(sender)
-            if x is not None and y is not None and self.memory.hold > 0.0 and (
-                mark is None or mark[0] != newest.t
+            if (
+                x is not None
+                and y is not None
+                and self.memory.hold > 0.0
+                and (mark is None or mark[0] != newest.t)
             ):
                 seen = chosen[-1]
                 self._near[sender] = (newest.t, math.hypot(seen.x - x, seen.y - y) <= self.reach)
@@ -285,9 +292,7 @@ class NeighbourTable:
         if self.memory.hold <= 0.0:
             return []
         silent = t - WITNESS_SILENCE * self.period
-        quiet = {
-            s for s, h in self._heard.items() if h[-1].t <= silent and self._within_reach(s)
-        }
+        quiet = {s for s, h in self._heard.items() if h[-1].t <= silent and self._within_reach(s)}
         quiet.update(self._held)
         return sorted(quiet)
 

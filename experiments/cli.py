@@ -200,12 +200,15 @@ def sweep(args: argparse.Namespace) -> int:
 
 
 def _report(name: str, summary: dict[str, Any]) -> None:
-    rows = "-".join(str(r) for r in summary["rows"])
     state = "formed" if summary["formed"] else "NOT formed"
     ttf = summary["time_to_form"]
+    if "rows" in summary:  # the rectangle law's
+        shape = f"rows {'-'.join(str(r) for r in summary['rows'])}, K̄ = {summary['K']}, "
+    else:
+        shape = f"law {summary['law']}, "
     print(
         f"{name}{'' if summary['mode'] == 'sim' else ' (' + summary['mode'] + ')'}: "
-        f"{state}, rows {rows}, K̄ = {summary['K']}, "
+        f"{state}, {shape}"
         f"error {summary['formation_error']:.2e} m"
         + (f", formed at t = {ttf:.1f} s" if ttf is not None else "")
         + f", {summary['steps']} steps"

@@ -347,7 +347,7 @@ def test_config_to_dict_is_complete_without_none(tmp_path):
         "settle_steps", "settle_tol", "phi_tol", "cross_tol", "variant", "ttl", "extrapolate",
         "dedup", "gain", "keep_count", "pose_weight", "anchor", "gamma", "row_change",
         "keep_connected", "link_margin", "agreement", "relay_ahead", "fold", "engine", "hold",
-        "rejoin", "start_hold",
+        "rejoin", "start_hold", "law",
     }  # fmt: skip
     assert set(data["faults"]) == {
         "loss", "delay", "jitter", "delay_dist", "duplicate", "reorder", "pose_noise", "events",

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -33,12 +34,12 @@ def _settings(config: Config) -> EventSettings:
     return event_settings(config, initial_conditions(config), law_params(config), stride=3)
 
 
-def _run(engine: type, config: Config, log_path: Path) -> RunResult:
+def _run(engine: type, config: Config, log_path: Path) -> RunResult[Any]:
     with LogWriter(log_path) as log:
         return engine(_settings(config), channel_of(config), log).run()
 
 
-def assert_same_run(config: Config, tmp_path: Path) -> tuple[RunResult, bytes]:
+def assert_same_run(config: Config, tmp_path: Path) -> tuple[RunResult[Any], bytes]:
     """Run both engines on `config`; everything they return and log must be equal."""
     ref = _run(EventSimulator, config, tmp_path / "reference.msgpack")
     fast = _run(FastEventSimulator, config, tmp_path / "fast.msgpack")
@@ -166,9 +167,7 @@ def _random_case(rng: np.random.Generator, case: int) -> list[str]:
             f'{{kind = "kill", at = {at:.2f}, robots = {robots}, restart_after = {length}}}'
         )
     elif rng.random() < 0.7:
-        events.append(
-            f'{{kind = "{kind}", at = {at:.2f}, robots = {robots}, duration = {length}}}'
-        )
+        events.append(f'{{kind = "{kind}", at = {at:.2f}, robots = {robots}, duration = {length}}}')
     if events:
         sets.append(f"faults.events=[{', '.join(events)}]")
     return sets

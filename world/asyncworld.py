@@ -15,28 +15,30 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 
-from zenform.agents.state import Broadcast
 from zenform.world.channel import Channel, Decisions, Fates
 from zenform.world.spatial import Neighbourhoods, neighbourhoods
-from zenform.world.tracking import RunTracker
+from zenform.world.tracking import Tracker
 
 TICK_LEAD = 0.25  # x T: a robot's tick (pose + deliveries) comes this long before its sample
 NEAR_SLACK = 1e-6  # relative slack on r + 2 vmax T, the reach of `InRange`'s candidates
 
 
+TrackerT = TypeVar("TrackerT", bound=Tracker)
+
+
 @dataclass
-class RunResult:
+class RunResult(Generic[TrackerT]):
     """An asynchronous run as its world ends it.
 
     Attributes:
         steps: periods T elapsed (lockstep in the broker: steps done).
         t: simulated time at the end, s.
         positions: ground truth at the end, (n, 2).
-        shared: every robot's last broadcast variables.
+        shared: every robot's last broadcast (the law's; `Broadcast`s of the rectangle's).
         tracker: the run's measurements.
         reason: why it ended (``duration``, ``formed``, ``interrupted``, ``error``, …).
         rejected: messages rejected by every process, by reason (launched runs).
@@ -48,8 +50,8 @@ class RunResult:
     steps: int
     t: float
     positions: np.ndarray
-    shared: list[Broadcast]
-    tracker: RunTracker
+    shared: list[Any]
+    tracker: TrackerT
     reason: str
     rejected: dict[str, int] = field(default_factory=dict)
     error: str | None = None
@@ -146,7 +148,7 @@ class InRange:
 
 def decide(
     channel: Channel,
-    tracker: RunTracker,
+    tracker: Tracker,
     decisions: Decisions | None,
     broadcasts: tuple[np.ndarray, np.ndarray, np.ndarray],
     which: np.ndarray,

@@ -199,7 +199,7 @@ class Broker:
             if settings.log_path is not None
             else None
         )
-        self.tracker = RunTracker(settings.law.s1, settings.law.s2, self.log, settings.stride)
+        self.tracker = RunTracker(self.log, settings.stride, s1=settings.law.s1, s2=settings.law.s2)
         self.k = 0
         self.t = 0.0
         self.error: BrokerError | None = None
@@ -247,7 +247,7 @@ class Broker:
         self._stop_reason = reason
         self._stop.set()
 
-    async def run(self, ready: Callable[[], None] | None = None) -> RunResult:
+    async def run(self, ready: Callable[[], None] | None = None) -> RunResult[RunTracker]:
         """Serve the run until it ends; `ready` is called once the hub listens."""
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):

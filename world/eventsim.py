@@ -18,22 +18,23 @@ from __future__ import annotations
 import heapq
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from zenform.agents.clock import SampleClock
-from zenform.agents.controller import PAPER, Controller, Variant
+from zenform.agents.controller import Variant
 from zenform.agents.law import LawParams
 from zenform.agents.neighbours import Heard
-from zenform.agents.state import AgentState, Broadcast
 from zenform.world.asyncworld import TICK_LEAD, InRange, RunResult, ZeroOrderHold, decide
 from zenform.world.channel import Channel, Decisions, PerfectChannel
-from zenform.world.formation import LatticeFit
+from zenform.world.errors import WorldError
 from zenform.world.initial import InitialConditions
+from zenform.world.laws import RectangleRobots, Robot, Robots
 from zenform.world.nemesis import Outage
 from zenform.world.runlog import LogWriter
 from zenform.world.spatial import neighbourhoods
-from zenform.world.tracking import RunTracker
+from zenform.world.tracking import Scored, Tracker
 
 # Event kinds, in the order they happen at equal times.
 _OUTAGE, _PERIOD, _TICK, _ARRIVAL, _SAMPLE = range(5)
@@ -44,7 +45,7 @@ class EventSettings:
     """What to run.
 
     Attributes:
-        law: the law's parameters.
+        robots: the law, bound to its parameters (`world.laws`).
         r: communication radius, m.
         initial: the initial conditions.
         clocks: each robot's sampling clock.
@@ -52,12 +53,11 @@ class EventSettings:
         metric_period: simulated seconds between formation-error evaluations.
         stop_when_formed: stop once formed within `final_tolerance`, all in stage two.
         final_tolerance: formation error that counts as finished, m.
-        variant: which robot runs.
         outages: robots killed or paused, and when.
         stride: keep every stride-th period for the trajectory plot.
     """
 
-    law: LawParams
+    robots: Robots
     r: float
     initial: InitialConditions
     clocks: tuple[SampleClock, ...]
@@ -65,14 +65,30 @@ class EventSettings:
     metric_period: float
     stop_when_formed: bool
     final_tolerance: float
-    variant: Variant = PAPER
     outages: tuple[Outage, ...] = ()
     stride: int = 1
+
+    @property
+    def rectangle(self) -> RectangleRobots:
+        """The paper's law, as the compiled engine needs it (it runs no other)."""
+        if not isinstance(self.robots, RectangleRobots):
+            raise WorldError("the compiled event engine runs the rectangle law only")
+        return self.robots
+
+    @property
+    def law(self) -> LawParams:
+        """The rectangle law's parameters (the compiled engine's)."""
+        return self.rectangle.params
+
+    @property
+    def variant(self) -> Variant:
+        """Which robot runs the rectangle law (the compiled engine's)."""
+        return self.rectangle.variant
 
 
 @dataclass
 class _Robot:
-    controller: Controller | None
+    controller: Robot | None
     clock: SampleClock
     pose: tuple[float, float, float, float, float] | None = None  # t, x, y, vx, vy
     batch: list[Heard] = field(default_factory=list)
@@ -80,7 +96,7 @@ class _Robot:
     sampled: float | None = None  # time of its last sample
 
 
-Progress = Callable[[float, LatticeFit, list[Broadcast], bool], None]
+Progress = Callable[[float, Scored, list[Any], bool], None]
 
 
 class EventSimulator:
@@ -100,20 +116,20 @@ class EventSimulator:
         self.n = ic.n
         self.channel = channel if channel is not None else PerfectChannel(ic.n)
         self.log = log
-        self.tracker = RunTracker(settings.law.s1, settings.law.s2, log, settings.stride)
-        self.motion = ZeroOrderHold(ic.positions, settings.law.vmax)
-        self.in_range = InRange(settings.r, settings.law.vmax, settings.law.T)
+        law = settings.robots
+        self.T = law.T
+        self.tracker = law.tracker(log, settings.stride)
+        self.motion = ZeroOrderHold(ic.positions, law.vmax)
+        self.in_range = InRange(settings.r, law.vmax, law.T)
         self.t = 0.0
         self.robots = [_Robot(self._controller(i), settings.clocks[i]) for i in range(self.n)]
-        self.shared = [r.controller.state.shared for r in self.robots if r.controller]
+        self.shared = [r.controller.shared for r in self.robots if r.controller]
         self._events: list[tuple[float, int, int, int, int, object]] = []
         self._order = 0
         self._decisions = Decisions()
 
-    def _controller(self, i: int) -> Controller:
-        ic = self.s.initial
-        state = AgentState.initial(i, int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i]))
-        return Controller(state, self.s.law, self.s.variant)
+    def _controller(self, i: int) -> Robot:
+        return self.s.robots.robot(i, self.s.initial)
 
     def _push(self, t: float, kind: int, robot: int = -1, k: int = 0, data: object = None) -> None:
         self._order += 1
@@ -126,9 +142,9 @@ class EventSimulator:
 
     # ------------------------------------------------------------------ the run
 
-    def run(self, progress: Progress | None = None) -> RunResult:
+    def run(self, progress: Progress | None = None) -> RunResult[Tracker]:
         """Run until the duration, or until formed (if asked), or Ctrl-C."""
-        s, T = self.s, self.s.law.T
+        s, T = self.s, self.T
         for i, r in enumerate(self.robots):
             self._push(max(0.0, r.clock.time(0) - TICK_LEAD * T), _TICK, i, 0)
             self._push(r.clock.time(0), _SAMPLE, i, 0)
@@ -170,7 +186,7 @@ class EventSimulator:
         self.motion.advance_to(self.t)
         if reason == "duration":
             self.t = min(self.t, s.duration)
-        if self.tracker.measured_at != period or self.tracker.fit is None:
+        if self.tracker.measured_at != period:
             self.tracker.measure(period, self.t, self.positions, self.shared)
         return RunResult(period, self.t, self.positions, list(self.shared), self.tracker, reason)
 
@@ -196,7 +212,7 @@ class EventSimulator:
     def _tick(self, i: int, k: int, t: float) -> None:
         """The world tells robot i its pose and hands it what reached it."""
         robot = self.robots[i]
-        self._push(max(t, robot.clock.time(k + 1) - TICK_LEAD * self.s.law.T), _TICK, i, k + 1)
+        self._push(max(t, robot.clock.time(k + 1) - TICK_LEAD * self.T), _TICK, i, k + 1)
         if robot.controller is None:
             robot.batch.clear()
             return
@@ -220,7 +236,7 @@ class EventSimulator:
         x, y = robot.controller.position or (x, y)
         self.motion.hold(i, t, result.vx, result.vy)
         self.motion.advance_to(t)  # who is in range now
-        self.shared[i] = result.state.shared
+        self.shared[i] = robot.controller.shared
         if (
             self.log is not None
             and robot.sampled is not None
@@ -230,7 +246,7 @@ class EventSimulator:
             self.log.write({"kind": "timing", "t": t, "agent": i, "k": k, "interval": interval,
                             "lateness": 0.0, "received": t})  # fmt: skip
         robot.sampled = t
-        self._relay(Heard(i, k, t, x, y, result.vx, result.vy, result.state.shared))
+        self._relay(Heard(i, k, t, x, y, result.vx, result.vy, self.shared[i]))
 
     def _relay(self, msg: Heard) -> None:
         """Hand one broadcast to the channel for every robot in range of its sender now."""
@@ -255,7 +271,7 @@ class EventSimulator:
             self.motion.hold(i, t, 0.0, 0.0)
         else:  # restarted: a fresh process, its setup from the world again
             robot.controller = self._controller(i)
-            self.shared[i] = robot.controller.state.shared
+            self.shared[i] = robot.controller.shared
         if self.log is not None:
             self.log.write({"kind": "nemesis", "t": t, "agent": i, "event": outage.kind,
                             "phase": what})  # fmt: skip

@@ -633,7 +633,7 @@ class FastEventSimulator:
             raise TypeError(f"the fast engine needs a FaultChannel, got {type(channel).__name__}")
         self.channel = FastChannel(channel, n)
         self.log = log
-        self.tracker = RunTracker(settings.law.s1, settings.law.s2, log, settings.stride)
+        self.tracker = RunTracker(log, settings.stride, s1=settings.law.s1, s2=settings.law.s2)
         law, variant = settings.law, settings.variant
         self.t = 0.0
         self.rf = aligned_zeros((n, NRF))  # a row: two whole lines, the range test's in one
@@ -732,7 +732,7 @@ class FastEventSimulator:
 
     # ------------------------------------------------------------------ the run
 
-    def run(self, progress: Progress | None = None) -> RunResult:
+    def run(self, progress: Progress | None = None) -> RunResult[RunTracker]:
         """Run until the duration, or until formed (if asked), or Ctrl-C."""
         s, T = self.s, self.s.law.T
         metric_every = max(1, round(s.metric_period / T))

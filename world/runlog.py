@@ -46,6 +46,7 @@ from typing import Any, BinaryIO
 import msgpack
 import numpy as np
 
+from zenform.agents.lawapi import Law
 from zenform.agents.state import Broadcast
 
 SCHEMA = 1
@@ -209,6 +210,15 @@ def agents_record(k: int, t: float, shared: list[Broadcast]) -> dict[str, Any]:
         "descending": [b.descending for b in shared],
         "calm": [b.calm for b in shared],
     }
+
+
+def law_agents_record(k: int, t: float, law: Law, shared: list[Any]) -> dict[str, Any]:
+    """The `agents` record of step k for any law: each field of its schema, every robot's."""
+    columns = zip(*(law.to_wire(b) for b in shared), strict=True)
+    record: dict[str, Any] = {"kind": "agents", "k": k, "t": t}
+    for name, column in zip(law.schema.names, columns, strict=True):
+        record[name] = [list(v) if isinstance(v, tuple) else v for v in column]
+    return record
 
 
 def deliveries_record(

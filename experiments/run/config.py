@@ -68,6 +68,14 @@ from zenform.agents.law import (
     RowChange,
 )
 from zenform.experiments.errors import MISSING, ConfigError
+from zenform.experiments.run.laws import (
+    RECTANGLE,
+    SPEC,
+    SPEC_EXPECTED,
+    check_values,
+    is_rectangle,
+    load_law,
+)
 
 __all__ = [
     "OVERRIDE_FILE",
@@ -313,6 +321,11 @@ class AgentConfig:
             docs/algorithm.md, "The first messages, lost"). Asynchronous runs only: in
             lockstep every robot hears every neighbour at every step, and it does
             nothing.
+        law: Which law runs: ``"rectangle"`` (the paper's, default) or a law of your own,
+            ``"package.module:Name"`` (docs/writing-a-law.md), whose parameters are the
+            ``[law]`` table. Of ``[agent]``, such a law's robots use ``variant`` (the
+            paper's memoryless robot, or the robust one) and the robust robot's ``ttl``,
+            ``extrapolate`` and ``dedup``; the rest are the rectangle law's.
     """
 
     # One set of defaults: the detector's and the readings' are the law's (LawParams),
@@ -340,6 +353,7 @@ class AgentConfig:
     hold: int = _ROBOT.hold
     rejoin: bool = _ROBOT.rejoin
     start_hold: int = _ROBOT.start_hold
+    law: str = RECTANGLE
 
 
 @dataclass(frozen=True)
@@ -464,6 +478,9 @@ class Config:
         agent: The ``[agent]`` section.
         faults: The ``[faults]`` section.
         clocks: The ``[clocks]`` section.
+        law: The ``[law]`` section: the parameters of a law of your own (``agent.law``),
+            checked against its ``Params``, as (key, value) pairs (lists as tuples, so
+            that a config hashes); empty for the rectangle law.
         source: Where the config was read from (the file path). It is provenance, not
             configuration: it takes no part in ``==`` and is not written by
             :func:`config_to_dict` or :func:`config_to_toml`.
@@ -477,6 +494,7 @@ class Config:
     agent: AgentConfig = field(default_factory=AgentConfig)
     faults: FaultsConfig = field(default_factory=FaultsConfig)
     clocks: ClocksConfig = field(default_factory=ClocksConfig)
+    law: tuple[tuple[str, Any], ...] = ()
     source: str = field(default="<config>", compare=False)
 
 
@@ -497,7 +515,8 @@ _SUBTABLE_KEYS: Final[dict[str, tuple[str, ...]]] = {
 """The keys of each sub-table that ``--set section.table.key=...`` can reach."""
 _EVENT_KEYS: Final = tuple(f.name for f in fields(FaultEvent))
 _TOP_SCALARS: Final = ("name", "seed")
-_TOP_KEYS: Final = (*_TOP_SCALARS, *_SECTION_TYPES)
+LAW_SECTION: Final = "law"  # a law of the user's own: its keys are its Params' fields
+_TOP_KEYS: Final = (*_TOP_SCALARS, *_SECTION_TYPES, LAW_SECTION)
 
 
 # --------------------------------------------------------------------------- validation
@@ -805,7 +824,41 @@ def _agent(t: _Table) -> AgentConfig:
         hold=t.get_int("hold", d.hold, _GE0),
         rejoin=t.get_bool("rejoin", d.rejoin),
         start_hold=t.get_int("start_hold", d.start_hold, _GE0),
+        law=_law_spec(t, d.law),
     )
+
+
+def _law_spec(t: _Table, default: str) -> str:
+    """The ``agent.law`` name: "rectangle", or "package.module:Name" (loaded later)."""
+    value = t.raw("law")
+    if value is MISSING:
+        return default
+    if not isinstance(value, str) or not (is_rectangle(value) or SPEC.fullmatch(value)):
+        raise t.error("law", SPEC_EXPECTED, value)
+    return value
+
+
+def _law_table(
+    file: str, data: Mapping[str, Any], agent: AgentConfig
+) -> tuple[tuple[str, Any], ...]:
+    """The ``[law]`` table, checked against the parameters of the law ``agent.law`` names."""
+    table = data.get("law", {})
+    if not isinstance(table, Mapping):
+        raise ConfigError(file, "law", "a table [law]", table)
+    if is_rectangle(agent.law):
+        for key, value in table.items():
+            raise ConfigError(
+                file, f"law.{key}", "no [law] table with agent.law = \"rectangle\"", value,
+                reason="the rectangle law's parameters are [params] and [agent]",
+            )  # fmt: skip
+        return ()
+    values = check_values(load_law(agent.law, file), table, file)
+    return tuple((key, _frozen(value)) for key, value in values.items())
+
+
+def _frozen(value: Any) -> Any:
+    """``value`` with every list a tuple (a config hashes)."""
+    return tuple(_frozen(v) for v in value) if isinstance(value, list | tuple) else value
 
 
 def _burst(t: _Table) -> BurstConfig | None:
@@ -1083,6 +1136,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Confi
     clocks = _clocks(clocks_table)
     _check_lockstep(run, {"faults": (faults_table, faults), "clocks": (clocks_table, clocks)})
     _check_shared_processes(run.agents_per_process, swarm.n, faults_table, faults.events)
+    law = _law_table(source, data, agent)
     return Config(
         name=name,
         seed=seed,
@@ -1092,6 +1146,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Confi
         agent=agent,
         faults=faults,
         clocks=clocks,
+        law=law,
         source=source,
     )
 
@@ -1232,6 +1287,8 @@ def apply_overrides(
             if leaf not in _SUBTABLE_KEYS.get(f"{section}.{subtable}", ()):
                 raise _unknown_override(key, value)
             path.append(subtable)
+        elif section == LAW_SECTION and sub:
+            leaf = sub  # the law's own keys: checked against its Params on validation
         elif section not in _SECTION_KEYS or sub not in _SECTION_KEYS[section]:
             raise _unknown_override(key, value)
         else:
@@ -1315,6 +1372,8 @@ def config_to_dict(config: Config) -> dict[str, Any]:
         result[section] = _plain(getattr(config, section))
     if config.swarm.density is not None:  # the area follows from it
         del result["swarm"]["area"]
+    if config.law:
+        result[LAW_SECTION] = {key: _plain(value) for key, value in config.law}
     return result
 
 

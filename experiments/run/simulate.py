@@ -16,11 +16,13 @@ from typing import Any
 import numpy as np
 
 from zenform.agents.law import LawParams
+from zenform.agents.lawrobot import law_memory
 from zenform.agents.state import STAGE_RECTANGLE, Broadcast
 from zenform.experiments.errors import ConfigError
 from zenform.experiments.progress import Progress
 from zenform.experiments.run import rundir
 from zenform.experiments.run.config import Config
+from zenform.experiments.run.laws import is_rectangle, load_law, params_of
 from zenform.experiments.run.plots import plot_trajectories
 from zenform.experiments.run.scenario import channel_of, clocks_of, outages_of, variant_of
 from zenform.world.errors import InitialConditionError
@@ -29,11 +31,12 @@ from zenform.world.fastevents import FastEventSimulator
 from zenform.world.fastsim import FastSimulator
 from zenform.world.formation import FORMED_TOLERANCE, LatticeFit, fit_lattice, is_formed_strict
 from zenform.world.initial import InitialConditions, draw_initial
+from zenform.world.laws import LawRobots, RectangleRobots, Robots
 from zenform.world.phases import phase_durations
 from zenform.world.runlog import FULL_LOG, LOG_NAME, LogEstimate, LogPolicy, LogWriter, pose_record
-from zenform.world.sim import Simulator, SwarmSnapshot
+from zenform.world.sim import LawSimulator, Simulator, SwarmSnapshot
 from zenform.world.spatial import neighbourhoods
-from zenform.world.tracking import RunTracker, consensus_K
+from zenform.world.tracking import RunTracker, Scored, Tracker, consensus_K
 
 # stop_when_formed stops once the run is formed, its error is below this fraction of
 # min(s1, s2), and every robot is in stage two (with K̄ = 1 and s1 = s2 the stage-one line
@@ -147,9 +150,11 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
         ConfigError: the config has no connected start.
     """
     ic = initial_conditions(config)
-    params = law_params(config)
-    steps = max(1, math.ceil(config.run.duration / params.T - 1e-9))
+    rectangle = is_rectangle(config.agent.law)
+    T = config.params.T
+    steps = max(1, math.ceil(config.run.duration / T - 1e-9))
     stride = max(1, steps * ic.n * 2 // MAX_TRAJECTORY_FLOATS)
+    robots = None if rectangle else law_robots(config)
     log = None
     if out is not None:
         out = rundir.prepare(out, config)
@@ -166,48 +171,120 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
             "name": config.name,
             "params": params_dict(config),
         }
+        if robots is not None:
+            head["law"] = config.agent.law
         if not policy.full:  # a full log's run record is what it always was
             head["log"] = policy.as_record()
         log.write(head)
+    outcome: _Outcome
     try:
-        if config.run.mode == "async":
-            k, t, positions, shared, tracker, reason = _run_events(
-                config, ic, params, stride, log, progress
-            )
+        if robots is not None:
+            outcome = _run_law(config, ic, robots, steps, stride, log, progress)
+        elif config.run.mode == "async":
+            outcome = _run_events(config, ic, law_params(config), stride, log, progress)
         else:
-            k, t, positions, shared, tracker, reason = _run_lockstep(
-                config, ic, params, steps, stride, log, progress
-            )
+            outcome = _run_lockstep(config, ic, law_params(config), steps, stride, log, progress)
     except BaseException:
         if log is not None:
             log.close()  # keep every step written so far
         raise
+    k, t, positions, shared, tracker, reason = outcome
     tracker.trajectory.append(positions.copy())
-    summary = summarise(config, "sim", k, t, positions, shared, tracker, reason)
-    if log is not None:
-        log.write(pose_record(k, t, positions), always=True)
-        log.write({"kind": "end", "steps": k, "final_time": t, "reason": reason})
-        log.close()
-    if out is not None:
-        rundir.write_summary(out, summary)
+    if isinstance(tracker, RunTracker):
+        summary = summarise(config, "sim", k, t, positions, shared, tracker, reason)
         rows = "-".join(str(r) for r in summary["rows"])
         title = (
             f"{config.name}: n = {ic.n}, K̄ = {summary['K']}, rows {rows}, "
             f"{'formed' if summary['formed'] else 'not formed'}, t = {t:.1f} s"
         )
         fit = tracker.fit
+        sites = fit.sites if summary["formed"] and fit is not None else None
+    else:
+        summary = summarise_law(config, "sim", k, t, positions, tracker, reason)
+        title = (
+            f"{config.name}: n = {ic.n}, law {summary['law']}, "
+            f"{'formed' if summary['formed'] else 'not formed'}, t = {t:.1f} s"
+        )
+        sites = None
+    if log is not None:
+        log.write(pose_record(k, t, positions), always=True)
+        log.write({"kind": "end", "steps": k, "final_time": t, "reason": reason})
+        log.close()
+    if out is not None:
+        rundir.write_summary(out, summary)
         plot_trajectories(
-            np.stack(tracker.trajectory),
-            out / rundir.TRAJECTORIES_NAME,
-            title,
-            sites=fit.sites if summary["formed"] and fit is not None else None,
+            np.stack(tracker.trajectory), out / rundir.TRAJECTORIES_NAME, title, sites=sites
         )
     if reason == "interrupted":
         raise KeyboardInterrupt
     return summary
 
 
-_Outcome = tuple[int, float, np.ndarray, list[Broadcast], RunTracker, str]
+def law_robots(config: Config) -> LawRobots:
+    """The law of the user's own that `config` names, its parameters and its robots."""
+    law = load_law(config.agent.law, config.source)
+    p, a = config.params, config.agent
+    params = params_of(law, dict(config.law), config.swarm.n, p.T, p.vmax, p.r)
+    memory = law_memory(a.variant == "robust", a.ttl, a.extrapolate, a.dedup)
+    return LawRobots(law, params, p.T, p.vmax, memory)
+
+
+def _run_law(
+    config: Config,
+    ic: InitialConditions,
+    robots: LawRobots,
+    steps: int,
+    stride: int,
+    log: LogWriter | None,
+    progress: Progress | None,
+) -> _Outcome:
+    """A law of the user's own, on the reference engines: lockstep, or in virtual time."""
+    if config.run.mode == "async":
+        settings = event_settings(config, ic, robots, stride, final_tolerance=0.0)
+        simulator = EventSimulator(settings, channel_of(config), log)
+
+        def show(t: float, fit: Scored, shared: list[Any], formed: bool) -> None:
+            if progress is not None:
+                progress.update(_status(t, fit.error, None, formed))
+
+        run = simulator.run(show)
+        if progress is not None:
+            progress.update(_status(run.t, run.tracker.error, None, run.tracker.formed), force=True)
+            progress.close()
+        return run.steps, run.t, run.positions, run.shared, run.tracker, run.reason
+    starts = [robots.start(i, ic) for i in range(ic.n)]
+    sim = LawSimulator(robots.law, robots.params, config.params.r, robots.T, robots.vmax,
+                       starts, ic.positions)  # fmt: skip
+    tracker = robots.tracker(log, stride)
+    metric_every = max(1, round(config.run.metric_period / robots.T))
+
+    def observe(snap: SwarmSnapshot) -> None:
+        tracker.observe(snap.k, snap.t, snap.positions, sim.shared(), snap.links)
+
+    reason = "duration"
+    try:
+        while sim.k < steps:
+            sim.advance(observe)
+            if sim.k % metric_every == 0 or sim.k == steps:
+                tracker.measure(sim.k, sim.t, sim.positions, sim.shared())
+                if progress is not None:
+                    progress.update(_status(sim.t, tracker.error, None, tracker.formed))
+                if config.run.stop_when_formed and tracker.finished(sim.t, 0.0, sim.shared()):
+                    reason = "formed"
+                    break
+            if log is not None:
+                log.flush()
+    except KeyboardInterrupt:
+        reason = "interrupted"
+    if tracker.measured_at != sim.k:
+        tracker.measure(sim.k, sim.t, sim.positions, sim.shared())
+    if progress is not None:
+        progress.update(_status(sim.t, tracker.error, None, tracker.formed), force=True)
+        progress.close()
+    return sim.k, sim.t, sim.positions, sim.shared(), tracker, reason
+
+
+_Outcome = tuple[int, float, np.ndarray, list[Any], Tracker, str]
 
 
 def _run_lockstep(
@@ -225,7 +302,7 @@ def _run_lockstep(
     sim: Simulator | FastSimulator = engine(params, config.params.r, ic)
     metric_every = max(1, round(config.run.metric_period / params.T))
     tol_final = FINAL_TOLERANCE * min(params.s1, params.s2)
-    tracker = RunTracker(params.s1, params.s2, log, stride)
+    tracker = RunTracker(log, stride, s1=params.s1, s2=params.s2)
 
     def observe(snap: SwarmSnapshot) -> None:
         shared = [s.shared for s in snap.states]
@@ -245,7 +322,7 @@ def _run_lockstep(
                 fit = measure()
                 stages = sim.stages()
                 if progress is not None:
-                    progress.update(_status(sim.t, fit, stages, tracker.formed))
+                    progress.update(_status(sim.t, fit.error, stages, tracker.formed))
                 if config.run.stop_when_formed and tracker.finished_stages(
                     sim.t, tol_final, all(s == STAGE_RECTANGLE for s in stages)
                 ):
@@ -258,7 +335,7 @@ def _run_lockstep(
     last = tracker.fit
     fit = measure() if last is None or tracker.measured_at != sim.k else last
     if progress is not None:
-        progress.update(_status(sim.t, fit, sim.stages(), tracker.formed), force=True)
+        progress.update(_status(sim.t, fit.error, sim.stages(), tracker.formed), force=True)
         progress.close()
     return sim.k, sim.t, sim.positions, sim.shared(), tracker, reason
 
@@ -276,34 +353,44 @@ def _run_events(
     engine = FastEventSimulator if config.run.engine == "fast" else EventSimulator
     simulator = engine(settings, channel_of(config), log)
 
-    def show(t: float, fit: LatticeFit, shared: list[Broadcast], formed: bool) -> None:
+    def show(t: float, fit: Scored, shared: list[Any], formed: bool) -> None:
         if progress is not None:
-            progress.update(_status(t, fit, [s.stage for s in shared], formed))
+            progress.update(_status(t, fit.error, [s.stage for s in shared], formed))
 
     result = simulator.run(show)
     if progress is not None:
-        fit = result.tracker.fit
-        if fit is not None:
-            stages = [s.stage for s in result.shared]
-            progress.update(_status(result.t, fit, stages, result.tracker.formed), force=True)
+        tracker, stages = result.tracker, [s.stage for s in result.shared]
+        progress.update(_status(result.t, tracker.error, stages, tracker.formed), force=True)
         progress.close()
     return result.steps, result.t, result.positions, result.shared, result.tracker, result.reason
 
 
 def event_settings(
-    config: Config, ic: InitialConditions, params: LawParams, stride: int
+    config: Config,
+    ic: InitialConditions,
+    law: LawParams | Robots,
+    stride: int,
+    final_tolerance: float | None = None,
 ) -> EventSettings:
-    """What the event simulator runs for `config` (either engine)."""
+    """What the event simulator runs for `config` (either engine; rectangle: its params).
+
+    `final_tolerance` (m) is what `run.stop_when_formed` stops within; by default the
+    rectangle's, a share of min(s1, s2).
+    """
+    if isinstance(law, LawParams):
+        robots: Robots = RectangleRobots(law, variant_of(config))
+        tolerance = FINAL_TOLERANCE * min(law.s1, law.s2)
+    else:
+        robots, tolerance = law, 0.0
     return EventSettings(
-        law=params,
+        robots=robots,
         r=config.params.r,
         initial=ic,
         clocks=clocks_of(config),
         duration=config.run.duration,
         metric_period=config.run.metric_period,
         stop_when_formed=config.run.stop_when_formed,
-        final_tolerance=FINAL_TOLERANCE * min(params.s1, params.s2),
-        variant=variant_of(config),
+        final_tolerance=tolerance if final_tolerance is None else final_tolerance,
         outages=outages_of(config),
         stride=stride,
     )
@@ -315,12 +402,11 @@ def params_dict(config: Config) -> dict[str, float]:
     return {"s1": p.s1, "s2": p.s2, "r": p.r, "T": p.T, "v0": p.v0, "vmax": p.vmax}
 
 
-def _status(t: float, fit: LatticeFit, stages: list[int], formed: bool) -> str:
-    count = collections.Counter(stages)
-    return (
-        f"t = {t:8.1f} s  stage 1: {count.get(1, 0):3d}  stage 2: {count.get(2, 0):3d}"
-        f"  error {fit.error:9.4f} m  {'formed' if formed else ''}"
-    )
+def _status(t: float, error: float, stages: list[int] | None, formed: bool) -> str:
+    """The progress line: time, (the rectangle's stages,) the error, formed."""
+    count = collections.Counter(stages or ())
+    stage = f"  stage 1: {count.get(1, 0):3d}  stage 2: {count.get(2, 0):3d}" if stages else ""
+    return f"t = {t:8.1f} s{stage}  error {error:9.4f} m  {'formed' if formed else ''}"
 
 
 def formed_strict(
@@ -339,6 +425,69 @@ def formed_strict(
     return is_formed_strict(fit, p.s1, p.s2, agreed)
 
 
+def run_summary(
+    config: Config,
+    mode: str,
+    steps: int,
+    t: float,
+    positions: np.ndarray,
+    tracker: Tracker,
+    reason: str,
+    rejected: dict[str, int] | None = None,
+) -> dict[str, Any]:
+    """What summary.json says of a finished run of any law (the run-directory contract)."""
+    velocity = tracker.velocity()
+    return {
+        "name": config.name,
+        "n": config.swarm.n,
+        "mode": mode,
+        "timing": config.run.mode,
+        "law": config.agent.law,
+        "variant": config.agent.variant,
+        "engine": config.run.engine if mode == "sim" else config.agent.engine,
+        "seed": config.seed,
+        "formed": tracker.formed,
+        "formation_error": tracker.error,
+        "time_to_form": tracker.time_to_form,
+        "steps": steps,
+        "final_time": t,
+        "stop_reason": reason,
+        "final_positions": positions.tolist(),
+        "formation_velocity": velocity,
+        "formation_speed": float(np.hypot(velocity[0], velocity[1])),
+        "connected": tracker.disconnected_at is None,
+        "disconnected_at": tracker.disconnected_at,
+        "messages": {
+            "sent": tracker.sent,
+            "delivered": tracker.delivered,
+            "dropped": tracker.dropped,
+            "rejected": dict(rejected or {}),  # by reason
+            "rejected_total": sum((rejected or {}).values()),
+        },
+        "params": params_dict(config),
+    }
+
+
+def summarise_law(
+    config: Config,
+    mode: str,
+    steps: int,
+    t: float,
+    positions: np.ndarray,
+    tracker: Tracker,
+    reason: str,
+    rejected: dict[str, int] | None = None,
+) -> dict[str, Any]:
+    """The summary.json of a run of a law of the user's own: `run_summary`, its parameters.
+
+    Its compiled engines are the rectangle law's: the engine is the reference one.
+    """
+    summary = run_summary(config, mode, steps, t, positions, tracker, reason, rejected)
+    summary["engine"] = "reference"
+    summary["law_params"] = dict(config.law)
+    return summary
+
+
 def summarise(
     config: Config,
     mode: str,
@@ -350,11 +499,10 @@ def summarise(
     reason: str,
     rejected: dict[str, int] | None = None,
 ) -> dict[str, Any]:
-    """The summary.json of a finished run (the run-directory contract, plus extras)."""
+    """The summary.json of a finished run of the rectangle law: `run_summary`, and its own."""
     fit = tracker.fit
     if fit is None:
         raise ValueError("summarise needs at least one measurement")
-    velocity = tracker.velocity()
     clock = tracker.phases
     milestones = {
         "agreed_at": clock.agreed_at,
@@ -362,23 +510,11 @@ def summarise(
         "counted_at": clock.counted_at,
     }
     return {
-        "name": config.name,
-        "n": config.swarm.n,
-        "mode": mode,
-        "timing": config.run.mode,
-        "variant": config.agent.variant,
-        "engine": config.run.engine if mode == "sim" else config.agent.engine,
-        "seed": config.seed,
+        **run_summary(config, mode, steps, t, positions, tracker, reason, rejected),
         "K": consensus_K(shared),
-        "formed": tracker.formed,
         "formed_strict": formed_strict(config, positions, shared, tracker),
         "formation_error": fit.error,
         "formed_tolerance": FORMED_TOLERANCE * min(config.params.s1, config.params.s2),
-        "time_to_form": tracker.time_to_form,
-        "steps": steps,
-        "final_time": t,
-        "stop_reason": reason,
-        "final_positions": positions.tolist(),
         "rows": list(fit.rows),
         "robot_rows": [s.xi for s in shared],
         "ids": [s.N for s in shared],
@@ -387,17 +523,5 @@ def summarise(
         "phases": phase_durations(
             {**milestones, "stage_two_at": tracker.stage_two_at}, tracker.time_to_form
         ),
-        "formation_velocity": velocity,
-        "formation_speed": float(np.hypot(velocity[0], velocity[1])),
         "psi": [s.psi for s in shared],
-        "connected": tracker.disconnected_at is None,
-        "disconnected_at": tracker.disconnected_at,
-        "messages": {
-            "sent": tracker.sent,
-            "delivered": tracker.delivered,
-            "dropped": tracker.dropped,
-            "rejected": dict(rejected or {}),  # by reason
-            "rejected_total": sum((rejected or {}).values()),
-        },
-        "params": params_dict(config),
     }

@@ -1,0 +1,138 @@
+"""A law of the user's own, run from a directory outside the repository (docs/writing-a-law.md).
+
+The law, its config and its sweep are the code blocks of docs/writing-a-law.md, written
+into a temporary directory: the page is what runs. Each command is the real `zenform`
+console script in a subprocess, from that directory.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from zenform.experiments.errors import ConfigError
+from zenform.experiments.run.config import config_to_toml, load_config
+from zenform.experiments.sweep.grid import RESULTS_NAME
+from zenform.world.runlog import read_log
+
+ROOT = Path(__file__).resolve().parents[1]
+DOC = ROOT / "docs" / "writing-a-law.md"
+_SCRIPT = Path(sys.executable).with_name("zenform")
+ZENFORM = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "zenform.experiments.cli"]
+TIMEOUT = 300  # s; a guard against a hung process, not a wait
+SPEC = "mylaws.rendezvous:Rendezvous"
+
+
+def _blocks(kind: str) -> list[str]:
+    return re.findall(rf"```{kind}\n(.*?)```", DOC.read_text(), re.S)
+
+
+@pytest.fixture(scope="module")
+def home(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A directory of the user's own: the page's law, config and sweep."""
+    home = tmp_path_factory.mktemp("user-law")
+    assert ROOT not in home.parents
+    (home / "mylaws").mkdir()
+    (home / "mylaws" / "__init__.py").write_text("")
+    [law] = _blocks("python")
+    config, sweep = _blocks("toml")
+    (home / "mylaws" / "rendezvous.py").write_text(law)
+    (home / "rendezvous.toml").write_text(config)
+    (home / "rendezvous-loss.toml").write_text(sweep)
+    return home
+
+
+def zenform(home: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    """`zenform ARGS` from `home`, which is not on the path Python imports from."""
+    result = subprocess.run(
+        [*ZENFORM, *args], cwd=home, capture_output=True, text=True, timeout=TIMEOUT
+    )
+    assert result.returncode == 0, result.stderr
+    return result
+
+
+@pytest.mark.parametrize("sets", [[], ['run.mode="async"', "faults.loss=0.2"]])
+def test_the_law_forms_in_lockstep_and_under_loss(home: Path, sets: list[str]) -> None:
+    name = "lockstep" if not sets else "async-loss"
+    zenform(home, "sim", "rendezvous.toml", "--out", f"runs/{name}",
+            *[a for s in sets for a in ("--set", s)])  # fmt: skip
+    out = home / "runs" / name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["law"] == SPEC and summary["engine"] == "reference"
+    assert summary["law_params"] == {"gain": 0.3}
+    assert summary["formed"] and summary["connected"] and summary["stop_reason"] == "formed"
+    assert summary["formation_error"] <= 0.25  # the law's own metric: its radius
+    messages = summary["messages"]
+    if sets:
+        assert summary["timing"] == "async"
+        assert 0.15 < messages["dropped"] / (messages["dropped"] + messages["delivered"]) < 0.25
+    else:
+        assert messages["dropped"] == 0
+    records = read_log(out / "log.msgpack").records
+    assert records[0]["law"] == SPEC
+    agents = [r for r in records if r["kind"] == "agents"]
+    assert agents and len(agents[0]["mx"]) == 20 and len(agents[-1]["my"]) == 20
+    # the estimates agree: every robot's meeting point is the same, nearly
+    assert max(agents[-1]["mx"]) - min(agents[-1]["mx"]) < 0.25
+    metrics = [r for r in records if r["kind"] == "metric"]
+    assert metrics[-1]["formed"] and not metrics[0]["formed"]
+    assert (out / "trajectories.png").stat().st_size > 0
+    assert 'law = "mylaws.rendezvous:Rendezvous"' in (out / "config.toml").read_text()
+
+
+def test_a_sweep_under_faults_and_its_report(home: Path) -> None:
+    zenform(home, "sweep", "rendezvous-loss.toml", "--out", "runs/sweep")
+    rows = [
+        json.loads(line) for line in (home / "runs/sweep" / RESULTS_NAME).read_text().splitlines()
+    ]
+    assert len(rows) == 8 and {r["values"]["faults.loss"] for r in rows} == {0.0, 0.3}
+    assert all(r["error"] is None and r["formed"] for r in rows), rows
+    zenform(home, "report", "runs/sweep")
+    report = (home / "runs/sweep" / "report.md").read_text()
+    assert "faults.loss" in report and (home / "runs/sweep" / "report_sweep.png").exists()
+
+
+def test_the_same_seed_gives_the_same_run(home: Path) -> None:
+    for name in ("again-1", "again-2"):
+        zenform(home, "sim", "rendezvous.toml", "--set", 'run.mode="async"', "--set",
+                "faults.loss=0.3", "--out", f"runs/{name}")  # fmt: skip
+    logs = [(home / "runs" / name / "log.msgpack").read_bytes() for name in ("again-1", "again-2")]
+    assert logs[0] == logs[1]
+
+
+def test_the_config_round_trips_with_its_law_table(
+    home: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(home)
+    config = load_config(home / "rendezvous.toml", ["law.radius=1"])
+    assert dict(config.law) == {"gain": 0.3, "radius": 1.0}  # an int widened to the float
+    again = home / "again.toml"
+    again.write_text(config_to_toml(config))
+    assert load_config(again) == config
+
+
+@pytest.mark.parametrize(
+    ("sets", "key", "says"),
+    [
+        (['agent.law="not a name"'], "agent.law", 'expected "rectangle" or a law'),
+        (['agent.law="nowhere.at_all:Law"'], "agent.law", "cannot import nowhere.at_all"),
+        (['agent.law="mylaws.rendezvous:Missing"'], "agent.law", "has no Missing"),
+        (['agent.law="mylaws.rendezvous:Meeting"'], "agent.law", "Meeting is not a law"),
+        (["law.speed=2.0"], "law.speed", "unknown key"),
+        (["law.T=0.2"], "law.T", "set by the world"),
+        (['law.gain="fast"'], "law.gain", "expected a finite float"),
+        (['agent.law="rectangle"'], "law.gain", "the rectangle law's parameters"),
+    ],
+)
+def test_a_bad_law_is_refused_with_its_key(
+    home: Path, monkeypatch: pytest.MonkeyPatch, sets: list[str], key: str, says: str
+) -> None:
+    monkeypatch.chdir(home)
+    with pytest.raises(ConfigError) as caught:
+        load_config(home / "rendezvous.toml", sets)
+    assert caught.value.key == key and says in str(caught.value)
