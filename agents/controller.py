@@ -283,6 +283,12 @@ class Controller:
         """Keep a neighbour's broadcast that reached the robot."""
         self.table.put(msg)
 
+    def lockstep(self, x: float, y: float) -> StepResult:
+        """One step of the paper's synchronous system on this round's broadcasts, from (x, y)."""
+        result = self.law_step(self.state, x, y, self.table.take(), self.law)
+        self.state = result.state
+        return result
+
     def sample(self, t: float, x: float, y: float) -> StepResult:
         """One step of the law at time t (s) from the sensed position (x, y).
 

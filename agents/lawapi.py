@@ -34,6 +34,11 @@ import numpy as np
 from zenform.transport.schema import SharedSchema
 
 S = TypeVar("S")  # a law's state
+
+
+class LawError(Exception):
+    """A law of the user's own cannot be had: not found, not a law, bad parameters."""
+
 WORLD_FIELDS = ("n", "T", "vmax", "r")  # Params fields the world fills from its config
 
 

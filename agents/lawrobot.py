@@ -51,6 +51,12 @@ class LawRobot:
         """Keep a neighbour's broadcast that reached the robot."""
         self.table.put(msg)
 
+    def lockstep(self, x: float, y: float) -> Command[Any]:
+        """One step of the synchronous system on this round's broadcasts, from (x, y)."""
+        command = self.law.step(self.state, x, y, self.table.take(), self.params)
+        self.state = command.state
+        return command
+
     def sample(self, t: float, x: float, y: float) -> Command[Any]:
         """One step of the law at time t (s) from the sensed position (x, y)."""
         neighbours = self.table.at(t, x, y)

@@ -46,10 +46,14 @@ import msgpack
 from zenform.agents.clock import SampleClock
 from zenform.agents.controller import PAPER, VARIANTS, Controller, Variant
 from zenform.agents.law import AGREEMENTS, FOLDS, Agreement, Fold, LawParams
+from zenform.agents.lawapi import LawError, Start
+from zenform.agents.lawload import find_law, params_of
+from zenform.agents.lawrobot import LawRobot, law_memory
+from zenform.agents.lawwire import LawWire, Wire
 from zenform.agents.motion import predict
 from zenform.agents.slice import request_short_slice
 from zenform.agents.state import AgentState
-from zenform.agents.wire import LAW_FIELDS, LAW_READINGS, STATE, heard, shared_to_wire
+from zenform.agents.wire import LAW_FIELDS, LAW_READINGS, RECTANGLE_WIRE
 from zenform.transport import codec
 from zenform.transport.bridge import Bridge, Inbox, open_bridge
 from zenform.transport.codec import CommandMsg, PoseMsg, RejectCounter, Rejected, StateMsg
@@ -98,11 +102,32 @@ class AgentOptions:
 
 
 @dataclass(frozen=True)
+class LawSetup:
+    """What the world tells a robot of a law of the user's own (`agents.lawapi`).
+
+    Attributes:
+        spec: the law's name, "package.module:Name" (imported by this process).
+        values: its parameters from the config's `[law]` table.
+        start: the robot's start.
+        T: the period, s.
+        vmax: the speed limit, m/s.
+        r: the communication radius, m.
+    """
+
+    spec: str
+    values: dict[str, Any]
+    start: Start
+    T: float
+    vmax: float
+    r: float
+
+
+@dataclass(frozen=True)
 class Setup:
-    """What the world tells a robot before the run."""
+    """What the world tells a robot before the run (`law` None: `other`'s law runs)."""
 
     mode: str
-    law: LawParams
+    law: LawParams | None
     K: int
     heading: float
     phi: float
@@ -114,11 +139,35 @@ class Setup:
     wall0: float = 0.0  # wall time of simulated 0 if the run has started (a restart)
     speed: float = 1.0  # simulated seconds per wall second
     engine: str = "reference"  # "fast": the law compiled (agents.fastlaw), bit for bit
+    other: LawSetup | None = None  # a law of the user's own, instead of the rectangle's
+
+    @property
+    def T(self) -> float:
+        """The period, s."""
+        return self.law.T if self.law is not None else self._other.T
+
+    @property
+    def vmax(self) -> float:
+        """The speed limit, m/s."""
+        return self.law.vmax if self.law is not None else self._other.vmax
+
+    @property
+    def n(self) -> int:
+        """Robots in the run."""
+        return self.law.n if self.law is not None else self._other.start.n
+
+    @property
+    def _other(self) -> LawSetup:
+        if self.other is None:
+            raise AgentError("a setup with neither the rectangle law nor another")
+        return self.other
 
 
 def parse_setup(data: bytes, robot: int) -> Setup:
     """Decode the world's setup reply (Rejected if it is unusable)."""
     obj = codec.decode_map(data)
+    if "other" in obj:
+        return _other_setup(obj, robot)
     law = obj.get("law")
     if not isinstance(law, dict):
         raise Rejected("type", "law is not a map")
@@ -159,6 +208,62 @@ def parse_setup(data: bytes, robot: int) -> Setup:
         speed=codec.number(obj, "speed", 1e6) if "speed" in obj else 1.0,
         engine=engine,
     )
+
+
+def _other_setup(obj: dict[str, Any], robot: int) -> Setup:
+    """The setup of a robot of a law of the user's own."""
+    other = obj["other"]
+    if not isinstance(other, dict):
+        raise Rejected("type", "other is not a map")
+    spec, values = other.get("spec"), other.get("values", {})
+    if not isinstance(spec, str) or not isinstance(values, dict):
+        raise Rejected("type", "other.spec or other.values")
+    n = codec.integer(other, "n", 1, codec.MAX_ROBOTS)
+    T, vmax, r = (codec.number(other, k) for k in ("T", "vmax", "r"))
+    if T <= 0 or vmax <= 0 or r <= 0:
+        raise Rejected("range", "other.T, vmax or r")
+    mode = obj.get("mode")
+    if mode not in ("lockstep", "async"):
+        raise Rejected("range", f"mode {mode!r}")
+    x, y = codec.number(other, "x", codec.MAX_COORD), codec.number(other, "y", codec.MAX_COORD)
+    heading = codec.number(other, "heading", 1e3)
+    clock = obj.get("clock", {})
+    if not isinstance(clock, dict):
+        raise Rejected("type", "clock is not a map")
+    start = Start(robot, n, x, y, heading)
+    return Setup(
+        mode=mode,
+        law=None,
+        K=1,
+        heading=heading,
+        phi=0.0,
+        phase=_phase(obj, T),
+        rate=codec.number(clock, "rate", 0.999) if "rate" in clock else 0.0,
+        jitter=codec.number(clock, "jitter", 0.5) if "jitter" in clock else 0.0,
+        clock_key=codec.integer(clock, "key", 0, 2**64 - 1) if "key" in clock else 0,
+        variant=_variant(obj.get("variant")),
+        wall0=codec.number(obj, "wall0", 1e12) if "wall0" in obj else 0.0,
+        speed=codec.number(obj, "speed", 1e6) if "speed" in obj else 1.0,
+        other=LawSetup(spec, values, start, T, vmax, r),
+    )
+
+
+def _robot_of(options: AgentOptions, setup: Setup) -> tuple[Controller | LawRobot, Wire]:
+    """The robot a setup asks for, and the wire of its law."""
+    if setup.law is not None:
+        initial = AgentState.initial(options.robot, setup.K, setup.heading, setup.phi)
+        compiled = setup.engine == "fast"
+        return Controller(initial, setup.law, setup.variant, compiled=compiled), RECTANGLE_WIRE
+    other = setup._other
+    try:
+        law = find_law(other.spec)
+        params = params_of(law, other.values, other.start.n, other.T, other.vmax, other.r)
+    except (LawError, TypeError) as exc:
+        raise AgentError(f"robot {options.robot}: law {other.spec}: {exc}") from None
+    v = setup.variant
+    memory = law_memory(v.name == "robust", v.ttl, v.extrapolate, v.dedup)
+    state = law.initial(other.start, params)
+    return LawRobot(law, params, state, other.T, memory), LawWire(law)
 
 
 # A setup that leaves an option out gets the variant's own default for it (the same
@@ -257,17 +362,13 @@ class Agent:
         self.id = options.robot
         self.options = options
         self.setup = setup
-        self.law = setup.law
-        self.n = setup.law.n
+        self.T, self.vmax, self.n = setup.T, setup.vmax, setup.n
         self.bridge = bridge
         self.log = log
         self.keys = Keys(options.run)
-        initial = AgentState.initial(self.id, setup.K, setup.heading, setup.phi)
-        self.controller = Controller(
-            initial, setup.law, setup.variant, compiled=setup.engine == "fast"
-        )
+        self.controller, self.law_wire = _robot_of(options, setup)
         self.clock = SampleClock(
-            self.id, setup.law.T, setup.phase, setup.rate, setup.jitter, setup.clock_key
+            self.id, setup.T, setup.phase, setup.rate, setup.jitter, setup.clock_key
         )
         self.rejected = RejectCounter()
         self.pose: PoseMsg | None = None
@@ -324,7 +425,7 @@ class Agent:
             if msg.k != 0 or self.stepped >= 0:  # the world sends poses at step 0 only
                 self.rejected.add("stale")
                 return
-            self._publish_state(0, msg.t, msg.x, msg.y, 0.0, self.controller.state)
+            self._publish_state(0, msg.t, msg.x, msg.y, 0.0, self.controller.shared)
 
     def _on_deliveries(self, _key: str, data: bytes, used_at: float | None = None) -> None:
         """Take in one batch: the pose it carries, then each neighbour's broadcast.
@@ -344,9 +445,10 @@ class Agent:
             self.pose_wall = time.time()
         timed = self.setup.mode == "async"
         hear, rejected, n, me = self.controller.hear, self.rejected, self.n, self.id
+        decode, heard = self.law_wire.codec.decode, self.law_wire.heard
         sent: list[float] = []
         for sender, payload in batch.messages:
-            msg = codec.decode_counted(STATE.decode, rejected, payload, sender, n)
+            msg = codec.decode_counted(decode, rejected, payload, sender, n)
             if msg is None:
                 continue
             if msg.id == me:
@@ -371,7 +473,7 @@ class Agent:
         if room > 0:
             speed = self.speed
             self.latencies.extend([(received - t) / speed for t in sent[:room]])
-        half = self.law.T / 2
+        half = self.T / 2
         self.arrivals += len(sent)
         self.late_arrivals += sum(1 for t in sent if last_sample >= t + half)
 
@@ -413,16 +515,15 @@ class Agent:
             return
         self.stepped = k
         x, y = pose
-        result = c.law_step(c.state, x, y, c.table.take(), c.law)
-        c.state = result.state
+        result = c.lockstep(x, y)
         self.command = (result.vx, result.vy)
         self._command.put(codec.encode_command(CommandMsg(self.id, k, result.vx, result.vy)))
         # Where (1) puts this robot at (k + 1)T: what the world will also compute.
-        nx, ny = predict(x, y, result.vx, result.vy, self.law.T, self.law.vmax)
-        self._publish_state(k + 1, (k + 1) * self.law.T, nx, ny, 0.0, c.state)
+        nx, ny = predict(x, y, result.vx, result.vy, self.T, self.vmax)
+        self._publish_state(k + 1, (k + 1) * self.T, nx, ny, 0.0, c.shared)
 
     def _publish_state(
-        self, seq: int, t: float, x: float, y: float, late: float, state: AgentState
+        self, seq: int, t: float, x: float, y: float, late: float, shared: Any
     ) -> None:
         msg = StateMsg(
             id=self.id,
@@ -432,12 +533,12 @@ class Agent:
             y=y,
             vx=self.command[0],
             vy=self.command[1],
-            shared=shared_to_wire(state.shared),
+            shared=self.law_wire.to_wire(shared),
             late=late,
             rejected=self.all_rejected() or None,
             failsafe=self.failsafe is not None,
         )
-        self._broadcast.put(STATE.encode(msg))
+        self._broadcast.put(self.law_wire.codec.encode(msg))
 
     def _sim_now(self) -> float:
         return (time.time() - self.wall0) * self.speed if self.wall0 else 0.0
@@ -465,7 +566,7 @@ class Agent:
         # collection walks only the run's own few thousand, not ≈ 8 ms of CPU more
         # (docs/scaling-runtime.md; none came in a 20 s run, some in a long one).
         gc.freeze()
-        period = self.law.T / self.speed
+        period = self.T / self.speed
         clock = self.clock
         k = clock.first_after(self._sim_now())  # 0, or the next sample of a restart
         while not self.stopped.is_set():
@@ -503,7 +604,7 @@ class Agent:
         x, y = self.controller.position or (x, y)
         self.command = (result.vx, result.vy)
         # One message: the broadcast carries the command, and the world applies it.
-        self._publish_state(k, t, x, y, late, result.state)
+        self._publish_state(k, t, x, y, late, self.controller.shared)
 
     async def watch_parent(self) -> None:
         """Stop if the launcher that started this process is gone."""

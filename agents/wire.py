@@ -126,3 +126,24 @@ LAW_READINGS = {"anchor": ANCHORS, "gamma": GAMMAS, "row_change": ROW_CHANGES}  
 def law_to_wire(p: LawParams) -> dict[str, float | int | str]:
     """LawParams as a plain map (the world's setup reply)."""
     return {name: getattr(p, name) for name in (*LAW_FIELDS, *LAW_READINGS)}
+
+
+class RectangleWire:
+    """The rectangle law's `agents.lawwire.Wire`: `STATE` and the conversions above."""
+
+    codec: Final = STATE
+
+    def to_wire(self, shared: Broadcast) -> Shared:
+        """`shared_to_wire`."""
+        return shared_to_wire(shared)
+
+    def from_wire(self, values: Shared) -> Broadcast:
+        """`shared_from_wire`."""
+        return shared_from_wire(values)
+
+    def heard(self, msg: StateMsg) -> Heard:
+        """`heard`."""
+        return heard(msg)
+
+
+RECTANGLE_WIRE: Final = RectangleWire()

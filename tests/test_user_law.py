@@ -85,6 +85,31 @@ def test_the_law_forms_in_lockstep_and_under_loss(home: Path, sets: list[str]) -
     assert 'law = "mylaws.rendezvous:Rendezvous"' in (out / "config.toml").read_text()
 
 
+def test_launched_one_process_a_robot_in_both_modes(home: Path) -> None:
+    """`zenform launch`: real Zenoh sessions, each robot importing the law in its process."""
+    zenform(home, "launch", "rendezvous.toml", "--quiet", "--out", "runs/launch-lockstep")
+    zenform(home, "sim", "rendezvous.toml", "--out", "runs/sim-lockstep")
+    launched, simulated = (
+        json.loads((home / "runs" / name / "summary.json").read_text())
+        for name in ("launch-lockstep", "sim-lockstep")
+    )
+    assert launched["formed"] and launched["law"] == SPEC
+    # lockstep over Zenoh is the synchronous system: the same trajectory as sim
+    assert launched["final_positions"] == simulated["final_positions"]
+    assert launched["steps"] == simulated["steps"]
+    zenform(home, "launch", "rendezvous.toml", "--quiet", "--set", 'run.mode="async"',
+            "--set", "faults.loss=0.2", "--out", "runs/launch-async")  # fmt: skip
+    summary = json.loads((home / "runs/launch-async/summary.json").read_text())
+    assert summary["formed"] and summary["connected"] and summary.get("error") is None
+    assert summary["messages"]["dropped"] > 0 and summary["messages"]["rejected_total"] == 0
+    assert len(summary["processes"]["agents"]) == 20
+    zenform(home, "report", "runs/launch-async", "--animation", "none")
+    report = (home / "runs/launch-async/report.md").read_text()
+    assert f"| law | {SPEC} |" in report and "formed (the law's own metric) | yes" in report
+    assert "Definition 2.1" not in report and "K̄" not in report  # the paper's law's words
+    assert (home / "runs/launch-async/report_error.png").exists()
+
+
 def test_a_sweep_under_faults_and_its_report(home: Path) -> None:
     zenform(home, "sweep", "rendezvous-loss.toml", "--out", "runs/sweep")
     rows = [

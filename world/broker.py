@@ -46,10 +46,6 @@ from typing import Any, Literal
 import numpy as np
 
 from zenform.agents.clock import SampleClock
-from zenform.agents.controller import PAPER, Variant
-from zenform.agents.law import LawParams
-from zenform.agents.state import STAGE_RECTANGLE, AgentState, Broadcast
-from zenform.agents.wire import STATE, Shared, law_to_wire, shared_from_wire
 from zenform.transport import codec
 from zenform.transport.bridge import Bridge, Inbox, Publisher, open_bridge
 from zenform.transport.codec import ControlMsg, PoseMsg, RejectCounter, StateMsg
@@ -62,9 +58,10 @@ from zenform.world.channel import Channel, Decisions, PerfectChannel
 from zenform.world.errors import BrokerError
 from zenform.world.initial import InitialConditions
 from zenform.world.kinematics import integrate
+from zenform.world.laws import Robots
 from zenform.world.runlog import FULL_LOG, LogPolicy, LogWriter, pose_record
 from zenform.world.spatial import neighbourhoods
-from zenform.world.tracking import RunTracker
+from zenform.world.tracking import Tracker
 
 START_LEAD = 0.5  # wall s between the start announcement and simulated time 0
 STATUS_PERIOD = 1.0  # wall s between progress reports
@@ -85,7 +82,8 @@ class BrokerSettings:
     Attributes:
         run: the run's name in its key expressions.
         mode: ``"lockstep"`` or ``"async"``.
-        law: the law's parameters (sent to each agent at setup).
+        robots: the law, bound to its parameters (`world.laws`; told to each robot at
+            setup, with which robot runs it).
         r: communication radius, m.
         initial: the initial conditions.
         duration: simulated seconds to run at most.
@@ -100,7 +98,6 @@ class BrokerSettings:
         log_policy: which periodic records the log keeps.
         stride: keep every stride-th sample for the trajectory plot.
         clocks: each robot's sampling clock (async); empty = all aligned at period T.
-        variant: which robot the agents run (sent to each at setup).
         engine: what runs the law in the agents (sent at setup): ``"fast"``, its
             compiled mirror (agents.fastlaw, bit for bit), or ``"reference"``.
         security: the hub's authentication, access control and TLS.
@@ -113,7 +110,7 @@ class BrokerSettings:
 
     run: str
     mode: Literal["lockstep", "async"]
-    law: LawParams
+    robots: Robots
     r: float
     initial: InitialConditions
     duration: float
@@ -128,7 +125,6 @@ class BrokerSettings:
     log_policy: LogPolicy = FULL_LOG
     stride: int = 1
     clocks: tuple[SampleClock, ...] = ()
-    variant: Variant = PAPER
     engine: str = "reference"
     security: Security = INSECURE
     count_refusals: bool = False
@@ -137,7 +133,7 @@ class BrokerSettings:
 
     def clock(self, robot: int) -> SampleClock:
         """Robot `robot`'s sampling clock."""
-        return self.clocks[robot] if self.clocks else SampleClock(robot, self.law.T)
+        return self.clocks[robot] if self.clocks else SampleClock(robot, self.robots.T)
 
 
 @dataclass
@@ -184,12 +180,13 @@ class Broker:
         self.keys = Keys(settings.run)
         ic = settings.initial
         self.n = ic.n
-        self.motion = ZeroOrderHold(ic.positions, settings.law.vmax)  # the ground truth
-        self.in_range = InRange(settings.r, settings.law.vmax, settings.law.T)
-        self.shared: list[Broadcast] = [
-            AgentState.initial(i, int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i])).shared
-            for i in range(self.n)
-        ]
+        law = self.law = settings.robots
+        self.T = law.T
+        self.motion = ZeroOrderHold(ic.positions, law.vmax)  # the ground truth
+        self.in_range = InRange(settings.r, law.vmax, law.T)
+        self.shared: list[Any] = [law.initial_shared(i, ic) for i in range(self.n)]
+        self._decode = law.wire.codec.decode
+        self._from_wire = law.wire.from_wire
         self.rejected = RejectCounter()
         self.agent_rejected: dict[int, dict[str, int]] = {}
         self.alive: set[int] = set()
@@ -199,7 +196,7 @@ class Broker:
             if settings.log_path is not None
             else None
         )
-        self.tracker = RunTracker(self.log, settings.stride, s1=settings.law.s1, s2=settings.law.s2)
+        self.tracker = law.tracker(self.log, settings.stride)
         self.k = 0
         self.t = 0.0
         self.error: BrokerError | None = None
@@ -227,7 +224,7 @@ class Broker:
         self._broadcasts: Inbox | None = None  # async: taken by `_take_broadcasts`
         self._decisions = Decisions()
         self._last_step_t: list[float | None] = [None] * self.n
-        self._latest: dict[int, Shared] = {}
+        self._latest: dict[int, tuple[Any, ...]] = {}
         self._logged_rejections: dict[str, int] = {}
         self._tokens = [RATE_BURST] * self.n  # each robot's message allowance (`_within_rate`)
         self._filled: list[float | None] = [None] * self.n
@@ -247,7 +244,7 @@ class Broker:
         self._stop_reason = reason
         self._stop.set()
 
-    async def run(self, ready: Callable[[], None] | None = None) -> RunResult[RunTracker]:
+    async def run(self, ready: Callable[[], None] | None = None) -> RunResult[Tracker]:
         """Serve the run until it ends; `ready` is called once the hub listens."""
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -330,18 +327,15 @@ class Broker:
 
     def snapshot(self) -> dict[str, Any]:
         """The state of the run now: what the snapshot queryable answers."""
-        stages = collections.Counter(s.stage for s in self.shared)
-        fit = self.tracker.fit
+        measured = self.tracker.measured_at >= 0
         return {
             "mode": self.s.mode,
             "n": self.n,
             "k": self.k,
             "t": self.t,
             "duration": self.s.duration,
-            "stage1": stages.get(1, 0),
-            "stage2": stages.get(STAGE_RECTANGLE, 0),
-            "K": [s.K for s in self.shared],
-            "error": fit.error if fit is not None else None,
+            **self.law.snapshot(self.shared),
+            "error": self.tracker.error if measured else None,
             "formed": self.tracker.formed,
             "alive": len(self.alive),
             "sent": self.tracker.sent,
@@ -391,19 +385,15 @@ class Broker:
         robot = self._robot(key)
         if robot is None:
             return None
-        ic, clock, variant = self.s.initial, self.s.clock(robot), self.s.variant
+        clock = self.s.clock(robot)
         return codec.encode_map(
             {
                 "id": robot,
                 "mode": self.s.mode,
-                "law": law_to_wire(self.s.law),
-                "K": int(ic.K[robot]),
-                "heading": float(ic.headings[robot]),
-                "phi": float(ic.phi[robot]),
+                **self.law.setup(robot, self.s.initial),
                 "speed": self.s.speed,
                 "phase": clock.phase,
                 "clock": {"rate": clock.rate, "jitter": clock.jitter, "key": clock.key},
-                "variant": dataclasses.asdict(variant),
                 "engine": self.s.engine,
                 # a robot restarted during the run joins at once, at its next sample
                 "wall0": self._wall0,
@@ -471,9 +461,9 @@ class Broker:
     # ------------------------------------------------------------------ lockstep
 
     async def _lockstep(self) -> str:
-        s, law = self.s, self.s.law
-        steps = max(1, math.ceil(s.duration / law.T - 1e-9))
-        metric_every = max(1, round(s.metric_period / law.T))
+        s = self.s
+        steps = max(1, math.ceil(s.duration / self.T - 1e-9))
+        metric_every = max(1, round(s.metric_period / self.T))
         last_status = time.monotonic()
         # k = 0: each robot learns p(0) and answers with its broadcast of step 0. From then
         # on one round trip a step: deliveries(k) with the robot's own p(kT) -> its
@@ -506,8 +496,9 @@ class Broker:
 
             await self._phase_round("command", deliver, with_broadcast=True)
             self.k += 1
-            self.t = self.k * law.T
-            self.motion.place(integrate(self.positions, self._commands, law.T, law.vmax), self.t)
+            self.t = self.k * self.T
+            moved = integrate(self.positions, self._commands, self.T, self.law.vmax)
+            self.motion.place(moved, self.t)
             self._check_predictions()
             if self.log is not None:
                 self.log.flush()
@@ -579,7 +570,7 @@ class Broker:
             self._key_robot[key] = robot
         if not self._within_rate(robot, now):
             return None
-        msg = codec.decode_counted(STATE.decode, self.rejected, data, robot, self.n)
+        msg = codec.decode_counted(self._decode, self.rejected, data, robot, self.n)
         if msg is not None and msg.rejected is not None:
             self.agent_rejected[robot] = dict(msg.rejected)
         return msg
@@ -597,7 +588,7 @@ class Broker:
         if self._pending.answer(msg.id, "broadcast"):
             self._raw[msg.id] = data
             self._said[msg.id] = (msg.x, msg.y)
-            self.shared[msg.id] = shared_from_wire(msg.shared)
+            self.shared[msg.id] = self._from_wire(msg.shared)
 
     def _on_command(self, key: str, data: bytes) -> None:
         robot = self._robot(key)
@@ -665,7 +656,7 @@ class Broker:
                 self.motion.hold(i, t, 0.0, 0.0)
             else:
                 self.motion.hold(i, t, msg.vx, msg.vy)  # the broadcast carries its command
-            self._latest[i] = msg.shared  # turned into a Broadcast when a sample needs it
+            self._latest[i] = msg.shared  # the law's broadcast when a sample needs it
             self._timing(msg, t)
             items.append((i, data))
         senders = np.fromiter((msg.id for msg in msgs), dtype=np.intp, count=len(msgs))
@@ -747,7 +738,7 @@ class Broker:
         its sample k, or at most TAKE_PERIOD T later (what it carries is then newer).
         """
         s = self.s
-        take_every = TAKE_PERIOD * s.law.T  # simulated s
+        take_every = TAKE_PERIOD * self.T  # simulated s
         ticks = [(self._tick_time(robot, 0), robot, 0) for robot in range(self.n)]
         heapq.heapify(ticks)
         while True:
@@ -771,14 +762,14 @@ class Broker:
 
     def _tick_time(self, robot: int, k: int) -> float:
         """When robot's tick k goes out: TICK_LEAD before its sample k (simulated s)."""
-        return max(0.0, self._clocks[robot].time(k) - TICK_LEAD * self.s.law.T)
+        return max(0.0, self._clocks[robot].time(k) - TICK_LEAD * self.T)
 
     async def _async(self, control: Publisher) -> str:
-        s, law = self.s, self.s.law
+        s, T = self.s, self.T
         self._wall0 = time.time() + START_LEAD
         control.put(codec.encode_control(ControlMsg("start", wall0=self._wall0, speed=s.speed)))
         serving = asyncio.ensure_future(self._serve())
-        metric_every = max(1, round(s.metric_period / law.T))
+        metric_every = max(1, round(s.metric_period / T))
         next_sample = 0  # index of the next period T to log
         last_status = time.monotonic()
         try:
@@ -786,7 +777,7 @@ class Broker:
                 now = self._now()
                 self.motion.advance_to(now)
                 self.t = now
-                while now >= next_sample * law.T:
+                while now >= next_sample * T:
                     self._sample(next_sample, now)
                     if next_sample > 0 and next_sample % metric_every == 0:
                         self.tracker.measure(next_sample, now, self.positions, self.shared)
@@ -801,7 +792,7 @@ class Broker:
                 if self.status is not None and time.monotonic() - last_status >= STATUS_PERIOD:
                     last_status = time.monotonic()
                     self.status(self.snapshot())
-                wake = min(next_sample * law.T, s.duration)
+                wake = min(next_sample * T, s.duration)
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self._stop.wait(), max(0.0, (wake - now) / s.speed))
         finally:
@@ -833,7 +824,7 @@ class Broker:
     def _take_latest(self) -> None:
         """Bring every robot's variables up to its latest broadcast."""
         for i, shared in self._latest.items():
-            self.shared[i] = shared_from_wire(shared)
+            self.shared[i] = self._from_wire(shared)
         self._latest.clear()
 
     def _sample(self, k: int, t: float) -> None:
@@ -852,7 +843,7 @@ class Broker:
     # ------------------------------------------------------------------ end
 
     def _finish_log(self, reason: str) -> None:
-        if self.tracker.fit is None:  # ended before the first metric period: measure once
+        if self.tracker.measured_at < 0:  # ended before the first metric period: measure once
             self.tracker.measure(self.k, self.t, self.positions, self.shared)
         if self.log is None:
             return

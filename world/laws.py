@@ -8,15 +8,19 @@ the `agents.lawapi.Law` interface (`agents.lawrobot.LawRobot`, the law's own met
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import collections
+import dataclasses
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from zenform.agents.controller import Controller, Variant
 from zenform.agents.law import LawParams
 from zenform.agents.lawapi import Law, Start
-from zenform.agents.lawrobot import LawRobot
+from zenform.agents.lawrobot import LawRobot, law_memory
+from zenform.agents.lawwire import LawWire, Wire
 from zenform.agents.neighbours import Heard, Memory
-from zenform.agents.state import AgentState
+from zenform.agents.state import STAGE_LINE, STAGE_RECTANGLE, AgentState, Broadcast
+from zenform.agents.wire import RECTANGLE_WIRE, RectangleWire, law_to_wire
 from zenform.world.initial import InitialConditions
 from zenform.world.runlog import LogWriter
 from zenform.world.tracking import LawTracker, RunTracker, Tracker
@@ -76,6 +80,23 @@ class Robots(Protocol):
         """The measurements of a run."""
         ...
 
+    @property
+    def wire(self) -> Wire:
+        """How its broadcasts travel (a launched run)."""
+        ...
+
+    def initial_shared(self, i: int, initial: InitialConditions) -> Any:
+        """Robot i's broadcast before it has said anything."""
+        ...
+
+    def setup(self, i: int, initial: InitialConditions) -> dict[str, Any]:
+        """What the world tells robot i's process of the law at setup (a launched run)."""
+        ...
+
+    def snapshot(self, shared: list[Any]) -> dict[str, Any]:
+        """What the law adds to the run's live snapshot (the progress line, the view)."""
+        ...
+
 
 @dataclass(frozen=True)
 class RectangleRobots:
@@ -109,6 +130,35 @@ class RectangleRobots:
         """Definition 2.1's tracker."""
         return RunTracker(log, stride, s1=self.params.s1, s2=self.params.s2)
 
+    @property
+    def wire(self) -> RectangleWire:
+        """`agents.wire.RECTANGLE_WIRE`."""
+        return RECTANGLE_WIRE
+
+    def initial_shared(self, i: int, initial: InitialConditions) -> Broadcast:
+        """Its variables at k = 0."""
+        ic = initial
+        return AgentState.initial(i, int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i])).shared
+
+    def setup(self, i: int, initial: InitialConditions) -> dict[str, Any]:
+        """The law's parameters, K_i(0), psi_i(0), phi_i(0) and the robot's variant."""
+        return {
+            "law": law_to_wire(self.params),
+            "K": int(initial.K[i]),
+            "heading": float(initial.headings[i]),
+            "phi": float(initial.phi[i]),
+            "variant": dataclasses.asdict(self.variant),
+        }
+
+    def snapshot(self, shared: list[Broadcast]) -> dict[str, Any]:
+        """How many robots are in each stage, and every robot's K."""
+        stages = collections.Counter(s.stage for s in shared)
+        return {
+            "stage1": stages.get(STAGE_LINE, 0),
+            "stage2": stages.get(STAGE_RECTANGLE, 0),
+            "K": [s.K for s in shared],
+        }
+
 
 @dataclass(frozen=True)
 class LawRobots:
@@ -119,14 +169,30 @@ class LawRobots:
         params: its parameters.
         period: the sampling period T, s.
         speed: the speed limit vmax, m/s.
-        memory: how its robots keep their neighbours' messages.
+        r: the communication radius, m.
+        variant: which robot runs it (of its options: ttl, extrapolate, dedup).
+        spec: its name, "package.module:Name" (told to a launched robot).
+        values: its parameters as the config's `[law]` table gives them.
     """
 
     law: Law
     params: Any
     period: float
     speed: float
-    memory: Memory
+    r: float
+    variant: Variant
+    spec: str = ""
+    values: tuple[tuple[str, Any], ...] = ()
+    wire: LawWire = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "wire", LawWire(self.law))
+
+    @property
+    def memory(self) -> Memory:
+        """How its robots keep their neighbours' messages."""
+        v = self.variant
+        return law_memory(v.name == "robust", v.ttl, v.extrapolate, v.dedup)
 
     @property
     def T(self) -> float:
@@ -151,3 +217,21 @@ class LawRobots:
     def tracker(self, log: LogWriter | None, stride: int) -> LawTracker:
         """The law's own metric."""
         return LawTracker(log, stride, law=self.law, params=self.params)
+
+    def initial_shared(self, i: int, initial: InitialConditions) -> Any:
+        """Its broadcast in the law's initial state."""
+        return self.law.shared(self.law.initial(self.start(i, initial), self.params))
+
+    def setup(self, i: int, initial: InitialConditions) -> dict[str, Any]:
+        """The law's name and parameters, the world's, the robot's start and its memory."""
+        start = self.start(i, initial)
+        v = self.variant
+        other = {"spec": self.spec, "values": dict(self.values), "n": start.n, "T": self.period,
+                 "vmax": self.speed, "r": self.r, "x": start.x, "y": start.y,
+                 "heading": start.heading}  # fmt: skip
+        variant = {"name": v.name, "ttl": v.ttl, "extrapolate": v.extrapolate, "dedup": v.dedup}
+        return {"other": other, "variant": variant}
+
+    def snapshot(self, shared: list[Any]) -> dict[str, Any]:
+        """Nothing of its own."""
+        return {}

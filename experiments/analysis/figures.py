@@ -1053,6 +1053,7 @@ class FigureSpec:
     title: str
     caption: str
     make: Callable[[Run], Figure]
+    any_law: bool | str = False  # drawn for another law's run too (a str: its caption then)
 
 
 RUN_FIGURES: tuple[FigureSpec, ...] = (
@@ -1063,6 +1064,7 @@ RUN_FIGURES: tuple[FigureSpec, ...] = (
         "each robot's ID N), hollow squares the line the robots formed before stage two, "
         "grey rings the fitted lattice; the dots should sit in the rings.",
         trajectories,
+        "Triangles are the start, dots the end of each robot's path.",
     ),
     FigureSpec(
         "snapshots",
@@ -1079,6 +1081,7 @@ RUN_FIGURES: tuple[FigureSpec, ...] = (
         "the dashed tolerance after stage two starts and keep falling; the grey area "
         "counts the robots in stage two.",
         error,
+        "The law's own formation error (its `measure`, log scale) over the run.",
     ),
     FigureSpec(
         "consensus",
@@ -1100,6 +1103,7 @@ RUN_FIGURES: tuple[FigureSpec, ...] = (
         "Delivered, dropped and rejected messages over time, the delay of delivered "
         "messages, and each link's share of dropped messages (sim runs drop nothing).",
         messages,
+        True,
     ),
     FigureSpec(
         "timing",
@@ -1107,8 +1111,20 @@ RUN_FIGURES: tuple[FigureSpec, ...] = (
         "Each agent's actual sampling interval against T, and how late its steps "
         "started (async runs; sim and lockstep runs sample every T exactly).",
         timing,
+        True,
     ),
 )
+
+
+def run_figures(run: Run) -> list[tuple[FigureSpec, str]]:
+    """The figures of `run`'s report, each with its caption: those of its law."""
+    if run.rectangle:
+        return [(spec, spec.caption) for spec in RUN_FIGURES]
+    return [
+        (spec, spec.any_law if isinstance(spec.any_law, str) else spec.caption)
+        for spec in RUN_FIGURES
+        if spec.any_law
+    ]
 
 
 def figure_path(run_dir: Path, spec: FigureSpec) -> Path:

@@ -94,11 +94,11 @@ def _write_run_report(run: Run, animation: str, say: Callable[[str], None]) -> R
 
     written = []
     sections = []
-    for spec in figures.RUN_FIGURES:
+    for spec, caption in figures.run_figures(run):
         target = figures.figure_path(run.path, spec)
         figures.save(spec.make(run), target)
         written.append(target)
-        sections.append(f"## {spec.title}\n\n{spec.caption}\n\n![{spec.title}]({target.name})\n")
+        sections.append(f"## {spec.title}\n\n{caption}\n\n![{spec.title}]({target.name})\n")
         say(f"figure:    {target}")
     movie = None
     if animation != "none" and len(run.poses):
@@ -108,8 +108,9 @@ def _write_run_report(run: Run, animation: str, say: Callable[[str], None]) -> R
             suffix = "gif"
         movie = figures.write_animation(run, run.path / f"{ANIMATION_STEM}.{suffix}")
         say(f"animation: {movie}")
+        ids = ", with their IDs N once counted" if run.rectangle else ""
         sections.append(
-            "## Animation\n\nThe robots over the whole run, with their IDs N once counted"
+            f"## Animation\n\nThe robots over the whole run{ids}"
             f" ({len(figures.animation_frames(run))} frames).\n\n"
             + (
                 f"![animation]({movie.name})\n"

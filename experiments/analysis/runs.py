@@ -36,6 +36,7 @@ import pandas as pd
 
 from zenform.agents.state import STAGE_RECTANGLE
 from zenform.experiments.errors import ExperimentError
+from zenform.experiments.run.laws import RECTANGLE
 from zenform.experiments.run.rundir import CONFIG_NAME, SUMMARY_NAME
 from zenform.experiments.sweep.stats import wilson_interval
 from zenform.world.formation import LatticeFit, fit_lattice
@@ -277,6 +278,16 @@ class Run:
     def T(self) -> float | None:
         """The sampling period, s, if known."""
         return self.params.get("T")
+
+    @property
+    def law(self) -> str:
+        """The law it ran: "rectangle" (the paper's), or a law's "package.module:Name"."""
+        return str(self.info.get("law") or self.summary.get("law") or RECTANGLE)
+
+    @property
+    def rectangle(self) -> bool:
+        """Whether it ran the paper's law (whose variables the run figures draw)."""
+        return self.law == RECTANGLE
 
 
 # --------------------------------------------------------------------------- run loader
@@ -788,19 +799,22 @@ def overview(run: Run) -> list[tuple[str, str]]:
         )
     if not s:
         rows.append(("summary.json", "absent: the run did not finish (values below from the log)"))
-    K = consensus_K(run)
-    rows.append(("consensus K̄", str(K) if K is not None else "not reached"))
+    if run.rectangle:
+        K = consensus_K(run)
+        rows.append(("consensus K̄", str(K) if K is not None else "not reached"))
+    else:
+        rows.append(("law", run.law))
     formed = s.get("formed")
     if formed is None and not run.metrics.empty:
         formed = bool(run.metrics["formed"].iloc[-1])
     formed_at = f", first at t = {times.formed:.1f} s" if times.formed is not None else ""
     if formed is not None:
-        rows.append(
-            (
-                "formed (Definition 2.1, mirror images and any φ̄ accepted)",
-                ("yes" if formed else "no") + formed_at,
-            )
+        what = (
+            "formed (Definition 2.1, mirror images and any φ̄ accepted)"
+            if run.rectangle
+            else "formed (the law's own metric)"
         )
+        rows.append((what, ("yes" if formed else "no") + formed_at))
     strict = s.get("formed_strict")
     if strict is not None:
         rows.append(

@@ -67,10 +67,10 @@ from zenform.agents.law import (
     LawParams,
     RowChange,
 )
+from zenform.agents.lawload import SPEC
 from zenform.experiments.errors import MISSING, ConfigError
 from zenform.experiments.run.laws import (
     RECTANGLE,
-    SPEC,
     SPEC_EXPECTED,
     check_values,
     is_rectangle,

@@ -232,6 +232,7 @@ class Children:
 
     stderr: IO[bytes] | None
     all: list[Child] = field(default_factory=list)
+    env: dict[str, str] | None = None  # every child's environment (None: this process's)
 
     def start(self, name: str, argv: list[str], stdout: int | None = None) -> Child:
         """Spawn a process (fork+exec, before this process opens any Zenoh session)."""
@@ -240,6 +241,7 @@ class Children:
             stdout=stdout if stdout is not None else subprocess.DEVNULL,
             stderr=self.stderr,
             stdin=subprocess.DEVNULL,
+            env=self.env,
             start_new_session=True,  # Ctrl-C reaches the launcher only; it stops them in order
         )
         child = Child(name, process)

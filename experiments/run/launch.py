@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import uvloop
 
+from zenform.agents.lawload import import_root
 from zenform.agents.runtime import LOG_PREFIX
 from zenform.experiments.errors import ExperimentError
 from zenform.experiments.progress import Progress
@@ -51,6 +52,7 @@ from zenform.experiments.run.fleet import (
     robots_label,
     wait_until,
 )
+from zenform.experiments.run.laws import is_rectangle, load_law
 from zenform.experiments.run.nemesis import Nemesis
 from zenform.experiments.run.plots import plot_trajectories
 from zenform.experiments.run.scenario import channel_of, clocks_of, outages_of, variant_of
@@ -59,9 +61,11 @@ from zenform.experiments.run.simulate import (
     MAX_TRAJECTORY_FLOATS,
     initial_conditions,
     law_params,
+    law_robots,
     log_policy,
     params_dict,
     summarise,
+    summarise_law,
 )
 from zenform.experiments.run.timing import run_timing
 from zenform.transport import codec
@@ -79,7 +83,9 @@ from zenform.transport.security import (
 )
 from zenform.transport.session import Security, client, free_port, loopback
 from zenform.world.broker import Broker, BrokerSettings
+from zenform.world.laws import RectangleRobots, Robots
 from zenform.world.runlog import LOG_NAME, read_log
+from zenform.world.tracking import RunTracker
 
 READY = "zenform-world ready"  # the world's first line on stdout once it listens
 POLL = 0.25  # wall s between looks at the children and the world's snapshot
@@ -107,19 +113,25 @@ def broker_settings(
     rate_limit: bool = True,
 ) -> BrokerSettings:
     """The broker's settings for `config` (a ConfigError for a start that cannot be had)."""
-    law = law_params(config)
-    n = config.swarm.n
-    steps = max(1, math.ceil(config.run.duration / law.T))
+    n, T = config.swarm.n, config.params.T
+    steps = max(1, math.ceil(config.run.duration / T))
     initial = initial_conditions(config)
+    robots: Robots
+    if is_rectangle(config.agent.law):
+        law = law_params(config)
+        robots = RectangleRobots(law, variant_of(config))
+        tolerance = FINAL_TOLERANCE * min(law.s1, law.s2)
+    else:
+        robots, tolerance = law_robots(config), 0.0
     return BrokerSettings(
         run=run,
         mode=config.run.mode,
-        law=law,
+        robots=robots,
         r=config.params.r,
         initial=initial,
         duration=config.run.duration,
         stop_when_formed=config.run.stop_when_formed,
-        final_tolerance=FINAL_TOLERANCE * min(law.s1, law.s2),
+        final_tolerance=tolerance,
         speed=config.run.speed,
         metric_period=config.run.metric_period,
         step_timeout=config.run.step_timeout,
@@ -129,7 +141,6 @@ def broker_settings(
         log_policy=log_policy(config, initial),
         stride=max(1, steps * n * 2 // MAX_TRAJECTORY_FLOATS),
         clocks=clocks_of(config),
-        variant=variant_of(config),
         engine=config.agent.engine,
         security=security if security is not None else Security(),
         count_refusals=security is not None and security.users_file is not None,
@@ -199,6 +210,8 @@ def _serve(
         "run": run,
         "params": params_dict(config),
     }
+    if not is_rectangle(config.agent.law):
+        log_head["law"] = config.agent.law
     if not settings.log_policy.full:  # a full log's run record is what it always was
         log_head["log"] = settings.log_policy.as_record()
 
@@ -218,17 +231,12 @@ def _serve(
         if progress is not None:
             progress.close()
     tracker = result.tracker
-    summary = summarise(
-        config,
-        config.run.mode,
-        result.steps,
-        result.t,
-        result.positions,
-        result.shared,
-        tracker,
-        result.reason,
-        result.rejected,
-    )
+    mode, where = config.run.mode, (result.steps, result.t, result.positions)
+    if isinstance(tracker, RunTracker):
+        summary = summarise(config, mode, *where, result.shared, tracker, result.reason,
+                            result.rejected)  # fmt: skip
+    else:
+        summary = summarise_law(config, mode, *where, tracker, result.reason, result.rejected)
     summary["wall_seconds"] = result.wall_seconds
     summary["security"] = security_summary(access, result.refused)
     if result.error is not None:
@@ -237,23 +245,20 @@ def _serve(
     if result.reason == "orphaned":  # the launcher is gone: end quickly, log and summary done
         return summary
     tracker.trajectory.append(result.positions.copy())
-    _plot(
-        config,
-        out,
-        summary,
-        np.stack(tracker.trajectory),
-        tracker.fit.sites if tracker.fit else None,
-    )
+    fit = tracker.fit if isinstance(tracker, RunTracker) else None
+    _plot(config, out, summary, np.stack(tracker.trajectory), fit.sites if fit else None)
     return summary
 
 
 def _plot(
     config: Config, out: Path, summary: dict[str, Any], trajectory: np.ndarray, sites: Any
 ) -> None:
-    rows = "-".join(str(r) for r in summary["rows"])
+    if "rows" in summary:  # the rectangle law's
+        shape = f"K̄ = {summary['K']}, rows {'-'.join(str(r) for r in summary['rows'])}"
+    else:
+        shape = f"law {summary['law']}"
     title = (
-        f"{config.name} ({summary['mode']}): n = {config.swarm.n}, K̄ = {summary['K']}, "
-        f"rows {rows}, "
+        f"{config.name} ({summary['mode']}): n = {config.swarm.n}, {shape}, "
         f"{'formed' if summary['formed'] else 'not formed'}, t = {summary['final_time']:.1f} s"
     )
     plot_trajectories(
@@ -267,6 +272,22 @@ def _plot(
 # --------------------------------------------------------------------------- launcher
 
 
+def law_env(config: Config) -> dict[str, str] | None:
+    """The environment of a run's processes: a law of the user's own on their path.
+
+    Each process imports the law by its name; the world and the robots start in other
+    directories than the one it was found from (the config's, the working one).
+    """
+    if is_rectangle(config.agent.law):
+        return None
+    root = import_root(load_law(config.agent.law, config.source))
+    if root is None:
+        return None
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+    return env
+
+
 def run_name(config: Config) -> str:
     """A run name unique to this launch, so that runs on one machine never mix."""
     stem = re.sub(r"[^A-Za-z0-9_.-]+", "-", config.name).strip("-") or "run"
@@ -277,9 +298,13 @@ def status_line(snap: dict[str, Any], rate: float | None) -> str:
     """The live progress line of a launched run."""
     error = snap.get("error")
     shown = f"{error:8.4f}" if isinstance(error, float) else "       —"  # before the first metric
+    stages = (
+        f"  stage 1: {snap['stage1']:3d}  stage 2: {snap.get('stage2', 0):3d}"
+        if "stage1" in snap  # the rectangle law's
+        else ""
+    )
     text = (
-        f"t = {snap.get('t', 0.0):7.1f} / {snap.get('duration', 0.0):.0f} s"
-        f"  stage 1: {snap.get('stage1', 0):3d}  stage 2: {snap.get('stage2', 0):3d}"
+        f"t = {snap.get('t', 0.0):7.1f} / {snap.get('duration', 0.0):.0f} s{stages}"
         f"  error {shown} m"
         f"  {'formed' if snap.get('formed') else '      '}"
     )
@@ -461,7 +486,7 @@ def launch(
     progress = None if quiet else Progress()
     groups = process_groups(range(config.swarm.n), config.run.agents_per_process)
     with open(out / STDERR_NAME, "ab") as stderr:
-        children = Children(stderr)
+        children = Children(stderr, env=law_env(config))
         reason = "error"
         failure: str | None = None
         world: Child | None = None

@@ -16,13 +16,13 @@ from typing import Any
 import numpy as np
 
 from zenform.agents.law import LawParams
-from zenform.agents.lawrobot import law_memory
+from zenform.agents.lawload import params_of
 from zenform.agents.state import STAGE_RECTANGLE, Broadcast
 from zenform.experiments.errors import ConfigError
 from zenform.experiments.progress import Progress
 from zenform.experiments.run import rundir
 from zenform.experiments.run.config import Config
-from zenform.experiments.run.laws import is_rectangle, load_law, params_of
+from zenform.experiments.run.laws import is_rectangle, load_law
 from zenform.experiments.run.plots import plot_trajectories
 from zenform.experiments.run.scenario import channel_of, clocks_of, outages_of, variant_of
 from zenform.world.errors import InitialConditionError
@@ -223,10 +223,10 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
 def law_robots(config: Config) -> LawRobots:
     """The law of the user's own that `config` names, its parameters and its robots."""
     law = load_law(config.agent.law, config.source)
-    p, a = config.params, config.agent
+    p = config.params
     params = params_of(law, dict(config.law), config.swarm.n, p.T, p.vmax, p.r)
-    memory = law_memory(a.variant == "robust", a.ttl, a.extrapolate, a.dedup)
-    return LawRobots(law, params, p.T, p.vmax, memory)
+    variant = variant_of(config)
+    return LawRobots(law, params, p.T, p.vmax, p.r, variant, config.agent.law, config.law)
 
 
 def _run_law(
