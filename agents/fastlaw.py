@@ -33,7 +33,8 @@ P_ANCHOR_FIRST, P_GAMMA_ACROSS, P_ROW_CHANGE_BOTH = range(13, 16)  # the reading
 P_KEEP_CONNECTED, P_R, P_LINK_MARGIN, P_CHAIN, P_RELAY_AHEAD, P_FOLD_DIRECT = range(16, 22)
 P_PUSH = 22  # agreement == "push"
 P_REJOIN = 23  # rejoin (with the direct fold)
-NP = 24
+P_SHIFT = 24  # every other row's shift along the rows, in s1 (agents.law.site_offset)
+NP = 25
 
 _LINE = float(STAGE_LINE)
 _RECT = float(STAGE_RECTANGLE)
@@ -57,7 +58,16 @@ def params_vector(p: LawParams) -> np.ndarray:
     v[P_RELAY_AHEAD] = float(p.relay_ahead)
     v[P_FOLD_DIRECT] = p.fold == "direct"
     v[P_REJOIN] = p.rejoin and p.fold == "direct"
+    v[P_SHIFT] = p.shift
     return v
+
+
+@njit(cache=True, inline="always")
+def _site(N: float, Kb: int, P: np.ndarray) -> tuple[float, float]:
+    """agents.law.site_offset: site N from site 1, along and across the rows, m."""
+    rows_before = (int(N) - 1) // Kb
+    along = ((int(N) - 1) % Kb + P[P_SHIFT] * (rows_before % 2)) * P[P_S1]
+    return along, rows_before * P[P_S2]
 
 
 def pack(b: Broadcast, out: np.ndarray) -> None:
@@ -391,10 +401,9 @@ def law_step_held_at(
         if not has_w1:  # agents.law.lattice_origin: site 1 from a robot of stage two, alone
             low_N, Kb = int(sh[rect_low, N]), int(me[K])
             site_w1, last = True, 1
-            site_q = sin_phi * xs[rect_low] - cos_phi * ys[rect_low] - ((low_N - 1) % Kb) * s1
-            site_c = cos_phi * xs[rect_low] + sin_phi * ys[rect_low] - (
-                (low_N - 1) // Kb
-            ) * P[P_S2]
+            low_q, low_c = _site(low_N, Kb, P)
+            site_q = sin_phi * xs[rect_low] - cos_phi * ys[rect_low] - low_q
+            site_c = cos_phi * xs[rect_low] + sin_phi * ys[rect_low] - low_c
         Q_hat, M_hat = _rejoin(my_id, me, q_i, F, site_w1, site_q, site_c, sin_phi, cos_phi,
                                nb, m, ids, xs, ys, sh, last, P, out)  # fmt: skip
         calm_next = 0
@@ -403,8 +412,8 @@ def law_step_held_at(
         if row == 1 and my_N == 1:
             M_hat = M
         elif has_w1:
-            column, rows_before = (int(my_N) - 1) % int(me[K]), (int(my_N) - 1) // int(me[K])
-            Q_hat, M_hat = w1q + column * s1, w1c + rows_before * P[P_S2]
+            dq, dc = _site(my_N, int(me[K]), P)
+            Q_hat, M_hat = w1q + dq, w1c + dc
         calm_next = calm_steps
     elif me[STAGE] == _RECT and row >= 2:
         Q_hat, M_hat = _lower_row(
@@ -676,8 +685,8 @@ def _rejoin(
                 break
         if not free:
             continue
-        sq = w1q + ((cand - 1) % Kb) * s1
-        sc = w1c + ((cand - 1) // Kb) * s2
+        dq, dc = _site(cand, Kb, P)
+        sq, sc = w1q + dq, w1c + dc
         for j in range(m):
             if sh[nb[j], STAGE] == _LINE and sh[nb[j], N] == 0.0 and ids[nb[j]] > my_id:
                 continue  # a latecomer of higher id yields the cell

@@ -117,6 +117,9 @@ class LawParams:
             (`cut_off_left`), and the robots of stage two
             take the side lines' relays from latecomers too (docs/algorithm.md,
             "Holding a silent neighbour, and rejoining stage two").
+        shift: how far every other row of the lattice is moved along the rows, in s1:
+            0 for the paper's rectangle (2), 1/2 for the triangular and the diamond
+            lattices of docs/patterns.md (the direct fold only: `site_offset`).
     """
 
     n: int
@@ -141,6 +144,7 @@ class LawParams:
     relay_ahead: bool = False
     fold: Fold = "paper"
     rejoin: bool = False
+    shift: float = 0.0
 
     @property
     def landed_tol(self) -> float:
@@ -531,8 +535,18 @@ def slot_target(
     """
     if w1_pos is None:
         return q, F
-    column, rows_before = (N - 1) % K, (N - 1) // K
-    return w1_pos[0] + column * p.s1, w1_pos[1] + rows_before * p.s2
+    dq, dc = site_offset(N, K, p)
+    return w1_pos[0] + dq, w1_pos[1] + dc
+
+
+def site_offset(N: int, K: int, p: LawParams) -> tuple[float, float]:
+    """Where site N lies from site 1 (z_1's), along and across the rows, m.
+
+    Column (N - 1) mod K, row floor((N - 1)/K), as (2); every other row (the second,
+    the fourth, …) moved `shift` s1 along (docs/patterns.md: 0 for the rectangle).
+    """
+    rows_before = (N - 1) // K
+    return ((N - 1) % K + p.shift * (rows_before % 2)) * p.s1, rows_before * p.s2
 
 
 def vacant_site(
@@ -576,8 +590,8 @@ def vacant_site(
     for N in range(1, (p.n if last is None else last) + 1):
         if N in taken:
             continue
-        sq = w1_pos[0] + ((N - 1) % K) * p.s1
-        sc = w1_pos[1] + ((N - 1) // K) * p.s2
+        dq, dc = site_offset(N, K, p)
+        sq, sc = w1_pos[0] + dq, w1_pos[1] + dc
         if any(abs(oq - sq) < p.s1 / 2 and abs(oc - sc) < p.s2 / 2 for oq, oc in stands):
             continue
         d2 = (sq - q) * (sq - q) + (sc - F) * (sc - F)
@@ -610,11 +624,8 @@ def lattice_origin(
             low = m
     if low is None:
         return None
-    N = low.shared.N
-    return (
-        frame.q(low.x, low.y) - ((N - 1) % K) * p.s1,
-        frame.c(low.x, low.y) - ((N - 1) // K) * p.s2,
-    )
+    dq, dc = site_offset(low.shared.N, K, p)
+    return frame.q(low.x, low.y) - dq, frame.c(low.x, low.y) - dc
 
 
 def relay_from(relay: Relay | None, frame: _Frame, dx: float, dy: float) -> Relay | None:

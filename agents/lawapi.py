@@ -18,9 +18,10 @@ A law is a class with five members and two types (docs/writing-a-law.md builds o
   truth (`Measure`: the error in m, and whether that is formed).
 - `to_wire(shared)` / `from_wire(values)`: the broadcast as the schema's tuple and back.
 
-The paper's law is `agents.rectangle.RECTANGLE`'s own path (its engines are compiled);
-any other law runs on the reference engines of `zenform sim` (lockstep and async) and
-through sweeps with the same channel, clocks and nemesis.
+The paper's law (`rectangle`, and its `triangle` and `diamond`) keeps its own robot,
+metric and compiled engines (`world.laws.RectangleRobots`); a law of this interface runs
+on the reference engines of `zenform sim` (lockstep and async), on `zenform launch` (both
+modes) and in sweeps, with the same channel, clocks and nemesis (`world.laws.LawRobots`).
 """
 
 from __future__ import annotations

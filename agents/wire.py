@@ -118,7 +118,7 @@ def heard(msg: StateMsg) -> Heard:
 
 LAW_FIELDS = (
     "n", "s1", "s2", "T", "v0", "vmax", "settle_steps", "settle_tol", "phi_tol", "cross_tol",
-    "gain", "r",
+    "gain", "r", "shift",
 )  # keep_count and keep_connected travel with the variant  # fmt: skip
 LAW_READINGS = {"anchor": ANCHORS, "gamma": GAMMAS, "row_change": ROW_CHANGES}  # name: choices
 

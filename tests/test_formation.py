@@ -550,3 +550,42 @@ def test_strict_accepts_full_rows_either_way_round() -> None:
     full = _lattice_of_2(12, 6, 2.5)
     for points in (full, 2 * full.mean(axis=0) - full, _lattice_of_2(12, 6, 2.5, mirror=True)):
         assert is_formed_strict(fit_lattice(points, 0.9, 1.3, 6, strict=True), 0.9, 1.3, 6)
+
+
+def _shifted_lattice(n: int, K: int, s1: float, s2: float, shift: float) -> np.ndarray:
+    """Sites of rows of K, every other row moved `shift` s1 along (docs/patterns.md)."""
+    i = np.arange(n)
+    rows = i // K
+    return np.column_stack(((i % K + shift * (rows % 2)) * s1, rows * s2)).astype(float)
+
+
+TRIANGLE_S2 = math.sqrt(3.0) / 2.0
+
+
+@pytest.mark.parametrize(
+    ("n", "K", "s2"), [(30, 10, TRIANGLE_S2), (14, 5, 0.5), (9, 3, TRIANGLE_S2)]
+)
+@given(
+    theta=st.floats(0.0, 2.0 * math.pi),
+    dx=st.floats(-50.0, 50.0),
+    dy=st.floats(-50.0, 50.0),
+    seed=st.integers(0, 2**31),
+)
+@settings(max_examples=25, deadline=None)
+def test_a_turned_and_moved_pattern_fits_its_own_lattice(n, K, s2, theta, dx, dy, seed):
+    sites = _shifted_lattice(n, K, 1.0, s2, 0.5)
+    c, s = math.cos(theta), math.sin(theta)
+    points = sites @ np.array([[c, s], [-s, c]]) + [dx, dy]
+    points = np.random.default_rng(seed).permutation(points)  # ids in any order
+    fit = fit_lattice(points, 1.0, s2, K, shift=0.5)
+    assert fit.error < 1e-6
+    assert is_formed(fit, 1.0, s2, K)
+
+
+@pytest.mark.parametrize("s2", [TRIANGLE_S2, 0.5])
+def test_a_rectangle_is_not_a_pattern_nor_a_pattern_a_rectangle(s2):
+    rectangle = _shifted_lattice(30, 10, 1.0, s2, 0.0)
+    pattern = _shifted_lattice(30, 10, 1.0, s2, 0.5)
+    assert not is_formed(fit_lattice(rectangle, 1.0, s2, 10, shift=0.5), 1.0, s2, 10)
+    assert not is_formed(fit_lattice(pattern, 1.0, s2, 10), 1.0, s2, 10)
+    assert fit_lattice(pattern, 1.0, s2, 10, shift=0.5).error < 1e-9

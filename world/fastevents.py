@@ -633,7 +633,8 @@ class FastEventSimulator:
             raise TypeError(f"the fast engine needs a FaultChannel, got {type(channel).__name__}")
         self.channel = FastChannel(channel, n)
         self.log = log
-        self.tracker = RunTracker(log, settings.stride, s1=settings.law.s1, s2=settings.law.s2)
+        p = settings.law
+        self.tracker = RunTracker(log, settings.stride, s1=p.s1, s2=p.s2, shift=p.shift)
         law, variant = settings.law, settings.variant
         self.t = 0.0
         self.rf = aligned_zeros((n, NRF))  # a row: two whole lines, the range test's in one

@@ -138,7 +138,12 @@ class LatticeFit:
 
 
 def fit_lattice(
-    points: ArrayLike, s1: float, s2: float, K: int | None = None, strict: bool = False
+    points: ArrayLike,
+    s1: float,
+    s2: float,
+    K: int | None = None,
+    strict: bool = False,
+    shift: float = 0.0,
 ) -> LatticeFit:
     """Best lattice fit; K=None tries every K in 1..n and returns the smallest error.
 
@@ -153,6 +158,8 @@ def fit_lattice(
             is counter-clockwise of the rows' direction l(theta), the partial row at the
             end the rows start from (no mirror images); `is_formed_strict` then also
             asks that phi-bar = theta + pi/2 lie in [0, pi).
+        shift: every other row (the second, the fourth, …) moved this many s1 along the
+            rows: 0 for (2), 1/2 for the triangular and diamond lattices (docs/patterns.md).
 
     Returns:
         The best lattice fit found.
@@ -166,13 +173,13 @@ def fit_lattice(
     s1f, s2f = _validate_spacings(s1, s2)
     n = pts.shape[0]
     if K is None:
-        best = _fit_fixed_k(pts, s1f, s2f, 1, strict)
+        best = _fit_fixed_k(pts, s1f, s2f, 1, strict, shift)
         for k in range(2, n + 1):
-            fit = _fit_fixed_k(pts, s1f, s2f, k, strict)
+            fit = _fit_fixed_k(pts, s1f, s2f, k, strict, shift)
             if fit.error < best.error:
                 best = fit
         return best
-    return _fit_fixed_k(pts, s1f, s2f, _validate_k(K, n), strict)
+    return _fit_fixed_k(pts, s1f, s2f, _validate_k(K, n), strict, shift)
 
 
 def formation_error(points: ArrayLike, s1: float, s2: float, K: int) -> float:
@@ -304,8 +311,12 @@ def _template(n: int, k: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     return idx // k, idx % k
 
 
-def _orientation_estimates(centered: NDArray[np.float64]) -> list[float]:
-    """Row direction candidates modulo a quarter turn, best first."""
+def _orientation_estimates(centered: NDArray[np.float64], shift: float = 0.0) -> list[float]:
+    """Row direction candidates modulo a quarter turn, best first.
+
+    With rows shifted (`shift`), the nearest neighbours of a triangular lattice lie a
+    sixth of a turn apart: each of their three directions is a candidate too.
+    """
     n = centered.shape[0]
     if n < 2:
         return [0.0]
@@ -320,7 +331,12 @@ def _orientation_estimates(centered: NDArray[np.float64]) -> list[float]:
         z = np.mean(np.exp(4j * ang))
         agreement = float(abs(z))
         estimates.append(float(np.angle(z)) / 4.0 if agreement > 0.0 else 0.0)
-    if agreement < ORIENTATION_AGREEMENT:
+    if shift and np.any(keep):
+        z6 = np.mean(np.exp(6j * ang))
+        if abs(z6) > 0.0:
+            sixth = float(np.angle(z6)) / 6.0
+            estimates.extend(sixth + turn * math.pi / 3.0 for turn in range(3))
+    if agreement < ORIENTATION_AGREEMENT or shift:
         cov = centered.T @ centered
         eigval, eigvec = np.linalg.eigh(cov)
         major = eigvec[:, int(np.argmax(eigval))]
@@ -329,8 +345,9 @@ def _orientation_estimates(centered: NDArray[np.float64]) -> list[float]:
 
 
 def _fit_fixed_k(
-    pts: NDArray[np.float64], s1: float, s2: float, k: int, strict: bool = False
-) -> LatticeFit:
+    pts: NDArray[np.float64], s1: float, s2: float, k: int, strict: bool = False,
+    shift: float = 0.0,
+) -> LatticeFit:  # fmt: skip
     n = pts.shape[0]
     rows = _rows_for(n, k)
     row_idx, col_idx = _template(n, k)
@@ -341,11 +358,11 @@ def _fit_fixed_k(
     z = centered[:, 0] + 1j * centered[:, 1]  # robots as complex numbers, centroid at 0
 
     # Starting candidates: every distinct layout turned onto every orientation estimate.
-    layouts = _layouts(n, k, s1, s2)
+    layouts = _layouts(n, k, s1, s2, shift)
     if strict:
         layouts = tuple(layout for layout in layouts if layout.counter_clockwise)
     starts: list[tuple[_Layout, complex]] = []
-    for theta0 in _orientation_estimates(centered):
+    for theta0 in _orientation_estimates(centered, shift):
         u0 = complex(math.cos(theta0), math.sin(theta0))
         starts.extend((layout, layout.turn * u0) for layout in layouts)
 
@@ -416,7 +433,7 @@ _PROJECTION_PHASES: NDArray[np.complex128] = np.exp(-1j * np.pi / 4.0 * np.arang
 
 
 @functools.lru_cache(maxsize=LAYOUT_CACHE_SIZE)
-def _layouts(n: int, k: int, s1: float, s2: float) -> tuple[_Layout, ...]:
+def _layouts(n: int, k: int, s1: float, s2: float, shift: float = 0.0) -> tuple[_Layout, ...]:
     """The distinct template layouts for ``n`` robots with row length ``k``.
 
     Each sign of the row stacking, turned by each quarter turn: a half turn swaps the
@@ -428,7 +445,7 @@ def _layouts(n: int, k: int, s1: float, s2: float) -> tuple[_Layout, ...]:
     seen: set[bytes] = set()
     out: list[_Layout] = []
     for sign in (1.0, -1.0):
-        w = col_idx * s1 + 1j * (sign * s2) * row_idx
+        w = (col_idx + shift * (row_idx % 2)) * s1 + 1j * (sign * s2) * row_idx
         w = w - w.mean()
         w.flags.writeable = False
         for quarter in range(4):

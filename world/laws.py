@@ -128,7 +128,8 @@ class RectangleRobots:
 
     def tracker(self, log: LogWriter | None, stride: int) -> RunTracker:
         """Definition 2.1's tracker."""
-        return RunTracker(log, stride, s1=self.params.s1, s2=self.params.s2)
+        p = self.params
+        return RunTracker(log, stride, s1=p.s1, s2=p.s2, shift=p.shift)
 
     @property
     def wire(self) -> RectangleWire:

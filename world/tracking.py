@@ -166,10 +166,12 @@ class RunTracker(Tracker):
     Attributes:
         s1: spacing within a row, m.
         s2: spacing between rows, m.
+        shift: every other row's shift along the rows, in s1 (0: (2); docs/patterns.md).
     """
 
     s1: float = field(kw_only=True)
     s2: float = field(kw_only=True)
+    shift: float = field(default=0.0, kw_only=True)  # of every other row, in s1 (patterns)
     stage_two_at: float | None = None
     fit: LatticeFit | None = None
     phases: PhaseClock = field(default_factory=PhaseClock)  # the stage-one milestones
@@ -226,7 +228,7 @@ class RunTracker(Tracker):
         """`measure` for any engine, from each robot's K."""
         agreed = agreed_K(Ks)
         K = agreed if agreed is not None else collections.Counter(Ks).most_common(1)[0][0]
-        fit = fit_lattice(positions, self.s1, self.s2, min(K, len(Ks)))
+        fit = fit_lattice(positions, self.s1, self.s2, min(K, len(Ks)), shift=self.shift)
         self.fit = fit
         self.verdict(k, t, positions, fit.error, is_formed(fit, self.s1, self.s2, agreed),
                      {"K": agreed})  # fmt: skip

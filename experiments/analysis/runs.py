@@ -36,7 +36,7 @@ import pandas as pd
 
 from zenform.agents.state import STAGE_RECTANGLE
 from zenform.experiments.errors import ExperimentError
-from zenform.experiments.run.laws import RECTANGLE
+from zenform.experiments.run.laws import LATTICES, RECTANGLE
 from zenform.experiments.run.rundir import CONFIG_NAME, SUMMARY_NAME
 from zenform.experiments.sweep.stats import wilson_interval
 from zenform.world.formation import LatticeFit, fit_lattice
@@ -286,8 +286,8 @@ class Run:
 
     @property
     def rectangle(self) -> bool:
-        """Whether it ran the paper's law (whose variables the run figures draw)."""
-        return self.law == RECTANGLE
+        """Whether it ran the paper's law or a pattern of it (whose variables the figures draw)."""
+        return self.law in LATTICES
 
 
 # --------------------------------------------------------------------------- run loader
@@ -660,7 +660,8 @@ def final_fit(run: Run) -> LatticeFit | None:
     if K is None:
         return None
     try:
-        return fit_lattice(run.poses.xy[-1], s1, s2, min(max(K, 1), run.n))
+        shift = LATTICES.get(run.law, 0.0)
+        return fit_lattice(run.poses.xy[-1], s1, s2, min(max(K, 1), run.n), shift=shift)
     except ValueError:
         return None
 

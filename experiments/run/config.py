@@ -70,10 +70,12 @@ from zenform.agents.law import (
 from zenform.agents.lawload import SPEC
 from zenform.experiments.errors import MISSING, ConfigError
 from zenform.experiments.run.laws import (
+    LATTICES,
     RECTANGLE,
     SPEC_EXPECTED,
     check_values,
-    is_rectangle,
+    default_s2,
+    is_lattice,
     load_law,
 )
 
@@ -750,12 +752,13 @@ def _swarm(t: _Table) -> SwarmConfig:
     )
 
 
-def _params(t: _Table) -> ParamsConfig:
-    """Validate the ``[params]`` table."""
+def _params(t: _Table, law: str) -> ParamsConfig:
+    """Validate the ``[params]`` table (``law``: ``agent.law``, whose s2 may be its own)."""
     d = ParamsConfig()
+    s1 = t.get_float("s1", d.s1, _GT0)
     params = ParamsConfig(
-        s1=t.get_float("s1", d.s1, _GT0),
-        s2=t.get_float("s2", d.s2, _GT0),
+        s1=s1,
+        s2=t.get_float("s2", default_s2(law, s1) or d.s2, _GT0),
         r=t.get_float("r", d.r, _GT0),
         T=t.get_float("T", d.T, _GT0),
         v0=t.get_float("v0", d.v0, _GE0),
@@ -829,12 +832,23 @@ def _agent(t: _Table) -> AgentConfig:
 
 
 def _law_spec(t: _Table, default: str) -> str:
-    """The ``agent.law`` name: "rectangle", or "package.module:Name" (loaded later)."""
+    """The ``agent.law`` name: a pattern of the paper's, or "package.module:Name" (loaded later).
+
+    The triangle and the diamond fold directly: the robust robot's direct fold only.
+    """
     value = t.raw("law")
     if value is MISSING:
         return default
-    if not isinstance(value, str) or not (is_rectangle(value) or SPEC.fullmatch(value)):
+    if not isinstance(value, str) or not (is_lattice(value) or SPEC.fullmatch(value)):
         raise t.error("law", SPEC_EXPECTED, value)
+    if value in LATTICES and value != RECTANGLE:
+        variant, fold = t.raw("variant"), t.raw("fold")
+        if variant == "paper" or fold == "paper":
+            raise t.error(
+                "law", 'a pattern with agent.variant = "robust" and agent.fold = "direct"',
+                value, reason="the triangle and the diamond fold directly, the paper's fold "
+                "makes rectangles",
+            )  # fmt: skip
     return value
 
 
@@ -845,7 +859,7 @@ def _law_table(
     table = data.get("law", {})
     if not isinstance(table, Mapping):
         raise ConfigError(file, "law", "a table [law]", table)
-    if is_rectangle(agent.law):
+    if is_lattice(agent.law):
         for key, value in table.items():
             raise ConfigError(
                 file, f"law.{key}", "no [law] table with agent.law = \"rectangle\"", value,
@@ -1126,10 +1140,10 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Confi
     seed = top.get_int("seed", 0, _GE0)
 
     swarm = _swarm(_section_table(source, data, "swarm"))
-    params = _params(_section_table(source, data, "params"))
+    agent = _agent(_section_table(source, data, "agent"))
+    params = _params(_section_table(source, data, "params"), agent.law)
     run_table = _section_table(source, data, "run")
     run = _run(run_table, swarm.n)
-    agent = _agent(_section_table(source, data, "agent"))
     faults_table = _section_table(source, data, "faults")
     faults = _faults(faults_table, swarm.n, run.duration)
     clocks_table = _section_table(source, data, "clocks")

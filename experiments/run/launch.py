@@ -52,7 +52,7 @@ from zenform.experiments.run.fleet import (
     robots_label,
     wait_until,
 )
-from zenform.experiments.run.laws import is_rectangle, load_law
+from zenform.experiments.run.laws import is_lattice, load_law
 from zenform.experiments.run.nemesis import Nemesis
 from zenform.experiments.run.plots import plot_trajectories
 from zenform.experiments.run.scenario import channel_of, clocks_of, outages_of, variant_of
@@ -117,7 +117,7 @@ def broker_settings(
     steps = max(1, math.ceil(config.run.duration / T))
     initial = initial_conditions(config)
     robots: Robots
-    if is_rectangle(config.agent.law):
+    if is_lattice(config.agent.law):
         law = law_params(config)
         robots = RectangleRobots(law, variant_of(config))
         tolerance = FINAL_TOLERANCE * min(law.s1, law.s2)
@@ -210,7 +210,7 @@ def _serve(
         "run": run,
         "params": params_dict(config),
     }
-    if not is_rectangle(config.agent.law):
+    if not is_lattice(config.agent.law):
         log_head["law"] = config.agent.law
     if not settings.log_policy.full:  # a full log's run record is what it always was
         log_head["log"] = settings.log_policy.as_record()
@@ -278,7 +278,7 @@ def law_env(config: Config) -> dict[str, str] | None:
     Each process imports the law by its name; the world and the robots start in other
     directories than the one it was found from (the config's, the working one).
     """
-    if is_rectangle(config.agent.law):
+    if is_lattice(config.agent.law):
         return None
     root = import_root(load_law(config.agent.law, config.source))
     if root is None:

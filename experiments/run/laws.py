@@ -12,6 +12,7 @@ dataclass, set by the config's `[law]` table; `n`, `T`, `vmax` and `r` are the w
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import typing
 from collections.abc import Mapping
@@ -23,13 +24,30 @@ from zenform.agents.lawload import find_law
 from zenform.experiments.errors import ConfigError
 
 RECTANGLE: Final = "rectangle"
-SPEC_EXPECTED: Final = '"rectangle" or a law of your own as "package.module:Name"'
+# The paper's law and its other patterns (docs/patterns.md): every other row's shift, in s1
+LATTICES: Final = {RECTANGLE: 0.0, "triangle": 0.5, "diamond": 0.5}
+SPEC_EXPECTED: Final = (
+    '"rectangle", "triangle", "diamond" or a law of your own as "package.module:Name"'
+)
 _KINDS: Final = {bool: "true or false", int: "an int", float: "a finite float", str: "a string"}
 
 
-def is_rectangle(spec: str) -> bool:
-    """Whether `spec` names the paper's law."""
-    return spec == RECTANGLE
+def is_lattice(spec: str) -> bool:
+    """Whether `spec` names the paper's law or one of its patterns (`LATTICES`)."""
+    return spec in LATTICES
+
+
+def default_s2(spec: str, s1: float) -> float | None:
+    """The row spacing of a pattern whose config gives none (None: params.s2's default).
+
+    The triangle's rows are √3/2 s1 apart (equilateral triangles of side s1); the
+    diamond's s1/2 (a square lattice of side s1/√2, at 45° to its rows).
+    """
+    if spec == "triangle":
+        return math.sqrt(3.0) / 2.0 * s1
+    if spec == "diamond":
+        return s1 / 2.0
+    return None
 
 
 def load_law(spec: str, file: str = "<config>") -> Law:

@@ -22,7 +22,7 @@ from zenform.experiments.errors import ConfigError
 from zenform.experiments.progress import Progress
 from zenform.experiments.run import rundir
 from zenform.experiments.run.config import Config
-from zenform.experiments.run.laws import is_rectangle, load_law
+from zenform.experiments.run.laws import LATTICES, is_lattice, load_law
 from zenform.experiments.run.plots import plot_trajectories
 from zenform.experiments.run.scenario import channel_of, clocks_of, outages_of, variant_of
 from zenform.world.errors import InitialConditionError
@@ -67,6 +67,7 @@ def law_params(config: Config) -> LawParams:
         gamma=a.gamma,
         row_change=a.row_change,
         r=p.r,
+        shift=LATTICES[a.law],
     )
     return variant_of(config).law(law)
 
@@ -150,7 +151,7 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
         ConfigError: the config has no connected start.
     """
     ic = initial_conditions(config)
-    rectangle = is_rectangle(config.agent.law)
+    rectangle = is_lattice(config.agent.law)
     T = config.params.T
     steps = max(1, math.ceil(config.run.duration / T - 1e-9))
     stride = max(1, steps * ic.n * 2 // MAX_TRAJECTORY_FLOATS)
@@ -302,7 +303,7 @@ def _run_lockstep(
     sim: Simulator | FastSimulator = engine(params, config.params.r, ic)
     metric_every = max(1, round(config.run.metric_period / params.T))
     tol_final = FINAL_TOLERANCE * min(params.s1, params.s2)
-    tracker = RunTracker(log, stride, s1=params.s1, s2=params.s2)
+    tracker = RunTracker(log, stride, s1=params.s1, s2=params.s2, shift=params.shift)
 
     def observe(snap: SwarmSnapshot) -> None:
         shared = [s.shared for s in snap.states]
@@ -421,7 +422,7 @@ def formed_strict(
     if not tracker.formed or agreed is None:
         return False
     p = config.params
-    fit = fit_lattice(positions, p.s1, p.s2, agreed, strict=True)
+    fit = fit_lattice(positions, p.s1, p.s2, agreed, strict=True, shift=LATTICES[config.agent.law])
     return is_formed_strict(fit, p.s1, p.s2, agreed)
 
 
