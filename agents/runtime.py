@@ -182,32 +182,39 @@ def parse_setup(data: bytes, robot: int) -> Setup:
         values[name] = law.get(name, choices[0])
         if values[name] not in choices:
             raise Rejected("range", f"law.{name}")
-    mode = obj.get("mode")
-    if mode not in ("lockstep", "async"):
-        raise Rejected("range", f"mode {mode!r}")
     if not 0.0 < values["gain"] <= 1.0:
         raise Rejected("range", "law.gain")
-    clock = obj.get("clock", {})
-    if not isinstance(clock, dict):
-        raise Rejected("type", "clock is not a map")
     engine = obj.get("engine", "reference")
     if engine not in ENGINES:
         raise Rejected("range", f"engine {engine!r}")
     return Setup(
-        mode=mode,
         law=LawParams(**values),
         K=codec.integer(obj, "K", 1, n),
         heading=codec.number(obj, "heading", 1e3),
         phi=codec.number(obj, "phi", 1e3),
-        phase=_phase(obj, values["T"]),
-        rate=codec.number(clock, "rate", 0.999) if "rate" in clock else 0.0,
-        jitter=codec.number(clock, "jitter", 0.5) if "jitter" in clock else 0.0,
-        clock_key=codec.integer(clock, "key", 0, 2**64 - 1) if "key" in clock else 0,
-        variant=_variant(obj.get("variant")),
-        wall0=codec.number(obj, "wall0", 1e12) if "wall0" in obj else 0.0,
-        speed=codec.number(obj, "speed", 1e6) if "speed" in obj else 1.0,
         engine=engine,
+        **_run_of(obj, values["T"]),
     )
+
+
+def _run_of(obj: dict[str, Any], T: float) -> dict[str, Any]:
+    """What a setup says of the run whatever the law: mode, clock, variant, start, speed."""
+    mode = obj.get("mode")
+    if mode not in ("lockstep", "async"):
+        raise Rejected("range", f"mode {mode!r}")
+    clock = obj.get("clock", {})
+    if not isinstance(clock, dict):
+        raise Rejected("type", "clock is not a map")
+    return {
+        "mode": mode,
+        "phase": _phase(obj, T),
+        "rate": codec.number(clock, "rate", 0.999) if "rate" in clock else 0.0,
+        "jitter": codec.number(clock, "jitter", 0.5) if "jitter" in clock else 0.0,
+        "clock_key": codec.integer(clock, "key", 0, 2**64 - 1) if "key" in clock else 0,
+        "variant": _variant(obj.get("variant")),
+        "wall0": codec.number(obj, "wall0", 1e12) if "wall0" in obj else 0.0,
+        "speed": codec.number(obj, "speed", 1e6) if "speed" in obj else 1.0,
+    }
 
 
 def _other_setup(obj: dict[str, Any], robot: int) -> Setup:
@@ -222,29 +229,16 @@ def _other_setup(obj: dict[str, Any], robot: int) -> Setup:
     T, vmax, r = (codec.number(other, k) for k in ("T", "vmax", "r"))
     if T <= 0 or vmax <= 0 or r <= 0:
         raise Rejected("range", "other.T, vmax or r")
-    mode = obj.get("mode")
-    if mode not in ("lockstep", "async"):
-        raise Rejected("range", f"mode {mode!r}")
     x, y = codec.number(other, "x", codec.MAX_COORD), codec.number(other, "y", codec.MAX_COORD)
     heading = codec.number(other, "heading", 1e3)
-    clock = obj.get("clock", {})
-    if not isinstance(clock, dict):
-        raise Rejected("type", "clock is not a map")
     start = Start(robot, n, x, y, heading)
     return Setup(
-        mode=mode,
         law=None,
         K=1,
         heading=heading,
         phi=0.0,
-        phase=_phase(obj, T),
-        rate=codec.number(clock, "rate", 0.999) if "rate" in clock else 0.0,
-        jitter=codec.number(clock, "jitter", 0.5) if "jitter" in clock else 0.0,
-        clock_key=codec.integer(clock, "key", 0, 2**64 - 1) if "key" in clock else 0,
-        variant=_variant(obj.get("variant")),
-        wall0=codec.number(obj, "wall0", 1e12) if "wall0" in obj else 0.0,
-        speed=codec.number(obj, "speed", 1e6) if "speed" in obj else 1.0,
         other=LawSetup(spec, values, start, T, vmax, r),
+        **_run_of(obj, T),
     )
 
 

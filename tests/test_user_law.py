@@ -144,7 +144,7 @@ def test_the_config_round_trips_with_its_law_table(
 @pytest.mark.parametrize(
     ("sets", "key", "says"),
     [
-        (['agent.law="not a name"'], "agent.law", 'expected "rectangle" or a law'),
+        (['agent.law="not a name"'], "agent.law", 'expected "rectangle", "triangle"'),
         (['agent.law="nowhere.at_all:Law"'], "agent.law", "cannot import nowhere.at_all"),
         (['agent.law="mylaws.rendezvous:Missing"'], "agent.law", "has no Missing"),
         (['agent.law="mylaws.rendezvous:Meeting"'], "agent.law", "Meeting is not a law"),

@@ -65,7 +65,6 @@ from zenform.experiments.run.simulate import (
     log_policy,
     params_dict,
     summarise,
-    summarise_law,
 )
 from zenform.experiments.run.timing import run_timing
 from zenform.transport import codec
@@ -231,12 +230,17 @@ def _serve(
         if progress is not None:
             progress.close()
     tracker = result.tracker
-    mode, where = config.run.mode, (result.steps, result.t, result.positions)
-    if isinstance(tracker, RunTracker):
-        summary = summarise(config, mode, *where, result.shared, tracker, result.reason,
-                            result.rejected)  # fmt: skip
-    else:
-        summary = summarise_law(config, mode, *where, tracker, result.reason, result.rejected)
+    summary = summarise(
+        config,
+        config.run.mode,
+        result.steps,
+        result.t,
+        result.positions,
+        result.shared,
+        tracker,
+        result.reason,
+        result.rejected,
+    )
     summary["wall_seconds"] = result.wall_seconds
     summary["security"] = security_summary(access, result.refused)
     if result.error is not None:

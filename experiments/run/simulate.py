@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -29,12 +30,12 @@ from zenform.world.errors import InitialConditionError
 from zenform.world.eventsim import EventSettings, EventSimulator
 from zenform.world.fastevents import FastEventSimulator
 from zenform.world.fastsim import FastSimulator
-from zenform.world.formation import FORMED_TOLERANCE, LatticeFit, fit_lattice, is_formed_strict
+from zenform.world.formation import FORMED_TOLERANCE, fit_lattice, is_formed_strict
 from zenform.world.initial import InitialConditions, draw_initial
 from zenform.world.laws import LawRobots, RectangleRobots, Robots
 from zenform.world.phases import phase_durations
 from zenform.world.runlog import FULL_LOG, LOG_NAME, LogEstimate, LogPolicy, LogWriter, pose_record
-from zenform.world.sim import LawSimulator, Simulator, SwarmSnapshot
+from zenform.world.sim import LawSimulator, Lockstep, Simulator, SwarmSnapshot
 from zenform.world.spatial import neighbourhoods
 from zenform.world.tracking import RunTracker, Scored, Tracker, consensus_K
 
@@ -191,8 +192,8 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
         raise
     k, t, positions, shared, tracker, reason = outcome
     tracker.trajectory.append(positions.copy())
+    summary = summarise(config, "sim", k, t, positions, shared, tracker, reason)
     if isinstance(tracker, RunTracker):
-        summary = summarise(config, "sim", k, t, positions, shared, tracker, reason)
         rows = "-".join(str(r) for r in summary["rows"])
         title = (
             f"{config.name}: n = {ic.n}, K̄ = {summary['K']}, rows {rows}, "
@@ -201,7 +202,6 @@ def run_sim(config: Config, out: Path | None, progress: Progress | None = None) 
         fit = tracker.fit
         sites = fit.sites if summary["formed"] and fit is not None else None
     else:
-        summary = summarise_law(config, "sim", k, t, positions, tracker, reason)
         title = (
             f"{config.name}: n = {ic.n}, law {summary['law']}, "
             f"{'formed' if summary['formed'] else 'not formed'}, t = {t:.1f} s"
@@ -257,32 +257,62 @@ def _run_law(
     sim = LawSimulator(robots.law, robots.params, config.params.r, robots.T, robots.vmax,
                        starts, ic.positions)  # fmt: skip
     tracker = robots.tracker(log, stride)
-    metric_every = max(1, round(config.run.metric_period / robots.T))
 
-    def observe(snap: SwarmSnapshot) -> None:
-        tracker.observe(snap.k, snap.t, snap.positions, sim.shared(), snap.links)
+    def step() -> None:
+        sim.advance(lambda snap: tracker.observe(snap.k, snap.t, snap.positions, sim.shared(),
+                                                 snap.links))  # fmt: skip
 
+    def measure() -> _Measured:
+        shared = sim.shared()
+        tracker.measure(sim.k, sim.t, sim.positions, shared)
+        return tracker.error, None, tracker.finished(sim.t, 0.0, shared)
+
+    reason = _step_until(config, sim, robots.T, steps, step, measure, tracker, log, progress)
+    return sim.k, sim.t, sim.positions, sim.shared(), tracker, reason
+
+
+_Measured = tuple[float, list[int] | None, bool]  # error (m), stages (or None), finished
+
+
+def _step_until(
+    config: Config,
+    sim: Lockstep | FastSimulator,
+    T: float,
+    steps: int,
+    step: Callable[[], None],
+    measure: Callable[[], _Measured],
+    tracker: Tracker,
+    log: LogWriter | None,
+    progress: Progress | None,
+) -> str:
+    """Step a lockstep run to its end; why it ended.
+
+    `step` advances one step (observed, of T s), `measure` evaluates the metric now: every
+    `run.metric_period`, at the last step, and once at the end if it was not.
+    """
+    metric_every = max(1, round(config.run.metric_period / T))
     reason = "duration"
+    last: _Measured | None = None
     try:
         while sim.k < steps:
-            sim.advance(observe)
+            step()
             if sim.k % metric_every == 0 or sim.k == steps:
-                tracker.measure(sim.k, sim.t, sim.positions, sim.shared())
+                last = error, stages, finished = measure()
                 if progress is not None:
-                    progress.update(_status(sim.t, tracker.error, None, tracker.formed))
-                if config.run.stop_when_formed and tracker.finished(sim.t, 0.0, sim.shared()):
+                    progress.update(_status(sim.t, error, stages, tracker.formed))
+                if config.run.stop_when_formed and finished:
                     reason = "formed"
                     break
             if log is not None:
                 log.flush()
     except KeyboardInterrupt:
         reason = "interrupted"
-    if tracker.measured_at != sim.k:
-        tracker.measure(sim.k, sim.t, sim.positions, sim.shared())
+    if last is None or tracker.measured_at != sim.k:
+        last = measure()
     if progress is not None:
-        progress.update(_status(sim.t, tracker.error, None, tracker.formed), force=True)
+        progress.update(_status(sim.t, last[0], last[1], tracker.formed), force=True)
         progress.close()
-    return sim.k, sim.t, sim.positions, sim.shared(), tracker, reason
+    return reason
 
 
 _Outcome = tuple[int, float, np.ndarray, list[Any], Tracker, str]
@@ -301,7 +331,6 @@ def _run_lockstep(
     fast = config.run.engine == "fast"
     engine = FastSimulator if fast else Simulator
     sim: Simulator | FastSimulator = engine(params, config.params.r, ic)
-    metric_every = max(1, round(config.run.metric_period / params.T))
     tol_final = FINAL_TOLERANCE * min(params.s1, params.s2)
     tracker = RunTracker(log, stride, s1=params.s1, s2=params.s2, shift=params.shift)
 
@@ -309,35 +338,19 @@ def _run_lockstep(
         shared = [s.shared for s in snap.states]
         tracker.observe(snap.k, snap.t, snap.positions, shared, snap.links)
 
-    def measure() -> LatticeFit:
-        return tracker.measure_K(sim.k, sim.t, sim.positions, sim.Ks())
+    def step() -> None:
+        if isinstance(sim, FastSimulator):
+            sim.advance(tracker)
+        else:
+            sim.advance(observe)
 
-    reason = "duration"
-    try:
-        while sim.k < steps:
-            if isinstance(sim, FastSimulator):
-                sim.advance(tracker)
-            else:
-                sim.advance(observe)
-            if sim.k % metric_every == 0 or sim.k == steps:
-                fit = measure()
-                stages = sim.stages()
-                if progress is not None:
-                    progress.update(_status(sim.t, fit.error, stages, tracker.formed))
-                if config.run.stop_when_formed and tracker.finished_stages(
-                    sim.t, tol_final, all(s == STAGE_RECTANGLE for s in stages)
-                ):
-                    reason = "formed"
-                    break
-            if log is not None:
-                log.flush()
-    except KeyboardInterrupt:
-        reason = "interrupted"
-    last = tracker.fit
-    fit = measure() if last is None or tracker.measured_at != sim.k else last
-    if progress is not None:
-        progress.update(_status(sim.t, fit.error, sim.stages(), tracker.formed), force=True)
-        progress.close()
+    def measure() -> _Measured:  # from K and the stages: the fast engine's rows, unpacked
+        fit = tracker.measure_K(sim.k, sim.t, sim.positions, sim.Ks())
+        stages = sim.stages()
+        everyone = all(s == STAGE_RECTANGLE for s in stages)
+        return fit.error, stages, tracker.finished_stages(sim.t, tol_final, everyone)
+
+    reason = _step_until(config, sim, params.T, steps, step, measure, tracker, log, progress)
     return sim.k, sim.t, sim.positions, sim.shared(), tracker, reason
 
 
@@ -469,38 +482,26 @@ def run_summary(
     }
 
 
-def summarise_law(
-    config: Config,
-    mode: str,
-    steps: int,
-    t: float,
-    positions: np.ndarray,
-    tracker: Tracker,
-    reason: str,
-    rejected: dict[str, int] | None = None,
-) -> dict[str, Any]:
-    """The summary.json of a run of a law of the user's own: `run_summary`, its parameters.
-
-    Its compiled engines are the rectangle law's: the engine is the reference one.
-    """
-    summary = run_summary(config, mode, steps, t, positions, tracker, reason, rejected)
-    summary["engine"] = "reference"
-    summary["law_params"] = dict(config.law)
-    return summary
-
-
 def summarise(
     config: Config,
     mode: str,
     steps: int,
     t: float,
     positions: np.ndarray,
-    shared: list[Broadcast],
-    tracker: RunTracker,
+    shared: list[Any],
+    tracker: Tracker,
     reason: str,
     rejected: dict[str, int] | None = None,
 ) -> dict[str, Any]:
-    """The summary.json of a finished run of the rectangle law: `run_summary`, and its own."""
+    """The summary.json of a finished run: `run_summary`, and what its law adds.
+
+    The rectangle law (and its patterns) add Definition 2.1's fit, K̄, the rows and the
+    stages' moments; a law of the user's own its parameters (and the reference engine,
+    the compiled ones being the rectangle's).
+    """
+    summary = run_summary(config, mode, steps, t, positions, tracker, reason, rejected)
+    if not isinstance(tracker, RunTracker):
+        return {**summary, "engine": "reference", "law_params": dict(config.law)}
     fit = tracker.fit
     if fit is None:
         raise ValueError("summarise needs at least one measurement")
@@ -511,7 +512,7 @@ def summarise(
         "counted_at": clock.counted_at,
     }
     return {
-        **run_summary(config, mode, steps, t, positions, tracker, reason, rejected),
+        **summary,
         "K": consensus_K(shared),
         "formed_strict": formed_strict(config, positions, shared, tracker),
         "formation_error": fit.error,
