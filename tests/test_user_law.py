@@ -18,6 +18,7 @@ import pytest
 from zenform.experiments.errors import ConfigError
 from zenform.experiments.run.config import config_to_toml, load_config
 from zenform.experiments.sweep.grid import RESULTS_NAME
+from zenform.experiments.view.replay import RunLog
 from zenform.world.runlog import read_log
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -120,6 +121,21 @@ def test_a_sweep_under_faults_and_its_report(home: Path) -> None:
     zenform(home, "report", "runs/sweep")
     report = (home / "runs/sweep" / "report.md").read_text()
     assert "faults.loss" in report and (home / "runs/sweep" / "report_sweep.png").exists()
+
+
+def test_the_view_replays_its_positions(home: Path) -> None:
+    """`zenform view` shows another law's robots (and none of the rectangle's variables)."""
+    zenform(home, "sim", "rendezvous.toml", "--out", "runs/view")
+    log = RunLog(home / "runs/view/log.msgpack")
+    try:
+        log.poll()
+        start, end = log.t_range
+        first, last = log.frame(start, (), []), log.frame(end, (), [])
+    finally:
+        log.close()
+    assert first is not None and last is not None and len(last.x) == 20
+    assert last.variables == {} and last.counters["formed"]
+    assert max(last.x) - min(last.x) < max(first.x) - min(first.x)  # they gathered
 
 
 def test_the_same_seed_gives_the_same_run(home: Path) -> None:

@@ -283,6 +283,8 @@ class RunLog:
         if j is None:
             return {}
         rec = self._decode(self.agents.start[j], self.agents.end[j])
+        if "stage" not in rec:  # another law's variables: the page draws the rectangle's
+            return {}
         flags = (
             np.asarray(rec.get("calm", ()), dtype=np.uint8) * FLAG_CALM
             + np.asarray(rec.get("anchor", ()), dtype=np.uint8) * FLAG_ANCHOR
