@@ -10,6 +10,7 @@ import pytest
 from zenform.agents.law import LawParams, site_offset
 from zenform.experiments.errors import ConfigError
 from zenform.experiments.run.config import load_config
+from zenform.experiments.run.launch import launch
 from zenform.experiments.run.simulate import law_params, run_sim
 
 PATTERNS = Path(__file__).resolve().parents[1] / "experiments" / "configs" / "patterns"
@@ -57,3 +58,14 @@ def test_both_engines_fold_the_pattern_alike(law: str, mode: str) -> None:
     assert reference["formation_error"] <= reference["formed_tolerance"]
     assert fast["final_positions"] == reference["final_positions"]
     assert fast["time_to_form"] == reference["time_to_form"]
+
+
+def test_launched_in_lockstep_a_pattern_is_the_simulated_one(tmp_path: Path) -> None:
+    """The shift travels in the world's setup: each robot's process folds the same pattern."""
+    sets = ['run.mode="lockstep"', "run.duration=60.0", 'run.engine="reference"']
+    config = load_config(PATTERNS / "triangle.toml", sets)
+    simulated = run_sim(config, None)
+    launched = launch(config, tmp_path / "launch", quiet=True, insecure=True)
+    assert launched["formed"] and launched["law"] == "triangle"
+    assert launched["final_positions"] == simulated["final_positions"]
+    assert launched["steps"] == simulated["steps"]
