@@ -30,6 +30,7 @@ class SwarmSnapshot:
     positions: np.ndarray
     states: list[Any]
     links: Neighbourhoods
+    shared: list[Any]  # every robot's broadcast of this step
 
 
 class Lockstep:
@@ -66,12 +67,13 @@ class Lockstep:
     def advance(self, observe: Callable[[SwarmSnapshot], None] | None = None) -> Neighbourhoods:
         """Run step k -> k + 1; `observe` sees the swarm at step k before it moves."""
         links = neighbourhoods(self.positions, self.r)
+        shared = self.shared()
         msgs = [
-            NeighbourMsg(i, float(x), float(y), self.broadcast_of(s))
-            for i, ((x, y), s) in enumerate(zip(self.positions, self.states, strict=True))
+            NeighbourMsg(i, float(x), float(y), b)
+            for i, ((x, y), b) in enumerate(zip(self.positions, shared, strict=True))
         ]
         if observe is not None:
-            observe(SwarmSnapshot(self.k, self.t, self.positions, self.states, links))
+            observe(SwarmSnapshot(self.k, self.t, self.positions, self.states, links, shared))
         velocities = np.empty_like(self.positions)
         states = []
         senders, start = links.senders.tolist(), links.start.tolist()  # plain ints: faster

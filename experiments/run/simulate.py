@@ -259,7 +259,7 @@ def _run_law(
     tracker = robots.tracker(log, stride)
 
     def step() -> None:
-        sim.advance(lambda snap: tracker.observe(snap.k, snap.t, snap.positions, sim.shared(),
+        sim.advance(lambda snap: tracker.observe(snap.k, snap.t, snap.positions, snap.shared,
                                                  snap.links))  # fmt: skip
 
     def measure() -> _Measured:
@@ -335,8 +335,7 @@ def _run_lockstep(
     tracker = RunTracker(log, stride, s1=params.s1, s2=params.s2, shift=params.shift)
 
     def observe(snap: SwarmSnapshot) -> None:
-        shared = [s.shared for s in snap.states]
-        tracker.observe(snap.k, snap.t, snap.positions, shared, snap.links)
+        tracker.observe(snap.k, snap.t, snap.positions, snap.shared, snap.links)
 
     def step() -> None:
         if isinstance(sim, FastSimulator):
