@@ -122,7 +122,7 @@ def read_runs(directory: Path) -> list[Run]:
                 seed=int(row["seed"]),
                 formed=bool(row["formed"]),
                 capped=not row["formed"] and row["stop_reason"] == "duration",
-                cap=float(_setting(definition, values, "run.duration") or RunConfig.duration),
+                cap=float(_setting(definition, values, "run.duration") or RunConfig().duration),
                 connected=bool(row["connected"]),
                 time_to_form=row["time_to_form"],
                 phases=phase_durations(milestones, row["time_to_form"]),

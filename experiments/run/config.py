@@ -44,22 +44,22 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import sys
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import MISSING as MISSING_FIELD
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Final, Literal
+from typing import Annotated, Any, Final, Literal, TypeVar
 
+import msgspec
+import msgspec.inspect
 import tomli_w
+from msgspec import Meta, Struct
 
 from zenform.agents.controller import Variant as RobotVariant
 from zenform.agents.law import (
-    AGREEMENTS,
-    ANCHORS,
-    FOLDS,
-    GAMMAS,
-    ROW_CHANGES,
     Agreement,
     Anchor,
     Fold,
@@ -119,11 +119,23 @@ _DELAY_DISTS: Final[tuple[DelayDist, ...]] = ("uniform", "normal", "pareto")
 _EVENT_KINDS: Final[tuple[EventKind, ...]] = ("kill", "pause", "partition")
 
 
-# --------------------------------------------------------------------------- dataclasses
+# A section's value types, with their ranges: msgspec checks them when it converts a table
+# (`_decode`), and an error's "expected ..." is written from them (`_expects`).
+_FLOAT_MAX: Final = sys.float_info.max  # the bound that refuses inf (nan fails every bound)
+PositiveFloat = Annotated[float, Meta(gt=0, le=_FLOAT_MAX)]
+NonNegativeFloat = Annotated[float, Meta(ge=0, le=_FLOAT_MAX)]
+Probability = Annotated[float, Meta(ge=0, le=1)]
+Fraction = Annotated[float, Meta(gt=0, le=1)]  # a gain or a weight: in (0, 1]
+BelowOne = Annotated[float, Meta(ge=0, lt=1)]
+BelowHalf = Annotated[float, Meta(ge=0, lt=0.5)]
+InsideHalf = Annotated[float, Meta(gt=0, lt=0.5)]
+Count = Annotated[int, Meta(ge=1)]
+NonNegativeInt = Annotated[int, Meta(ge=0)]
+
+# --------------------------------------------------------------------------- sections
 
 
-@dataclass(frozen=True)
-class SwarmConfig:
+class SwarmConfig(Struct, frozen=True, forbid_unknown_fields=True):
     """The ``[swarm]`` section: the robots and their initial state.
 
     Attributes:
@@ -145,17 +157,16 @@ class SwarmConfig:
             ``[0, π)`` radians. ``None`` (random headings) when absent.
     """
 
-    n: int
+    n: Count
     K0: tuple[int, int]
     K_init: tuple[int, ...] | None = None
     area: tuple[float, float] = (10.0, 10.0)
     positions: tuple[tuple[float, float], ...] | None = None
     headings: tuple[float, ...] | None = None
-    density: float | None = None
+    density: PositiveFloat | None = None
 
 
-@dataclass(frozen=True)
-class ParamsConfig:
+class ParamsConfig(Struct, frozen=True, forbid_unknown_fields=True):
     """The ``[params]`` section: parameters of the control law (metres, seconds, m/s).
 
     Attributes:
@@ -168,16 +179,15 @@ class ParamsConfig:
         vmax: Maximum speed (> 0 and > ``v0``; default 2.0).
     """
 
-    s1: float = 1.0
-    s2: float = 1.0
-    r: float = 4.0
-    T: float = 0.1
-    v0: float = 0.2
-    vmax: float = 2.0
+    s1: PositiveFloat = 1.0
+    s2: PositiveFloat = 1.0
+    r: PositiveFloat = 4.0
+    T: PositiveFloat = 0.1
+    v0: NonNegativeFloat = 0.2
+    vmax: PositiveFloat = 2.0
 
 
-@dataclass(frozen=True)
-class RunConfig:
+class RunConfig(Struct, frozen=True, forbid_unknown_fields=True):
     """The ``[run]`` section: how the experiment is run.
 
     Attributes:
@@ -221,26 +231,25 @@ class RunConfig:
     """
 
     mode: Mode = "lockstep"
-    duration: float = 600.0
+    duration: PositiveFloat = 600.0
     stop_when_formed: bool = True
-    speed: float = 1.0
-    metric_period: float = 1.0
-    step_timeout: float = 10.0
-    start_timeout: float = 60.0
+    speed: PositiveFloat = 1.0
+    metric_period: PositiveFloat = 1.0
+    step_timeout: PositiveFloat = 10.0
+    start_timeout: PositiveFloat = 60.0
     engine: Engine = "fast"
     log: LogLevel = "budget"
-    log_budget: float = 200.0
-    log_every: int = 0
-    decisions_every: int = 0
-    agents_per_process: int = 1
+    log_budget: PositiveFloat = 200.0
+    log_every: NonNegativeInt = 0
+    decisions_every: NonNegativeInt = 0
+    agents_per_process: Count = 1
 
 
 _LAW: Final = {f.name: f.default for f in fields(LawParams) if f.default is not MISSING_FIELD}
 _ROBOT: Final = RobotVariant()  # the robust robot's options, as it defaults them
 
 
-@dataclass(frozen=True)
-class AgentConfig:
+class AgentConfig(Struct, frozen=True, forbid_unknown_fields=True):
     """The ``[agent]`` section: the agent's variant and its "line formed" detector.
 
     Tolerances of lengths are fractions of ``params.s1``. Under ``variant = "paper"``
@@ -332,34 +341,33 @@ class AgentConfig:
 
     # One set of defaults: the detector's and the readings' are the law's (LawParams),
     # the robust robot's options are its own (agents.controller.Variant).
-    settle_steps: int = _LAW["settle_steps"]
-    settle_tol: float = _LAW["settle_tol"]
-    phi_tol: float = _LAW["phi_tol"]
-    cross_tol: float = _LAW["cross_tol"]
+    settle_steps: Count = _LAW["settle_steps"]
+    settle_tol: PositiveFloat = _LAW["settle_tol"]
+    phi_tol: PositiveFloat = _LAW["phi_tol"]
+    cross_tol: InsideHalf = _LAW["cross_tol"]
     variant: Variant = "robust"
-    ttl: int = _ROBOT.ttl
+    ttl: Count = _ROBOT.ttl
     extrapolate: bool = _ROBOT.extrapolate
     dedup: bool = _ROBOT.dedup
-    gain: float = _ROBOT.gain
+    gain: Fraction = _ROBOT.gain
     keep_count: bool = _ROBOT.keep_count
-    pose_weight: float = _ROBOT.pose_weight
+    pose_weight: Fraction = _ROBOT.pose_weight
     anchor: Anchor = _LAW["anchor"]
     gamma: Gamma = _LAW["gamma"]
     row_change: RowChange = _LAW["row_change"]
     keep_connected: bool = _ROBOT.keep_connected
-    link_margin: float = _ROBOT.link_margin
+    link_margin: NonNegativeFloat = _ROBOT.link_margin
     agreement: Agreement = _ROBOT.agreement
     relay_ahead: bool = _ROBOT.relay_ahead
     engine: Engine = "reference"
     fold: Fold = _ROBOT.fold
-    hold: int = _ROBOT.hold
+    hold: NonNegativeInt = _ROBOT.hold
     rejoin: bool = _ROBOT.rejoin
-    start_hold: int = _ROBOT.start_hold
+    start_hold: NonNegativeInt = _ROBOT.start_hold
     law: str = RECTANGLE
 
 
-@dataclass(frozen=True)
-class BurstConfig:
+class BurstConfig(Struct, frozen=True, forbid_unknown_fields=True):
     """The ``[faults.burst]`` sub-table: Gilbert-Elliott burst loss (netem's parameters).
 
     A two-state Markov chain, stepped once per message, decides whether it is delivered.
@@ -375,14 +383,13 @@ class BurstConfig:
             default 1.0).
     """
 
-    p: float
-    r: float
-    h: float = 0.0
-    k: float = 1.0
+    p: Probability
+    r: Probability
+    h: Probability = 0.0
+    k: Probability = 1.0
 
 
-@dataclass(frozen=True)
-class FaultEvent:
+class FaultEvent(Struct, frozen=True, forbid_unknown_fields=True):
     """One ``[[faults.events]]`` table: a scheduled fault of some robots.
 
     Every event must be healed by the end of the run: a pause or partition ends
@@ -405,14 +412,13 @@ class FaultEvent:
     """
 
     kind: EventKind
-    at: float
-    robots: tuple[int, ...]
-    restart_after: float | None = None
-    duration: float | None = None
+    at: NonNegativeFloat
+    robots: tuple[NonNegativeInt, ...]
+    restart_after: PositiveFloat | None = None
+    duration: PositiveFloat | None = None
 
 
-@dataclass(frozen=True)
-class FaultsConfig:
+class FaultsConfig(Struct, frozen=True, forbid_unknown_fields=True):
     """The ``[faults]`` section: faults injected into message delivery and the robots.
 
     Every key must keep its default unless ``run.mode = "async"`` (``delay_dist``
@@ -435,19 +441,18 @@ class FaultsConfig:
             array of inline tables can (see :func:`apply_overrides`).
     """
 
-    loss: float = 0.0
-    delay: float = 0.0
-    jitter: float = 0.0
+    loss: Probability = 0.0
+    delay: NonNegativeFloat = 0.0
+    jitter: NonNegativeFloat = 0.0
     delay_dist: DelayDist = "uniform"
-    duplicate: float = 0.0
-    reorder: float = 0.0
-    pose_noise: float = 0.0
+    duplicate: Probability = 0.0
+    reorder: Probability = 0.0
+    pose_noise: NonNegativeFloat = 0.0
     burst: BurstConfig | None = None
     events: tuple[FaultEvent, ...] = ()
 
 
-@dataclass(frozen=True)
-class ClocksConfig:
+class ClocksConfig(Struct, frozen=True, forbid_unknown_fields=True):
     """The ``[clocks]`` section: the agents' control clocks.
 
     Attributes:
@@ -462,8 +467,8 @@ class ClocksConfig:
     ``run.mode = "async"``.
     """
 
-    skew: float = 0.0
-    jitter: float = 0.0
+    skew: BelowOne = 0.0
+    jitter: BelowHalf = 0.0
     phase: Phase = "aligned"
 
 
@@ -500,7 +505,7 @@ class Config:
     source: str = field(default="<config>", compare=False)
 
 
-_SECTION_TYPES: Final[dict[str, type]] = {
+_SECTION_TYPES: Final[dict[str, type[Struct]]] = {
     "swarm": SwarmConfig,
     "params": ParamsConfig,
     "run": RunConfig,
@@ -509,13 +514,13 @@ _SECTION_TYPES: Final[dict[str, type]] = {
     "clocks": ClocksConfig,
 }
 _SECTION_KEYS: Final[dict[str, tuple[str, ...]]] = {
-    section: tuple(f.name for f in fields(cls)) for section, cls in _SECTION_TYPES.items()
+    section: cls.__struct_fields__ for section, cls in _SECTION_TYPES.items()
 }
 _SUBTABLE_KEYS: Final[dict[str, tuple[str, ...]]] = {
-    "faults.burst": tuple(f.name for f in fields(BurstConfig)),
+    "faults.burst": BurstConfig.__struct_fields__,
 }
 """The keys of each sub-table that ``--set section.table.key=...`` can reach."""
-_EVENT_KEYS: Final = tuple(f.name for f in fields(FaultEvent))
+_EVENT_KEYS: Final = FaultEvent.__struct_fields__
 _TOP_SCALARS: Final = ("name", "seed")
 LAW_SECTION: Final = "law"  # a law of the user's own: its keys are its Params' fields
 _TOP_KEYS: Final = (*_TOP_SCALARS, *_SECTION_TYPES, LAW_SECTION)
@@ -529,11 +534,6 @@ _Check = tuple[str, Callable[[float], bool]]
 _GE0: Final[_Check] = (">= 0", lambda x: x >= 0)
 _GE1: Final[_Check] = (">= 1", lambda x: x >= 1)
 _GT0: Final[_Check] = ("> 0", lambda x: x > 0)
-_UNIT: Final[_Check] = ("in [0, 1]", lambda x: 0 <= x <= 1)
-_UNIT_OPEN: Final[_Check] = ("in [0, 1)", lambda x: 0 <= x < 1)
-_GAIN: Final[_Check] = ("in (0, 1]", lambda x: 0 < x <= 1)
-_BELOW_HALF: Final[_Check] = ("in [0, 0.5)", lambda x: 0 <= x < 0.5)
-_HALF_OPEN: Final[_Check] = ("in (0, 0.5)", lambda x: 0 < x < 0.5)
 _HEADING: Final[_Check] = ("in [0, pi)", lambda x: 0 <= x < math.pi)
 
 
@@ -609,40 +609,6 @@ class _Table:
             raise self.error(key, expected, value)
         return int(value)
 
-    def get_float(self, key: str, default: float | None, check: _Check) -> float:
-        """Return the finite float ``key`` (an int is accepted; required if ``default`` is None)."""
-        expected = f"finite float {check[0]}"
-        value = self.raw(key)
-        if value is MISSING:
-            if default is None:
-                raise self.error(key, expected, MISSING)
-            return default
-        result = _as_finite_float(value)
-        if result is None or not check[1](result):
-            raise self.error(key, expected, value)
-        return result
-
-    def get_bool(self, key: str, default: bool) -> bool:
-        """Return the bool ``key``."""
-        value = self.raw(key)
-        if value is MISSING:
-            return default
-        if not isinstance(value, bool):
-            raise self.error(key, "true or false", value)
-        return value
-
-    def choice(self, key: str, default: str | None, choices: Sequence[str]) -> Any:
-        """Return the string ``key``, one of ``choices`` (required when ``default`` is ``None``)."""
-        expected = "one of " + ", ".join(f'"{c}"' for c in choices)
-        value = self.raw(key)
-        if value is MISSING:
-            if default is None:
-                raise self.error(key, expected, MISSING)
-            return default
-        if not isinstance(value, str) or value not in choices:
-            raise self.error(key, expected, value)
-        return value
-
     def items(
         self, key: str, length: int, expected: str, convert: Callable[[Any], Any]
     ) -> tuple[Any, ...] | None:
@@ -681,6 +647,71 @@ def _pair(check: _Check) -> Callable[[Any], tuple[float, float] | None]:
     return convert
 
 
+_S = TypeVar("_S", bound=Struct)
+_ERROR_KEY: Final = re.compile(r"at `\$\.(\w+)|required field `(\w+)`")
+
+
+def _bounds(info: msgspec.inspect.IntType | msgspec.inspect.FloatType) -> str:
+    """A number type's range in words: ``>= 1``, ``> 0``, ``in (0, 1]``."""
+    low = (">", "(", info.gt) if info.gt is not None else (">=", "[", info.ge)
+    high = ("<", ")", info.lt) if info.lt is not None else ("<=", "]", info.le)
+    if high[2] is None or high[2] == _FLOAT_MAX:
+        return "" if low[2] is None else f" {low[0]} {low[2]:g}"
+    return f" in {low[1]}{low[2]:g}, {high[2]:g}{high[1]}"
+
+
+def _expects(info: msgspec.inspect.Type) -> str:
+    """What a value of the declared type ``info`` is, in an error's words."""
+    if isinstance(info, msgspec.inspect.UnionType):  # X | None: None is the key absent
+        (info,) = (t for t in info.types if not isinstance(t, msgspec.inspect.NoneType))
+    if isinstance(info, msgspec.inspect.BoolType):
+        return "true or false"
+    if isinstance(info, msgspec.inspect.IntType):
+        return "int" + _bounds(info)
+    if isinstance(info, msgspec.inspect.FloatType):
+        return "finite float" + _bounds(info)
+    if isinstance(info, msgspec.inspect.LiteralType):
+        return "one of " + ", ".join(f'"{v}"' for v in info.values)
+    if isinstance(info, msgspec.inspect.StrType):
+        return "a string"
+    raise TypeError(f"no words for a config value of type {info}")
+
+
+def _decode(
+    t: _Table,
+    cls: type[_S],
+    given: Mapping[str, Any] | None = None,
+    expected: Mapping[str, str] | None = None,
+) -> _S:
+    """The table ``t`` as a ``cls``, each value checked against the type its field declares.
+
+    Args:
+        t: The table (its keys already checked against ``cls``'s fields).
+        cls: The section's type.
+        given: Values that replace the table's own (sub-tables validated apart) or fill a
+            key it lacks (a default that depends on another section).
+        expected: Words for a key whose valid values depend on more than its type (its
+            range given by another key): they replace the type's in the error.
+
+    Raises:
+        ConfigError: naming the first key whose value is not of its field's type.
+    """
+    try:
+        return msgspec.convert({**t.table, **(given or {})}, cls, strict=True)
+    except msgspec.ValidationError as exc:
+        found = _ERROR_KEY.search(str(exc))
+        if found is None:  # not a key's value: a check of the whole section
+            raise TypeError(f"{cls.__name__}: {exc}") from exc
+        key = found.group(1) or found.group(2)
+        words = (expected or {}).get(key)
+        if words is None:
+            section = msgspec.inspect.type_info(cls)
+            assert isinstance(section, msgspec.inspect.StructType)  # cls is a Struct
+            (info,) = (f.type for f in section.fields if f.name == key)
+            words = _expects(info)
+        raise t.error(key, words, t.raw(key)) from None
+
+
 def _section_table(file: str, data: Mapping[Any, Any], section: str) -> _Table:
     """Return the ``_Table`` of ``section`` (empty when absent); it must be a table."""
     table = data.get(section, {})
@@ -709,23 +740,18 @@ def _swarm(t: _Table) -> SwarmConfig:
     )
 
     area = t.raw("area")
-    density = None
     if area is MISSING:
-        area_box = SwarmConfig.area
+        area_box = SwarmConfig(n, k0_range).area
     else:
         given = _pair(_GT0)(area)
         if given is None:
             raise t.error("area", "[width, height], two finite floats > 0", area)
         area_box = given
-    if t.raw("density") is not MISSING:
-        if area is not MISSING:
-            raise t.error(
-                "density", "absent when swarm.area is given", t.raw("density"),
-                reason="swarm.area and swarm.density both set the start's box",
-            )  # fmt: skip
-        density = t.get_float("density", None, _GT0)
-        side = math.sqrt(n / density)
-        area_box = (side, side)
+    if t.raw("density") is not MISSING and area is not MISSING:
+        raise t.error(
+            "density", "absent when swarm.area is given", t.raw("density"),
+            reason="swarm.area and swarm.density both set the start's box",
+        )  # fmt: skip
 
     positions = t.items(
         "positions",
@@ -741,29 +767,21 @@ def _swarm(t: _Table) -> SwarmConfig:
     headings = t.items(
         "headings", n, f"a list of swarm.n = {n} finite floats {_HEADING[0]}", heading
     )
-    return SwarmConfig(
-        n=n,
-        K0=k0_range,
-        K_init=k_init,
-        area=area_box,
-        positions=positions,
-        headings=headings,
-        density=density,
-    )
+    lists = {"K0": k0_range, "K_init": k_init, "area": area_box, "positions": positions,
+             "headings": headings}  # fmt: skip
+    swarm = _decode(t, SwarmConfig, given=lists)
+    if swarm.density is None:
+        return swarm
+    side = math.sqrt(n / swarm.density)
+    return msgspec.structs.replace(swarm, area=(side, side))
 
 
 def _params(t: _Table, law: str) -> ParamsConfig:
     """Validate the ``[params]`` table (``law``: ``agent.law``, whose s2 may be its own)."""
-    d = ParamsConfig()
-    s1 = t.get_float("s1", d.s1, _GT0)
-    params = ParamsConfig(
-        s1=s1,
-        s2=t.get_float("s2", default_s2(law, s1) or d.s2, _GT0),
-        r=t.get_float("r", d.r, _GT0),
-        T=t.get_float("T", d.T, _GT0),
-        v0=t.get_float("v0", d.v0, _GE0),
-        vmax=t.get_float("vmax", d.vmax, _GT0),
-    )
+    params = _decode(t, ParamsConfig)
+    s2 = default_s2(law, params.s1)
+    if t.raw("s2") is MISSING and s2 is not None:
+        params = msgspec.structs.replace(params, s2=s2)
     if not params.v0 < params.vmax:
         raise t.error("vmax", f"greater than params.v0 = {params.v0!r}", params.vmax)
     if not params.r > max(params.s1, params.s2):
@@ -776,80 +794,30 @@ def _params(t: _Table, law: str) -> ParamsConfig:
 
 def _run(t: _Table, n: int) -> RunConfig:
     """Validate the ``[run]`` table of a swarm of ``n`` robots."""
-    d = RunConfig()
-    return RunConfig(
-        mode=t.choice("mode", d.mode, _MODES),
-        duration=t.get_float("duration", d.duration, _GT0),
-        stop_when_formed=t.get_bool("stop_when_formed", d.stop_when_formed),
-        speed=t.get_float("speed", d.speed, _GT0),
-        metric_period=t.get_float("metric_period", d.metric_period, _GT0),
-        step_timeout=t.get_float("step_timeout", d.step_timeout, _GT0),
-        start_timeout=t.get_float("start_timeout", d.start_timeout, _GT0),
-        engine=t.choice("engine", d.engine, _ENGINES),
-        log=t.choice("log", d.log, _LOG_LEVELS),
-        log_budget=t.get_float("log_budget", d.log_budget, _GT0),
-        log_every=t.get_int("log_every", d.log_every, _GE0),
-        decisions_every=t.get_int("decisions_every", d.decisions_every, _GE0),
-        agents_per_process=t.get_int(
-            "agents_per_process",
-            d.agents_per_process,
-            (f"in [1, swarm.n = {n}]", lambda k: 1 <= k <= n),
-        ),
-    )
+    within = f"int in [1, swarm.n = {n}]"
+    run = _decode(t, RunConfig, expected={"agents_per_process": within})
+    if run.agents_per_process > n:
+        raise t.error("agents_per_process", within, run.agents_per_process)
+    return run
 
 
 def _agent(t: _Table) -> AgentConfig:
-    """Validate the ``[agent]`` table."""
-    d = AgentConfig()
-    variant = t.choice("variant", d.variant, _VARIANTS)
-    paper = variant == "paper"  # the paper's robot reads the paper's text where that forms
-    return AgentConfig(
-        settle_steps=t.get_int("settle_steps", d.settle_steps, _GE1),
-        settle_tol=t.get_float("settle_tol", d.settle_tol, _GT0),
-        phi_tol=t.get_float("phi_tol", d.phi_tol, _GT0),
-        cross_tol=t.get_float("cross_tol", d.cross_tol, _HALF_OPEN),
-        variant=variant,
-        ttl=t.get_int("ttl", d.ttl, _GE1),
-        extrapolate=t.get_bool("extrapolate", d.extrapolate),
-        dedup=t.get_bool("dedup", d.dedup),
-        gain=t.get_float("gain", d.gain, _GAIN),
-        keep_count=t.get_bool("keep_count", d.keep_count),
-        pose_weight=t.get_float("pose_weight", d.pose_weight, _GAIN),
-        anchor=t.choice("anchor", "first" if paper else d.anchor, ANCHORS),
-        gamma=t.choice("gamma", "across" if paper else d.gamma, GAMMAS),
-        row_change=t.choice("row_change", d.row_change, ROW_CHANGES),
-        keep_connected=t.get_bool("keep_connected", d.keep_connected),
-        link_margin=t.get_float("link_margin", d.link_margin, _GE0),
-        agreement=t.choice("agreement", d.agreement, AGREEMENTS),
-        relay_ahead=t.get_bool("relay_ahead", d.relay_ahead),
-        engine=t.choice("engine", d.engine, _ENGINES),
-        fold=t.choice("fold", d.fold, FOLDS),
-        hold=t.get_int("hold", d.hold, _GE0),
-        rejoin=t.get_bool("rejoin", d.rejoin),
-        start_hold=t.get_int("start_hold", d.start_hold, _GE0),
-        law=_law_spec(t, d.law),
-    )
+    """Validate the ``[agent]`` table.
 
-
-def _law_spec(t: _Table, default: str) -> str:
-    """The ``agent.law`` name: a pattern of the paper's, or "package.module:Name" (loaded later).
-
-    The triangle and the diamond fold directly: the robust robot's direct fold only.
+    The paper's robot reads the paper's text where it forms (``anchor``, ``gamma``); a
+    pattern of the paper's other than the rectangle folds directly.
     """
-    value = t.raw("law")
-    if value is MISSING:
-        return default
-    if not isinstance(value, str) or not (is_lattice(value) or SPEC.fullmatch(value)):
-        raise t.error("law", SPEC_EXPECTED, value)
-    if value in LATTICES and value != RECTANGLE:
-        variant, fold = t.raw("variant"), t.raw("fold")
-        if variant == "paper" or fold == "paper":
-            raise t.error(
-                "law", 'a pattern with agent.variant = "robust" and agent.fold = "direct"',
-                value, reason="the triangle and the diamond fold directly, the paper's fold "
-                "makes rectangles",
-            )  # fmt: skip
-    return value
+    paper = {"anchor": "first", "gamma": "across"} if t.raw("variant") == "paper" else {}
+    agent = _decode(t, AgentConfig, given={k: v for k, v in paper.items() if k not in t.table})
+    if not (is_lattice(agent.law) or SPEC.fullmatch(agent.law)):
+        raise t.error("law", SPEC_EXPECTED, agent.law)
+    if agent.law in LATTICES and agent.law != RECTANGLE and "paper" in (agent.variant, agent.fold):
+        raise t.error(
+            "law", 'a pattern with agent.variant = "robust" and agent.fold = "direct"',
+            agent.law, reason="the triangle and the diamond fold directly, the paper's fold "
+            "makes rectangles",
+        )  # fmt: skip
+    return agent
 
 
 def _law_table(
@@ -883,16 +851,17 @@ def _burst(t: _Table) -> BurstConfig | None:
     if not isinstance(table, Mapping):
         raise t.error("burst", "a table [faults.burst]", table)
     b = _Table(t.file, t.key("burst"), table, _SUBTABLE_KEYS["faults.burst"])
-    p = b.get_float("p", None, _UNIT)
-    r = b.get_float("r", 1.0 - p, _UNIT)
-    if not p + r > 0:
+    p = _as_finite_float(b.raw("p"))
+    netem = {"r": 1.0 - p} if p is not None and b.raw("r") is MISSING else {}  # netem's default
+    burst = _decode(b, BurstConfig, given=netem)
+    if not burst.p + burst.r > 0:
         raise b.error(
             "r",
-            f"finite float in (0, 1] since {b.key('p')} = {p!r}",
+            f"finite float in (0, 1] since {b.key('p')} = {burst.p!r}",
             b.raw("r"),
             reason="p + r must be > 0 (the chain would never move)",
         )
-    return BurstConfig(p=p, r=r, h=b.get_float("h", 0.0, _UNIT), k=b.get_float("k", 1.0, _UNIT))
+    return burst
 
 
 def _event(t: _Table, n: int, duration: float) -> FaultEvent:
@@ -900,11 +869,6 @@ def _event(t: _Table, n: int, duration: float) -> FaultEvent:
 
     ``duration`` is ``run.duration``, by which every event must be healed.
     """
-    kind = t.choice("kind", None, _EVENT_KINDS)
-    at = t.get_float(
-        "at", None, (f"in [0, run.duration = {duration!r})", lambda x: 0 <= x < duration)
-    )
-
     expected = f"a non-empty list of distinct robot ids, ints in [0, swarm.n = {n})"
     robots = t.raw("robots")
     if robots is MISSING or not _is_list(robots) or not robots:
@@ -916,51 +880,52 @@ def _event(t: _Table, n: int, duration: float) -> FaultEvent:
         if robot in seen:
             raise t.error("robots", expected, robots, reason=f"robot {robot} is listed twice")
         seen.add(int(robot))
-    if kind == "partition" and len(seen) == n:
+
+    within = f"finite float in [0, run.duration = {duration!r})"
+    event = _decode(t, FaultEvent, given={"robots": tuple(robots)}, expected={"at": within})
+    if not event.at < duration:
+        raise t.error("at", within, t.raw("at"))
+    if event.kind == "partition" and len(seen) == n:
         raise t.error(
             "robots",
             f"fewer than swarm.n = {n} robots",
             robots,
             reason="a partition of every robot cuts nobody off",
         )
-
-    ids = tuple(int(robot) for robot in robots)
-    restart_after = None
-    if kind == "kill":
-        if t.raw("duration") is not MISSING:
+    if event.kind == "kill":
+        if event.duration is not None:
             raise t.error(
                 "duration",
                 "no duration for a kill (restart_after restarts the robots)",
                 t.raw("duration"),
                 reason='not allowed for kind = "kill"',
             )
-        if t.raw("restart_after") is not MISSING:
-            restart_after = t.get_float("restart_after", None, _GT0)
-            if not at + restart_after <= duration:
-                raise t.error(
-                    "restart_after",
-                    f"at + restart_after <= run.duration = {duration!r}",
-                    restart_after,
-                    reason="the robots would not be restarted by the end of the run",
-                )
-        return FaultEvent(kind=kind, at=at, robots=ids, restart_after=restart_after)
+        if event.restart_after is not None and not event.at + event.restart_after <= duration:
+            raise t.error(
+                "restart_after",
+                f"at + restart_after <= run.duration = {duration!r}",
+                event.restart_after,
+                reason="the robots would not be restarted by the end of the run",
+            )
+        return event
 
-    if t.raw("restart_after") is not MISSING:
+    if event.restart_after is not None:
         raise t.error(
             "restart_after",
             'no restart_after (it is for kind = "kill")',
             t.raw("restart_after"),
-            reason=f'not allowed for kind = "{kind}"',
+            reason=f'not allowed for kind = "{event.kind}"',
         )
-    length = t.get_float("duration", None, _GT0)
-    if not at + length <= duration:
+    if event.duration is None:
+        raise t.error("duration", "finite float > 0", MISSING)
+    if not event.at + event.duration <= duration:
         raise t.error(
             "duration",
             f"at + duration <= run.duration = {duration!r}",
-            length,
-            reason=f"the {kind} would not end by the end of the run",
+            event.duration,
+            reason=f"the {event.kind} would not end by the end of the run",
         )
-    return FaultEvent(kind=kind, at=at, robots=ids, duration=length)
+    return event
 
 
 def _events(t: _Table, n: int, duration: float) -> tuple[FaultEvent, ...]:
@@ -982,28 +947,12 @@ def _events(t: _Table, n: int, duration: float) -> tuple[FaultEvent, ...]:
 
 def _faults(t: _Table, n: int, duration: float) -> FaultsConfig:
     """Validate the ``[faults]`` table of a swarm of ``n`` robots run for ``duration`` s."""
-    d = FaultsConfig()
-    return FaultsConfig(
-        loss=t.get_float("loss", d.loss, _UNIT),
-        delay=t.get_float("delay", d.delay, _GE0),
-        jitter=t.get_float("jitter", d.jitter, _GE0),
-        delay_dist=t.choice("delay_dist", d.delay_dist, _DELAY_DISTS),
-        duplicate=t.get_float("duplicate", d.duplicate, _UNIT),
-        reorder=t.get_float("reorder", d.reorder, _UNIT),
-        pose_noise=t.get_float("pose_noise", d.pose_noise, _GE0),
-        burst=_burst(t),
-        events=_events(t, n, duration),
-    )
+    return _decode(t, FaultsConfig, given={"burst": _burst(t), "events": _events(t, n, duration)})
 
 
 def _clocks(t: _Table) -> ClocksConfig:
     """Validate the ``[clocks]`` table."""
-    d = ClocksConfig()
-    return ClocksConfig(
-        skew=t.get_float("skew", d.skew, _UNIT_OPEN),
-        jitter=t.get_float("jitter", d.jitter, _BELOW_HALF),
-        phase=t.choice("phase", d.phase, _PHASES),
-    )
+    return _decode(t, ClocksConfig)
 
 
 _ASYNC_ONLY: Final = (
@@ -1353,16 +1302,12 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
 def _plain(value: Any) -> Any:
     """Return ``value`` as plain data, recursively.
 
-    Tuples become lists and dataclasses dicts of their fields that are not ``None``.
+    Tuples become lists and sections dicts of their fields that are not ``None``.
     """
     if isinstance(value, tuple | list):
         return [_plain(v) for v in value]
-    if is_dataclass(value) and not isinstance(value, type):
-        return {
-            f.name: _plain(getattr(value, f.name))
-            for f in fields(value)
-            if getattr(value, f.name) is not None
-        }
+    if isinstance(value, Struct):
+        return {key: _plain(v) for key, v in msgspec.structs.asdict(value).items() if v is not None}
     return value
 
 
