@@ -19,6 +19,7 @@ from typing import Literal, Protocol
 
 from zenform.agents.law import Agreement, Fold, LawParams, StepResult, step
 from zenform.agents.neighbours import PAPER_MEMORY, Heard, Memory, NeighbourTable
+from zenform.agents.ranges import Count, Fraction, NonNegativeFloat, NonNegativeInt
 from zenform.agents.state import AgentState, Broadcast, NeighbourMsg, Relay
 
 
@@ -89,20 +90,21 @@ class Variant:
     """
 
     name: VariantName = "robust"  # as the config's agent.variant
-    ttl: int = 20
+    # the ranges are checked where a variant is read (msgspec: the setup reply, the config)
+    ttl: Count = 20
     extrapolate: bool = True
     dedup: bool = True
-    gain: float = 1.0
+    gain: Fraction = 1.0
     keep_count: bool = True
-    pose_weight: float = 0.3
+    pose_weight: Fraction = 0.3
     keep_connected: bool = True
-    link_margin: float = 1.0
+    link_margin: NonNegativeFloat = 1.0
     agreement: Agreement = "push"
     relay_ahead: bool = True
     fold: Fold = "direct"
-    hold: int = 150
+    hold: NonNegativeInt = 150
     rejoin: bool = True
-    start_hold: int = 10
+    start_hold: NonNegativeInt = 10
 
     @property
     def memory(self) -> Memory:

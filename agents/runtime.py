@@ -36,7 +36,7 @@ import math
 import os
 import signal
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -44,16 +44,16 @@ from typing import Any, BinaryIO
 import msgpack
 
 from zenform.agents.clock import SampleClock
-from zenform.agents.controller import PAPER, VARIANTS, Controller, Variant
-from zenform.agents.law import AGREEMENTS, FOLDS, Agreement, Fold, LawParams
-from zenform.agents.lawapi import LawError, Start
+from zenform.agents.controller import Controller
+from zenform.agents.lawapi import LawError
 from zenform.agents.lawload import find_law, params_of
 from zenform.agents.lawrobot import LawRobot, law_memory
 from zenform.agents.lawwire import LawWire, Wire
 from zenform.agents.motion import predict
+from zenform.agents.setup import RectangleStart, Setup, read_setup
 from zenform.agents.slice import request_short_slice
 from zenform.agents.state import AgentState
-from zenform.agents.wire import LAW_FIELDS, LAW_READINGS, RECTANGLE_WIRE
+from zenform.agents.wire import RECTANGLE_WIRE
 from zenform.transport import codec
 from zenform.transport.bridge import Bridge, Inbox, open_bridge
 from zenform.transport.codec import CommandMsg, PoseMsg, RejectCounter, Rejected, StateMsg
@@ -67,7 +67,6 @@ WORLD_GRACE = 2.0  # wall s the robot waits, stopped, after the world vanished
 PARENT_CHECK = 0.5  # wall s between checks that the launcher is still there
 MAX_LATENCY_SAMPLES = 50_000
 LOG_PREFIX = "agent-"
-ENGINES = ("reference", "fast")  # what runs the law: agents.law.step, or agents.fastlaw
 
 EXIT_OK = 0
 EXIT_WORLD_LOST = 3
@@ -101,218 +100,22 @@ class AgentOptions:
     security: Security = INSECURE
 
 
-@dataclass(frozen=True)
-class LawSetup:
-    """What the world tells a robot of a law of the user's own (`agents.lawapi`).
-
-    Attributes:
-        spec: the law's name, "package.module:Name" (imported by this process).
-        values: its parameters from the config's `[law]` table.
-        start: the robot's start.
-        T: the period, s.
-        vmax: the speed limit, m/s.
-        r: the communication radius, m.
-    """
-
-    spec: str
-    values: dict[str, Any]
-    start: Start
-    T: float
-    vmax: float
-    r: float
-
-
-@dataclass(frozen=True)
-class Setup:
-    """What the world tells a robot before the run (`law` None: `other`'s law runs)."""
-
-    mode: str
-    law: LawParams | None
-    K: int
-    heading: float
-    phi: float
-    phase: float = 0.0  # s of simulated time of its first sample, in [0, T)
-    rate: float = 0.0  # e_i: its period is T (1 + e_i)
-    jitter: float = 0.0  # per-step jitter, fraction of T
-    clock_key: int = 0  # key of its jitter draws
-    variant: Variant = PAPER
-    wall0: float = 0.0  # wall time of simulated 0 if the run has started (a restart)
-    speed: float = 1.0  # simulated seconds per wall second
-    engine: str = "reference"  # "fast": the law compiled (agents.fastlaw), bit for bit
-    other: LawSetup | None = None  # a law of the user's own, instead of the rectangle's
-
-    @property
-    def T(self) -> float:
-        """The period, s."""
-        return self.law.T if self.law is not None else self._other.T
-
-    @property
-    def vmax(self) -> float:
-        """The speed limit, m/s."""
-        return self.law.vmax if self.law is not None else self._other.vmax
-
-    @property
-    def n(self) -> int:
-        """Robots in the run."""
-        return self.law.n if self.law is not None else self._other.start.n
-
-    @property
-    def _other(self) -> LawSetup:
-        if self.other is None:
-            raise AgentError("a setup with neither the rectangle law nor another")
-        return self.other
-
-
-def parse_setup(data: bytes, robot: int) -> Setup:
-    """Decode the world's setup reply (Rejected if it is unusable)."""
-    obj = codec.decode_map(data)
-    if "other" in obj:
-        return _other_setup(obj, robot)
-    law = obj.get("law")
-    if not isinstance(law, dict):
-        raise Rejected("type", "law is not a map")
-    n = codec.integer(law, "n", 1, codec.MAX_ROBOTS)
-    values: dict[str, Any] = {"n": n, "settle_steps": codec.integer(law, "settle_steps", 1)}
-    for name in LAW_FIELDS:
-        if name not in values:
-            values[name] = codec.number(law, name)
-            if values[name] < 0 or (name == "T" and values[name] <= 0):
-                raise Rejected("range", f"law.{name}")
-    for name, choices in LAW_READINGS.items():
-        values[name] = law.get(name, choices[0])
-        if values[name] not in choices:
-            raise Rejected("range", f"law.{name}")
-    if not 0.0 < values["gain"] <= 1.0:
-        raise Rejected("range", "law.gain")
-    engine = obj.get("engine", "reference")
-    if engine not in ENGINES:
-        raise Rejected("range", f"engine {engine!r}")
-    return Setup(
-        law=LawParams(**values),
-        K=codec.integer(obj, "K", 1, n),
-        heading=codec.number(obj, "heading", 1e3),
-        phi=codec.number(obj, "phi", 1e3),
-        engine=engine,
-        **_run_of(obj, values["T"]),
-    )
-
-
-def _run_of(obj: dict[str, Any], T: float) -> dict[str, Any]:
-    """What a setup says of the run whatever the law: mode, clock, variant, start, speed."""
-    mode = obj.get("mode")
-    if mode not in ("lockstep", "async"):
-        raise Rejected("range", f"mode {mode!r}")
-    clock = obj.get("clock", {})
-    if not isinstance(clock, dict):
-        raise Rejected("type", "clock is not a map")
-    return {
-        "mode": mode,
-        "phase": _phase(obj, T),
-        "rate": codec.number(clock, "rate", 0.999) if "rate" in clock else 0.0,
-        "jitter": codec.number(clock, "jitter", 0.5) if "jitter" in clock else 0.0,
-        "clock_key": codec.integer(clock, "key", 0, 2**64 - 1) if "key" in clock else 0,
-        "variant": _variant(obj.get("variant")),
-        "wall0": codec.number(obj, "wall0", 1e12) if "wall0" in obj else 0.0,
-        "speed": codec.number(obj, "speed", 1e6) if "speed" in obj else 1.0,
-    }
-
-
-def _other_setup(obj: dict[str, Any], robot: int) -> Setup:
-    """The setup of a robot of a law of the user's own."""
-    other = obj["other"]
-    if not isinstance(other, dict):
-        raise Rejected("type", "other is not a map")
-    spec, values = other.get("spec"), other.get("values", {})
-    if not isinstance(spec, str) or not isinstance(values, dict):
-        raise Rejected("type", "other.spec or other.values")
-    n = codec.integer(other, "n", 1, codec.MAX_ROBOTS)
-    T, vmax, r = (codec.number(other, k) for k in ("T", "vmax", "r"))
-    if T <= 0 or vmax <= 0 or r <= 0:
-        raise Rejected("range", "other.T, vmax or r")
-    x, y = codec.number(other, "x", codec.MAX_COORD), codec.number(other, "y", codec.MAX_COORD)
-    heading = codec.number(other, "heading", 1e3)
-    start = Start(robot, n, x, y, heading)
-    return Setup(
-        law=None,
-        K=1,
-        heading=heading,
-        phi=0.0,
-        other=LawSetup(spec, values, start, T, vmax, r),
-        **_run_of(obj, T),
-    )
-
-
 def _robot_of(options: AgentOptions, setup: Setup) -> tuple[Controller | LawRobot, Wire]:
     """The robot a setup asks for, and the wire of its law."""
-    if setup.law is not None:
-        initial = AgentState.initial(options.robot, setup.K, setup.heading, setup.phi)
+    start = setup.law
+    if isinstance(start, RectangleStart):
+        initial = AgentState.initial(options.robot, start.K, start.heading, start.phi)
         compiled = setup.engine == "fast"
-        return Controller(initial, setup.law, setup.variant, compiled=compiled), RECTANGLE_WIRE
-    other = setup._other
+        return Controller(initial, start.law, setup.variant, compiled=compiled), RECTANGLE_WIRE
     try:
-        law = find_law(other.spec)
-        params = params_of(law, other.values, other.start.n, other.T, other.vmax, other.r)
+        law = find_law(start.spec)
+        params = params_of(law, start.values, start.n, start.T, start.vmax, start.r)
     except (LawError, TypeError) as exc:
-        raise AgentError(f"robot {options.robot}: law {other.spec}: {exc}") from None
+        raise AgentError(f"robot {options.robot}: law {start.spec}: {exc}") from None
     v = setup.variant
     memory = law_memory(v.name == "robust", v.ttl, v.extrapolate, v.dedup)
-    state = law.initial(other.start, params)
-    return LawRobot(law, params, state, other.T, memory), LawWire(law)
-
-
-# A setup that leaves an option out gets the variant's own default for it (the same
-# defaults as the config's [agent] section: tests/test_runtime.py).
-OPTION_DEFAULTS = Variant()
-
-
-def _variant(obj: Any) -> Variant:
-    if obj is None:
-        return PAPER
-    if not isinstance(obj, dict):
-        raise Rejected("type", "variant is not a map")
-    name = obj.get("name")
-    if name not in VARIANTS:
-        raise Rejected("range", f"variant {name!r}")
-
-    def option(key: str, read: Callable[[dict[str, Any], str], Any]) -> Any:
-        """The option `key` as the setup gives it, or the variant's default if absent."""
-        return read(obj, key) if key in obj else getattr(OPTION_DEFAULTS, key)
-
-    names = ("extrapolate", "dedup", "keep_count", "keep_connected", "relay_ahead", "rejoin")
-    flags = {key: option(key, dict.__getitem__) for key in names}
-    if not all(isinstance(v, bool) for v in flags.values()):
-        raise Rejected("type", "variant flags")
-    return Variant(
-        name,
-        ttl=option("ttl", lambda o, k: codec.integer(o, k, 1, 10_000)),
-        hold=option("hold", lambda o, k: codec.integer(o, k, 0, 10_000)),
-        start_hold=option("start_hold", lambda o, k: codec.integer(o, k, 0, 10_000)),
-        gain=option("gain", lambda o, k: codec.number(o, k, 1.0)),
-        pose_weight=option("pose_weight", lambda o, k: codec.number(o, k, 1.0)),
-        link_margin=option("link_margin", lambda o, k: codec.number(o, k, 1e3)),
-        agreement=_agreement(option("agreement", dict.__getitem__)),
-        fold=_fold(option("fold", dict.__getitem__)),
-        **flags,
-    )
-
-
-def _agreement(value: Any) -> Agreement:
-    if value not in AGREEMENTS:
-        raise Rejected("range", f"variant agreement {value!r}")
-    return value
-
-
-def _fold(value: Any) -> Fold:
-    if value not in FOLDS:
-        raise Rejected("range", f"variant fold {value!r}")
-    return value
-
-
-def _phase(obj: dict[str, Any], T: float) -> float:
-    phase = codec.number(obj, "phase", 1e6) if "phase" in obj else 0.0
-    if not 0.0 <= phase < T:
-        raise Rejected("range", f"phase {phase} not in [0, T)")
-    return phase
+    state = law.initial(start.start(options.robot), params)
+    return LawRobot(law, params, state, start.T, memory), LawWire(law)
 
 
 def last_sample_before(clock: SampleClock, t: float) -> float:
@@ -361,9 +164,8 @@ class Agent:
         self.log = log
         self.keys = Keys(options.run)
         self.controller, self.law_wire = _robot_of(options, setup)
-        self.clock = SampleClock(
-            self.id, setup.T, setup.phase, setup.rate, setup.jitter, setup.clock_key
-        )
+        clock = setup.clock
+        self.clock = SampleClock(self.id, setup.T, setup.phase, clock.rate, clock.jitter, clock.key)
         self.rejected = RejectCounter()
         self.pose: PoseMsg | None = None
         self.pose_wall = 0.0  # wall time the pose arrived
@@ -640,7 +442,7 @@ async def _fetch_setup(bridge: Bridge, keys: Keys, robot: int, timeout: float) -
             raise AgentError(f"robot {robot}: the world did not answer its setup query")
         for reply in await bridge.query(keys.setup(robot), min(2.0, left)):
             try:
-                return parse_setup(reply, robot)
+                return read_setup(reply, robot)
             except Rejected as exc:
                 raise AgentError(f"robot {robot}: unusable setup from the world ({exc})") from None
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from typing import Final
 
-from zenform.agents.law import ANCHORS, GAMMAS, ROW_CHANGES, LawParams
 from zenform.agents.neighbours import Heard
 from zenform.agents.state import STAGE_LINE, STAGE_RECTANGLE, Broadcast, Relay
 from zenform.transport.codec import MAX_COORD, StateCodec, StateMsg
@@ -114,18 +113,6 @@ def heard(msg: StateMsg) -> Heard:
     _set_vy(h, msg.vy)
     _set_shared(h, shared_from_wire(msg.shared))
     return h
-
-
-LAW_FIELDS = (
-    "n", "s1", "s2", "T", "v0", "vmax", "settle_steps", "settle_tol", "phi_tol", "cross_tol",
-    "gain", "r", "shift",
-)  # keep_count and keep_connected travel with the variant  # fmt: skip
-LAW_READINGS = {"anchor": ANCHORS, "gamma": GAMMAS, "row_change": ROW_CHANGES}  # name: choices
-
-
-def law_to_wire(p: LawParams) -> dict[str, float | int | str]:
-    """LawParams as a plain map (the world's setup reply)."""
-    return {name: getattr(p, name) for name in (*LAW_FIELDS, *LAW_READINGS)}
 
 
 class RectangleWire:

@@ -46,6 +46,7 @@ from typing import Any, Literal
 import numpy as np
 
 from zenform.agents.clock import SampleClock
+from zenform.agents.setup import Clock, Engine, Setup, encode_setup
 from zenform.transport import codec
 from zenform.transport.bridge import Bridge, Inbox, Publisher, open_bridge
 from zenform.transport.codec import ControlMsg, PoseMsg, RejectCounter, StateMsg
@@ -125,7 +126,7 @@ class BrokerSettings:
     log_policy: LogPolicy = FULL_LOG
     stride: int = 1
     clocks: tuple[SampleClock, ...] = ()
-    engine: str = "reference"
+    engine: Engine = "reference"
     security: Security = INSECURE
     count_refusals: bool = False
     parent_pid: int | None = None
@@ -386,19 +387,18 @@ class Broker:
         if robot is None:
             return None
         clock = self.s.clock(robot)
-        return codec.encode_map(
-            {
-                "id": robot,
-                "mode": self.s.mode,
-                **self.law.setup(robot, self.s.initial),
-                "speed": self.s.speed,
-                "phase": clock.phase,
-                "clock": {"rate": clock.rate, "jitter": clock.jitter, "key": clock.key},
-                "engine": self.s.engine,
-                # a robot restarted during the run joins at once, at its next sample
-                "wall0": self._wall0,
-            }
+        setup = Setup(
+            id=robot,
+            mode=self.s.mode,
+            law=self.law.setup(robot, self.s.initial),
+            variant=self.law.variant,
+            engine=self.s.engine,
+            phase=clock.phase,
+            clock=Clock(clock.rate, clock.jitter, clock.key),
+            speed=self.s.speed,
+            wall0=self._wall0,  # a robot restarted during the run joins at once, at its next sample
         )
+        return encode_setup(setup)
 
     def _on_liveliness(self, key: str, alive: bool) -> None:
         robot = self._robot(key)

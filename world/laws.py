@@ -9,7 +9,6 @@ the `agents.lawapi.Law` interface (`agents.lawrobot.LawRobot`, the law's own met
 from __future__ import annotations
 
 import collections
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -19,8 +18,9 @@ from zenform.agents.lawapi import Law, Start
 from zenform.agents.lawrobot import LawRobot, law_memory
 from zenform.agents.lawwire import LawWire, Wire
 from zenform.agents.neighbours import Heard, Memory
+from zenform.agents.setup import LawStart, RectangleStart
 from zenform.agents.state import STAGE_LINE, STAGE_RECTANGLE, AgentState, Broadcast
-from zenform.agents.wire import RECTANGLE_WIRE, RectangleWire, law_to_wire
+from zenform.agents.wire import RECTANGLE_WIRE, RectangleWire
 from zenform.world.initial import InitialConditions
 from zenform.world.runlog import LogWriter
 from zenform.world.tracking import LawTracker, RunTracker, Tracker
@@ -89,7 +89,12 @@ class Robots(Protocol):
         """Robot i's broadcast before it has said anything."""
         ...
 
-    def setup(self, i: int, initial: InitialConditions) -> dict[str, Any]:
+    @property
+    def variant(self) -> Variant:
+        """Which robot runs the law."""
+        ...
+
+    def setup(self, i: int, initial: InitialConditions) -> RectangleStart | LawStart:
         """What the world tells robot i's process of the law at setup (a launched run)."""
         ...
 
@@ -141,15 +146,10 @@ class RectangleRobots:
         ic = initial
         return AgentState.initial(i, int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i])).shared
 
-    def setup(self, i: int, initial: InitialConditions) -> dict[str, Any]:
-        """The law's parameters, K_i(0), psi_i(0), phi_i(0) and the robot's variant."""
-        return {
-            "law": law_to_wire(self.params),
-            "K": int(initial.K[i]),
-            "heading": float(initial.headings[i]),
-            "phi": float(initial.phi[i]),
-            "variant": dataclasses.asdict(self.variant),
-        }
+    def setup(self, i: int, initial: InitialConditions) -> RectangleStart:
+        """The law's parameters, K_i(0), psi_i(0) and phi_i(0)."""
+        ic = initial
+        return RectangleStart(self.params, int(ic.K[i]), float(ic.headings[i]), float(ic.phi[i]))
 
     def snapshot(self, shared: list[Broadcast]) -> dict[str, Any]:
         """How many robots are in each stage, and every robot's K."""
@@ -223,15 +223,11 @@ class LawRobots:
         """Its broadcast in the law's initial state."""
         return self.law.shared(self.law.initial(self.start(i, initial), self.params))
 
-    def setup(self, i: int, initial: InitialConditions) -> dict[str, Any]:
-        """The law's name and parameters, the world's, the robot's start and its memory."""
-        start = self.start(i, initial)
-        v = self.variant
-        other = {"spec": self.spec, "values": dict(self.values), "n": start.n, "T": self.period,
-                 "vmax": self.speed, "r": self.r, "x": start.x, "y": start.y,
-                 "heading": start.heading}  # fmt: skip
-        variant = {"name": v.name, "ttl": v.ttl, "extrapolate": v.extrapolate, "dedup": v.dedup}
-        return {"other": other, "variant": variant}
+    def setup(self, i: int, initial: InitialConditions) -> LawStart:
+        """The law's name and parameters, the world's, and the robot's start."""
+        s = self.start(i, initial)
+        return LawStart(self.spec, dict(self.values), s.n, self.period, self.speed, self.r,
+                        s.x, s.y, s.heading)  # fmt: skip
 
     def snapshot(self, shared: list[Any]) -> dict[str, Any]:
         """Nothing of its own."""

@@ -45,18 +45,17 @@ from __future__ import annotations
 import json
 import math
 import re
-import sys
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import MISSING as MISSING_FIELD
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Annotated, Any, Final, Literal, TypeVar
+from typing import Any, Final, Literal, TypeVar
 
 import msgspec
 import msgspec.inspect
 import tomli_w
-from msgspec import Meta, Struct
+from msgspec import Struct
 
 from zenform.agents.controller import Variant as RobotVariant
 from zenform.agents.law import (
@@ -68,6 +67,18 @@ from zenform.agents.law import (
     RowChange,
 )
 from zenform.agents.lawload import SPEC
+from zenform.agents.ranges import (
+    FLOAT_MAX,
+    BelowHalf,
+    BelowOne,
+    Count,
+    Fraction,
+    InsideHalf,
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    Probability,
+)
 from zenform.experiments.errors import MISSING, ConfigError
 from zenform.experiments.run.laws import (
     LATTICES,
@@ -118,19 +129,6 @@ _VARIANTS: Final[tuple[Variant, ...]] = ("paper", "robust")
 _DELAY_DISTS: Final[tuple[DelayDist, ...]] = ("uniform", "normal", "pareto")
 _EVENT_KINDS: Final[tuple[EventKind, ...]] = ("kill", "pause", "partition")
 
-
-# A section's value types, with their ranges: msgspec checks them when it converts a table
-# (`_decode`), and an error's "expected ..." is written from them (`_expects`).
-_FLOAT_MAX: Final = sys.float_info.max  # the bound that refuses inf (nan fails every bound)
-PositiveFloat = Annotated[float, Meta(gt=0, le=_FLOAT_MAX)]
-NonNegativeFloat = Annotated[float, Meta(ge=0, le=_FLOAT_MAX)]
-Probability = Annotated[float, Meta(ge=0, le=1)]
-Fraction = Annotated[float, Meta(gt=0, le=1)]  # a gain or a weight: in (0, 1]
-BelowOne = Annotated[float, Meta(ge=0, lt=1)]
-BelowHalf = Annotated[float, Meta(ge=0, lt=0.5)]
-InsideHalf = Annotated[float, Meta(gt=0, lt=0.5)]
-Count = Annotated[int, Meta(ge=1)]
-NonNegativeInt = Annotated[int, Meta(ge=0)]
 
 # --------------------------------------------------------------------------- sections
 
@@ -655,7 +653,7 @@ def _bounds(info: msgspec.inspect.IntType | msgspec.inspect.FloatType) -> str:
     """A number type's range in words: ``>= 1``, ``> 0``, ``in (0, 1]``."""
     low = (">", "(", info.gt) if info.gt is not None else (">=", "[", info.ge)
     high = ("<", ")", info.lt) if info.lt is not None else ("<=", "]", info.le)
-    if high[2] is None or high[2] == _FLOAT_MAX:
+    if high[2] is None or high[2] == FLOAT_MAX:
         return "" if low[2] is None else f" {low[0]} {low[2]:g}"
     return f" in {low[1]}{low[2]:g}, {high[2]:g}{high[1]}"
 
