@@ -162,14 +162,8 @@ def certs(args: argparse.Namespace) -> int:
 
 def sweep(args: argparse.Namespace) -> int:
     """Run a sweep file (a grid of configs over many seeds) and print its success table."""
-    from zenform.experiments.sweep.grid import (
-        SweepStopped,
-        default_workers,
-        load_summaries,
-        output_paths,
-        read_sweep,
-        run_sweep,
-    )
+    from zenform.experiments.sweep.grid import SweepStopped, default_workers, read_sweep, run_sweep
+    from zenform.experiments.sweep.outputs import load_summaries, output_paths
 
     if args.scheduler is not None and args.workers is not None:
         raise ExperimentError(

@@ -27,20 +27,22 @@ from zenform.experiments.run.config import parse_override, toml_value
 from zenform.experiments.sweep.grid import (
     DEFINITION_NAME,
     RESULTS_NAME,
-    TABLE_CSV_NAME,
-    TABLE_MD_NAME,
     _run_order,
-    aggregate,
     build_config,
     expand_cells,
     parse_sweep,
-    plot_key,
-    plot_keys,
-    plot_lines,
     read_results,
     read_sweep,
     run_sweep,
     sweep_definition,
+)
+from zenform.experiments.sweep.outputs import (
+    TABLE_CSV_NAME,
+    TABLE_MD_NAME,
+    aggregate,
+    plot_key,
+    plot_keys,
+    plot_lines,
 )
 from zenform.experiments.sweep.stats import wilson_interval
 
@@ -325,8 +327,11 @@ def test_a_small_sweep_writes_results_table_and_plots(small):
 
     assert len(csv_rows(out / "results.csv")) == 4
     markdown = (out / TABLE_MD_NAME).read_text().splitlines()
-    assert len(markdown) == 4 and markdown[0].startswith("| run.duration | params.v0 |")
-    assert "Wilson 95%" in markdown[0] and "[0.342, 1.000]" in markdown[3]
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in markdown]
+    assert len(markdown) == 4 and cells[0][:3] == ["run.duration", "params.v0", "runs"]
+    assert cells[0][5] == "Wilson 95%" and cells[3][5] == "[0.342, 1.000]"
+    assert cells[2][:4] == ["0.5", "0.2", "2", "0"] and cells[3][:4] == ["30.0", "0.2", "2", "2"]
+    assert set(cells[1][0]) == set("-:") and cells[1][2].endswith(":")  # numbers right-aligned
     for key in ("run.duration", "params.v0"):
         assert (out / f"{key}.png").read_bytes().startswith(PNG_MAGIC)
     definition = json.loads((out / DEFINITION_NAME).read_text())["definition"]

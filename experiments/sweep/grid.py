@@ -83,7 +83,6 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
-import csv
 import hashlib
 import importlib
 import io
@@ -94,7 +93,6 @@ import multiprocessing
 import os
 import re
 import signal
-import statistics
 import sys
 import time
 import tomllib
@@ -116,48 +114,31 @@ from zenform.experiments.run.config import (
     toml_value,
 )
 from zenform.experiments.run.rundir import write_atomic
-from zenform.experiments.sweep.stats import wilson_interval
 
 __all__ = [
     "DEFINITION_NAME",
-    "RESULTS_CSV_NAME",
     "RESULTS_NAME",
     "SERIES_KEY",
-    "TABLE_CSV_NAME",
-    "TABLE_MD_NAME",
     "Cell",
-    "CellSummary",
-    "PlotLine",
     "ProcessPoolRunner",
     "RunFailure",
     "RunTask",
     "Runner",
     "Sweep",
-    "SweepOutputs",
     "SweepStopped",
-    "aggregate",
     "build_config",
     "default_workers",
     "execute_run",
     "expand_cells",
     "format_value",
-    "load_summaries",
-    "markdown_table",
     "open_pool",
-    "output_paths",
     "parse_sweep",
-    "plot_keys",
-    "plot_lines",
-    "plot_sweep",
     "read_results",
     "read_sweep",
     "result_row",
-    "results_csv",
     "run_sweep",
     "sweep_definition",
-    "table_csv",
     "validate_sweep",
-    "write_outputs",
 ]
 
 SweepMode = Literal["sim", "launch"]
@@ -175,9 +156,6 @@ BASE_CELL_ID: Final = "base"  # the id of the only cell of a sweep without a gri
 
 DEFINITION_NAME: Final = "sweep.json"
 RESULTS_NAME: Final = "results.jsonl"
-RESULTS_CSV_NAME: Final = "results.csv"
-TABLE_CSV_NAME: Final = "table.csv"
-TABLE_MD_NAME: Final = "table.md"
 RUNS_DIR_NAME: Final = "runs"
 
 OUTCOME_FIELDS: Final = (
@@ -1124,6 +1102,9 @@ def run_sweep(
             runner = cluster or stack.enter_context(open_pool(min(workers, len(tasks)), sweep.mode))
             progress = None if quiet else SweepProgress(tally)
             new_rows, failures = _run_tasks(tasks, out / RESULTS_NAME, runner, tally, progress)
+    # the tables and plots import pandas and matplotlib: here, not in the workers
+    from zenform.experiments.sweep.outputs import write_outputs
+
     write_outputs(sweep, out, cells, [*kept, *new_rows])
     if failures:
         raise SweepStopped(_stop_message(failures, tally, out / RESULTS_NAME))
@@ -1193,495 +1174,3 @@ def _unique_rows(
         if row["cell"] in order and row["seed"] in seeds:
             first.setdefault((row["cell"], row["seed"]), dict(row))
     return [first[key] for key in sorted(first, key=lambda k: (order[k[0]], k[1]))]
-
-
-# --------------------------------------------------------------------------- tables
-
-
-@dataclass(frozen=True)
-class CellSummary:
-    """The outcome of one cell over its seeds (a row of table.csv).
-
-    Attributes:
-        cell: The cell.
-        runs: Runs that did not raise.
-        formed: Runs that formed.
-        success_rate: ``formed / runs`` (``None`` without runs).
-        wilson_lo: Lower end of the Wilson 95 % interval of the success rate.
-        wilson_hi: Upper end of it.
-        time_to_form_median: Median time to form over the formed runs (s; ``None`` if none).
-        time_to_form_mean: Mean of it (s).
-        time_to_form_min: Smallest (s).
-        time_to_form_max: Largest (s).
-        disconnected: Runs whose r-disk graph lost connectivity.
-        errors: Runs that raised.
-    """
-
-    cell: Cell
-    runs: int
-    formed: int
-    success_rate: float | None
-    wilson_lo: float
-    wilson_hi: float
-    time_to_form_median: float | None
-    time_to_form_mean: float | None
-    time_to_form_min: float | None
-    time_to_form_max: float | None
-    disconnected: int
-    errors: int
-
-
-def aggregate(cells: Sequence[Cell], rows: Iterable[Mapping[str, Any]]) -> list[CellSummary]:
-    """Summarise the rows of each cell.
-
-    Args:
-        cells: The cells, in table order.
-        rows: results.jsonl rows; those of other cells are ignored.
-
-    Returns:
-        One summary per cell, in ``cells`` order (a cell without rows has ``runs = 0``).
-    """
-    by_cell: dict[str, list[Mapping[str, Any]]] = {cell.id: [] for cell in cells}
-    for row in rows:
-        if row.get("cell") in by_cell:
-            by_cell[row["cell"]].append(row)
-    summaries = []
-    for cell in cells:
-        finished = [r for r in by_cell[cell.id] if r.get("error") is None]
-        formed = [r for r in finished if r.get("formed") is True]
-        times = sorted(
-            float(r["time_to_form"])
-            for r in formed
-            if isinstance(r.get("time_to_form"), int | float)
-        )
-        lo, hi = wilson_interval(len(formed), len(finished))
-        summaries.append(
-            CellSummary(
-                cell=cell,
-                runs=len(finished),
-                formed=len(formed),
-                success_rate=len(formed) / len(finished) if finished else None,
-                wilson_lo=lo,
-                wilson_hi=hi,
-                time_to_form_median=statistics.median(times) if times else None,
-                time_to_form_mean=statistics.fmean(times) if times else None,
-                time_to_form_min=times[0] if times else None,
-                time_to_form_max=times[-1] if times else None,
-                disconnected=sum(r.get("connected") is False for r in finished),
-                errors=len(by_cell[cell.id]) - len(finished),
-            )
-        )
-    return summaries
-
-
-def _csv_value(value: Any) -> str:
-    """A value as a CSV field: blank for ``None``, else :func:`format_value`."""
-    return "" if value is None else format_value(value)
-
-
-def _csv_text(header: Sequence[str], records: Iterable[Sequence[Any]]) -> str:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(header)
-    for record in records:
-        writer.writerow([_csv_value(v) for v in record])
-    return buffer.getvalue()
-
-
-def results_csv(sweep: Sweep, rows: Sequence[Mapping[str, Any]]) -> str:
-    """The text of results.csv: one row per run.
-
-    Args:
-        sweep: The sweep (its grid keys are columns).
-        rows: results.jsonl rows, in the order wanted.
-
-    Returns:
-        The CSV text: cell, the grid keys, seed, the outcome fields, wall, error.
-    """
-    keys = sweep.grid_keys
-    header = ["cell", *keys, "seed", *OUTCOME_FIELDS, "wall", "error"]
-    records = (
-        [
-            row["cell"],
-            *(row.get("values", {}).get(key) for key in keys),
-            row["seed"],
-            *(row.get(name) for name in OUTCOME_FIELDS),
-            row.get("wall"),
-            row.get("error"),
-        ]
-        for row in rows
-    )
-    return _csv_text(header, records)
-
-
-TABLE_COLUMNS: Final = (
-    "runs",
-    "formed",
-    "success_rate",
-    "wilson_lo",
-    "wilson_hi",
-    "time_to_form_median",
-    "time_to_form_mean",
-    "time_to_form_max",
-    "disconnected",
-    "errors",
-)
-
-
-def table_csv(sweep: Sweep, summaries: Sequence[CellSummary]) -> str:
-    """The text of table.csv: one row per cell.
-
-    Args:
-        sweep: The sweep (its grid keys are columns).
-        summaries: From :func:`aggregate`.
-
-    Returns:
-        The CSV text: cell, the grid keys, then :data:`TABLE_COLUMNS`.
-    """
-    keys = sweep.grid_keys
-    records = (
-        [s.cell.id, *(dict(s.cell.values)[key] for key in keys)]
-        + [getattr(s, name) for name in TABLE_COLUMNS]
-        for s in summaries
-    )
-    return _csv_text(["cell", *keys, *TABLE_COLUMNS], records)
-
-
-def _seconds(value: float | None) -> str:
-    return "" if value is None else f"{value:.1f}"
-
-
-def markdown_table(sweep: Sweep, summaries: Sequence[CellSummary]) -> str:
-    """The text of table.md: the success table, to paste into documentation.
-
-    Args:
-        sweep: The sweep (its grid keys are columns).
-        summaries: From :func:`aggregate`.
-
-    Returns:
-        A GitHub-flavoured markdown table, one row per cell, ending in a line break.
-    """
-    keys = list(sweep.grid_keys) or ["cell"]
-    header = [
-        *keys,
-        "runs",
-        "formed",
-        "success rate",
-        "Wilson 95%",
-        "t_form median (s)",
-        "t_form mean (s)",
-        "t_form max (s)",
-        "lost connectivity",
-        "errors",
-    ]
-    body = []
-    for s in summaries:
-        values = dict(s.cell.values)
-        cells = [format_value(values[k]) for k in keys] if sweep.grid else [s.cell.id]
-        rate = "" if s.success_rate is None else f"{s.success_rate:.3f}"
-        interval = "" if not s.runs else f"[{s.wilson_lo:.3f}, {s.wilson_hi:.3f}]"
-        body.append(
-            [
-                *cells,
-                str(s.runs),
-                str(s.formed),
-                rate,
-                interval,
-                _seconds(s.time_to_form_median),
-                _seconds(s.time_to_form_mean),
-                _seconds(s.time_to_form_max),
-                str(s.disconnected),
-                str(s.errors),
-            ]
-        )
-    widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
-    numeric = [False] * len(keys) + [True] * (len(header) - len(keys))
-
-    def line(texts: Sequence[str]) -> str:
-        padded = [
-            t.rjust(w) if right else t.ljust(w)
-            for t, w, right in zip(texts, widths, numeric, strict=True)
-        ]
-        return "| " + " | ".join(padded) + " |"
-
-    rule = (
-        "|"
-        + "|".join(
-            "-" * (w + 1) + ":" if right else "-" * (w + 2)
-            for w, right in zip(widths, numeric, strict=True)
-        )
-        + "|"
-    )
-    return "\n".join([line(header), rule, *(line(r) for r in body)]) + "\n"
-
-
-# --------------------------------------------------------------------------- plots
-
-
-def plot_keys(sweep: Sweep) -> list[str]:
-    """The grid keys that get a plot: every one but :data:`SERIES_KEY`.
-
-    A grid of only the series key plots it on the x axis.
-
-    Args:
-        sweep: The sweep.
-
-    Returns:
-        The keys, in grid order.
-    """
-    keys = [key for key in sweep.grid_keys if key != SERIES_KEY]
-    return keys or [key for key in sweep.grid_keys if key == SERIES_KEY]
-
-
-@dataclass(frozen=True)
-class PlotLine:
-    """One line of a sweep plot: a series value and/or a combination of other grid keys.
-
-    Attributes:
-        label: What the line holds (``key=value, ...``; ``""`` for the only line).
-        x: The x positions of its points (the key's values, or their indices when they
-            are not all numbers).
-        rate: Success rate per point (NaN without runs).
-        rate_lo: Lower end of its Wilson 95 % interval.
-        rate_hi: Upper end.
-        time: Median time to form per point (NaN without formed runs).
-        time_lo: Shortest time to form.
-        time_hi: Longest.
-    """
-
-    label: str
-    x: tuple[float, ...]
-    rate: tuple[float, ...]
-    rate_lo: tuple[float, ...]
-    rate_hi: tuple[float, ...]
-    time: tuple[float, ...]
-    time_lo: tuple[float, ...]
-    time_hi: tuple[float, ...]
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
-
-
-def _nan_if_none(value: float | None) -> float:
-    return math.nan if value is None else float(value)
-
-
-def plot_lines(
-    sweep: Sweep, summaries: Sequence[CellSummary], key: str
-) -> tuple[list[PlotLine], list[str] | None]:
-    """The lines of the plot of ``key``.
-
-    One line per value of :data:`SERIES_KEY` (if in the grid and not ``key``) times each
-    combination of the other grid keys with more than one value.
-
-    Args:
-        sweep: The sweep.
-        summaries: From :func:`aggregate`, one per cell.
-        key: The grid key on the x axis.
-
-    Returns:
-        ``(lines, tick_labels)``: ``tick_labels`` is ``None`` when the key's values are all
-        numbers (they are the x positions), else the labels of positions 0, 1, ....
-    """
-    grid = dict(sweep.grid)
-    x_values = grid[key]
-    # linked keys (a+b) are drawn against the first one's values
-    firsts = [v[0] for v in x_values] if LINK in key else list(x_values)
-    numeric = all(_is_number(v) for v in firsts)
-    positions = [float(v) for v in firsts] if numeric else [float(i) for i in range(len(x_values))]
-    line_keys = [SERIES_KEY] if SERIES_KEY in grid and key != SERIES_KEY else []
-    line_keys += [k for k in sweep.grid_keys if k not in (key, SERIES_KEY) and len(grid[k]) > 1]
-    by_values = {tuple(s.cell.values): s for s in summaries}
-    lines = []
-    for combo in itertools.product(*(grid[k] for k in line_keys)):
-        chosen = dict(zip(line_keys, combo, strict=True))
-        found = []
-        for x_value in x_values:
-            wanted = {**chosen, key: x_value}
-            matches = [
-                s
-                for values, s in by_values.items()
-                if all(dict(values)[k] == v for k, v in wanted.items())
-            ]
-            found.append(matches[0] if matches else None)
-        label = ", ".join(f"{k}={format_value(v)}" for k, v in chosen.items())
-        lines.append(
-            PlotLine(
-                label=label,
-                x=tuple(positions),
-                rate=tuple(_nan_if_none(s.success_rate if s else None) for s in found),
-                rate_lo=tuple(s.wilson_lo if s and s.runs else math.nan for s in found),
-                rate_hi=tuple(s.wilson_hi if s and s.runs else math.nan for s in found),
-                time=tuple(_nan_if_none(s.time_to_form_median if s else None) for s in found),
-                time_lo=tuple(_nan_if_none(s.time_to_form_min if s else None) for s in found),
-                time_hi=tuple(_nan_if_none(s.time_to_form_max if s else None) for s in found),
-            )
-        )
-    return lines, None if numeric else [format_value(v) for v in x_values]
-
-
-def _error_bars(
-    centre: Sequence[float], lo: Sequence[float], hi: Sequence[float]
-) -> list[list[float]]:
-    """Matplotlib's ``yerr`` (distances below and above) of intervals around ``centre``."""
-    below = [c - a if math.isfinite(c) else math.nan for c, a in zip(centre, lo, strict=True)]
-    above = [b - c if math.isfinite(c) else math.nan for c, b in zip(centre, hi, strict=True)]
-    return [below, above]
-
-
-def plot_key(sweep: Sweep, summaries: Sequence[CellSummary], key: str, path: Path) -> Path:
-    """Draw the plot of ``key``: success rate and time to form against its values.
-
-    Args:
-        sweep: The sweep.
-        summaries: From :func:`aggregate`.
-        key: The grid key on the x axis.
-        path: The PNG to write.
-
-    Returns:
-        ``path``.
-    """
-    from matplotlib.figure import Figure  # no pyplot: no global state, no window
-
-    lines, ticks = plot_lines(sweep, summaries, key)
-    fig = Figure(figsize=(11.0, 4.2), layout="constrained")
-    rate_ax, time_ax = fig.subplots(1, 2)
-    positions = lines[0].x if lines else ()
-    span = (max(positions) - min(positions)) if ticks is None and len(positions) > 1 else 1.0
-    # Lines side by side, a little apart, so that equal points and bars stay visible.
-    spread = DODGE * span if len(lines) > 1 else 0.0
-    for i, line in enumerate(lines):
-        shift = spread * (i - (len(lines) - 1) / 2)
-        x = [v + shift for v in line.x]
-        label = line.label or None
-        rate_ax.errorbar(
-            x,
-            line.rate,
-            yerr=_error_bars(line.rate, line.rate_lo, line.rate_hi),
-            marker="o",
-            capsize=4,
-            label=label,
-        )
-        time_ax.errorbar(
-            x,
-            line.time,
-            yerr=_error_bars(line.time, line.time_lo, line.time_hi),
-            marker="o",
-            capsize=4,
-            label=label,
-        )
-    first, *linked = key.split(LINK)
-    for ax in (rate_ax, time_ax):
-        ax.set_xlabel(f"{first} (with {', '.join(linked)})" if linked else key)
-        ax.grid(True, alpha=0.3)
-        if ticks is not None:
-            ax.set_xticks(range(len(ticks)), ticks)
-        elif len(positions) <= MAX_TICKS:
-            values = dict(sweep.grid)[key]
-            firsts = [v[0] for v in values] if LINK in key else values
-            ax.set_xticks(positions, [format_value(v) for v in firsts])
-    if any(line.label for line in lines):  # the colours are the same in both panels
-        rate_ax.legend(fontsize="small")
-    rate_ax.set_ylim(-0.03, 1.03)
-    rate_ax.set_ylabel("success rate (Wilson 95%)")
-    rate_ax.set_title(f"success rate (Wilson 95%) vs {key}")
-    time_ax.set_ylabel("time to form (s): median, bars min-max")
-    time_ax.set_title(f"time to form (s) of the formed runs vs {key}")
-    fig.suptitle(f"sweep {sweep.name}: {sweep.seed_count} seeds per point ({sweep.mode})")
-    fig.savefig(path, dpi=110)
-    return path
-
-
-def plot_sweep(sweep: Sweep, summaries: Sequence[CellSummary], out: Path) -> list[Path]:
-    """Draw one PNG per key of :func:`plot_keys` into ``out``.
-
-    Args:
-        sweep: The sweep.
-        summaries: From :func:`aggregate`.
-        out: The sweep directory.
-
-    Returns:
-        The PNGs written.
-    """
-    return [plot_key(sweep, summaries, key, path) for key, path in _plot_paths(sweep, out)]
-
-
-def _plot_paths(sweep: Sweep, out: Path) -> list[tuple[str, Path]]:
-    return [(key, out / f"{key.replace('/', '_')}.png") for key in plot_keys(sweep)]
-
-
-# --------------------------------------------------------------------------- outputs
-
-
-@dataclass(frozen=True)
-class SweepOutputs:
-    """The files a sweep writes at its end.
-
-    Attributes:
-        results_csv: One row per run.
-        table_csv: One row per cell.
-        table_md: The same as a markdown table.
-        plots: One PNG per plotted key.
-    """
-
-    results_csv: Path
-    table_csv: Path
-    table_md: Path
-    plots: tuple[Path, ...]
-
-
-def output_paths(sweep: Sweep, out: Path) -> SweepOutputs:
-    """Where :func:`write_outputs` writes a sweep's files.
-
-    Args:
-        sweep: The sweep.
-        out: The sweep directory.
-
-    Returns:
-        The paths.
-    """
-    return SweepOutputs(
-        results_csv=out / RESULTS_CSV_NAME,
-        table_csv=out / TABLE_CSV_NAME,
-        table_md=out / TABLE_MD_NAME,
-        plots=tuple(path for _, path in _plot_paths(sweep, out)),
-    )
-
-
-def write_outputs(
-    sweep: Sweep, out: Path, cells: Sequence[Cell], rows: Sequence[Mapping[str, Any]]
-) -> SweepOutputs:
-    """Write results.csv, table.csv, table.md and the plots of a sweep's rows.
-
-    Args:
-        sweep: The sweep.
-        out: The sweep directory.
-        cells: The sweep's cells.
-        rows: Its results.jsonl rows.
-
-    Returns:
-        The paths written.
-    """
-    ordered = _unique_rows(rows, cells, sweep.seeds)
-    summaries = aggregate(cells, ordered)
-    paths = output_paths(sweep, out)
-    write_atomic(paths.results_csv, results_csv(sweep, ordered))
-    write_atomic(paths.table_csv, table_csv(sweep, summaries))
-    write_atomic(paths.table_md, markdown_table(sweep, summaries))
-    plot_sweep(sweep, summaries, out)
-    return paths
-
-
-def load_summaries(sweep: Sweep, out: Path) -> list[CellSummary]:
-    """Summarise the rows of ``out/results.jsonl``, one summary per cell of ``sweep``.
-
-    Args:
-        sweep: The sweep.
-        out: Its sweep directory.
-
-    Returns:
-        From :func:`aggregate`.
-    """
-    cells = expand_cells(sweep)
-    return aggregate(cells, _unique_rows(read_results(out / RESULTS_NAME), cells, sweep.seeds))
