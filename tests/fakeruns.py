@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from zenform.agents.state import Broadcast
+from zenform.experiments.run.rundir import write_summary
 from zenform.experiments.run.simulate import lattice_degree
 from zenform.world.runlog import (
     DELIVERED,
@@ -99,8 +100,9 @@ def faulty_async_copy(sim_run: Path, out: Path, seed: int = 1) -> Path:
         "delivered": delivered,
         "dropped": dropped,
         "rejected": rejected,
+        "rejected_total": sum(rejected.values()),
     }
-    (out / "summary.json").write_text(json.dumps(summary))
+    write_summary(out, summary)
     return out
 
 
@@ -220,5 +222,5 @@ def large_run(
                      "rejected_total": 0},
         "params": params,
     }  # fmt: skip
-    (out / "summary.json").write_text(json.dumps(summary))
+    write_summary(out, summary)
     return out

@@ -13,7 +13,9 @@ from fakeruns import faulty_async_copy, tear
 from zenform.experiments.analysis import figures, runs
 from zenform.experiments.errors import ExperimentError
 from zenform.experiments.run.config import load_config
+from zenform.experiments.run.rundir import write_summary
 from zenform.experiments.run.simulate import run_sim
+from zenform.experiments.run.summary import SummaryError
 from zenform.experiments.sweep.stats import wilson_interval
 from zenform.world.runlog import LOG_NAME, LogWriter
 
@@ -94,7 +96,7 @@ def test_a_torn_log_loads_and_says_how_much_was_read(fig2: Path, tmp_path: Path)
     assert run.log.torn
     assert run.log.bytes_read < kept == run.log.bytes_total < total
     assert 0 < len(run.poses) < 431 and len(run.agents) > 0 and run.end is None
-    assert run.summary == {} and run.n == 14  # n from the run record
+    assert run.summary is None and run.n == 14  # n from the run record
     text = run.log.describe()
     assert f"read {run.log.bytes_read:,} of {kept:,} bytes" in text and "torn" in text
     rows = dict(runs.overview(run))
@@ -167,9 +169,9 @@ def test_the_kinds_launch_runs_add_are_read(faulty: Path) -> None:
     assert d.loc[~d["delivered"], "delay"].isna().all()
     assert d.loc[d["delivered"], "delay"].notna().all() and d["seq"].notna().all()
     totals = runs.message_totals(run)
-    assert totals["dropped"] == (~d["delivered"]).sum() == run.summary["messages"]["dropped"]
-    assert totals["rejected_reasons"] == run.summary["messages"]["rejected"]
-    assert totals["rejected"] == sum(run.summary["messages"]["rejected"].values())
+    assert totals["dropped"] == (~d["delivered"]).sum() == run.summary.messages.dropped
+    assert totals["rejected_reasons"] == run.summary.messages.rejected
+    assert totals["rejected"] == sum(run.summary.messages.rejected.values())
     counts = runs.message_counts(run)
     assert counts["dropped"].sum() == totals["dropped"]
     assert counts["rejected"].sum() == totals["rejected"]
@@ -184,14 +186,23 @@ def test_the_kinds_launch_runs_add_are_read(faulty: Path) -> None:
     assert rows["robots lost (liveliness)"] == "5"
 
 
-def test_summary_rejected_may_be_an_int_or_a_dict(faulty: Path, tmp_path: Path) -> None:
+def test_a_summary_that_is_not_a_summary_reads_as_absent(faulty: Path, tmp_path: Path) -> None:
+    written = runs.load_run(faulty)
+    assert written.summary is not None and written.summary.messages.rejected_total == 24
     copy = tmp_path / "int"
     shutil.copytree(faulty, copy)
     summary = json.loads((copy / "summary.json").read_text())
-    summary["messages"]["rejected"] = 7
+    summary["messages"]["rejected"] = 7  # an int, where a Summary has reasons and counts
     (copy / "summary.json").write_text(json.dumps(summary))
-    totals = runs.message_totals(runs.load_run(copy))
-    assert totals["rejected"] == 7
+    run = runs.load_run(copy)
+    assert run.summary is None  # not a Summary: the values come from the log
+    in_log = run.rejected.groupby("reason")["count"].last().sum()
+    assert runs.message_totals(run)["rejected"] == 24 == in_log
+    assert ("summary.json", "absent: the run did not finish (values below from the log)") in (
+        runs.overview(run)
+    )
+    with pytest.raises(SummaryError, match="rejected"):
+        write_summary(copy, summary)  # nor can a writer write it
 
 
 def test_bad_run_directories_are_refused(tmp_path: Path) -> None:

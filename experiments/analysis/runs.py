@@ -10,7 +10,8 @@ failsafe events. It is built for logs as they are found, not as they should be:
 - a field that is absent gives NaN (or an empty column), never an error;
 - a malformed record (a list of the wrong length, a non-numeric value) is skipped and
   counted in `LogStats.skipped`;
-- `summary.json` may be missing (a run still going, or killed): `Run.summary` is `{}`.
+- `summary.json` may be missing (a run still going, or killed), or of another version
+  (not an `experiments.run.summary.Summary`): `Run.summary` is then None.
 
 `load_sweep(path)` reads a sweep directory into one frame, a row per case: from a
 `results.jsonl` (one JSON object per case) or `results.csv` table if there is one, else
@@ -31,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import pandas as pd
 
@@ -38,6 +40,7 @@ from zenform.agents.state import STAGE_RECTANGLE
 from zenform.experiments.errors import ExperimentError
 from zenform.experiments.run.laws import LATTICES, RECTANGLE
 from zenform.experiments.run.rundir import CONFIG_NAME, SUMMARY_NAME
+from zenform.experiments.run.summary import Summary, read_summary
 from zenform.experiments.sweep.stats import wilson_interval
 from zenform.world.formation import LatticeFit, fit_lattice
 from zenform.world.runlog import (
@@ -231,7 +234,7 @@ class Run:
     Attributes:
         path: the run directory.
         info: the log's `run` record ({} if it was lost).
-        summary: summary.json ({} if absent or unreadable).
+        summary: summary.json (None if absent or unreadable).
         end: the log's `end` record, or None (a killed run).
         log: how much of the log was read.
         n: robots.
@@ -257,7 +260,7 @@ class Run:
 
     path: Path
     info: dict[str, Any]
-    summary: dict[str, Any]
+    summary: Summary | None
     end: dict[str, Any] | None
     log: LogStats
     n: int
@@ -282,7 +285,7 @@ class Run:
     @property
     def law(self) -> str:
         """The law it ran: "rectangle" (the paper's), or a law's "package.module:Name"."""
-        return str(self.info.get("law") or self.summary.get("law") or RECTANGLE)
+        return str(self.info.get("law") or (self.summary and self.summary.law) or RECTANGLE)
 
     @property
     def rectangle(self) -> bool:
@@ -335,7 +338,7 @@ def _load(run_dir: Path, log_path: Path) -> Run:
         contents = read_log(log_path)
     except OSError as exc:
         raise ExperimentError(f"{log_path}: cannot read the log: {exc}") from exc
-    summary = _read_json(run_dir / SUMMARY_NAME)
+    summary = read_summary(run_dir / SUMMARY_NAME)
     records = contents.records
     by_kind: dict[str, list[dict[str, Any]]] = {}
     for record in records:
@@ -360,8 +363,8 @@ def _load(run_dir: Path, log_path: Path) -> Run:
         end=ends[-1] if ends else None,
         log=stats,
         n=n,
-        mode=str(info.get("mode", summary.get("mode", "unknown"))),
-        name=str(info.get("name", summary.get("name", run_dir.name))),
+        mode=str(info.get("mode", summary.mode if summary else "unknown")),
+        name=str(info.get("name", summary.name if summary else run_dir.name)),
         params=params,
         poses=poses,
         agents=agents,
@@ -396,14 +399,15 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 def _robot_count(
     info: Mapping[str, Any],
-    summary: Mapping[str, Any],
+    summary: Summary | None,
     poses: Sequence[Mapping[str, Any]],
     agents: Sequence[Mapping[str, Any]],
 ) -> int:
-    for source in (info, summary):
-        n = source.get("n")
-        if isinstance(n, int) and not isinstance(n, bool) and n >= 0:
-            return n
+    n = info.get("n")
+    if isinstance(n, int) and not isinstance(n, bool) and n >= 0:
+        return n
+    if summary is not None:
+        return summary.n
     for record in (*poses[:1], *agents[:1]):
         for value in record.values():
             if isinstance(value, list):
@@ -411,9 +415,10 @@ def _robot_count(
     return 0
 
 
-def _params(info: Mapping[str, Any], summary: Mapping[str, Any]) -> dict[str, float]:
+def _params(info: Mapping[str, Any], summary: Summary | None) -> dict[str, float]:
     out: dict[str, float] = {}
-    for source in (summary.get("params"), info.get("params")):
+    given = msgspec.structs.asdict(summary.params) if summary is not None else None
+    for source in (given, info.get("params")):
         if isinstance(source, Mapping):
             for key, value in source.items():
                 number = _number(value)
@@ -627,7 +632,7 @@ def stage_times(run: Run) -> StageTimes:
             first = float(run.agents.t[int(np.argmax(any_two))])
         if all_two.any():
             every = float(run.agents.t[int(np.argmax(all_two))])
-    formed = _number(run.summary.get("time_to_form"))
+    formed = run.summary.time_to_form if run.summary is not None else None
     if formed is None and not run.metrics.empty:
         hits = run.metrics["t"][run.metrics["formed"]]
         formed = float(hits.iloc[0]) if len(hits) else None
@@ -636,9 +641,8 @@ def stage_times(run: Run) -> StageTimes:
 
 def consensus_K(run: Run) -> int | None:
     """K̄: the summary's, else the last record's K if every robot holds the same."""
-    K = run.summary.get("K")
-    if isinstance(K, int) and not isinstance(K, bool):
-        return K
+    if run.summary is not None and run.summary.K is not None:
+        return run.summary.K
     final = run.agents.final("K")
     if final is not None and len(final) and np.all(final == final[0]) and np.isfinite(final[0]):
         return int(final[0])
@@ -749,24 +753,21 @@ def link_loss(run: Run) -> pd.DataFrame:
 def message_totals(run: Run) -> dict[str, Any]:
     """sent, delivered, dropped, rejected (total) and rejected_reasons (reason -> count).
 
-    From summary.json's "messages" where present (its "rejected" may be an int or a
-    dict of reason -> count), else counted from the log (sent is then unknown: None).
+    From summary.json's "messages" where present, else counted from the log (sent is then
+    unknown: None).
     """
-    messages = run.summary.get("messages")
+    messages = run.summary.messages if run.summary is not None else None
     out: dict[str, Any] = {"sent": None, "delivered": None, "dropped": None, "rejected": None}
     reasons: dict[str, float] = {}
     if not run.rejected.empty:
         last = run.rejected.sort_values("t").groupby("reason")["count"].last()
         reasons = {str(k): float(v) for k, v in last.items()}
-    if isinstance(messages, Mapping):
-        for key in ("sent", "delivered", "dropped"):
-            out[key] = _number(messages.get(key))
-        rejected = messages.get("rejected")
-        if isinstance(rejected, Mapping):
-            reasons = {str(k): v for k, v in rejected.items() if _number(v) is not None}
-            out["rejected"] = float(sum(reasons.values()))
-        else:
-            out["rejected"] = _number(rejected)
+    if messages is not None:
+        out["sent"], out["delivered"], out["dropped"] = (
+            float(messages.sent), float(messages.delivered), float(messages.dropped)
+        )
+        reasons = dict(messages.rejected)
+        out["rejected"] = float(sum(reasons.values()))
     if out["delivered"] is None and not run.deliveries.empty:  # scaled if decimated
         every = run.sampling.decisions_every
         out["delivered"] = float(run.deliveries["delivered"].sum()) * every
@@ -798,14 +799,14 @@ def overview(run: Run) -> list[tuple[str, str]]:
                 f"decisions and timing every {run.sampling.decisions_every}",
             )
         )
-    if not s:
+    if s is None:
         rows.append(("summary.json", "absent: the run did not finish (values below from the log)"))
     if run.rectangle:
         K = consensus_K(run)
         rows.append(("consensus K̄", str(K) if K is not None else "not reached"))
     else:
         rows.append(("law", run.law))
-    formed = s.get("formed")
+    formed = s.formed if s is not None else None
     if formed is None and not run.metrics.empty:
         formed = bool(run.metrics["formed"].iloc[-1])
     formed_at = f", first at t = {times.formed:.1f} s" if times.formed is not None else ""
@@ -816,7 +817,7 @@ def overview(run: Run) -> list[tuple[str, str]]:
             else "formed (the law's own metric)"
         )
         rows.append((what, ("yes" if formed else "no") + formed_at))
-    strict = s.get("formed_strict")
+    strict = s.formed_strict if s is not None else None
     if strict is not None:
         rows.append(
             ("formed_strict ((2) as printed, φ̄ in [0, π))", "yes" if strict else "no, at the end")
@@ -824,23 +825,23 @@ def overview(run: Run) -> list[tuple[str, str]]:
     own_rows = final_rows(run)
     if own_rows:
         rows.append(("rows (robots' own ξ at the end)", ", ".join(str(r) for r in own_rows)))
-    error = _number(s.get("formation_error"))
+    error = s.formation_error if s is not None else None
     if error is None and not run.metrics.empty:
         error = _number(run.metrics["error"].iloc[-1])
     if error is not None:
-        tol = _number(s.get("formed_tolerance"))
+        tol = s.formed_tolerance if s is not None else None
         rows.append(
             ("formation error", f"{error:.4g} m" + (f" (tolerance {tol:g} m)" if tol else ""))
         )
-    final_time = _number(s.get("final_time"))
+    final_time = s.final_time if s is not None else None
     if final_time is None and len(run.poses):
         final_time = float(run.poses.t[-1])
     if final_time is not None:
-        steps = s.get("steps", run.end.get("steps") if run.end else None)
+        steps = s.steps if s is not None else run.end.get("steps") if run.end else None
         rows.append(
             ("simulated time", f"{final_time:.1f} s" + (f" ({steps} steps)" if steps else ""))
         )
-    reason = s.get("stop_reason", run.end.get("reason") if run.end else None)
+    reason = s.stop_reason if s is not None else run.end.get("reason") if run.end else None
     rows.append(("stopped by", str(reason) if reason else "nothing: the log has no end record"))
     if times.first_stage_two is not None:
         every = f"{times.all_stage_two:.1f} s" if times.all_stage_two is not None else "never"
@@ -863,8 +864,8 @@ def overview(run: Run) -> list[tuple[str, str]]:
     if not run.lost.empty:
         robots = ", ".join(str(int(a)) for a in run.lost["agent"].dropna().unique())
         rows.append(("robots lost (liveliness)", robots or str(len(run.lost))))
-    if "connected" in s and not s["connected"]:
-        rows.append(("connectivity", f"lost at t = {s.get('disconnected_at')} s"))
+    if s is not None and s.connected is False:
+        rows.append(("connectivity", f"lost at t = {s.disconnected_at} s"))
     return rows
 
 
@@ -946,7 +947,8 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
 
 def _case_row(summary_path: Path) -> dict[str, Any]:
     run_dir = summary_path.parent
-    summary = _read_json(summary_path)
+    read = read_summary(summary_path)
+    summary = {} if read is None else msgspec.to_builtins(read)
     row: dict[str, Any] = {"case": run_dir.name}
     for key, value in summary.items():
         if key == "params" and isinstance(value, Mapping):

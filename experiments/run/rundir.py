@@ -10,6 +10,7 @@ from typing import Any
 
 from zenform.experiments.errors import ExperimentError
 from zenform.experiments.run.config import Config, config_to_toml
+from zenform.experiments.run.summary import check_summary
 from zenform.world.runlog import LOG_NAME
 
 CONFIG_NAME = "config.toml"
@@ -31,7 +32,12 @@ def prepare(out: str | os.PathLike[str], config: Config) -> Path:
 
 
 def write_summary(out: Path, summary: dict[str, Any]) -> Path:
-    """Write summary.json atomically (a reader never sees half of it)."""
+    """Write summary.json atomically (a reader never sees half of it).
+
+    Raises:
+        SummaryError: `summary` is not what `experiments.run.summary.Summary` declares.
+    """
+    check_summary(summary)
     target = out / SUMMARY_NAME
     write_atomic(target, json.dumps(summary, indent=2) + "\n")
     return target

@@ -23,6 +23,7 @@ import numpy as np
 
 from zenform.agents.wire import STATE
 from zenform.experiments.errors import ExperimentError
+from zenform.experiments.run.summary import Summary
 from zenform.experiments.view.frames import (
     FLAG_ANCHOR,
     FLAG_CALM,
@@ -105,10 +106,9 @@ def rates(
     }
 
 
-def ended_message(summary: dict[str, Any]) -> str:
+def ended_message(summary: Summary) -> str:
     """How a run ended, from its summary.json."""
-    formed = "formed" if summary.get("formed") else "not formed"
-    return f"the run ended: {summary.get('stop_reason', 'finished')}, {formed}"
+    return f"the run ended: {summary.stop_reason}, {'formed' if summary.formed else 'not formed'}"
 
 
 class LiveRun:

@@ -10,6 +10,8 @@ from typing import Any
 
 from zenform.experiments.run.nemesis import NEMESIS_NAME
 from zenform.experiments.run.rundir import CONFIG_NAME, SUMMARY_NAME
+from zenform.experiments.run.summary import Summary
+from zenform.experiments.run.summary import read_summary as summary_of
 from zenform.experiments.view.frames import LATTICE_EVERY_FRAME_MAX_N
 
 
@@ -42,13 +44,9 @@ def read_config(run_dir: Path) -> dict[str, Any]:
         return {}
 
 
-def read_summary(run_dir: Path) -> dict[str, Any] | None:
+def read_summary(run_dir: Path) -> Summary | None:
     """summary.json once the run wrote it (atomically), else None."""
-    try:
-        summary = json.loads((run_dir / SUMMARY_NAME).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    return summary if isinstance(summary, dict) else None
+    return summary_of(run_dir / SUMMARY_NAME)
 
 
 def outages_of(config: dict[str, Any]) -> tuple[Outage, ...]:
