@@ -6,23 +6,20 @@ Two runs are made by `zenform launch` (lockstep, and async with random phases) a
 processes over Zenoh.
 """
 
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import nbformat
 import pytest
-from nbclient import NotebookClient
+from notebookrun import NOTEBOOK, execute
 
 from zenform.experiments.run.config import load_config
 from zenform.experiments.run.simulate import run_sim
 from zenform.experiments.sweep.grid import read_sweep, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
-NOTEBOOK = ROOT / "experiments" / "analysis.ipynb"
 FIG2 = ROOT / "experiments" / "configs" / "paper_fig2.toml"
-CELL_TIMEOUT = 120  # s per cell; a guard, not a wait
 LAUNCH_TIMEOUT = 600  # s
 _SCRIPT = Path(sys.executable).with_name("zenform")
 ZENFORM = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "zenform.experiments.cli"]
@@ -40,31 +37,6 @@ seeds = 2
 "faults.loss" = [0.0, 0.3]
 "agent.variant" = ["paper", "robust"]
 """
-
-
-def _execute(run_dir: Path, cwd: Path, sweep_dir: Path | None = None) -> nbformat.NotebookNode:
-    nb = nbformat.read(NOTEBOOK, as_version=4)
-    env = {"ZENFORM_RUN": str(run_dir)}
-    if sweep_dir is not None:
-        env["ZENFORM_SWEEP"] = str(sweep_dir)
-    saved = {key: os.environ.get(key) for key in ("ZENFORM_RUN", "ZENFORM_SWEEP")}
-    os.environ.pop("ZENFORM_SWEEP", None)
-    os.environ.update(env)  # the kernel inherits the environment when it starts
-    try:
-        client = NotebookClient(
-            nb,
-            kernel_name="python3",
-            timeout=CELL_TIMEOUT,
-            resources={"metadata": {"path": str(cwd)}},
-        )
-        client.execute()
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
-    return nb
 
 
 def _check(nb: nbformat.NotebookNode, figures_expected: bool = True) -> None:
@@ -100,7 +72,7 @@ def test_the_committed_notebook_has_no_outputs() -> None:
 
 
 def test_the_notebook_runs_on_a_sim_run(fig2: Path, tmp_path: Path) -> None:
-    nb = _execute(fig2, tmp_path)
+    nb = execute(fig2, tmp_path)
     _check(nb)
     setup = next(c for c in nb.cells if "setup" in c.metadata.get("tags", []))
     overview = "".join(o["data"].get("text/markdown", "") for o in setup.outputs)
@@ -124,7 +96,7 @@ def test_the_notebook_runs_on_a_faulty_async_launch_and_a_sweep(tmp_path: Path) 
     sweep_file.write_text(SWEEP)
     sweep_dir = tmp_path / "sweep"
     run_sweep(read_sweep(sweep_file), sweep_dir, workers=2, quiet=True)
-    nb = _execute(run_dir, tmp_path, sweep_dir)
+    nb = execute(run_dir, tmp_path, sweep_dir)
     _check(nb)
     sweep = _sweep_cell(nb)
     assert any("image/png" in o.get("data", {}) for o in sweep.outputs)
@@ -145,5 +117,5 @@ def test_the_notebook_runs_on_a_launch_run(mode: str, overrides: list[str], tmp_
         timeout=LAUNCH_TIMEOUT,
     )
     assert done.returncode == 0, done.stderr[-2000:]
-    nb = _execute(out, tmp_path)
+    nb = execute(out, tmp_path)
     _check(nb)

@@ -7,17 +7,24 @@ console script in a subprocess, from that directory.
 
 from __future__ import annotations
 
+import asyncio
 import json
+import math
+import os
 import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
+from notebookrun import execute
 
 from zenform.experiments.errors import ConfigError
 from zenform.experiments.run.config import config_to_toml, load_config
 from zenform.experiments.sweep.grid import RESULTS_NAME
+from zenform.experiments.view.live import LiveRun
 from zenform.experiments.view.replay import RunLog
 from zenform.world.runlog import read_log
 
@@ -121,6 +128,58 @@ def test_a_sweep_under_faults_and_its_report(home: Path) -> None:
     zenform(home, "report", "runs/sweep")
     report = (home / "runs/sweep" / "report.md").read_text()
     assert "faults.loss" in report and (home / "runs/sweep" / "report_sweep.png").exists()
+
+
+async def test_the_live_view_decodes_its_broadcasts(
+    home: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`zenform view --live` of a launched run of the law: the law's fields of a robot."""
+    monkeypatch.chdir(home)  # where the user runs it: the law is found as the launch found it
+    run = home / "runs" / "live"
+    launcher = subprocess.Popen(
+        [*ZENFORM, "launch", "rendezvous.toml", "--quiet", "--out", str(run), "--set",
+         'run.mode="async"', "--set", "run.stop_when_formed=false", "--set", "run.duration=60"],
+        cwd=home, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + TIMEOUT
+        while not (run / "launch.json").exists():
+            assert launcher.poll() is None and time.monotonic() < deadline, "no launch.json"
+            await asyncio.sleep(0.05)
+        live = LiveRun(run)
+        assert not live.rectangle and live.message is None and live.fields == ("mx", "my")
+        stop = asyncio.Event()
+        watching = asyncio.ensure_future(live.watch(stop))
+        while (frame := live.frame()) is None or (robot := live.robot(7)) is None:
+            assert live.state in ("connecting", "live") and time.monotonic() < deadline
+            await asyncio.sleep(0.05)
+        assert live.state == "live" and frame.x.shape == (20,) and frame.variables == {}
+        assert set(robot["law"]) == {"mx", "my"} and all(map(math.isfinite, robot["law"].values()))
+        assert "stage" not in robot and robot["id"] == 7  # none of the rectangle's variables
+        stop.set()
+        await watching
+    finally:
+        if launcher.poll() is None:
+            os.killpg(launcher.pid, signal.SIGINT)
+            launcher.wait(30)
+
+
+def test_the_notebook_draws_the_figures_of_any_law(home: Path) -> None:
+    """experiments/analysis.ipynb on a run of the law: its report's figures, none of the
+    rectangle's, and no error."""
+    zenform(home, "sim", "rendezvous.toml", "--set", 'run.mode="async"', "--out", "runs/nb")
+    nb = execute(home / "runs" / "nb", home)
+    cells = [c for c in nb.cells if c.cell_type == "code"]
+    assert not [o for c in cells for o in c.outputs if o.output_type == "error"]
+    drawn = {}
+    for cell in (c for c in cells if "figure" in c.metadata.get("tags", [])):
+        (name,) = re.findall(r"figures\.(\w+)", cell.source)
+        drawn[name] = any("image/png" in o.get("data", {}) for o in cell.outputs)
+    assert drawn == {"trajectories": True, "snapshots": False, "error": True,
+                     "consensus": False, "rows_and_ids": False, "messages": True,
+                     "timing": True}  # fmt: skip
+    said = "".join(o.get("data", {}).get("text/markdown", "") for c in cells for o in c.outputs)
+    assert f"this run's law is {SPEC}" in said and "its `measure`" in said
 
 
 def test_the_view_replays_its_positions(home: Path) -> None:

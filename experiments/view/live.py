@@ -1,7 +1,8 @@
 """Live: a launched run watched over Zenoh as a read-only observer.
 
 The observer is a plain client of the run's world (the hub named in `launch.json`): it
-subscribes to every robot's broadcast (stage, N, ξ, K, ψ, φ, ...), watches the
+subscribes to every robot's broadcast (the rectangle law's stage, N, ξ, K, ψ, φ, ...; the
+fields of another law's schema, decoded by the law found as the launch found it), watches the
 liveliness tokens (who is up, when the world goes), asks the world's snapshot queryable
 for the true positions and the message counters ten times a second, and, for runs
 small enough, subscribes to the world's deliveries to know whom each robot last heard.
@@ -14,6 +15,7 @@ import asyncio
 import collections
 import contextlib
 import json
+import os
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -21,8 +23,12 @@ from typing import Any
 
 import numpy as np
 
+from zenform.agents.lawapi import LawError
+from zenform.agents.lawload import find_law
+from zenform.agents.lawwire import LawWire
 from zenform.agents.wire import STATE
 from zenform.experiments.errors import ExperimentError
+from zenform.experiments.run.laws import RECTANGLE, is_lattice
 from zenform.experiments.run.summary import Summary
 from zenform.experiments.view.frames import (
     FLAG_ANCHOR,
@@ -148,6 +154,9 @@ class LiveRun:
         if not isinstance(n, int) or n < 1:
             raise ExperimentError(f"{run_dir}: its config.toml names no swarm.n")
         self.n = n
+        self.law = str(self.config.get("agent", {}).get("law", RECTANGLE))
+        self.rectangle = is_lattice(self.law)
+        self.codec, self.fields, unread = self._wire()
         self.keys = Keys(self.run)
         self.schedule = outages_of(self.config)
         self.x = np.zeros(n)
@@ -175,7 +184,22 @@ class LiveRun:
         self.counters: dict[str, Any] = {}
         self.version = 0
         self.state = "connecting"  # connecting, live, ended, error
-        self.message: str | None = None
+        self.message: str | None = unread
+
+    def _wire(self) -> tuple[codec.StateCodec | None, tuple[str, ...], str | None]:
+        """How its robots' broadcasts decode: the rectangle's codec, or the law's own.
+
+        Another law is found as the launcher found it (where Python finds it, or in the
+        working directory); if it cannot be, the view shows the positions, no variables,
+        and says why (the third value).
+        """
+        if self.rectangle:
+            return STATE, (), None
+        try:
+            law = find_law(self.law, (os.getcwd(),))
+        except LawError as exc:
+            return None, (), f"{self.law}: {exc}: the robots' variables are not shown"
+        return LawWire(law).codec, law.schema.names, None
 
     def info(self) -> dict[str, Any]:
         """The page's first message."""
@@ -192,7 +216,7 @@ class LiveRun:
         try:
             async with connect_observer(self.endpoint, credentials=self.credentials) as bridge:
                 self._declare(bridge)
-                self.state, self.message = "live", None
+                self.state = "live"
                 self.version += 1
                 while not stop.is_set() and self.state == "live":
                     replies = await bridge.query(self.keys.snapshot, SNAPSHOT_TIMEOUT_S)
@@ -230,18 +254,22 @@ class LiveRun:
         robot = robot_of(key)
         if robot is None or robot >= self.n:
             return
+        if self.codec is None:
+            return
         try:
-            msg = STATE.decode(data, robot, self.n)
+            msg = self.codec.decode(data, robot, self.n)
         except codec.Rejected:
+            return
+        self.failsafe[robot] = msg.failsafe
+        self.reported[robot] = True
+        self.latest[robot] = msg
+        if not self.rectangle:  # another law's variables: shown for a robot clicked
             return
         K, psi, phi, xi, N, stage, calm, anchor, descending = msg.shared[:9]
         v = self.variables
         v["K"][robot], v["psi"][robot], v["phi"][robot] = K, psi, phi
         v["xi"][robot], v["N"][robot], v["stage"][robot] = xi, N, stage
         v["flags"][robot] = calm * FLAG_CALM + anchor * FLAG_ANCHOR + descending * FLAG_DESCENDING
-        self.failsafe[robot] = msg.failsafe
-        self.reported[robot] = True
-        self.latest[robot] = msg
 
     def _on_deliveries(self, key: str, data: bytes) -> None:
         robot = robot_of(key)
@@ -272,7 +300,7 @@ class LiveRun:
         if positions.shape == (self.n, 2):
             self.x, self.y = positions[:, 0].copy(), positions[:, 1].copy()
             self.have_positions = True
-            if self.n <= LATTICE_EVERY_FRAME_MAX_N:
+            if self.rectangle and self.n <= LATTICE_EVERY_FRAME_MAX_N:
                 params = self.config.get("params", {})
                 K = self.variables["K"] if self.reported.all() else None
                 self.lattice = lattice_sites(self.x, self.y, K, params.get("s1"), params.get("s2"))
@@ -334,7 +362,7 @@ class LiveRun:
             k=self.k,
             x=self.x,
             y=self.y,
-            variables=self.variables if self.reported.any() else {},
+            variables=self.variables if self.rectangle and self.reported.any() else {},
             status=status,
             lattice=self.lattice,
             counters=counters,
@@ -352,23 +380,15 @@ class LiveRun:
         msg = self.latest.get(robot)
         if msg is None:
             return None
-        K, psi, phi, xi, N, stage, calm, anchor, descending = msg.shared[:9]
         heard_t, heard = self.heard.get(robot, (None, []))
+        out: dict[str, Any] = {"type": "robot", "id": robot, "t": msg.t, "x": msg.x, "y": msg.y}
+        if self.rectangle:
+            names = ("K", "psi", "phi", "xi", "N", "stage", "calm", "anchor", "descending")
+            out.update(zip(names, msg.shared[:9], strict=True))
+        else:  # the law's own broadcast, field by field (its schema's names)
+            out["law"] = {name: value for name, value in zip(self.fields, msg.shared, strict=True)}
         return {
-            "type": "robot",
-            "id": robot,
-            "t": msg.t,
-            "x": msg.x,
-            "y": msg.y,
-            "K": K,
-            "psi": psi,
-            "phi": phi,
-            "xi": xi,
-            "N": N,
-            "stage": stage,
-            "calm": calm,
-            "anchor": anchor,
-            "descending": descending,
+            **out,
             "late": msg.late,
             "failsafe": msg.failsafe,
             "heard_t": heard_t,

@@ -266,12 +266,16 @@ function renderRobot() {
   if (!r) { $("robot").innerHTML = ""; return; }
   if (r.unknown) { $("robot").innerHTML = "<tr><td>not heard from yet</td></tr>"; return; }
   const deg = (a) => (a === undefined ? "—" : `${a.toFixed(4)} rad (${(a * 180 / Math.PI).toFixed(1)}°)`);
-  const rows = [
-    ["stage", r.stage], ["N (ID)", r.N === 0 ? "0 (not counted)" : r.N], ["ξ (row)", r.xi],
-    ["K", r.K], ["ψ", deg(r.psi)], ["φ", deg(r.phi)],
-    ["position", `${r.x.toFixed(3)}, ${r.y.toFixed(3)} m`],
-    ["calm / anchor / desc.", `${r.calm ? "yes" : "no"} / ${r.anchor ? "yes" : "no"} / ${r.descending ? "yes" : "no"}`],
-  ];
+  const shown = (v) => (typeof v === "number" && !Number.isInteger(v) ? v.toFixed(4) : JSON.stringify(v));
+  const rows = r.law // another law: its broadcast's own fields, by its schema's names
+    ? [...Object.entries(r.law).map(([k, v]) => [k, shown(v)]),
+       ["position", `${r.x.toFixed(3)}, ${r.y.toFixed(3)} m`]]
+    : [
+      ["stage", r.stage], ["N (ID)", r.N === 0 ? "0 (not counted)" : r.N], ["ξ (row)", r.xi],
+      ["K", r.K], ["ψ", deg(r.psi)], ["φ", deg(r.phi)],
+      ["position", `${r.x.toFixed(3)}, ${r.y.toFixed(3)} m`],
+      ["calm / anchor / desc.", `${r.calm ? "yes" : "no"} / ${r.anchor ? "yes" : "no"} / ${r.descending ? "yes" : "no"}`],
+    ];
   if (r.late !== undefined) rows.push(["late", `${(r.late * 1000).toFixed(1)} ms`]);
   if (r.failsafe !== undefined) rows.push(["failsafe", r.failsafe ? "yes" : "no"]);
   rows.push(["last heard", r.heard === null ? "not followed at this n" : (r.heard.length ? r.heard.join(", ") : "nobody")]);
