@@ -49,6 +49,7 @@ from zenform.experiments.view.runinfo import (
     read_config,
     read_summary,
     run_info,
+    summary_written,
 )
 from zenform.transport import codec
 from zenform.transport.bridge import Bridge, open_bridge
@@ -112,8 +113,10 @@ def rates(
     }
 
 
-def ended_message(summary: Summary) -> str:
-    """How a run ended, from its summary.json."""
+def ended_message(summary: Summary | None) -> str:
+    """How a run ended, from its summary.json (None: one this zenform cannot read)."""
+    if summary is None:
+        return "the run ended"
     return f"the run ended: {summary.stop_reason}, {'formed' if summary.formed else 'not formed'}"
 
 
@@ -142,9 +145,7 @@ class LiveRun:
             raise ExperimentError(
                 f"{run_dir}: no readable {LAUNCH_NAME}: not a launched run ({exc})"
             ) from exc
-        if (
-            read_summary(run_dir) is not None
-        ):  # written at the end of a launch, removed at its start
+        if summary_written(run_dir):  # written at the end of a launch, removed at its start
             raise ExperimentError(
                 f"{run_dir}: the run has ended (summary.json is written): "
                 f"replay it with `zenform view {run_dir}`"
@@ -234,9 +235,8 @@ class LiveRun:
         # The world leaves a moment before its summary is written: say how the run ended.
         deadline = time.monotonic() + SUMMARY_WAIT_S
         while self.state == "ended" and not stop.is_set() and time.monotonic() < deadline:
-            summary = read_summary(self.run_dir)
-            if summary is not None:
-                self.message = ended_message(summary)
+            if summary_written(self.run_dir):
+                self.message = ended_message(read_summary(self.run_dir))
                 self.version += 1
                 return
             with contextlib.suppress(TimeoutError):
@@ -322,9 +322,8 @@ class LiveRun:
         self.version += 1
 
     def _check_end(self) -> None:
-        summary = read_summary(self.run_dir)
-        if summary is not None:
-            self._end(ended_message(summary))
+        if summary_written(self.run_dir):
+            self._end(ended_message(read_summary(self.run_dir)))
 
     def _end(self, why: str) -> None:
         if self.state == "live":

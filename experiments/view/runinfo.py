@@ -44,8 +44,13 @@ def read_config(run_dir: Path) -> dict[str, Any]:
         return {}
 
 
+def summary_written(run_dir: Path) -> bool:
+    """Whether the run's writer is done: it writes summary.json last (atomically)."""
+    return (run_dir / SUMMARY_NAME).exists()
+
+
 def read_summary(run_dir: Path) -> Summary | None:
-    """summary.json once the run wrote it (atomically), else None."""
+    """summary.json once the run wrote it, else None (also if it is not a `Summary`)."""
     return summary_of(run_dir / SUMMARY_NAME)
 
 

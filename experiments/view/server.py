@@ -29,8 +29,8 @@ from zenform.experiments.view.runinfo import (
     nemesis_actions,
     outages_of,
     read_config,
-    read_summary,
     run_info,
+    summary_written,
 )
 from zenform.world.runlog import LOG_NAME
 
@@ -77,7 +77,7 @@ class Replay:
 
     def timeline(self) -> dict[str, Any]:
         """Span, metric series, events and state of the log, for the page."""
-        writer_done = read_summary(self.run_dir) is not None
+        writer_done = summary_written(self.run_dir)
         out = self.log.timeline(torn_tail=writer_done and self.log.bytes_pending > 0)
         out["events"] += [[e.t, e.robot, e.change] for e in self.actions]
         if out["state"] == "growing" and writer_done:
