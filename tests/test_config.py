@@ -25,6 +25,7 @@ from zenform.experiments.run.config import (
     load_config,
     parse_override,
 )
+from zenform.experiments.run.laws import SPEC_EXPECTED
 
 FULL = """
 name = "paper-fig2"
@@ -1280,3 +1281,32 @@ def test_agent_hold_is_taken_by_either_engine_in_either_mode(tmp_path):
     assert load_config(path).run.engine == "fast"  # the default engine: it holds too
     for sets in ([], ['run.engine="reference"'], ['run.mode="lockstep"']):
         assert load_config(path, sets).agent.hold == 50
+
+
+def test_an_error_is_written_from_the_declared_type_in_its_order(tmp_path):
+    """The words of an error come from the section's declared field (msgspec checks it)."""
+    base = "[swarm]\nn = 3\n"
+    error = load_error(tmp_path, base + '[run]\nmode = "sync"\n')
+    assert error.expected == 'one of "lockstep", "async"'  # as declared, not sorted
+    error = load_error(tmp_path, base + '[agent]\nanchor = "last"\n')
+    assert error.expected == 'one of "newest", "first"'
+    assert load_error(tmp_path, base + "[agent]\ngain = 0\n").expected == "finite float in (0, 1]"
+    assert load_error(tmp_path, base + "[clocks]\nskew = 1.0\n").expected == (
+        "finite float in [0, 1)"
+    )
+    assert load_error(tmp_path, base + "[run]\nduration = inf\n").expected == "finite float > 0"
+    assert load_error(tmp_path, base + "[run]\nlog_every = true\n").expected == "int >= 0"
+    # two bad keys: the first declared is the one named, whatever the file's order
+    error = load_error(tmp_path, base + "[params]\nvmax = -1.0\ns1 = -1.0\n")
+    assert (error.key, error.got) == ("params.s1", -1.0)
+    assert load_error(tmp_path, base + "[agent]\nlaw = 3\n").expected == SPEC_EXPECTED
+
+
+def test_what_a_kind_of_event_may_not_have_is_said_whatever_its_value(tmp_path):
+    pause = '[swarm]\nn = 3\n[run]\nmode = "async"\n[[faults.events]]\nkind = "pause"\n'
+    at = "at = 1.0\nrobots = [0]\n"
+    error = load_error(tmp_path, pause + at + 'duration = 1.0\nrestart_after = "x"\n')
+    assert error.key == "faults.events[0].restart_after" and 'kind = "pause"' in str(error)
+    kill = pause.replace('"pause"', '"kill"')
+    error = load_error(tmp_path, kill + at + "duration = -2\n")
+    assert error.key == "faults.events[0].duration" and "not allowed" in str(error)

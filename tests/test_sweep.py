@@ -8,6 +8,7 @@ the resume tests work on copies of its directory.
 import contextlib
 import csv
 import faulthandler
+import io
 import json
 import math
 import os
@@ -43,6 +44,8 @@ from zenform.experiments.sweep.outputs import (
     plot_key,
     plot_keys,
     plot_lines,
+    results_csv,
+    table_csv,
 )
 from zenform.experiments.sweep.stats import wilson_interval
 
@@ -505,3 +508,19 @@ def test_ctrl_c_stops_the_pool_keeps_the_results_and_exits_130(tmp_path):
     records = [json.loads(line) for line in jsonl_lines(out)]
     assert 1 <= len(records) < 400
     assert all(r["error"] is None for r in records)  # interrupted runs are not recorded
+
+
+def test_a_grid_value_is_written_as_the_grid_gives_it(tmp_path):
+    """0 beside 0.1 stays 0 in the tables, as in the cell's id (no float column)."""
+    sweep = parse_sweep({"base": "b.toml", "seeds": 1, "grid": {"faults.loss": [0, 0.1]}},
+                        tmp_path / "s.toml")  # fmt: skip
+    cells = expand_cells(sweep)
+    rows = [{"cell": c.id, "values": c.as_dict(), "seed": 0, "formed": i == 0,
+             "time_to_form": 3.0 if i == 0 else None, "connected": True, "error": None}
+            for i, c in enumerate(cells)]  # fmt: skip
+    assert [c.id for c in cells] == ["faults.loss=0", "faults.loss=0.1"]
+    table = list(csv.DictReader(io.StringIO(table_csv(sweep, aggregate(cells, rows)))))
+    assert [(t["faults.loss"], t["formed"], t["time_to_form_median"]) for t in table] == [
+        ("0", "1", "3.0"), ("0.1", "0", "")]
+    runs = list(csv.DictReader(io.StringIO(results_csv(sweep, rows))))
+    assert [(r["faults.loss"], r["time_to_form"]) for r in runs] == [("0", "3.0"), ("0.1", "")]

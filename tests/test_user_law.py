@@ -130,11 +130,8 @@ def test_a_sweep_under_faults_and_its_report(home: Path) -> None:
     assert "faults.loss" in report and (home / "runs/sweep" / "report_sweep.png").exists()
 
 
-async def test_the_live_view_decodes_its_broadcasts(
-    home: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+async def test_the_live_view_decodes_its_broadcasts(home: Path) -> None:
     """`zenform view --live` of a launched run of the law: the law's fields of a robot."""
-    monkeypatch.chdir(home)  # where the user runs it: the law is found as the launch found it
     run = home / "runs" / "live"
     launcher = subprocess.Popen(
         [*ZENFORM, "launch", "rendezvous.toml", "--quiet", "--out", str(run), "--set",
@@ -146,8 +143,9 @@ async def test_the_live_view_decodes_its_broadcasts(
         while not (run / "launch.json").exists():
             assert launcher.poll() is None and time.monotonic() < deadline, "no launch.json"
             await asyncio.sleep(0.05)
-        live = LiveRun(run)
-        assert not live.rectangle and live.message is None and live.fields == ("mx", "my")
+        live = LiveRun(run)  # from the tests' directory: the law found where the launch did
+        assert live.law_path == str(home) and live.message is None
+        assert not live.rectangle and live.fields == ("mx", "my")
         stop = asyncio.Event()
         watching = asyncio.ensure_future(live.watch(stop))
         while (frame := live.frame()) is None or (robot := live.robot(7)) is None:

@@ -947,8 +947,8 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
 
 def _case_row(summary_path: Path) -> dict[str, Any]:
     run_dir = summary_path.parent
-    read = read_summary(summary_path)
-    summary = {} if read is None else msgspec.to_builtins(read)
+    # the keys the run wrote, nulls included, if they are a Summary's
+    summary = _read_json(summary_path) if read_summary(summary_path) is not None else {}
     row: dict[str, Any] = {"case": run_dir.name}
     for key, value in summary.items():
         if key == "params" and isinstance(value, Mapping):

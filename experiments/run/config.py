@@ -50,7 +50,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import MISSING as MISSING_FIELD
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Final, Literal, TypeVar
+from types import UnionType
+from typing import Any, Final, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
 import msgspec
 import msgspec.inspect
@@ -658,8 +659,11 @@ def _bounds(info: msgspec.inspect.IntType | msgspec.inspect.FloatType) -> str:
     return f" in {low[1]}{low[2]:g}, {high[2]:g}{high[1]}"
 
 
-def _expects(info: msgspec.inspect.Type) -> str:
-    """What a value of the declared type ``info`` is, in an error's words."""
+def _expects(cls: type[Struct], key: str) -> str:
+    """What a value of the field ``key`` of ``cls`` is, in an error's words."""
+    section = msgspec.inspect.type_info(cls)
+    assert isinstance(section, msgspec.inspect.StructType)  # cls is a Struct
+    (info,) = (f.type for f in section.fields if f.name == key)
     if isinstance(info, msgspec.inspect.UnionType):  # X | None: None is the key absent
         (info,) = (t for t in info.types if not isinstance(t, msgspec.inspect.NoneType))
     if isinstance(info, msgspec.inspect.BoolType):
@@ -668,11 +672,18 @@ def _expects(info: msgspec.inspect.Type) -> str:
         return "int" + _bounds(info)
     if isinstance(info, msgspec.inspect.FloatType):
         return "finite float" + _bounds(info)
-    if isinstance(info, msgspec.inspect.LiteralType):
-        return "one of " + ", ".join(f'"{v}"' for v in info.values)
+    if isinstance(info, msgspec.inspect.LiteralType):  # in the order declared (msgspec sorts)
+        (choices,) = (get_args(t) for t in _optional(get_type_hints(cls)[key]))
+        return "one of " + ", ".join(f'"{v}"' for v in choices)
     if isinstance(info, msgspec.inspect.StrType):
         return "a string"
     raise TypeError(f"no words for a config value of type {info}")
+
+
+def _optional(hint: Any) -> tuple[Any, ...]:
+    """The types of ``hint`` but None: itself, or the members of ``X | None``."""
+    return tuple(t for t in get_args(hint) if t is not type(None)) if get_origin(hint) in (
+        Union, UnionType) else (hint,)  # fmt: skip
 
 
 def _decode(
@@ -694,19 +705,16 @@ def _decode(
     Raises:
         ConfigError: naming the first key whose value is not of its field's type.
     """
-    try:
-        return msgspec.convert({**t.table, **(given or {})}, cls, strict=True)
+    values = {**t.table, **(given or {})}
+    in_order = {key: values[key] for key in cls.__struct_fields__ if key in values}
+    try:  # the first bad key in the order the fields are declared
+        return msgspec.convert(in_order, cls, strict=True)
     except msgspec.ValidationError as exc:
         found = _ERROR_KEY.search(str(exc))
         if found is None:  # not a key's value: a check of the whole section
             raise TypeError(f"{cls.__name__}: {exc}") from exc
         key = found.group(1) or found.group(2)
-        words = (expected or {}).get(key)
-        if words is None:
-            section = msgspec.inspect.type_info(cls)
-            assert isinstance(section, msgspec.inspect.StructType)  # cls is a Struct
-            (info,) = (f.type for f in section.fields if f.name == key)
-            words = _expects(info)
+        words = (expected or {}).get(key) or _expects(cls, key)
         raise t.error(key, words, t.raw(key)) from None
 
 
@@ -806,7 +814,8 @@ def _agent(t: _Table) -> AgentConfig:
     pattern of the paper's other than the rectangle folds directly.
     """
     paper = {"anchor": "first", "gamma": "across"} if t.raw("variant") == "paper" else {}
-    agent = _decode(t, AgentConfig, given={k: v for k, v in paper.items() if k not in t.table})
+    given = {k: v for k, v in paper.items() if k not in t.table}
+    agent = _decode(t, AgentConfig, given=given, expected={"law": SPEC_EXPECTED})
     if not (is_lattice(agent.law) or SPEC.fullmatch(agent.law)):
         raise t.error("law", SPEC_EXPECTED, agent.law)
     if agent.law in LATTICES and agent.law != RECTANGLE and "paper" in (agent.variant, agent.fold):
@@ -879,6 +888,21 @@ def _event(t: _Table, n: int, duration: float) -> FaultEvent:
             raise t.error("robots", expected, robots, reason=f"robot {robot} is listed twice")
         seen.add(int(robot))
 
+    kind = t.raw("kind")  # what a kind of event may not have, whatever its value
+    if kind == "kill" and t.raw("duration") is not MISSING:
+        raise t.error(
+            "duration",
+            "no duration for a kill (restart_after restarts the robots)",
+            t.raw("duration"),
+            reason='not allowed for kind = "kill"',
+        )
+    if kind in ("pause", "partition") and t.raw("restart_after") is not MISSING:
+        raise t.error(
+            "restart_after",
+            'no restart_after (it is for kind = "kill")',
+            t.raw("restart_after"),
+            reason=f'not allowed for kind = "{kind}"',
+        )
     within = f"finite float in [0, run.duration = {duration!r})"
     event = _decode(t, FaultEvent, given={"robots": tuple(robots)}, expected={"at": within})
     if not event.at < duration:
@@ -891,13 +915,6 @@ def _event(t: _Table, n: int, duration: float) -> FaultEvent:
             reason="a partition of every robot cuts nobody off",
         )
     if event.kind == "kill":
-        if event.duration is not None:
-            raise t.error(
-                "duration",
-                "no duration for a kill (restart_after restarts the robots)",
-                t.raw("duration"),
-                reason='not allowed for kind = "kill"',
-            )
         if event.restart_after is not None and not event.at + event.restart_after <= duration:
             raise t.error(
                 "restart_after",
@@ -907,13 +924,6 @@ def _event(t: _Table, n: int, duration: float) -> FaultEvent:
             )
         return event
 
-    if event.restart_after is not None:
-        raise t.error(
-            "restart_after",
-            'no restart_after (it is for kind = "kill")',
-            t.raw("restart_after"),
-            reason=f'not allowed for kind = "{event.kind}"',
-        )
     if event.duration is None:
         raise t.error("duration", "finite float > 0", MISSING)
     if not event.at + event.duration <= duration:

@@ -282,14 +282,19 @@ def law_env(config: Config) -> dict[str, str] | None:
     Each process imports the law by its name; the world and the robots start in other
     directories than the one it was found from (the config's, the working one).
     """
-    if is_lattice(config.agent.law):
-        return None
-    root = import_root(load_law(config.agent.law, config.source))
+    root = law_path(config)
     if root is None:
         return None
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
     return env
+
+
+def law_path(config: Config) -> str | None:
+    """The directory a law of the user's own was imported from (None: Python finds it)."""
+    if is_lattice(config.agent.law):
+        return None
+    return import_root(load_law(config.agent.law, config.source))
 
 
 def run_name(config: Config) -> str:
@@ -499,7 +504,10 @@ def launch(
         try:
             world, endpoint = _start_world(children, out, run, config.run.start_timeout, access)
             # Where the run can be reached while it goes (tools, the fuzz test, a shell).
-            where = {"run": run, "endpoint": endpoint, "launcher": os.getpid()}
+            where: dict[str, object] = {"run": run, "endpoint": endpoint, "launcher": os.getpid()}
+            law_root = law_path(config)
+            if law_root is not None:
+                where["law_path"] = law_root  # where the view finds the law, as the robots did
             if not insecure:
                 where["credentials"] = str(credentials)  # the path only: the file is 0600
             rundir.write_atomic(out / LAUNCH_NAME, json.dumps(where, indent=2) + "\n")

@@ -188,20 +188,21 @@ def results_csv(sweep: Sweep, rows: Sequence[Mapping[str, Any]]) -> str:
     """
     columns = ["cell", *sweep.grid_keys, "seed", *OUTCOME_FIELDS, "wall", "error"]
     records = [{**row.get("values", {}), **row} for row in rows]
-    frame = pd.DataFrame.from_records(records, columns=columns).astype(object)
+    frame = pd.DataFrame(records, columns=columns, dtype=object)  # 0 stays 0 beside 0.1
     return _text(frame).to_csv(index=False, lineterminator="\n")
 
 
 def _by_cell(sweep: Sweep, summaries: Sequence[CellSummary]) -> pd.DataFrame:
     """The summaries as a frame: a cell's grid values (or its id), then its outcome."""
     keys = sweep.grid_keys
-    return pd.DataFrame.from_records(
+    return pd.DataFrame(
         [
             {"cell": s.cell.id, **dict(s.cell.values), **{k: getattr(s, k) for k in TABLE_COLUMNS}}
             for s in summaries
         ],
         columns=["cell", *keys, *TABLE_COLUMNS],
-    ).astype(object)
+        dtype=object,  # each value as the grid gives it: 0 stays 0 beside 0.1
+    )
 
 
 def table_csv(sweep: Sweep, summaries: Sequence[CellSummary]) -> str:

@@ -139,6 +139,7 @@ class LiveRun:
         try:
             where = json.loads((run_dir / LAUNCH_NAME).read_text(encoding="utf-8"))
             self.run, self.endpoint = str(where["run"]), str(where["endpoint"])
+            self.law_path = where.get("law_path")  # a law of the user's own: found there
             secret = where.get("credentials")  # a path; absent for an --insecure run
             self.credentials = None if secret is None else Path(str(secret))
         except (OSError, ValueError, KeyError, TypeError) as exc:
@@ -190,14 +191,15 @@ class LiveRun:
     def _wire(self) -> tuple[codec.StateCodec | None, tuple[str, ...], str | None]:
         """How its robots' broadcasts decode: the rectangle's codec, or the law's own.
 
-        Another law is found as the launcher found it (where Python finds it, or in the
-        working directory); if it cannot be, the view shows the positions, no variables,
-        and says why (the third value).
+        Another law is found as the launch found it (where Python finds it, or in the
+        directory the launch names, or the working one); if it cannot be, the view shows
+        the positions, no variables, and says why (the third value).
         """
         if self.rectangle:
             return STATE, (), None
+        search = [str(p) for p in (self.law_path, os.getcwd()) if p]
         try:
-            law = find_law(self.law, (os.getcwd(),))
+            law = find_law(self.law, search)
         except LawError as exc:
             return None, (), f"{self.law}: {exc}: the robots' variables are not shown"
         return LawWire(law).codec, law.schema.names, None
