@@ -18,15 +18,18 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from notebookrun import execute
 
 from zenform.experiments.errors import ConfigError
 from zenform.experiments.run.config import config_to_toml, load_config
+from zenform.experiments.run.launch import _summary_from_log
+from zenform.experiments.run.summary import check_summary
 from zenform.experiments.sweep.grid import RESULTS_NAME
 from zenform.experiments.view.live import LiveRun
 from zenform.experiments.view.replay import RunLog
-from zenform.world.runlog import read_log
+from zenform.world.runlog import LOG_NAME, LogWriter, pose_record, read_log
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "writing-a-law.md"
@@ -178,6 +181,17 @@ def test_the_notebook_draws_the_figures_of_any_law(home: Path) -> None:
                      "timing": True}  # fmt: skip
     said = "".join(o.get("data", {}).get("text/markdown", "") for c in cells for o in c.outputs)
     assert f"this run's law is {SPEC}" in said and "its `measure`" in said
+
+
+def test_a_launch_whose_world_died_is_summarised_from_its_log(home: Path, tmp_path: Path) -> None:
+    """What a launch says of a run of the law whose world died: from its log (no K there)."""
+    config = load_config(home / "rendezvous.toml")
+    with LogWriter(tmp_path / LOG_NAME) as log:
+        log.write(pose_record(3, 0.3, np.zeros((20, 2))))
+        log.write({"kind": "metric", "t": 0.3, "error": 1.5, "formed": False})
+    summary = check_summary(_summary_from_log(config, tmp_path))
+    assert (summary.K, summary.formed, summary.formation_error, summary.steps) == (
+        None, False, 1.5, 3)  # fmt: skip
 
 
 def test_the_view_replays_its_positions(home: Path) -> None:

@@ -675,7 +675,7 @@ def _summary_from_log(config: Config, out: Path) -> dict[str, Any]:
         "n": config.swarm.n,
         "mode": config.run.mode,
         "seed": config.seed,
-        "K": metrics[-1]["K"] if metrics else None,
+        "K": metrics[-1].get("K") if metrics else None,  # another law logs no K
         "formed": bool(metrics and metrics[-1]["formed"]),
         "formation_error": metrics[-1]["error"] if metrics else None,
         "time_to_form": next((m["t"] for m in metrics if m["formed"]), None),
